@@ -1,0 +1,5 @@
+import sys
+
+from daisyd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``daisyd bench``, one module each."""

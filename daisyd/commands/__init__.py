@@ -1,0 +1,1 @@
+"""Sub-commands of the ``daisyd`` CLI, one module each (see :mod:`daisyd.cli`)."""

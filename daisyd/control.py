@@ -1,0 +1,236 @@
+"""The control loop: plays primitives on any backend, one tick at a time.
+
+Each tick reads the backend, evaluates the active primitive at the current phase, turns the desired
+angles into joint velocities with the paper's command law and writes them. A cycle lasts
+``period_s`` seconds (``round(period_s * rate_hz)`` ticks) whatever the number of learning samples
+per cycle; the samples (the paper: 100 per cycle) fall on evenly spread ticks.
+
+At a sample tick an optional *explorer* (the learner's stochastic policy) may replace the desired
+angles with an action ``a_k``; the offset ``a_k - mu(t_k)`` from the primitive's own target is then
+held until the next sample while the primitive's target keeps moving, so exploration does not
+disturb the feed-forward velocity.
+
+Between cycles the loop asks its *scheduler* for the next cycle. With none to play, an enabled
+robot holds the joint angles it has (stand still); an inactive one is only read.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from daisyd import robot, safety
+from daisyd.backend import Backend
+from daisyd.primitives import Primitive, StandStill
+from daisyd.types import Pose, RobotState
+
+#: At a sample tick: (sample index, phase, primitive target (18,)) -> action (18,) desired angles (rad).
+Explorer = Callable[[int, float, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class CycleRequest:
+    """One cycle to play: a primitive, its name, the cycle period (s), and an optional explorer."""
+
+    name: str
+    primitive: Primitive
+    period_s: float
+    samples_per_cycle: int = 100
+    explorer: Explorer | None = None
+    tag: str = ""
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.period_s) or self.period_s <= 0:
+            raise ValueError(f"cycle period must be > 0 s, got {self.period_s}")
+        if self.samples_per_cycle < 1:
+            raise ValueError("samples_per_cycle must be >= 1")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """The robot at one learning sample, and the action taken there (desired angles, rad, (18,))."""
+
+    index: int
+    phase: float
+    state: RobotState
+    action: np.ndarray
+    target: np.ndarray
+
+
+@dataclass
+class CycleRecord:
+    """What happened over one cycle: the learner's and the coarse models' raw material.
+
+    ``start``/``end``: robot states at the cycle's first tick and after its last. ``complete`` is
+    False when the cycle was cut short (a stop, a fault); its samples are kept all the same.
+    """
+
+    name: str
+    period_s: float
+    start: RobotState
+    samples: list[Sample] = field(default_factory=list)
+    end: RobotState | None = None
+    complete: bool = False
+    tag: str = ""
+
+    @property
+    def start_pose(self) -> Pose:
+        return self.start.pose
+
+    @property
+    def end_pose(self) -> Pose:
+        assert self.end is not None
+        return self.end.pose
+
+    @property
+    def tracked(self) -> bool:
+        """True if the tracker saw the body at both ends of the cycle."""
+        return bool(self.start.pose_valid and self.end is not None and self.end.pose_valid)
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One tick, as the dashboard and logs see it."""
+
+    tick: int
+    state: RobotState
+    command: np.ndarray
+    primitive: str
+    phase: float
+    enabled: bool
+
+
+Scheduler = Callable[[CycleRecord | None], CycleRequest | None]
+
+
+class _ActiveCycle:
+    def __init__(self, request: CycleRequest, state: RobotState, rate_hz: float):
+        self.request = request
+        self.n_ticks = max(1, int(round(request.period_s * rate_hz)))
+        n = min(request.samples_per_cycle, self.n_ticks)
+        # Sample k falls on the first tick at or after phase k / n.
+        self.sample_ticks = {int(np.ceil(k * self.n_ticks / n)): k for k in range(n)}
+        phases = np.arange(self.n_ticks) / self.n_ticks
+        self.q_table, dq = request.primitive.evaluate(phases, state.q)
+        self.qd_ff_table = dq / request.period_s
+        self.offset = np.zeros(robot.N_JOINTS)
+        self.tick = 0
+        self.record = CycleRecord(request.name, request.period_s, state, tag=request.tag)
+
+
+class ControlLoop:
+    """Drives ``backend`` one tick per :meth:`tick` call (pacing belongs to the caller).
+
+    ``scheduler`` is asked for the next cycle whenever none is active (with the record of the one
+    that just ended, or None). Listeners get every tick's :class:`Telemetry` and every finished
+    :class:`CycleRecord`; they run on the loop's thread and must be quick.
+    """
+
+    def __init__(self, backend: Backend, gains: safety.Gains | None = None, scheduler: Scheduler | None = None):
+        self.backend = backend
+        self.gains = gains or safety.Gains()
+        self.scheduler = scheduler
+        self.tick_listeners: list[Callable[[Telemetry], None]] = []
+        self.cycle_listeners: list[Callable[[CycleRecord], None]] = []
+        self.ticks = 0
+        self._active: _ActiveCycle | None = None
+        self._hold: np.ndarray | None = None
+        self._lock = threading.RLock()
+        self._last_record: CycleRecord | None = None
+
+    @property
+    def active_name(self) -> str:
+        return self._active.request.name if self._active else ("hold" if self._hold is not None else "idle")
+
+    def start(self, request: CycleRequest) -> None:
+        """Begin ``request`` at the next tick, cutting short any cycle in progress."""
+        with self._lock:
+            state = self.backend.read()
+            if self._active is not None:
+                self._finish(state, complete=False)
+            self._active = _ActiveCycle(request, state, self.backend.rate_hz)
+
+    def abort(self) -> CycleRecord | None:
+        """Cut the active cycle short (its samples are kept and reported) and hold the joints."""
+        with self._lock:
+            if self._active is None:
+                return None
+            return self._finish(self.backend.read(), complete=False)
+
+    def _finish(self, state: RobotState, complete: bool) -> CycleRecord:
+        assert self._active is not None
+        record = self._active.record
+        record.end = state
+        record.complete = complete
+        self._active = None
+        self._hold = state.q.copy()
+        self._last_record = record
+        for listener in self.cycle_listeners:
+            listener(record)
+        return record
+
+    def tick(self) -> Telemetry:
+        """One control tick: read, compute, write (only while enabled)."""
+        with self._lock:
+            state = self.backend.read()
+            if self._active is None and self.scheduler is not None and self.backend.enabled:
+                request = self.scheduler(self._last_record)
+                self._last_record = None
+                if request is not None:
+                    self._active = _ActiveCycle(request, state, self.backend.rate_hz)
+            cycle = self._active
+            phase = 0.0
+            if cycle is not None:
+                i = cycle.tick
+                phase = i / cycle.n_ticks
+                target = cycle.q_table[i]
+                k = cycle.sample_ticks.get(i)
+                if k is not None:
+                    action = target
+                    if cycle.request.explorer is not None:
+                        action = np.asarray(cycle.request.explorer(k, phase, target), dtype=float)
+                        cycle.offset = action - target
+                    cycle.record.samples.append(Sample(k, phase, state, action.copy(), target.copy()))
+                command = safety.command_law(target + cycle.offset, state.q, state.qd, cycle.qd_ff_table[i],
+                                             self.gains)
+            else:
+                if self._hold is None:
+                    self._hold = state.q.copy()
+                command = safety.command_law(self._hold, state.q, state.qd, None, self.gains)
+            enabled = self.backend.enabled
+            if enabled:
+                self.backend.write(command)
+            else:
+                command = np.zeros(robot.N_JOINTS)
+                self._hold = None
+            telemetry = Telemetry(self.ticks, state, command, self.active_name, phase, enabled)
+            self.ticks += 1
+            if cycle is not None:
+                cycle.tick += 1
+                if cycle.tick >= cycle.n_ticks:
+                    self._finish(self.backend.read(), complete=True)
+            for listener in self.tick_listeners:
+                listener(telemetry)
+            return telemetry
+
+    def play(self, request: CycleRequest) -> CycleRecord:
+        """Play one whole cycle now (lockstep use: learning, fitting, tests). The backend must be enabled."""
+        if not self.backend.enabled:
+            raise RuntimeError("enable the backend before playing a primitive")
+        self.start(request)
+        assert self._active is not None
+        active = self._active
+        while self._active is active:
+            self.tick()
+        return active.record
+
+    def play_many(self, name: str, primitive: Primitive, period_s: float, cycles: int,
+                  samples_per_cycle: int = 100) -> list[CycleRecord]:
+        return [self.play(CycleRequest(name, primitive, period_s, samples_per_cycle)) for _ in range(cycles)]
+
+    def stand(self, seconds: float) -> None:
+        """Hold the current joints for ``seconds`` (lockstep)."""
+        self.play(CycleRequest("stand", StandStill(), seconds, samples_per_cycle=1))

@@ -1,0 +1,224 @@
+"""The PyBullet backend: the simulated Daisy behind the same interface as the hardware.
+
+Joints are velocity controlled each physics step, with the command clipped to the motors' speed
+limits and the motor force capped at their peak torque. The body pose is reported through a
+simulated tracker with configurable noise, drift and dropouts, as the Vive tracker would.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from daisyd import robot, safety
+from daisyd.backend import Backend, BackendInactive, check_command
+from daisyd.sim.model import write_daisy_urdf
+from daisyd.sim.pybullet_import import pybullet as p
+from daisyd.types import Pose, RobotState
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The simulated tracker.
+
+    ``noise_m`` / ``noise_rad``: white noise (standard deviation) on position and on roll, pitch, yaw.
+    ``drift_m_per_sqrt_s``: random-walk bias on x, y (m per sqrt(s)).
+    ``dropout_rate_hz``: how often tracking is lost (events per second); each loss lasts
+    ``dropout_duration_s``. While lost the pose is the last one seen and ``pose_valid`` is False.
+    """
+
+    noise_m: float = 0.0
+    noise_rad: float = 0.0
+    drift_m_per_sqrt_s: float = 0.0
+    dropout_rate_hz: float = 0.0
+    dropout_duration_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("noise_m", "noise_rad", "drift_m_per_sqrt_s", "dropout_rate_hz", "dropout_duration_s"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"tracker {name} must be finite and >= 0, got {v}")
+
+
+class SimTracker:
+    """Turns the true body pose into what a tracker would report."""
+
+    def __init__(self, config: TrackerConfig, rng: np.random.Generator):
+        self.config = config
+        self.rng = rng
+        self.bias = np.zeros(2)
+        self.lost_until = -math.inf
+        self.last = Pose(0.0, 0.0, 0.0)
+
+    def observe(self, true_pose: Pose, t: float, dt: float) -> tuple[Pose, bool]:
+        c = self.config
+        if c.drift_m_per_sqrt_s > 0:
+            self.bias += self.rng.normal(0.0, c.drift_m_per_sqrt_s * math.sqrt(dt), 2)
+        if c.dropout_rate_hz > 0 and t >= self.lost_until and self.rng.random() < c.dropout_rate_hz * dt:
+            self.lost_until = t + c.dropout_duration_s
+        if t < self.lost_until:
+            return self.last, False
+        a = true_pose.as_array()
+        a[:2] += self.bias
+        if c.noise_m > 0:
+            a[:3] += self.rng.normal(0.0, c.noise_m, 3)
+        if c.noise_rad > 0:
+            a[3:] += self.rng.normal(0.0, c.noise_rad, 3)
+            a[5] = (a[5] + math.pi) % (2 * math.pi) - math.pi
+        self.last = Pose.from_array(a)
+        return self.last, True
+
+
+class PyBulletBackend(Backend):
+    """Simulated Daisy.
+
+    ``rate_hz``: control ticks per second; each ``write`` advances ``physics_hz / rate_hz`` physics
+    steps (must divide evenly). ``friction``: lateral friction of the feet on the floor.
+    ``solver_iterations``: PyBullet's contact solver iterations per step (its default, 50, costs
+    about twice the time of 20 for no visible change in gaits on flat ground).
+    ``paced``: when True ``write`` waits so that simulated time keeps up with the wall clock, never
+    runs ahead of it; when False the simulation runs in lockstep, as fast as the CPU allows.
+    """
+
+    def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
+                 tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
+                 solver_iterations: int = 20, gui: bool = False):
+        substeps = physics_hz / rate_hz
+        if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
+            raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
+        if not math.isfinite(friction) or friction <= 0:
+            raise ValueError(f"friction must be finite and > 0, got {friction}")
+        self.rate_hz = rate_hz
+        self.physics_hz = physics_hz
+        self.substeps = int(round(substeps))
+        self.paced = paced
+        self.solver_iterations = int(solver_iterations)
+        self.rng = np.random.default_rng(seed)
+        self.tracker = SimTracker(tracker or TrackerConfig(), self.rng)
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        self._enabled = False
+        self._t = 0.0
+        self._wall_start: float | None = None
+        self._cmd = np.zeros(robot.N_JOINTS)
+        self._urdf = write_daisy_urdf()
+        self._build(friction)
+        self.reset()
+
+    # -- world -------------------------------------------------------------------------------------
+    def _build(self, friction: float) -> None:
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / self.physics_hz, physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=self.solver_iterations, physicsClientId=c)
+        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+        self.plane = p.createMultiBody(0, plane, physicsClientId=c)
+        flags = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS
+        self.body = p.loadURDF(str(self._urdf), [0, 0, robot.stand_height()], flags=flags, physicsClientId=c)
+        names = [p.getJointInfo(self.body, j, physicsClientId=c)[1].decode() for j in
+                 range(p.getNumJoints(self.body, physicsClientId=c))]
+        self.joint_ids = [names.index(n) for n in robot.JOINT_NAMES]
+        self.foot_links = [names.index(f"{leg}_elbow") for leg in robot.LEGS]
+        for j in self.joint_ids:
+            # Disable the default velocity motors, so that only our commands drive the joints.
+            p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL, force=0, physicsClientId=c)
+        p.changeDynamics(self.plane, -1, lateralFriction=1.0, physicsClientId=c)
+        self.set_friction(friction)
+
+    def set_friction(self, friction: float) -> None:
+        """Lateral friction of the feet (the floor's is 1, PyBullet multiplies the two)."""
+        if not math.isfinite(friction) or friction <= 0:
+            raise ValueError(f"friction must be finite and > 0, got {friction}")
+        self.friction = friction
+        for link in self.foot_links:
+            p.changeDynamics(self.body, link, lateralFriction=friction, physicsClientId=self.client)
+
+    def reset(self, pose: Pose | None = None, q: np.ndarray | None = None, settle_s: float = 0.5) -> RobotState:
+        """Put the robot at ``pose`` (x, y, yaw used; default origin) with joints ``q`` (default stand),
+        let it settle on the floor holding that pose for ``settle_s`` seconds, and restart the clock."""
+        pose = pose or Pose(0.0, 0.0, robot.stand_height())
+        q0 = robot.STAND_POSE if q is None else np.asarray(q, dtype=float)
+        c = self.client
+        quat = p.getQuaternionFromEuler([0.0, 0.0, pose.yaw])
+        p.resetBasePositionAndOrientation(self.body, [pose.x, pose.y, robot.stand_height() + 0.01], quat,
+                                          physicsClientId=c)
+        p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        for j, v in zip(self.joint_ids, q0, strict=True):
+            p.resetJointState(self.body, j, float(v), 0.0, physicsClientId=c)
+        for _ in range(int(settle_s * self.physics_hz)):
+            q, qd = self._joint_state()[:2]
+            self._apply(safety.command_law(q0, q, qd))
+            p.stepSimulation(physicsClientId=c)
+        self._apply(np.zeros(robot.N_JOINTS))
+        self._t = 0.0
+        self._wall_start = None
+        self.tracker.lost_until = -math.inf
+        self.tracker.bias[:] = 0.0
+        self._observe()
+        return self.read()
+
+    # -- backend interface -------------------------------------------------------------------------
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    def enable(self) -> None:
+        self._enabled = True
+
+    def disable(self) -> None:
+        self._apply(np.zeros(robot.N_JOINTS))
+        self._enabled = False
+
+    def _joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        states = p.getJointStates(self.body, self.joint_ids, physicsClientId=self.client)
+        q = np.fromiter((s[0] for s in states), float, robot.N_JOINTS)
+        qd = np.fromiter((s[1] for s in states), float, robot.N_JOINTS)
+        tau = np.fromiter((s[3] for s in states), float, robot.N_JOINTS)
+        return q, qd, tau
+
+    def true_pose(self) -> Pose:
+        """Ground-truth body pose (simulation only; controllers must use ``read().pose``)."""
+        pos, quat = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        roll, pitch, yaw = p.getEulerFromQuaternion(quat)
+        return Pose(pos[0], pos[1], pos[2], roll, pitch, yaw)
+
+    def _observe(self) -> None:
+        self._pose, self._pose_valid = self.tracker.observe(self.true_pose(), self._t, self.dt)
+        self._q, self._qd, self._tau = self._joint_state()
+
+    def read(self) -> RobotState:
+        return RobotState(t=self._t, q=self._q.copy(), qd=self._qd.copy(), pose=self._pose,
+                          pose_valid=self._pose_valid, tau=self._tau.copy())
+
+    def _apply(self, qd_des: np.ndarray) -> None:
+        self._cmd = safety.clamp_velocities(qd_des)
+        p.setJointMotorControlArray(self.body, self.joint_ids, p.VELOCITY_CONTROL,
+                                    targetVelocities=self._cmd.tolist(), forces=robot.MAX_TORQUE.tolist(),
+                                    physicsClientId=self.client)
+
+    def write(self, qd_des: np.ndarray) -> None:
+        if not self._enabled:
+            raise BackendInactive("the simulated robot is not enabled")
+        self._apply(check_command(qd_des))
+        for _ in range(self.substeps):
+            p.stepSimulation(physicsClientId=self.client)
+        self._t += self.dt
+        if self.paced:
+            now = time.monotonic()
+            if self._wall_start is None:
+                self._wall_start = now - self._t
+            ahead = self._wall_start + self._t - now
+            if ahead > 0:
+                time.sleep(ahead)
+        self._observe()
+
+    def close(self) -> None:
+        if self.client >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
