@@ -1,0 +1,16 @@
+"""The paper's protocol constants, in one place. Layers take these as defaults and accept overrides."""
+
+#: Learning samples per primitive cycle (the paper: 100).
+SAMPLES_PER_CYCLE = 100
+#: Cycles per training iteration (the paper: 10, so 1,000 samples per iteration).
+CYCLES_PER_ITERATION = 10
+#: Cycle period while training (s): slower, as the paper does for the robot's safety.
+TRAIN_PERIOD_S = 2.0
+#: Cycle period when the primitives are played for evaluation, coarse models and planning (s).
+TEST_PERIOD_S = 1.0
+#: Control ticks per second of the simulated robot (one PyBullet step per tick).
+SIM_RATE_HZ = 240.0
+#: Control ticks per second on the hardware.
+HARDWARE_RATE_HZ = 200.0
+#: Planner horizon (the paper: 3, so 4^3 = 64 sequences).
+PLANNER_HORIZON = 3
