@@ -1,0 +1,268 @@
+"""Coarse models: what one whole cycle of each primitive does to the body's planar pose.
+
+The paper's "look-up table" delta model, ``delta s = f(pi_i)``: for every primitive the change of
+pose over one cycle, expressed in the body frame at the cycle's start, so that one table serves every
+position and heading (the delta form is what lets the planner reach goals far from the training data).
+
+A delta is ``(dx, dy, dyaw)``: metres forward and to the left of where the body stood and faced at
+the start of the cycle, and the heading change in rad (``daisyd.types.body_frame_delta``). Each
+model keeps the mean and the standard deviation of its deltas and how many cycles it came from.
+
+Fitting plays cycles of randomly chosen primitives back to back (the paper: 50 cycles in all)
+through a :class:`daisyd.control.ControlLoop` on any backend. :class:`CoarseFitter` is the loop's
+*scheduler*: the daemon plugs it into its own loop, the CLI drives it in lockstep on a private
+simulator (:func:`fit_in_sim`). Only cycles the tracker saw at both ends count.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from daisyd import defaults
+from daisyd.control import CycleRecord, CycleRequest
+from daisyd.library import PrimitiveLibrary
+from daisyd.types import body_frame_delta, wrap_angle
+
+#: Key of the coarse models in ``PrimitiveLibrary.sections``.
+SECTION = "coarse_models"
+#: Tag on the cycles the fitter asks for, so that it never mistakes another caller's cycle for its own.
+FIT_TAG = "coarse-fit"
+
+
+def planning_period_of(library: PrimitiveLibrary) -> float:
+    """The cycle period (s) the library's primitives are played at for evaluation and planning."""
+    timing = library.sections.get("timing", {})
+    period = float(timing.get("test_period_s", defaults.TEST_PERIOD_S)) if isinstance(timing, Mapping) \
+        else defaults.TEST_PERIOD_S
+    if not math.isfinite(period) or period <= 0:
+        raise ValueError(f"library timing test_period_s must be > 0 s, got {period}")
+    return period
+
+
+@dataclass(frozen=True)
+class CoarseModels:
+    """Per-primitive pose change over one cycle.
+
+    ``names``: primitives in planning order, (K,). ``mean`` and ``std``: (K, 3) of (dx m, dy m,
+    dyaw rad) in the body frame at the cycle's start. ``counts``: (K,) tracked cycles behind each row.
+    ``period_s``: the cycle period the deltas hold for.
+    """
+
+    names: tuple[str, ...]
+    mean: np.ndarray
+    std: np.ndarray
+    counts: np.ndarray
+    period_s: float
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        k = len(self.names)
+        if k == 0:
+            raise ValueError("coarse models need at least one primitive")
+        if len(set(self.names)) != k:
+            raise ValueError(f"duplicate primitive names in coarse models: {self.names}")
+        for label, arr in (("mean", self.mean), ("std", self.std)):
+            if np.shape(arr) != (k, 3) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"coarse model {label} must be finite with shape ({k}, 3), got {np.shape(arr)}")
+        if np.shape(self.counts) != (k,):
+            raise ValueError(f"coarse model counts must have shape ({k},)")
+        if not math.isfinite(self.period_s) or self.period_s <= 0:
+            raise ValueError(f"coarse model period must be > 0 s, got {self.period_s}")
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no coarse model for {name!r}; have {list(self.names)}") from None
+
+    def delta(self, name: str) -> np.ndarray:
+        """Mean (dx, dy, dyaw) of ``name``, shape (3,)."""
+        return self.mean[self.index(name)].copy()
+
+    # -- the library section -----------------------------------------------------------------------
+    def to_section(self) -> dict[str, Any]:
+        return {
+            "frame": "body frame at the cycle start: dx forward (m), dy left (m), dyaw counter-clockwise (rad)",
+            "period_s": self.period_s,
+            "models": {n: {"mean": self.mean[i].tolist(), "std": self.std[i].tolist(), "cycles": int(self.counts[i])}
+                       for i, n in enumerate(self.names)},
+            "info": dict(self.info),
+        }
+
+    @classmethod
+    def from_section(cls, section: Mapping[str, Any], order: Sequence[str] | None = None) -> CoarseModels:
+        """Read the library section; ``order`` (default: as saved) picks and orders the primitives."""
+        try:
+            models = section["models"]
+            names = tuple(order) if order is not None else tuple(models)
+            missing = [n for n in names if n not in models]
+            if missing:
+                raise ValueError(f"the library's coarse models lack {missing}; run `daisyd fit`")
+            mean = np.array([models[n]["mean"] for n in names], dtype=float).reshape(len(names), 3)
+            std = np.array([models[n]["std"] for n in names], dtype=float).reshape(len(names), 3)
+            counts = np.array([int(models[n]["cycles"]) for n in names])
+            return cls(names, mean, std, counts, float(section["period_s"]), dict(section.get("info", {})))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"malformed coarse-model section: {e!r}") from None
+
+    @classmethod
+    def from_library(cls, library: PrimitiveLibrary) -> CoarseModels:
+        """The coarse models saved in ``library``, in the library's primitive order."""
+        if SECTION not in library.sections:
+            raise ValueError("the library has no coarse models; run `daisyd fit` first")
+        return cls.from_section(library.sections[SECTION], order=library.names)
+
+
+def compose(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """Apply body-frame deltas to planar poses: (..., 3) (x, y, yaw) and (..., 3) -> (..., 3)."""
+    c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+    out = np.empty(np.broadcast_shapes(poses.shape, deltas.shape))
+    out[..., 0] = poses[..., 0] + c * deltas[..., 0] - s * deltas[..., 1]
+    out[..., 1] = poses[..., 1] + s * deltas[..., 0] + c * deltas[..., 1]
+    out[..., 2] = wrap_angle(poses[..., 2] + deltas[..., 2])
+    return out
+
+
+def fit_records(records: Sequence[CycleRecord], names: Sequence[str], period_s: float,
+                info: Mapping[str, Any] | None = None) -> CoarseModels:
+    """Fit the models from finished cycle records. Cycles that were cut short, not tracked at both
+    ends, or of a primitive not in ``names`` are left out. Every name needs at least one cycle."""
+    deltas: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    for r in records:
+        if r.name in deltas and r.complete and r.tracked:
+            d = body_frame_delta(r.start_pose, r.end_pose)
+            if np.all(np.isfinite(d)):
+                deltas[r.name].append(d)
+    empty = [n for n, d in deltas.items() if not d]
+    if empty:
+        raise ValueError(f"no tracked whole cycle of {empty} to fit a coarse model from")
+    mean = np.zeros((len(names), 3))
+    std = np.zeros((len(names), 3))
+    for i, n in enumerate(names):
+        d = np.array(deltas[n])
+        mean[i, :2] = d[:, :2].mean(axis=0)
+        # Heading changes are averaged on the circle, so that +-pi turns do not cancel.
+        mean[i, 2] = math.atan2(np.sin(d[:, 2]).mean(), np.cos(d[:, 2]).mean())
+        std[i, :2] = d[:, :2].std(axis=0)
+        std[i, 2] = np.asarray(wrap_angle(d[:, 2] - mean[i, 2])).std()
+    counts = np.array([len(deltas[n]) for n in names])
+    return CoarseModels(tuple(names), mean, std, counts, float(period_s), dict(info or {}))
+
+
+@dataclass(frozen=True)
+class FitProgress:
+    """Where a fit stands: cycles played and tracked so far out of those asked for."""
+
+    played: int
+    tracked: int
+    target: int
+    done: bool
+
+
+class CoarseFitter:
+    """A control-loop scheduler that plays random primitives and then fits their coarse models.
+
+    Primitives are drawn in shuffled rounds (each round plays every primitive once, in random
+    order), so that 50 cycles give each of 4 primitives 12 or 13 cycles. When the ``cycles`` have
+    been played, any primitive still without ``min_tracked`` tracked cycles (tracking was lost)
+    gets more, up to ``cycles`` extra in all; then the scheduler returns None and :meth:`result`
+    gives the models. Records of cycles it did not ask for are ignored; all of its own are kept in
+    :attr:`records`.
+    """
+
+    def __init__(self, library: PrimitiveLibrary, cycles: int = 50, period_s: float | None = None,
+                 seed: int = 0, min_tracked: int = 2, names: Sequence[str] | None = None):
+        if cycles < 1:
+            raise ValueError(f"cycles must be >= 1, got {cycles}")
+        self.library = library
+        self.names = tuple(names) if names is not None else tuple(library.names)
+        if not self.names:
+            raise ValueError("the library holds no primitives to fit")
+        for n in self.names:
+            library[n]  # noqa: B018 - raises a clear KeyError for an unknown name
+        self.cycles = cycles
+        self.period_s = planning_period_of(library) if period_s is None else float(period_s)
+        self.min_tracked = min_tracked
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.records: list[CycleRecord] = []
+        self._round: list[str] = []
+        self._done = False
+        self._lock = threading.Lock()
+
+    def _tracked_counts(self) -> dict[str, int]:
+        counts = dict.fromkeys(self.names, 0)
+        for r in self.records:
+            if r.complete and r.tracked:
+                counts[r.name] += 1
+        return counts
+
+    def _next_name(self) -> str | None:
+        played = len(self.records)
+        if played < self.cycles:
+            if not self._round:
+                self._round = [str(n) for n in self.rng.permutation(list(self.names))]
+            return self._round.pop()
+        if played >= 2 * self.cycles:
+            return None
+        short = [n for n, c in self._tracked_counts().items() if c < self.min_tracked]
+        return str(self.rng.choice(short)) if short else None
+
+    def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
+        with self._lock:
+            if last is not None and last.tag == FIT_TAG:
+                self.records.append(last)
+            if self._done:
+                return None
+            name = self._next_name()
+            if name is None:
+                self._done = True
+                return None
+            return CycleRequest(name, self.library[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=FIT_TAG)
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def progress(self) -> FitProgress:
+        with self._lock:
+            return FitProgress(len(self.records), sum(self._tracked_counts().values()), self.cycles, self._done)
+
+    def result(self, info: Mapping[str, Any] | None = None) -> CoarseModels:
+        """The fitted models (call once :attr:`done`)."""
+        with self._lock:
+            meta = {"cycles_played": len(self.records), "seed": self.seed,
+                    "samples": sum(len(r.samples) for r in self.records), **(info or {})}
+            return fit_records(self.records, self.names, self.period_s, meta)
+
+
+def save_models(library: PrimitiveLibrary, models: CoarseModels, directory: str) -> int:
+    """Store ``models`` in ``library`` and save it as a new version under ``directory``."""
+    library.sections[SECTION] = models.to_section()
+    return library.save(directory)
+
+
+def fit_in_sim(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, friction: float = 0.85,
+               tracking_noise_m: float = 0.0, period_s: float | None = None) -> CoarseModels:
+    """Fit coarse models in lockstep on a private simulated Daisy (started standing at the origin)."""
+    from daisyd.control import ControlLoop
+    from daisyd.sim.backend import PyBulletBackend, TrackerConfig
+
+    tracker = TrackerConfig(noise_m=tracking_noise_m, noise_rad=tracking_noise_m / 2)
+    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
+    try:
+        fitter = CoarseFitter(library, cycles=cycles, period_s=period_s, seed=seed)
+        loop = ControlLoop(backend, scheduler=fitter)
+        backend.enable()
+        while not fitter.done:
+            loop.tick()
+        backend.disable()
+        return fitter.result({"backend": "pybullet", "friction": friction, "tracking_noise_m": tracking_noise_m})
+    finally:
+        backend.close()

@@ -1,0 +1,187 @@
+"""Walking to goals and through waypoints: the planner as a control-loop scheduler.
+
+:class:`GoalRunner` is a ``daisyd.control.ControlLoop`` scheduler. Each time a cycle ends it reads
+the tracker's pose, moves on to the next waypoint if the current one is within ``tolerance_m``,
+plans with :class:`daisyd.planner.mpc.CoarsePlanner` and asks for one cycle of the plan's first
+primitive (receding horizon). While the tracker's pose is invalid it asks for a cycle of stand
+still and plans again once the pose is back (the paper's rule for tracking loss). It stops (returns
+None) when the last waypoint is reached or after ``max_cycles`` cycles, stand-still ones included.
+
+:meth:`GoalRunner.status` gives a snapshot for the dashboard: the current waypoint, the plan and its
+predicted poses, distance, cycles, and the path of tracked positions so far.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from daisyd import defaults
+from daisyd.control import CycleRecord, CycleRequest
+from daisyd.library import STAND, PrimitiveLibrary
+from daisyd.planner.coarse import CoarseModels, planning_period_of
+from daisyd.planner.mpc import CoarsePlanner, Plan
+from daisyd.primitives import StandStill
+from daisyd.types import RobotState
+
+#: Tag on the cycles the runner asks for.
+GOAL_TAG = "goal"
+#: How close (m) the tracked body must come to a waypoint to count as there.
+DEFAULT_TOLERANCE_M = 0.3
+
+
+def parse_waypoints(text: str) -> list[tuple[float, float]]:
+    """``"x,y;x,y;..."`` (metres) -> [(x, y), ...]. Raises ValueError on anything else."""
+    points: list[tuple[float, float]] = []
+    for chunk in text.split(";"):
+        chunk = chunk.strip()
+        if not chunk:
+            continue
+        parts = chunk.split(",")
+        if len(parts) != 2:
+            raise ValueError(f"waypoint {chunk!r} is not of the form x,y")
+        try:
+            x, y = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise ValueError(f"waypoint {chunk!r} is not two numbers") from None
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"waypoint {chunk!r} is not finite")
+        points.append((x, y))
+    if not points:
+        raise ValueError(f"no waypoints in {text!r}")
+    return points
+
+
+@dataclass(frozen=True)
+class GoalStatus:
+    """A snapshot of a :class:`GoalRunner`.
+
+    ``state``: "running", "waiting_for_tracker", "arrived" or "gave_up". ``index``: the waypoint
+    being walked to (== len(waypoints) once all are reached). ``distance_m``: tracked distance to it
+    at the last decision. ``plan``/``predicted``: the last plan's names and (H + 1, 3) poses.
+    ``path``: tracked (x, y) at each decision. ``cycles``: cycles played so far.
+    """
+
+    state: str
+    waypoints: tuple[tuple[float, float], ...]
+    index: int
+    distance_m: float
+    cycles: int
+    plan: tuple[str, ...]
+    predicted: tuple[tuple[float, float, float], ...]
+    path: tuple[tuple[float, float], ...]
+
+    @property
+    def done(self) -> bool:
+        return self.state in ("arrived", "gave_up")
+
+    @property
+    def reached(self) -> bool:
+        return self.state == "arrived"
+
+
+class GoalRunner:
+    """Scheduler that walks through ``waypoints`` (world x, y in m) with MPC over the library's primitives.
+
+    ``read_state`` (e.g. ``backend.read``) gives the pose for the first decision; without it the
+    runner stands for one cycle to get a record with a pose first.
+    """
+
+    def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
+                 waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
+                 tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
+                 max_cycles: int = 200, period_s: float | None = None,
+                 read_state: Callable[[], RobotState] | None = None):
+        if not waypoints:
+            raise ValueError("give at least one waypoint")
+        pts = np.asarray(waypoints, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+            raise ValueError("waypoints must be finite (x, y) pairs")
+        if not math.isfinite(tolerance_m) or tolerance_m <= 0:
+            raise ValueError(f"tolerance must be > 0 m, got {tolerance_m}")
+        if max_cycles < 1:
+            raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
+        missing = [n for n in models.names if n not in library]
+        if missing:
+            raise ValueError(f"coarse models name primitives the library lacks: {missing}")
+        self.library = library
+        self.models = models
+        self.planner = CoarsePlanner(models, horizon, orientation_weight)
+        self.waypoints = [(float(x), float(y)) for x, y in pts]
+        self.tolerance_m = float(tolerance_m)
+        self.max_cycles = max_cycles
+        self.period_s = planning_period_of(library) if period_s is None else float(period_s)
+        self.read_state = read_state
+        self.stand = library[STAND] if STAND in library else StandStill()
+        self._lock = threading.Lock()
+        self._index = 0
+        self._cycles = 0
+        self._state = "running"
+        self._distance = math.inf
+        self._plan: Plan | None = None
+        self._path: list[tuple[float, float]] = []
+        self.plans: list[Plan] = []
+
+    def _request(self, name: str) -> CycleRequest:
+        primitive = self.stand if name == STAND else self.library[name]
+        return CycleRequest(name, primitive, self.period_s, defaults.SAMPLES_PER_CYCLE, tag=GOAL_TAG)
+
+    def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
+        with self._lock:
+            if self._state in ("arrived", "gave_up"):
+                return None
+            if last is not None and last.tag == GOAL_TAG:
+                self._cycles += 1
+            state: RobotState | None
+            if last is not None and last.end is not None:
+                state = last.end
+            else:
+                state = self.read_state() if self.read_state is not None else None
+            if state is None:
+                self._state = "waiting_for_tracker"
+                return self._request(STAND)
+            pose = state.pose
+            if not (state.pose_valid and pose.is_finite()):
+                if self._cycles >= self.max_cycles:
+                    self._state = "gave_up"
+                    return None
+                self._state = "waiting_for_tracker"
+                return self._request(STAND)
+            xy = np.array([pose.x, pose.y])
+            self._path.append((pose.x, pose.y))
+            while self._index < len(self.waypoints):
+                self._distance = float(np.hypot(*(np.asarray(self.waypoints[self._index]) - xy)))
+                if self._distance > self.tolerance_m:
+                    break
+                self._index += 1
+            if self._index >= len(self.waypoints):
+                self._state = "arrived"
+                return None
+            if self._cycles >= self.max_cycles:
+                self._state = "gave_up"
+                return None
+            self._state = "running"
+            self._plan = self.planner.plan(np.array([pose.x, pose.y, pose.yaw]),
+                                           np.asarray(self.waypoints[self._index]))
+            self.plans.append(self._plan)
+            return self._request(self._plan.first)
+
+    def status(self) -> GoalStatus:
+        with self._lock:
+            plan = self._plan
+            return GoalStatus(
+                state=self._state, waypoints=tuple(self.waypoints), index=self._index,
+                distance_m=self._distance, cycles=self._cycles,
+                plan=plan.sequence if plan else (),
+                predicted=tuple(tuple(float(v) for v in p) for p in plan.predicted) if plan else (),  # type: ignore[misc]
+                path=tuple(self._path),
+            )
+
+    @property
+    def done(self) -> bool:
+        with self._lock:
+            return self._state in ("arrived", "gave_up")

@@ -1,0 +1,126 @@
+"""Receding-horizon planning over primitive sequences by exhaustive search.
+
+As in mbrl-lib, the optimiser knows nothing about models or goals: it hands every candidate
+sequence, an int array (B, H) of primitive indices, to a scoring function that returns (B,) costs,
+and keeps the cheapest. With a library of K primitives and horizon H there are K**H candidates
+(the paper: 4**3 = 64), all scored in one vectorised call.
+
+:class:`CoarsePlanner` builds the scoring function from the coarse models: it rolls every sequence
+out from the current planar pose by composing the mean body-frame deltas, and scores the distance
+to the goal at the end of the horizon (the paper's simulation cost), plus, optionally, the angle
+between the heading and the direction to the goal there (its hardware setting, where position
+sensing drifts). The first primitive of the best sequence is played, then the planner runs again.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from daisyd import defaults
+from daisyd.planner.coarse import CoarseModels, compose
+from daisyd.types import wrap_angle
+
+#: (B, H) int sequences of primitive indices -> (B,) costs (lower is better).
+ScoreFn = Callable[[np.ndarray], np.ndarray]
+
+
+def all_sequences(n_actions: int, horizon: int) -> np.ndarray:
+    """Every sequence of ``horizon`` actions out of ``n_actions``: int array (n_actions**horizon, horizon),
+    in lexicographic order (the first action varies slowest)."""
+    if n_actions < 1 or horizon < 1:
+        raise ValueError(f"need n_actions >= 1 and horizon >= 1, got {n_actions}, {horizon}")
+    if n_actions ** horizon > 5_000_000:
+        raise ValueError(f"{n_actions}**{horizon} sequences is too many for exhaustive search")
+    return np.array(list(itertools.product(range(n_actions), repeat=horizon)), dtype=np.int64).reshape(-1, horizon)
+
+
+class ExhaustiveSearch:
+    """Scores all ``n_actions ** horizon`` sequences and returns the cheapest.
+
+    Ties go to the sequence first in lexicographic order, i.e. to the primitives listed first.
+    """
+
+    def __init__(self, n_actions: int, horizon: int):
+        self.n_actions = n_actions
+        self.horizon = horizon
+        self.sequences = all_sequences(n_actions, horizon)
+        self.sequences.setflags(write=False)
+
+    def optimize(self, score: ScoreFn) -> tuple[np.ndarray, float]:
+        """The best sequence (H,) and its cost."""
+        costs = np.asarray(score(self.sequences), dtype=float)
+        if costs.shape != (len(self.sequences),):
+            raise ValueError(f"score function returned shape {costs.shape}, expected ({len(self.sequences)},)")
+        costs = np.where(np.isfinite(costs), costs, np.inf)
+        best = int(np.argmin(costs))
+        return self.sequences[best].copy(), float(costs[best])
+
+
+def rollout(models: CoarseModels, start: np.ndarray, sequences: np.ndarray) -> np.ndarray:
+    """Planar poses along each sequence: start (3,) (x, y, yaw), sequences (B, H) -> (B, H + 1, 3)."""
+    b, h = sequences.shape
+    out = np.empty((b, h + 1, 3))
+    out[:, 0] = start
+    deltas = models.mean[sequences]  # (B, H, 3)
+    for k in range(h):
+        out[:, k + 1] = compose(out[:, k], deltas[:, k])
+    return out
+
+
+def goal_cost(end_poses: np.ndarray, goal: np.ndarray, orientation_weight: float = 0.0) -> np.ndarray:
+    """Cost of reaching ``end_poses`` (B, 3): distance (m) to ``goal`` (2,), plus ``orientation_weight``
+    (m per rad) times the angle between the heading and the bearing of the goal (the hardware cost)."""
+    to_goal = goal[None, :] - end_poses[:, :2]
+    cost = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    if orientation_weight:
+        bearing = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+        cost = cost + orientation_weight * np.abs(wrap_angle(bearing - end_poses[:, 2]))
+    return cost
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One planning decision: the chosen sequence (names), its predicted planar poses (H + 1, 3) from
+    the current pose, and its cost (m, plus the orientation term when it is on)."""
+
+    sequence: tuple[str, ...]
+    predicted: np.ndarray
+    cost: float
+
+    @property
+    def first(self) -> str:
+        return self.sequence[0]
+
+
+class CoarsePlanner:
+    """MPC over the coarse models: exhaustive search at horizon ``horizon`` (the paper: 3)."""
+
+    def __init__(self, models: CoarseModels, horizon: int = defaults.PLANNER_HORIZON,
+                 orientation_weight: float = 0.0):
+        if not math.isfinite(orientation_weight) or orientation_weight < 0:
+            raise ValueError(f"orientation weight must be finite and >= 0, got {orientation_weight}")
+        self.models = models
+        self.horizon = horizon
+        self.orientation_weight = orientation_weight
+        self.search = ExhaustiveSearch(len(models.names), horizon)
+
+    def score_fn(self, start: np.ndarray, goal: np.ndarray) -> ScoreFn:
+        def score(sequences: np.ndarray) -> np.ndarray:
+            end = rollout(self.models, start, sequences)[:, -1]
+            return goal_cost(end, goal, self.orientation_weight)
+        return score
+
+    def plan(self, start: np.ndarray, goal: np.ndarray) -> Plan:
+        """Plan from planar pose ``start`` (x, y, yaw) towards ``goal`` (x, y)."""
+        start = np.asarray(start, dtype=float).reshape(3)
+        goal = np.asarray(goal, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+            raise ValueError("planner start pose and goal must be finite")
+        seq, cost = self.search.optimize(self.score_fn(start, goal))
+        predicted = rollout(self.models, start, seq[None, :])[0]
+        return Plan(tuple(self.models.names[i] for i in seq), predicted, cost)

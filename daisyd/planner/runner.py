@@ -1,0 +1,149 @@
+"""Goal episodes of the hierarchy in the simulator, and the library look-up the commands share.
+
+:func:`run_goal_episode` drives a :class:`daisyd.planner.goals.GoalRunner` in lockstep on a private
+:class:`daisyd.sim.backend.PyBulletBackend` and reports the true (simulator) path and final distance,
+so that tracker noise affects the decisions but not the scoring of the result.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from daisyd import defaults
+from daisyd.library import PrimitiveLibrary
+from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
+from daisyd.planner.goals import DEFAULT_TOLERANCE_M, GoalRunner, GoalStatus
+
+CONTROLLERS = ("sinusoid", "nn")
+_PACKAGE = Path(__file__).resolve().parent.parent
+#: Where each controller's shipped library lives when no ``--library`` is given.
+DEFAULT_LIBRARY_DIRS = {"sinusoid": _PACKAGE / "default_library", "nn": _PACKAGE / "default_library_nn"}
+#: Primitive kinds that count as each controller.
+_KINDS = {"sinusoid": "sinusoid", "nn": "nn"}
+
+
+def controller_of(library: PrimitiveLibrary) -> str | None:
+    """"sinusoid" or "nn" from the kind of the library's learned (non-mirror, non-stand) primitives."""
+    kinds = {p.kind for p in library.primitives.values() if p.kind in _KINDS.values()}
+    return next(iter(kinds)) if len(kinds) == 1 else None
+
+
+def load_library(directory: str | Path | None, controller: str | None) -> tuple[PrimitiveLibrary, Path]:
+    """Load the library at ``directory``, or the shipped one for ``controller`` (default sinusoid).
+
+    Raises ValueError for an unknown controller, an empty library, or one whose primitives are of
+    another controller than the one asked for.
+    """
+    if controller is not None and controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
+    path = Path(directory) if directory is not None else DEFAULT_LIBRARY_DIRS[controller or "sinusoid"]
+    library = PrimitiveLibrary.load(path)
+    moving = [n for n, p in library.primitives.items() if p.kind != "stand"]
+    if not moving:
+        raise ValueError(f"the library at {path} holds no primitive that moves the robot")
+    found = controller_of(library)
+    if controller is not None and found is not None and found != controller:
+        raise ValueError(f"the library at {path} holds {found} primitives, not {controller}")
+    return library, path
+
+
+def coarse_models_for(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, friction: float = 0.85,
+                      log: Callable[[str], None] | None = None) -> CoarseModels:
+    """The library's saved coarse models, or (when it has none) models fitted now in the simulator."""
+    if SECTION in library.sections:
+        return CoarseModels.from_library(library)
+    if log is not None:
+        log(f"library has no coarse models; fitting them from {cycles} simulated cycles first")
+    return fit_in_sim(library, cycles=cycles, seed=seed, friction=friction)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """A goal episode as scored in the simulator.
+
+    ``reached``: the runner arrived at the last waypoint (by its tracker) within its cycle budget.
+    ``final_distance_m``: true distance from the body to the last waypoint at the end.
+    ``path``: true (x, y) at the start and after every cycle. ``samples``: learning samples the
+    episode's cycles would have produced (100 per cycle), for comparison with PETS.
+    """
+
+    reached: bool
+    final_distance_m: float
+    cycles: int
+    path: list[tuple[float, float]]
+    waypoints: list[tuple[float, float]]
+    waypoint_distances_m: list[float] = field(default_factory=list)
+    primitives: list[str] = field(default_factory=list)
+    tracked_path: list[tuple[float, float]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {"reached": self.reached, "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
+                "path": [[round(x, 4), round(y, 4)] for x, y in self.path]}
+
+
+def tracker_config(noise_m: float, dropout: float) -> Any:
+    """The simulated tracker for ``--tracking-noise`` (position std, m; heading std the same number in
+    rad) and ``--tracking-dropout`` (chance per second that tracking is lost, each loss lasting 1 s)."""
+    from daisyd.sim.backend import TrackerConfig
+
+    if not math.isfinite(noise_m) or noise_m < 0:
+        raise ValueError(f"tracking noise must be finite and >= 0 m, got {noise_m}")
+    if not math.isfinite(dropout) or not 0 <= dropout <= 1:
+        raise ValueError(f"tracking dropout must be a probability in [0, 1], got {dropout}")
+    return TrackerConfig(noise_m=noise_m, noise_rad=noise_m, dropout_rate_hz=dropout, dropout_duration_s=1.0)
+
+
+def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints: Sequence[tuple[float, float]],
+                     *, friction: float = 0.85, tracking_noise_m: float = 0.0, tracking_dropout: float = 0.0,
+                     max_cycles: int = 200, seed: int = 0, horizon: int = defaults.PLANNER_HORIZON,
+                     tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
+                     on_cycle: Callable[[GoalStatus], None] | None = None) -> EpisodeResult:
+    """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy."""
+    from daisyd.control import ControlLoop
+    from daisyd.sim.backend import PyBulletBackend
+
+    tracker = tracker_config(tracking_noise_m, tracking_dropout)
+    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
+    try:
+        runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
+                            orientation_weight=orientation_weight, max_cycles=max_cycles, read_state=backend.read)
+        loop = ControlLoop(backend, scheduler=runner)
+        start = backend.true_pose()
+        path = [(start.x, start.y)]
+        names: list[str] = []
+
+        def cycle_end(record: Any) -> None:
+            pose = backend.true_pose()
+            path.append((pose.x, pose.y))
+            names.append(record.name)
+            if on_cycle is not None:
+                on_cycle(runner.status())
+
+        loop.cycle_listeners.append(cycle_end)
+        backend.enable()
+        while not runner.done:
+            loop.tick()
+        backend.disable()
+        status = runner.status()
+        final = backend.true_pose()
+    finally:
+        backend.close()
+    wps = [(float(x), float(y)) for x, y in waypoints]
+    # Closest true approach to each waypoint over the whole path.
+    p = np.asarray(path)
+    wp_d = [float(np.min(np.hypot(p[:, 0] - x, p[:, 1] - y))) for x, y in wps]
+    gx, gy = wps[-1]
+    return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(final.x - gx, final.y - gy)),
+                         cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
+                         primitives=names, tracked_path=list(status.path))
+
+
+def log_stderr(message: str) -> None:
+    print(f"daisyd: {message}", file=sys.stderr)
