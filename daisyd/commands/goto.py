@@ -1,0 +1,56 @@
+"""``daisyd goto X Y``: walk the simulated Daisy from the origin to (X, Y) with MPC over the library's primitives."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from daisyd import defaults
+from daisyd.planner.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
+from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
+from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    parser = sub.add_parser("goto", help="walk to a goal (through waypoints) in the simulator", description=__doc__)
+    parser.add_argument("x", type=finite_float, metavar="X", help="goal x in the world frame (m)")
+    parser.add_argument("y", type=finite_float, metavar="Y", help="goal y in the world frame (m)")
+    parser.add_argument("--waypoints", metavar="x,y;x,y;...",
+                        help="waypoints (m) to pass through, in order, before the goal")
+    parser.add_argument("--library", help="library directory (default: the shipped library of --controller)")
+    parser.add_argument("--controller", choices=CONTROLLERS, default=None,
+                        help="primitive kind: picks the shipped library, or is checked against --library")
+    parser.add_argument("--friction", type=positive_float, default=0.85, help="foot friction (default 0.85)")
+    parser.add_argument("--tracking-noise", type=non_negative_float, default=0.0, metavar="METRES",
+                        help="tracker noise: position std in m (heading std: the same number in rad)")
+    parser.add_argument("--tracking-dropout", type=probability, default=0.0, metavar="P",
+                        help="chance per second that tracking is lost (for 1 s each time)")
+    parser.add_argument("--max-cycles", type=positive_int, default=200, help="give up after N cycles (default 200)")
+    parser.add_argument("--seed", type=int, default=0, help="simulator and tracker seed (default 0)")
+    parser.add_argument("--horizon", type=positive_int, default=defaults.PLANNER_HORIZON,
+                        help=f"planner horizon in cycles (default {defaults.PLANNER_HORIZON})")
+    parser.add_argument("--tolerance", type=positive_float, default=DEFAULT_TOLERANCE_M, metavar="METRES",
+                        help=f"arrival tolerance at each waypoint (default {DEFAULT_TOLERANCE_M})")
+    parser.add_argument("--orientation-weight", type=non_negative_float, default=0.0, metavar="M_PER_RAD",
+                        help="weight of the heading-to-goal term of the cost (the paper's hardware cost; default 0)")
+    parser.add_argument("--json", action="store_true", help="print only the result as JSON")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    waypoints = parse_waypoints(args.waypoints) if args.waypoints is not None else []
+    waypoints.append((args.x, args.y))
+    library, _ = load_library(args.library, args.controller)
+    models = coarse_models_for(library, seed=args.seed, friction=args.friction, log=log_stderr)
+    result = run_goal_episode(library, models, waypoints, friction=args.friction,
+                              tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
+                              max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
+                              tolerance_m=args.tolerance, orientation_weight=args.orientation_weight)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        verdict = "reached" if result.reached else "did not reach"
+        print(f"{verdict} ({args.x:g}, {args.y:g}) after {result.cycles} cycles; "
+              f"final distance {result.final_distance_m:.3f} m")
+    return 0
