@@ -98,11 +98,13 @@ class PhaseMLP(nn.Module):
         self.body = nn.Sequential(
             nn.Linear(1, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, robot.N_JOINTS)
         )
-        self.register_buffer("mid", torch.as_tensor(JOINT_MID, dtype=torch.float32))
-        self.register_buffer("half", torch.as_tensor(JOINT_HALF_RANGE, dtype=torch.float32))
+        # Constants from the robot description, not learned and not saved.
+        self.register_buffer("joint_mid", torch.as_tensor(JOINT_MID, dtype=torch.float32), persistent=False)
+        self.register_buffer("joint_half_range", torch.as_tensor(JOINT_HALF_RANGE, dtype=torch.float32),
+                             persistent=False)
 
     def forward(self, phase: torch.Tensor) -> torch.Tensor:
-        return self.mid + self.half * torch.tanh(self.body(phase))
+        return self.joint_mid + self.joint_half_range * torch.tanh(self.body(phase))
 
 
 class NeuralPrimitive(Primitive):

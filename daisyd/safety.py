@@ -29,19 +29,20 @@ class Gains:
 def clamp_positions(q_des: np.ndarray, lower: np.ndarray = robot.JOINT_LOWER,
                     upper: np.ndarray = robot.JOINT_UPPER) -> np.ndarray:
     """Clip desired joint angles (rad), shape (..., 18), into the joint range."""
-    return np.clip(q_des, lower, upper)
+    # minimum/maximum rather than np.clip: same result, a fraction of the overhead at 240 Hz.
+    return np.minimum(np.maximum(q_des, lower), upper)
 
 
 def clamp_velocities(qd: np.ndarray, max_speed: np.ndarray = robot.MAX_SPEED) -> np.ndarray:
     """Clip joint velocities (rad/s), shape (..., 18), to the motors' speed limits."""
-    return np.clip(qd, -max_speed, max_speed)
+    return np.minimum(np.maximum(qd, -max_speed), max_speed)
 
 
 def stop_at_limits(qd: np.ndarray, q: np.ndarray, lower: np.ndarray = robot.JOINT_LOWER,
                    upper: np.ndarray = robot.JOINT_UPPER) -> np.ndarray:
     """Zero any velocity that would take a joint at or beyond a limit further out."""
-    out = np.where((q >= upper) & (qd > 0.0), 0.0, qd)
-    return np.where((q <= lower) & (out < 0.0), 0.0, out)
+    out = np.where(q >= upper, np.minimum(qd, 0.0), qd)
+    return np.where(q <= lower, np.maximum(out, 0.0), out)
 
 
 def sanitize(qd: np.ndarray) -> np.ndarray:
@@ -55,7 +56,7 @@ def command_law(q_des: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_ff: np.ndar
 
     All arrays are (18,). Non-finite inputs give zero velocity on the joints they touch.
     """
-    target = clamp_positions(q_des)
-    ff = np.zeros_like(target) if qd_ff is None else qd_ff
-    raw = gains.kp * (target - q) - gains.kd * qd + ff
+    raw = gains.kp * (clamp_positions(q_des) - q) - gains.kd * qd
+    if qd_ff is not None:
+        raw += qd_ff
     return stop_at_limits(clamp_velocities(sanitize(raw)), q)

@@ -9,31 +9,28 @@ import time
 
 import numpy as np
 
-from daisyd.control import ControlLoop, CycleRequest
 from daisyd.gaits import tripod_forward
+from daisyd.safety import command_law
 
 
-def run(seconds: float = 20.0, rate_hz: float = 240.0) -> dict[str, float]:
+def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0) -> dict[str, float]:
+    """Step the simulated robot for ``seconds`` of simulated time, reading the state and commanding all
+    18 joints through the command law every step while it walks the tripod gait (so that contacts
+    change as they do in use). Returns steps per wall-clock second and the real-time factor."""
     from daisyd.sim.backend import PyBulletBackend
 
     backend = PyBulletBackend(rate_hz=rate_hz, physics_hz=rate_hz)
     try:
         backend.enable()
-        # The robot walks a tripod gait meanwhile, so that contacts change as they do in use.
-        loop = ControlLoop(backend)
+        ticks_per_cycle = int(round(period_s * rate_hz))
+        q_table, dq_table = tripod_forward().evaluate(np.arange(ticks_per_cycle) / ticks_per_cycle, backend.read().q)
+        qd_ff = dq_table / period_s
         steps = int(seconds * rate_hz)
-        loop.start(CycleRequest("forward", tripod_forward(), 1.0))
         start = time.perf_counter()
-        for _ in range(steps):
+        for i in range(steps):
             state = backend.read()
-            table = loop._active
-            if table is None or table.tick >= table.n_ticks:
-                loop.start(CycleRequest("forward", tripod_forward(), 1.0))
-                table = loop._active
-            assert table is not None
-            cmd = 20.0 * (table.q_table[table.tick] - state.q) + table.qd_ff_table[table.tick]
-            table.tick += 1
-            backend.write(np.clip(cmd, -3.0, 3.0))
+            k = i % ticks_per_cycle
+            backend.write(command_law(q_table[k], state.q, state.qd, qd_ff[k]))
         wall = time.perf_counter() - start
     finally:
         backend.close()

@@ -1,0 +1,113 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from daisyd import robot
+from daisyd.library import LibraryError, PrimitiveLibrary, current_version, list_versions
+from daisyd.primitives import MirroredPrimitive, NeuralPrimitive, SinusoidPrimitive, StandStill
+
+
+def _random_sinusoid(rng):
+    return SinusoidPrimitive(rng.uniform(0, 0.3, 18), rng.uniform(-np.pi, np.pi, 18), robot.STAND_POSE + 0.05)
+
+
+def test_sinusoid_is_the_papers_formula(rng):
+    prim = _random_sinusoid(rng)
+    t = np.array([0.0, 0.25, 0.6])
+    q, dq = prim.evaluate(t, robot.STAND_POSE)
+    expected = prim.amplitude * np.sin(2 * np.pi * t[:, None] + prim.phase_offset) + prim.offset
+    assert q.shape == (3, 18) and np.allclose(q, expected)
+    eps = 1e-6
+    q_eps, _ = prim.evaluate(t + eps, robot.STAND_POSE)
+    assert np.allclose((q_eps - q) / eps, dq, atol=1e-4)
+    assert prim.params.shape == (54,)
+    assert np.allclose(SinusoidPrimitive.from_params(prim.params).params, prim.params)
+
+
+def test_sinusoid_refuses_bad_parameters():
+    with pytest.raises(ValueError):
+        SinusoidPrimitive.from_params(np.zeros(53))
+    with pytest.raises(ValueError):
+        SinusoidPrimitive(np.full(18, np.nan), np.zeros(18), np.zeros(18))
+
+
+def test_neural_primitive_stays_inside_the_joint_range_and_differentiates():
+    torch.manual_seed(0)
+    prim = NeuralPrimitive()
+    t = np.linspace(0, 1, 50, endpoint=False)
+    q, dq = prim.evaluate(t, robot.STAND_POSE)
+    assert q.shape == (50, 18) and np.abs(dq).max() > 0
+    eps = 1e-3
+    q_eps, _ = prim.evaluate(t + eps, robot.STAND_POSE)
+    # ReLU kinks make a finite difference wrong at a few phases; it must agree almost everywhere.
+    err = np.abs((q_eps - q) / eps - dq)
+    assert np.mean(err < 0.02 * np.abs(dq).max()) > 0.95
+    saturated = NeuralPrimitive()
+    for layer in saturated.net.body:
+        if isinstance(layer, torch.nn.Linear):
+            torch.nn.init.normal_(layer.weight, std=3.0)  # push the tanh into saturation
+            torch.nn.init.normal_(layer.bias, std=3.0)
+    q, _ = saturated.evaluate(t, robot.STAND_POSE)
+    assert np.all(q >= robot.JOINT_LOWER - 1e-6) and np.all(q <= robot.JOINT_UPPER + 1e-6)
+    assert np.isclose(q, robot.JOINT_UPPER, atol=1e-3).any()
+    # The paper's architecture: 1 -> 64 -> 64 -> 18.
+    shapes = [tuple(layer.weight.shape) for layer in prim.net.body if isinstance(layer, torch.nn.Linear)]
+    assert shapes == [(64, 1), (64, 64), (18, 64)]
+
+
+def test_mirror_of_a_primitive_is_its_reflection(rng):
+    prim = _random_sinusoid(rng)
+    mirror = MirroredPrimitive(prim)
+    t = np.linspace(0, 1, 7)
+    q, dq = prim.evaluate(t, robot.STAND_POSE)
+    qm, dqm = mirror.evaluate(t, robot.STAND_POSE)
+    assert np.allclose(qm, robot.mirror_joints(q)) and np.allclose(dqm, robot.mirror_joints(dq))
+    assert np.allclose(MirroredPrimitive(mirror).evaluate(t, robot.STAND_POSE)[0], q)
+
+
+def test_stand_still_holds_the_cycle_start():
+    q0 = robot.STAND_POSE + 0.1
+    q, dq = StandStill().evaluate(np.linspace(0, 1, 5), q0)
+    assert np.allclose(q, q0) and np.all(dq == 0)
+
+
+def test_library_saves_versions_and_loads_them_back(tmp_path, rng):
+    torch.manual_seed(1)
+    lib = PrimitiveLibrary({"forward": _random_sinusoid(rng), "turn_right": NeuralPrimitive(), "stand": StandStill()},
+                           provenance={"command": "test"})
+    lib.with_mirror("turn_left", "turn_right")
+    assert lib.save(tmp_path) == 1
+    lib.sections["coarse_models"] = {"forward": [0.3, 0.0, 0.0]}
+    assert lib.save(tmp_path) == 2
+    assert list_versions(tmp_path) == [1, 2] and current_version(tmp_path) == 2
+    loaded = PrimitiveLibrary.load(tmp_path)
+    assert loaded.version == 2 and loaded.names == ["forward", "turn_right", "stand", "turn_left"]
+    assert loaded.sections["coarse_models"]["forward"] == [0.3, 0.0, 0.0]
+    t = np.linspace(0, 1, 11)
+    for name in lib.names:
+        assert np.allclose(loaded[name].evaluate(t, robot.STAND_POSE)[0], lib[name].evaluate(t, robot.STAND_POSE)[0],
+                           atol=1e-6), name
+    assert isinstance(loaded["turn_left"], MirroredPrimitive)
+    first = PrimitiveLibrary.load(tmp_path, version=1)
+    assert "coarse_models" not in first.sections
+    with pytest.raises(KeyError, match="unknown primitive"):
+        loaded["jump"]
+
+
+def test_library_errors_are_clear(tmp_path):
+    with pytest.raises(LibraryError, match="holds no primitive library"):
+        PrimitiveLibrary.load(tmp_path)
+    PrimitiveLibrary({"stand": StandStill()}).save(tmp_path)
+    with pytest.raises(LibraryError, match="no library version 7"):
+        PrimitiveLibrary.load(tmp_path, version=7)
+    path = tmp_path / "versions" / "0001" / "library.json"
+    data = json.loads(path.read_text())
+    data["primitives"]["stand"]["kind"] = "teleport"
+    path.write_text(json.dumps(data))
+    with pytest.raises(LibraryError, match="unknown kind"):
+        PrimitiveLibrary.load(tmp_path)
+    path.write_text("{not json")
+    with pytest.raises(LibraryError, match="not valid JSON"):
+        PrimitiveLibrary.load(tmp_path)

@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from daisyd import robot, safety
+
+
+def test_command_law_is_the_papers():
+    q = robot.STAND_POSE.copy()
+    q_des = q + 0.01
+    qd = np.full(18, 0.2)
+    ff = np.full(18, 0.05)
+    out = safety.command_law(q_des, q, qd, ff, safety.Gains(kp=20.0, kd=0.1))
+    assert np.allclose(out, 20.0 * 0.01 - 0.1 * 0.2 + 0.05)
+
+
+def test_velocity_is_clamped_to_each_motors_limit():
+    q = robot.STAND_POSE.copy()
+    out = safety.command_law(q + 1.0, q - 0.0, np.zeros(18))
+    assert np.allclose(out, np.minimum(20.0 * np.minimum(q + 1.0, robot.JOINT_UPPER) - 20.0 * q, robot.MAX_SPEED))
+    assert np.all(np.abs(safety.command_law(q - 5.0, q, np.zeros(18))) <= robot.MAX_SPEED)
+
+
+def test_targets_outside_the_range_are_clipped():
+    q = robot.STAND_POSE.copy()
+    far = np.full(18, 100.0)
+    assert np.allclose(safety.clamp_positions(far), robot.JOINT_UPPER)
+    out = safety.command_law(far, q, np.zeros(18), gains=safety.Gains(kp=1.0, kd=0.0))
+    assert np.allclose(out, np.minimum(robot.JOINT_UPPER - q, robot.MAX_SPEED))
+
+
+def test_never_drives_further_past_a_limit():
+    q = robot.JOINT_UPPER + 0.05
+    qd = safety.stop_at_limits(np.full(18, 1.0), q)
+    assert np.all(qd == 0.0)
+    assert np.all(safety.stop_at_limits(np.full(18, -1.0), q) == -1.0)  # back inside is allowed
+    q = robot.JOINT_LOWER - 0.05
+    assert np.all(safety.stop_at_limits(np.full(18, -1.0), q) == 0.0)
+
+
+def test_nan_never_reaches_a_motor():
+    q = robot.STAND_POSE.copy()
+    q_des = q.copy()
+    q_des[3] = np.nan
+    qd = np.zeros(18)
+    qd[5] = np.inf
+    out = safety.command_law(q_des, q, qd)
+    assert np.all(np.isfinite(out))
+    assert out[3] == 0.0 and out[5] == 0.0
+    bad_q = q.copy()
+    bad_q[7] = np.nan
+    assert safety.command_law(q, bad_q, np.zeros(18))[7] == 0.0
+
+
+@pytest.mark.parametrize("kp,kd", [(-1.0, 0.1), (20.0, float("nan")), (float("inf"), 0.0)])
+def test_bad_gains_are_refused(kp, kd):
+    with pytest.raises(ValueError):
+        safety.Gains(kp=kp, kd=kd)
