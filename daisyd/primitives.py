@@ -93,6 +93,9 @@ class SinusoidPrimitive(Primitive):
 class PhaseMLP(nn.Module):
     """The paper's network: phase (N, 1) -> 64 ReLU -> 64 ReLU -> 18, tanh, scaled into the joint range."""
 
+    joint_mid: torch.Tensor
+    joint_half_range: torch.Tensor
+
     def __init__(self, hidden: int = 64):
         super().__init__()
         self.body = nn.Sequential(

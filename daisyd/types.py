@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,7 @@ class Pose:
         return bool(np.all(np.isfinite(self.as_array())))
 
 
-def wrap_angle(a):  # type: ignore[no-untyped-def]
+def wrap_angle(a: Any) -> Any:
     """Wrap an angle or an array of angles (rad) to [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
 

@@ -38,7 +38,7 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0) ->
     return {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2)}
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("sim", help="simulated Daisy steps per second at 240 Hz")
     parser.add_argument("--seconds", type=float, default=20.0, help="simulated seconds to run (default 20)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")

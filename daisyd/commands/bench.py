@@ -10,7 +10,7 @@ import pkgutil
 import daisyd.bench
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="run a benchmark and print its figures")
     inner = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     for info in sorted(pkgutil.iter_modules(daisyd.bench.__path__), key=lambda m: m.name):

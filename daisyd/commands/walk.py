@@ -34,7 +34,7 @@ def walk(seconds: float, period_s: float, friction: float, paced: bool) -> dict[
             "final_height_m": round(end.z, 3)}
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("walk", help="walk the simulated robot on the hand-written tripod gait")
     parser.add_argument("--seconds", type=float, default=20.0, help="how long to walk (default 20)")
     parser.add_argument("--period", type=float, default=defaults.TEST_PERIOD_S, help="cycle period, s (default 1)")

@@ -7,6 +7,7 @@ simulated tracker with configurable noise, drift and dropouts, as the Vive track
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -223,8 +224,6 @@ class PyBulletBackend(Backend):
 
     def close(self) -> None:
         if self.client >= 0:
-            try:
+            with contextlib.suppress(p.error):
                 p.disconnect(physicsClientId=self.client)
-            except p.error:
-                pass
             self.client = -1
