@@ -66,6 +66,6 @@ def check_command(qd_des: np.ndarray) -> np.ndarray:
     cmd = np.asarray(qd_des, dtype=float)
     if cmd.shape != (18,):
         raise ValueError(f"joint velocity command must have shape (18,), got {cmd.shape}")
-    if not np.all(np.isfinite(cmd)):
+    if not np.isfinite(cmd).all():
         raise ValueError("joint velocity command contains NaN or infinity")
     return cmd

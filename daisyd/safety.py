@@ -54,9 +54,16 @@ def command_law(q_des: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_ff: np.ndar
                 gains: Gains = Gains()) -> np.ndarray:
     """Desired joint velocities (rad/s) for desired angles ``q_des`` (rad), safety clamps applied.
 
-    All arrays are (18,). Non-finite inputs give zero velocity on the joints they touch.
+    All arrays are (18,). Non-finite inputs give zero velocity on the joints they touch. Equal to
+    ``stop_at_limits(clamp_velocities(sanitize(raw)), q)``, folded into one velocity window per joint
+    because it runs every tick.
     """
     raw = gains.kp * (clamp_positions(q_des) - q) - gains.kd * qd
     if qd_ff is not None:
         raw += qd_ff
-    return stop_at_limits(clamp_velocities(sanitize(raw)), q)
+    high = np.where(q >= robot.JOINT_UPPER, 0.0, robot.MAX_SPEED)
+    low = np.where(q <= robot.JOINT_LOWER, 0.0, _NEG_MAX_SPEED)
+    return np.minimum(np.maximum(sanitize(raw), low), high)
+
+
+_NEG_MAX_SPEED = -robot.MAX_SPEED

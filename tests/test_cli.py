@@ -13,7 +13,7 @@ def test_bench_sim_prints_only_json():
     out = _daisyd("bench", "sim", "--json", "--seconds", "1")
     assert out.returncode == 0, out.stderr
     figures = json.loads(out.stdout)  # the whole of stdout is one JSON object
-    assert set(figures) == {"steps_per_s", "realtime_factor"}
+    assert set(figures) == {"steps_per_s", "realtime_factor", "cpu_steps_per_s"}
     assert figures["steps_per_s"] > 0 and figures["realtime_factor"] == round(figures["steps_per_s"] / 240, 2)
 
 

@@ -55,3 +55,15 @@ def test_nan_never_reaches_a_motor():
 def test_bad_gains_are_refused(kp, kd):
     with pytest.raises(ValueError):
         safety.Gains(kp=kp, kd=kd)
+
+
+def test_folded_law_equals_the_composition_of_the_clamps(rng):
+    for _ in range(200):
+        q = rng.uniform(robot.JOINT_LOWER - 0.2, robot.JOINT_UPPER + 0.2)
+        q_des = rng.uniform(-3, 3, 18)
+        qd = rng.normal(0, 2, 18)
+        ff = rng.normal(0, 2, 18)
+        g = safety.Gains(kp=float(rng.uniform(0, 40)), kd=float(rng.uniform(0, 1)))
+        raw = g.kp * (safety.clamp_positions(q_des) - q) - g.kd * qd + ff
+        expected = safety.stop_at_limits(safety.clamp_velocities(safety.sanitize(raw)), q)
+        assert np.allclose(safety.command_law(q_des, q, qd, ff, g), expected)

@@ -1,5 +1,8 @@
 """``daisyd bench sim``: PyBullet backend throughput at 240 Hz, all 18 joints commanded and the state
-read every step."""
+read every step.
+
+Prints ``steps_per_s`` and ``realtime_factor`` (wall clock), and ``cpu_steps_per_s`` (per second of the
+process's CPU time)."""
 
 from __future__ import annotations
 
@@ -26,16 +29,18 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0) ->
         q_table, dq_table = tripod_forward().evaluate(np.arange(ticks_per_cycle) / ticks_per_cycle, backend.read().q)
         qd_ff = dq_table / period_s
         steps = int(seconds * rate_hz)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         for i in range(steps):
             state = backend.read()
             k = i % ticks_per_cycle
             backend.write(command_law(q_table[k], state.q, state.qd, qd_ff[k]))
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     finally:
         backend.close()
     sps = steps / wall
-    return {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2)}
+    # Per second of this process's own CPU time too: on a shared machine that one moves less with the load.
+    return {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2),
+            "cpu_steps_per_s": round(steps / cpu, 1)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
