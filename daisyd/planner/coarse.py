@@ -177,7 +177,7 @@ class CoarseFitter:
     """
 
     def __init__(self, library: PrimitiveLibrary, cycles: int = 50, period_s: float | None = None,
-                 seed: int = 0, min_tracked: int = 2, names: Sequence[str] | None = None):
+                 seed: int = 0, min_tracked: int = 1, names: Sequence[str] | None = None):
         if cycles < 1:
             raise ValueError(f"cycles must be >= 1, got {cycles}")
         self.library = library

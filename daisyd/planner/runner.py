@@ -132,15 +132,14 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
             loop.tick()
         backend.disable()
         status = runner.status()
-        final = backend.true_pose()
     finally:
         backend.close()
     wps = [(float(x), float(y)) for x, y in waypoints]
     # Closest true approach to each waypoint over the whole path.
     p = np.asarray(path)
     wp_d = [float(np.min(np.hypot(p[:, 0] - x, p[:, 1] - y))) for x, y in wps]
-    gx, gy = wps[-1]
-    return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(final.x - gx, final.y - gy)),
+    (gx, gy), (fx, fy) = wps[-1], path[-1]
+    return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(fx - gx, fy - gy)),
                          cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
                          primitives=names, tracked_path=list(status.path))
 

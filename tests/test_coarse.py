@@ -1,0 +1,137 @@
+"""Coarse models: body-frame deltas, the fitting scheduler, the library section and ``daisyd fit``."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daisyd import robot
+from daisyd.control import CycleRecord
+from daisyd.gaits import tripod_forward, tripod_turn_right
+from daisyd.library import PrimitiveLibrary
+from daisyd.planner.coarse import FIT_TAG, SECTION, CoarseFitter, CoarseModels, compose, fit_in_sim, fit_records
+from daisyd.primitives import StandStill
+from daisyd.types import Pose, RobotState
+
+
+def gait_library() -> PrimitiveLibrary:
+    """The paper's four primitives made of the hand-written reference gaits (planner tests only)."""
+    lib = PrimitiveLibrary({"forward": tripod_forward(), "turn_right": tripod_turn_right()},
+                           provenance={"source": "hand-written reference gaits, for tests"})
+    lib.with_mirror("turn_left", "turn_right")
+    lib.primitives["stand"] = StandStill()
+    return lib
+
+
+def state(x: float, y: float, yaw: float, valid: bool = True) -> RobotState:
+    z = np.zeros(robot.N_JOINTS)
+    return RobotState(0.0, z, z, Pose(x, y, 0.2, 0.0, 0.0, yaw), valid)
+
+
+def record(name: str, start: RobotState, end: RobotState, complete: bool = True, tag: str = FIT_TAG) -> CycleRecord:
+    return CycleRecord(name, 1.0, start, end=end, complete=complete, tag=tag)
+
+
+def test_fit_records_uses_the_body_frame_at_the_cycle_start() -> None:
+    # Facing +y (yaw pi/2), +0.3 m in world y is 0.3 m forward; facing -x, -0.3 m in world x is too.
+    recs = [
+        record("forward", state(1.0, 1.0, math.pi / 2), state(1.0, 1.3, math.pi / 2)),
+        record("forward", state(0.0, 0.0, math.pi), state(-0.3, 0.0, math.pi)),
+        record("turn", state(0.0, 0.0, 3.0), state(0.0, 0.0, -3.0)),  # +0.283 rad across the +-pi seam
+        record("turn", state(0.0, 0.0, -3.0), state(0.0, 0.0, -3.0 + 0.283)),
+        # Left out: untracked end, cut short, and a primitive not asked for.
+        record("forward", state(0, 0, 0), state(5.0, 0, 0, valid=False)),
+        record("forward", state(0, 0, 0), state(5.0, 0, 0), complete=False),
+        record("other", state(0, 0, 0), state(5.0, 0, 0)),
+    ]
+    models = fit_records(recs, ["forward", "turn"], 1.0)
+    np.testing.assert_allclose(models.delta("forward"), [0.3, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(models.delta("turn"), [0.0, 0.0, 2 * math.pi - 6.0], atol=1e-3)
+    assert models.std[models.index("turn"), 2] < 0.01  # not a +-pi average
+    assert list(models.counts) == [2, 2]
+
+
+def test_fit_records_needs_a_tracked_cycle_of_every_primitive() -> None:
+    recs = [record("forward", state(0, 0, 0), state(0.3, 0, 0))]
+    with pytest.raises(ValueError, match="stand"):
+        fit_records(recs, ["forward", "stand"], 1.0)
+
+
+def test_compose_inverts_body_frame_delta() -> None:
+    from daisyd.types import body_frame_delta
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = Pose(*rng.uniform(-3, 3, 2), 0.2, 0.0, 0.0, rng.uniform(-3, 3))
+        b = Pose(*rng.uniform(-3, 3, 2), 0.2, 0.0, 0.0, rng.uniform(-3, 3))
+        d = body_frame_delta(a, b)
+        out = compose(np.array([a.x, a.y, a.yaw]), d)
+        np.testing.assert_allclose(out, [b.x, b.y, (b.yaw + np.pi) % (2 * np.pi) - np.pi], atol=1e-9)
+
+
+def test_fitter_plays_balanced_random_rounds_and_makes_up_for_lost_tracking() -> None:
+    fitter = CoarseFitter(gait_library(), cycles=8, seed=1, min_tracked=2)
+    played: list[str] = []
+    # The loop had played someone else's cycle just before: it does not count as the fitter's.
+    request = fitter(record("forward", state(0, 0, 0), state(9, 9, 0), tag="other"))
+    while request is not None:
+        played.append(request.name)
+        assert request.tag == FIT_TAG and request.period_s == 1.0 and request.samples_per_cycle == 100
+        # Tracking is lost at the end of the first three stand cycles, so stand needs more than its 2.
+        valid = request.name != "stand" or played.count("stand") > 3
+        request = fitter(record(request.name, state(0, 0, 0), state(0.1, 0, 0, valid=valid)))
+    assert sorted(played[:8]) == sorted(["forward", "turn_right", "turn_left", "stand"] * 2)
+    # Stands 1-3 were lost, so three more stand cycles bring it to min_tracked=2 tracked ones.
+    assert played[8:] == ["stand", "stand", "stand"]
+    assert fitter.done and fitter.progress().played == 11 and fitter(None) is None
+    models = fitter.result()
+    assert list(models.counts) == [2, 2, 2, 2]
+    np.testing.assert_allclose(models.delta("forward"), [0.1, 0.0, 0.0])
+
+
+def test_fit_in_sim_separates_the_primitives_and_round_trips_through_the_library(tmp_path: Path) -> None:
+    lib = gait_library()
+    models = fit_in_sim(lib, cycles=8, seed=0, tracking_noise_m=0.01)
+    assert models.names == ("forward", "turn_right", "turn_left", "stand")
+    assert list(models.counts) == [2, 2, 2, 2]
+    assert models.delta("forward")[0] > 0.2
+    assert models.delta("turn_right")[2] < -0.5 and models.delta("turn_left")[2] > 0.5
+    assert np.all(np.abs(models.delta("stand")) < 0.08)
+    assert models.info["samples"] == 800
+    lib.sections[SECTION] = models.to_section()
+    version = lib.save(tmp_path)
+    again = CoarseModels.from_library(PrimitiveLibrary.load(tmp_path, version))
+    np.testing.assert_allclose(again.mean, models.mean)
+    np.testing.assert_allclose(again.std, models.std)
+    assert again.period_s == 1.0
+
+
+def test_library_without_models_or_with_a_missing_primitive_is_refused() -> None:
+    lib = gait_library()
+    with pytest.raises(ValueError, match="daisyd fit"):
+        CoarseModels.from_library(lib)
+    section = fit_records([record("forward", state(0, 0, 0), state(0.3, 0, 0))], ["forward"], 1.0).to_section()
+    lib.sections[SECTION] = section
+    with pytest.raises(ValueError, match="lack"):
+        CoarseModels.from_library(lib)
+
+
+def test_fit_command_saves_a_new_library_version(tmp_path: Path) -> None:
+    gait_library().save(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "daisyd", "fit", "--library", str(tmp_path), "--cycles", "4",
+                          "--json"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    figures = json.loads(out.stdout)
+    assert figures["version"] == 2
+    saved = PrimitiveLibrary.load(tmp_path)
+    assert saved.version == 2 and set(saved.sections[SECTION]["models"]) == set(saved.names)
+    assert saved.sections[SECTION]["models"]["forward"]["cycles"] == 1
+    bad = subprocess.run([sys.executable, "-m", "daisyd", "fit", "--library", str(tmp_path), "--cycles", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "cycles" in bad.stderr
