@@ -15,7 +15,15 @@ from daisyd import robot
 from daisyd.control import CycleRecord
 from daisyd.gaits import tripod_forward, tripod_turn_right
 from daisyd.library import PrimitiveLibrary
-from daisyd.planner.coarse import FIT_TAG, SECTION, CoarseFitter, CoarseModels, compose, fit_in_sim, fit_records
+from daisyd.planner.coarse import (
+    FIT_TAG,
+    SECTION,
+    CoarseFitter,
+    CoarseModels,
+    compose,
+    fit_in_sim,
+    fit_records,
+)
 from daisyd.primitives import StandStill
 from daisyd.types import Pose, RobotState
 
