@@ -76,8 +76,8 @@ def test_compose_inverts_body_frame_delta() -> None:
 
     rng = np.random.default_rng(3)
     for _ in range(20):
-        a = Pose(*rng.uniform(-3, 3, 2), 0.2, 0.0, 0.0, rng.uniform(-3, 3))
-        b = Pose(*rng.uniform(-3, 3, 2), 0.2, 0.0, 0.0, rng.uniform(-3, 3))
+        a = Pose(float(rng.uniform(-3, 3)), float(rng.uniform(-3, 3)), 0.2, yaw=float(rng.uniform(-3, 3)))
+        b = Pose(float(rng.uniform(-3, 3)), float(rng.uniform(-3, 3)), 0.2, yaw=float(rng.uniform(-3, 3)))
         d = body_frame_delta(a, b)
         out = compose(np.array([a.x, a.y, a.yaw]), d)
         np.testing.assert_allclose(out, [b.x, b.y, (b.yaw + np.pi) % (2 * np.pi) - np.pi], atol=1e-9)

@@ -14,7 +14,7 @@ from test_coarse import gait_library, record, state
 from test_mpc import toy_models
 
 from daisyd.cli import main
-from daisyd.control import ControlLoop
+from daisyd.control import ControlLoop, CycleRecord
 from daisyd.library import PrimitiveLibrary
 from daisyd.planner.coarse import SECTION, fit_in_sim
 from daisyd.planner.goals import GOAL_TAG, GoalRunner, parse_waypoints
@@ -22,7 +22,7 @@ from daisyd.planner.runner import run_goal_episode
 from daisyd.primitives import StandStill
 
 
-def goal_record(name: str, x: float, y: float, yaw: float, valid: bool = True):  # type: ignore[no-untyped-def]
+def goal_record(name: str, x: float, y: float, yaw: float, valid: bool = True) -> CycleRecord:
     return record(name, state(0, 0, 0), state(x, y, yaw, valid), tag=GOAL_TAG)
 
 

@@ -40,7 +40,7 @@ def run(decisions: int = 2000) -> dict[str, dict[str, float]]:
             "H3_orientation": time_decisions(3, decisions, orientation_weight=0.5)}
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("planner", help="MPC decision time at horizon 3 and 6")
     parser.add_argument("--decisions", type=int, default=2000, help="decisions timed at H=3 (H=6: a tenth)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")

@@ -10,7 +10,7 @@ from daisyd.planner.coarse import fit_in_sim, save_models
 from daisyd.planner.runner import load_library
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("fit", help="fit the coarse models of a library's primitives in the simulator",
                             description=__doc__)
     parser.add_argument("--library", help="library directory (default: the shipped sinusoid library)")

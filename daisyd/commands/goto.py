@@ -11,7 +11,7 @@ from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("goto", help="walk to a goal (through waypoints) in the simulator", description=__doc__)
     parser.add_argument("x", type=finite_float, metavar="X", help="goal x in the world frame (m)")
     parser.add_argument("y", type=finite_float, metavar="Y", help="goal y in the world frame (m)")
