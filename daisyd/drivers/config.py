@@ -1,0 +1,303 @@
+"""The hardware configuration: which motor drives each joint on which bus, how to talk to it, the
+tracker, the limits and the watchdog timings.
+
+It is a ``[hardware]`` TOML table (see ``daisyd/drivers/configs/daisy.toml`` for the robot and
+``emulated.toml`` for the emulator); :func:`load_config` reads a file, :meth:`HardwareConfig.from_dict`
+takes the table as a dict. Every value is checked on load, so a bad file fails with a message that
+names the key, before anything is opened or moved.
+
+Joint -> motor mapping: the motor's position is ``p``, the joint's ``q = sign * p + offset_rad``;
+velocities and torques take the sign alone.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from daisyd import robot
+from daisyd.defaults import HARDWARE_RATE_HZ
+from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+def _finite(name: str, v: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"hardware config: {name} must be a finite number, got {v!r}")
+    if positive and v <= 0:
+        raise ValueError(f"hardware config: {name} must be > 0, got {v}")
+    if nonneg and v < 0:
+        raise ValueError(f"hardware config: {name} must be >= 0, got {v}")
+    return float(v)
+
+
+def _only(name: str, table: dict[str, Any], allowed: set[str]) -> None:
+    extra = set(table) - allowed
+    if extra:
+        raise ValueError(f"hardware config: unknown key(s) in {name}: {sorted(extra)}")
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """A motor model: its MIT scaling ranges and the damping gain of its velocity loop (N m s/rad)."""
+
+    name: str
+    ranges: MotorRanges
+    velocity_kd: float
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """One CAN bus as python-can opens it: ``can.Bus(interface=..., channel=..., bitrate=...)``."""
+
+    name: str
+    interface: str
+    channel: str
+    bitrate: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class JointMotor:
+    """The motor of one joint: bus name, CAN id, model name, sign and offset (rad) to joint angles."""
+
+    joint: str
+    bus: str
+    motor_id: int
+    model: str
+    sign: float = 1.0
+    offset_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """The body-pose tracker.
+
+    ``kind``: "udp" (a pose stream from a separate tracker process), "openvr" (a Vive tracker through
+    SteamVR, needs the ``vive`` extra) or "none". ``host``/``port``: where the UDP stream is received.
+    ``stale_s``: a pose older than this counts as lost. ``serial``: the OpenVR tracker's serial
+    (empty = the first generic tracker). ``hold_when_lost``: while tracking is lost, command zero
+    velocity (the paper stands still until tracking comes back).
+    """
+
+    kind: str = "udp"
+    host: str = "127.0.0.1"
+    port: int = 19740
+    stale_s: float = 0.1
+    serial: str = ""
+    hold_when_lost: bool = True
+
+
+@dataclass(frozen=True)
+class WatchdogSettings:
+    """Timings (s).
+
+    ``command_timeout_s``: no ``write`` for this long while enabled -> zero velocity (first line).
+    ``motor_timeout_s``: the motors' own command timeout set in their firmware (second line; the
+    emulator models it). ``reply_timeout_s``: how long one exchange waits for all replies.
+    ``max_missed_replies``: consecutive late or missing replies after which a motor is faulted.
+    ``enable_timeout_s``: how long each motor has to answer while enabling.
+    """
+
+    command_timeout_s: float = 0.05
+    motor_timeout_s: float = 0.1
+    reply_timeout_s: float = 0.003
+    max_missed_replies: int = 3
+    enable_timeout_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class LimitSettings:
+    """Limits beyond the robot description's.
+
+    ``velocity_scale``: fraction of each motor's top speed that may be commanded.
+    ``position_margin_rad``: a measured angle this far outside the joint range is a limit event.
+    ``overspeed_factor``/``overtorque_factor``: a measured speed / torque above this multiple of the
+    motor's rating trips the e-stop.
+    """
+
+    velocity_scale: float = 1.0
+    position_margin_rad: float = 0.1
+    overspeed_factor: float = 1.5
+    overtorque_factor: float = 1.2
+
+
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """An emulated Daisy that :func:`daisyd.drivers.hardware.make_hardware_backend` starts in the same
+    process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies."""
+
+    in_process: bool = False
+    seed: int = 0
+    reply_length: int = 8
+    physics_hz: float = 400.0
+    tracker_rate_hz: float = 100.0
+    tracker_noise_m: float = 0.0
+    tracker_noise_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """The whole ``[hardware]`` table. ``joints`` is in :data:`daisyd.robot.JOINT_NAMES` order."""
+
+    buses: tuple[BusConfig, ...]
+    joints: tuple[JointMotor, ...]
+    models: dict[str, MotorModel]
+    protocol: str = "mit"
+    reply_id: int = 0
+    rate_hz: float = HARDWARE_RATE_HZ
+    tracker: TrackerSettings = field(default_factory=TrackerSettings)
+    watchdog: WatchdogSettings = field(default_factory=WatchdogSettings)
+    limits: LimitSettings = field(default_factory=LimitSettings)
+    emulator: EmulatorSettings | None = None
+
+    def bus(self, name: str) -> BusConfig:
+        for b in self.buses:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    def model_of(self, joint: JointMotor) -> MotorModel:
+        return self.models[joint.model]
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> HardwareConfig:
+        """Build and check a configuration from a ``[hardware]`` table (or a dict holding one)."""
+        if "hardware" in d and isinstance(d["hardware"], dict):
+            d = d["hardware"]
+        _only("[hardware]", d, {"protocol", "reply_id", "rate_hz", "buses", "joints", "models", "tracker",
+                                "watchdog", "limits", "emulator"})
+        protocol = str(d.get("protocol", "mit"))
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"hardware config: unknown protocol {protocol!r}; known: {sorted(PROTOCOLS)}")
+        rate = _finite("rate_hz", d.get("rate_hz", HARDWARE_RATE_HZ), positive=True)
+        reply_id = int(d.get("reply_id", 0))
+
+        models: dict[str, MotorModel] = {}
+        for name, m in dict(d.get("models", {})).items():
+            _only(f"models.{name}", m, {f"{k}_{e}" for k in ("p", "v", "kp", "kd", "t") for e in ("min", "max")}
+                  | {"velocity_kd"})
+            rng = {k: _finite(f"models.{name}.{k}", v) for k, v in m.items() if k != "velocity_kd"}
+            kd = _finite(f"models.{name}.velocity_kd", m.get("velocity_kd", 1.0), positive=True)
+            ranges = MotorRanges(**rng)
+            if not ranges.kd_min <= kd <= ranges.kd_max:
+                raise ValueError(f"hardware config: models.{name}.velocity_kd {kd} is outside [kd_min, kd_max]")
+            models[name] = MotorModel(name, ranges, kd)
+        if not models:
+            raise ValueError("hardware config: at least one [hardware.models.NAME] table is needed")
+
+        buses: list[BusConfig] = []
+        for i, b in enumerate(d.get("buses", [])):
+            _only(f"buses[{i}]", b, {"name", "interface", "channel", "bitrate"})
+            try:
+                bus = BusConfig(str(b["name"]), str(b["interface"]), str(b["channel"]),
+                                int(b.get("bitrate", 1_000_000)))
+            except KeyError as e:
+                raise ValueError(f"hardware config: buses[{i}] needs {e.args[0]!r}") from None
+            if any(o.name == bus.name for o in buses):
+                raise ValueError(f"hardware config: bus name {bus.name!r} is used twice")
+            buses.append(bus)
+        if not 1 <= len(buses) <= 8:
+            raise ValueError(f"hardware config: between 1 and 8 buses are needed, got {len(buses)}")
+
+        table = dict(d.get("joints", {}))
+        missing = [j for j in robot.JOINT_NAMES if j not in table]
+        unknown = [j for j in table if j not in robot.JOINT_NAMES]
+        if missing or unknown:
+            raise ValueError(f"hardware config: [hardware.joints] must list the 18 joints; missing {missing}, "
+                             f"unknown {unknown}")
+        joints: list[JointMotor] = []
+        seen: set[tuple[str, int]] = set()
+        for name in robot.JOINT_NAMES:
+            j = table[name]
+            _only(f"joints.{name}", j, {"bus", "id", "model", "sign", "offset_rad"})
+            try:
+                jm = JointMotor(name, str(j["bus"]), int(j["id"]), str(j["model"]),
+                                _finite(f"joints.{name}.sign", j.get("sign", 1.0)),
+                                _finite(f"joints.{name}.offset_rad", j.get("offset_rad", 0.0)))
+            except KeyError as e:
+                raise ValueError(f"hardware config: joints.{name} needs {e.args[0]!r}") from None
+            if jm.bus not in {b.name for b in buses}:
+                raise ValueError(f"hardware config: joints.{name}.bus {jm.bus!r} is not a configured bus")
+            if jm.model not in models:
+                raise ValueError(f"hardware config: joints.{name}.model {jm.model!r} is not a configured model")
+            if jm.sign not in (1.0, -1.0):
+                raise ValueError(f"hardware config: joints.{name}.sign must be 1 or -1, got {jm.sign}")
+            if not 1 <= jm.motor_id <= 0x7FF or jm.motor_id == reply_id:
+                raise ValueError(f"hardware config: joints.{name}.id must be in 1..2047 and differ from "
+                                 f"reply_id, got {jm.motor_id}")
+            if protocol == "mit" and jm.motor_id > 0xFF:
+                raise ValueError(f"hardware config: joints.{name}.id must fit a byte in MIT mode, got {jm.motor_id}")
+            if (jm.bus, jm.motor_id) in seen:
+                raise ValueError(f"hardware config: motor id {jm.motor_id} is used twice on bus {jm.bus!r}")
+            seen.add((jm.bus, jm.motor_id))
+            joints.append(jm)
+
+        tr = dict(d.get("tracker", {}))
+        _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost"})
+        tracker = TrackerSettings(str(tr.get("kind", "udp")), str(tr.get("host", "127.0.0.1")),
+                                  int(tr.get("port", 19740)),
+                                  _finite("tracker.stale_s", tr.get("stale_s", 0.1), positive=True),
+                                  str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)))
+        if tracker.kind not in ("udp", "openvr", "none"):
+            raise ValueError(f"hardware config: tracker.kind must be udp, openvr or none, got {tracker.kind!r}")
+        if not 0 < tracker.port < 65536:
+            raise ValueError(f"hardware config: tracker.port out of range: {tracker.port}")
+
+        wd = dict(d.get("watchdog", {}))
+        _only("watchdog", wd, set(WatchdogSettings.__dataclass_fields__))
+        watchdog = WatchdogSettings(
+            **{k: _finite(f"watchdog.{k}", v, positive=True) for k, v in wd.items() if k != "max_missed_replies"},
+            max_missed_replies=int(wd.get("max_missed_replies", 3)))
+        if watchdog.max_missed_replies < 1:
+            raise ValueError("hardware config: watchdog.max_missed_replies must be >= 1")
+        if watchdog.reply_timeout_s >= 1.0 / rate:
+            raise ValueError(f"hardware config: watchdog.reply_timeout_s ({watchdog.reply_timeout_s}) must be "
+                             f"shorter than one tick ({1.0 / rate:.4f} s)")
+
+        lim = dict(d.get("limits", {}))
+        _only("limits", lim, set(LimitSettings.__dataclass_fields__))
+        limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()})
+        if limits.velocity_scale > 1.0:
+            raise ValueError("hardware config: limits.velocity_scale must be <= 1")
+
+        emulator = None
+        if "emulator" in d:
+            em = dict(d["emulator"])
+            _only("emulator", em, set(EmulatorSettings.__dataclass_fields__))
+            emulator = EmulatorSettings(
+                in_process=bool(em.get("in_process", False)), seed=int(em.get("seed", 0)),
+                reply_length=int(em.get("reply_length", 8)),
+                physics_hz=_finite("emulator.physics_hz", em.get("physics_hz", 400.0), positive=True),
+                tracker_rate_hz=_finite("emulator.tracker_rate_hz", em.get("tracker_rate_hz", 100.0), positive=True),
+                tracker_noise_m=_finite("emulator.tracker_noise_m", em.get("tracker_noise_m", 0.0), nonneg=True),
+                tracker_noise_rad=_finite("emulator.tracker_noise_rad", em.get("tracker_noise_rad", 0.0), nonneg=True))
+            if emulator.reply_length not in (6, 8):
+                raise ValueError("hardware config: emulator.reply_length must be 6 or 8")
+            if emulator.in_process and any(b.interface != "virtual" for b in buses):
+                raise ValueError("hardware config: emulator.in_process needs every bus on the 'virtual' interface")
+        return HardwareConfig(tuple(buses), tuple(joints), models, protocol, reply_id, rate, tracker, watchdog,
+                              limits, emulator)
+
+
+def load_config(path: str | Path) -> HardwareConfig:
+    """Read a TOML file holding a ``[hardware]`` table. Raises ValueError / FileNotFoundError."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"hardware config {p} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"hardware config {p}: {e}") from None
+    return HardwareConfig.from_dict(data)
+
+
+def with_channels(config: HardwareConfig, suffix: str) -> HardwareConfig:
+    """The same configuration with every bus channel renamed ``channel + suffix`` (isolates in-process
+    virtual buses from each other, e.g. one set per test)."""
+    from dataclasses import replace
+
+    return replace(config, buses=tuple(replace(b, channel=b.channel + suffix) for b in config.buses))

@@ -1,0 +1,480 @@
+"""An emulated Daisy on the CAN bus: 18 MIT-mode motors with PyBullet physics behind them, and the
+tracker as a UDP pose stream, with fault injection.
+
+It speaks the protocol from the motors' side on the configuration's buses (python-can ``virtual``
+in the same process, ``udp_multicast`` between processes), so the hardware backend cannot tell it
+from the robot except by what it is told here.
+
+Motors: each answers every frame at once with its latest state (6- or 8-byte reply; the 8-byte
+form carries temperature and an error code). A motor starts in rest mode; ``FF..FC`` enters motor
+mode, ``FF..FD`` leaves it, ``FF..FE`` sets its zero (refused in motor mode). In motor mode a command
+with ``kp = 0, kd > 0`` drives the joint as a velocity servo (target ``v``, force capped at the
+actuator's peak torque), any other command is the MIT torque law
+``kp (p - q) + kd (v - qd) + t`` evaluated every physics step. In rest mode the joint is held
+(velocity 0 at peak torque): the emulated robot is taken to stand on braked joints while inactive.
+A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latches a timeout
+(error code 1, joint held) until it is told to enter motor mode again: the motors' own watchdog.
+
+Physics runs in lockstep with the commands: once every motor has been commanded since the last
+step (or ``BATCH_GAP_S`` after the first command of a partial batch) the world advances one control
+tick, ``1 / rate_hz``. So the emulated robot moves exactly as fast as it is driven, in real time
+under a paced loop and faster than real time in tests; with nobody commanding it the world waits.
+Replies carry the state before the tick they start, as a real motor's would.
+
+Faults (:class:`Fault`, also from text with :func:`parse_fault`): ``drop`` (replies dropped with
+probability ``value``, default 1), ``late`` (replies delayed by ``value`` s), ``dead`` (no replies
+and no torque), ``bus_off`` (the bus reports bus-off and goes silent), ``tracking_loss`` (pose
+packets say invalid), ``noise`` (Gaussian noise of std ``value`` on reported angles, rad, and
+velocities, rad/s), ``pose_noise`` (std ``value`` m / rad on the tracked pose). Each starts at
+emulated time ``at_s`` and lasts ``duration_s``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import itertools
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import can
+import numpy as np
+
+from daisyd import robot
+from daisyd.drivers.config import EmulatorSettings, HardwareConfig, JointMotor, MotorModel
+from daisyd.drivers.motors import CAN_ERR_BUSOFF
+from daisyd.drivers.protocol import (
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    SET_ZERO_POSITION,
+    MitCommand,
+    MotorFeedback,
+    decode_command,
+    encode_reply,
+)
+from daisyd.drivers.tracker import PosePacket, encode_pose_packet
+from daisyd.types import Pose
+
+FAULT_KINDS = ("drop", "late", "dead", "bus_off", "tracking_loss", "noise", "pose_noise")
+#: A partial batch of commands is stepped this long after its first frame (s).
+BATCH_GAP_S = 0.002
+#: Error code an emulated motor reports after its own command timeout.
+ERROR_TIMEOUT = 1
+
+
+@dataclass(frozen=True)
+class Fault:
+    """An injected fault. ``target``: a joint name (drop, late, dead, noise), a bus name (bus_off), or
+    "" for all. ``value``: probability (drop), delay in s (late), std (noise, pose_noise).
+    ``at_s``/``duration_s``: when, in emulated seconds."""
+
+    kind: str
+    target: str = ""
+    value: float = math.nan
+    at_s: float = 0.0
+    duration_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault kind {self.kind!r}; known: {', '.join(FAULT_KINDS)}")
+        if not (math.isfinite(self.at_s) and self.at_s >= 0) or not self.duration_s > 0:
+            raise ValueError("a fault needs at_s >= 0 and duration_s > 0")
+        if self.kind in ("late", "noise", "pose_noise") and not (math.isfinite(self.value) and self.value > 0):
+            raise ValueError(f"a {self.kind} fault needs a value > 0")
+        if self.kind == "drop" and not math.isnan(self.value) and not 0 < self.value <= 1:
+            raise ValueError("a drop fault's value is a probability in (0, 1]")
+        if self.target and self.kind in ("drop", "late", "dead", "noise") and self.target not in robot.JOINT_NAMES:
+            raise ValueError(f"fault target {self.target!r} is not a joint name")
+
+    def active(self, t: float) -> bool:
+        return self.at_s <= t < self.at_s + self.duration_s
+
+    def hits(self, joint: str) -> bool:
+        return not self.target or self.target == joint
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND[:TARGET][=VALUE][@AT_S][+DURATION_S]``, e.g. ``dead:front_left_elbow@2``,
+    ``late=0.01``, ``bus_off:front@1.5``, ``tracking_loss@3+2``, ``noise=0.002``."""
+    rest = text.strip()
+    duration = math.inf
+    at = 0.0
+    value = math.nan
+    try:
+        if "+" in rest:
+            rest, d = rest.rsplit("+", 1)
+            duration = float(d)
+        if "@" in rest:
+            rest, a = rest.rsplit("@", 1)
+            at = float(a)
+        if "=" in rest:
+            rest, v = rest.rsplit("=", 1)
+            value = float(v)
+    except ValueError:
+        raise ValueError(f"bad fault {text!r}: expected KIND[:TARGET][=VALUE][@AT_S][+DURATION_S]") from None
+    kind, _, target = rest.partition(":")
+    return Fault(kind, target, value, at, duration)
+
+
+@dataclass
+class _EmuMotor:
+    index: int
+    joint: JointMotor
+    model: MotorModel
+    bus: str
+    mode: str = "rest"  # rest | motor | timeout
+    command: MitCommand = MitCommand()
+    last_frame: float = -math.inf
+    zero_offset: float = 0.0  # motor-side position zero (rad, motor frame)
+    temperature: float = 30.0
+
+
+class KinematicWorld:
+    """Motors without a robot: each joint follows its velocity command exactly (for protocol
+    benchmarks, where physics would only measure PyBullet)."""
+
+    def __init__(self, dt: float):
+        self.dt = dt
+        self.q = robot.STAND_POSE.copy()
+        self.qd = np.zeros(robot.N_JOINTS)
+        self.t = 0.0
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.q, self.qd, np.zeros(robot.N_JOINTS)
+
+    def step(self, velocity: np.ndarray, servo: np.ndarray, torque: np.ndarray, force: np.ndarray) -> None:
+        self.qd = np.where(servo, velocity, 0.0)
+        self.q = self.q + self.qd * self.dt
+        self.t += self.dt
+
+    def observe(self) -> tuple[Pose, bool]:
+        return Pose(0.0, 0.0, robot.stand_height()), True
+
+    def close(self) -> None:
+        pass
+
+
+class PyBulletWorld:
+    """The simulated Daisy of :mod:`daisyd.sim.backend`, driven joint by joint."""
+
+    def __init__(self, rate_hz: float, physics_hz: float, seed: int, noise_m: float, noise_rad: float):
+        from daisyd.sim.backend import PyBulletBackend, TrackerConfig
+        from daisyd.sim.pybullet_import import pybullet
+
+        self.p = pybullet
+        self.sim = PyBulletBackend(rate_hz=rate_hz, physics_hz=physics_hz, seed=seed,
+                                   tracker=TrackerConfig(noise_m=noise_m, noise_rad=noise_rad))
+        self.dt = 1.0 / rate_hz
+        self.t = 0.0
+        self._state = self._read()
+
+    def _read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        states = self.p.getJointStates(self.sim.body, self.sim.joint_ids, physicsClientId=self.sim.client)
+        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]),
+                np.array([s[3] for s in states]))
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._state
+
+    def step(self, velocity: np.ndarray, servo: np.ndarray, torque: np.ndarray, force: np.ndarray) -> None:
+        """One control tick. ``servo`` joints track ``velocity`` with at most ``force`` (N m); the others
+        get ``torque`` (N m; a function of the state, so re-evaluated each substep by the caller's law)."""
+        p, body, c = self.p, self.sim.body, self.sim.client
+        ids = self.sim.joint_ids
+        forces = np.where(servo, force, 0.0)
+        p.setJointMotorControlArray(body, ids, p.VELOCITY_CONTROL, targetVelocities=velocity.tolist(),
+                                    forces=forces.tolist(), physicsClientId=c)
+        for _ in range(self.sim.substeps):
+            if not np.all(servo):
+                p.setJointMotorControlArray(body, ids, p.TORQUE_CONTROL,
+                                            forces=np.where(servo, 0.0, torque).tolist(), physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+        self.t += self.dt
+        self._state = self._read()
+
+    def observe(self) -> tuple[Pose, bool]:
+        return self.sim.tracker.observe(self.sim.true_pose(), self.t, self.dt)
+
+    def true_pose(self) -> Pose:
+        return self.sim.true_pose()
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+class EmulatedDaisy:
+    """The emulated robot. Starts serving on construction; :meth:`close` stops it.
+
+    ``physics``: False for :class:`KinematicWorld` (no PyBullet). ``buses``: already-open python-can
+    buses by name (else opened from the configuration). ``tracker_port``: where pose packets go
+    (default: the configuration's tracker port on its host; None: no stream).
+    """
+
+    def __init__(self, config: HardwareConfig, settings: EmulatorSettings | None = None, *,
+                 faults: tuple[Fault, ...] = (), physics: bool = True,
+                 buses: dict[str, can.BusABC] | None = None, tracker_port: int | None | str = "config"):
+        self.config = config
+        self.settings = settings or config.emulator or EmulatorSettings()
+        s = self.settings
+        self.rng = np.random.default_rng(s.seed)
+        self.dt = 1.0 / config.rate_hz
+        self.world: KinematicWorld | PyBulletWorld = (
+            PyBulletWorld(config.rate_hz, s.physics_hz, s.seed, s.tracker_noise_m, s.tracker_noise_rad)
+            if physics else KinematicWorld(self.dt))
+        self.motors = [_EmuMotor(i, jm, config.model_of(jm), jm.bus) for i, jm in enumerate(config.joints)]
+        self._by_id = {(m.bus, m.joint.motor_id): m for m in self.motors}
+        self.faults: list[Fault] = list(faults)
+        self._lock = threading.RLock()
+        self._batch: set[int] = set()
+        self._batch_started = math.inf
+        self._late: list[tuple[float, int, str, bytes]] = []
+        self._late_seq = itertools.count()
+        self._bus_off_sent: set[int] = set()
+        self.frames_received = 0
+        self.replies_sent = 0
+        self.replies_dropped = 0
+        self.steps = 0
+        self._running = True
+        self._buses: dict[str, can.BusABC] = {}
+        self._owned: list[str] = []
+        for b in config.buses:
+            if buses and b.name in buses:
+                self._buses[b.name] = buses[b.name]
+            else:
+                kwargs: dict[str, object] = {"interface": b.interface, "channel": b.channel}
+                if b.interface == "virtual":
+                    kwargs["receive_own_messages"] = False
+                self._buses[b.name] = can.Bus(**kwargs)  # type: ignore[arg-type]
+                self._owned.append(b.name)
+        self._sock: socket.socket | None = None
+        self._pose_to: tuple[str, int] | None = None
+        if tracker_port is not None:
+            port = config.tracker.port if tracker_port == "config" else int(tracker_port)
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._pose_to = (config.tracker.host, port)
+        self._pose_seq = 0
+        self._pose_packet: bytes | None = None
+        self._pose_sent_at = -math.inf
+        self._observe()
+        self._threads = [threading.Thread(target=self._serve, args=(name,), name=f"emu-{name}", daemon=True)
+                         for name in self._buses]
+        self._threads.append(threading.Thread(target=self._housekeeping, name="emu-housekeeping", daemon=True))
+        for th in self._threads:
+            th.start()
+
+    # -- faults ------------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        """Emulated time (s): control ticks stepped so far times the tick."""
+        return self.world.t
+
+    def inject(self, fault: Fault) -> Fault:
+        """Add a fault; ``at_s`` counts from now (emulated time) when the fault's own is 0."""
+        with self._lock:
+            if fault.at_s == 0.0:
+                fault = replace(fault, at_s=self.t)
+            self.faults.append(fault)
+            return fault
+
+    def clear_faults(self) -> None:
+        with self._lock:
+            self.faults.clear()
+            self._bus_off_sent.clear()
+
+    def _active(self, kind: str) -> list[Fault]:
+        return [f for f in self.faults if f.kind == kind and f.active(self.t)]
+
+    # -- motors ------------------------------------------------------------------------------------
+    def _reply(self, m: _EmuMotor, now: float) -> None:
+        """Send ``m``'s reply now, later, or never, as the active faults say."""
+        if not self.faults:
+            self._send(m.bus, self._encode(m, *self.world.joint_state()))
+            return
+        if any(f.target in ("", m.bus) for f in self._active("bus_off")):
+            return
+        if any(f.hits(m.joint.joint) for f in self._active("dead")):
+            return
+        for f in self._active("drop"):
+            if f.hits(m.joint.joint) and self.rng.random() < (1.0 if math.isnan(f.value) else f.value):
+                self.replies_dropped += 1
+                return
+        q, qd, tau = self.world.joint_state()
+        noisy = [f for f in self._active("noise") if f.hits(m.joint.joint)]
+        if noisy:
+            q, qd = q.copy(), qd.copy()
+            for f in noisy:
+                q[m.index] += float(self.rng.normal(0.0, f.value))
+                qd[m.index] += float(self.rng.normal(0.0, f.value))
+        data = self._encode(m, q, qd, tau)
+        delay = max((f.value for f in self._active("late") if f.hits(m.joint.joint)), default=0.0)
+        if delay > 0:
+            heapq.heappush(self._late, (now + delay, next(self._late_seq), m.bus, data))
+            return
+        self._send(m.bus, data)
+
+    def _encode(self, m: _EmuMotor, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> bytes:
+        i, sign, off = m.index, m.joint.sign, m.joint.offset_rad
+        fb = MotorFeedback(m.joint.motor_id, sign * (float(q[i]) - off) - m.zero_offset, sign * float(qd[i]),
+                           sign * float(tau[i]), m.temperature, ERROR_TIMEOUT if m.mode == "timeout" else 0)
+        return encode_reply(fb, m.model.ranges, self.settings.reply_length)
+
+    def _send(self, bus: str, data: bytes) -> None:
+        try:
+            self._buses[bus].send(can.Message(arbitration_id=self.config.reply_id, data=data, is_extended_id=False))
+            self.replies_sent += 1
+        except can.CanError:
+            pass
+
+    def _on_frame(self, bus: str, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            return
+        m = self._by_id.get((bus, msg.arbitration_id))
+        if m is None or len(msg.data) != 8:
+            return
+        data = bytes(msg.data)
+        now = time.monotonic()
+        with self._lock:
+            self.frames_received += 1
+            m.last_frame = now
+            if data == ENTER_MOTOR_MODE:
+                m.mode, m.command = "motor", MitCommand()
+            elif data == EXIT_MOTOR_MODE:
+                m.mode, m.command = "rest", MitCommand()
+            elif data == SET_ZERO_POSITION:
+                if m.mode == "rest":
+                    q = self.world.joint_state()[0][m.index]
+                    m.zero_offset = m.joint.sign * (float(q) - m.joint.offset_rad)
+            else:
+                if m.mode == "motor":
+                    m.command = decode_command(data, m.model.ranges)
+                if not self._batch:
+                    self._batch_started = now
+                self._batch.add(m.index)
+            self._reply(m, now)
+            if len(self._batch) == len(self.motors):
+                self._step()
+
+    def _drive(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per-joint drive for the next tick: velocity targets, servo mask, torques, servo force caps."""
+        q, qd, _ = self.world.joint_state()
+        velocity = np.zeros(robot.N_JOINTS)
+        servo = np.ones(robot.N_JOINTS, bool)
+        torque = np.zeros(robot.N_JOINTS)
+        force = robot.MAX_TORQUE.copy()
+        dead = {m.index for m in self.motors for f in self._active("dead") if f.hits(m.joint.joint)}
+        for m in self.motors:
+            i, c, sign = m.index, m.command, m.joint.sign
+            if i in dead:
+                servo[i], torque[i] = False, 0.0
+            elif m.mode != "motor":
+                continue  # held: zero velocity at peak torque
+            elif c.kp == 0.0 and c.kd > 0.0:
+                velocity[i] = sign * c.v
+            else:
+                servo[i] = False
+                p_motor = sign * (q[i] - m.joint.offset_rad) - m.zero_offset
+                t_motor = c.kp * (c.p - p_motor) + c.kd * (c.v - sign * qd[i]) + c.t
+                torque[i] = sign * float(np.clip(t_motor, -robot.MAX_TORQUE[i], robot.MAX_TORQUE[i]))
+        return velocity, servo, torque, force
+
+    def _step(self) -> None:
+        self.world.step(*self._drive())
+        self.steps += 1
+        self._batch.clear()
+        self._batch_started = math.inf
+        self._observe()
+        self._send_pose(time.monotonic())
+
+    # -- tracker stream ----------------------------------------------------------------------------
+    def _observe(self) -> None:
+        pose, valid = self.world.observe()
+        for f in self._active("pose_noise"):
+            a = pose.as_array()
+            a += self.rng.normal(0.0, f.value, 6)
+            pose = Pose.from_array(a)
+        if self._active("tracking_loss"):
+            valid = False
+        self._pose_seq += 1
+        self._pose_packet = encode_pose_packet(PosePacket(self._pose_seq, self.t, pose, valid))
+
+    def _send_pose(self, now: float) -> None:
+        if self._sock is None or self._pose_to is None or self._pose_packet is None:
+            return
+        try:
+            self._sock.sendto(self._pose_packet, self._pose_to)
+            self._pose_sent_at = now
+        except OSError:
+            pass
+
+    # -- threads -----------------------------------------------------------------------------------
+    def _serve(self, bus: str) -> None:
+        handle = self._buses[bus]
+        while self._running:
+            try:
+                msg = handle.recv(timeout=0.05)
+            except (can.CanError, OSError, ValueError):
+                if not self._running:
+                    return
+                continue
+            if msg is not None:
+                self._on_frame(bus, msg)
+
+    def _housekeeping(self) -> None:
+        pose_period = 1.0 / self.settings.tracker_rate_hz
+        timeout = self.config.watchdog.motor_timeout_s
+        while self._running:
+            time.sleep(0.0005)
+            now = time.monotonic()
+            with self._lock:
+                while self._late and self._late[0][0] <= now:
+                    _, _, bus, data = heapq.heappop(self._late)
+                    self._send(bus, data)
+                if self._batch and now - self._batch_started > BATCH_GAP_S:
+                    self._step()
+                for m in self.motors:
+                    if m.mode == "motor" and now - m.last_frame > timeout:
+                        m.mode, m.command = "timeout", MitCommand()
+                for k, f in enumerate(self.faults):
+                    if f.kind == "bus_off" and f.active(self.t) and k not in self._bus_off_sent:
+                        self._bus_off_sent.add(k)
+                        for name in self._buses if not f.target else [f.target]:
+                            err = can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
+                                              is_extended_id=False, data=bytes(8))
+                            with contextlib.suppress(can.CanError, KeyError):
+                                self._buses[name].send(err)
+                if now - self._pose_sent_at >= pose_period:
+                    if self.t == 0.0 or self._active("tracking_loss"):
+                        self._observe()
+                    self._send_pose(now)
+
+    # -- inspection --------------------------------------------------------------------------------
+    def true_pose(self) -> Pose:
+        """Ground truth (PyBullet world only)."""
+        if isinstance(self.world, PyBulletWorld):
+            return self.world.true_pose()
+        return self.world.observe()[0]
+
+    def motor_modes(self) -> dict[str, str]:
+        with self._lock:
+            return {m.joint.joint: m.mode for m in self.motors}
+
+    def close(self) -> None:
+        self._running = False
+        for th in self._threads:
+            th.join(timeout=1.0)
+        for name in self._owned:
+            with contextlib.suppress(can.CanError, OSError):
+                self._buses[name].shutdown()
+        if self._sock is not None:
+            self._sock.close()
+        with self._lock:
+            self.world.close()
+
+    def __enter__(self) -> EmulatedDaisy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
