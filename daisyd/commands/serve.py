@@ -1,0 +1,83 @@
+"""``daisyd serve``: the daemon. One process owns the robot's control loop and serves the API and dashboard.
+
+SIGTERM or SIGINT: the motors are stopped at once (inside the signal handler, before anything else),
+then the server closes its connections, the active run is saved as ``interrupted`` (resumable), and the
+process exits 0. Under systemd (``Type=notify``) it sends READY once the loop ticks and the API
+listens, and feeds the watchdog only while the loop is healthy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from types import FrameType
+from typing import Any
+
+from daisyd.daemon.config import BACKENDS, load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
+    parser = sub.add_parser("serve", help="run the daemon: control loop, REST/WebSocket API, dashboard",
+                            description=__doc__.split("\n")[0] if __doc__ else None)
+    parser.add_argument("--backend", choices=BACKENDS, default=None, help="robot to drive (default: sim)")
+    parser.add_argument("--config", metavar="FILE", default=None, help="TOML configuration (see daisyd.daemon.config)")
+    parser.add_argument("--data-dir", metavar="DIR", default=None, help="library, database and token (default ./data)")
+    parser.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help="port (default 8080)")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help="control loop rate (default: sim 240, hardware 200)")
+    parser.add_argument("--telemetry-hz", type=float, default=None, help="WebSocket frames per second (default 30)")
+    parser.add_argument("--camera-hz", type=float, default=None, help="camera view frames per second (0 = off)")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.notify import Notifier, Watchdog, watchdog_interval_s
+    from daisyd.daemon.service import Daemon
+
+    config = load_config(args.config, backend=args.backend, data_dir=args.data_dir, host=args.host, port=args.port,
+                         rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz)
+    daemon = Daemon(config)
+    app = create_app(daemon)
+    notifier = Notifier()
+
+    class Server(uvicorn.Server):
+        """uvicorn, with the motors stopped first on a signal and READY sent once it listens."""
+
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+            if not self.should_exit:
+                notifier.stopping()
+                daemon.stop_motors(f"signal {sig}")
+            super().handle_exit(sig, frame)
+
+        async def startup(self, sockets: Any = None) -> None:
+            await super().startup(sockets)
+            if self.should_exit:
+                return
+            url = f"http://{config.host}:{config.port}/"
+            print(f"daisyd: serving {url} ({config.backend} backend, {daemon.rate_hz:g} Hz loop); "
+                  f"dashboard: {url}#token={daemon.token}", file=sys.stderr, flush=True)
+            notifier.ready(f"control loop at {daemon.rate_hz:g} Hz; API on {url}")
+
+    uv_config = uvicorn.Config(app, host=config.host, port=config.port, log_level="warning", ws="websockets-sansio",
+                               timeout_graceful_shutdown=3, lifespan="on")
+    server = Server(uv_config)
+    interval = watchdog_interval_s()
+    watchdog = None
+    if interval is not None:
+        def healthy() -> tuple[bool, str]:
+            h = daemon.runner.health()
+            return h.healthy, h.reason
+
+        watchdog = Watchdog(notifier, interval, healthy)
+        watchdog.start()
+    try:
+        server.run()
+    finally:
+        if watchdog is not None:
+            watchdog.stop()
+        daemon.shutdown("exiting")
+    return 0 if server.started else 1

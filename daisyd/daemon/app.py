@@ -1,0 +1,81 @@
+"""Builds the FastAPI app around a :class:`~daisyd.daemon.service.Daemon`.
+
+The lifespan starts the control loop (and the telemetry and camera tasks) and, on the way out, hands
+over to :meth:`Daemon.shutdown` (motors first, then state). Routes live in :mod:`daisyd.daemon.routers`,
+one module per topic; OpenAPI is at ``/docs``; the dashboard (``web/``) is served at ``/``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from daisyd import __version__
+from daisyd.daemon.auth import bearer_of, token_matches
+from daisyd.daemon.loop import Conflict
+from daisyd.daemon.service import Daemon
+from daisyd.library import LibraryError
+
+
+def get_daemon(request: Request) -> Daemon:
+    daemon: Daemon = request.app.state.daemon
+    return daemon
+
+
+def require_token(request: Request) -> None:
+    """Every command that can move the robot or change its library needs the bearer token."""
+    daemon = get_daemon(request)
+    if not token_matches(daemon.token, bearer_of(request.headers.get("authorization"))):
+        raise HTTPException(401, "this command needs the bearer token (Authorization: Bearer TOKEN; the token "
+                                 "is in DATA_DIR/token)", headers={"WWW-Authenticate": "Bearer"})
+
+
+DaemonDep = Annotated[Daemon, Depends(get_daemon)]
+TokenDep = Depends(require_token)
+
+
+def create_app(daemon: Daemon) -> FastAPI:
+    from daisyd.daemon.routers import goals, health, library, robot, runs, telemetry, training
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        daemon.attach(asyncio.get_running_loop())
+        daemon.start()
+        tasks = [asyncio.create_task(daemon.telemetry_task(), name="telemetry"),
+                 asyncio.create_task(daemon.camera_task(), name="camera")]
+        try:
+            yield
+        finally:
+            daemon.stop_motors("server stopping")
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            await asyncio.to_thread(daemon.shutdown, "server stopped")
+
+    app = FastAPI(title="daisyd", version=__version__, lifespan=lifespan,
+                  description="Hierarchical locomotion daemon for a Daisy-class hexapod. Commands that move the "
+                              "robot or change its library need `Authorization: Bearer TOKEN`; e-stop never does.")
+    app.state.daemon = daemon
+
+    @app.exception_handler(Conflict)
+    async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    @app.exception_handler(LibraryError)
+    async def _library(request: Request, exc: LibraryError) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(exc)})
+
+    for module in (health, robot, runs, training, goals, library, telemetry):
+        app.include_router(module.router)
+    static = daemon.config.static_dir
+    if static.is_dir():
+        app.mount("/", StaticFiles(directory=static, html=True), name="dashboard")
+    return app

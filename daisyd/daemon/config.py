@@ -1,0 +1,220 @@
+"""The daemon's configuration: a TOML file (``--config FILE``) plus command-line overrides.
+
+Every table and key is optional; unknown keys are an error (a typo must not silently fall back to a
+default on a robot). Example::
+
+    [daemon]
+    backend = "sim"            # or "hardware"
+    host = "127.0.0.1"         # bind address; anything else exposes the API on the network
+    port = 8080
+    data_dir = "/var/lib/daisyd"
+    token_file = ""            # default DATA_DIR/token
+    rate_hz = 0                # control ticks per second; 0 = the backend's default (sim 240, hardware 200)
+    telemetry_hz = 30          # WebSocket telemetry frames per second
+    client_queue = 32          # frames queued per WebSocket client before it is dropped
+    camera_hz = 5              # camera view frames per second (0 = off)
+    realtime_priority = 10     # SCHED_FIFO priority of the loop's thread (0 = normal scheduling)
+
+    [area]                     # goals and waypoints must lie inside (world frame, m)
+    x_min = -10.0
+    x_max = 10.0
+    y_min = -10.0
+    y_max = 10.0
+
+    [sim]
+    friction = 0.85
+    seed = 0
+    tracker_noise_m = 0.0
+    tracker_noise_rad = 0.0
+    tracker_drift_m_per_sqrt_s = 0.0
+    tracker_dropout_rate_hz = 0.0
+    tracker_dropout_duration_s = 1.0
+
+    [hardware]                 # passed as is to daisyd.drivers.hardware.make_hardware_backend
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from daisyd import defaults
+
+BACKENDS = ("sim", "hardware")
+
+
+@dataclass(frozen=True)
+class Area:
+    """The rectangle (world frame, m) that goals and waypoints must lie in."""
+
+    x_min: float = -10.0
+    x_max: float = 10.0
+    y_min: float = -10.0
+    y_max: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("x_min", "x_max", "y_min", "y_max"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"area.{name} must be finite")
+        if self.x_min >= self.x_max or self.y_min >= self.y_max:
+            raise ValueError(f"area is empty: x [{self.x_min}, {self.x_max}], y [{self.y_min}, {self.y_max}]")
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated robot: foot friction, seed and the simulated tracker's imperfections."""
+
+    friction: float = 0.85
+    seed: int = 0
+    tracker_noise_m: float = 0.0
+    tracker_noise_rad: float = 0.0
+    tracker_drift_m_per_sqrt_s: float = 0.0
+    tracker_dropout_rate_hz: float = 0.0
+    tracker_dropout_duration_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything ``daisyd serve`` needs. Paths are absolute once loaded."""
+
+    backend: str = "sim"
+    host: str = "127.0.0.1"
+    port: int = 8080
+    data_dir: Path = Path("./data")
+    token_file: Path | None = None
+    rate_hz: float = 0.0
+    telemetry_hz: float = 30.0
+    client_queue: int = 32
+    camera_hz: float = 5.0
+    realtime_priority: int = 10
+    web_dir: Path | None = None
+    area: Area = field(default_factory=Area)
+    sim: SimConfig = field(default_factory=SimConfig)
+    hardware: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if not 0 < self.port < 65536:
+            raise ValueError(f"port must be in 1..65535, got {self.port}")
+        if not math.isfinite(self.rate_hz) or self.rate_hz < 0:
+            raise ValueError(f"rate_hz must be >= 0 (0 = the backend's default), got {self.rate_hz}")
+        if not math.isfinite(self.telemetry_hz) or not 1.0 <= self.telemetry_hz <= 240.0:
+            raise ValueError(f"telemetry_hz must be in [1, 240], got {self.telemetry_hz}")
+        if self.client_queue < 1:
+            raise ValueError(f"client_queue must be >= 1, got {self.client_queue}")
+        if not math.isfinite(self.camera_hz) or not 0.0 <= self.camera_hz <= 30.0:
+            raise ValueError(f"camera_hz must be in [0, 30], got {self.camera_hz}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
+
+    @property
+    def loop_rate_hz(self) -> float:
+        """The control rate actually used (Hz)."""
+        if self.rate_hz > 0:
+            return self.rate_hz
+        return defaults.SIM_RATE_HZ if self.backend == "sim" else defaults.HARDWARE_RATE_HZ
+
+    @property
+    def token_path(self) -> Path:
+        return self.token_file if self.token_file is not None else self.data_dir / "token"
+
+    @property
+    def db_path(self) -> Path:
+        return self.data_dir / "daisyd.sqlite"
+
+    @property
+    def library_dir(self) -> Path:
+        return self.data_dir / "library"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.data_dir / "runs"
+
+    @property
+    def static_dir(self) -> Path:
+        """The dashboard's files: ``web/`` at the top of the source tree unless configured."""
+        return self.web_dir if self.web_dir is not None else Path(__file__).resolve().parents[2] / "web"
+
+
+def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
+    """Build dataclass ``cls`` from a TOML table, refusing unknown keys and wrong types."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"[{where}] must be a table")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise ValueError(f"unknown key(s) in [{where}]: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        default = known[key].default
+        if isinstance(default, bool) or isinstance(value, bool):
+            if not isinstance(value, bool) or not isinstance(default, bool):
+                raise ValueError(f"[{where}] {key} has the wrong type: {value!r}")
+        elif isinstance(default, float) and isinstance(value, int | float):
+            value = float(value)
+        elif isinstance(default, int) and not isinstance(value, int):
+            raise ValueError(f"[{where}] {key} must be an integer, got {value!r}")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise ValueError(f"[{where}] {key} must be a string, got {value!r}")
+        out[key] = value
+    return cls(**out)
+
+
+_DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
+                "camera_hz", "web_dir", "realtime_priority")
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
+    """Read ``path`` (TOML; optional) and apply ``overrides`` (None values are ignored)."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"config file {p} does not exist") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"config file {p} is not valid TOML: {e}") from None
+    unknown = sorted(set(data) - {"daemon", "area", "sim", "hardware"})
+    if unknown:
+        raise ValueError(f"unknown table(s) in config: {', '.join(unknown)}; known: area, daemon, hardware, sim")
+    daemon = dict(data.get("daemon", {}))
+    bad = sorted(set(daemon) - set(_DAEMON_KEYS))
+    if bad:
+        raise ValueError(f"unknown key(s) in [daemon]: {', '.join(bad)}; known: {', '.join(sorted(_DAEMON_KEYS))}")
+    daemon.update({k: v for k, v in overrides.items() if v is not None})
+    kwargs: dict[str, Any] = {}
+    for key in ("backend", "host"):
+        if key in daemon:
+            kwargs[key] = str(daemon[key])
+    for key in ("port", "client_queue", "realtime_priority"):
+        if key in daemon:
+            if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
+                raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")
+            kwargs[key] = daemon[key]
+    for key in ("rate_hz", "telemetry_hz", "camera_hz"):
+        if key in daemon:
+            if isinstance(daemon[key], bool) or not isinstance(daemon[key], int | float):
+                raise ValueError(f"{key} must be a number, got {daemon[key]!r}")
+            kwargs[key] = float(daemon[key])
+    base = Path(path).resolve().parent if path is not None else Path.cwd()
+    for key in ("data_dir", "token_file", "web_dir"):
+        value = daemon.get(key)
+        if value not in (None, ""):
+            p = Path(str(value)).expanduser()
+            kwargs[key] = (p if p.is_absolute() else (Path.cwd() if key in overrides else base) / p).resolve()
+    kwargs.setdefault("data_dir", (Path.cwd() / "data").resolve())
+    hardware = data.get("hardware", {})
+    if not isinstance(hardware, Mapping):
+        raise ValueError("[hardware] must be a table")
+    return DaemonConfig(area=_take(Area, data.get("area", {}), "area"), sim=_take(SimConfig, data.get("sim", {}), "sim"),
+                        hardware=dict(hardware), **kwargs)

@@ -1,0 +1,463 @@
+"""What the daemon's loop plays: primitive playback, coarse-model fits, goals and training runs.
+
+A :class:`Job` has two halves:
+
+* its *scheduler* (``Job.schedule``), called on the control loop's thread between cycles: quick, it only
+  hands out ready-made :class:`daisyd.control.CycleRequest` objects (the planner's decision at H = 3 takes
+  well under a millisecond), or None to let the robot stand;
+* its *worker* (``Job.work``), on a thread of its own: everything slow (writing cycles to disk, fitting,
+  SAC updates, saving a library version). The loop hands each finished cycle of the job to the worker
+  through a queue, so the loop never waits for a disk or a gradient step.
+
+:class:`JobManager` runs one job at a time. Starting a job while another is in progress is a
+:class:`~daisyd.daemon.loop.Conflict` (HTTP 409), never a silent override. Disabling the robot, an e-stop
+or a fault stops the active job (status ``stopped``); the daemon shutting down marks it ``interrupted``.
+Each job is a row of the ``runs`` table; its progress is written there as it goes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import threading
+import time
+import traceback
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from daisyd import defaults
+from daisyd.control import CycleRecord, CycleRequest
+from daisyd.daemon import db as dbm
+from daisyd.daemon.loop import Conflict, LoopRunner
+from daisyd.library import STAND, PrimitiveLibrary
+from daisyd.primitives import StandStill
+from daisyd.types import Pose, RobotState, body_frame_delta
+
+#: How often (s) a worker writes its job's progress to the database.
+PROGRESS_EVERY_S = 1.0
+
+
+class LibraryStore:
+    """The daemon's primitive library directory and the version currently loaded. Thread-safe."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+        self._lock = threading.Lock()
+        self._library: PrimitiveLibrary | None = None
+
+    def current(self) -> PrimitiveLibrary:
+        """The current version (loaded once, reloaded after a save). Raises LibraryError if there is none."""
+        with self._lock:
+            if self._library is None:
+                self._library = PrimitiveLibrary.load(self.directory)
+            return self._library
+
+    def save(self, library: PrimitiveLibrary) -> int:
+        with self._lock:
+            version = library.save(self.directory)
+            self._library = PrimitiveLibrary.load(self.directory)
+            return version
+
+
+@dataclass
+class JobContext:
+    """What jobs reach the rest of the daemon through."""
+
+    runner: LoopRunner
+    db: dbm.Database
+    events: dbm.EventLog
+    library: LibraryStore
+    runs_dir: Path
+    backend_kind: str
+
+
+class Job(ABC):
+    """One run of the daemon (see the module docstring). Subclasses set ``kind``."""
+
+    kind: ClassVar[str] = ""
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None):
+        self.ctx = ctx
+        self.params = params
+        self.resumed_from = resumed_from
+        self.run_id: int = 0
+        self.stop_event = threading.Event()
+        self.final_status = dbm.DONE
+        self.state = "starting"
+        self.error: str | None = None
+        self.records: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        self.cycles_done = 0
+        self.started = time.time()
+        self._finished = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- loop thread ---------------------------------------------------------------------------------
+    def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        """The loop's scheduler while this job is active."""
+        if last is not None and self.owns(last):
+            self.records.put(last)
+        if self.stop_event.is_set():
+            return None
+        return self.next_cycle(last)
+
+    def owns(self, record: CycleRecord) -> bool:
+        return record.tag == self.tag
+
+    @property
+    def tag(self) -> str:
+        return f"{self.kind}-{self.run_id}"
+
+    @abstractmethod
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        """The next cycle to play, or None to stand (quick: runs on the loop's thread)."""
+
+    # -- worker thread -------------------------------------------------------------------------------
+    @abstractmethod
+    def work(self) -> None:
+        """The job's slow half; returns when the job is over (done, or ``stop_event`` set)."""
+
+    def progress(self) -> dict[str, Any]:
+        """JSON progress for the API, the telemetry and the runs table (any thread)."""
+        return {"state": self.state, "cycles": self.cycles_done}
+
+    def take_records(self, timeout: float = 0.1) -> list[CycleRecord]:
+        """Finished cycles of this job handed over by the loop (waits up to ``timeout`` s for the first)."""
+        out: list[CycleRecord] = []
+        try:
+            out.append(self.records.get(timeout=timeout))
+            while True:
+                out.append(self.records.get_nowait())
+        except queue.Empty:
+            pass
+        self.cycles_done += sum(1 for r in out if r.complete)
+        return out
+
+    def run_dir(self) -> Path:
+        d = self.ctx.runs_dir / f"{self.run_id:05d}"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def summary(self) -> dict[str, Any]:
+        return {"run_id": self.run_id, "kind": self.kind, "params": self.params, "progress": self.progress(),
+                "error": self.error}
+
+    @property
+    def finished(self) -> bool:
+        return self._finished.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._finished.wait(timeout)
+
+
+class JobManager:
+    """Runs at most one job at a time on the daemon's loop."""
+
+    def __init__(self, ctx: JobContext):
+        self.ctx = ctx
+        self._lock = threading.Lock()
+        self.active: Job | None = None
+        self.last: Job | None = None
+        ctx.runner.fault_listeners.append(lambda message: self.stop_async(f"loop fault: {message}"))
+
+    def start(self, job: Job) -> Job:
+        runner = self.ctx.runner
+        with self._lock:
+            if self.active is not None and not self.active.finished:
+                a = self.active
+                raise Conflict(f"a {a.kind} run (id {a.run_id}) is in progress: stop it first")
+            if runner.estopped:
+                raise Conflict("the e-stop is latched: reset it and enable the robot first")
+            if not runner.enabled:
+                raise Conflict("the robot is disabled: enable it first")
+            job.run_id = self.ctx.db.create_run(job.kind, job.params, resumed_from=job.resumed_from)
+            self.active = job
+            job._thread = threading.Thread(target=self._work, args=(job,), name=f"daisyd-{job.kind}", daemon=True)
+            job._thread.start()
+            runner.scheduler = job.schedule
+        self.ctx.events.post("run_started", f"{job.kind} run {job.run_id} started", run_id=job.run_id,
+                             job_kind=job.kind, params=job.params)
+        return job
+
+    def _work(self, job: Job) -> None:
+        try:
+            job.state = "running"
+            job.work()
+            status = dbm.STOPPED if job.stop_event.is_set() and job.final_status == dbm.DONE else job.final_status
+        except Exception as e:  # noqa: BLE001 - a failed job is recorded, the daemon carries on
+            job.error = f"{type(e).__name__}: {e}"
+            status = dbm.FAILED
+            traceback.print_exc()
+        finally:
+            if self.ctx.runner.scheduler == job.schedule:
+                self.ctx.runner.scheduler = None
+        job.state = status
+        self.ctx.db.update_progress(job.run_id, job.progress())
+        self.ctx.db.finish_run(job.run_id, status, job.error)
+        level = "error" if status == dbm.FAILED else "info"
+        self.ctx.events.post("run_ended", f"{job.kind} run {job.run_id} {status}" + (f": {job.error}" if job.error
+                             else ""), level=level, run_id=job.run_id, job_kind=job.kind, status=status)
+        with self._lock:
+            if self.active is job:
+                self.active = None
+                self.last = job
+        job._finished.set()
+
+    def stop(self, reason: str, status: str = dbm.STOPPED, timeout: float = 30.0) -> Job | None:
+        """Stop the active job (its cycle in progress is cut short; its samples are kept) and wait for it."""
+        job = self.active
+        if job is None:
+            return None
+        job.final_status = status
+        job.stop_event.set()
+        if self.ctx.runner.scheduler == job.schedule:
+            self.ctx.runner.scheduler = None
+        record = self.ctx.runner.abort_cycle()
+        if record is not None and job.owns(record):
+            job.records.put(record)
+        self.ctx.events.post("run_stopping", f"{job.kind} run {job.run_id}: {reason}", run_id=job.run_id)
+        job.wait(timeout)
+        return job
+
+    def stop_async(self, reason: str, status: str = dbm.STOPPED) -> None:
+        """Stop from a thread that must not wait (the loop's, on a fault)."""
+        job = self.active
+        if job is None:
+            return
+        job.final_status = status
+        job.stop_event.set()
+        if self.ctx.runner.scheduler == job.schedule:
+            self.ctx.runner.scheduler = None
+        self.ctx.events.post("run_stopping", f"{job.kind} run {job.run_id}: {reason}", run_id=job.run_id)
+
+    def status(self) -> dict[str, Any] | None:
+        job = self.active or self.last
+        if job is None:
+            return None
+        return {**job.summary(), "active": job is self.active}
+
+
+# --------------------------------------------------------------------------------------------------
+# Primitive playback
+# --------------------------------------------------------------------------------------------------
+def cycle_summary(record: CycleRecord) -> dict[str, Any]:
+    """The part of a cycle record the daemon keeps on disk for every cycle (JSON)."""
+    end = record.end
+    return {"name": record.name, "period_s": record.period_s, "complete": record.complete,
+            "tracked": record.tracked, "samples": len(record.samples),
+            "start": record.start.pose.as_array().round(5).tolist(),
+            "end": end.pose.as_array().round(5).tolist() if end is not None else None,
+            "start_valid": record.start.pose_valid, "end_valid": bool(end is not None and end.pose_valid)}
+
+
+def append_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Append rows to a JSON-lines file and fsync it (a crash keeps every row written)."""
+    if not rows:
+        return
+    with path.open("a") as f:
+        for row in rows:
+            f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Rows of a JSON-lines file; a torn last line (a crash mid-write) is skipped."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+class PlayJob(Job):
+    """Play one named primitive for ``cycles`` cycles of ``period_s`` seconds (manual driving)."""
+
+    kind = "play"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any]):
+        super().__init__(ctx, params)
+        library = ctx.library.current()
+        name = params["primitive"]
+        self.primitive = StandStill() if name == STAND and STAND not in library else library[name]
+        self.name = name
+        self.cycles = int(params["cycles"])
+        self.period_s = float(params["period_s"])
+        self._asked = 0
+        self._start_pose: Pose | None = None
+        self._last_pose: Pose | None = None
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        if self._asked >= self.cycles:
+            return None
+        self._asked += 1
+        return CycleRequest(self.name, self.primitive, self.period_s, defaults.SAMPLES_PER_CYCLE, tag=self.tag)
+
+    def work(self) -> None:
+        path = self.run_dir() / "cycles.jsonl"
+        while not self.stop_event.is_set() and self.cycles_done < self.cycles:
+            records = self.take_records()
+            for r in records:
+                if self._start_pose is None:
+                    self._start_pose = r.start.pose
+                if r.end is not None:
+                    self._last_pose = r.end.pose
+            append_jsonl(path, [cycle_summary(r) for r in records])
+        for r in self.take_records(timeout=0.0):
+            append_jsonl(path, [cycle_summary(r)])
+
+    def progress(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"state": self.state, "cycles": self.cycles_done, "of": self.cycles,
+                               "primitive": self.name}
+        if self._start_pose is not None and self._last_pose is not None:
+            d = body_frame_delta(self._start_pose, self._last_pose)
+            out["displacement"] = {"dx_m": round(float(d[0]), 4), "dy_m": round(float(d[1]), 4),
+                                   "dyaw_rad": round(float(d[2]), 4)}
+        return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Coarse-model fitting (daisyd.planner.coarse.CoarseFitter on the daemon's loop)
+# --------------------------------------------------------------------------------------------------
+def _state_of(pose: list[float], valid: bool) -> RobotState:
+    z = np.zeros(18)
+    return RobotState(t=0.0, q=z, qd=z, pose=Pose.from_array(np.asarray(pose, dtype=float)), pose_valid=valid)
+
+
+def record_of_summary(row: dict[str, Any], tag: str) -> CycleRecord:
+    """A cycle record rebuilt from :func:`cycle_summary` (poses and flags; no per-sample states)."""
+    end = _state_of(row["end"], row["end_valid"]) if row.get("end") is not None else None
+    return CycleRecord(row["name"], row["period_s"], _state_of(row["start"], row["start_valid"]), end=end,
+                       complete=row["complete"], tag=tag)
+
+
+class FitJob(Job):
+    """Fit the coarse models on the daemon's robot, then save them as a new library version.
+
+    Every finished cycle is written to ``RUN_DIR/cycles.jsonl`` as it arrives; a fit resumed after an
+    interruption starts from those cycles and plays only what is still missing.
+    """
+
+    kind = "fit"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None,
+                 previous_rows: list[dict[str, Any]] | None = None):
+        from daisyd.planner.coarse import FIT_TAG, CoarseFitter
+
+        super().__init__(ctx, params, resumed_from)
+        self.library = ctx.library.current()
+        self.fitter = CoarseFitter(self.library, cycles=int(params["cycles"]), seed=int(params.get("seed", 0)))
+        self.fit_tag = FIT_TAG
+        self.previous_rows = previous_rows or []
+        for row in self.previous_rows:
+            if row["name"] in self.fitter.names:
+                self.fitter.records.append(record_of_summary(row, FIT_TAG))
+        self.version: int | None = None
+        self.models: dict[str, Any] | None = None
+
+    def owns(self, record: CycleRecord) -> bool:
+        return record.tag == self.fit_tag
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.fitter(last if last is not None and self.owns(last) else None)
+
+    def work(self) -> None:
+        path = self.run_dir() / "cycles.jsonl"
+        append_jsonl(path, self.previous_rows)
+        while not self.stop_event.is_set() and not self.fitter.done:
+            append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
+        append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
+        if self.stop_event.is_set() and not self.fitter.done:
+            return
+        models = self.fitter.result({"backend": self.ctx.backend_kind, "run_id": self.run_id})
+        library = PrimitiveLibrary.from_json(self.library.to_json())
+        library.sections[self.library_section()] = models.to_section()
+        library.provenance = {**library.provenance, "coarse_models": {"run_id": self.run_id,
+                                                                      "cycles": len(self.fitter.records)}}
+        self.version = self.ctx.library.save(library)
+        self.models = models.to_section()
+
+    @staticmethod
+    def library_section() -> str:
+        from daisyd.planner.coarse import SECTION
+
+        return SECTION
+
+    def progress(self) -> dict[str, Any]:
+        p = self.fitter.progress()
+        return {"state": self.state, "played": p.played, "tracked": p.tracked, "of": p.target, "done": p.done,
+                "library_version": self.version}
+
+
+# --------------------------------------------------------------------------------------------------
+# Goals (daisyd.planner.goals.GoalRunner on the daemon's loop)
+# --------------------------------------------------------------------------------------------------
+class GoalJob(Job):
+    """Walk to a goal or through waypoints with the MPC planner over the library's coarse models."""
+
+    kind = "goal"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], read_state: Callable[[], RobotState | None]):
+        from daisyd.planner.coarse import CoarseModels
+        from daisyd.planner.goals import GOAL_TAG, GoalRunner
+
+        super().__init__(ctx, params)
+        library = ctx.library.current()
+        try:
+            models = CoarseModels.from_library(library)
+        except ValueError as e:
+            raise Conflict(f"{e} (POST /api/fit)") from None
+        self.goal_tag = GOAL_TAG
+        self.waypoints = [(float(x), float(y)) for x, y in params["waypoints"]]
+        self.runner = GoalRunner(library, models, self.waypoints, horizon=int(params["horizon"]),
+                                 tolerance_m=float(params["tolerance_m"]),
+                                 orientation_weight=float(params["orientation_weight"]),
+                                 max_cycles=int(params["max_cycles"]), read_state=read_state)  # type: ignore[arg-type]
+        self.goal_id: int | None = None
+
+    def owns(self, record: CycleRecord) -> bool:
+        return record.tag == self.goal_tag
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.runner(last if last is not None and self.owns(last) else None)
+
+    def work(self) -> None:
+        self.goal_id = self.ctx.db.create_goal(self.run_id, [list(w) for w in self.waypoints],
+                                               float(self.params["tolerance_m"]))
+        path = self.run_dir() / "cycles.jsonl"
+        last_progress = 0.0
+        while not self.stop_event.is_set() and not self.runner.done:
+            append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
+            if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                self.ctx.db.update_progress(self.run_id, self.progress())
+                last_progress = time.monotonic()
+        append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
+        s = self.runner.status()
+        status = dbm.DONE if s.done else self.final_status
+        distance = s.distance_m if math.isfinite(s.distance_m) else None
+        self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,
+                                [list(p) for p in s.path])
+        if s.done:
+            self.ctx.events.post("goal_" + s.state, f"goal run {self.run_id} {s.state.replace('_', ' ')} "
+                                 f"after {s.cycles} cycles, {distance if distance is not None else float('nan'):.2f} m "
+                                 "from the waypoint", run_id=self.run_id, reached=s.reached)
+
+    def plan(self) -> dict[str, Any]:
+        s = self.runner.status()
+        return {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
+                "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
+                "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
+                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]]}
+
+    def progress(self) -> dict[str, Any]:
+        return {"state": self.state, **self.plan()}

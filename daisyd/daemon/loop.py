@@ -1,0 +1,271 @@
+"""The control loop's own thread: :class:`daisyd.control.ControlLoop` ticked at a fixed rate.
+
+:class:`LoopRunner` owns the backend. Only its thread ticks the loop; commands from the API (enable,
+disable, e-stop) and work that must touch the backend (a simulator reset) take the runner's lock, which
+the thread holds for one tick at a time, so a command waits at most one tick and never races a tick.
+Everything the loop thread does per tick is quick: the scheduler (a job's, see :mod:`.jobs`) hands out
+ready-made cycle requests, listeners only store references or enqueue, events go to a queue.
+
+The interpreter's thread switch interval is lowered (see :meth:`LoopRunner.start`) so that the loop's
+thread gets the GIL back within half a millisecond of its deadline, whatever the API thread is doing,
+and the loop's thread asks for ``SCHED_FIFO`` real-time scheduling (``realtime_priority``; needs root,
+CAP_SYS_NICE or an RTPRIO limit, as the systemd unit grants): on a loaded machine it is what keeps the
+period error under a millisecond. Without the permission the loop runs at normal priority and says so.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import math
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from daisyd.backend import Backend
+from daisyd.clock import Pacer
+from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Scheduler, Telemetry
+from daisyd.daemon.db import EventLog
+from daisyd.safety import Gains
+
+T = TypeVar("T")
+
+#: GIL switch interval (s) while the daemon runs; Python's default is 5 ms, longer than a 200 Hz period.
+SWITCH_INTERVAL_S = 0.0005
+#: Statistics are recomputed every this many seconds, on the loop thread (cheap, keeps them consistent).
+STATS_EVERY_S = 0.25
+#: The loop counts as stalled when no tick completed for this long (s), or 20 periods if longer.
+STALL_S = 0.1
+
+
+class Conflict(RuntimeError):
+    """A command conflicts with the robot's state or with a command in progress (HTTP 409)."""
+
+
+@dataclass(frozen=True)
+class LoopHealth:
+    """Whether the control loop is running as it should, and why not."""
+
+    healthy: bool
+    reason: str
+    ticks: int
+    last_tick_age_s: float
+
+
+class LoopRunner:
+    """Ticks ``backend`` through a :class:`ControlLoop` at ``rate_hz`` on a dedicated thread.
+
+    ``scheduler`` (set by the job manager) is asked for the next cycle whenever the loop is enabled and
+    between cycles; None means hold the joints (stand). ``fault_listeners`` are called (on the loop
+    thread) with a message when a tick fails; the backend is disabled first.
+    """
+
+    def __init__(self, backend: Backend, rate_hz: float, events: EventLog | None = None,
+                 gains: Gains | None = None, realtime_priority: int = 0):
+        if not math.isfinite(rate_hz) or rate_hz <= 0:
+            raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
+        self.backend = backend
+        self.rate_hz = float(rate_hz)
+        self.events = events
+        self.realtime_priority = int(realtime_priority)
+        #: "fifo N" once the loop's thread runs real-time, else why not.
+        self.scheduling = "not started"
+        self.control = ControlLoop(backend, gains, scheduler=self._schedule)
+        self.pacer = Pacer(rate_hz)
+        self.scheduler: Scheduler | None = None
+        self.fault_listeners: list[Callable[[str], None]] = []
+        self.cycle_listeners = self.control.cycle_listeners
+        self.latest: Telemetry | None = None
+        self.stats: dict[str, float] = self.pacer.stats()
+        self.estopped = False
+        self.consecutive_failures = 0
+        self.last_error: str | None = None
+        self._lock = threading.Lock()
+        self._calls: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future[Any]]] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._first_tick = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_tick = 0.0
+        self._stats_every = max(1, int(round(STATS_EVERY_S * rate_hz)))
+        self.control.tick_listeners.append(self._on_tick)
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    def start(self, timeout_s: float = 5.0) -> None:
+        """Start the loop's thread and wait for its first tick."""
+        if self._thread is not None:
+            raise RuntimeError("the loop is already running")
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self._thread = threading.Thread(target=self._run, name="daisyd-loop", daemon=True)
+        self._thread.start()
+        if not self._first_tick.wait(timeout_s):
+            raise RuntimeError(f"the control loop did not tick within {timeout_s} s")
+
+    def stop_motors(self, reason: str) -> None:
+        """Cut the active cycle short and disable the backend (zero velocity). Safe from any thread."""
+        got = self._lock.acquire(timeout=0.5)
+        try:
+            if got:
+                self.control.abort()
+            # Without the lock (a tick stuck in the backend) the motors are still told to stop.
+            self.backend.disable()
+        finally:
+            if got:
+                self._lock.release()
+        if self.events is not None:
+            self.events.post("motors_stopped", f"motors stopped: {reason}", reason=reason)
+
+    def stop(self) -> None:
+        """Stop the motors, then the thread. The backend is left disabled, not closed."""
+        self.stop_motors("loop stopping")
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    # -- commands (any thread) -----------------------------------------------------------------------
+    def enable(self) -> None:
+        with self._lock:
+            if self.estopped:
+                raise Conflict("the e-stop is latched: reset it before enabling")
+            if self.backend.enabled:
+                return
+            self.backend.enable()
+        if self.events is not None:
+            self.events.post("enabled", "robot enabled")
+
+    def disable(self) -> None:
+        self.stop_motors("disable requested")
+
+    def estop(self, source: str = "api") -> None:
+        """Latch the e-stop and stop the motors. Always succeeds; idempotent."""
+        self.estopped = True
+        latch = getattr(self.backend, "estop", None)
+        if callable(latch):
+            # The hardware backend has its own latch (zero velocity from its keeper thread at once).
+            latch(f"e-stop ({source})")
+        self.stop_motors(f"e-stop ({source})")
+        if self.events is not None:
+            self.events.post("estop", f"e-stop latched ({source})", level="warning", source=source)
+
+    def reset_estop(self) -> None:
+        """Release the e-stop latch. The robot stays disabled until enabled again."""
+        with self._lock:
+            was = self.estopped
+            self.estopped = False
+            release = getattr(self.backend, "reset_estop", None)
+            if callable(release):
+                release()
+        if was and self.events is not None:
+            self.events.post("estop_reset", "e-stop reset; the robot stays disabled until enabled")
+
+    def start_cycle(self, request: CycleRequest) -> None:
+        """Begin ``request`` at the next tick (the robot must be enabled)."""
+        with self._lock:
+            if not self.backend.enabled:
+                raise Conflict("the robot is disabled: enable it first")
+            self.control.start(request)
+
+    def abort_cycle(self) -> CycleRecord | None:
+        with self._lock:
+            return self.control.abort()
+
+    def call_on_loop(self, fn: Callable[[], T]) -> concurrent.futures.Future[T]:
+        """Run ``fn`` on the loop's thread between two ticks (for work that touches the backend)."""
+        future: concurrent.futures.Future[T] = concurrent.futures.Future()
+        self._calls.put((fn, future))
+        return future
+
+    # -- state ---------------------------------------------------------------------------------------
+    @property
+    def enabled(self) -> bool:
+        return self.backend.enabled
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive() and not self._stop.is_set()
+
+    def health(self) -> LoopHealth:
+        age = time.perf_counter() - self._last_tick if self._last_tick else math.inf
+        ticks = self.control.ticks
+        if not self.running:
+            return LoopHealth(False, "the loop thread is not running", ticks, age)
+        if age > max(STALL_S, 20.0 / self.rate_hz):
+            return LoopHealth(False, f"no tick for {age:.3f} s", ticks, age)
+        if self.consecutive_failures:
+            return LoopHealth(False, f"ticks failing: {self.last_error}", ticks, age)
+        return LoopHealth(True, "ok", ticks, age)
+
+    # -- the thread ----------------------------------------------------------------------------------
+    def _schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        scheduler = self.scheduler
+        return scheduler(last) if scheduler is not None else None
+
+    def _on_tick(self, telemetry: Telemetry) -> None:
+        self.latest = telemetry
+
+    def _run_calls(self) -> None:
+        while True:
+            try:
+                fn, future = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+                future.set_exception(e)
+
+    def _fail(self, error: BaseException) -> None:
+        self.consecutive_failures += 1
+        self.last_error = f"{type(error).__name__}: {error}"
+        # The backend may be what failed: each step is tried on its own, disabling matters most.
+        with contextlib.suppress(Exception):
+            self.control.abort()
+        with contextlib.suppress(Exception):
+            self.backend.disable()
+        if self.consecutive_failures == 1:
+            if self.events is not None:
+                self.events.post("loop_fault", f"control tick failed, motors stopped: {self.last_error}",
+                                 level="error")
+            for listener in list(self.fault_listeners):
+                listener(self.last_error)
+
+    def _raise_priority(self) -> None:
+        if self.realtime_priority <= 0:
+            self.scheduling = "normal (real-time priority off)"
+            return
+        try:
+            # pid 0: the calling thread only; the API and worker threads keep normal priority.
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+            self.scheduling = f"fifo {self.realtime_priority}"
+        except (PermissionError, OSError, AttributeError) as e:
+            self.scheduling = f"normal (SCHED_FIFO refused: {e})"
+            if self.events is not None:
+                self.events.post("loop_priority", f"control loop at normal priority: {self.scheduling}",
+                                 level="warning")
+
+    def _run(self) -> None:
+        self._raise_priority()
+        n = 0
+        while not self._stop.is_set():
+            self.pacer.wait()
+            with self._lock:
+                self._run_calls()
+                try:
+                    self.control.tick()
+                except Exception as e:  # noqa: BLE001 - any failure stops the motors, the loop carries on
+                    self._fail(e)
+                else:
+                    if self.consecutive_failures and self.events is not None:
+                        self.events.post("loop_recovered", "control ticks succeed again")
+                    self.consecutive_failures = 0
+                    self._last_tick = time.perf_counter()
+            n += 1
+            if n % self._stats_every == 0:
+                self.stats = self.pacer.stats()
+            self._first_tick.set()

@@ -1,0 +1,52 @@
+"""Goals and waypoint lists for the MPC planner over the primitives; the plan for the map."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Query
+
+from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.jobs import GoalJob
+from daisyd.daemon.schemas import GoalRequest
+
+router = APIRouter(prefix="/api", tags=["goals"])
+
+
+@router.post("/goals", dependencies=[TokenDep], status_code=201,
+             summary="Walk to a goal, or through waypoints, with the planner (409 while another run is active)")
+def dispatch(daemon: DaemonDep, body: GoalRequest) -> dict[str, Any]:
+    area = daemon.config.area
+    points = body.points()
+    outside = [p for p in points if not area.contains(*p)]
+    if outside:
+        raise HTTPException(422, f"waypoint(s) {outside} outside the configured area x [{area.x_min}, {area.x_max}]"
+                                 f", y [{area.y_min}, {area.y_max}] m")
+    params = {"waypoints": [list(p) for p in points], "tolerance_m": body.tolerance_m,
+              "max_cycles": body.max_cycles, "horizon": body.horizon,
+              "orientation_weight": body.orientation_weight}
+    job = GoalJob(daemon.jobs.ctx, params, read_state=daemon.latest_state)
+    daemon.jobs.start(job)
+    return {**job.summary(), "plan": job.plan()}
+
+
+@router.post("/goals/cancel", dependencies=[TokenDep], summary="Cancel the goal in progress; the robot stands")
+def cancel(daemon: DaemonDep) -> dict[str, Any]:
+    if not isinstance(daemon.jobs.active, GoalJob):
+        raise HTTPException(409, "no goal is in progress")
+    job = daemon.jobs.stop("goal cancelled")
+    assert job is not None
+    return job.summary()
+
+
+@router.get("/goals", summary="Goals dispatched, newest first, with their outcome and path")
+def list_goals(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
+    return daemon.db.list_goals(limit)
+
+
+@router.get("/plan", summary="The current (or last) goal's plan: waypoints, chosen sequence, predicted poses, path")
+def plan(daemon: DaemonDep) -> dict[str, Any]:
+    job = daemon.goal_job()
+    if job is None:
+        raise HTTPException(404, "no goal since the daemon started")
+    return {"run_id": job.run_id, "active": job is daemon.jobs.active, **job.plan()}

@@ -1,0 +1,75 @@
+"""The robot itself: its state, enable / disable, the e-stop, and (simulator) reset."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+
+from daisyd import robot as description
+from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.loop import Conflict
+from daisyd.daemon.schemas import SimResetRequest
+from daisyd.types import Pose
+
+router = APIRouter(prefix="/api", tags=["robot"])
+
+
+@router.get("/state", summary="The latest robot state: pose (world frame), joints (rad, rad/s), command")
+def state(daemon: DaemonDep) -> dict[str, Any]:
+    tel = daemon.runner.latest
+    if tel is None:
+        raise HTTPException(503, "the control loop has not ticked yet")
+    s = tel.state
+    return {"tick": tel.tick, "t": s.t, "enabled": tel.enabled, "estop": daemon.runner.estopped,
+            "pose": dict(zip(("x", "y", "z", "roll", "pitch", "yaw"), s.pose.as_array().tolist(), strict=True)),
+            "pose_valid": s.pose_valid, "joints": list(description.JOINT_NAMES), "q": s.q.tolist(),
+            "qd": s.qd.tolist(), "command": tel.command.tolist(), "primitive": tel.primitive, "phase": tel.phase,
+            "faults": list(s.faults)}
+
+
+@router.post("/enable", dependencies=[TokenDep], summary="Let the robot move (it holds its joints until told more)")
+def enable(daemon: DaemonDep) -> dict[str, Any]:
+    daemon.runner.enable()
+    return {"enabled": daemon.runner.enabled}
+
+
+@router.post("/disable", dependencies=[TokenDep], summary="Stop the active run and the motors")
+def disable(daemon: DaemonDep) -> dict[str, Any]:
+    daemon.jobs.stop("robot disabled")
+    daemon.runner.disable()
+    return {"enabled": daemon.runner.enabled}
+
+
+@router.post("/estop", summary="Emergency stop: always accepted, with or without the token; latches")
+def estop(daemon: DaemonDep) -> dict[str, Any]:
+    daemon.runner.estop("api")
+    daemon.jobs.stop_async("e-stop")
+    return {"estop": True, "enabled": daemon.runner.enabled}
+
+
+@router.post("/estop/reset", dependencies=[TokenDep], summary="Release the e-stop latch (the robot stays disabled)")
+def estop_reset(daemon: DaemonDep) -> dict[str, Any]:
+    daemon.runner.reset_estop()
+    return {"estop": daemon.runner.estopped, "enabled": daemon.runner.enabled}
+
+
+@router.post("/sim/reset", dependencies=[TokenDep], summary="Simulator only: stand the robot at a pose, disabled")
+def sim_reset(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[str, Any]:
+    body = body or SimResetRequest.model_validate({})
+    if daemon.config.backend != "sim":
+        raise HTTPException(404, "only the simulated robot can be reset")
+    if not daemon.config.area.contains(body.x, body.y):
+        raise HTTPException(422, f"({body.x}, {body.y}) is outside the configured area")
+    if daemon.jobs.active is not None:
+        a = daemon.jobs.active
+        raise Conflict(f"a {a.kind} run (id {a.run_id}) is in progress: stop it first")
+    from daisyd.sim.backend import PyBulletBackend
+
+    backend = daemon.backend
+    assert isinstance(backend, PyBulletBackend)
+    daemon.runner.stop_motors("simulator reset")
+    pose = Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
+    daemon.runner.call_on_loop(lambda: backend.reset(pose)).result(timeout=10.0)
+    daemon.events.post("sim_reset", f"simulated robot reset to ({body.x:.2f}, {body.y:.2f}, yaw {body.yaw:.2f})")
+    return {"enabled": daemon.runner.enabled, "pose": {"x": body.x, "y": body.y, "yaw": body.yaw}}

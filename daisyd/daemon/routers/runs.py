@@ -1,0 +1,83 @@
+"""Runs (every job the daemon ran), their events, primitive playback, and stopping the active run."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Query
+
+from daisyd.daemon import db as dbm
+from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.jobs import FitJob, Job, PlayJob, read_jsonl
+from daisyd.daemon.loop import Conflict
+from daisyd.daemon.schemas import PlayRequest
+from daisyd.library import STAND
+from daisyd.planner.coarse import planning_period_of
+
+router = APIRouter(prefix="/api", tags=["runs"])
+
+
+@router.get("/runs", summary="Runs, newest first")
+def list_runs(daemon: DaemonDep, kind: str | None = None, limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
+    return daemon.db.list_runs(kind, limit)
+
+
+@router.get("/runs/active", summary="The run in progress (or the last one) with its live progress")
+def active_run(daemon: DaemonDep) -> dict[str, Any]:
+    status = daemon.jobs.status()
+    if status is None:
+        raise HTTPException(404, "no run since the daemon started")
+    return status
+
+
+@router.get("/runs/{run_id}", summary="One run")
+def get_run(daemon: DaemonDep, run_id: int) -> dict[str, Any]:
+    run = daemon.db.get_run(run_id)
+    if run is None:
+        raise HTTPException(404, f"no run {run_id}")
+    return run
+
+
+@router.post("/runs/stop", dependencies=[TokenDep], summary="Stop the run in progress (its samples are kept)")
+def stop_run(daemon: DaemonDep) -> dict[str, Any]:
+    job = daemon.jobs.stop("stopped through the API")
+    if job is None:
+        raise HTTPException(409, "no run is in progress")
+    return job.summary()
+
+
+@router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201,
+             summary="Resume an interrupted or stopped training or fitting run, keeping every sample it collected")
+def resume_run(daemon: DaemonDep, run_id: int) -> dict[str, Any]:
+    run = daemon.db.get_run(run_id)
+    if run is None:
+        raise HTTPException(404, f"no run {run_id}")
+    if run["status"] not in (dbm.INTERRUPTED, dbm.STOPPED):
+        raise Conflict(f"run {run_id} is {run['status']}; only interrupted or stopped runs resume")
+    job: Job
+    if run["kind"] == "fit":
+        rows = read_jsonl(daemon.config.runs_dir / f"{run_id:05d}" / "cycles.jsonl")
+        job = FitJob(daemon.jobs.ctx, run["params"], resumed_from=run_id, previous_rows=rows)
+    elif run["kind"] == "train":
+        from daisyd.daemon.routers.training import make_train_job
+
+        job = make_train_job(daemon, run["params"], resumed_from=run_id, run_dir=run["run_dir"])
+    else:
+        raise Conflict(f"{run['kind']} runs do not resume; start a new one")
+    return daemon.jobs.start(job).summary()
+
+
+@router.get("/events", summary="Events, newest first")
+def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000), after_id: int = Query(0, ge=0)) -> list[dict[str, Any]]:
+    return daemon.db.list_events(limit, after_id)
+
+
+@router.post("/play", dependencies=[TokenDep], status_code=201,
+             summary="Play one primitive of the library for some cycles")
+def play(daemon: DaemonDep, body: PlayRequest) -> dict[str, Any]:
+    library = daemon.library.current()
+    if body.primitive not in library and body.primitive != STAND:
+        raise HTTPException(422, f"unknown primitive {body.primitive!r}; the library has {library.names}")
+    period = body.period_s if body.period_s is not None else planning_period_of(library)
+    job = PlayJob(daemon.jobs.ctx, {"primitive": body.primitive, "cycles": body.cycles, "period_s": period})
+    return daemon.jobs.start(job).summary()

@@ -1,0 +1,92 @@
+"""Wire types of the HTTP API (pydantic), apart from the core's dataclasses.
+
+Every number that reaches the robot is finite (NaN and infinity are refused with 422) and bounded.
+Where a field is checked against the daemon's state (the configured area, the library's primitive
+names), the route does it and answers 422 or 409 with a message saying what is wrong.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, model_validator
+
+Metres = Annotated[FiniteFloat, Field(description="metres, world frame")]
+Point = Annotated[list[Metres], Field(min_length=2, max_length=2, description="[x, y] in metres, world frame")]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PlayRequest(Strict):
+    """Play one primitive of the library for a number of cycles."""
+
+    primitive: str = Field(description="a primitive name of the current library")
+    cycles: int = Field(1, ge=1, le=1000)
+    period_s: FiniteFloat | None = Field(None, gt=0.2, le=10.0,
+                                         description="cycle period (s); default: the library's test period")
+
+
+class GoalRequest(Strict):
+    """A goal (``x``, ``y``) or a list of ``waypoints``; exactly one of the two."""
+
+    x: Metres | None = None
+    y: Metres | None = None
+    waypoints: list[Point] | None = Field(None, min_length=1, max_length=100)
+    tolerance_m: FiniteFloat = Field(0.3, gt=0.0, le=5.0, description="arrival tolerance (m)")
+    max_cycles: int = Field(200, ge=1, le=5000, description="give up after this many cycles")
+    horizon: int = Field(3, ge=1, le=6, description="planner horizon (primitives)")
+    orientation_weight: FiniteFloat = Field(0.0, ge=0.0, le=100.0,
+                                            description="the paper's hardware orientation term (0 = off)")
+
+    @model_validator(mode="after")
+    def _one_target(self) -> GoalRequest:
+        has_xy = self.x is not None or self.y is not None
+        if has_xy and self.waypoints is not None:
+            raise ValueError("give either x and y or waypoints, not both")
+        if has_xy and (self.x is None or self.y is None):
+            raise ValueError("a goal needs both x and y")
+        if not has_xy and self.waypoints is None:
+            raise ValueError("give a goal (x and y) or waypoints")
+        return self
+
+    def points(self) -> list[tuple[float, float]]:
+        if self.waypoints is not None:
+            return [(float(p[0]), float(p[1])) for p in self.waypoints]
+        assert self.x is not None and self.y is not None
+        return [(float(self.x), float(self.y))]
+
+
+class FitRequest(Strict):
+    """Fit the coarse models from cycles of randomly chosen primitives (the paper: 50)."""
+
+    cycles: int = Field(50, ge=1, le=1000)
+    seed: int = Field(0, ge=0)
+
+
+class RewardWeights(Strict):
+    """The paper's reward weights: w1 and w2 three each, w3 one (its Table I)."""
+
+    w1: list[FiniteFloat] = Field(min_length=3, max_length=3)
+    w2: list[FiniteFloat] = Field(min_length=3, max_length=3)
+    w3: list[FiniteFloat] = Field(min_length=1, max_length=1)
+
+
+class TrainRequest(Strict):
+    """Train a primitive on the daemon's robot."""
+
+    primitive: Literal["forward", "turn"]
+    controller: Literal["sinusoid", "nn"] = "sinusoid"
+    iterations: int = Field(1, ge=1, le=500)
+    seed: int = Field(0, ge=0)
+    reward_weights: RewardWeights | None = None
+    kl_weight: FiniteFloat | None = Field(None, ge=0.0)
+
+
+class SimResetRequest(Strict):
+    """Put the simulated robot back, standing, at (x, y) facing ``yaw`` (rad)."""
+
+    x: Metres = 0.0
+    y: Metres = 0.0
+    yaw: FiniteFloat = 0.0

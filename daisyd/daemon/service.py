@@ -1,0 +1,216 @@
+"""The daemon's parts put together: backend, loop, database, jobs, telemetry, camera.
+
+:class:`Daemon` is built from a :class:`~daisyd.daemon.config.DaemonConfig`; :meth:`Daemon.start`
+starts the loop; the asyncio side (:meth:`telemetry_task`, :meth:`camera_task`) runs inside the web
+server's event loop; :meth:`Daemon.shutdown` stops the motors first, then saves (jobs end as
+``interrupted``, resumable), then releases everything.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from daisyd import __version__
+from daisyd.backend import Backend
+from daisyd.daemon import db as dbm
+from daisyd.daemon.auth import ensure_token
+from daisyd.daemon.camera import CameraView
+from daisyd.daemon.config import DaemonConfig
+from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
+from daisyd.daemon.loop import LoopRunner
+from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
+from daisyd.library import STAND, LibraryError, PrimitiveLibrary, list_versions
+from daisyd.primitives import StandStill
+from daisyd.types import RobotState
+
+#: The primitive library shipped with daisyd (issue 3's trained primitives).
+DEFAULT_LIBRARY = Path(__file__).resolve().parents[1] / "default_library"
+
+
+def make_backend(config: DaemonConfig) -> Backend:
+    """The robot the daemon owns: the simulated Daisy or the hardware (``[hardware]`` table)."""
+    if config.backend == "sim":
+        from daisyd.sim.backend import PyBulletBackend, TrackerConfig
+
+        s = config.sim
+        rate = config.loop_rate_hz
+        # Physics at 240 Hz or more, a whole number of steps per tick.
+        substeps = max(1, int(np.ceil(240.0 / rate - 1e-9)))
+        tracker = TrackerConfig(noise_m=s.tracker_noise_m, noise_rad=s.tracker_noise_rad,
+                                drift_m_per_sqrt_s=s.tracker_drift_m_per_sqrt_s,
+                                dropout_rate_hz=s.tracker_dropout_rate_hz,
+                                dropout_duration_s=s.tracker_dropout_duration_s)
+        # Not paced by the backend: the daemon's loop paces every tick with daisyd.clock.Pacer.
+        return PyBulletBackend(rate_hz=rate, physics_hz=rate * substeps, friction=s.friction, tracker=tracker,
+                               seed=s.seed, paced=False)
+    if not config.hardware:
+        raise ValueError("--backend hardware needs a [hardware] table in the --config file "
+                         "(examples: daisyd/drivers/configs/)")
+    from daisyd.drivers.config import HardwareConfig
+    from daisyd.drivers.hardware import make_hardware_backend
+
+    return make_hardware_backend(HardwareConfig.from_dict(dict(config.hardware)))
+
+
+def ensure_library(directory: Path) -> str:
+    """Give the daemon a library on first start: a copy of the shipped one, or stand-only if none is shipped."""
+    if list_versions(directory):
+        return "existing"
+    if list_versions(DEFAULT_LIBRARY):
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        if directory.exists():
+            shutil.rmtree(directory)
+        shutil.copytree(DEFAULT_LIBRARY, directory)
+        return "default"
+    PrimitiveLibrary({STAND: StandStill()}, provenance={"note": "no library was shipped; train primitives"}).save(
+        directory)
+    return "stand-only"
+
+
+class Daemon:
+    """One robot, its loop and everything served about it."""
+
+    def __init__(self, config: DaemonConfig):
+        self.config = config
+        config.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self.token = ensure_token(config.token_path)
+        self.db = dbm.Database(config.db_path)
+        self.events = dbm.EventLog(self.db)
+        self.interrupted_runs = self.db.mark_interrupted()
+        self.library_origin = ensure_library(config.library_dir)
+        self.library = LibraryStore(config.library_dir)
+        self.backend = make_backend(config)
+        hub = getattr(self.backend, "events", None)
+        if hub is not None and hasattr(hub, "subscribe"):
+            # The hardware's faults and state changes (daisyd.drivers.safety.EventHub) join the events table.
+            hub.subscribe(self._hardware_event)
+        self.rate_hz = config.rate_hz if config.rate_hz > 0 else float(self.backend.rate_hz)
+        self.runner = LoopRunner(self.backend, self.rate_hz, self.events,
+                                 realtime_priority=config.realtime_priority)
+        self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
+                                          config.backend))
+        self.broadcaster = Broadcaster(config.client_queue)
+        self.camera: CameraView | None = None
+        self.started_at = time.time()
+        self._shut = False
+        self._aio: asyncio.AbstractEventLoop | None = None
+
+    def _hardware_event(self, event: Any) -> None:
+        self.events.post(f"hardware_{event.kind}", event.message, level="warning", joint=event.joint, bus=event.bus)
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.runner.start()
+        if self.config.camera_hz > 0:
+            self.camera = CameraView()
+        self.events.post("started", f"daisyd {__version__} started: {self.config.backend} backend at "
+                         f"{self.rate_hz:g} Hz, library {self.library_origin}",
+                         backend=self.config.backend, rate_hz=self.rate_hz)
+        for run_id in self.interrupted_runs:
+            self.events.post("run_interrupted", f"run {run_id} was interrupted by the last shutdown; it can be "
+                             "resumed", level="warning", run_id=run_id)
+
+    def attach(self, aio: asyncio.AbstractEventLoop) -> None:
+        """Route stored events to the WebSocket clients through ``aio`` (the server's event loop)."""
+        self._aio = aio
+
+        def forward(event: dbm.Event) -> None:
+            text = json.dumps({"type": "event", **event.to_json()})
+            aio.call_soon_threadsafe(self.broadcaster.publish, text)
+
+        self.events.listeners.append(forward)
+
+    def stop_motors(self, reason: str) -> None:
+        self.runner.stop_motors(reason)
+
+    def shutdown(self, reason: str = "shutdown") -> None:
+        """Motors first, then state, then resources. Idempotent."""
+        if self._shut:
+            return
+        self._shut = True
+        self.runner.stop_motors(reason)
+        job = self.jobs.stop(reason, status=dbm.INTERRUPTED)
+        self.events.post("state_saved", "state saved" + (f" ({job.kind} run {job.run_id} interrupted, resumable)"
+                                                         if job is not None else ""))
+        self.runner.stop()
+        if self.camera is not None:
+            self.camera.close()
+        self.backend.close()
+        self.events.post("stopped", f"daisyd stopped ({reason})")
+        self.events.flush()
+        self.events.close()
+        self.db.close()
+
+    # -- views ---------------------------------------------------------------------------------------
+    def latest_state(self) -> RobotState | None:
+        tel = self.runner.latest
+        return tel.state if tel is not None else None
+
+    def goal_job(self) -> GoalJob | None:
+        job = self.jobs.active or self.jobs.last
+        return job if isinstance(job, GoalJob) else None
+
+    def library_version(self) -> int | None:
+        try:
+            return self.library.current().version
+        except LibraryError:
+            return None
+
+    def loop_status(self) -> dict[str, Any]:
+        h = self.runner.health()
+        return {"healthy": h.healthy, "reason": h.reason, "ticks": h.ticks, "rate_hz": self.runner.rate_hz,
+                "scheduling": self.runner.scheduling,
+                "last_tick_age_ms": round(h.last_tick_age_s * 1e3, 3) if np.isfinite(h.last_tick_age_s) else None,
+                **{k: round(v, 4) for k, v in self.runner.stats.items()}}
+
+    def extra(self) -> dict[str, Any]:
+        """What the telemetry carries besides the tick itself."""
+        goal = self.goal_job()
+        return {"loop": self.loop_status(), "estop": self.runner.estopped, "job": self.jobs.status(),
+                "plan": goal.plan() if goal is not None else None, "clients": self.broadcaster.stats(),
+                "library_version": self.library_version()}
+
+    def status(self) -> dict[str, Any]:
+        return {"version": __version__, "backend": self.config.backend, "enabled": self.runner.enabled,
+                "uptime_s": round(time.time() - self.started_at, 3), "camera": self.camera is not None,
+                "area": {"x_min": self.config.area.x_min, "x_max": self.config.area.x_max,
+                         "y_min": self.config.area.y_min, "y_max": self.config.area.y_max},
+                **self.extra()}
+
+    # -- asyncio side --------------------------------------------------------------------------------
+    async def telemetry_task(self) -> None:
+        period = 1.0 / self.config.telemetry_hz
+        next_t = time.perf_counter()
+        while True:
+            frame = telemetry_frame(self.runner.latest, self.extra())
+            self.broadcaster.publish(json.dumps(frame))
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay < -period:
+                next_t = time.perf_counter()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    async def camera_task(self) -> None:
+        camera = self.camera
+        if camera is None:
+            return
+        period = 1.0 / self.config.camera_hz
+        while True:
+            started = time.perf_counter()
+            state = self.latest_state()
+            if state is not None and camera.alive:
+                try:
+                    await asyncio.to_thread(camera.render, state.pose.as_array(), state.q)
+                except (TimeoutError, OSError, EOFError) as e:
+                    print(f"daisyd: camera view stopped: {e}", file=sys.stderr)
+                    return
+            await asyncio.sleep(max(0.0, period - (time.perf_counter() - started)))
