@@ -1,0 +1,257 @@
+"""The motor array on real python-can virtual buses, against the emulated motors (no physics)."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+
+from daisyd import robot
+from daisyd.drivers.config import CONFIG_DIR, HardwareConfig, load_config, with_channels
+from daisyd.drivers.emulator import EmulatedDaisy, Fault
+from daisyd.drivers.motors import CAN_ERR_BUSOFF, MotorArray, MotorError
+from daisyd.drivers.protocol import EXIT_MOTOR_MODE, MitCommand, decode_command
+
+_ids = itertools.count()
+
+
+def config(**watchdog: float) -> HardwareConfig:
+    base = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-motors-{next(_ids)}")
+    wd = replace(base.watchdog, reply_timeout_s=0.004, max_missed_replies=3, enable_timeout_s=0.1)
+    return replace(base, watchdog=replace(wd, **watchdog))
+
+
+@pytest.fixture
+def rig():
+    cfg = config()
+    emu = EmulatedDaisy(cfg, physics=False, tracker_port=None)
+    arr = MotorArray(cfg)
+    yield cfg, emu, arr
+    arr.close()
+    emu.close()
+
+
+# -- configuration ---------------------------------------------------------------------------------
+
+
+def test_example_configs_load() -> None:
+    for name in ("daisy", "emulated", "emulated-multicast"):
+        cfg = load_config(CONFIG_DIR / f"{name}.toml")
+        assert [j.joint for j in cfg.joints] == list(robot.JOINT_NAMES)
+        assert len(cfg.buses) == 3
+    assert load_config(CONFIG_DIR / "daisy.toml").buses[0].interface == "socketcan"
+
+
+def _table() -> dict:
+    import tomllib
+
+    return tomllib.loads((CONFIG_DIR / "emulated.toml").read_text())
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda h: h["joints"].pop("front_left_base"), "missing"),
+    (lambda h: h["joints"]["front_left_base"].update(bus="nowhere"), "not a configured bus"),
+    (lambda h: h["joints"]["front_left_base"].update(id=2), "used twice"),
+    (lambda h: h["joints"]["front_left_base"].update(model="x9"), "not a configured model"),
+    (lambda h: h["joints"]["front_left_base"].update(sign=2), "sign"),
+    (lambda h: h["models"]["x8-9"].update(v_min=20.0), "min < max"),
+    (lambda h: h["watchdog"].update(reply_timeout_s=0.01), "shorter than one tick"),
+    (lambda h: h["tracker"].update(kind="gps"), "tracker.kind"),
+    (lambda h: h.update(protocol="canopen"), "unknown protocol"),
+    (lambda h: h.update(colour="red"), "unknown key"),
+    (lambda h: h["limits"].update(velocity_scale=float("nan")), "finite"),
+])
+def test_bad_configs_are_refused_with_the_key_named(edit, message: str) -> None:
+    table = _table()
+    edit(table["hardware"])
+    with pytest.raises(ValueError, match=message):
+        HardwareConfig.from_dict(table)
+
+
+def test_missing_config_file() -> None:
+    with pytest.raises(FileNotFoundError):
+        load_config("/nonexistent/daisy.toml")
+
+
+# -- exchanges -------------------------------------------------------------------------------------
+
+
+def test_enable_then_velocity_commands_reach_the_motors(rig) -> None:
+    cfg, emu, arr = rig
+    reading = arr.enable()
+    assert arr.enabled and reading.fresh.all() and not reading.faulted
+    assert set(emu.motor_modes().values()) == {"motor"}
+    np.testing.assert_allclose(reading.q, robot.STAND_POSE, atol=1e-3)
+    qd = np.linspace(-1.0, 1.0, robot.N_JOINTS)
+    for _ in range(10):
+        reading = arr.command(qd)
+    assert reading.fresh.all()
+    # The motors follow exactly in the kinematic world; the reply lags one tick.
+    np.testing.assert_allclose(reading.qd, qd, atol=2 * 20.0 / 4095)
+    np.testing.assert_allclose(reading.q - robot.STAND_POSE, qd * 9 / cfg.rate_hz, atol=2e-3)
+    for m in emu.motors:
+        assert m.command.v == pytest.approx(qd[m.index], abs=20.0 / 4095)
+        assert m.command.kp == 0.0 and m.command.kd == pytest.approx(cfg.model_of(m.joint).velocity_kd, abs=0.01)
+    assert arr.stats.missed.sum() == 0 and arr.stats.exchanges >= 10
+
+
+def test_sign_and_offset_map_joint_to_motor() -> None:
+    cfg = config()
+    joints = list(cfg.joints)
+    joints[4] = replace(joints[4], sign=-1.0, offset_rad=0.25)
+    cfg = replace(cfg, joints=tuple(joints))
+    with EmulatedDaisy(cfg, physics=False, tracker_port=None) as emu:
+        arr = MotorArray(cfg)
+        try:
+            arr.enable()
+            reading = arr.command(np.full(robot.N_JOINTS, 0.5))
+            assert emu.motors[4].command.v == pytest.approx(-0.5, abs=0.01)  # motor side
+            assert reading.q[4] == pytest.approx(robot.STAND_POSE[4], abs=1e-3)  # joint side round trip
+        finally:
+            arr.close()
+
+
+def test_nan_and_wrong_shape_never_reach_the_bus(rig) -> None:
+    _, emu, arr = rig
+    arr.enable()
+    before = emu.frames_received
+    with pytest.raises(ValueError):
+        arr.command(np.full(robot.N_JOINTS, np.nan))
+    with pytest.raises(ValueError):
+        arr.command(np.zeros(17))
+    assert emu.frames_received == before
+
+
+def test_command_refused_before_enable(rig) -> None:
+    _, _, arr = rig
+    with pytest.raises(MotorError, match="not enabled"):
+        arr.command(np.zeros(robot.N_JOINTS))
+    reading = arr.query()  # reading is always allowed
+    assert reading.fresh.all()
+
+
+def test_enable_sequencing_stops_at_a_dead_motor_and_backs_out() -> None:
+    cfg = config(enable_timeout_s=0.02)
+    with EmulatedDaisy(cfg, physics=False, tracker_port=None, faults=(Fault("dead", "middle_left_base"),)) as emu:
+        arr = MotorArray(cfg)
+        try:
+            with pytest.raises(MotorError, match="middle_left_base"):
+                arr.enable()
+            assert not arr.enabled
+            # Motors are enabled in joint order: those before the dead one were disabled again, those after never
+            # entered motor mode.
+            assert set(emu.motor_modes().values()) == {"rest"}
+        finally:
+            arr.close()
+
+
+def test_missing_replies_are_counted_then_the_motor_faulted(rig) -> None:
+    _, emu, arr = rig
+    arr.enable()
+    emu.inject(Fault("drop", "back_right_elbow"))
+    new: list[str] = []
+    for k in range(5):
+        reading = arr.command(np.zeros(robot.N_JOINTS))
+        new += reading.new_faults
+        if k < 2:
+            assert not reading.faulted
+    assert new == ["back_right_elbow"] and reading.faulted == ("back_right_elbow",)
+    i = robot.JOINT_NAMES.index("back_right_elbow")
+    assert arr.stats.missed[i] == 5 and arr.stats.missed.sum() == 5
+    assert not reading.fresh[i] and reading.fresh.sum() == 17
+    kinds = arr.events.kinds()
+    assert kinds.count("reply_missed") == 1 and kinds.count("motor_fault") == 1
+    # A faulted motor is sent zero whatever it is asked.
+    arr.command(np.ones(robot.N_JOINTS))
+    assert emu.motors[i].command.v == pytest.approx(0.0, abs=20.0 / 4095)
+    # Enable clears the fault once the motor answers again.
+    emu.clear_faults()
+    assert arr.enable().faulted == ()
+
+
+def test_late_replies_are_counted_as_late(rig) -> None:
+    _, emu, arr = rig
+    arr.enable()
+    emu.inject(Fault("late", "front_right_shoulder", value=0.008))
+    for _ in range(2):
+        arr.command(np.zeros(robot.N_JOINTS))
+        time.sleep(0.01)
+    arr.command(np.zeros(robot.N_JOINTS))
+    i = robot.JOINT_NAMES.index("front_right_shoulder")
+    assert arr.stats.missed[i] == 3 and arr.stats.late[i] >= 2
+    assert arr.faulted == ("front_right_shoulder",)
+
+
+def test_motor_error_code_faults_at_once(rig) -> None:
+    cfg, emu, arr = rig
+    arr.enable()
+    emu.motors[2].mode = "timeout"  # the motor's own watchdog latched: it reports error code 1
+    reading = arr.command(np.zeros(robot.N_JOINTS))
+    assert reading.new_faults == ("front_left_elbow",)
+    assert any("error code 1" in e.message for e in arr.events.history)
+
+
+def test_bus_off_faults_every_motor_on_that_bus(rig) -> None:
+    cfg, emu, arr = rig
+    arr.enable()
+    emu.inject(Fault("bus_off", "middle"))
+    time.sleep(0.02)  # the emulator's interface reports bus-off within a millisecond
+    reading = arr.command(np.zeros(robot.N_JOINTS))
+    middle = {j.joint for j in cfg.joints if j.bus == "middle"}
+    assert set(reading.faulted) == middle and len(middle) == 6
+    assert arr.off_buses == {"middle"} and arr.stats.bus_off["middle"] == 1
+    assert "bus_off" in arr.events.kinds()
+    # The other buses go on; an off bus is not written to.
+    assert reading.fresh.sum() == 12
+    emu.clear_faults()
+    assert arr.enable().faulted == ()  # enable re-opens the bus
+
+
+def test_bus_off_error_frame_from_the_interface(rig) -> None:
+    """An error frame with the bus-off class bit, as SocketCAN delivers it, whoever sends it."""
+    cfg, emu, arr = rig
+    arr.enable()
+    other = can.Bus(interface="virtual", channel=cfg.bus("back").channel, receive_own_messages=False)
+    try:
+        other.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, data=bytes(8)))
+        reading = arr.command(np.zeros(robot.N_JOINTS))
+    finally:
+        other.shutdown()
+    assert set(reading.faulted) == {j.joint for j in cfg.joints if j.bus == "back"}
+
+
+def test_disable_sends_zero_velocity_then_exit(rig) -> None:
+    cfg, _, arr = rig
+    arr.enable()
+    arr.command(np.ones(robot.N_JOINTS))
+    spy = can.Bus(interface="virtual", channel=cfg.bus("front").channel, receive_own_messages=False)
+    try:
+        arr.disable()
+        frames = []
+        while (m := spy.recv(0.0)) is not None:
+            if m.arbitration_id != cfg.reply_id:
+                frames.append(bytes(m.data))
+    finally:
+        spy.shutdown()
+    n = sum(1 for j in cfg.joints if j.bus == "front")
+    assert len(frames) == 2 * n
+    assert all(abs(decode_command(f, cfg.models["x8-9"].ranges).v) < 0.01 for f in frames[:n])
+    assert frames[n:] == [EXIT_MOTOR_MODE] * n
+    assert not arr.enabled
+    assert MitCommand().kp == 0.0
+
+
+def test_exchange_rate_on_the_virtual_bus(rig) -> None:
+    """A floor, not the benchmark: one exchange must fit well inside a 200 Hz tick on this machine."""
+    _, _, arr = rig
+    arr.enable()
+    n = 200
+    start = time.perf_counter()
+    for _ in range(n):
+        arr.command(np.zeros(robot.N_JOINTS))
+    rate = n / (time.perf_counter() - start)
+    assert rate > 200, rate
