@@ -1,0 +1,173 @@
+"""``daisyd train forward|turn``: learn a primitive with KL-constrained SAC in the simulator and save
+it into a primitive library.
+
+The run lives in ``LIBRARY/runs/<primitive>_<controller>_seed<S>`` (or ``--run-dir``): started
+again with the same arguments after any interruption, even SIGKILL, it resumes where it was.
+Turn training also learns from every ``LIBRARY/runs/forward_*`` run's data, relabelled with the
+turn reward (``--prior`` chooses other runs, ``--no-prior`` none).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import signal
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from daisyd import defaults
+
+
+def _override(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"reward override {text!r} must look like forward.w3=0.02")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        raise argparse.ArgumentTypeError(f"reward override value {value!r} is not JSON") from None
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text}")
+    return v
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="learn the forward or turn primitive with KL-constrained SAC (simulator)",
+                       description=__doc__)
+    p.add_argument("primitive", choices=["forward", "turn"])
+    p.add_argument("--controller", choices=["sinusoid", "nn"], default="sinusoid")
+    p.add_argument("--iterations", type=_positive_int, default=50, help="iterations of 1,000 samples (default 50)")
+    p.add_argument("--library", required=True, help="primitive library directory to save into")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print only a JSON summary on stdout")
+    p.add_argument("--run-dir", help="run directory (default LIBRARY/runs/<primitive>_<controller>_seed<S>)")
+    p.add_argument("--updates-per-iteration", type=int, default=1000, help="SAC gradient steps per iteration")
+    p.add_argument("--kl-weight", type=float, default=None, help="weight of the KL penalty (0 = plain SAC)")
+    p.add_argument("--episode-cycles", type=_positive_int, default=5, help="cycles per episode (default 5)")
+    p.add_argument("--train-period", type=_positive_float, default=defaults.TRAIN_PERIOD_S,
+                   help=f"cycle period while training, s (default {defaults.TRAIN_PERIOD_S})")
+    p.add_argument("--test-period", type=_positive_float, default=defaults.TEST_PERIOD_S,
+                   help=f"cycle period for testing, s (default {defaults.TEST_PERIOD_S})")
+    p.add_argument("--forward-preset", default="sim-forward", help="reward preset of forward (Table I)")
+    p.add_argument("--turn-preset", default="sim-turn", help="reward preset of turn (Table I)")
+    p.add_argument("--reward", type=_override, action="append", default=[], metavar="NAME.wK=JSON",
+                   help="override a reward weight in daisyd's frame, e.g. forward.w3=0.02 (repeatable)")
+    p.add_argument("--turn-per-cycle", type=float, default=1.0, help="desired clockwise turn per cycle, rad")
+    p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
+    p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
+    p.add_argument("--eval-cycles", type=_positive_int, default=10, help="test cycles after each iteration")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    import torch
+
+    from daisyd.learning.evaluate import evaluate_primitive
+    from daisyd.learning.rewards import RewardConfig
+    from daisyd.learning.train import (
+        Progress,
+        TrainingConfig,
+        TrainingSession,
+        default_sac_config,
+        run_lockstep,
+    )
+
+    torch.set_num_threads(1)
+    library = Path(args.library)
+    run_dir = Path(args.run_dir) if args.run_dir else library / "runs" / f"{args.primitive}_{args.controller}_seed{args.seed}"
+    if args.no_prior:
+        prior: list[str] = []
+    elif args.prior is not None:
+        prior = [str(Path(d).resolve()) for d in args.prior]
+        for d in prior:
+            if not (Path(d) / "samples.sqlite").exists():
+                raise ValueError(f"prior run {d} has no samples.sqlite")
+    elif args.primitive == "turn":
+        prior = sorted(str(d.resolve()) for d in (library / "runs").glob("forward_*") if (d / "samples.sqlite").exists())
+    else:
+        prior = []
+    sac = default_sac_config()
+    if args.kl_weight is not None:
+        sac = replace(sac, kl_weight=args.kl_weight)
+    rewards = RewardConfig.from_presets(args.forward_preset, args.turn_preset, dict(args.reward), args.turn_per_cycle)
+    config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
+                            seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
+                            episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,
+                            sac=sac, rewards=rewards, prior_runs=tuple(prior))
+    if (run_dir / "samples.sqlite").exists():
+        # A resumed run keeps the prior data it started with.
+        from daisyd.learning.storage import SampleStore
+
+        store = SampleStore(run_dir / "samples.sqlite")
+        saved = store.get_meta("config")
+        store.close()
+        if saved is not None and args.prior is None and not args.no_prior:
+            config = replace(config, prior_runs=tuple(saved.get("prior_runs", ())))
+
+    from tqdm import tqdm
+
+    per_iteration = config.cycles_per_iteration * config.samples_per_cycle
+    bar = tqdm(total=config.iterations * per_iteration, unit="sample", file=sys.stderr, dynamic_ncols=True,
+               desc=f"train {args.primitive}")
+    unit = "m/s" if args.primitive == "forward" else "rad/cycle"
+
+    def progress(p: Progress) -> None:
+        bar.n = min(p.iteration * per_iteration + p.cycles_in_iteration * config.samples_per_cycle, bar.total)
+        post = {"samples": p.samples, "iter": f"{p.iteration}/{p.iterations}", "return": f"{p.ret:.3f}",
+                "speed": f"{p.speed:.3f} {unit}"}
+        if p.eval:
+            post["test"] = (f"{p.eval['speed_m_s']:.3f} m/s" if args.primitive == "forward"
+                            else f"{-p.eval['heading_change_rad_per_cycle']:.3f} rad/cycle")
+        bar.set_postfix(post, refresh=True)
+
+    def evaluator(primitive: Any) -> dict[str, Any]:
+        return evaluate_primitive(primitive, config.test_period_s, cycles=args.eval_cycles, seed=args.seed).to_json()
+
+    t0 = time.perf_counter()
+    session = TrainingSession(run_dir, config, on_progress=progress, evaluator=evaluator)
+    previous = signal.signal(signal.SIGTERM, lambda *_: session.stop())
+    try:
+        bar.n = min(session.iteration * per_iteration + session.cycles_in_iteration * config.samples_per_cycle,
+                    bar.total)
+        bar.refresh()
+        run_lockstep(session)
+        bar.close()
+        if not session.finished:
+            print(f"daisyd train: stopped at iteration {session.iteration}; run again to resume", file=sys.stderr)
+            return 1
+        command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        version = session.export_library(library, command=command)
+        final = evaluate_primitive(session.primitive, config.test_period_s, cycles=10, seed=args.seed)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        samples = session.samples
+        session.close()
+    summary: dict[str, Any] = {"samples": samples, "wall_s": round(time.perf_counter() - t0, 1)}
+    if args.primitive == "forward":
+        summary["forward_speed_m_s"] = round(final.speed_m_s, 4)
+    else:
+        summary["turn_rate_rad_per_cycle"] = round(-final.heading_change_rad_per_cycle, 4)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"trained {config.library_name} ({args.controller}) in {samples} samples, {summary['wall_s']} s; "
+              f"saved library version {version} in {library}")
+        print(f"test at {config.test_period_s} s per cycle: {json.dumps(final.to_json())}")
+        print(f"learning curve: {run_dir / 'learning_curve.png'}")
+    return 0

@@ -1,0 +1,100 @@
+"""Evaluate a primitive in the simulator: play it for some cycles after a warm-up and measure the body.
+
+Figures come from the simulator's ground-truth pose. Displacements are taken in the frame of the
+body's heading when measurement starts (after the warm-up cycle), x forward and y left:
+
+* ``speed_m_s``: forward displacement / measured time.
+* ``lateral_drift_ratio``: |lateral displacement| / |forward displacement| (inf if it did not move).
+* ``heading_change_rad_per_cycle``: mean heading change per cycle, signed (counter-clockwise
+  positive: turn right gives a negative figure).
+* ``displacement_m_per_cycle``: mean planar distance between each cycle's start and end.
+* ``max_tilt_rad``: the largest body tilt seen at any control tick.
+* ``falls``: cycles in which the robot fell (it is then put back on its feet and warmed up again).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from daisyd.control import ControlLoop, CycleRequest, Telemetry
+from daisyd.defaults import SAMPLES_PER_CYCLE, SIM_RATE_HZ, TEST_PERIOD_S
+from daisyd.learning.storage import has_fallen
+from daisyd.primitives import Primitive
+from daisyd.types import Pose, body_frame_delta, wrap_angle
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """What :func:`evaluate_primitive` measured (see the module docstring for the definitions)."""
+
+    speed_m_s: float
+    lateral_drift_ratio: float
+    heading_change_rad_per_cycle: float
+    displacement_m_per_cycle: float
+    max_tilt_rad: float
+    falls: int
+    cycles: int
+    period_s: float
+
+    def to_json(self) -> dict[str, float | int]:
+        return {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cycles: int = 10,
+                       warmup_cycles: int = 1, name: str = "eval", seed: int = 0,
+                       friction: float = 0.85) -> EvalResult:
+    """Play ``primitive`` on a fresh simulated Daisy at ``period_s`` and measure it (see module docstring)."""
+    from daisyd.sim.backend import PyBulletBackend
+
+    if cycles < 1 or warmup_cycles < 0:
+        raise ValueError("cycles must be >= 1 and warmup_cycles >= 0")
+    backend = PyBulletBackend(rate_hz=SIM_RATE_HZ, physics_hz=SIM_RATE_HZ, friction=friction, seed=seed)
+    try:
+        backend.enable()
+        loop = ControlLoop(backend)
+        max_tilt = 0.0
+
+        def watch(t: Telemetry) -> None:
+            nonlocal max_tilt
+            max_tilt = max(max_tilt, backend.true_pose().tilt)
+
+        request = CycleRequest(name, primitive, period_s, SAMPLES_PER_CYCLE)
+        falls, done = 0, 0
+        forward = lateral = heading = distance = 0.0
+        while done < cycles:
+            for _ in range(warmup_cycles):
+                loop.play(request)
+            loop.tick_listeners.append(watch)
+            origin = backend.true_pose()
+            segment: list[Pose] = [origin]
+            fell = False
+            while done < cycles:
+                loop.play(request)
+                pose = backend.true_pose()
+                if has_fallen(pose):
+                    fell = True
+                    break
+                segment.append(pose)
+                done += 1
+            loop.tick_listeners.remove(watch)
+            d = body_frame_delta(origin, segment[-1])
+            forward += float(d[0])
+            lateral += float(d[1])
+            for a, b in zip(segment[:-1], segment[1:], strict=True):
+                heading += float(wrap_angle(b.yaw - a.yaw))
+                distance += float(np.hypot(b.x - a.x, b.y - a.y))
+            if fell:
+                falls += 1
+                done += 1
+                backend.reset()
+                if falls > cycles:
+                    break
+        measured = max(done - falls, 1)
+        drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
+        return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
+                          max_tilt, falls, done, period_s)
+    finally:
+        backend.close()

@@ -1,0 +1,125 @@
+"""The primitives as SAC policies: a Gaussian whose mean is the primitive and whose spread is learned.
+
+SAC's state is the phase t in [0, 1), as in the paper. It is given to the networks as the pair
+``(sin 2 pi t, cos 2 pi t)`` so that the critic sees the cycle as a circle (phase 0.99 is next to
+phase 0); the means recover what they need from it exactly.
+
+* :class:`SinusoidMean`: ``A sin(2 pi t + B) + C``, 54 parameters, written as
+  ``A (sin 2 pi t cos B + cos 2 pi t sin B) + C`` so that it reads the features directly.
+* :class:`PhaseMLPMean`: the paper's phase network (:class:`daisyd.primitives.PhaseMLP`) on
+  ``t = atan2(sin, cos) / 2 pi``.
+
+Both start "randomly" as the paper's do, but near the standing pose (offsets at stand plus noise,
+small amplitudes), so that the robot does not start by throwing itself over.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from daisyd import robot
+from daisyd.learning.sac import StateIndependentActor
+from daisyd.primitives import (
+    JOINT_HALF_RANGE,
+    JOINT_MID,
+    NeuralPrimitive,
+    PhaseMLP,
+    Primitive,
+    SinusoidPrimitive,
+)
+
+OBS_DIM = 2
+ACT_DIM = robot.N_JOINTS
+CONTROLLERS = ("sinusoid", "nn")
+
+
+def phase_features(phase: np.ndarray | float) -> np.ndarray:
+    """Phase (N,) in cycles -> SAC observations (N, 2) float32: (sin 2 pi t, cos 2 pi t)."""
+    t = np.atleast_1d(np.asarray(phase, dtype=float))
+    return np.stack([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t)], axis=-1).astype(np.float32)
+
+
+class SinusoidMean(nn.Module):
+    """The sinusoid primitive as a torch module: obs (B, 2) -> desired angles (B, 18), rad."""
+
+    def __init__(self, amplitude: np.ndarray, phase_offset: np.ndarray, offset: np.ndarray):
+        super().__init__()
+        self.amplitude = nn.Parameter(torch.as_tensor(amplitude, dtype=torch.float32).clone())
+        self.phase_offset = nn.Parameter(torch.as_tensor(phase_offset, dtype=torch.float32).clone())
+        self.offset = nn.Parameter(torch.as_tensor(offset, dtype=torch.float32).clone())
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, amplitude: float = 0.1, offset_noise: float = 0.05) -> SinusoidMean:
+        """Amplitudes uniform in [0, ``amplitude``] rad, phases uniform, offsets stand + N(0, ``offset_noise``)."""
+        return cls(rng.uniform(0.0, amplitude, ACT_DIM), rng.uniform(-np.pi, np.pi, ACT_DIM),
+                   robot.STAND_POSE + rng.normal(0.0, offset_noise, ACT_DIM))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        s, c = obs[:, :1], obs[:, 1:2]
+        return self.amplitude * (s * torch.cos(self.phase_offset) + c * torch.sin(self.phase_offset)) + self.offset
+
+    def primitive(self) -> SinusoidPrimitive:
+        with torch.no_grad():
+            return SinusoidPrimitive(self.amplitude.double().numpy(), self.phase_offset.double().numpy(),
+                                     self.offset.double().numpy())
+
+
+class PhaseMLPMean(nn.Module):
+    """The paper's neural primitive as a torch module: obs (B, 2) -> desired angles (B, 18), rad."""
+
+    def __init__(self, net: PhaseMLP):
+        super().__init__()
+        self.net = net
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, output_scale: float = 0.1) -> PhaseMLPMean:
+        """Default torch initialisation with the output layer scaled by ``output_scale`` and biased so
+        that the untrained network outputs about the standing pose."""
+        torch.manual_seed(int(rng.integers(0, 2**31 - 1)))
+        net = PhaseMLP()
+        last = net.body[-1]
+        assert isinstance(last, nn.Linear)
+        with torch.no_grad():
+            last.weight.mul_(output_scale)
+            stand = np.clip((robot.STAND_POSE - JOINT_MID) / JOINT_HALF_RANGE, -0.95, 0.95)
+            last.bias.copy_(torch.as_tensor(np.arctanh(stand), dtype=torch.float32))
+        return cls(net)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        t = torch.remainder(torch.atan2(obs[:, :1], obs[:, 1:2]) / (2 * math.pi), 1.0)
+        return self.net(t)
+
+    def primitive(self) -> NeuralPrimitive:
+        net = PhaseMLP()
+        net.load_state_dict(self.net.state_dict())
+        return NeuralPrimitive(net)
+
+
+def make_actor(controller: str, rng: np.random.Generator, init_log_std: float) -> StateIndependentActor:
+    """A fresh policy for ``controller`` ("sinusoid" or "nn")."""
+    mean: nn.Module
+    if controller == "sinusoid":
+        mean = SinusoidMean.random(rng)
+    elif controller == "nn":
+        mean = PhaseMLPMean.random(rng)
+    else:
+        raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    return StateIndependentActor(mean, ACT_DIM, init_log_std)
+
+
+def actor_primitive(actor: StateIndependentActor) -> Primitive:
+    """The policy's mean as a playable primitive (a copy: later training does not change it)."""
+    mean = actor.mean_net
+    if isinstance(mean, SinusoidMean | PhaseMLPMean):
+        return mean.primitive()
+    raise TypeError(f"actor mean {type(mean).__name__} is not a primitive")
+
+
+def actor_std(actor: StateIndependentActor) -> np.ndarray:
+    """The policy's exploration spread (18,), rad."""
+    with torch.no_grad():
+        return actor.log_std.exp().double().numpy()

@@ -1,0 +1,186 @@
+"""The paper's rewards for the move-forward and turn primitives, and its four weight presets.
+
+Per learning sample k (from sample k to the next sample, or to the cycle's end for the last one):
+
+* forward: ``r = w1 . v - w2 . |theta| - w3 |qdot|``
+* turn:    ``r = -w1 . |v| - w2 . |theta - theta_des| - w3 |qdot|``
+
+Definitions and units (the paper leaves them open; these are daisyd's choices):
+
+* ``v`` (m/s, (3,)): the body's displacement over the sample, divided by its duration, in the frame
+  of the body heading at the start of the *episode* (x forward, y left, z up). Rates rather than
+  displacements keep the weights independent of the cycle period and of the samples per cycle.
+  Forward: the x term is signed (forward is rewarded, backward penalised); the lateral and vertical
+  terms use the magnitude ``-|w| |v|`` (the paper's text: "penalty for lateral ... movements").
+* ``theta`` (rad, (3,)): roll, pitch and the heading relative to the episode's start heading, at
+  the end of the sample. Turn: roll, pitch and the heading error against the cycle's desired
+  heading ``theta_des(t) = heading at cycle start - turn_per_cycle_rad * t`` (turn *right* is
+  clockwise, negative yaw), so that the best turn is on the spot at a constant rate.
+* ``|qdot|`` (rad/s): the sum over the 18 joints of the absolute joint velocity at the sample's end.
+
+The paper's simulator weights are written in its axis order: ``w1 = [-1, 5, -0.1]`` reads as
+(lateral, forward, vertical), forward being the weight 5. :meth:`RewardWeights.from_paper` maps
+them onto daisyd's body frame, so ``RewardWeights.w1`` is (forward x, lateral y, vertical z);
+``w2`` is (roll, pitch, yaw) in both. A sample whose pose was not tracked at either end has no
+reward (NaN); it is stored but not learned from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from daisyd.types import Pose, RobotState, wrap_angle
+
+#: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
+REWARD_NAMES = ("forward", "turn_right")
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights in daisyd's frame: ``w1`` (forward, lateral, vertical), ``w2`` (roll, pitch, yaw), ``w3``."""
+
+    w1: tuple[float, float, float]
+    w2: tuple[float, float, float]
+    w3: float
+
+    def __post_init__(self) -> None:
+        values = [*self.w1, *self.w2, self.w3]
+        if len(self.w1) != 3 or len(self.w2) != 3 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"reward weights must be finite with w1, w2 of length 3, got {self}")
+
+    @classmethod
+    def from_paper(cls, w1: Sequence[float], w2: Sequence[float], w3: float) -> RewardWeights:
+        """From the paper's order: ``w1`` = (lateral, forward, vertical)."""
+        return cls((float(w1[1]), float(w1[0]), float(w1[2])), (float(w2[0]), float(w2[1]), float(w2[2])),
+                   float(w3))
+
+
+#: Table I of the paper, mapped onto daisyd's body frame.
+PRESETS: dict[str, RewardWeights] = {
+    "sim-forward": RewardWeights.from_paper([-1, 5, -0.1], [0.1, 0.1, 0.1], 0.01),
+    "sim-turn": RewardWeights.from_paper([0.1, 0.1, 0.1], [0.1, 0.1, 20], 0.002),
+    "hw-forward": RewardWeights.from_paper([-50, 300, -10], [1, 1, 1], 0.01),
+    "hw-turn": RewardWeights.from_paper([1, 1, 1], [0.1, 0.1, 40], 0.002),
+}
+
+
+def preset(name: str) -> RewardWeights:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown reward preset {name!r}; choose from {sorted(PRESETS)}") from None
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The weights of each primitive's reward and the turn's desired rate."""
+
+    forward: RewardWeights = field(default_factory=lambda: PRESETS["sim-forward"])
+    turn_right: RewardWeights = field(default_factory=lambda: PRESETS["sim-turn"])
+    #: Desired clockwise turn over one cycle (rad); the desired heading falls linearly with phase.
+    turn_per_cycle_rad: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.turn_per_cycle_rad):
+            raise ValueError("turn_per_cycle_rad must be finite")
+
+    @classmethod
+    def from_presets(cls, forward: str = "sim-forward", turn: str = "sim-turn",
+                     overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0) -> RewardConfig:
+        """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
+        (daisyd's frame)."""
+        weights = {"forward": preset(forward), "turn_right": preset(turn)}
+        for key, value in (overrides or {}).items():
+            name, _, term = key.partition(".")
+            if name not in weights or term not in ("w1", "w2", "w3"):
+                raise ValueError(f"reward override {key!r} must be <forward|turn_right>.<w1|w2|w3>")
+            if term == "w3":
+                weights[name] = replace(weights[name], w3=float(value))
+                continue
+            v = tuple(float(x) for x in value)
+            if len(v) != 3:
+                raise ValueError(f"reward override {key!r} needs 3 values")
+            weights[name] = replace(weights[name], **{term: (v[0], v[1], v[2])})  # type: ignore[arg-type]
+        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
+                "turn_right": {"w1": list(self.turn_right.w1), "w2": list(self.turn_right.w2),
+                               "w3": self.turn_right.w3},
+                "turn_per_cycle_rad": self.turn_per_cycle_rad}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
+        def weights(d: Mapping[str, Any]) -> RewardWeights:
+            w1, w2 = [float(x) for x in d["w1"]], [float(x) for x in d["w2"]]
+            return RewardWeights((w1[0], w1[1], w1[2]), (w2[0], w2[1], w2[2]), float(d["w3"]))
+
+        return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]))
+
+
+@dataclass(frozen=True)
+class CycleStates:
+    """What the rewards of one cycle need, as arrays.
+
+    ``t`` (N+1,) s, ``phase`` (N+1,) cycles (the last is 1.0, the cycle's end), ``pose`` (N+1, 6)
+    (x, y, z, roll, pitch, yaw), ``valid`` (N+1,) bool, ``qd`` (N+1, 18) rad/s: the N samples then
+    the end state. ``cycle_start`` and ``episode_start`` are the poses the frames are taken from.
+    """
+
+    t: np.ndarray
+    phase: np.ndarray
+    pose: np.ndarray
+    valid: np.ndarray
+    qd: np.ndarray
+    cycle_start: Pose
+    episode_start: Pose
+
+    @classmethod
+    def from_states(cls, states: Sequence[RobotState], phases: Sequence[float], cycle_start: Pose,
+                    episode_start: Pose) -> CycleStates:
+        return cls(np.array([s.t for s in states], dtype=float), np.asarray(phases, dtype=float),
+                   np.array([s.pose.as_array() for s in states]).reshape(-1, 6),
+                   np.array([s.pose_valid for s in states], dtype=bool),
+                   np.array([s.qd for s in states]).reshape(-1, 18), cycle_start, episode_start)
+
+
+def _velocities(c: CycleStates) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample velocity (N, 3) m/s in the episode frame, and the durations (N,) s."""
+    dt = np.diff(c.t)
+    dt = np.where(dt > 0, dt, np.nan)
+    d = np.diff(c.pose[:, :3], axis=0)
+    yaw = c.episode_start.yaw
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    v = np.stack([cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=-1) / dt[:, None]
+    return v, dt
+
+
+def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
+    """The move-forward reward of each of the cycle's N samples, (N,)."""
+    v, _ = _velocities(c)
+    end = c.pose[1:]
+    theta = np.abs(np.stack([end[:, 3], end[:, 4], wrap_angle(end[:, 5] - c.episode_start.yaw)], axis=-1))
+    r = (w.w1[0] * v[:, 0] - abs(w.w1[1]) * np.abs(v[:, 1]) - abs(w.w1[2]) * np.abs(v[:, 2])
+         - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
+    return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
+
+
+def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float) -> np.ndarray:
+    """The turn-right reward of each of the cycle's N samples, (N,)."""
+    v, _ = _velocities(c)
+    end = c.pose[1:]
+    desired = c.cycle_start.yaw - turn_per_cycle_rad * c.phase[1:]
+    theta = np.abs(np.stack([end[:, 3], end[:, 4], wrap_angle(end[:, 5] - desired)], axis=-1))
+    r = -np.abs(v) @ np.abs(np.asarray(w.w1)) - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1)
+    return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
+
+
+def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
+    """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
+    return {"forward": forward_reward(c, config.forward),
+            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad)}

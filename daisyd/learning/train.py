@@ -1,0 +1,580 @@
+"""The paper's training protocol for one primitive, as a session that any control loop can drive.
+
+A :class:`TrainingSession` owns a run directory (``samples.sqlite``, ``checkpoint.pt``,
+``learning_curve.csv`` and ``.png``) and knows nothing of how the robot is stepped. Protocol: 100
+samples per cycle, 10 cycles per iteration, then ``updates_per_iteration`` SAC gradient steps; the
+cycle is played at ``train_period_s`` (slower than the test period); an episode is
+``episode_cycles`` cycles, or ends when the robot falls. SAC's state is the phase; its action, at
+each of the cycle's samples, is the 18 desired joint angles drawn from ``N(primitive(t), std^2)``.
+
+Driving a session (what the daemon does on its own loop; :func:`run_lockstep` does the same on a
+private simulator)::
+
+    session = TrainingSession(run_dir, config, on_progress=callback)   # resumes if run_dir has a run
+    session.attach(loop)          # adds session.on_tick / session.on_cycle to the loop's listeners
+    # the loop's scheduler, while training:
+    #     request = session.next_request()   # a CycleRequest with the explorer, or None
+    # None means one of:
+    #     session.finished       -> all iterations done (or session.stop() was called)
+    #     session.update_due     -> the iteration's 10 cycles are in: hold the robot still and call
+    #                               session.update() (heavy: seconds; run it off the loop's thread)
+    #     session.episode_over   -> a simulator driver resets the robot, then every driver calls
+    #                               session.start_episode() (hardware just carries on)
+    #     session.busy           -> a cycle handed out has not finished yet
+    session.export_library(library_dir, command="...")  # saves the trained primitive
+
+``on_tick`` commits each sample to SQLite the tick it is collected, ``on_cycle`` computes the
+cycle's transitions with every primitive's reward and fsyncs; ``update`` checkpoints. A process
+killed at any instant and restarted on the same run directory resumes at the iteration it was in,
+with every collected sample kept (cycles it cut short are closed on the samples they have).
+``on_progress`` gets a :class:`Progress` after every cycle and every update; ``stop()`` makes
+``next_request`` return None from then on. The methods are meant for one thread at a time
+(the loop's thread while collecting, any thread while ``update_due``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import subprocess
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from daisyd import defaults, robot
+from daisyd.backend import Backend
+from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Telemetry
+from daisyd.learning.policies import (
+    ACT_DIM,
+    CONTROLLERS,
+    OBS_DIM,
+    actor_primitive,
+    actor_std,
+    make_actor,
+    phase_features,
+)
+from daisyd.learning.rewards import RewardConfig
+from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig
+from daisyd.learning.storage import SampleStore, TransitionArrays
+from daisyd.library import (
+    FORWARD,
+    STAND,
+    TURN_LEFT,
+    TURN_RIGHT,
+    PrimitiveLibrary,
+    atomic_write_text,
+    fsync_dir,
+)
+from daisyd.primitives import Primitive, StandStill
+from daisyd.types import RobotState, body_frame_delta
+
+#: The primitives this module trains, and the library name each is saved under.
+PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
+
+
+def default_sac_config() -> SACConfig:
+    """SAC settings for the primitives (chosen by the benchmarks in ``benchmarks/learning``)."""
+    return SACConfig(gamma=0.95, q_hidden=128, batch_size=256, policy_lr=1e-3, q_lr=1e-3, alpha_lr=1e-3,
+                     kl_weight=1.0)
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """One primitive's training run."""
+
+    #: "forward" or "turn" (turn right; turn left is its mirror).
+    primitive: str = "forward"
+    #: "sinusoid" (54 parameters) or "nn" (the phase MLP).
+    controller: str = "sinusoid"
+    iterations: int = 50
+    seed: int = 0
+    cycles_per_iteration: int = defaults.CYCLES_PER_ITERATION
+    samples_per_cycle: int = defaults.SAMPLES_PER_CYCLE
+    #: Cycle period while training and when testing (s).
+    train_period_s: float = defaults.TRAIN_PERIOD_S
+    test_period_s: float = defaults.TEST_PERIOD_S
+    #: Cycles per episode (the simulator puts the robot back at the origin between episodes).
+    episode_cycles: int = 5
+    #: SAC gradient steps after each iteration (1,000 = one per sample collected).
+    updates_per_iteration: int = 1000
+    #: Initial exploration spread, log of rad.
+    init_log_std: float = math.log(0.1)
+    sac: SACConfig = field(default_factory=default_sac_config)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    #: Run directories whose transitions are relabelled with this primitive's reward and learned
+    #: from too (turn training starts from the forward run's data).
+    prior_runs: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.primitive not in PRIMITIVES:
+            raise ValueError(f"unknown primitive {self.primitive!r}; choose from {sorted(PRIMITIVES)}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}; choose from {list(CONTROLLERS)}")
+        for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.updates_per_iteration < 0:
+            raise ValueError("updates_per_iteration must be >= 0")
+        for name in ("train_period_s", "test_period_s"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be > 0 s, got {v}")
+
+    @property
+    def library_name(self) -> str:
+        return PRIMITIVES[self.primitive]
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["rewards"] = self.rewards.to_json()
+        d["prior_runs"] = list(self.prior_runs)
+        return d
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> TrainingConfig:
+        d = dict(data)
+        d["sac"] = SACConfig(**d["sac"])
+        d["rewards"] = RewardConfig.from_json(d["rewards"])
+        d["prior_runs"] = tuple(d.get("prior_runs", ()))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What a progress bar shows. ``ret``: mean per-sample reward of the iteration so far;
+    ``speed``: forward speed (m/s) or clockwise turn (rad/cycle) over its cycles at the train period;
+    ``eval``: the test-period evaluation after an update, when the driver has an evaluator."""
+
+    event: str
+    samples: int
+    iteration: int
+    iterations: int
+    cycles_in_iteration: int
+    ret: float
+    speed: float
+    eval: dict[str, Any] | None = None
+
+
+@dataclass
+class _Active:
+    tag: str
+    noise: np.ndarray
+    cycle_id: int | None = None
+    written: set[int] = field(default_factory=set)
+    pending: tuple[int, float, np.ndarray, np.ndarray] | None = None
+
+
+def git_commit() -> str:
+    """The commit daisyd's source is at, or "unknown"."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=5, check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class TrainingSession:
+    """See the module docstring."""
+
+    def __init__(self, run_dir: str | os.PathLike[str], config: TrainingConfig | None = None,
+                 on_progress: Callable[[Progress], None] | None = None,
+                 evaluator: Callable[[Primitive], dict[str, Any]] | None = None):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.store = SampleStore(self.run_dir / "samples.sqlite")
+        saved = self.store.get_meta("config")
+        if saved is None:
+            if config is None:
+                raise ValueError(f"{self.run_dir} holds no training run and no configuration was given")
+            self.store.set_meta("config", config.to_json())
+        else:
+            stored = TrainingConfig.from_json(saved)
+            if config is not None and replace(config, iterations=stored.iterations) != stored:
+                raise ValueError(f"{self.run_dir} holds a run with another configuration; use a new run directory")
+            if config is not None and config.iterations != stored.iterations:
+                self.store.set_meta("config", config.to_json())  # more (or fewer) iterations: fine
+            config = config or stored
+        self.config = config
+        self.on_progress = on_progress
+        self.evaluator = evaluator
+        self._lock = threading.RLock()
+        self._stop = False
+        torch.manual_seed(config.seed)
+        self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std)
+        self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
+        self.iteration = 0
+        self.wall_s = 0.0
+        self._load_checkpoint()
+        self.resumed_cycles = self.store.close_open_cycles(config.rewards)
+        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=200_000, seed=config.seed)
+        self.prior_samples = 0
+        for prior in config.prior_runs:
+            other = SampleStore(Path(prior) / "samples.sqlite")
+            try:
+                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards))
+            finally:
+                other.close()
+        self._loaded_upto = 0
+        self._load_new_transitions()
+        self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
+        self.episode = self.store.max_episode() + 1
+        self.episode_over = True
+        self._episode_cycles = 0
+        self._episode_start: RobotState | None = None
+        self._active: _Active | None = None
+        self._counter = self.store.max_cycle()
+        self._primitive = actor_primitive(self.actor)
+        self._started = time.perf_counter()
+
+    # -- state the driver reads ------------------------------------------------------------------------
+    @property
+    def samples(self) -> int:
+        """Samples collected in this run (prior runs' data not counted)."""
+        return self.store.count_samples()
+
+    @property
+    def update_due(self) -> bool:
+        return self.cycles_in_iteration >= self.config.cycles_per_iteration and not self.finished
+
+    @property
+    def finished(self) -> bool:
+        return self.iteration >= self.config.iterations
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop
+
+    @property
+    def busy(self) -> bool:
+        return self._active is not None
+
+    @property
+    def primitive(self) -> Primitive:
+        """The current policy's mean: the primitive as trained so far."""
+        return self._primitive
+
+    def stop(self) -> None:
+        """Hand out no more cycles (the cycle in progress still finishes and is stored)."""
+        self._stop = True
+
+    def start_episode(self) -> None:
+        """Begin a new episode (after a simulator reset, or at once on hardware)."""
+        with self._lock:
+            self.episode_over = False
+            self._episode_cycles = 0
+            self._episode_start = None
+            self.episode = max(self.episode, self.store.max_episode() + 1)
+
+    # -- collecting ------------------------------------------------------------------------------------
+    def attach(self, loop: ControlLoop) -> None:
+        """Listen to ``loop``'s ticks and cycles (needed for every sample to be stored as it comes)."""
+        loop.tick_listeners.append(self.on_tick)
+        loop.cycle_listeners.append(self.on_cycle)
+
+    def next_request(self) -> CycleRequest | None:
+        """The next training cycle, or None (see the module docstring for why)."""
+        with self._lock:
+            if self._stop or self.finished or self.update_due or self.episode_over or self._active is not None:
+                return None
+            self._counter += 1
+            c = self.config
+            rng = np.random.default_rng([c.seed, self._counter])
+            noise = rng.standard_normal((c.samples_per_cycle, ACT_DIM)) * actor_std(self.actor)
+            active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise)
+            self._active = active
+
+            def explorer(k: int, phase: float, target: np.ndarray) -> np.ndarray:
+                action = np.clip(target + active.noise[k], robot.JOINT_LOWER, robot.JOINT_UPPER)
+                active.pending = (k, phase, action, target.copy())
+                return action
+
+            return CycleRequest(c.library_name, self._primitive, c.train_period_s, c.samples_per_cycle,
+                                explorer, active.tag)
+
+    def _write_sample(self, active: _Active, k: int, phase: float, state: RobotState, action: np.ndarray,
+                      target: np.ndarray) -> None:
+        if active.cycle_id is None:
+            if self._episode_start is None:
+                self._episode_start = state
+            active.cycle_id = self.store.begin_cycle(self.iteration, self.episode, self.config.library_name,
+                                                     self.config.train_period_s, self._episode_start, state)
+        if k not in active.written:
+            self.store.add_sample(active.cycle_id, k, phase, state, action, target)
+            active.written.add(k)
+
+    def on_tick(self, telemetry: Telemetry) -> None:
+        """Tick listener: commits the sample taken at this tick, if the explorer just took one."""
+        with self._lock:
+            active = self._active
+            if active is None or active.pending is None:
+                return
+            k, phase, action, target = active.pending
+            active.pending = None
+            self._write_sample(active, k, phase, telemetry.state, action, target)
+
+    def on_cycle(self, record: CycleRecord) -> None:
+        """Cycle listener: stores the cycle's transitions (fsynced) and advances the protocol."""
+        with self._lock:
+            active = self._active
+            if active is None or record.tag != active.tag:
+                return
+            self._active = None
+            for s in record.samples:
+                self._write_sample(active, s.index, s.phase, s.state, s.action, s.target)
+            if active.cycle_id is None:
+                self.episode_over = True
+                return
+            fell = self.store.close_cycle(active.cycle_id, record.end, record.complete, self.config.rewards)
+            self._load_new_transitions()
+            if record.complete:
+                self.cycles_in_iteration += 1
+                self._episode_cycles += 1
+            if fell or not record.complete or self._episode_cycles >= self.config.episode_cycles:
+                self.episode_over = True
+            progress = self._progress("cycle")
+        if self.on_progress is not None:
+            self.on_progress(progress)
+
+    # -- learning -------------------------------------------------------------------------------------
+    def update(self) -> dict[str, Any]:
+        """The iteration's SAC updates, its learning-curve row, and a checkpoint. Returns the row."""
+        with self._lock:
+            if not self.update_due:
+                raise RuntimeError("no update is due: the iteration's cycles are not all in")
+            c = self.config
+            t0 = time.perf_counter()
+            self.sac.snapshot_old_policy()
+            torch.manual_seed(c.seed * 100_003 + self.iteration)
+            self.buffer.rng = np.random.default_rng([c.seed, self.iteration, 7])
+            info: dict[str, float] = {}
+            if len(self.buffer) >= c.sac.batch_size:
+                for _ in range(c.updates_per_iteration):
+                    info = self.sac.update(self.buffer.sample(c.sac.batch_size))
+            update_s = time.perf_counter() - t0
+            stats = self._iteration_stats(self.iteration)
+            self.iteration += 1
+            self._primitive = actor_primitive(self.actor)
+            row: dict[str, Any] = {
+                "iteration": self.iteration, "samples": self.samples, **stats,
+                "alpha": round(self.sac.alpha, 5), "std_mean_rad": round(float(actor_std(self.actor).mean()), 5),
+                "q_loss": round(info.get("q_loss", float("nan")), 5), "update_s": round(update_s, 2),
+            }
+            if self.evaluator is not None:
+                row["eval"] = self.evaluator(self._primitive)
+            now = time.perf_counter()
+            self.wall_s += now - self._started
+            self._started = now
+            row["wall_s"] = round(self.wall_s, 1)
+            self.store.add_iteration(self.iteration, row)
+            self._save_checkpoint()
+            self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
+            self.write_curve()
+            progress = self._progress("update", row.get("eval"))
+        if self.on_progress is not None:
+            self.on_progress(progress)
+        return row
+
+    def _iteration_stats(self, iteration: int) -> dict[str, float]:
+        speeds, turns = [], []
+        for _, start, end, period in self.store.cycle_rows(iteration):
+            if end is not None and start.pose_valid and end.pose_valid:
+                d = body_frame_delta(start.pose, end.pose)
+                speeds.append(d[0] / period)
+                turns.append(-d[2])
+        tr = self.store.transitions()
+        mine = tr.rewards[self._reward_name][np.isin(tr.cycle, [c for c, *_ in self.store.cycle_rows(iteration)])]
+        mine = mine[np.isfinite(mine)]
+        return {"return": round(float(mine.mean()), 5) if len(mine) else float("nan"),
+                "train_speed_m_s": round(float(np.mean(speeds)), 4) if speeds else float("nan"),
+                "train_turn_rad_per_cycle": round(float(np.mean(turns)), 4) if turns else float("nan")}
+
+    @property
+    def _reward_name(self) -> str:
+        return "forward" if self.config.primitive == "forward" else "turn_right"
+
+    def _add_to_buffer(self, tr: TransitionArrays) -> int:
+        r = tr.rewards[self._reward_name]
+        ok = np.isfinite(r)
+        if ok.any():
+            self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), r[ok],
+                                 phase_features(tr.next_phase[ok]), tr.done[ok])
+        return int(ok.sum())
+
+    def _load_new_transitions(self) -> None:
+        tr = self.store.transitions(after_cycle=self._loaded_upto)
+        self._add_to_buffer(tr)
+        if len(tr):
+            self._loaded_upto = int(tr.cycle.max())
+
+    def _progress(self, event: str, ev: dict[str, Any] | None = None) -> Progress:
+        rows = list(self.store.cycle_rows(self.iteration if event == "cycle" else self.iteration - 1))
+        speed = float("nan")
+        vals = [body_frame_delta(s.pose, e.pose) for _, s, e, _ in rows if e is not None]
+        if vals:
+            if self.config.primitive == "forward":
+                speed = float(np.mean([v[0] for v in vals])) / self.config.train_period_s
+            else:
+                speed = float(np.mean([-v[2] for v in vals]))
+        ids = [r[0] for r in rows]
+        tr = self.store.transitions(after_cycle=min(ids) - 1) if ids else None
+        ret = float("nan")
+        if tr is not None and len(tr):
+            r = tr.rewards[self._reward_name][np.isin(tr.cycle, ids)]
+            r = r[np.isfinite(r)]
+            ret = float(r.mean()) if len(r) else ret
+        return Progress(event, self.samples, self.iteration, self.config.iterations, self.cycles_in_iteration,
+                        ret, speed, ev)
+
+    # -- checkpoints and outputs ----------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoint.pt"
+
+    def _save_checkpoint(self) -> None:
+        buf = io.BytesIO()
+        torch.save({"iteration": self.iteration, "sac": self.sac.state_dict(), "wall_s": self.wall_s}, buf)
+        tmp = self.checkpoint_path.with_suffix(".pt.tmp")
+        with open(tmp, "wb") as f:
+            f.write(buf.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.checkpoint_path)
+        fsync_dir(self.run_dir)
+
+    def _load_checkpoint(self) -> None:
+        if not self.checkpoint_path.exists():
+            return
+        state = torch.load(self.checkpoint_path, weights_only=False)
+        self.sac.load_state_dict(state["sac"])
+        self.iteration = int(state["iteration"])
+        self.wall_s = float(state.get("wall_s", 0.0))
+
+    def write_curve(self) -> None:
+        """``learning_curve.csv`` and ``learning_curve.png`` in the run directory, from the iterations so far."""
+        rows = self.store.iterations()
+        if not rows:
+            return
+        keys = ["iteration", "samples", "return", "train_speed_m_s", "train_turn_rad_per_cycle", "alpha",
+                "std_mean_rad", "wall_s"]
+        ev_keys = sorted({k for r in rows for k in (r.get("eval") or {})})
+        out = io.StringIO()
+        w = csv.writer(out)
+        w.writerow(keys + [f"eval_{k}" for k in ev_keys])
+        for r in rows:
+            w.writerow([r.get(k) for k in keys] + [(r.get("eval") or {}).get(k) for k in ev_keys])
+        atomic_write_text(self.run_dir / "learning_curve.csv", out.getvalue())
+        plot_curve(rows, self.run_dir / "learning_curve.png", self.config.primitive)
+
+    def export_library(self, library_dir: str | os.PathLike[str], command: str = "",
+                       extra_provenance: Mapping[str, Any] | None = None) -> int:
+        """Save the trained primitive into the library at ``library_dir`` (a new version; other
+        primitives kept), with turn left as the mirror of turn right and stand as stand-still."""
+        root = Path(library_dir)
+        try:
+            lib = PrimitiveLibrary.load(root)
+        except (ValueError, FileNotFoundError):
+            lib = PrimitiveLibrary()
+        c = self.config
+        prims = dict(lib.primitives)
+        prims[c.library_name] = self._primitive
+        ordered: dict[str, Primitive] = {}
+        for name in (FORWARD, TURN_RIGHT):
+            if name in prims:
+                ordered[name] = prims[name]
+        new = PrimitiveLibrary(ordered, dict(lib.sections), dict(lib.provenance))
+        if TURN_RIGHT in ordered:
+            new.with_mirror(TURN_LEFT, TURN_RIGHT)
+        new.primitives[STAND] = StandStill()
+        for name, prim in prims.items():
+            if name not in new.primitives:
+                new.primitives[name] = prim
+        new.sections["timing"] = {"train_period_s": c.train_period_s, "test_period_s": c.test_period_s}
+        new.provenance[c.library_name] = {
+            "command": command, "seed": c.seed, "commit": git_commit(), "samples": self.samples,
+            "prior_samples": self.prior_samples, "iterations": self.iteration, "controller": c.controller,
+            "method": "SAC with KL penalty (daisyd.learning)", "run_dir": str(self.run_dir),
+            **(dict(extra_provenance) if extra_provenance else {}),
+        }
+        if TURN_RIGHT in ordered:
+            new.provenance[TURN_LEFT] = {"mirror_of": TURN_RIGHT}
+        new.provenance[STAND] = {"kind": "holds the joints it starts from"}
+        return new.save(root)
+
+    def close(self) -> None:
+        self.store.close()
+
+
+def plot_curve(rows: list[dict[str, Any]], path: Path, primitive: str) -> None:
+    """Return and test-period speed (or turn) against samples, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = [r["samples"] for r in rows]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    a1.plot(samples, [r.get("return") for r in rows], marker=".")
+    a1.set_xlabel("samples")
+    a1.set_ylabel("mean reward per sample")
+    a1.set_title(f"{primitive}: training return")
+    evs = [r.get("eval") or {} for r in rows]
+    if primitive == "forward":
+        a2.plot(samples, [e.get("speed_m_s") for e in evs], marker=".", label="test speed (m/s)")
+        a2.plot(samples, [r.get("train_speed_m_s") for r in rows], marker=".", label="train speed (m/s)")
+        a2.axhline(0.3, ls="--", c="grey")
+    else:
+        a2.plot(samples, [-(e.get("heading_change_rad_per_cycle") or 0.0) for e in evs], marker=".",
+                label="test turn (rad/cycle)")
+        a2.plot(samples, [e.get("displacement_m_per_cycle") for e in evs], marker=".", label="test drift (m/cycle)")
+        a2.axhline(0.5, ls="--", c="grey")
+    a2.set_xlabel("samples")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def run_lockstep(session: TrainingSession, backend: Backend | None = None) -> TrainingSession:
+    """Drive ``session`` to its end (or its stop) on ``backend`` in lockstep; by default a private
+    :class:`~daisyd.sim.backend.PyBulletBackend`, reset at every episode end."""
+    own = backend is None
+    if backend is None:
+        from daisyd.sim.backend import PyBulletBackend
+
+        backend = PyBulletBackend(rate_hz=defaults.SIM_RATE_HZ, physics_hz=defaults.SIM_RATE_HZ,
+                                  seed=session.config.seed)
+    reset = getattr(backend, "reset", None)
+    try:
+        loop = ControlLoop(backend)
+        session.attach(loop)
+        backend.enable()
+        while not session.finished and not session.stopped:
+            if session.update_due:
+                session.update()
+                continue
+            if session.episode_over:
+                if reset is not None:
+                    reset()
+                session.start_episode()
+                continue
+            request = session.next_request()
+            if request is None:
+                break
+            loop.play(request)
+    finally:
+        backend.disable()
+        if own:
+            backend.close()
+    return session

@@ -1,0 +1,95 @@
+"""The paper's rewards on hand-made motions whose reward is known."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from daisyd.learning.rewards import (
+    PRESETS,
+    CycleStates,
+    RewardConfig,
+    RewardWeights,
+    all_rewards,
+    forward_reward,
+    turn_reward,
+)
+from daisyd.types import Pose
+
+
+def straight(v: tuple[float, float, float], n: int = 10, period: float = 1.0, yaw0: float = 0.0,
+             yaw_rate: float = 0.0, qd: float = 0.0, tilt: float = 0.0) -> CycleStates:
+    """A body moving at world velocity ``v`` (m/s) and turning at ``yaw_rate`` (rad/s) over one cycle."""
+    t = np.linspace(0.0, period, n + 1)
+    pose = np.zeros((n + 1, 6))
+    pose[:, :3] = np.outer(t, v)
+    pose[:, 3] = tilt
+    pose[:, 5] = yaw0 + yaw_rate * t
+    start = Pose(0.0, 0.0, 0.0, yaw=yaw0)
+    return CycleStates(t, t / period, pose, np.ones(n + 1, bool), np.full((n + 1, 18), qd), start, start)
+
+
+def test_presets_map_the_papers_axes_onto_daisyd() -> None:
+    # Paper w1 = [-1, 5, -0.1] is (lateral, forward, vertical): forward is 5.
+    assert PRESETS["sim-forward"].w1 == (5.0, -1.0, -0.1)
+    assert PRESETS["hw-forward"].w1 == (300.0, -50.0, -10.0)
+    assert PRESETS["sim-turn"].w2 == (0.1, 0.1, 20.0)
+    assert PRESETS["hw-turn"].w3 == 0.002
+    assert set(PRESETS) == {"sim-forward", "sim-turn", "hw-forward", "hw-turn"}
+
+
+def test_forward_reward_rewards_forward_and_penalises_sideways() -> None:
+    w = PRESETS["sim-forward"]
+    assert np.allclose(forward_reward(straight((0.3, 0.0, 0.0)), w), 5 * 0.3)
+    assert np.allclose(forward_reward(straight((-0.3, 0.0, 0.0)), w), -5 * 0.3)
+    # Sideways either way costs |w| |v|, so the sign of the paper's -1 does not reward drifting right.
+    assert np.allclose(forward_reward(straight((0.0, 0.2, 0.0)), w), -0.2)
+    assert np.allclose(forward_reward(straight((0.0, -0.2, 0.0)), w), -0.2)
+    # Tilt and joint speed cost w2 |roll| and w3 sum|qd|.
+    assert np.allclose(forward_reward(straight((0.0, 0.0, 0.0), tilt=0.1, qd=1.0), w), -0.1 * 0.1 - 0.01 * 18)
+
+
+def test_forward_is_measured_in_the_episode_heading() -> None:
+    # Facing +y (yaw 90 deg) and moving along world +y is forward.
+    c = straight((0.0, 0.3, 0.0), yaw0=math.pi / 2)
+    assert np.allclose(forward_reward(c, PRESETS["sim-forward"]), 1.5)
+
+
+def test_turn_reward_is_best_on_the_spot_at_the_desired_rate() -> None:
+    w = PRESETS["sim-turn"]
+    on_rate = turn_reward(straight((0, 0, 0), yaw_rate=-1.0), w, turn_per_cycle_rad=1.0)
+    assert np.allclose(on_rate, 0.0, atol=1e-9)
+    still = turn_reward(straight((0, 0, 0)), w, 1.0)
+    # Not turning: the heading error grows with phase, 20 rad^-1 times it.
+    assert np.allclose(still, -20 * np.linspace(0.1, 1.0, 10))
+    wrong_way = turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0)
+    assert np.all(wrong_way < still)
+    moving = turn_reward(straight((0.2, 0, 0), yaw_rate=-1.0), w, 1.0)
+    assert np.allclose(moving, -0.1 * 0.2)
+
+
+def test_untracked_samples_have_no_reward() -> None:
+    c = straight((0.3, 0, 0))
+    valid = c.valid.copy()
+    valid[3] = False
+    c = CycleStates(c.t, c.phase, c.pose, valid, c.qd, c.cycle_start, c.episode_start)
+    r = all_rewards(c, RewardConfig())
+    for name in ("forward", "turn_right"):
+        assert np.isnan(r[name][2]) and np.isnan(r[name][3]) and np.isfinite(r[name][4])
+
+
+def test_overrides_and_round_trip() -> None:
+    cfg = RewardConfig.from_presets("hw-forward", "hw-turn", {"forward.w3": 0.05, "turn_right.w2": [0, 0, 10]})
+    assert cfg.forward.w3 == 0.05 and cfg.forward.w1 == PRESETS["hw-forward"].w1
+    assert cfg.turn_right.w2 == (0.0, 0.0, 10.0)
+    assert RewardConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ValueError, match="preset"):
+        RewardConfig.from_presets("sim-sideways")
+    with pytest.raises(ValueError, match="override"):
+        RewardConfig.from_presets(overrides={"forward.w4": 1})
+    with pytest.raises(ValueError, match="3 values"):
+        RewardConfig.from_presets(overrides={"forward.w1": [1, 2]})
+    with pytest.raises(ValueError):
+        RewardWeights((1.0, float("nan"), 0.0), (0.0, 0.0, 0.0), 0.0)

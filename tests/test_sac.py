@@ -1,0 +1,121 @@
+"""SAC: its pieces against closed forms, a bandit it must solve, and a Pendulum smoke run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from daisyd.learning.sac import (
+    SAC,
+    MLPActor,
+    ReplayBuffer,
+    SACConfig,
+    StateIndependentActor,
+    gaussian_kl,
+    train_gym,
+)
+
+torch.set_num_threads(1)
+
+
+class ConstantMean(nn.Module):
+    """A state-independent mean: the simplest pluggable actor body."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.value = nn.Parameter(torch.zeros(dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value.expand(obs.shape[0], -1)
+
+
+def test_gaussian_kl_matches_torch() -> None:
+    g = torch.Generator().manual_seed(0)
+    m, m0 = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
+    s, s0 = torch.randn(4, 3, generator=g) * 0.3, torch.randn(4, 3, generator=g) * 0.3
+    ours = gaussian_kl(m, s, m0, s0)
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(m, s.exp()),
+                                            torch.distributions.Normal(m0, s0.exp())).sum(-1)
+    assert torch.allclose(ours, ref, atol=1e-5)
+    assert torch.allclose(gaussian_kl(m, s, m, s), torch.zeros(4), atol=1e-6)
+
+
+def test_state_independent_log_prob_is_the_gaussian_density() -> None:
+    actor = StateIndependentActor(ConstantMean(3), 3, init_log_std=-0.5)
+    obs = torch.zeros(5, 2)
+    torch.manual_seed(0)
+    action, logp, det = actor.sample(obs)
+    ref = torch.distributions.Normal(torch.zeros(3), torch.full((3,), np.exp(-0.5))).log_prob(action).sum(-1)
+    assert torch.allclose(logp, ref, atol=1e-5)
+    assert torch.allclose(det, torch.zeros(5, 3))
+
+
+def test_mlp_actor_stays_in_its_box_and_corrects_the_density() -> None:
+    low, high = np.array([-2.0, 0.0]), np.array([2.0, 1.0])
+    actor = MLPActor(3, 2, low, high, hidden=16)
+    action, logp, _ = actor.sample(torch.randn(1000, 3))
+    assert torch.all(action >= torch.tensor(low, dtype=torch.float32))
+    assert torch.all(action <= torch.tensor(high, dtype=torch.float32))
+    assert torch.all(torch.isfinite(logp))
+
+
+def test_sac_solves_a_bandit_and_kl_slows_the_policy() -> None:
+    """Reward -(a - 0.7)^2 whatever the state: the mean must move to 0.7; a heavy KL penalty to the
+    policy it started from must keep it much closer to where it was."""
+
+    def run(kl_weight: float) -> float:
+        torch.manual_seed(0)
+        actor = StateIndependentActor(ConstantMean(1), 1, init_log_std=-1.0)
+        cfg = SACConfig(gamma=0.0, q_hidden=32, batch_size=64, policy_lr=3e-3, q_lr=3e-3, kl_weight=kl_weight)
+        agent = SAC(1, 1, actor, cfg)
+        rng = np.random.default_rng(0)
+        buf = ReplayBuffer(1, 1, 2000, seed=0)
+        a = rng.uniform(-1.5, 1.5, (2000, 1)).astype(np.float32)
+        buf.add_many(np.zeros((2000, 1), np.float32), a, -(a[:, 0] - 0.7) ** 2, np.zeros((2000, 1), np.float32),
+                     np.ones(2000))
+        agent.snapshot_old_policy()
+        for _ in range(400):
+            agent.update(buf.sample(64))
+        return float(actor.mean_net.value.detach()[0])
+
+    free = run(0.0)
+    assert abs(free - 0.7) < 0.15
+    assert abs(run(1000.0)) < 0.5 * abs(free)
+
+
+def test_replay_buffer_refuses_nan_rewards_and_wraps() -> None:
+    buf = ReplayBuffer(2, 1, capacity=3)
+    with pytest.raises(ValueError):
+        buf.add(np.zeros(2), np.zeros(1), float("nan"), np.zeros(2), False)
+    for i in range(5):
+        buf.add(np.full(2, i), np.zeros(1), float(i), np.zeros(2), False)
+    assert len(buf) == 3
+    assert sorted(buf.rewards.tolist()) == [2.0, 3.0, 4.0]
+
+
+def test_state_dict_round_trip() -> None:
+    a = SAC(3, 1, MLPActor(3, 1, np.array([-1.0]), np.array([1.0]), hidden=8), SACConfig(q_hidden=8))
+    b = SAC(3, 1, MLPActor(3, 1, np.array([-1.0]), np.array([1.0]), hidden=8), SACConfig(q_hidden=8))
+    a.updates = 7
+    b.load_state_dict(a.state_dict())
+    obs = np.ones(3, np.float32)
+    assert np.allclose(a.act(obs, deterministic=True), b.act(obs, deterministic=True))
+    assert b.updates == 7
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError):
+        SACConfig(gamma=1.0)
+    with pytest.raises(ValueError):
+        SACConfig(kl_weight=-1.0)
+
+
+def test_pendulum_smoke_run() -> None:
+    """A tiny Pendulum-v1 budget: the generic driver runs end to end and the actor is trained."""
+    result = train_gym("Pendulum-v1", total_steps=400, seed=0, learning_starts=200, eval_every=400,
+                       eval_episodes=1, config=SACConfig(q_hidden=64, batch_size=64, kl_weight=0.5))
+    assert len(result.curve) == 1 and result.curve[0][0] == 400
+    assert np.isfinite(result.final_return) and -2000 < result.final_return <= 0
+    assert result.steps_per_s > 0
