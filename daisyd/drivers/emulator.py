@@ -16,14 +16,16 @@ A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latche
 (error code 1, joint held) until it is told to enter motor mode again: the motors' own watchdog.
 
 Physics runs in lockstep with the commands: once every motor has been commanded since the last
-step (or ``BATCH_GAP_S`` after the first command of a partial batch) the world advances one control
-tick, ``1 / rate_hz``. So the emulated robot moves exactly as fast as it is driven, in real time
+step the world advances one control tick, ``1 / rate_hz``. A partial batch (a motor or a bus that
+the host no longer reaches) is stepped when the next exchange begins (a second command for a motor
+already in the batch), or ``BATCH_GAP_TICKS`` ticks after it began if nothing follows. So the emulated robot moves exactly as fast as it is driven, in real time
 under a paced loop and faster than real time in tests; with nobody commanding it the world waits.
 Replies carry the state before the tick they start, as a real motor's would.
 
 Faults (:class:`Fault`, also from text with :func:`parse_fault`): ``drop`` (replies dropped with
 probability ``value``, default 1), ``late`` (replies delayed by ``value`` s), ``dead`` (no replies
-and no torque), ``bus_off`` (the bus reports bus-off and goes silent), ``tracking_loss`` (pose
+and no torque), ``bus_off`` (the bus reports bus-off and carries nothing either way, so its motors
+keep their last command until their own timeout), ``tracking_loss`` (pose
 packets say invalid), ``noise`` (Gaussian noise of std ``value`` on reported angles, rad, and
 velocities, rad/s), ``pose_noise`` (std ``value`` m / rad on the tracked pose). Each starts at
 emulated time ``at_s`` and lasts ``duration_s``.
@@ -59,8 +61,9 @@ from daisyd.drivers.tracker import PosePacket, encode_pose_packet
 from daisyd.types import Pose
 
 FAULT_KINDS = ("drop", "late", "dead", "bus_off", "tracking_loss", "noise", "pose_noise")
-#: A partial batch of commands is stepped this long after its first frame (s).
-BATCH_GAP_S = 0.002
+#: A partial batch of commands is stepped this many ticks after its first frame, if no exchange
+#: came to complete it (one that does comes with a second frame for a motor already commanded).
+BATCH_GAP_TICKS = 2.0
 #: Error code an emulated motor reports after its own command timeout.
 ERROR_TIMEOUT = 1
 
@@ -337,6 +340,8 @@ class EmulatedDaisy:
         data = bytes(msg.data)
         now = time.monotonic()
         with self._lock:
+            if self.faults and any(f.target in ("", bus) for f in self._active("bus_off")):
+                return  # the host's controller is off this bus: nothing it sends arrives
             self.frames_received += 1
             m.last_frame = now
             if data == ENTER_MOTOR_MODE:
@@ -348,6 +353,8 @@ class EmulatedDaisy:
                     q = self.world.joint_state()[0][m.index]
                     m.zero_offset = m.joint.sign * (float(q) - m.joint.offset_rad)
             else:
+                if m.index in self._batch:
+                    self._step()  # a second command to the same motor: the last exchange was partial
                 if m.mode == "motor":
                     m.command = decode_command(data, m.model.ranges)
                 if not self._batch:
@@ -432,7 +439,7 @@ class EmulatedDaisy:
                 while self._late and self._late[0][0] <= now:
                     _, _, bus, data = heapq.heappop(self._late)
                     self._send(bus, data)
-                if self._batch and now - self._batch_started > BATCH_GAP_S:
+                if self._batch and now - self._batch_started > BATCH_GAP_TICKS * self.dt:
                     self._step()
                 for m in self.motors:
                     if m.mode == "motor" and now - m.last_frame > timeout:

@@ -10,9 +10,9 @@ while tracking is lost (``tracker.hold_when_lost``). After every exchange the re
 (:func:`daisyd.drivers.safety.check_limits`).
 
 *Trips*: a motor fault, a bus-off, an overspeed / overtorque reading, or :meth:`HardwareBackend.estop`
-trip the backend: from then on ``enabled`` is False, ``write`` raises ``BackendInactive``, and a
-keeper thread commands zero velocity to every motor each tick (the first within one tick of the
-detection) until ``disable()``. ``enable()`` starts again (it re-tests every motor); after an e-stop it
+trip the backend: a zero-velocity exchange follows the one that detected it at once; from then on
+``enabled`` is False, ``write`` raises ``BackendInactive``, and a keeper thread commands zero
+velocity to every motor each tick until ``disable()``. ``enable()`` starts again (it re-tests every motor); after an e-stop it
 first needs :meth:`HardwareBackend.reset_estop`.
 
 Watchdog: while active, a keeper thread commands zero velocity each tick whenever no ``write`` came
@@ -110,10 +110,12 @@ class HardwareBackend(Backend):
 
     # -- trips -------------------------------------------------------------------------------------
     def _trip(self, reason: str) -> None:
-        """Stop the robot: from the next tick on only zero velocity goes out."""
+        """Stop the robot: zero velocity goes out at once (the detecting exchange is followed straight
+        away by a stop exchange), then on every tick from the keeper thread."""
         if self._active and not self._tripped:
             self._tripped = True
             self.events.publish("tripped", f"zero velocity held: {reason}")
+            self._after(self.motors.stop())
 
     def estop(self, reason: str = "e-stop") -> None:
         """Latch the e-stop: zero velocity at once; ``reset_estop()`` then ``enable()`` to go on."""
@@ -121,8 +123,6 @@ class HardwareBackend(Backend):
             if self.estop_latch.trip(reason):
                 self.events.publish("estop", f"e-stop latched: {reason}")
             self._trip(reason)
-            if self._active:
-                self._after(self.motors.stop())
 
     def reset_estop(self) -> None:
         """Clear the e-stop latch (explicitly; it never clears itself). The robot stays stopped."""

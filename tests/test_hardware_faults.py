@@ -1,0 +1,311 @@
+"""The safety layer: pure checks, then every injected fault on the hardware backend over the emulated
+Daisy (PyBullet behind python-can virtual buses): each must end with zero velocity commanded within
+one tick of its detection, and an event."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from daisyd import robot
+from daisyd.backend import BackendError, BackendInactive
+from daisyd.drivers.config import CONFIG_DIR, HardwareConfig, load_config, with_channels
+from daisyd.drivers.emulator import EmulatedDaisy, Fault, parse_fault
+from daisyd.drivers.hardware import HardwareBackend
+from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, SafetyEvent, check_limits, safe_velocities
+from daisyd.drivers.tracker import UdpPoseTracker
+
+# -- pure functions --------------------------------------------------------------------------------
+
+
+def test_safe_velocities_sanitizes_clamps_and_blocks() -> None:
+    q = robot.STAND_POSE.copy()
+    cmd = np.full(robot.N_JOINTS, 10.0)
+    cmd[0] = np.nan
+    blocked = np.zeros(robot.N_JOINTS, bool)
+    blocked[5] = True
+    out = safe_velocities(cmd, q, velocity_scale=0.5, blocked=blocked)
+    assert out[0] == 0.0 and out[5] == 0.0
+    np.testing.assert_allclose(np.delete(out, [0, 5]), np.delete(robot.MAX_SPEED * 0.5, [0, 5]))
+
+
+def test_safe_velocities_never_drives_further_past_a_limit() -> None:
+    q = robot.JOINT_UPPER + 0.05
+    out = safe_velocities(np.ones(robot.N_JOINTS), q)
+    assert np.all(out == 0.0)
+    back = safe_velocities(-np.ones(robot.N_JOINTS), q)
+    assert np.all(back < 0.0)  # moving back into range is allowed
+
+
+def test_check_limits_reports_each_kind() -> None:
+    q = robot.STAND_POSE.copy()
+    qd = np.zeros(robot.N_JOINTS)
+    tau = np.zeros(robot.N_JOINTS)
+    assert check_limits(q, qd, tau, 0.1, 1.5, 1.2) == []
+    q[2] = robot.JOINT_UPPER[2] + 0.2
+    qd[4] = -robot.MAX_SPEED[4] * 2
+    tau[7] = robot.MAX_TORQUE[7] * 1.3
+    found = {(v.kind, v.joint) for v in check_limits(q, qd, tau, 0.1, 1.5, 1.2)}
+    assert found == {("limit", robot.JOINT_NAMES[2]), ("overspeed", robot.JOINT_NAMES[4]),
+                     ("overtorque", robot.JOINT_NAMES[7])}
+    valid = np.ones(robot.N_JOINTS, bool)
+    valid[[2, 4, 7]] = False
+    assert check_limits(q, qd, tau, 0.1, 1.5, 1.2, valid) == []
+
+
+def test_watchdog_and_latch() -> None:
+    wd = CommandWatchdog(0.05)
+    assert not wd.expired(100.0)  # never fed: nothing to watch yet
+    wd.feed(100.0)
+    assert not wd.expired(100.04) and wd.expired(100.06)
+    wd.clear()
+    assert not wd.expired(200.0)
+    with pytest.raises(ValueError):
+        CommandWatchdog(0.0)
+    latch = EStopLatch()
+    assert latch.trip("button") and not latch.trip("again")
+    assert latch.tripped and latch.reason == "button"
+    latch.reset()
+    assert not latch.tripped
+
+
+def test_event_hub_fans_out_and_queues() -> None:
+    hub = EventHub(maxsize=2)
+    got: list[SafetyEvent] = []
+    hub.subscribe(got.append)
+    for k in range(3):
+        hub.publish("motor_fault", f"m{k}", joint="front_left_base")
+    assert [e.message for e in got] == ["m0", "m1", "m2"]
+    assert [e.message for e in hub.drain()] == ["m0", "m1"] and hub.dropped == 1
+    assert hub.drain() == []
+
+
+def test_fault_text_parses() -> None:
+    f = parse_fault("dead:front_left_elbow@2+0.5")
+    assert (f.kind, f.target, f.at_s, f.duration_s) == ("dead", "front_left_elbow", 2.0, 0.5)
+    assert parse_fault("late=0.01").value == 0.01
+    assert parse_fault("bus_off:front").target == "front"
+    assert math.isinf(parse_fault("tracking_loss").duration_s)
+    for bad in ("explode", "late", "dead:left_knee", "drop=2", "noise=abc"):
+        with pytest.raises(ValueError):
+            parse_fault(bad)
+
+
+# -- faults on the backend -------------------------------------------------------------------------
+
+_ids = itertools.count()
+ZERO_TOL = 20.0 / 4095  # one velocity count of the emulated models' +-10 rad/s range
+
+
+def _config() -> HardwareConfig:
+    cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-faults-{next(_ids)}")
+    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
+    return replace(cfg, rate_hz=100.0, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008, max_missed_replies=3,
+                                                        command_timeout_s=0.05, motor_timeout_s=0.1))
+
+
+class Rig:
+    """A hardware backend over an emulated Daisy that records what the emulator had stepped when each
+    event came."""
+
+    def __init__(self, cfg: HardwareConfig | None = None, emu_cfg: HardwareConfig | None = None):
+        self.cfg = cfg or _config()
+        self.tracker = UdpPoseTracker("127.0.0.1", 0, stale_s=0.1)
+        self.emu = EmulatedDaisy(emu_cfg or self.cfg, tracker_port=self.tracker.address[1])
+        self.backend = HardwareBackend(self.cfg, tracker=self.tracker, owned=(self.emu,))
+        self.steps_at: dict[str, int] = {}
+        self.backend.events.subscribe(self._on_event)
+        deadline = time.monotonic() + 2.0
+        while not self.backend.read().pose_valid and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def _on_event(self, event: SafetyEvent) -> None:
+        self.steps_at.setdefault(event.kind, self.emu.steps)
+
+    def walk(self, ticks: int, qd: float = 0.3) -> None:
+        cmd = np.zeros(robot.N_JOINTS)
+        cmd[[0, 3, 6, 9, 12, 15]] = qd  # the yaw joints swing; nothing falls
+        for k in range(ticks):
+            cmd *= -1 if k % 20 == 0 else 1
+            self.backend.write(cmd)
+
+    def walk_until_tripped(self, max_ticks: int = 50) -> int:
+        for k in range(max_ticks):
+            try:
+                self.walk(1)
+            except BackendInactive:
+                return k
+        raise AssertionError(f"no trip after {max_ticks} ticks; events {self.backend.events.kinds()}")
+
+    def assert_zero_within_one_tick(self, detected: str) -> None:
+        assert detected in self.steps_at, self.backend.events.kinds()
+        # The physics steps once per exchange: the stop went out no later than the tick after detection.
+        assert "tripped" in self.steps_at
+        assert self.steps_at["tripped"] - self.steps_at[detected] <= 1
+        assert np.all(self.backend.last_sent == 0.0)
+        alive = [m for m in self.emu.motors if m.mode == "motor"]
+        assert alive, "every motor left motor mode"
+        assert all(abs(m.command.v) <= ZERO_TOL for m in alive)
+        assert not self.backend.enabled and self.backend.tripped
+        with pytest.raises(BackendInactive):
+            self.backend.write(np.zeros(robot.N_JOINTS))
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def test_dead_motor(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(20)
+    rig.emu.inject(Fault("dead", "middle_right_shoulder"))
+    ticks = rig.walk_until_tripped()
+    assert ticks <= rig.cfg.watchdog.max_missed_replies + 1
+    rig.assert_zero_within_one_tick("motor_fault")
+    assert "middle_right_shoulder" in rig.backend.read().faults
+    # Re-enabling re-tests every motor: a dead one is refused by name.
+    with pytest.raises(BackendError, match="middle_right_shoulder"):
+        rig.backend.enable()
+
+
+@pytest.mark.parametrize("fault", [Fault("drop", "front_left_elbow"), Fault("late", "back_left_base", value=0.03)])
+def test_dropped_or_late_replies(rig: Rig, fault: Fault) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    rig.emu.inject(fault)
+    rig.walk_until_tripped()
+    rig.assert_zero_within_one_tick("motor_fault")
+    assert "reply_missed" in rig.backend.events.kinds()
+    i = robot.JOINT_NAMES.index(fault.target)
+    assert rig.backend.motors.stats.missed[i] >= rig.cfg.watchdog.max_missed_replies
+    # Once the replies come back, enable starts again.
+    rig.emu.clear_faults()
+    time.sleep(0.05)
+    rig.backend.enable()
+    rig.walk(5)
+    assert rig.backend.enabled and rig.backend.read().faults == ()
+
+
+def test_bus_off(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    rig.emu.inject(Fault("bus_off", "back"))
+    time.sleep(0.01)
+    rig.walk_until_tripped()
+    back = {j.joint for j in rig.cfg.joints if j.bus == "back"}
+    assert set(rig.backend.read().faults) == back
+    # The motors that can still be reached are told zero at once ...
+    reachable = [m for m in rig.emu.motors if m.bus != "back"]
+    assert all(abs(m.command.v) <= ZERO_TOL for m in reachable)
+    assert rig.steps_at["tripped"] - rig.steps_at["bus_off"] <= 1
+    assert np.all(rig.backend.last_sent == 0.0) and not rig.backend.enabled
+    # ... and those on the dead bus stop on their own timeout, the second line.
+    time.sleep(rig.cfg.watchdog.motor_timeout_s + 0.05)
+    modes = rig.emu.motor_modes()
+    assert {modes[j] for j in back} == {"timeout"}
+
+
+def test_noise_large_enough_to_read_as_overspeed(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    rig.emu.inject(Fault("noise", "front_right_base", value=20.0))
+    rig.walk_until_tripped()
+    rig.assert_zero_within_one_tick("overspeed")
+
+
+def test_small_noise_is_not_a_fault(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.emu.inject(Fault("noise", value=0.002))
+    rig.emu.inject(Fault("pose_noise", value=0.002))
+    rig.walk(40)
+    assert rig.backend.enabled and rig.backend.read().faults == ()
+
+
+def test_tracking_loss_holds_still_until_tracking_returns(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    assert rig.backend.read().pose_valid
+    rig.emu.inject(Fault("tracking_loss", duration_s=0.25))
+    deadline = time.monotonic() + 1.0
+    while "tracking_lost" not in rig.steps_at and time.monotonic() < deadline:
+        rig.walk(1)
+    assert "tracking_lost" in rig.steps_at
+    # Zero velocity from the very tick that saw the loss; the backend stays enabled (no latch).
+    assert np.all(rig.backend.last_sent == 0.0)
+    assert all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors)
+    assert rig.backend.enabled and not rig.backend.read().pose_valid
+    deadline = time.monotonic() + 3.0
+    while not rig.backend.read().pose_valid and time.monotonic() < deadline:
+        rig.walk(1)
+    rig.walk(2)
+    kinds = rig.backend.events.kinds()
+    assert kinds.index("tracking_restored", kinds.index("tracking_lost")) > 0
+    assert rig.backend.read().pose_valid and np.any(rig.backend.last_sent != 0.0)
+
+
+def test_command_watchdog(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    time.sleep(0.15)  # the daemon's loop stalls: no fresh command
+    assert "watchdog" in rig.backend.events.kinds()
+    assert np.all(rig.backend.last_sent == 0.0)
+    assert all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors)
+    assert rig.backend.enabled  # not a latch: the next command takes over
+    rig.walk(3)
+    assert "watchdog_cleared" in rig.backend.events.kinds()
+    assert np.any(rig.backend.last_sent != 0.0)
+
+
+def test_motor_timeout_is_the_second_line(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    with rig.backend._lock:  # the whole process hangs: not even the keeper thread gets to the bus
+        time.sleep(0.2)
+    assert set(rig.emu.motor_modes().values()) == {"timeout"}
+    deadline = time.monotonic() + 1.0
+    while "motor_fault" not in rig.steps_at and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert any("error code 1" in e.message for e in rig.backend.events.history)
+    assert rig.backend.tripped and np.all(rig.backend.last_sent == 0.0)
+
+
+def test_estop_latches_until_reset(rig: Rig) -> None:
+    rig.backend.enable()
+    rig.walk(10)
+    rig.backend.estop("operator pressed stop")
+    assert "estop" in rig.steps_at and rig.steps_at["tripped"] - rig.steps_at["estop"] <= 1
+    assert np.all(rig.backend.last_sent == 0.0)
+    assert "estop" in rig.backend.read().faults
+    with pytest.raises(BackendInactive):
+        rig.backend.write(np.zeros(robot.N_JOINTS))
+    with pytest.raises(BackendError, match="reset it first"):
+        rig.backend.enable()
+    rig.backend.reset_estop()
+    rig.backend.enable()
+    rig.walk(3)
+    assert rig.backend.enabled and rig.backend.read().faults == ()
+
+
+def test_enable_refused_when_a_joint_reads_out_of_range() -> None:
+    emu_cfg = _config()
+    joints = list(emu_cfg.joints)
+    joints[1] = replace(joints[1], offset_rad=3.0)  # the backend's calibration is off by 3 rad
+    rig = Rig(cfg=replace(emu_cfg, joints=tuple(joints)), emu_cfg=emu_cfg)
+    try:
+        with pytest.raises(BackendError, match="front_left_shoulder"):
+            rig.backend.enable()
+        assert not rig.backend.enabled
+        assert set(rig.emu.motor_modes().values()) == {"rest"}
+    finally:
+        rig.close()
