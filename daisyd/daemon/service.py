@@ -166,10 +166,11 @@ class Daemon:
 
     def loop_status(self) -> dict[str, Any]:
         h = self.runner.health()
-        return {"healthy": h.healthy, "reason": h.reason, "ticks": h.ticks, "rate_hz": self.runner.rate_hz,
+        # The pacer's statistics cover its window (the last 2,000 periods): "window" is how many.
+        stats = {("window" if k == "ticks" else k): round(v, 4) for k, v in self.runner.stats.items()}
+        return {**stats, "healthy": h.healthy, "reason": h.reason, "ticks": h.ticks, "rate_hz": self.runner.rate_hz,
                 "scheduling": self.runner.scheduling,
-                "last_tick_age_ms": round(h.last_tick_age_s * 1e3, 3) if np.isfinite(h.last_tick_age_s) else None,
-                **{k: round(v, 4) for k, v in self.runner.stats.items()}}
+                "last_tick_age_ms": round(h.last_tick_age_s * 1e3, 3) if np.isfinite(h.last_tick_age_s) else None}
 
     def extra(self) -> dict[str, Any]:
         """What the telemetry carries besides the tick itself."""

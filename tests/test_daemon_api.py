@@ -1,0 +1,171 @@
+"""The daemon's REST API, in process (FastAPI's TestClient runs the real lifespan: the loop thread on the
+simulated Daisy, the SQLite file, the token file)."""
+
+from __future__ import annotations
+
+import math
+import stat
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from test_daemon_support import gait_library, wait_for
+
+from daisyd.daemon.app import create_app
+from daisyd.daemon.auth import ensure_token
+from daisyd.daemon.config import load_config
+from daisyd.daemon.service import Daemon
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("daemon-api")
+    gait_library(d / "library")
+    return d
+
+
+@pytest.fixture(scope="module")
+def client(data_dir: Path) -> Iterator[TestClient]:
+    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0)
+    daemon = Daemon(config)
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        yield c
+
+
+@pytest.fixture(autouse=True)
+def idle(client: TestClient) -> Iterator[None]:
+    """Every test starts and ends with no run, the e-stop released and the robot disabled."""
+    yield
+    daemon: Daemon = client.app.state.daemon  # type: ignore[attr-defined]
+    daemon.jobs.stop("test over")
+    daemon.runner.reset_estop()
+    daemon.runner.disable()
+
+
+def no_token(client: TestClient, method: str, path: str, **kw: object) -> int:
+    return client.request(method, path, headers={"Authorization": ""}, **kw).status_code  # type: ignore[arg-type]
+
+
+def test_token_file_is_private_and_stable(data_dir: Path, client: TestClient) -> None:
+    path = data_dir / "token"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    token = path.read_text().strip()
+    assert len(token) >= 32
+    assert ensure_token(path) == token  # a restart reads the same token back
+    path.chmod(0o644)
+    assert ensure_token(path) == token and stat.S_IMODE(path.stat().st_mode) == 0o600
+
+
+def test_health_status_and_openapi(client: TestClient) -> None:
+    h = client.get("/api/health")
+    assert h.status_code == 200 and h.json()["healthy"]
+    s = client.get("/api/status").json()
+    assert s["backend"] == "sim" and s["loop"]["rate_hz"] == 240.0 and s["loop"]["ticks"] > 0
+    assert client.get("/docs").status_code == 200
+    paths = client.get("/openapi.json").json()["paths"]
+    for p in ("/api/enable", "/api/estop", "/api/goals", "/api/fit", "/api/train", "/api/library", "/api/state"):
+        assert p in paths
+    state = client.get("/api/state").json()
+    assert len(state["q"]) == 18 and state["pose_valid"] and abs(state["pose"]["z"] - 0.2) < 0.1
+
+
+def test_commands_need_the_token(client: TestClient) -> None:
+    for path in ("/api/enable", "/api/disable", "/api/estop/reset", "/api/runs/stop", "/api/goals/cancel"):
+        assert no_token(client, "POST", path) == 401, path
+    assert no_token(client, "POST", "/api/goals", json={"x": 1.0, "y": 0.0}) == 401
+    assert no_token(client, "POST", "/api/fit", json={}) == 401
+    assert no_token(client, "POST", "/api/play", json={"primitive": "forward"}) == 401
+    bad = client.post("/api/enable", headers={"Authorization": "Bearer not-the-token"})
+    assert bad.status_code == 401 and "token" in bad.json()["detail"]
+    assert not client.get("/api/status").json()["enabled"]
+
+
+def test_estop_always_accepted_and_latches(client: TestClient) -> None:
+    assert client.post("/api/enable").json()["enabled"]
+    r = client.post("/api/estop", headers={"Authorization": ""})
+    assert r.status_code == 200 and r.json() == {"estop": True, "enabled": False}
+    again = client.post("/api/enable")
+    assert again.status_code == 409 and "e-stop" in again.json()["detail"]
+    assert no_token(client, "POST", "/api/estop/reset") == 401
+    assert client.post("/api/estop/reset").json() == {"estop": False, "enabled": False}
+    assert client.post("/api/enable").json()["enabled"]
+
+
+def test_validation_errors_are_4xx_with_a_message(client: TestClient) -> None:
+    client.post("/api/enable")
+    nan = client.post("/api/goals", content=b'{"x": NaN, "y": 0.0}', headers={"Content-Type": "application/json"})
+    assert nan.status_code == 422 and "finite" in str(nan.json()["detail"])
+    far = client.post("/api/goals", json={"x": 50.0, "y": 0.0})
+    assert far.status_code == 422 and "outside the configured area" in far.json()["detail"]
+    assert client.post("/api/goals", json={"x": 1.0}).status_code == 422
+    assert client.post("/api/goals", json={"x": 1.0, "y": 1.0, "waypoints": [[1, 1]]}).status_code == 422
+    assert client.post("/api/goals", json={"waypoints": [[1.0, 2.0, 3.0]]}).status_code == 422
+    assert client.post("/api/goals", json={"x": 1.0, "y": 1.0, "tolerance_m": -1}).status_code == 422
+    unknown = client.post("/api/play", json={"primitive": "moonwalk"})
+    assert unknown.status_code == 422 and "moonwalk" in unknown.json()["detail"]
+    weights = client.post("/api/train", json={"primitive": "forward", "reward_weights":
+                                              {"w1": [-1, 5], "w2": [0.1, 0.1, 0.1], "w3": [0.01]}})
+    assert weights.status_code == 422 and "w1" in str(weights.json()["detail"])
+    assert client.post("/api/train", json={"primitive": "backflip"}).status_code == 422
+    inf = client.post("/api/play", content=b'{"primitive": "forward", "period_s": Infinity}',
+                      headers={"Content-Type": "application/json"})
+    assert inf.status_code == 422
+    assert client.post("/api/fit", json={"cycles": 0}).status_code == 422
+    assert client.get("/api/library/999").status_code == 404
+    assert client.get("/api/runs/999").status_code == 404
+
+
+def test_moving_commands_need_an_enabled_robot(client: TestClient) -> None:
+    r = client.post("/api/goals", json={"x": 1.0, "y": 0.0})
+    assert r.status_code == 409 and "enable" in r.json()["detail"]
+    assert client.post("/api/play", json={"primitive": "forward"}).status_code == 409
+
+
+def test_play_moves_the_robot_and_conflicts_get_409(client: TestClient) -> None:
+    client.post("/api/enable")
+    start = client.get("/api/state").json()["pose"]
+    run = client.post("/api/play", json={"primitive": "forward", "cycles": 2})
+    assert run.status_code == 201, run.text
+    conflict = client.post("/api/goals", json={"x": 2.0, "y": 0.0})
+    assert conflict.status_code == 409 and "in progress" in conflict.json()["detail"]
+    assert client.post("/api/fit", json={"cycles": 4}).status_code == 409
+    run_id = run.json()["run_id"]
+    done = wait_for(lambda: client.get(f"/api/runs/{run_id}").json()["status"] == "done", timeout=15.0)
+    assert done
+    end = client.get("/api/state").json()["pose"]
+    # The tripod gait walks ~0.4 m per 1 s cycle.
+    assert math.hypot(end["x"] - start["x"], end["y"] - start["y"]) > 0.3
+    progress = client.get(f"/api/runs/{run_id}").json()["progress"]
+    assert progress["cycles"] == 2 and progress["displacement"]["dx_m"] > 0.3
+    kinds = [e["kind"] for e in client.get("/api/events").json()]
+    assert "run_started" in kinds and "run_ended" in kinds
+
+
+def test_goal_is_planned_and_cancelled(client: TestClient) -> None:
+    client.post("/api/enable")
+    r = client.post("/api/goals", json={"waypoints": [[3.0, 2.0], [3.0, -2.0]]})
+    assert r.status_code == 201, r.text
+    plan = wait_for(lambda: client.get("/api/plan").json() if client.get("/api/plan").json()["sequence"] else None,
+                    timeout=5.0)
+    assert len(plan["sequence"]) == 3 and len(plan["predicted"]) == 4
+    assert plan["waypoints"] == [[3.0, 2.0], [3.0, -2.0]]
+    cancel = client.post("/api/goals/cancel")
+    assert cancel.status_code == 200
+    goals = client.get("/api/goals").json()
+    assert goals[0]["status"] == "stopped" and goals[0]["waypoints"] == [[3.0, 2.0], [3.0, -2.0]]
+    assert client.post("/api/goals/cancel").status_code == 409
+    # The robot stands (holds its joints) once the goal is cancelled.
+    time.sleep(0.2)
+    assert client.get("/api/state").json()["primitive"] in ("hold", "idle")
+
+
+def test_library_versions(client: TestClient) -> None:
+    lib = client.get("/api/library").json()
+    assert lib["current"] == 1 and lib["versions"][0]["primitives"] == ["forward", "turn_right", "stand", "turn_left"]
+    one = client.get("/api/library/1").json()
+    assert one["primitives"]["forward"]["kind"] == "sinusoid"
+    models = client.get("/api/models").json()
+    assert models["models"]["forward"]["mean"][0] > 0.2
