@@ -1,0 +1,95 @@
+"""The dashboard in a real headless Chromium (Debian's ``chromium``, driven by Playwright for Python):
+the page loads and streams telemetry, a click on the map sends a goal, and the robot is seen moving."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_daemon_support import Served, gait_library
+
+CHROMIUM = shutil.which("chromium")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)")
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    data = tmp_path_factory.mktemp("dashboard")
+    gait_library(data / "library")
+    with Served(data, "--camera-hz", "4") as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def page(served: Served) -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{served.url}/#token={served.token}")
+        yield page
+        browser.close()
+        assert not errors, errors
+
+
+def pose(page: object) -> tuple[float, float]:
+    return float(page.text_content("#pose-x")), float(page.text_content("#pose-y"))  # type: ignore[attr-defined]
+
+
+def test_page_loads_and_streams_telemetry(page: object) -> None:
+    p = page
+    p.wait_for_selector("#conn.on", timeout=10_000)  # type: ignore[attr-defined]
+    p.wait_for_function("Number(document.getElementById('frames').textContent) > 30", timeout=10_000)  # type: ignore[attr-defined]
+    assert p.text_content("#loop-healthy") == "healthy"  # type: ignore[attr-defined]
+    assert "240 Hz" in p.text_content("#loop-rate")  # type: ignore[attr-defined]
+    # The coarse-model table lists the library's primitives.
+    p.wait_for_function("document.querySelectorAll('#models tbody tr').length == 4", timeout=5_000)  # type: ignore[attr-defined]
+    # The camera view shows rendered frames of the robot.
+    p.wait_for_function("document.getElementById('camera').naturalWidth == 320", timeout=15_000)  # type: ignore[attr-defined]
+    # The token never stays in the address bar.
+    assert "token" not in p.url  # type: ignore[attr-defined]
+
+
+def test_click_on_the_map_sends_a_goal_and_the_robot_walks(page: object, served: Served) -> None:
+    p = page
+    p.click("#enable")  # type: ignore[attr-defined]
+    p.wait_for_selector("#robot-state.on", timeout=5_000)  # type: ignore[attr-defined]
+    x0, y0 = pose(p)
+    # The map spans x, y in [-10, 10] m over 600 px: (2, 0) m is at pixel (360, 300).
+    p.click("#map", position={"x": 360, "y": 300})  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('goal-status').textContent.startsWith('running')",  # type: ignore[attr-defined]
+                        timeout=5_000)
+    goals = served.call("GET", "/api/goals")
+    (gx, gy), = goals[0]["waypoints"]
+    assert gx == pytest.approx(2.0, abs=0.05) and gy == pytest.approx(0.0, abs=0.05)
+    p.wait_for_function(f"Number(document.getElementById('pose-x').textContent) > {x0 + 0.5}",  # type: ignore[attr-defined]
+                        timeout=20_000)
+    x1, y1 = pose(p)
+    assert x1 - x0 > 0.5 and abs(y1 - y0) < 0.5
+    assert p.text_content("#plan-seq") != "-" or "arrived" in p.text_content("#goal-status")  # type: ignore[attr-defined]
+
+
+def test_estop_button_stops_the_robot(page: object, served: Served) -> None:
+    p = page
+    p.click("#estop")  # type: ignore[attr-defined]
+    p.wait_for_selector("#robot-state.bad", timeout=5_000)  # type: ignore[attr-defined]
+    status = served.call("GET", "/api/status")
+    assert status["estop"] and not status["enabled"]
+    p.click("#estop-reset")  # type: ignore[attr-defined]
+    p.wait_for_selector("#robot-state.off", timeout=5_000)  # type: ignore[attr-defined]
+
+
+def test_dashboard_files_are_served(served: Served, tmp_path: Path) -> None:
+    import urllib.request
+
+    for name in ("index.html", "app.js", "style.css"):
+        with urllib.request.urlopen(f"{served.url}/{name}") as r:
+            assert r.status == 200 and len(r.read()) > 500

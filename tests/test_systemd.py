@@ -1,0 +1,56 @@
+"""The systemd unit: linted by ``systemd-analyze verify`` (systemd does not run here), and its command
+line is one ``daisyd`` accepts."""
+
+from __future__ import annotations
+
+import configparser
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from daisyd.cli import build_parser
+
+UNIT = Path(__file__).resolve().parents[1] / "systemd" / "daisyd.service"
+INSTALLED = "/opt/daisyd/.venv/bin/daisyd"
+
+
+def unit() -> configparser.RawConfigParser:
+    parser = configparser.RawConfigParser(strict=False)
+    parser.optionxform = str  # type: ignore[assignment,method-assign]
+    parser.read_string(UNIT.read_text())
+    return parser
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_systemd_analyze_verify_is_clean(tmp_path: Path) -> None:
+    daisyd = shutil.which("daisyd") or str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "daisyd")
+    # verify checks that ExecStart's binary exists: point it at this checkout's instead of the install path.
+    copy = tmp_path / "daisyd.service"
+    copy.write_text(UNIT.read_text().replace(INSTALLED, daisyd))
+    r = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=60)
+    # Unknown keys only warn (exit 0), so stderr must be empty too.
+    assert r.returncode == 0 and r.stderr.strip() == "", r.stderr
+
+
+def test_unit_is_notify_with_watchdog_restart_user_and_hardening() -> None:
+    s = unit()["Service"]
+    assert s["Type"] == "notify" and s["NotifyAccess"] == "main"
+    assert float(s["WatchdogSec"].rstrip("s")) > 0
+    assert s["Restart"] == "on-failure"
+    assert s["User"] == "daisyd" and s["Group"] == "daisyd"
+    for key, value in (("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
+                       ("PrivateTmp", "yes"), ("KillSignal", "SIGTERM")):
+        assert s[key] == value, key
+    assert "AF_CAN" in s["RestrictAddressFamilies"]
+    assert "RestrictRealtime" not in s  # the loop's thread needs SCHED_FIFO (LimitRTPRIO)
+    assert int(s["LimitRTPRIO"]) >= 10
+
+
+def test_exec_start_is_a_valid_daisyd_command_line() -> None:
+    argv = shlex.split(unit()["Service"]["ExecStart"])
+    assert argv[0] == INSTALLED
+    args = build_parser().parse_args(argv[1:])
+    assert args.command == "serve" and args.backend == "hardware" and args.data_dir == "/var/lib/daisyd"
