@@ -82,6 +82,8 @@ class EpisodeResult:
     waypoint_distances_m: list[float] = field(default_factory=list)
     primitives: list[str] = field(default_factory=list)
     tracked_path: list[tuple[float, float]] = field(default_factory=list)
+    #: True (x, y) every 0.1 s, for plots.
+    fine_path: list[tuple[float, float]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
@@ -126,7 +128,16 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
             if on_cycle is not None:
                 on_cycle(runner.status())
 
+        fine = [(start.x, start.y)]
+        every = max(1, int(round(0.1 * backend.rate_hz)))
+
+        def tick_end(telemetry: Any) -> None:
+            if telemetry.tick % every == every - 1:
+                pose = backend.true_pose()
+                fine.append((pose.x, pose.y))
+
         loop.cycle_listeners.append(cycle_end)
+        loop.tick_listeners.append(tick_end)
         backend.enable()
         while not runner.done:
             loop.tick()
@@ -141,7 +152,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     (gx, gy), (fx, fy) = wps[-1], path[-1]
     return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(fx - gx, fy - gy)),
                          cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
-                         primitives=names, tracked_path=list(status.path))
+                         primitives=names, tracked_path=list(status.path), fine_path=fine)
 
 
 def log_stderr(message: str) -> None:
