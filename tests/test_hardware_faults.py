@@ -17,7 +17,14 @@ from daisyd.backend import BackendError, BackendInactive
 from daisyd.drivers.config import CONFIG_DIR, HardwareConfig, load_config, with_channels
 from daisyd.drivers.emulator import EmulatedDaisy, Fault, parse_fault
 from daisyd.drivers.hardware import HardwareBackend
-from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, SafetyEvent, check_limits, safe_velocities
+from daisyd.drivers.safety import (
+    CommandWatchdog,
+    EStopLatch,
+    EventHub,
+    SafetyEvent,
+    check_limits,
+    safe_velocities,
+)
 from daisyd.drivers.tracker import UdpPoseTracker
 
 # -- pure functions --------------------------------------------------------------------------------

@@ -433,7 +433,8 @@ class EmulatedDaisy:
         pose_period = 1.0 / self.settings.tracker_rate_hz
         timeout = self.config.watchdog.motor_timeout_s
         while self._running:
-            time.sleep(0.0005)
+            # 1 ms is fine enough for late replies and motor timeouts, and costs little CPU.
+            time.sleep(0.001)
             now = time.monotonic()
             with self._lock:
                 while self._late and self._late[0][0] <= now:

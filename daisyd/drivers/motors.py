@@ -13,7 +13,7 @@ Bus errors: a failed send is counted; three in a row, or a bus-off error frame f
 re-opens an off bus before it tries its motors again.
 
 Enable sequencing: motors are enabled one at a time in joint order; each must answer its enable
-frame and then a zero-velocity command within ``watchdog.enable_timeout_s``, or everything enabled
+frame and then a zero-velocity command within ``watchdog.enable_timeout_s`` (two tries each), or everything enabled
 so far is disabled again and :class:`MotorError` names the motors that did not answer.
 
 Frames come from a :class:`~daisyd.drivers.protocol.MotorProtocol`, so the array does not know MIT
@@ -39,6 +39,8 @@ from daisyd.drivers.safety import EventHub
 #: SocketCAN error-class bits (linux/can/error.h) as python-can reports them in an error frame's id.
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
+#: Attempts at each enable step before a motor counts as not answering.
+ENABLE_TRIES = 2
 #: Consecutive failed sends after which a bus counts as off.
 SEND_FAILURES_TO_BUS_OFF = 3
 
@@ -325,7 +327,11 @@ class MotorArray:
             for m in self.motors:
                 ok = True
                 for frames in (self.protocol.enable_frames(m.spec), self.protocol.velocity_frames(m.spec, 0.0)):
-                    reading = self._exchange({m.index: frames}, timeout, np.zeros(robot.N_JOINTS))
+                    # Two tries each: one lost frame on a busy bus is no reason to give up.
+                    for _ in range(ENABLE_TRIES):
+                        reading = self._exchange({m.index: frames}, timeout, np.zeros(robot.N_JOINTS))
+                        if reading.fresh[m.index]:
+                            break
                     if not reading.fresh[m.index] or m.faulted:
                         ok = False
                         break

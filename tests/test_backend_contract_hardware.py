@@ -1,0 +1,163 @@
+"""The hardware backend keeps the backend contract, over the emulated Daisy on python-can virtual
+buses; and the emulator works from the command line, in one process and between two."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend_contract import BackendContract
+from daisyd import robot
+from daisyd.drivers.config import CONFIG_DIR, load_config, with_channels
+from daisyd.drivers.emulator import EmulatedDaisy
+from daisyd.drivers.hardware import HardwareBackend, make_hardware_backend
+from daisyd.drivers.tracker import UdpPoseTracker
+
+_ids = itertools.count()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _backend(rate_hz: float = 100.0) -> HardwareBackend:
+    cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-contract-{next(_ids)}")
+    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
+    cfg = replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008))
+    tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
+    emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
+    backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
+    deadline = time.monotonic() + 2.0
+    while not backend.read().pose_valid and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return backend
+
+
+class TestHardwareBackend(BackendContract):
+    @pytest.fixture
+    def backend(self):
+        b = _backend()
+        yield b
+        b.close()
+
+
+def test_walks_like_the_simulated_backend() -> None:
+    """The reference tripod over the protocol covers about the distance it covers in the simulator."""
+    from daisyd.control import ControlLoop, CycleRequest
+    from daisyd.gaits import tripod_forward
+    from daisyd.sim.backend import PyBulletBackend
+
+    def walk(backend) -> float:  # type: ignore[no-untyped-def]
+        backend.enable()
+        loop = ControlLoop(backend)
+        start = backend.read().pose
+        for _ in range(2):
+            loop.play(CycleRequest("forward", tripod_forward(), 1.0))
+        end = backend.read().pose
+        return float(np.hypot(end.x - start.x, end.y - start.y))
+
+    hw = _backend(rate_hz=200.0)
+    try:
+        d_hw = walk(hw)
+        assert hw.read().pose_valid and hw.read().faults == ()
+    finally:
+        hw.close()
+    sim = PyBulletBackend(rate_hz=200.0, physics_hz=400.0)
+    try:
+        d_sim = walk(sim)
+    finally:
+        sim.close()
+    assert d_sim > 0.5
+    assert d_hw == pytest.approx(d_sim, rel=0.15)
+
+
+def test_factory_starts_the_in_process_emulator() -> None:
+    path = CONFIG_DIR / "emulated.toml"
+    backend = make_hardware_backend(path)
+    try:
+        assert backend.rate_hz == load_config(path).rate_hz
+        state = backend.read()
+        assert state.q.shape == (18,) and np.allclose(state.q, robot.STAND_POSE, atol=0.05)
+    finally:
+        backend.close()
+
+
+def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "daisyd", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_cli_emulate_drive_walks_and_reports_an_injected_fault() -> None:
+    ok = _cli("emulate", "--drive", "--seconds", "1.5", "--json")
+    assert ok.returncode == 0, ok.stderr
+    figures = json.loads(ok.stdout)
+    assert figures["distance_m"] > 0.2 and figures["faults"] == [] and figures["stopped_by"] == ""
+    bad = _cli("emulate", "--drive", "--seconds", "2", "--json", "--fault", "dead:back_right_base@0.5")
+    assert bad.returncode == 0, bad.stderr
+    figures = json.loads(bad.stdout)
+    assert figures["faults"] == ["back_right_base"] and "motor_fault" in figures["events"]
+    assert figures["max_joint_speed_sent"] == 0.0
+
+
+def test_cli_emulate_rejects_bad_input() -> None:
+    r = _cli("emulate", "--fault", "explode")
+    assert r.returncode == 2 and "unknown fault kind" in r.stderr
+    r = _cli("emulate", "--config", "/nonexistent.toml")
+    assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+MULTICAST_CLIENT = textwrap.dedent("""
+    import json, sys, time
+    from dataclasses import replace
+    import numpy as np
+    from daisyd.control import ControlLoop, CycleRequest
+    from daisyd.drivers.config import load_config
+    from daisyd.drivers.hardware import make_hardware_backend
+    from daisyd.gaits import tripod_forward
+
+    cfg = load_config(sys.argv[1])
+    cfg = replace(cfg, watchdog=replace(cfg.watchdog, enable_timeout_s=0.2))
+    backend = make_hardware_backend(cfg)
+    deadline = time.monotonic() + 10
+    while not backend.read().pose_valid and time.monotonic() < deadline:
+        time.sleep(0.05)
+    start = backend.read().pose
+    backend.enable()
+    ControlLoop(backend).play(CycleRequest("forward", tripod_forward(), 1.0))
+    end = backend.read().pose
+    print(json.dumps({"distance_m": float(np.hypot(end.x - start.x, end.y - start.y)),
+                      "faults": list(backend.read().faults), "valid": backend.read().pose_valid,
+                      "exchanges": backend.motors.stats.exchanges}))
+    backend.close()
+""")
+
+
+def test_between_processes_over_udp_multicast(tmp_path: Path) -> None:
+    """``daisyd emulate`` in one process, the hardware backend in another, python-can udp_multicast
+    buses between them, inside a private network namespace (multicast needs a route on lo)."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("needs unshare(1) and ip(8) to make a private network namespace")
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"the kernel refuses a private network namespace: {probe.stderr.strip()}")
+    client = tmp_path / "client.py"
+    client.write_text(MULTICAST_CLIENT)
+    config = CONFIG_DIR / "emulated-multicast.toml"
+    script = (f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
+              f"({sys.executable} -m daisyd emulate --config {config} --seconds 40 > {tmp_path}/emu.log 2>&1 &) && "
+              f"sleep 1.5 && {sys.executable} {client} {config}")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=60,
+                       cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr + (tmp_path / "emu.log").read_text()
+    figures = json.loads(r.stdout.strip().splitlines()[-1])
+    assert figures["valid"] and figures["faults"] == []
+    assert figures["distance_m"] > 0.2
