@@ -9,7 +9,10 @@ listens, and feeds the watchdog only while the loop is healthy.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+from collections.abc import Iterator
 from types import FrameType
 from typing import Any
 
@@ -46,6 +49,17 @@ def _main(args: argparse.Namespace) -> int:
 
     class Server(uvicorn.Server):
         """uvicorn, with the motors stopped first on a signal and READY sent once it listens."""
+
+        @contextlib.contextmanager
+        def capture_signals(self) -> Iterator[None]:
+            # uvicorn's own version re-raises the signal after shutting down, so the process would die of
+            # SIGTERM before saving; here the signal only starts the orderly shutdown, and we exit 0.
+            original = {sig: signal.signal(sig, self.handle_exit) for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for sig, handler in original.items():
+                    signal.signal(sig, handler)
 
         def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             if not self.should_exit:
