@@ -11,8 +11,8 @@ Tables:
   and the cycle's start states, its end state, and whether it completed.
 * ``samples``: every learning sample: (cycle, k), phase, robot state, action and the primitive's
   own target (18 desired angles each, rad).
-* ``transitions``: (cycle, k) -> next phase, ``done`` (1 where the robot fell: no bootstrap),
-  ``usable`` (0 after a fall) and the reward of *every* primitive (``r_forward``, ``r_turn_right``).
+* ``transitions``: (cycle, k) -> next phase, ``done`` (always 0: a fall is followed by a reset,
+  not an end of the task), ``usable`` (0 for the samples after a fall) and the reward of *every* primitive (``r_forward``, ``r_turn_right``).
 * ``iterations``: the learning curve, one JSON row per finished iteration.
 * ``meta``: the run's configuration.
 
@@ -164,8 +164,11 @@ class SampleStore:
                 first = int(np.argmax(fallen)) if fallen.any() else len(fallen)
                 fell = bool(fallen.any())
                 for i in range(len(states) - 1):
+                    # A fall is not an end of the task: the robot is put back and goes on, so the
+                    # value bootstraps (done stays 0). Ending the return there would make a fall a
+                    # way out of the per-sample joint-speed costs, which the learner soon finds.
                     self.db.execute("INSERT OR REPLACE INTO transitions VALUES (?,?,?,?,?,?,?)",
-                                    (cycle, ks[i], phases[i + 1] % 1.0, int(i == first), int(i <= first),
+                                    (cycle, ks[i], phases[i + 1] % 1.0, 0, int(i <= first),
                                      _real(r["forward"][i]), _real(r["turn_right"][i])))
             self.db.execute("UPDATE cycles SET end_state = ?, complete = ?, closed = 1, fell = ? WHERE id = ?",
                             (None if end is None else state_to_blob(end), int(complete), int(fell), cycle))

@@ -1,0 +1,191 @@
+"""The training protocol on the real simulator: sessions, durability (a SIGKILLed ``daisyd train``
+resumes with every sample kept), relabelled prior data, the library it saves, ``daisyd eval``."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from daisyd import robot
+from daisyd.control import ControlLoop
+from daisyd.learning.sac import SACConfig
+from daisyd.learning.train import TrainingConfig, TrainingSession, run_lockstep
+from daisyd.library import PrimitiveLibrary
+from daisyd.primitives import MirroredPrimitive, SinusoidPrimitive, StandStill
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parent.parent
+
+TINY = TrainingConfig(iterations=2, cycles_per_iteration=2, samples_per_cycle=20, train_period_s=0.5,
+                      episode_cycles=2, updates_per_iteration=20,
+                      sac=SACConfig(q_hidden=16, batch_size=16, kl_weight=1.0))
+
+
+def _keys(db: Path) -> set[tuple[int, int]]:
+    con = sqlite3.connect(db)
+    try:
+        return {(int(c), int(k)) for c, k in con.execute("SELECT cycle, k FROM samples")}
+    finally:
+        con.close()
+
+
+def test_session_protocol_export_and_turn_from_forward_data(tmp_path: Path) -> None:
+    fwd = TrainingSession(tmp_path / "fwd", TINY)
+    run_lockstep(fwd)
+    assert fwd.finished and fwd.iteration == 2
+    assert fwd.samples == 2 * 2 * 20
+    assert (tmp_path / "fwd" / "checkpoint.pt").exists()
+    assert (tmp_path / "fwd" / "learning_curve.png").stat().st_size > 0
+    curve = (tmp_path / "fwd" / "learning_curve.csv").read_text().splitlines()
+    assert len(curve) == 3 and curve[0].startswith("iteration,samples")
+    tr = fwd.store.transitions()
+    assert len(tr) == 80
+    # The explorer's actions are the primitive's targets plus noise, inside the joint range.
+    con = sqlite3.connect(tmp_path / "fwd" / "samples.sqlite")
+    rows = con.execute("SELECT action, target FROM samples").fetchall()
+    con.close()
+    acts = np.array([np.frombuffer(a) for a, _ in rows])
+    tgts = np.array([np.frombuffer(t) for _, t in rows])
+    assert np.all(acts >= robot.JOINT_LOWER - 1e-12) and np.all(acts <= robot.JOINT_UPPER + 1e-12)
+    assert 0.01 < np.abs(acts - tgts).mean() < 0.5
+    # Every transition carries the reward of every primitive.
+    assert np.isfinite(tr.rewards["forward"]).all() and np.isfinite(tr.rewards["turn_right"]).all()
+    lib_dir = tmp_path / "lib"
+    assert fwd.export_library(lib_dir, command="test") == 1
+    fwd.close()
+
+    turn = TrainingSession(tmp_path / "turn", replace(TINY, primitive="turn", iterations=1,
+                                                      prior_runs=(str(tmp_path / "fwd"),)))
+    assert turn.prior_samples == 80 and len(turn.buffer) == 80
+    run_lockstep(turn)
+    assert len(turn.buffer) == 80 + 40
+    assert turn.export_library(lib_dir, command="test") == 2
+    turn.close()
+    lib = PrimitiveLibrary.load(lib_dir)
+    assert lib.names == ["forward", "turn_right", "turn_left", "stand"]
+    assert isinstance(lib["forward"], SinusoidPrimitive) and isinstance(lib["turn_right"], SinusoidPrimitive)
+    assert isinstance(lib["turn_left"], MirroredPrimitive) and isinstance(lib["stand"], StandStill)
+    assert lib.sections["timing"] == {"train_period_s": 0.5, "test_period_s": 1.0}
+    for name in ("forward", "turn_right"):
+        prov = lib.provenance[name]
+        assert prov["command"] == "test" and prov["seed"] == 0 and prov["samples"] > 0 and prov["commit"]
+    assert lib.provenance["turn_right"]["prior_samples"] == 80
+
+
+def test_samples_are_committed_as_they_come_on_a_scheduled_loop(tmp_path: Path) -> None:
+    """Driven the way the daemon does (loop scheduler + listeners): a sample is readable from the
+    file by another connection the tick after it is taken, long before its cycle ends."""
+    from daisyd.sim.backend import PyBulletBackend
+
+    session = TrainingSession(tmp_path / "run", replace(TINY, iterations=1))
+    backend = PyBulletBackend()
+    try:
+        loop = ControlLoop(backend, scheduler=lambda _record: session.next_request())
+        session.attach(loop)
+        backend.enable()
+        assert session.next_request() is None and session.episode_over  # a new run starts with an episode
+        session.start_episode()
+        for _ in range(40):  # 40 of the cycle's 120 ticks: about 7 of its 20 samples
+            loop.tick()
+        assert session.busy
+        seen = len(_keys(tmp_path / "run" / "samples.sqlite"))
+        assert 5 <= seen <= 8
+        while not session.update_due:
+            loop.tick()
+            if session.episode_over:
+                session.start_episode()
+        assert loop.active_name in ("hold", "forward")
+        session.update()
+        assert session.finished and session.next_request() is None
+    finally:
+        backend.close()
+        session.close()
+
+
+def test_resume_extends_a_finished_run_and_refuses_another_config(tmp_path: Path) -> None:
+    one = TrainingSession(tmp_path / "run", replace(TINY, iterations=1))
+    run_lockstep(one)
+    before = _keys(tmp_path / "run" / "samples.sqlite")
+    params = one.primitive.params.copy()  # type: ignore[attr-defined]
+    one.close()
+    two = TrainingSession(tmp_path / "run", TINY)
+    assert two.iteration == 1 and not two.finished
+    assert np.allclose(two.primitive.params, params)  # type: ignore[attr-defined]
+    run_lockstep(two)
+    assert two.iteration == 2 and before <= _keys(tmp_path / "run" / "samples.sqlite")
+    two.close()
+    with pytest.raises(ValueError, match="another configuration"):
+        TrainingSession(tmp_path / "run", replace(TINY, seed=5))
+
+
+def _train_cmd(lib: Path) -> list[str]:
+    return [sys.executable, "-m", "daisyd", "train", "forward", "--iterations", "2", "--library", str(lib),
+            "--seed", "1", "--updates-per-iteration", "5", "--eval-cycles", "1", "--json"]
+
+
+def test_sigkilled_train_resumes_with_every_sample(tmp_path: Path) -> None:
+    lib = tmp_path / "lib"
+    db = lib / "runs" / "forward_sinusoid_seed1" / "samples.sqlite"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_train_cmd(lib), cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 90
+        seen = 0
+        while time.monotonic() < deadline:
+            if db.exists():
+                try:
+                    seen = len(_keys(db))
+                except sqlite3.OperationalError:
+                    seen = 0
+                if seen >= 1250:  # into the second iteration, mid-cycle most likely
+                    break
+            time.sleep(0.05)
+        assert seen >= 1250, "the training run did not get going"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    kept = _keys(db)
+    assert len(kept) >= seen
+    done = subprocess.run(_train_cmd(lib), cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout)
+    assert set(summary) == {"samples", "wall_s", "forward_speed_m_s"}
+    after = _keys(db)
+    assert kept <= after
+    con = sqlite3.connect(db)
+    complete = con.execute("SELECT COUNT(*) FROM cycles WHERE complete = 1").fetchone()[0]
+    iterations = con.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
+    con.close()
+    assert complete == 20 and iterations == 2
+    assert summary["samples"] == len(after) >= 2000
+    lib_loaded = PrimitiveLibrary.load(lib)
+    assert isinstance(lib_loaded["forward"], SinusoidPrimitive)
+    assert lib_loaded.provenance["forward"]["samples"] == len(after)
+
+
+def test_cli_eval_and_bad_input(tmp_path: Path) -> None:
+    run = subprocess.run([sys.executable, "-m", "daisyd", "eval", "forward", "--json"], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    figures = json.loads(run.stdout)
+    assert set(figures) == {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle",
+                            "displacement_m_per_cycle", "max_tilt_rad", "falls"}
+    missing = subprocess.run([sys.executable, "-m", "daisyd", "eval", "turn", "--library", str(tmp_path / "none")],
+                             cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert missing.returncode == 2 and "no library" in missing.stderr
+    bad = subprocess.run([sys.executable, "-m", "daisyd", "train", "forward", "--iterations", "0", "--library",
+                          str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--iterations" in bad.stderr
