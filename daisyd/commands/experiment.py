@@ -34,6 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-cycles", type=positive_int, default=120, help="hierarchy cycle cap per task (default 120)")
     p.add_argument("--pets-budget", type=positive_int, default=600, help="PETS own-loop transitions (default 600)")
     p.add_argument("--pets-trial-steps", type=positive_int, default=100, help="steps per PETS trial (default 100)")
+    p.add_argument("--pets-random-steps", type=positive_int, default=50,
+                   help="random-action steps before the first PETS trial (default 50)")
     p.add_argument("--pets-max-steps", type=positive_int, default=300, help="PETS step cap per task (default 300)")
     p.add_argument("--pets-stall-steps", type=positive_int, default=50,
                    help="end a PETS task after this many steps without 0.25 m of progress (default 50)")
@@ -55,7 +57,8 @@ def _main(args: argparse.Namespace) -> int:
     cfg = ExperimentConfig(seeds=tuple(range(args.seeds)), tasks=args.tasks or tuple(TASKS),
                            methods=args.methods or METHODS, tracking_noise_m=args.tracking_noise,
                            max_cycles=args.max_cycles, pets_budget=args.pets_budget,
-                           pets_trial_steps=args.pets_trial_steps, pets_max_steps=args.pets_max_steps,
+                           pets_trial_steps=args.pets_trial_steps,
+                           pets_random_steps=args.pets_random_steps, pets_max_steps=args.pets_max_steps,
                            pets_stall_steps=args.pets_stall_steps)
     pets = replace(PETSConfig(), population=args.pets_population, horizon=args.pets_horizon,
                    train_steps=args.pets_train_steps, elites=min(PETSConfig().elites, args.pets_population))

@@ -58,6 +58,7 @@ class ExperimentConfig:
     max_cycles: int = 120
     pets_budget: int = 600
     pets_trial_steps: int = 100
+    pets_random_steps: int = 50
     pets_max_steps: int = 300
     pets_stall_steps: int = 50
     pets_sac_stride: int = 10
@@ -208,7 +209,8 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                 seeded = replace(pcfg, seed=seed)
                 if method == "pets":
                     model, own = train_own_loop(seeded, PETS_TRAIN_GOAL, cfg.pets_budget,
-                                                trial_steps=cfg.pets_trial_steps, tracking_noise_m=cfg.tracking_noise_m)
+                                                trial_steps=cfg.pets_trial_steps, random_steps=cfg.pets_random_steps,
+                                                tracking_noise_m=cfg.tracking_noise_m)
                     per_seed[str(seed)] = {"samples": own.samples, "trials": own.trials,
                                            "trial_final_distances_m": own.trial_distances_m,
                                            "train_wall_s": round(own.wall_s, 1)}
