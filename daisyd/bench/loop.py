@@ -71,8 +71,8 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
             loop.tick()
             work.append(time.perf_counter() - t0)
         end_pose = backend.read().pose
-        missed = int(getattr(getattr(backend, "motors", None), "stats", None).missed.sum()) \
-            if hasattr(backend, "motors") else 0
+        motors = getattr(backend, "motors", None)
+        missed = int(motors.stats.missed.sum()) if motors is not None else 0
         faults = list(backend.read().faults)
     finally:
         backend.close()
