@@ -19,8 +19,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from daisyd.backend import Backend
 
-def _emulated(rate_hz: float):  # type: ignore[no-untyped-def]
+
+def _emulated(rate_hz: float) -> Backend:
     from daisyd.drivers.config import CONFIG_DIR, load_config, with_channels
     from daisyd.drivers.emulator import EmulatedDaisy
     from daisyd.drivers.hardware import HardwareBackend
