@@ -48,6 +48,7 @@ def test_runner_stands_while_tracking_is_lost_then_carries_on() -> None:
     status = runner.status()
     assert status.reached and status.cycles == 4 and status.index == 1
     assert status.path == ((0.0, 0.0), (0.0, 0.0), (0.0, 1.0), (0.05, 1.9))
+    assert json.loads(json.dumps(status.to_json()))["reached"] is True
     assert runner(None) is None
 
 

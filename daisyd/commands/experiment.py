@@ -41,8 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="end a PETS task after this many steps without 0.25 m of progress (default 50)")
     p.add_argument("--pets-population", type=positive_int, default=50, help="CEM population (default 50)")
     p.add_argument("--pets-horizon", type=positive_int, default=5, help="CEM horizon in steps (default 5)")
-    p.add_argument("--pets-train-steps", type=positive_int, default=600,
-                   help="ensemble gradient steps per (re)training (default 600)")
+    p.add_argument("--pets-train-steps", type=positive_int, default=300,
+                   help="ensemble gradient steps per (re)training (default 300)")
     p.add_argument("--sac-runs", nargs="+", help="SAC run directories for pets_sac (default: LIBRARY/runs/*)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_main)

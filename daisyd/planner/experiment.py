@@ -131,11 +131,17 @@ def hierarchy_budget(library: PrimitiveLibrary, models: CoarseModels) -> tuple[i
 
 
 def find_sac_runs(library_dirs: Sequence[Path]) -> list[Path]:
-    """SAC run directories (``LIBRARY/runs/*/samples.sqlite``) beside the given libraries."""
+    """SAC run directories that trained the given libraries: those named in each primitive's provenance
+    (``run_dir``) and any ``LIBRARY/runs/*``, where their ``samples.sqlite`` is still on disk."""
     runs: list[Path] = []
     for d in library_dirs:
-        runs += sorted(p.parent for p in (d / "runs").glob("*/samples.sqlite"))
-    return runs
+        found = [p.parent for p in (d / "runs").glob("*/samples.sqlite")]
+        library = PrimitiveLibrary.load(d)
+        for prov in library.provenance.values():
+            if isinstance(prov, dict) and isinstance(prov.get("run_dir"), str):
+                found.append(Path(prov["run_dir"]))
+        runs += [r for r in found if (r / "samples.sqlite").exists()]
+    return sorted({r.resolve() for r in runs})
 
 
 def _models_for(library: PrimitiveLibrary, cfg: ExperimentConfig, seed: int) -> tuple[CoarseModels, str]:

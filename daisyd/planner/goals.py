@@ -83,6 +83,13 @@ class GoalStatus:
     def reached(self) -> bool:
         return self.state == "arrived"
 
+    def to_json(self) -> dict[str, object]:
+        """Plain JSON types, for the dashboard (an infinite distance, before the first decision, is null)."""
+        return {"state": self.state, "waypoints": [list(w) for w in self.waypoints], "index": self.index,
+                "distance_m": self.distance_m if math.isfinite(self.distance_m) else None, "cycles": self.cycles,
+                "plan": list(self.plan), "predicted": [list(p) for p in self.predicted],
+                "path": [list(p) for p in self.path], "reached": self.reached, "done": self.done}
+
 
 class GoalRunner:
     """Scheduler that walks through ``waypoints`` (world x, y in m) with MPC over the library's primitives.

@@ -62,7 +62,7 @@ class PETSConfig:
     lr: float = 1e-3
     weight_decay: float = 5e-5
     batch_size: int = 256
-    train_steps: int = 600
+    train_steps: int = 300
     tilt_penalty: float = 5.0
     seed: int = 0
 
