@@ -98,3 +98,60 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
                           max_tilt, falls, done, period_s)
     finally:
         backend.close()
+
+
+@dataclass(frozen=True)
+class SlipResult:
+    """How much the feet slide on the floor: ``slip_m_per_cycle`` is the distance the contact points
+    of the feet in stance travel over the floor per cycle, summed over the six feet (m);
+    ``stance_fraction`` the fraction of (tick, foot) pairs in contact; ``speed_m_s`` as in :class:`EvalResult`."""
+
+    slip_m_per_cycle: float
+    stance_fraction: float
+    speed_m_s: float
+
+    def to_json(self) -> dict[str, float]:
+        return {k: round(v, 4) for k, v in asdict(self).items()}
+
+
+def measure_slip(primitive: Primitive, period_s: float = TEST_PERIOD_S, cycles: int = 5,
+                 friction: float = 0.85) -> SlipResult:
+    """Play ``primitive`` after a warm-up cycle and measure how far the stance feet slide.
+
+    A foot in contact at two consecutive ticks contributes the horizontal distance its contact point
+    moved on the floor between them (sliding plus a little rolling of the 25 mm foot)."""
+    from daisyd.sim.backend import PyBulletBackend
+    from daisyd.sim.pybullet_import import pybullet as p
+
+    backend = PyBulletBackend(rate_hz=SIM_RATE_HZ, physics_hz=SIM_RATE_HZ, friction=friction)
+    try:
+        backend.enable()
+        loop = ControlLoop(backend)
+        request = CycleRequest("slip", primitive, period_s, SAMPLES_PER_CYCLE)
+        loop.play(request)
+        last: dict[int, np.ndarray] = {}
+        slip, contacts, pairs = 0.0, 0, 0
+
+        def watch(_t: Telemetry) -> None:
+            nonlocal slip, contacts, pairs
+            for link in backend.foot_links:
+                pts = p.getContactPoints(bodyA=backend.body, bodyB=backend.plane, linkIndexA=link,
+                                         physicsClientId=backend.client)
+                pairs += 1
+                if pts:
+                    contacts += 1
+                    here = np.mean([pt[6][:2] for pt in pts], axis=0)
+                    if link in last:
+                        slip += float(np.linalg.norm(here - last[link]))
+                    last[link] = here
+                else:
+                    last.pop(link, None)
+
+        start = backend.true_pose()
+        loop.tick_listeners.append(watch)
+        for _ in range(cycles):
+            loop.play(request)
+        d = body_frame_delta(start, backend.true_pose())
+        return SlipResult(slip / cycles, contacts / max(pairs, 1), float(d[0]) / (cycles * period_s))
+    finally:
+        backend.close()

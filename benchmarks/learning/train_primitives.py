@@ -1,0 +1,130 @@
+"""Learning curves of the forward or turn primitive over several seeds, in the simulator.
+
+Runs ``daisyd train`` in-process (the same :class:`~daisyd.learning.train.TrainingSession`, the same
+defaults) once per seed, one run at a time with one torch thread. After every iteration the
+primitive is evaluated at the test cycle period over 10 cycles after a warm-up cycle (``daisyd eval``'s
+figures). Writes, under ``--out``: ``<primitive>_<controller>.json`` (every iteration of every seed,
+the fewest samples at which the target holds, wall time per 1,000 samples) and a PNG of the curves.
+
+Targets: forward >= 0.3 m/s, lateral drift < 10 %, tilt < 0.15 rad, no falls; turn >= 0.5 rad per
+cycle with < 0.05 m per cycle of body motion, no falls.
+
+    .venv/bin/python benchmarks/learning/train_primitives.py forward --seeds 0 1 2 --iterations 20
+    .venv/bin/python benchmarks/learning/train_primitives.py turn --seeds 0 1 2 --iterations 15 \
+        --prior-library /tmp/bench_lib   # turn learns from that library's forward runs, as the paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from daisyd.learning.evaluate import evaluate_primitive
+from daisyd.learning.train import TrainingConfig, TrainingSession, default_sac_config, run_lockstep
+
+
+def meets_target(primitive: str, e: dict[str, Any]) -> bool:
+    if primitive == "forward":
+        return bool(e["speed_m_s"] >= 0.3 and e["lateral_drift_ratio"] < 0.1 and e["max_tilt_rad"] < 0.15
+                    and e["falls"] == 0)
+    return bool(-e["heading_change_rad_per_cycle"] >= 0.5 and e["displacement_m_per_cycle"] < 0.05
+                and e["falls"] == 0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("primitive", choices=["forward", "turn"])
+    ap.add_argument("--controller", choices=["sinusoid", "nn"], default="sinusoid")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--kl-weight", type=float, default=None)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/daisyd_bench_learning"),
+                    help="where the runs go (a library directory per seed)")
+    ap.add_argument("--prior-library", type=Path, default=None,
+                    help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sac = default_sac_config()
+    if args.kl_weight is not None:
+        sac = replace(sac, kl_weight=args.kl_weight)
+    results: list[dict[str, Any]] = []
+    for seed in args.seeds:
+        lib = args.work / f"seed{seed}"
+        run_dir = lib / "runs" / f"{args.primitive}_{args.controller}_seed{seed}"
+        prior: tuple[str, ...] = ()
+        if args.primitive == "turn":
+            base = (args.prior_library or args.work) / f"seed{seed}" / "runs"
+            prior = tuple(sorted(str(d) for d in base.glob("forward_*") if (d / "samples.sqlite").exists()))
+        config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
+                                seed=seed, sac=sac, prior_runs=prior)
+        t0 = time.perf_counter()
+        session = TrainingSession(run_dir, config, evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())
+        run_lockstep(session)
+        wall = time.perf_counter() - t0
+        rows = session.store.iterations()
+        session.export_library(lib, command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}")
+        first = next((r["samples"] for r in rows if meets_target(args.primitive, r["eval"])), None)
+        res = {"seed": seed, "samples": session.samples, "prior_samples": session.prior_samples,
+               "wall_s": round(wall, 1), "wall_s_per_1000_samples": round(1000 * wall / max(session.samples, 1), 1),
+               "first_samples_at_target": first, "final_eval": rows[-1]["eval"] if rows else None,
+               "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"]} for r in rows]}
+        session.close()
+        print(json.dumps({k: v for k, v in res.items() if k != "curve"}), flush=True)
+        results.append(res)
+    firsts = [r["first_samples_at_target"] for r in results]
+    summary = {"primitive": args.primitive, "controller": args.controller, "seeds": args.seeds,
+               "iterations": args.iterations, "seeds_at_target": sum(f is not None for f in firsts),
+               "fewest_samples_at_target": min((f for f in firsts if f is not None), default=None),
+               "median_wall_s_per_1000_samples": float(np.median([r["wall_s_per_1000_samples"] for r in results]))}
+    print(json.dumps(summary))
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = f"{args.primitive}_{args.controller}"
+    (args.out / f"{stem}.json").write_text(json.dumps({"summary": summary, "runs": results}, indent=1) + "\n")
+    plot(results, args.primitive, args.out / f"{stem}.png")
+
+
+def plot(results: list[dict[str, Any]], primitive: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    for r in results:
+        s = [c["samples"] for c in r["curve"]]
+        if primitive == "forward":
+            ax[0].plot(s, [c["speed_m_s"] for c in r["curve"]], marker=".", label=f"seed {r['seed']}")
+            ax[1].plot(s, [min(c["lateral_drift_ratio"], 1.0) if math.isfinite(c["lateral_drift_ratio"]) else 1.0
+                           for c in r["curve"]], marker=".")
+        else:
+            ax[0].plot(s, [-c["heading_change_rad_per_cycle"] for c in r["curve"]], marker=".", label=f"seed {r['seed']}")
+            ax[1].plot(s, [c["displacement_m_per_cycle"] for c in r["curve"]], marker=".")
+    if primitive == "forward":
+        ax[0].set_ylabel("test speed (m/s), 1 s cycle")
+        ax[0].axhline(0.3, ls="--", c="grey")
+        ax[1].set_ylabel("lateral drift / distance (clipped at 1)")
+        ax[1].axhline(0.1, ls="--", c="grey")
+    else:
+        ax[0].set_ylabel("clockwise turn (rad/cycle), 1 s cycle")
+        ax[0].axhline(0.5, ls="--", c="grey")
+        ax[1].set_ylabel("body motion (m/cycle)")
+        ax[1].axhline(0.05, ls="--", c="grey")
+    for a in ax:
+        a.set_xlabel("samples")
+    ax[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
