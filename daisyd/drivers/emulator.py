@@ -11,7 +11,8 @@ mode, ``FF..FD`` leaves it, ``FF..FE`` sets its zero (refused in motor mode). In
 with ``kp = 0, kd > 0`` drives the joint as a velocity servo (target ``v``, force capped at the
 actuator's peak torque), any other command is the MIT torque law
 ``kp (p - q) + kd (v - qd) + t`` evaluated every physics step. In rest mode the joint is held
-(velocity 0 at peak torque): the emulated robot is taken to stand on braked joints while inactive.
+where it was (a stiff position hold at peak torque): the emulated robot is taken to stand on braked
+joints while inactive.
 A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latches a timeout
 (error code 1, joint held) until it is told to enter motor mode again: the motors' own watchdog.
 
@@ -64,6 +65,8 @@ FAULT_KINDS = ("drop", "late", "dead", "bus_off", "tracking_loss", "noise", "pos
 #: A partial batch of commands is stepped this many ticks after its first frame, if no exchange
 #: came to complete it (one that does comes with a second frame for a motor already commanded).
 BATCH_GAP_TICKS = 2.0
+#: Stiffness of a resting motor's brake: velocity (rad/s) per rad of position error.
+BRAKE_GAIN = 20.0
 #: Error code an emulated motor reports after its own command timeout.
 ERROR_TIMEOUT = 1
 
@@ -129,6 +132,7 @@ class _EmuMotor:
     model: MotorModel
     bus: str
     mode: str = "rest"  # rest | motor | timeout
+    hold: float = math.nan  # joint angle a resting motor holds (rad); NaN: where it is now
     command: MitCommand = MitCommand()
     last_frame: float = -math.inf
     zero_offset: float = 0.0  # motor-side position zero (rad, motor frame)
@@ -347,7 +351,7 @@ class EmulatedDaisy:
             if data == ENTER_MOTOR_MODE:
                 m.mode, m.command = "motor", MitCommand()
             elif data == EXIT_MOTOR_MODE:
-                m.mode, m.command = "rest", MitCommand()
+                m.mode, m.command, m.hold = "rest", MitCommand(), math.nan
             elif data == SET_ZERO_POSITION:
                 if m.mode == "rest":
                     q = self.world.joint_state()[0][m.index]
@@ -377,7 +381,10 @@ class EmulatedDaisy:
             if i in dead:
                 servo[i], torque[i] = False, 0.0
             elif m.mode != "motor":
-                continue  # held: zero velocity at peak torque
+                # Braked: a stiff position hold at peak torque (a bare zero-velocity servo creeps under load).
+                if math.isnan(m.hold):
+                    m.hold = float(q[i])
+                velocity[i] = float(np.clip(BRAKE_GAIN * (m.hold - q[i]), -robot.MAX_SPEED[i], robot.MAX_SPEED[i]))
             elif c.kp == 0.0 and c.kd > 0.0:
                 velocity[i] = sign * c.v
             else:
@@ -444,7 +451,7 @@ class EmulatedDaisy:
                     self._step()
                 for m in self.motors:
                     if m.mode == "motor" and now - m.last_frame > timeout:
-                        m.mode, m.command = "timeout", MitCommand()
+                        m.mode, m.command, m.hold = "timeout", MitCommand(), math.nan
                 for k, f in enumerate(self.faults):
                     if f.kind == "bus_off" and f.active(self.t) and k not in self._bus_off_sent:
                         self._bus_off_sent.add(k)

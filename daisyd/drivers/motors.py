@@ -39,6 +39,8 @@ from daisyd.drivers.safety import EventHub
 #: SocketCAN error-class bits (linux/can/error.h) as python-can reports them in an error frame's id.
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
+#: Shortest time between two ``reply_missed`` events (s).
+MISSED_EVENT_INTERVAL_S = 1.0
 #: Attempts at each enable step before a motor counts as not answering.
 ENABLE_TRIES = 2
 #: Consecutive failed sends after which a bus counts as off.
@@ -123,6 +125,8 @@ class MotorArray:
             n: {m.spec.motor_id: m for m in ms} for n, ms in self._by_bus.items()}
         self._send_failures = dict.fromkeys(self.bus_names, 0)
         self.off_buses: set[str] = set()
+        self._missed_reported_at = -np.inf
+        self._missed_unreported = 0
         for n in self.bus_names:
             self.stats.bus_errors[n] = 0
             self.stats.bus_off[n] = 0
@@ -263,6 +267,7 @@ class MotorArray:
                     continue
                 self._handle(bus, msg, waiting, new_faults)
         fresh = np.zeros(robot.N_JOINTS, bool)
+        streaks: list[_Motor] = []
         for bus, asked in fresh_before.items():
             for mid in asked - pending[bus]:
                 fresh[self._index[bus][mid].index] = True
@@ -271,14 +276,29 @@ class MotorArray:
                 self.stats.missed[m.index] += 1
                 m.consecutive_missed += 1
                 if m.consecutive_missed == 1 and not m.faulted:
-                    self.events.publish("reply_missed", f"no reply from {m.joint} within {timeout_s * 1e3:.1f} ms",
-                                        joint=m.joint, bus=bus)
+                    streaks.append(m)
                 if m.consecutive_missed >= self.config.watchdog.max_missed_replies and self._fault(
                         m, f"{m.consecutive_missed} replies missed in a row"):
                     new_faults.append(m.joint)
+        if streaks:
+            self._report_missed(streaks, timeout_s)
         self.stats.exchanges += 1
         return ArrayReading(time.monotonic(), self._q.copy(), self._qd.copy(), self._tau.copy(), fresh,
                             self._temp.copy(), self.faulted, tuple(new_faults), sent_qd)
+
+    def _report_missed(self, streaks: list[_Motor], timeout_s: float) -> None:
+        """One ``reply_missed`` event per exchange, at most one per second (the counters have it all)."""
+        now = time.monotonic()
+        self._missed_unreported += len(streaks)
+        if now - self._missed_reported_at < MISSED_EVENT_INTERVAL_S:
+            return
+        names = ", ".join(m.joint for m in streaks)
+        extra = self._missed_unreported - len(streaks)
+        more = f" (and {extra} more since the last report)" if extra else ""
+        self.events.publish("reply_missed", f"no reply within {timeout_s * 1e3:.1f} ms from {names}{more}",
+                            joint=streaks[0].joint if len(streaks) == 1 else "",
+                            bus=streaks[0].bus if len({m.bus for m in streaks}) == 1 else "")
+        self._missed_reported_at, self._missed_unreported = now, 0
 
     def command(self, qd: np.ndarray) -> ArrayReading:
         """One exchange commanding joint velocities ``qd`` (rad/s, (18,)). Faulted motors get zero.
