@@ -55,6 +55,7 @@ class ExperimentConfig:
     success_m: float = 0.5
     tolerance_m: float = 0.3
     horizon: int = defaults.PLANNER_HORIZON
+    orientation_weight: float = 0.0
     max_cycles: int = 120
     pets_budget: int = 600
     pets_trial_steps: int = 100
@@ -198,7 +199,7 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                     t0 = time.perf_counter()
                     r = run_goal_episode(library, models, TASKS[task], tracking_noise_m=cfg.tracking_noise_m,
                                          max_cycles=cfg.max_cycles, seed=seed, horizon=cfg.horizon,
-                                         tolerance_m=cfg.tolerance_m)
+                                         tolerance_m=cfg.tolerance_m, orientation_weight=cfg.orientation_weight)
                     episodes.append(Episode(method, task, seed,
                                             success_of(r.final_distance_m, r.waypoint_distances_m, cfg.success_m),
                                             r.final_distance_m, r.waypoint_distances_m, r.cycles, None,
