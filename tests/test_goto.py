@@ -134,10 +134,9 @@ def test_goto_prints_only_the_result_json(fitted_library: Path) -> None:
     assert math.dist(result["path"][-1], [-1.0, 1.5]) == pytest.approx(result["final_distance_m"], abs=1e-3)
 
 
-def test_goto_with_too_few_cycles_does_not_reach(fitted_library: Path) -> None:
-    out = _goto("3", "0", "--library", str(fitted_library), "--max-cycles", "2", "--json")
-    assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout)
+def test_goto_with_too_few_cycles_does_not_reach(fitted_library: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["goto", "3", "0", "--library", str(fitted_library), "--max-cycles", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
     assert result["reached"] is False and result["cycles"] == 2 and result["final_distance_m"] > 2.0
 
 
@@ -146,12 +145,11 @@ def test_goto_rejects_bad_input_with_exit_2(fitted_library: Path, tmp_path: Path
     lib = str(fitted_library)
     only_stand = tmp_path / "stand_only"
     PrimitiveLibrary({"stand": StandStill()}).save(only_stand)
-    # Two through a real process (exit status and clean stdout), the rest through the same entry point in-process.
-    for args, message in ((["nan", "1", "--library", lib], "finite"),
-                          (["1", "1", "--library", str(only_stand)], "no primitive that moves")):
-        out = _goto(*args, "--json")
-        assert out.returncode == 2 and message in out.stderr and out.stdout == "", (args, out.stderr)
+    # One through a real process (exit status and clean stdout), the rest through the same entry point in-process.
+    out = _goto("nan", "1", "--library", lib, "--json")
+    assert out.returncode == 2 and "finite" in out.stderr and out.stdout == "", out.stderr
     cases = [
+        (["1", "1", "--library", str(only_stand)], "no primitive that moves"),
         (["1", "1", "--waypoints", "1,2;oops", "--library", lib], "waypoint"),
         (["1", "1", "--controller", "lstm", "--library", lib], "invalid choice"),
         (["1", "1", "--controller", "nn", "--library", lib], "sinusoid"),
