@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
+import socket
 import sys
 from collections.abc import Iterator
 from types import FrameType
@@ -34,6 +35,30 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     parser.set_defaults(func=_main)
 
 
+#: Kernel send buffer of every connection (bytes). Fixed rather than auto-tuned (which grows to megabytes),
+#: so that a client that stops reading blocks its sender within seconds and is dropped (see
+#: daisyd.daemon.telemetry) instead of piling up frames in the kernel.
+SEND_BUFFER_BYTES = 64 * 1024
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """The listening socket; accepted connections inherit its send buffer size."""
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as e:
+        raise ValueError(f"cannot resolve host {host!r}: {e}") from None
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+    try:
+        sock.bind(address)
+    except OSError as e:
+        sock.close()
+        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
 def _main(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -43,6 +68,7 @@ def _main(args: argparse.Namespace) -> int:
 
     config = load_config(args.config, backend=args.backend, data_dir=args.data_dir, host=args.host, port=args.port,
                          rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz)
+    listener = bind_socket(config.host, config.port)
     daemon = Daemon(config)
     app = create_app(daemon)
     notifier = Notifier()
@@ -89,7 +115,7 @@ def _main(args: argparse.Namespace) -> int:
         watchdog = Watchdog(notifier, interval, healthy)
         watchdog.start()
     try:
-        server.run()
+        server.run(sockets=[listener])
     finally:
         if watchdog is not None:
             watchdog.stop()

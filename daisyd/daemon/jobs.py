@@ -17,6 +17,7 @@ Each job is a row of the ``runs`` table; its progress is written there as it goe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -33,7 +34,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from daisyd import defaults
-from daisyd.control import CycleRecord, CycleRequest
+from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, LoopRunner
 from daisyd.library import STAND, PrimitiveLibrary
@@ -60,8 +61,12 @@ class LibraryStore:
             return self._library
 
     def save(self, library: PrimitiveLibrary) -> int:
+        return self.write(lambda directory: library.save(directory))
+
+    def write(self, writer: Callable[[Path], int]) -> int:
+        """Run ``writer(directory)`` (which saves a new version and returns it) and reload."""
         with self._lock:
-            version = library.save(self.directory)
+            version = writer(self.directory)
             self._library = PrimitiveLibrary.load(self.directory)
             return version
 
@@ -461,3 +466,172 @@ class GoalJob(Job):
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, **self.plan()}
+
+
+# --------------------------------------------------------------------------------------------------
+# Training (daisyd.learning.train.TrainingSession on the daemon's loop)
+# --------------------------------------------------------------------------------------------------
+class TrainJob(Job):
+    """Train the move-forward or turn primitive on the daemon's own robot.
+
+    The loop's thread only hands out the session's cycles (``next_request``) and commits each sample
+    the tick it is taken (``on_tick``: one SQLite commit, no fsync). Everything else runs on the
+    worker: closing each cycle (``on_cycle``: transitions with every primitive's reward, fsync), the SAC
+    updates with the robot standing, the simulator's episode resets (between two ticks), and saving the
+    trained primitive as a new library version when the run ends. While the worker is inside the
+    session the scheduler does not touch it, so the loop never waits on the session's lock.
+
+    A resumed run reopens the run directory of the run it resumes: every sample stored there is kept.
+    Turn training learns from the daemon's earlier forward runs' data too (relabelled), as the paper does.
+    """
+
+    kind = "train"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None,
+                 run_dir: str | None = None):
+        from daisyd.learning.train import TrainingConfig
+
+        super().__init__(ctx, params, resumed_from)
+        self.session: Any = None
+        self.resume_dir = Path(run_dir) if run_dir else None
+        self.config: TrainingConfig | None = None if self.resume_dir else self._config(params)
+        self._busy = threading.Event()
+        self._cycles: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        self.latest: dict[str, Any] = {}
+        self.curve: list[list[float]] = []
+        self.version: int | None = None
+
+    def _config(self, params: dict[str, Any]) -> Any:
+        from daisyd.learning.rewards import RewardConfig
+        from daisyd.learning.train import TrainingConfig, default_sac_config
+
+        hw = self.ctx.backend_kind == "hardware"
+        overrides: dict[str, Any] = {}
+        weights = params.get("reward_weights")
+        name = "forward" if params["primitive"] == "forward" else "turn_right"
+        if weights:
+            overrides = {f"{name}.w1": weights["w1"], f"{name}.w2": weights["w2"], f"{name}.w3": weights["w3"][0]}
+        rewards = RewardConfig.from_presets("hw-forward" if hw else "sim-forward", "hw-turn" if hw else "sim-turn",
+                                            overrides)
+        sac = default_sac_config()
+        if params.get("kl_weight") is not None:
+            sac = dataclasses.replace(sac, kl_weight=float(params["kl_weight"]))
+        prior: tuple[str, ...] = ()
+        if params["primitive"] == "turn":
+            prior = tuple(r["run_dir"] for r in self.ctx.db.list_runs("train")
+                          if r["run_dir"] and r["params"].get("primitive") == "forward"
+                          and (Path(r["run_dir"]) / "samples.sqlite").exists())
+        return TrainingConfig(primitive=params["primitive"], controller=params["controller"],
+                              iterations=int(params["iterations"]), seed=int(params["seed"]), rewards=rewards,
+                              sac=sac, prior_runs=prior,
+                              cycles_per_iteration=int(params.get("cycles_per_iteration", 10)),
+                              updates_per_iteration=int(params.get("updates_per_iteration", 1000)),
+                              episode_cycles=int(params.get("episode_cycles", 5)))
+
+    def owns(self, record: CycleRecord) -> bool:
+        return False  # the session's cycles come through _on_cycle, never through the base class
+
+    # -- loop thread ---------------------------------------------------------------------------------
+    def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        if self.stop_event.is_set() or self.session is None or self._busy.is_set():
+            return None
+        request: CycleRequest | None = self.session.next_request()
+        if request is None:
+            # An update is due, an episode is over, or the run is finished: the worker sees to it.
+            self._busy.set()
+        return request
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.schedule(last)
+
+    def _on_tick(self, telemetry: Telemetry) -> None:
+        # While the worker is inside the session (closing a cycle, updating) no sample is pending, and
+        # the session's lock is the worker's: skip rather than wait for it. A sample taken on a cycle's
+        # last tick is in the cycle's record, which on_cycle stores.
+        session = self.session
+        if session is not None and not self._busy.is_set():
+            session.on_tick(telemetry)
+
+    def _on_cycle(self, record: CycleRecord) -> None:
+        if record.tag.startswith("train:"):
+            self._busy.set()
+            self._cycles.put(record)
+
+    def _on_progress(self, p: Any) -> None:
+        ret = float(p.ret)
+        self.latest = {"event": p.event, "samples": p.samples, "iteration": p.iteration, "iterations": p.iterations,
+                       "cycles_in_iteration": p.cycles_in_iteration,
+                       "last_return": round(ret, 5) if math.isfinite(ret) else None,
+                       "speed": round(float(p.speed), 4) if math.isfinite(p.speed) else None}
+        if p.event == "update" and math.isfinite(ret):
+            self.curve.append([int(p.samples), round(ret, 5)])
+
+    # -- worker thread -------------------------------------------------------------------------------
+    def work(self) -> None:
+        import torch
+
+        from daisyd.learning.train import TrainingSession
+
+        torch.set_num_threads(1)  # the simulator and the API share the machine's cores
+        run_dir = self.resume_dir or self.run_dir()
+        self.ctx.db.set_run_dir(self.run_id, str(run_dir))
+        session = TrainingSession(run_dir, self.config, on_progress=self._on_progress)
+        self.curve = [[int(r["samples"]), float(r["return"])] for r in session.store.iterations()
+                      if r.get("return") is not None and math.isfinite(float(r["return"]))]
+        self.latest.update({"samples": session.samples, "iteration": session.iteration,
+                            "iterations": session.config.iterations})
+        runner = self.ctx.runner
+        runner.add_listeners(tick=self._on_tick, cycle=self._on_cycle)
+        self.session = session
+        last_progress = 0.0
+        try:
+            while not self.stop_event.is_set():
+                self._drain(session)
+                if self._busy.is_set():
+                    if session.finished:
+                        break
+                    if session.update_due:
+                        session.update()  # seconds of SAC; the robot holds its joints meanwhile
+                        self.ctx.db.update_progress(self.run_id, self.progress())
+                    elif session.episode_over:
+                        reset = getattr(runner.backend, "reset", None)
+                        if callable(reset):
+                            runner.call_on_loop(reset).result(timeout=30.0)
+                        session.start_episode()
+                    self._busy.clear()
+                if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                    self.ctx.db.update_progress(self.run_id, self.progress())
+                    last_progress = time.monotonic()
+            session.stop()
+            # The cycle cut short by a stop reaches us after the stop: keep its samples too.
+            deadline = time.monotonic() + 2.0
+            while session.busy and time.monotonic() < deadline:
+                self._drain(session, timeout=0.05)
+        finally:
+            runner.remove_listeners(tick=self._on_tick, cycle=self._on_cycle)
+            self._drain(session, timeout=0.0)
+        if session.finished:
+            command = f"POST /api/train {json.dumps(self.params)} (daemon run {self.run_id})"
+            self.version = self.ctx.library.write(lambda d: int(session.export_library(d, command=command)))
+        else:
+            self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
+        session.close()
+
+    def _drain(self, session: Any, timeout: float = 0.05) -> None:
+        try:
+            record = self._cycles.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            session.on_cycle(record)
+            self.cycles_done += int(record.complete)
+            try:
+                record = self._cycles.get_nowait()
+            except queue.Empty:
+                break
+        if not session.update_due and not session.episode_over and not session.finished:
+            self._busy.clear()
+
+    def progress(self) -> dict[str, Any]:
+        return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
+                "curve": self.curve[-500:], "library_version": self.version}

@@ -173,6 +173,23 @@ class LoopRunner:
         with self._lock:
             return self.control.abort()
 
+    def add_listeners(self, tick: Callable[[Telemetry], None] | None = None,
+                      cycle: Callable[[CycleRecord], None] | None = None) -> None:
+        """Add loop listeners between two ticks (they run on the loop's thread and must be quick)."""
+        with self._lock:
+            if tick is not None:
+                self.control.tick_listeners.append(tick)
+            if cycle is not None:
+                self.control.cycle_listeners.append(cycle)
+
+    def remove_listeners(self, tick: Callable[[Telemetry], None] | None = None,
+                         cycle: Callable[[CycleRecord], None] | None = None) -> None:
+        with self._lock:
+            if tick is not None and tick in self.control.tick_listeners:
+                self.control.tick_listeners.remove(tick)
+            if cycle is not None and cycle in self.control.cycle_listeners:
+                self.control.cycle_listeners.remove(cycle)
+
     def call_on_loop(self, fn: Callable[[], T]) -> concurrent.futures.Future[T]:
         """Run ``fn`` on the loop's thread between two ticks (for work that touches the backend)."""
         future: concurrent.futures.Future[T] = concurrent.futures.Future()

@@ -66,7 +66,9 @@ class FitRequest(Strict):
 
 
 class RewardWeights(Strict):
-    """The paper's reward weights: w1 and w2 three each, w3 one (its Table I)."""
+    """Reward weights of the primitive being trained, in daisyd's body frame: ``w1`` (forward, lateral,
+    vertical), ``w2`` (roll, pitch, yaw), ``w3`` (joint speed, one value). Default: the paper's Table I
+    preset for the backend (sim or hardware)."""
 
     w1: list[FiniteFloat] = Field(min_length=3, max_length=3)
     w2: list[FiniteFloat] = Field(min_length=3, max_length=3)
@@ -81,7 +83,10 @@ class TrainRequest(Strict):
     iterations: int = Field(1, ge=1, le=500)
     seed: int = Field(0, ge=0)
     reward_weights: RewardWeights | None = None
-    kl_weight: FiniteFloat | None = Field(None, ge=0.0)
+    kl_weight: FiniteFloat | None = Field(None, ge=0.0, description="KL penalty to the previous policy (0 = off)")
+    cycles_per_iteration: int = Field(10, ge=1, le=100, description="the paper: 10 (1,000 samples)")
+    updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
+    episode_cycles: int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
 
 
 class SimResetRequest(Strict):

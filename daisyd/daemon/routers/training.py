@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 
 from daisyd.daemon.app import DaemonDep, TokenDep
-from daisyd.daemon.jobs import Job
+from daisyd.daemon.jobs import Job, TrainJob
 from daisyd.daemon.schemas import TrainRequest
 from daisyd.daemon.service import Daemon
 
@@ -17,11 +17,9 @@ router = APIRouter(prefix="/api", tags=["training"])
 def make_train_job(daemon: Daemon, params: dict[str, Any], resumed_from: int | None = None,
                    run_dir: str | None = None) -> Job:
     try:
-        from daisyd.daemon.jobs import TrainJob  # type: ignore[attr-defined]
-    except ImportError:
-        raise HTTPException(501, "training runs need daisyd.learning's training session, which this install "
-                                 "lacks") from None
-    job: Job = TrainJob(daemon.jobs.ctx, params, resumed_from=resumed_from, run_dir=run_dir)
+        job: Job = TrainJob(daemon.jobs.ctx, params, resumed_from=resumed_from, run_dir=run_dir)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
     return job
 
 
@@ -30,3 +28,14 @@ def make_train_job(daemon: Daemon, params: dict[str, Any], resumed_from: int | N
 def train(daemon: DaemonDep, body: TrainRequest) -> dict[str, Any]:
     job = make_train_job(daemon, body.model_dump())
     return daemon.jobs.start(job).summary()
+
+
+@router.get("/train", summary="The training run in progress (or the last one): progress and learning curve")
+def training(daemon: DaemonDep) -> dict[str, Any]:
+    job = daemon.jobs.active or daemon.jobs.last
+    if not isinstance(job, TrainJob):
+        runs = daemon.db.list_runs("train", limit=1)
+        if not runs:
+            raise HTTPException(404, "no training run yet")
+        return runs[0]
+    return {**job.summary(), "active": job is daemon.jobs.active}

@@ -1,0 +1,125 @@
+"""WebSocket telemetry from a real ``daisyd serve``: the token is checked at the handshake, frames come at
+30 Hz or more, and a client that never reads is dropped without slowing the loop or the other clients."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import os
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import websockets
+from test_daemon_support import Served, gait_library, wait_for
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    data = tmp_path_factory.mktemp("ws")
+    gait_library(data / "library", fit_cycles=0)
+    config = data / "daisyd.toml"
+    config.write_text("[daemon]\ntelemetry_hz = 30\nclient_queue = 8\ncamera_hz = 0\n")
+    with Served(data, config=config) as s:
+        yield s
+
+
+def ws_url(s: Served, token: str | None) -> str:
+    return f"ws://127.0.0.1:{s.port}/ws" + (f"?token={token}" if token is not None else "")
+
+
+def test_handshake_needs_the_token(served: Served) -> None:
+    async def attempt(url: str, headers: dict[str, str] | None = None) -> str:
+        try:
+            async with websockets.connect(url, additional_headers=headers, open_timeout=5) as ws:
+                return json.loads(await ws.recv())["type"]
+        except websockets.exceptions.InvalidStatus as e:
+            return f"refused {e.response.status_code}"
+
+    assert asyncio.run(attempt(ws_url(served, None))) == "refused 403"
+    assert asyncio.run(attempt(ws_url(served, "wrong"))) == "refused 403"
+    assert asyncio.run(attempt(ws_url(served, served.token))) == "hello"
+    assert asyncio.run(attempt(ws_url(served, None), {"Authorization": f"Bearer {served.token}"})) == "hello"
+
+
+async def receive_for(url: str, seconds: float) -> list[tuple[float, dict[str, object]]]:
+    frames = []
+    async with websockets.connect(url) as ws:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=2.0))
+            if msg["type"] == "telemetry":
+                frames.append((time.monotonic(), msg))
+    return frames
+
+
+def test_telemetry_rate_and_content(served: Served) -> None:
+    frames = asyncio.run(receive_for(ws_url(served, served.token), 2.0))
+    rate = (len(frames) - 1) / (frames[-1][0] - frames[0][0])
+    assert rate >= 29.0, rate
+    f = frames[-1][1]
+    assert len(f["q"]) == 18 and len(f["qd"]) == 18 and set(f["pose"]) == {"x", "y", "z", "roll", "pitch", "yaw"}  # type: ignore[arg-type]
+    assert f["loop"]["healthy"] and f["loop"]["rate_hz"] == 240.0  # type: ignore[index]
+    assert "job" in f and "plan" in f and "primitive" in f and "estop" in f
+
+
+def stuck_client(port: int, token: str) -> socket.socket:
+    """A WebSocket client that completes the handshake and then never reads (tiny receive buffer)."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    return s
+
+
+def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> None:
+    before = served.call("GET", "/api/status")["clients"]["dropped_clients"]
+    stuck = stuck_client(served.port, served.token)
+    try:
+        async def watch() -> list[tuple[float, dict[str, object]]]:
+            frames: list[tuple[float, dict[str, object]]] = []
+            async with websockets.connect(ws_url(served, served.token)) as ws:
+                end = time.monotonic() + 40.0
+                while time.monotonic() < end:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=2.0))
+                    if msg["type"] != "telemetry":
+                        continue
+                    frames.append((time.monotonic(), msg))
+                    if msg["clients"]["dropped_clients"] > before and len(frames) > 60:  # type: ignore[index]
+                        break
+            return frames
+
+        frames = asyncio.run(watch())
+    finally:
+        stuck.close()
+    assert frames[-1][1]["clients"]["dropped_clients"] == before + 1  # type: ignore[index]
+    times = [t for t, _ in frames]
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+    rate = (len(times) - 1) / (times[-1] - times[0])
+    # The reader kept its 30 Hz while the stuck client filled its queue, and the loop kept its period.
+    assert rate >= 28.0 and max(gaps) < 0.25, (rate, max(gaps))
+    loop = frames[-1][1]["loop"]
+    assert loop["healthy"] and loop["mean_period_ms"] == pytest.approx(1000 / 240, rel=0.02)  # type: ignore[index]
+
+
+def test_events_are_streamed(served: Served, tmp_path: Path) -> None:
+    async def run() -> list[str]:
+        kinds = []
+        async with websockets.connect(ws_url(served, served.token)) as ws:
+            served.call("POST", "/api/estop")
+            served.call("POST", "/api/estop/reset")
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and "estop_reset" not in kinds:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=2.0))
+                if msg["type"] == "event":
+                    kinds.append(msg["kind"])
+        return kinds
+
+    kinds = asyncio.run(run())
+    assert "estop" in kinds and "estop_reset" in kinds
+    assert wait_for(lambda: not served.call("GET", "/api/status")["estop"], timeout=2.0)
