@@ -261,6 +261,8 @@ def fit_in_sim(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, frict
         loop = ControlLoop(backend, scheduler=fitter)
         backend.enable()
         while not fitter.done:
+            if not backend.enabled:  # a backend that trips stops being asked for cycles: do not wait for ever
+                raise RuntimeError("the backend disabled itself while fitting coarse models")
             loop.tick()
         backend.disable()
         return fitter.result({"backend": "pybullet", "friction": friction, "tracking_noise_m": tracking_noise_m})

@@ -140,6 +140,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
         loop.tick_listeners.append(tick_end)
         backend.enable()
         while not runner.done:
+            if not backend.enabled:
+                raise RuntimeError("the backend disabled itself during the goal episode")
             loop.tick()
         backend.disable()
         status = runner.status()
