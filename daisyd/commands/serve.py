@@ -63,12 +63,16 @@ def _main(args: argparse.Namespace) -> int:
     import uvicorn
 
     from daisyd.daemon.app import create_app
+    from daisyd.daemon.loop import API_PRIORITY_BELOW, set_thread_scheduling
     from daisyd.daemon.notify import Notifier, Watchdog, watchdog_interval_s
     from daisyd.daemon.service import Daemon
 
     config = load_config(args.config, backend=args.backend, data_dir=args.data_dir, host=args.host, port=args.port,
                          rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz)
     listener = bind_socket(config.host, config.port)
+    if config.realtime_priority > 0:
+        # Before any thread starts, so that they all inherit it (see daisyd.daemon.loop).
+        set_thread_scheduling(max(1, config.realtime_priority - API_PRIORITY_BELOW))
     daemon = Daemon(config)
     app = create_app(daemon)
     notifier = Notifier()

@@ -24,6 +24,11 @@ WIDTH, HEIGHT = 320, 240
 
 
 def _render_main(conn: Connection, width: int, height: int) -> None:
+    import os
+
+    # The renderer is no real-time work, whatever the daemon's scheduling it was started under.
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     import pybullet_data
     from PIL import Image
 

@@ -36,7 +36,7 @@ import numpy as np
 from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.daemon import db as dbm
-from daisyd.daemon.loop import Conflict, LoopRunner
+from daisyd.daemon.loop import Conflict, LoopRunner, set_thread_scheduling
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.primitives import StandStill
 from daisyd.types import Pose, RobotState, body_frame_delta
@@ -191,6 +191,8 @@ class JobManager:
         return job
 
     def _work(self, job: Job) -> None:
+        # Heavy work (SAC updates, fits, disk) at normal priority: never ahead of the API or the loop.
+        set_thread_scheduling(0)
         try:
             job.state = "running"
             job.work()

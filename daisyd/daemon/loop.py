@@ -11,6 +11,10 @@ thread gets the GIL back within half a millisecond of its deadline, whatever the
 and the loop's thread asks for ``SCHED_FIFO`` real-time scheduling (``realtime_priority``; needs root,
 CAP_SYS_NICE or an RTPRIO limit, as the systemd unit grants): on a loaded machine it is what keeps the
 period error under a millisecond. Without the permission the loop runs at normal priority and says so.
+Real-time priority for the loop's thread alone is not enough: a thread holding the GIL and preempted by
+another process would hold the loop up all the same. So ``daisyd serve`` puts the API's threads under
+``SCHED_FIFO`` too, a few levels lower (:data:`API_PRIORITY_BELOW`), and the heavy job workers (SAC
+updates, fits) drop back to normal scheduling (:func:`set_thread_scheduling`).
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import numpy as np
+
 from daisyd.backend import Backend
 from daisyd.clock import Pacer
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Scheduler, Telemetry
@@ -39,8 +45,29 @@ T = TypeVar("T")
 SWITCH_INTERVAL_S = 0.0005
 #: Statistics are recomputed every this many seconds, on the loop thread (cheap, keeps them consistent).
 STATS_EVERY_S = 0.25
+#: The API's threads run this many real-time priority levels below the loop's thread.
+API_PRIORITY_BELOW = 5
+#: Lifetime histogram of period errors: bin width (ms) and number of bins (the last one holds the rest).
+HIST_BIN_MS = 0.05
+HIST_BINS = 1000
 #: The loop counts as stalled when no tick completed for this long (s), or 20 periods if longer.
 STALL_S = 0.1
+
+
+def set_thread_scheduling(priority: int) -> str:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1-99), or back to normal scheduling (0).
+
+    Threads a thread starts inherit its policy. Returns a description; raises nothing (without the
+    permission the thread stays as it was and the description says why).
+    """
+    try:
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            return f"fifo {priority}"
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return "normal"
+    except (PermissionError, OSError, AttributeError) as e:
+        return f"unchanged (scheduling refused: {e})"
 
 
 class Conflict(RuntimeError):
@@ -92,6 +119,8 @@ class LoopRunner:
         self._thread: threading.Thread | None = None
         self._last_tick = 0.0
         self._stats_every = max(1, int(round(STATS_EVERY_S * rate_hz)))
+        #: Counts of |period - 1/rate| since the start, in HIST_BIN_MS bins (the last bin: that or more).
+        self.error_histogram = np.zeros(HIST_BINS + 1, dtype=np.int64)
         self.control.tick_listeners.append(self._on_tick)
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -256,21 +285,19 @@ class LoopRunner:
         if self.realtime_priority <= 0:
             self.scheduling = "normal (real-time priority off)"
             return
-        try:
-            # pid 0: the calling thread only; the API and worker threads keep normal priority.
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-            self.scheduling = f"fifo {self.realtime_priority}"
-        except (PermissionError, OSError, AttributeError) as e:
-            self.scheduling = f"normal (SCHED_FIFO refused: {e})"
-            if self.events is not None:
-                self.events.post("loop_priority", f"control loop at normal priority: {self.scheduling}",
-                                 level="warning")
+        # pid 0 is the calling thread only: the loop's.
+        self.scheduling = set_thread_scheduling(self.realtime_priority)
+        if not self.scheduling.startswith("fifo") and self.events is not None:
+            self.events.post("loop_priority", f"control loop at normal priority: {self.scheduling}", level="warning")
 
     def _run(self) -> None:
         self._raise_priority()
         n = 0
         while not self._stop.is_set():
             self.pacer.wait()
+            if self.pacer.periods:
+                err_ms = abs(self.pacer.periods[-1] - self.pacer.period) * 1e3
+                self.error_histogram[min(int(err_ms / HIST_BIN_MS), HIST_BINS)] += 1
             with self._lock:
                 self._run_calls()
                 try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
@@ -23,3 +24,13 @@ def health(daemon: DaemonDep) -> JSONResponse:
 @router.get("/status", summary="Everything at a glance: loop, robot, active run, plan, clients")
 def status(daemon: DaemonDep) -> dict[str, Any]:
     return daemon.status()
+
+
+@router.get("/loop", summary="Period-error histogram of the control loop since the daemon started")
+def loop_histogram(daemon: DaemonDep) -> dict[str, Any]:
+    from daisyd.daemon.loop import HIST_BIN_MS
+
+    counts = daemon.runner.error_histogram.copy()
+    used = int(np.flatnonzero(counts).max()) + 1 if counts.any() else 0
+    return {"bin_ms": HIST_BIN_MS, "counts": counts[:used].tolist(), "last_bin_is_overflow": used == counts.size,
+            "ticks": daemon.runner.control.ticks, "rate_hz": daemon.runner.rate_hz, **daemon.loop_status()}

@@ -1,0 +1,233 @@
+"""``daisyd bench ws``: the daemon's control loop under WebSocket and REST load.
+
+Starts a real ``daisyd serve`` (simulated Daisy, 200 Hz loop by default, walking a forward primitive the
+whole time), connects ``--clients`` WebSocket clients of which one completes the handshake and then never
+reads, and polls the REST API (``/api/status`` and ``/api/state``) meanwhile. Prints the loop's period
+error over the run (from the daemon's lifetime histogram, the run's ticks only), each reader's frame rate,
+latency (server timestamp to receipt) and longest gap, the REST latencies, and when the stuck client was
+dropped. The target: p99 period error < 1 ms and no reader slowed by the stuck one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _http(url: str, method: str = "GET", body: Any = None, token: str = "") -> Any:
+    data = json.dumps(body).encode() if body is not None else None
+    req = urllib.request.Request(url, data=data, method=method)
+    if data is not None:
+        req.add_header("Content-Type", "application/json")
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def _walking_library(directory: Path) -> str:
+    """The library to walk with: the shipped one if there is one, else the hand-written tripod gait."""
+    from daisyd.daemon.service import DEFAULT_LIBRARY
+    from daisyd.library import FORWARD, STAND, PrimitiveLibrary, list_versions
+    from daisyd.primitives import StandStill
+
+    if list_versions(DEFAULT_LIBRARY):
+        shutil.copytree(DEFAULT_LIBRARY, directory)
+        return "shipped default library"
+    from daisyd.gaits import tripod_forward
+
+    # Load only: the hand-written gait stands in for a learned one to make the robot walk in the benchmark.
+    PrimitiveLibrary({FORWARD: tripod_forward(), STAND: StandStill()},
+                     provenance={"note": "benchmark load: hand-written tripod gait"}).save(directory)
+    return "hand-written tripod gait (no library shipped)"
+
+
+def _percentile_of_histogram(counts: np.ndarray, bin_ms: float, q: float) -> float:
+    total = counts.sum()
+    if total == 0:
+        return 0.0
+    idx = int(np.searchsorted(np.cumsum(counts), q / 100.0 * total))
+    return (idx + 1) * bin_ms  # upper edge of the bin: never flatters the figure
+
+
+def _stuck_client(port: int, token: str) -> socket.socket:
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    return s
+
+
+async def _reader(url: str, seconds: float) -> dict[str, float]:
+    import websockets
+
+    arrivals: list[float] = []
+    latencies: list[float] = []
+    async with websockets.connect(url, max_size=2**22) as ws:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5.0))
+            if msg.get("type") != "telemetry":
+                continue
+            arrivals.append(time.monotonic())
+            latencies.append((time.time() - float(msg["ts"])) * 1e3)
+    t = np.asarray(arrivals)
+    gaps = np.diff(t) * 1e3 if t.size > 1 else np.zeros(1)
+    lat = np.asarray(latencies)
+    return {"frames": float(t.size), "rate_hz": float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 else 0.0,
+            "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
+            "max_gap_ms": float(gaps.max())}
+
+
+async def _poller(base: str, seconds: float, hz: float) -> dict[str, float]:
+    times: list[float] = []
+    end = time.monotonic() + seconds
+    paths = ("/api/status", "/api/state")
+    i = 0
+    while time.monotonic() < end:
+        t0 = time.perf_counter()
+        await asyncio.to_thread(_http, base + paths[i % 2])
+        times.append((time.perf_counter() - t0) * 1e3)
+        i += 1
+        await asyncio.sleep(max(0.0, 1.0 / hz - (time.perf_counter() - t0)))
+    a = np.asarray(times)
+    return {"requests": float(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))}
+
+
+async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
+    start = time.monotonic()
+    while time.monotonic() - start < seconds:
+        status = await asyncio.to_thread(_http, base + "/api/status")
+        if status["clients"]["dropped_clients"] > before:
+            return time.monotonic() - start
+        await asyncio.sleep(0.25)
+    return None
+
+
+def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
+        camera_hz: float = 5.0) -> dict[str, Any]:
+    if clients < 2:
+        raise ValueError("need at least 2 clients (one of them never reads)")
+    if not np.isfinite(seconds) or seconds <= 0:
+        raise ValueError("seconds must be > 0")
+    tmp = Path(tempfile.mkdtemp(prefix="daisyd-bench-ws-"))
+    library_note = _walking_library(tmp / "library")
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    cmd = [sys.executable, "-m", "daisyd", "serve", "--data-dir", str(tmp), "--port", str(port),
+           "--rate", str(rate_hz), "--camera-hz", str(camera_hz)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                if _http(base + "/api/health")["healthy"]:
+                    break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"daisyd serve did not start: {proc.stderr.read() if proc.stderr else ''}")
+            time.sleep(0.2)
+        token = (tmp / "token").read_text().strip()
+        _http(base + "/api/enable", "POST", token=token)
+        _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
+        time.sleep(2.0)  # past the first cycle's start
+        before = _http(base + "/api/loop")
+        stuck = _stuck_client(port, token)
+        url = f"ws://127.0.0.1:{port}/ws?token={token}"
+
+        async def everything() -> tuple[list[dict[str, float]], dict[str, float], float | None]:
+            readers = [asyncio.create_task(_reader(url, seconds)) for _ in range(clients - 1)]
+            poll = asyncio.create_task(_poller(base, seconds, poll_hz))
+            dropped_before = int(_http(base + "/api/status")["clients"]["dropped_clients"])
+            drop = asyncio.create_task(_dropped_at(base, dropped_before, seconds))
+            return list(await asyncio.gather(*readers)), await poll, await drop
+
+        readers, rest, dropped_after = asyncio.run(everything())
+        after = _http(base + "/api/loop")
+        stuck.close()
+        status = _http(base + "/api/status")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        shutil.rmtree(tmp, ignore_errors=True)
+    n = max(len(before["counts"]), len(after["counts"]))
+    hist = np.zeros(n, dtype=np.int64)
+    hist[:len(after["counts"])] += np.asarray(after["counts"], dtype=np.int64)
+    hist[:len(before["counts"])] -= np.asarray(before["counts"], dtype=np.int64)
+    bin_ms = float(after["bin_ms"])
+    return {
+        "rate_hz": rate_hz, "seconds": seconds, "clients": clients, "library": library_note,
+        "loop_ticks": int(hist.sum()),
+        "loop_p50_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 50), 3),
+        "loop_p99_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 99), 3),
+        "loop_max_period_error_ms": round((int(np.flatnonzero(hist).max()) + 1) * bin_ms, 3) if hist.any() else 0.0,
+        "loop_ticks_over_1ms": int(hist[int(round(1.0 / bin_ms)):].sum()),
+        "loop_scheduling": after.get("scheduling"),
+        "readers_min_rate_hz": round(min(r["rate_hz"] for r in readers), 2),
+        "readers_max_latency_p99_ms": round(max(r["latency_p99_ms"] for r in readers), 2),
+        "readers_median_latency_p50_ms": round(float(np.median([r["latency_p50_ms"] for r in readers])), 2),
+        "readers_max_gap_ms": round(max(r["max_gap_ms"] for r in readers), 1),
+        "stuck_client_dropped_after_s": round(dropped_after, 2) if dropped_after is not None else None,
+        "dropped_clients": status["clients"]["dropped_clients"],
+        "rest_requests": int(rest["requests"]), "rest_p50_ms": round(rest["p50_ms"], 2),
+        "rest_p99_ms": round(rest["p99_ms"], 2),
+        "robot_cycles_played": (status.get("job") or {}).get("progress", {}).get("cycles"),
+        "robot_displacement": (status.get("job") or {}).get("progress", {}).get("displacement"),
+    }
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    parser = sub.add_parser("ws", help="control loop period error under WebSocket and REST load")
+    parser.add_argument("--seconds", type=float, default=30.0, help="measured duration (default 30)")
+    parser.add_argument("--clients", type=int, default=20, help="WebSocket clients, one never reads (default 20)")
+    parser.add_argument("--rate", type=float, default=200.0, help="control loop rate (Hz, default 200)")
+    parser.add_argument("--poll-hz", type=float, default=20.0, help="REST requests per second (default 20)")
+    parser.add_argument("--camera-hz", type=float, default=5.0, help="camera view rate (default 5, 0 = off)")
+    parser.add_argument("--json", action="store_true", help="print only the JSON figures")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz)
+    if args.json:
+        print(json.dumps(figures))
+        return 0
+    f = figures
+    print(f"daisyd serve, {f['rate_hz']:g} Hz loop ({f['loop_scheduling']}), robot walking; {f['clients']} WebSocket "
+          f"clients (1 never reads), REST polling; {f['seconds']:g} s, {f['loop_ticks']} ticks")
+    print(f"  loop period error: p50 {f['loop_p50_period_error_ms']} ms, p99 {f['loop_p99_period_error_ms']} ms, "
+          f"max {f['loop_max_period_error_ms']} ms, {f['loop_ticks_over_1ms']} ticks over 1 ms "
+          f"(target p99 < 1 ms: {'met' if f['loop_p99_period_error_ms'] < 1.0 else 'NOT met'})")
+    print(f"  readers: min rate {f['readers_min_rate_hz']} Hz, latency p50 {f['readers_median_latency_p50_ms']} ms, "
+          f"worst p99 {f['readers_max_latency_p99_ms']} ms, longest gap {f['readers_max_gap_ms']} ms")
+    print(f"  stuck client dropped after {f['stuck_client_dropped_after_s']} s (dropped clients: "
+          f"{f['dropped_clients']})")
+    print(f"  REST: {f['rest_requests']} requests, p50 {f['rest_p50_ms']} ms, p99 {f['rest_p99_ms']} ms")
+    return 0
