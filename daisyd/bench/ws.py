@@ -203,7 +203,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     }
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     parser = sub.add_parser("ws", help="control loop period error under WebSocket and REST load")
     parser.add_argument("--seconds", type=float, default=30.0, help="measured duration (default 30)")
     parser.add_argument("--clients", type=int, default=20, help="WebSocket clients, one never reads (default 20)")
