@@ -33,7 +33,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from daisyd.backend import Backend
+from daisyd.backend import Backend, BackendInactive
 from daisyd.clock import Pacer
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Scheduler, Telemetry
 from daisyd.daemon.db import EventLog
@@ -302,6 +302,11 @@ class LoopRunner:
                 self._run_calls()
                 try:
                     self.control.tick()
+                except BackendInactive:
+                    # An e-stop latched by another thread between this tick's enabled check and its write
+                    # is no fault: the motors are being stopped as asked.
+                    if not self.estopped:
+                        self._fail(sys.exc_info()[1])  # type: ignore[arg-type]
                 except Exception as e:  # noqa: BLE001 - any failure stops the motors, the loop carries on
                     self._fail(e)
                 else:
