@@ -128,7 +128,7 @@ async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
 
 
 def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
-        camera_hz: float = 5.0) -> dict[str, Any]:
+        camera_hz: float = 5.0, realtime_priority: int = 10) -> dict[str, Any]:
     if clients < 2:
         raise ValueError("need at least 2 clients (one of them never reads)")
     if not np.isfinite(seconds) or seconds <= 0:
@@ -138,7 +138,8 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     port = _free_port()
     base = f"http://127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "daisyd", "serve", "--data-dir", str(tmp), "--port", str(port),
-           "--rate", str(rate_hz), "--camera-hz", str(camera_hz)]
+           "--rate", str(rate_hz), "--camera-hz", str(camera_hz), "--config", str(tmp / "daisyd.toml")]
+    (tmp / "daisyd.toml").write_text(f"[daemon]\nrealtime_priority = {int(realtime_priority)}\n")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60.0
@@ -210,12 +211,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     parser.add_argument("--rate", type=float, default=200.0, help="control loop rate (Hz, default 200)")
     parser.add_argument("--poll-hz", type=float, default=20.0, help="REST requests per second (default 20)")
     parser.add_argument("--camera-hz", type=float, default=5.0, help="camera view rate (default 5, 0 = off)")
+    parser.add_argument("--realtime-priority", type=int, default=10,
+                        help="the daemon's realtime_priority (default 10; 0 = normal scheduling)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz)
+    figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz, args.realtime_priority)
     if args.json:
         print(json.dumps(figures))
         return 0
