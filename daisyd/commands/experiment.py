@@ -39,14 +39,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pets-trial-steps", type=positive_int, default=100, help="steps per PETS trial (default 100)")
     p.add_argument("--pets-random-steps", type=positive_int, default=50,
                    help="random-action steps before the first PETS trial (default 50)")
-    p.add_argument("--pets-max-steps", type=positive_int, default=300, help="PETS step cap per task (default 300)")
-    p.add_argument("--pets-stall-steps", type=positive_int, default=50,
-                   help="end a PETS task after this many steps without 0.25 m of progress (default 50)")
+    p.add_argument("--pets-max-steps", type=positive_int, default=150, help="PETS step cap per task (default 150)")
+    p.add_argument("--pets-stall-steps", type=positive_int, default=40,
+                   help="end a PETS task after this many steps without 0.25 m of progress (default 40)")
     p.add_argument("--pets-population", type=positive_int, default=50, help="CEM population (default 50)")
     p.add_argument("--pets-horizon", type=positive_int, default=5, help="CEM horizon in steps (default 5)")
     p.add_argument("--pets-train-steps", type=positive_int, default=300,
                    help="ensemble gradient steps per (re)training (default 300)")
     p.add_argument("--sac-runs", nargs="+", help="SAC run directories for pets_sac (default: LIBRARY/runs/*)")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the other methods of an earlier results.json in --out (same seeds, tasks, noise)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_main)
 
@@ -85,12 +87,12 @@ def _main(args: argparse.Namespace) -> int:
         bar.update(1)
 
     try:
-        results = run_paper(cfg, Path(args.out), libraries, sac_runs=sac_runs, pets_config=pets,
+        results = run_paper(cfg, Path(args.out), libraries, sac_runs=sac_runs, pets_config=pets, merge=args.merge,
                             progress=step, total=total)
     finally:
         bar.close()
     if args.json:
-        print(json.dumps({"summary": results["summary"], "wall_s": results["wall_s"]}))
+        print(json.dumps({"summary": results["summary"], "wall_s": results["runs"][-1]["wall_s"]}))
     else:
         print((Path(args.out) / "results.md").read_text())
     return 0

@@ -60,8 +60,8 @@ class ExperimentConfig:
     pets_budget: int = 600
     pets_trial_steps: int = 100
     pets_random_steps: int = 50
-    pets_max_steps: int = 300
-    pets_stall_steps: int = 50
+    pets_max_steps: int = 150
+    pets_stall_steps: int = 40
     pets_sac_stride: int = 10
     coarse_cycles: int = 50
 
@@ -153,9 +153,12 @@ def _models_for(library: PrimitiveLibrary, cfg: ExperimentConfig, seed: int) -> 
 
 
 def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None], *,
-              sac_runs: Sequence[Path] = (), pets_config: Any = None,
+              sac_runs: Sequence[Path] = (), pets_config: Any = None, merge: bool = False,
               progress: Callable[[str], None] | None = None, total: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Run every method on every task and seed; write results.json, results.md and plots under ``out``."""
+    """Run every method on every task and seed; write results.json, results.md and plots under ``out``.
+
+    With ``merge``, the methods of an earlier ``results.json`` in ``out`` that this run does not run are
+    kept beside the new ones (the seeds, tasks and tracker noise must be the same)."""
     import torch
 
     from daisyd.planner.pets import (
@@ -168,6 +171,8 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
 
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
+    if merge:
+        _earlier_results(out, cfg)  # fail now, not after hours, if the earlier results do not fit
     pcfg: PETSConfig = pets_config or PETSConfig()
     step_s = pcfg.action_repeat / defaults.SIM_RATE_HZ
     episodes: list[Episode] = []
@@ -244,17 +249,42 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                                            f"{len(sac_runs)} SAC runs, states {cfg.pets_sac_stride} samples apart",
                                            {"runs": [str(r) for r in sac_runs]})
 
+    run = {"methods": list(cfg.methods), "config": asdict(cfg), "pets_config": asdict(pcfg),
+           "wall_s": round(time.perf_counter() - t_start, 1)}
+    runs = [run]
+    # Read the earlier results only now, so that runs of other methods that finished meanwhile are kept.
+    earlier = _earlier_results(out, cfg) if merge else None
+    if earlier is not None:
+        kept = [m for m in earlier["methods"] if m not in cfg.methods]
+        episodes = [Episode(**e) for e in earlier["episodes"] if e["method"] in kept] + episodes
+        infos = {**{m: MethodInfo(**earlier["methods"][m]) for m in kept}, **infos}
+        runs = [r for r in earlier.get("runs", []) if set(r["methods"]) & set(kept)] + runs
+        cfg = replace(cfg, methods=tuple(m for m in METHODS if m in infos))
     results = {
-        "config": asdict(cfg), "pets_config": asdict(pcfg), "pets_step_s": step_s,
+        "config": asdict(cfg), "pets_step_s": step_s, "runs": runs,
         "methods": {m: asdict(i) for m, i in infos.items()},
         "summary": summarise(episodes, cfg),
         "episodes": [asdict(e) for e in episodes],
-        "wall_s": round(time.perf_counter() - t_start, 1),
     }
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "results.md").write_text(markdown_table(results))
     plot_trajectories(episodes, cfg, out)
     return results
+
+
+def _earlier_results(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
+    path = out / "results.json"
+    if not path.exists():
+        return None
+    earlier: dict[str, Any] = json.loads(path.read_text())
+    old = earlier["config"]
+    def norm(v: Any) -> Any:
+        return list(v) if isinstance(v, list | tuple) else v
+
+    for key in ("seeds", "tasks", "tracking_noise_m", "success_m"):
+        if norm(old[key]) != norm(getattr(cfg, key)):
+            raise ValueError(f"cannot merge into {path}: its {key} differs from this run's")
+    return earlier
 
 
 def summarise(episodes: Sequence[Episode], cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
@@ -281,7 +311,7 @@ def markdown_table(results: dict[str, Any]) -> str:
     cfg = results["config"]
     lines = [
         "# Goal experiments (simulation)", "",
-        f"Seeds {cfg['seeds']}, tracker noise {cfg['tracking_noise_m']} m / rad (std), success = true final "
+        f"Seeds {', '.join(map(str, cfg['seeds']))}, tracker noise {cfg['tracking_noise_m']} m / rad (std), success = true final "
         f"distance <= {cfg['success_m']} m (square: and every corner passed that close). PETS step = "
         f"{results['pets_step_s']:.2f} s.", "",
         "| method | task | success | final distance (m) | cycles / PETS steps | robot time (s) | training samples |",
@@ -300,6 +330,20 @@ def markdown_table(results: dict[str, Any]) -> str:
     for method, info in results["methods"].items():
         state = "" if info["available"] else " (not run)"
         lines.append(f"- **{method}**{state}: {info['source']}.")
+    lines += ["", "## Runs", ""]
+    for run in results["runs"]:
+        c, p = run["config"], run["pets_config"]
+        line = f"- {', '.join(run['methods'])}: {run['wall_s']:.0f} s wall; hierarchy H={c['horizon']}, " \
+               f"orientation weight {c['orientation_weight']}, tolerance {c['tolerance_m']} m, " \
+               f"cap {c['max_cycles']} cycles"
+        if any(m.startswith("pets") for m in run["methods"]):
+            line += (f"; PETS ensemble {p['ensemble_size']} x {p['layers']}x{p['hidden']}, {p['particles']} particles "
+                     f"(TS-inf), CEM population {p['population']}, {p['elites']} elites, {p['cem_iterations']} "
+                     f"iterations, horizon {p['horizon']} steps, {p['train_steps']} gradient steps per training, "
+                     f"own-loop budget {c['pets_budget']} steps ({c['pets_random_steps']} random, trials of "
+                     f"{c['pets_trial_steps']}), cap {c['pets_max_steps']} steps, stall after "
+                     f"{c['pets_stall_steps']} steps without 0.25 m of progress")
+        lines.append(line)
     lines.append("")
     return "\n".join(lines)
 
