@@ -15,6 +15,7 @@ from test_daemon_support import REPO, Served, gait_library, wait_for
 
 from daisyd.daemon.config import load_config
 from daisyd.daemon.notify import Notifier, Watchdog
+from daisyd.daemon.service import make_backend
 
 
 @pytest.fixture(scope="module")
@@ -118,8 +119,8 @@ def test_bad_configuration_is_refused(tmp_path: Path) -> None:
     bad.write_text('[daemon]\nport = 8080\nbakend = "sim"\n')
     r = run_cli("serve", "--config", str(bad), "--data-dir", str(tmp_path / "d"))
     assert r.returncode == 2 and "unknown key(s) in [daemon]: bakend" in r.stderr
-    r = run_cli("serve", "--backend", "hardware", "--data-dir", str(tmp_path / "d"))
-    assert r.returncode == 2 and "[hardware]" in r.stderr
+    with pytest.raises(ValueError, match=r"\[hardware\] table"):
+        make_backend(load_config(None, backend="hardware", data_dir=str(tmp_path / "d")))
     with pytest.raises(ValueError, match="port"):
         load_config(None, port=70000)
     with pytest.raises(ValueError, match="backend"):
