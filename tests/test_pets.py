@@ -13,6 +13,7 @@ import torch
 from test_coarse import gait_library
 
 from daisyd import robot
+from daisyd.cli import main
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.storage import SampleStore
 from daisyd.planner.pets import (
@@ -130,26 +131,26 @@ def test_own_loop_collects_its_budget_in_the_simulator() -> None:
     assert model.trained_on == 12
 
 
-def test_experiment_command_writes_results_table_and_plots(tmp_path: Path) -> None:
+def test_experiment_command_writes_results_table_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     lib = tmp_path / "lib"
     gait_library().save(lib)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "daisyd", "experiment", "paper", "--library", str(lib), "--out", str(out),
-           "--seeds", "1", "--tasks", "goal_5_0", "--methods", "hierarchy_sinusoid,pets,pets_sac",
+           "--seeds", "1", "--tasks", "goal_5_0", "--methods", "hierarchy_sinusoid,pets,pets_sac", "--max-cycles", "3",
            "--pets-budget", "8", "--pets-random-steps", "4", "--pets-trial-steps", "4", "--pets-max-steps", "3",
            "--pets-population", "8", "--pets-horizon", "2", "--pets-train-steps", "10", "--json"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)["summary"]
-    assert summary["hierarchy_sinusoid"]["goal_5_0"]["successes"] == 1
+    hierarchy = summary["hierarchy_sinusoid"]["goal_5_0"]
+    assert hierarchy["cycles_mean"] == 3.0 and hierarchy["successes"] == 0  # walking to goals: test_goto.py
     assert summary["pets"]["goal_5_0"]["steps_mean"] == 3.0
     assert "pets_sac" not in summary  # no SAC data beside this library: reported as not run
     results = json.loads((out / "results.json").read_text())
     assert results["methods"]["pets_sac"]["available"] is False
     assert results["methods"]["pets"]["samples"] == 8
-    assert "| hierarchy_sinusoid | goal_5_0 | 1/1 |" in (out / "results.md").read_text()
+    assert "| hierarchy_sinusoid | goal_5_0 | 0/1 |" in (out / "results.md").read_text()
     assert (out / "trajectories_hierarchy_sinusoid.png").stat().st_size > 10_000
     assert "episode" in done.stderr  # the progress bar
-    bad = subprocess.run([sys.executable, "-m", "daisyd", "experiment", "paper", "--out", str(out),
-                          "--methods", "magic"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "unknown" in bad.stderr
+    assert main(["experiment", "paper", "--out", str(out), "--methods", "magic"]) == 2
+    assert "unknown" in capsys.readouterr().err
