@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from daisyd.planner.coarse import CoarseModels, compose
-from daisyd.planner.mpc import CoarsePlanner, ExhaustiveSearch, all_sequences, goal_cost, rollout
+from daisyd.planner.mpc import (
+    CoarsePlanner,
+    ExhaustiveSearch,
+    all_sequences,
+    goal_cost,
+    rollout,
+    rollout_all,
+)
 
 NAMES = ("forward", "turn_right", "turn_left", "stand")
 
@@ -60,6 +67,16 @@ def test_rollout_composes_the_mean_deltas_in_the_body_frame() -> None:
     for a in seq[0]:
         step = compose(step, models.mean[a])
     np.testing.assert_allclose(rollout(models, start, seq)[0, -1], step)
+
+
+def test_prefix_tree_rollout_matches_the_sequence_rollout() -> None:
+    rng = np.random.default_rng(5)
+    models = CoarseModels(NAMES, rng.normal(0, 0.5, (4, 3)), np.zeros((4, 3)), np.ones(4, dtype=int), 1.0)
+    start = np.array([0.5, -1.0, 2.0])
+    for horizon in (1, 3, 5):
+        seqs = all_sequences(4, horizon)
+        np.testing.assert_allclose(rollout_all(models, start, horizon), rollout(models, start, seqs)[:, -1],
+                                   atol=1e-12)
 
 
 @pytest.mark.parametrize(("goal", "first"), [((3.0, 0.0), "forward"), ((0.0, 2.0), "turn_left"),

@@ -72,6 +72,18 @@ def rollout(models: CoarseModels, start: np.ndarray, sequences: np.ndarray) -> n
     return out
 
 
+def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int) -> np.ndarray:
+    """End poses of every sequence, (K**H, 3), in :func:`all_sequences` order, sharing common prefixes:
+    level k holds the K**k poses after k primitives, so the work is K**H * K / (K - 1) compositions
+    instead of H * K**H."""
+    k = len(models.names)
+    level = np.asarray(start, dtype=float).reshape(1, 3)
+    for _ in range(horizon):
+        # Child i * K + a is parent i followed by primitive a: the first primitive varies slowest.
+        level = compose(np.repeat(level, k, axis=0), np.tile(models.mean, (len(level), 1)))
+    return level
+
+
 def goal_cost(end_poses: np.ndarray, goal: np.ndarray, orientation_weight: float = 0.0) -> np.ndarray:
     """Cost of reaching ``end_poses`` (B, 3): distance (m) to ``goal`` (2,), plus ``orientation_weight``
     (m per rad) times the angle between the heading and the bearing of the goal (the hardware cost)."""
@@ -111,7 +123,10 @@ class CoarsePlanner:
 
     def score_fn(self, start: np.ndarray, goal: np.ndarray) -> ScoreFn:
         def score(sequences: np.ndarray) -> np.ndarray:
-            end = rollout(self.models, start, sequences)[:, -1]
+            if sequences is self.search.sequences:  # the full enumeration: roll out as a prefix tree
+                end = rollout_all(self.models, start, self.horizon)
+            else:
+                end = rollout(self.models, start, sequences)[:, -1]
             return goal_cost(end, goal, self.orientation_weight)
         return score
 
