@@ -81,6 +81,8 @@ class JobContext:
     library: LibraryStore
     runs_dir: Path
     backend_kind: str
+    #: SCHED_FIFO priority of job workers (0: normal scheduling).
+    worker_priority: int = 0
 
 
 class Job(ABC):
@@ -191,8 +193,9 @@ class JobManager:
         return job
 
     def _work(self, job: Job) -> None:
-        # Heavy work (SAC updates, fits, disk) at normal priority: never ahead of the API or the loop.
-        set_thread_scheduling(0)
+        # Heavy work (SAC updates, fits, disk) below the API and the loop, but real-time all the same when
+        # they are: a worker that holds the GIL and is preempted by another process would hold the loop up.
+        set_thread_scheduling(self.ctx.worker_priority)
         try:
             job.state = "running"
             job.work()

@@ -14,7 +14,10 @@ period error under a millisecond. Without the permission the loop runs at normal
 Real-time priority for the loop's thread alone is not enough: a thread holding the GIL and preempted by
 another process would hold the loop up all the same. So ``daisyd serve`` puts the API's threads under
 ``SCHED_FIFO`` too, a few levels lower (:data:`API_PRIORITY_BELOW`), and the heavy job workers (SAC
-updates, fits) drop back to normal scheduling (:func:`set_thread_scheduling`).
+updates, fits) at the lowest real-time priority (:func:`set_thread_scheduling`). Measured with
+``daisyd bench ws`` and a training run on this 2-core machine under a load average of ~10: workers at
+normal priority gave a p99 period error of 5.5 ms during training, at priority 1 0.85 ms. The price: a SAC
+update keeps one core busy (the kernel's real-time throttling leaves others 5 % of it).
 """
 
 from __future__ import annotations

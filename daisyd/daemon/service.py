@@ -31,6 +31,8 @@ from daisyd.library import STAND, LibraryError, PrimitiveLibrary, list_versions
 from daisyd.primitives import StandStill
 from daisyd.types import RobotState
 
+#: SCHED_FIFO priority of the job workers when the daemon runs real-time: the lowest, below the API's.
+WORKER_PRIORITY = 1
 #: The primitive library shipped with daisyd (issue 3's trained primitives).
 DEFAULT_LIBRARY = Path(__file__).resolve().parents[1] / "default_library"
 
@@ -96,7 +98,8 @@ class Daemon:
         self.runner = LoopRunner(self.backend, self.rate_hz, self.events,
                                  realtime_priority=config.realtime_priority)
         self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
-                                          config.backend))
+                                          config.backend, worker_priority=WORKER_PRIORITY if
+                                          config.realtime_priority > 0 else 0))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         self.started_at = time.time()
