@@ -121,6 +121,8 @@ def test_resume_extends_a_finished_run_and_refuses_another_config(tmp_path: Path
     one.close()
     two = TrainingSession(tmp_path / "run", TINY)
     assert two.iteration == 1 and not two.finished
+    with pytest.raises(ValueError, match="in use"):
+        TrainingSession(tmp_path / "run", TINY)
     assert np.allclose(two.primitive.params, params)  # type: ignore[attr-defined]
     run_lockstep(two)
     assert two.iteration == 2 and before <= _keys(tmp_path / "run" / "samples.sqlite")

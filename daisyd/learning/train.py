@@ -35,6 +35,7 @@ with every collected sample kept (cycles it cut short are closed on the samples 
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import math
 import os
@@ -191,6 +192,14 @@ class TrainingSession:
                  evaluator: Callable[[Primitive], dict[str, Any]] | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        # One session per run directory: a second one would close the first one's open cycle.
+        # The kernel drops the lock when the holder dies, so a killed run can be resumed at once.
+        self._lock_fd = os.open(self.run_dir / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._lock_fd)
+            raise ValueError(f"{self.run_dir} is in use by another training session") from None
         self.store = SampleStore(self.run_dir / "samples.sqlite")
         saved = self.store.get_meta("config")
         if saved is None:
@@ -512,6 +521,9 @@ class TrainingSession:
 
     def close(self) -> None:
         self.store.close()
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
 
 
 def plot_curve(rows: list[dict[str, Any]], path: Path, primitive: str) -> None:
