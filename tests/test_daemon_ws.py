@@ -4,10 +4,7 @@
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
-import os
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +12,8 @@ from pathlib import Path
 import pytest
 import websockets
 from test_daemon_support import Served, gait_library, wait_for
+
+from daisyd.bench.ws import stuck_client
 
 
 @pytest.fixture(scope="module")
@@ -64,17 +63,6 @@ def test_telemetry_rate_and_content(served: Served) -> None:
     assert len(f["q"]) == 18 and len(f["qd"]) == 18 and set(f["pose"]) == {"x", "y", "z", "roll", "pitch", "yaw"}  # type: ignore[arg-type]
     assert f["loop"]["healthy"] and f["loop"]["rate_hz"] == 240.0  # type: ignore[index]
     assert "job" in f and "plan" in f and "primitive" in f and "estop" in f
-
-
-def stuck_client(port: int, token: str) -> socket.socket:
-    """A WebSocket client that completes the handshake and then never reads (tiny receive buffer)."""
-    s = socket.socket()
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
-    s.connect(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
-    return s
 
 
 def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> None:

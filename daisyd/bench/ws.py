@@ -71,7 +71,8 @@ def _percentile_of_histogram(counts: np.ndarray, bin_ms: float, q: float) -> flo
     return (idx + 1) * bin_ms  # upper edge of the bin: never flatters the figure
 
 
-def _stuck_client(port: int, token: str) -> socket.socket:
+def stuck_client(port: int, token: str) -> socket.socket:
+    """A WebSocket client that completes the handshake and then never reads (tiny receive buffer)."""
     s = socket.socket()
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
     s.connect(("127.0.0.1", port))
@@ -157,7 +158,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
         time.sleep(2.0)  # past the first cycle's start
         before = _http(base + "/api/loop")
-        stuck = _stuck_client(port, token)
+        stuck = stuck_client(port, token)
         url = f"ws://127.0.0.1:{port}/ws?token={token}"
 
         async def everything() -> tuple[list[dict[str, float]], dict[str, float], float | None]:

@@ -36,8 +36,8 @@ def enable(daemon: DaemonDep) -> dict[str, Any]:
 
 @router.post("/disable", dependencies=[TokenDep], summary="Stop the active run and the motors")
 def disable(daemon: DaemonDep) -> dict[str, Any]:
+    daemon.runner.disable()  # the motors first; the run is then closed (its samples kept)
     daemon.jobs.stop("robot disabled")
-    daemon.runner.disable()
     return {"enabled": daemon.runner.enabled}
 
 
