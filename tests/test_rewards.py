@@ -62,8 +62,10 @@ def test_turn_reward_is_best_on_the_spot_at_the_desired_rate() -> None:
     on_rate = turn_reward(straight((0, 0, 0), yaw_rate=-1.0), w, turn_per_cycle_rad=1.0)
     assert np.allclose(on_rate, 0.0, atol=1e-9)
     still = turn_reward(straight((0, 0, 0)), w, 1.0)
-    # Not turning: the heading error grows with phase, 20 rad^-1 times it.
-    assert np.allclose(still, -20 * np.linspace(0.1, 1.0, 10))
+    # Not turning at a 1 s cycle: 1 rad/s short of the desired rate, 20 per rad/s.
+    assert np.allclose(still, -20 * 1.0)
+    # At a 2 s cycle the desired rate is half as fast.
+    assert np.allclose(turn_reward(straight((0, 0, 0), period=2.0), w, 1.0), -20 * 0.5)
     wrong_way = turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0)
     assert np.all(wrong_way < still)
     moving = turn_reward(straight((0.2, 0, 0), yaw_rate=-1.0), w, 1.0)

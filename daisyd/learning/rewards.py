@@ -13,9 +13,13 @@ Definitions and units (the paper leaves them open; these are daisyd's choices):
   Forward: the x term is signed (forward is rewarded, backward penalised); the lateral and vertical
   terms use the magnitude ``-|w| |v|`` (the paper's text: "penalty for lateral ... movements").
 * ``theta`` (rad, (3,)): roll, pitch and the heading relative to the episode's start heading, at
-  the end of the sample. Turn: roll, pitch and the heading error against the cycle's desired
-  heading ``theta_des(t) = heading at cycle start - turn_per_cycle_rad * t`` (turn *right* is
-  clockwise, negative yaw), so that the best turn is on the spot at a constant rate.
+  the end of the sample. Turn: roll, pitch and the heading error against the desired heading,
+  which advances from the heading at the sample's start by ``turn_per_cycle_rad`` per cycle (turn
+  *right* is clockwise, negative yaw), taken as a rate like ``v``: ``|dyaw/dt - omega_des|`` in
+  rad/s with ``omega_des = -turn_per_cycle_rad / period``. The best turn is on the spot at a
+  constant rate. (Anchoring the desired heading once per cycle instead makes every sample pay for
+  the errors of the samples before it, and SAC, whose state is only the phase, then learned no
+  turn in 5,000 samples here.)
 * ``|qdot|`` (rad/s): the sum over the 18 joints of the absolute joint velocity at the sample's end.
 
 The paper's simulator weights are written in its axis order: ``w1 = [-1, 5, -0.1]`` reads as
@@ -172,10 +176,11 @@ def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
 
 def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float) -> np.ndarray:
     """The turn-right reward of each of the cycle's N samples, (N,)."""
-    v, _ = _velocities(c)
+    v, dt = _velocities(c)
     end = c.pose[1:]
-    desired = c.cycle_start.yaw - turn_per_cycle_rad * c.phase[1:]
-    theta = np.abs(np.stack([end[:, 3], end[:, 4], wrap_angle(end[:, 5] - desired)], axis=-1))
+    period = dt / np.where(np.diff(c.phase) > 0, np.diff(c.phase), np.nan)
+    rate_error = wrap_angle(np.diff(c.pose[:, 5])) / dt + turn_per_cycle_rad / period
+    theta = np.abs(np.stack([end[:, 3], end[:, 4], rate_error], axis=-1))
     r = -np.abs(v) @ np.abs(np.asarray(w.w1)) - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1)
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
