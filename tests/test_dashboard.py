@@ -87,6 +87,24 @@ def test_estop_button_stops_the_robot(page: object, served: Served) -> None:
     p.wait_for_selector("#robot-state.off", timeout=5_000)  # type: ignore[attr-defined]
 
 
+def test_training_panel_starts_and_stops_a_run(page: object, served: Served) -> None:
+    p = page
+    p.click("#enable")  # type: ignore[attr-defined]
+    p.wait_for_selector("#robot-state.on", timeout=5_000)  # type: ignore[attr-defined]
+    p.fill("#train-iterations", "2")  # type: ignore[attr-defined]
+    p.click("#train-start")  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('message').textContent.includes('training run')",  # type: ignore[attr-defined]
+                        timeout=10_000)
+    run = served.call("GET", "/api/train")
+    assert run["active"] and run["params"]["iterations"] == 2 and run["params"]["primitive"] == "forward"
+    p.wait_for_function("document.getElementById('train-info').textContent.includes('iteration')",  # type: ignore[attr-defined]
+                        timeout=20_000)
+    p.click("#run-stop")  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('message').textContent.includes('run stopped')",  # type: ignore[attr-defined]
+                        timeout=30_000)
+    assert served.call("GET", f"/api/runs/{run['run_id']}")["status"] == "stopped"
+
+
 def test_dashboard_files_are_served(served: Served, tmp_path: Path) -> None:
     import urllib.request
 
