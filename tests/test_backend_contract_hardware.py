@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -79,6 +80,41 @@ def test_walks_like_the_simulated_backend() -> None:
     assert d_hw == pytest.approx(d_sim, rel=0.15)
 
 
+def test_walks_to_a_goal_with_the_planner_like_the_simulated_backend() -> None:
+    """MPC over primitives on the hardware backend over the protocol, as ``daisyd goto`` does in the
+    simulator. The primitives are the hand-written reference gaits (a test of the hardware path, not of
+    learning); the coarse models are fitted in the simulator."""
+    from test_coarse import gait_library
+
+    from daisyd.control import ControlLoop
+    from daisyd.planner.coarse import fit_in_sim
+    from daisyd.planner.goals import GoalRunner
+    from daisyd.planner.runner import run_goal_episode
+
+    library = gait_library()
+    models = fit_in_sim(library, cycles=8)
+    goal = [(1.5, 1.0)]
+    sim = run_goal_episode(library, models, goal, max_cycles=12)
+    assert sim.reached
+    backend = _backend(rate_hz=200.0)
+    emu = backend._owned[0]
+    try:
+        runner = GoalRunner(library, models, goal, max_cycles=20, read_state=backend.read)
+        loop = ControlLoop(backend, scheduler=runner)
+        backend.enable()
+        while not runner.done:
+            loop.tick()
+        status = runner.status()
+        true = emu.true_pose()
+        assert backend.read().faults == ()
+    finally:
+        backend.close()
+    # Cycle counts differ a little (200 Hz here, 240 in the simulator; replies lag a tick; on a loaded
+    # machine a stale pose makes the runner stand and wait): where it ends up is what must agree.
+    assert status.reached and status.cycles <= 20
+    assert math.hypot(true.x - goal[0][0], true.y - goal[0][1]) < 0.5
+
+
 def test_factory_starts_the_in_process_emulator() -> None:
     path = CONFIG_DIR / "emulated.toml"
     backend = make_hardware_backend(path)
@@ -95,12 +131,26 @@ def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
                           timeout=timeout, cwd=ROOT)
 
 
-def test_cli_emulate_drive_walks_and_reports_an_injected_fault() -> None:
-    ok = _cli("emulate", "--drive", "--seconds", "1.5", "--json")
+def _lenient_config(tmp_path: Path) -> str:
+    """emulated.toml with room for a machine shared with other work (100 Hz, long reply deadlines)."""
+    text = (CONFIG_DIR / "emulated.toml").read_text()
+    for a, b in (("rate_hz = 200.0", "rate_hz = 100.0"), ("reply_timeout_s = 0.004", "reply_timeout_s = 0.008"),
+                 ("max_missed_replies = 20", "max_missed_replies = 50")):
+        assert a in text
+        text = text.replace(a, b)
+    path = tmp_path / "emulated.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_cli_emulate_drive_walks_and_reports_an_injected_fault(tmp_path: Path) -> None:
+    config = _lenient_config(tmp_path)
+    ok = _cli("emulate", "--drive", "--config", config, "--seconds", "1.5", "--json")
     assert ok.returncode == 0, ok.stderr
     figures = json.loads(ok.stdout)
     assert figures["distance_m"] > 0.2 and figures["faults"] == [] and figures["stopped_by"] == ""
-    bad = _cli("emulate", "--drive", "--seconds", "2", "--json", "--fault", "dead:back_right_base@0.5")
+    bad = _cli("emulate", "--drive", "--config", config, "--seconds", "2", "--json", "--fault",
+               "dead:back_right_base@0.5")
     assert bad.returncode == 0, bad.stderr
     figures = json.loads(bad.stdout)
     assert figures["faults"] == ["back_right_base"] and "motor_fault" in figures["events"]

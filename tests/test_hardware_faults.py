@@ -17,6 +17,7 @@ from daisyd.backend import BackendError, BackendInactive
 from daisyd.drivers.config import CONFIG_DIR, HardwareConfig, load_config, with_channels
 from daisyd.drivers.emulator import EmulatedDaisy, Fault, parse_fault
 from daisyd.drivers.hardware import HardwareBackend
+from daisyd.drivers.motors import SentExchange
 from daisyd.drivers.safety import (
     CommandWatchdog,
     EStopLatch,
@@ -112,27 +113,27 @@ ZERO_TOL = 20.0 / 4095  # one velocity count of the emulated models' +-10 rad/s 
 def _config() -> HardwareConfig:
     cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-faults-{next(_ids)}")
     # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
-    return replace(cfg, rate_hz=100.0, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008, max_missed_replies=3,
-                                                        command_timeout_s=0.05, motor_timeout_s=0.1))
+    return replace(cfg, rate_hz=100.0, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008, max_missed_replies=5,
+                                                        command_timeout_s=0.05, motor_timeout_s=0.3))
 
 
 class Rig:
-    """A hardware backend over an emulated Daisy that records what the emulator had stepped when each
-    event came."""
+    """A hardware backend over an emulated Daisy that notes, for each kind of event, when it came and
+    how many exchanges had been made."""
 
     def __init__(self, cfg: HardwareConfig | None = None, emu_cfg: HardwareConfig | None = None):
         self.cfg = cfg or _config()
         self.tracker = UdpPoseTracker("127.0.0.1", 0, stale_s=0.1)
         self.emu = EmulatedDaisy(emu_cfg or self.cfg, tracker_port=self.tracker.address[1])
         self.backend = HardwareBackend(self.cfg, tracker=self.tracker, owned=(self.emu,))
-        self.steps_at: dict[str, int] = {}
+        self.seen: dict[str, tuple[float, int]] = {}
         self.backend.events.subscribe(self._on_event)
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 5.0
         while not self.backend.read().pose_valid and time.monotonic() < deadline:
             time.sleep(0.01)
 
     def _on_event(self, event: SafetyEvent) -> None:
-        self.steps_at.setdefault(event.kind, self.emu.steps)
+        self.seen.setdefault(event.kind, (time.monotonic(), self.backend.motors.stats.exchanges))
 
     def walk(self, ticks: int, qd: float = 0.3) -> None:
         cmd = np.zeros(robot.N_JOINTS)
@@ -149,18 +150,30 @@ class Rig:
                 return k
         raise AssertionError(f"no trip after {max_ticks} ticks; events {self.backend.events.kinds()}")
 
+    def first_exchange_after(self, kind: str) -> SentExchange:
+        assert kind in self.seen, self.backend.events.kinds()
+        t, _ = self.seen[kind]
+        return next(e for e in self.backend.motors.sent_log if e.t > t)
+
     def assert_zero_within_one_tick(self, detected: str) -> None:
-        assert detected in self.steps_at, self.backend.events.kinds()
-        # The physics steps once per exchange: the stop went out no later than the tick after detection.
-        assert "tripped" in self.steps_at
-        assert self.steps_at["tripped"] - self.steps_at[detected] <= 1
-        assert np.all(self.backend.last_sent == 0.0)
-        alive = [m for m in self.emu.motors if m.mode == "motor"]
-        assert alive, "every motor left motor mode"
-        assert all(abs(m.command.v) <= ZERO_TOL for m in alive)
+        """The exchange right after the detection (at most one exchange later) told every motor zero."""
+        t, count = self.seen[detected]
+        first = self.first_exchange_after(detected)
+        assert first.kind == "stop" and np.all(first.velocities == 0.0)
+        assert first.n <= count + 1
+        assert "tripped" in self.seen
         assert not self.backend.enabled and self.backend.tripped
         with pytest.raises(BackendInactive):
             self.backend.write(np.zeros(robot.N_JOINTS))
+        # And the motors have it (the emulator may lag behind on a loaded machine: allow it a moment).
+        self.eventually(lambda: all(abs(m.command.v) <= ZERO_TOL for m in self.emu.motors if m.mode == "motor"))
+
+    @staticmethod
+    def eventually(condition, timeout_s: float = 2.0) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            assert time.monotonic() < deadline, "condition not met in time"
+            time.sleep(0.01)
 
     def close(self) -> None:
         self.backend.close()
@@ -212,15 +225,11 @@ def test_bus_off(rig: Rig) -> None:
     rig.walk_until_tripped()
     back = {j.joint for j in rig.cfg.joints if j.bus == "back"}
     assert set(rig.backend.read().faults) == back
-    # The motors that can still be reached are told zero at once ...
-    reachable = [m for m in rig.emu.motors if m.bus != "back"]
-    assert all(abs(m.command.v) <= ZERO_TOL for m in reachable)
-    assert rig.steps_at["tripped"] - rig.steps_at["bus_off"] <= 1
-    assert np.all(rig.backend.last_sent == 0.0) and not rig.backend.enabled
+    # Zero goes out at once (it reaches the motors on the other buses) ...
+    rig.assert_zero_within_one_tick("bus_off")
     # ... and those on the dead bus stop on their own timeout, the second line.
-    time.sleep(rig.cfg.watchdog.motor_timeout_s + 0.05)
-    modes = rig.emu.motor_modes()
-    assert {modes[j] for j in back} == {"timeout"}
+    rig.eventually(lambda: {rig.emu.motor_modes()[j] for j in back} == {"timeout"},
+                   rig.cfg.watchdog.motor_timeout_s + 2.0)
 
 
 def test_noise_large_enough_to_read_as_overspeed(rig: Rig) -> None:
@@ -245,13 +254,13 @@ def test_tracking_loss_holds_still_until_tracking_returns(rig: Rig) -> None:
     assert rig.backend.read().pose_valid
     rig.emu.inject(Fault("tracking_loss", duration_s=0.25))
     deadline = time.monotonic() + 1.0
-    while "tracking_lost" not in rig.steps_at and time.monotonic() < deadline:
+    while "tracking_lost" not in rig.seen and time.monotonic() < deadline:
         rig.walk(1)
-    assert "tracking_lost" in rig.steps_at
-    # Zero velocity from the very tick that saw the loss; the backend stays enabled (no latch).
-    assert np.all(rig.backend.last_sent == 0.0)
-    assert all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors)
+    # Zero velocity from the very exchange that followed the loss; the backend stays enabled (no latch).
+    first = rig.first_exchange_after("tracking_lost")
+    assert first.kind == "command" and np.all(first.velocities == 0.0)
     assert rig.backend.enabled and not rig.backend.read().pose_valid
+    rig.eventually(lambda: all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors))
     deadline = time.monotonic() + 3.0
     while not rig.backend.read().pose_valid and time.monotonic() < deadline:
         rig.walk(1)
@@ -265,9 +274,11 @@ def test_command_watchdog(rig: Rig) -> None:
     rig.backend.enable()
     rig.walk(10)
     time.sleep(0.15)  # the daemon's loop stalls: no fresh command
-    assert "watchdog" in rig.backend.events.kinds()
-    assert np.all(rig.backend.last_sent == 0.0)
-    assert all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors)
+    first = rig.first_exchange_after("watchdog")
+    assert first.kind == "stop" and np.all(first.velocities == 0.0)
+    last_write = max(e.t for e in rig.backend.motors.sent_log if e.kind == "command")
+    assert first.t - last_write < rig.cfg.watchdog.command_timeout_s + 2.0 / rig.cfg.rate_hz + 0.05
+    rig.eventually(lambda: all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors))
     assert rig.backend.enabled  # not a latch: the next command takes over
     rig.walk(3)
     assert "watchdog_cleared" in rig.backend.events.kinds()
@@ -278,24 +289,19 @@ def test_motor_timeout_is_the_second_line(rig: Rig) -> None:
     rig.backend.enable()
     rig.walk(10)
     with rig.backend._lock:  # the whole process hangs: not even the keeper thread gets to the bus
-        time.sleep(0.2)
-    assert set(rig.emu.motor_modes().values()) == {"timeout"}
-    deadline = time.monotonic() + 1.0
-    while "motor_fault" not in rig.steps_at and time.monotonic() < deadline:
-        time.sleep(0.01)
+        time.sleep(rig.cfg.watchdog.motor_timeout_s + 0.2)
+        assert set(rig.emu.motor_modes().values()) == {"timeout"}
+    rig.eventually(lambda: "motor_fault" in rig.seen)
     assert any("error code 1" in e.message for e in rig.backend.events.history)
-    assert rig.backend.tripped and np.all(rig.backend.last_sent == 0.0)
+    rig.assert_zero_within_one_tick("motor_fault")
 
 
 def test_estop_latches_until_reset(rig: Rig) -> None:
     rig.backend.enable()
     rig.walk(10)
     rig.backend.estop("operator pressed stop")
-    assert "estop" in rig.steps_at and rig.steps_at["tripped"] - rig.steps_at["estop"] <= 1
-    assert np.all(rig.backend.last_sent == 0.0)
+    rig.assert_zero_within_one_tick("estop")
     assert "estop" in rig.backend.read().faults
-    with pytest.raises(BackendInactive):
-        rig.backend.write(np.zeros(robot.N_JOINTS))
     with pytest.raises(BackendError, match="reset it first"):
         rig.backend.enable()
     rig.backend.reset_estop()

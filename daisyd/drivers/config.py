@@ -116,13 +116,15 @@ class LimitSettings:
     ``velocity_scale``: fraction of each motor's top speed that may be commanded.
     ``position_margin_rad``: a measured angle this far outside the joint range is a limit event.
     ``overspeed_factor``/``overtorque_factor``: a measured speed / torque above this multiple of the
-    motor's rating trips the e-stop.
+    motor's rating for ``persist_ticks`` ticks in a row trips the backend (zero velocity held). One
+    tick is not enough: a foot striking the ground back-drives a joint for a moment.
     """
 
     velocity_scale: float = 1.0
     position_margin_rad: float = 0.1
-    overspeed_factor: float = 1.5
+    overspeed_factor: float = 2.0
     overtorque_factor: float = 1.2
+    persist_ticks: int = 3
 
 
 @dataclass(frozen=True)
@@ -260,7 +262,10 @@ class HardwareConfig:
 
         lim = dict(d.get("limits", {}))
         _only("limits", lim, set(LimitSettings.__dataclass_fields__))
-        limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()})
+        limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()
+                                  if k != "persist_ticks"}, persist_ticks=int(lim.get("persist_ticks", 3)))
+        if limits.persist_ticks < 1:
+            raise ValueError("hardware config: limits.persist_ticks must be >= 1")
         if limits.velocity_scale > 1.0:
             raise ValueError("hardware config: limits.velocity_scale must be <= 1")
 

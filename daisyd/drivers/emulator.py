@@ -19,7 +19,8 @@ A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latche
 Physics runs in lockstep with the commands: once every motor has been commanded since the last
 step the world advances one control tick, ``1 / rate_hz``. A partial batch (a motor or a bus that
 the host no longer reaches) is stepped when the next exchange begins (a second command for a motor
-already in the batch), or ``BATCH_GAP_TICKS`` ticks after it began if nothing follows. So the emulated robot moves exactly as fast as it is driven, in real time
+already in the batch). Time is never advanced by the wall clock, so a loaded machine changes how
+fast the emulated robot runs, not what it does. So the emulated robot moves exactly as fast as it is driven, in real time
 under a paced loop and faster than real time in tests; with nobody commanding it the world waits.
 Replies carry the state before the tick they start, as a real motor's would.
 
@@ -62,9 +63,6 @@ from daisyd.drivers.tracker import PosePacket, encode_pose_packet
 from daisyd.types import Pose
 
 FAULT_KINDS = ("drop", "late", "dead", "bus_off", "tracking_loss", "noise", "pose_noise")
-#: A partial batch of commands is stepped this many ticks after its first frame, if no exchange
-#: came to complete it (one that does comes with a second frame for a motor already commanded).
-BATCH_GAP_TICKS = 2.0
 #: Stiffness of a resting motor's brake: velocity (rad/s) per rad of position error.
 BRAKE_GAIN = 20.0
 #: Error code an emulated motor reports after its own command timeout.
@@ -236,7 +234,6 @@ class EmulatedDaisy:
         self.faults: list[Fault] = list(faults)
         self._lock = threading.RLock()
         self._batch: set[int] = set()
-        self._batch_started = math.inf
         self._late: list[tuple[float, int, str, bytes]] = []
         self._late_seq = itertools.count()
         self._bus_off_sent: set[int] = set()
@@ -361,8 +358,6 @@ class EmulatedDaisy:
                     self._step()  # a second command to the same motor: the last exchange was partial
                 if m.mode == "motor":
                     m.command = decode_command(data, m.model.ranges)
-                if not self._batch:
-                    self._batch_started = now
                 self._batch.add(m.index)
             self._reply(m, now)
             if len(self._batch) == len(self.motors):
@@ -398,7 +393,6 @@ class EmulatedDaisy:
         self.world.step(*self._drive())
         self.steps += 1
         self._batch.clear()
-        self._batch_started = math.inf
         self._observe()
         self._send_pose(time.monotonic())
 
@@ -447,8 +441,6 @@ class EmulatedDaisy:
                 while self._late and self._late[0][0] <= now:
                     _, _, bus, data = heapq.heappop(self._late)
                     self._send(bus, data)
-                if self._batch and now - self._batch_started > BATCH_GAP_TICKS * self.dt:
-                    self._step()
                 for m in self.motors:
                     if m.mode == "motor" and now - m.last_frame > timeout:
                         m.mode, m.command, m.hold = "timeout", MitCommand(), math.nan

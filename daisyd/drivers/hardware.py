@@ -9,7 +9,7 @@ Safety, in the order a command meets it: NaN / shape checks (``check_command``),
 while tracking is lost (``tracker.hold_when_lost``). After every exchange the readings are checked
 (:func:`daisyd.drivers.safety.check_limits`).
 
-*Trips*: a motor fault, a bus-off, an overspeed / overtorque reading, or :meth:`HardwareBackend.estop`
+*Trips*: a motor fault, a bus-off, an overspeed / overtorque lasting ``limits.persist_ticks``, or :meth:`HardwareBackend.estop`
 trip the backend: a zero-velocity exchange follows the one that detected it at once; from then on
 ``enabled`` is False, ``write`` raises ``BackendInactive``, and a keeper thread commands zero
 velocity to every motor each tick until ``disable()``. ``enable()`` starts again (it re-tests every motor); after an e-stop it
@@ -67,7 +67,7 @@ class HardwareBackend(Backend):
         self._watchdog_firing = False
         self._tracking = False
         self._t0 = time.monotonic()
-        self._violations: set[tuple[str, str]] = set()
+        self._violations: dict[tuple[str, str], int] = {}
         self._closed = False
         self.last_sent = np.zeros(robot.N_JOINTS)
         self._reading: ArrayReading = self.motors.query()
@@ -139,17 +139,20 @@ class HardwareBackend(Backend):
             self._trip(f"motor fault: {', '.join(reading.new_faults)}")
         valid = reading.fresh & np.isfinite(reading.q)
         lim = self.config.limits
-        seen: set[tuple[str, str]] = set()
+        counts: dict[tuple[str, str], int] = {}
         for v in check_limits(reading.q, reading.qd, reading.tau, lim.position_margin_rad, lim.overspeed_factor,
                               lim.overtorque_factor, valid):
             key = (v.kind, v.joint)
-            seen.add(key)
-            if key in self._violations:
-                continue  # one event per excursion, not one per tick
-            self.events.publish(v.kind, f"{v.joint}: measured {v.value:.3f}, limit {v.limit:.3f}", joint=v.joint)
-            if v.kind in ("overspeed", "overtorque"):
+            counts[key] = n = self._violations.get(key, 0) + 1
+            # A position excursion is reported once, as it starts; a speed or torque one once it has lasted
+            # persist_ticks readings (an impact back-drives a joint for a tick), and then it stops the robot.
+            if v.kind == "limit" and n == 1:
+                self.events.publish(v.kind, f"{v.joint}: measured {v.value:.3f}, limit {v.limit:.3f}", joint=v.joint)
+            elif v.kind != "limit" and n == lim.persist_ticks:
+                self.events.publish(v.kind, f"{v.joint}: measured {v.value:.3f}, limit {v.limit:.3f} for {n} ticks",
+                                    joint=v.joint)
                 self._trip(f"{v.kind} on {v.joint}")
-        self._violations = seen
+        self._violations = counts
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def enable(self) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
@@ -71,6 +72,17 @@ class ArrayReading:
     faulted: tuple[str, ...]
     new_faults: tuple[str, ...]
     sent: np.ndarray
+
+
+@dataclass(frozen=True)
+class SentExchange:
+    """What one exchange sent: its number (0-based), ``time.monotonic()`` when it went out, its kind
+    (command, stop, query, enable, disable) and the joint velocities commanded (rad/s, (18,))."""
+
+    n: int
+    t: float
+    kind: str
+    velocities: np.ndarray
 
 
 @dataclass
@@ -125,6 +137,8 @@ class MotorArray:
             n: {m.spec.motor_id: m for m in ms} for n, ms in self._by_bus.items()}
         self._send_failures = dict.fromkeys(self.bus_names, 0)
         self.off_buses: set[str] = set()
+        #: The last exchanges sent, newest last (for audits and tests of the safety timing).
+        self.sent_log: deque[SentExchange] = deque(maxlen=256)
         self._missed_reported_at = -np.inf
         self._missed_unreported = 0
         for n in self.bus_names:
@@ -243,9 +257,15 @@ class MotorArray:
                 self._handle(name, msg, None, new_faults)
 
     # -- exchanges ----------------------------------------------------------------------------------
-    def _exchange(self, frames_of: dict[int, list[Frame]], timeout_s: float, sent_qd: np.ndarray) -> ArrayReading:
+    def _exchange(self, frames_of: dict[int, list[Frame]], timeout_s: float, sent_qd: np.ndarray,
+                  kind: str) -> ArrayReading:
         new_faults: list[str] = []
         self._drain(new_faults)
+        if new_faults and kind == "command":
+            # Something failed since the last exchange (bus-off, an error report): this one stops instead.
+            frames_of = {m.index: self.protocol.velocity_frames(m.spec, 0.0) for m in self.motors}
+            sent_qd, kind = np.zeros(robot.N_JOINTS), "stop"
+        self.sent_log.append(SentExchange(self.stats.exchanges, time.monotonic(), kind, sent_qd))
         pending: dict[str, set[int]] = {}
         for bus, motors in self._by_bus.items():
             if bus in self.off_buses:
@@ -313,19 +333,19 @@ class MotorArray:
                 raise MotorError("the motors are not enabled")
             sent = np.array([0.0 if m.faulted else cmd[m.index] for m in self.motors])
             frames = {m.index: self.protocol.velocity_frames(m.spec, m.sign * sent[m.index]) for m in self.motors}
-            return self._exchange(frames, self.config.watchdog.reply_timeout_s, sent)
+            return self._exchange(frames, self.config.watchdog.reply_timeout_s, sent, "command")
 
     def stop(self) -> ArrayReading:
         """One exchange commanding zero velocity to every motor (faulted ones too)."""
         with self._lock:
             frames = {m.index: self.protocol.velocity_frames(m.spec, 0.0) for m in self.motors}
-            return self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS))
+            return self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS), "stop")
 
     def query(self) -> ArrayReading:
         """One exchange that only reads (no torque asked of any motor)."""
         with self._lock:
             frames = {m.index: self.protocol.query_frames(m.spec) for m in self.motors}
-            return self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS))
+            return self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS), "query")
 
     @property
     def faulted(self) -> tuple[str, ...]:
@@ -349,7 +369,7 @@ class MotorArray:
                 for frames in (self.protocol.enable_frames(m.spec), self.protocol.velocity_frames(m.spec, 0.0)):
                     # Two tries each: one lost frame on a busy bus is no reason to give up.
                     for _ in range(ENABLE_TRIES):
-                        reading = self._exchange({m.index: frames}, timeout, np.zeros(robot.N_JOINTS))
+                        reading = self._exchange({m.index: frames}, timeout, np.zeros(robot.N_JOINTS), "enable")
                         if reading.fresh[m.index]:
                             break
                     if not reading.fresh[m.index] or m.faulted:
@@ -362,7 +382,7 @@ class MotorArray:
                     break
             if failed:
                 self._exchange({m.index: self.protocol.disable_frames(m.spec) for m in done + [
-                    self.motors[robot.JOINT_NAMES.index(failed[0])]]}, timeout, np.zeros(robot.N_JOINTS))
+                    self.motors[robot.JOINT_NAMES.index(failed[0])]]}, timeout, np.zeros(robot.N_JOINTS), "disable")
                 self.enabled = False
                 raise MotorError(f"enable failed: no answer from {', '.join(failed)}; "
                                  f"{len(done)} motor(s) enabled before it were disabled again")
@@ -374,7 +394,8 @@ class MotorArray:
         with self._lock:
             self.stop()
             frames = {m.index: self.protocol.disable_frames(m.spec) for m in self.motors}
-            reading = self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS))
+            reading = self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS),
+                                     "disable")
             self.enabled = False
             return reading
 
