@@ -12,7 +12,7 @@ FORWARD_ITERATIONS=${FORWARD_ITERATIONS:-20}
 TURN_ITERATIONS=${TURN_ITERATIONS:-15}
 rm -rf "$WORK"
 .venv/bin/daisyd train forward --controller sinusoid --iterations "$FORWARD_ITERATIONS" --library "$WORK" \
-    --seed "$SEED" ${FORWARD_ARGS:-} --json
+    --seed "$SEED" ${FORWARD_ARGS:---reward forward.w1=[5,-2,-0.1] --reward forward.w2=[0.1,0.1,1.0]} --json
 .venv/bin/daisyd train turn --controller sinusoid --iterations "$TURN_ITERATIONS" --library "$WORK" \
     --seed "$SEED" ${TURN_ARGS:-} --json
 .venv/bin/daisyd eval forward --library "$WORK" --json

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from daisyd.learning.evaluate import evaluate_primitive
+from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.train import TrainingConfig, TrainingSession, default_sac_config, run_lockstep
 
 
@@ -50,6 +51,9 @@ def main() -> None:
                     help="where the runs go (a library directory per seed)")
     ap.add_argument("--prior-library", type=Path, default=None,
                     help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
+    ap.add_argument("--reward", action="append", default=[], metavar="NAME.wK=JSON",
+                    help="reward weight override, as daisyd train --reward (repeatable)")
+    ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -64,8 +68,10 @@ def main() -> None:
         if args.primitive == "turn":
             base = (args.prior_library or args.work) / f"seed{seed}" / "runs"
             prior = tuple(sorted(str(d) for d in base.glob("forward_*") if (d / "samples.sqlite").exists()))
+        overrides = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.reward)}
         config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
-                                seed=seed, sac=sac, prior_runs=prior)
+                                seed=seed, sac=sac, prior_runs=prior,
+                                rewards=RewardConfig.from_presets(overrides=overrides))
         t0 = time.perf_counter()
         session = TrainingSession(run_dir, config, evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())
         run_lockstep(session)
@@ -73,7 +79,7 @@ def main() -> None:
         rows = session.store.iterations()
         session.export_library(lib, command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}")
         first = next((r["samples"] for r in rows if meets_target(args.primitive, r["eval"])), None)
-        res = {"seed": seed, "samples": session.samples, "prior_samples": session.prior_samples,
+        res = {"seed": seed, "config": config.to_json(), "samples": session.samples, "prior_samples": session.prior_samples,
                "wall_s": round(wall, 1), "wall_s_per_1000_samples": round(1000 * wall / max(session.samples, 1), 1),
                "first_samples_at_target": first, "final_eval": rows[-1]["eval"] if rows else None,
                "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"]} for r in rows]}
@@ -82,12 +88,13 @@ def main() -> None:
         results.append(res)
     firsts = [r["first_samples_at_target"] for r in results]
     summary = {"primitive": args.primitive, "controller": args.controller, "seeds": args.seeds,
+               "reward_overrides": args.reward, "config": results[0].get("config"),
                "iterations": args.iterations, "seeds_at_target": sum(f is not None for f in firsts),
                "fewest_samples_at_target": min((f for f in firsts if f is not None), default=None),
                "median_wall_s_per_1000_samples": float(np.median([r["wall_s_per_1000_samples"] for r in results]))}
     print(json.dumps(summary))
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = f"{args.primitive}_{args.controller}"
+    stem = f"{args.primitive}_{args.controller}{args.tag}"
     (args.out / f"{stem}.json").write_text(json.dumps({"summary": summary, "runs": results}, indent=1) + "\n")
     plot(results, args.primitive, args.out / f"{stem}.png")
 

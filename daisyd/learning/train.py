@@ -85,7 +85,7 @@ PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
 def default_sac_config() -> SACConfig:
     """SAC settings for the primitives (chosen by the benchmarks in ``benchmarks/learning``)."""
     return SACConfig(gamma=0.95, q_hidden=128, batch_size=256, policy_lr=1e-3, q_lr=1e-3, alpha_lr=1e-3,
-                     kl_weight=0.1)
+                     kl_weight=0.1, policy_frequency=2)
 
 
 @dataclass(frozen=True)
