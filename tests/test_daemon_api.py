@@ -169,3 +169,23 @@ def test_library_versions(client: TestClient) -> None:
     assert one["primitives"]["forward"]["kind"] == "sinusoid"
     models = client.get("/api/models").json()
     assert models["models"]["forward"]["mean"][0] > 0.2
+
+
+def test_first_start_copies_the_shipped_library_and_fits_its_coarse_models(tmp_path: Path) -> None:
+    from daisyd.daemon.service import DEFAULT_LIBRARY, ensure_library, fit_first_models
+    from daisyd.library import PrimitiveLibrary, list_versions
+
+    if not list_versions(DEFAULT_LIBRARY):
+        pytest.skip("no default library is shipped")
+    config = load_config(None, data_dir=str(tmp_path), camera_hz=0.0)
+    assert ensure_library(config.library_dir) == "default"
+    shipped = PrimitiveLibrary.load(DEFAULT_LIBRARY)
+    assert PrimitiveLibrary.load(config.library_dir).names == shipped.names
+    note = fit_first_models(config, cycles=8)
+    lib = PrimitiveLibrary.load(config.library_dir)
+    if "coarse_models" in shipped.sections:
+        assert note == ""
+    else:
+        assert "fitted" in note and lib.version == shipped.version + 1  # type: ignore[operator]
+    assert set(lib.sections["coarse_models"]["models"]) == set(shipped.names)
+    assert ensure_library(config.library_dir) == "existing"  # a restart keeps what it has

@@ -581,6 +581,12 @@ class TrainJob(Job):
         run_dir = self.resume_dir or self.run_dir()
         self.ctx.db.set_run_dir(self.run_id, str(run_dir))
         session = TrainingSession(run_dir, self.config, on_progress=self._on_progress)
+        try:
+            self._train(session)
+        finally:
+            session.close()  # releases the run directory's lock, so the run can be resumed at once
+
+    def _train(self, session: Any) -> None:
         self.curve = [[int(r["samples"]), float(r["return"])] for r in session.store.iterations()
                       if r.get("return") is not None and math.isfinite(float(r["return"]))]
         self.latest.update({"samples": session.samples, "iteration": session.iteration,
@@ -620,7 +626,6 @@ class TrainJob(Job):
             self.version = self.ctx.library.write(lambda d: int(session.export_library(d, command=command)))
         else:
             self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
-        session.close()
 
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
         try:

@@ -77,6 +77,26 @@ def ensure_library(directory: Path) -> str:
     return "stand-only"
 
 
+def fit_first_models(config: DaemonConfig, cycles: int = 50) -> str:
+    """Simulator only, on first start: give a fresh library its coarse models, fitted in a private simulator.
+
+    The daemon's own robot does not move for it (nothing moves without an enable and a command); the
+    private simulator has the configured friction. On the hardware, fit on the robot (``POST /api/fit``).
+    """
+    from daisyd.planner.coarse import SECTION, fit_in_sim
+
+    library = PrimitiveLibrary.load(config.library_dir)
+    if SECTION in library.sections or not [n for n, p in library.primitives.items() if p.kind != "stand"]:
+        return ""
+    models = fit_in_sim(library, cycles=cycles, seed=config.sim.seed, friction=config.sim.friction)
+    library.sections[SECTION] = models.to_section()
+    library.provenance = {**library.provenance, "coarse_models": {
+        "how": f"fitted on first start from {cycles} cycles in a private simulator (daisyd serve --backend sim)",
+        "friction": config.sim.friction}}
+    library.save(config.library_dir)
+    return f", coarse models fitted from {cycles} simulated cycles"
+
+
 class Daemon:
     """One robot, its loop and everything served about it."""
 
@@ -88,6 +108,8 @@ class Daemon:
         self.events = dbm.EventLog(self.db)
         self.interrupted_runs = self.db.mark_interrupted()
         self.library_origin = ensure_library(config.library_dir)
+        if config.backend == "sim" and self.library_origin != "existing":
+            self.library_origin += fit_first_models(config)
         self.library = LibraryStore(config.library_dir)
         self.backend = make_backend(config)
         hub = getattr(self.backend, "events", None)

@@ -25,7 +25,10 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> dict[str, Any]:
     params = {"waypoints": [list(p) for p in points], "tolerance_m": body.tolerance_m,
               "max_cycles": body.max_cycles, "horizon": body.horizon,
               "orientation_weight": body.orientation_weight}
-    job = GoalJob(daemon.jobs.ctx, params, read_state=daemon.latest_state)
+    try:
+        job = GoalJob(daemon.jobs.ctx, params, read_state=daemon.latest_state)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
     daemon.jobs.start(job)
     return {**job.summary(), "plan": job.plan()}
 

@@ -54,5 +54,8 @@ def fit(daemon: DaemonDep, body: FitRequest | None = None) -> dict[str, Any]:
     library = daemon.library.current()
     if not [n for n, p in library.primitives.items() if p.kind != "stand"]:
         raise Conflict("the library holds no primitive that moves the robot: train one first")
-    job = FitJob(daemon.jobs.ctx, {"cycles": body.cycles, "seed": body.seed})
+    try:
+        job = FitJob(daemon.jobs.ctx, {"cycles": body.cycles, "seed": body.seed})
+    except (ValueError, KeyError) as e:
+        raise HTTPException(422, str(e)) from None
     return daemon.jobs.start(job).summary()
