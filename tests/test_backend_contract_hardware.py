@@ -94,12 +94,12 @@ def test_walks_to_a_goal_with_the_planner_like_the_simulated_backend() -> None:
     library = gait_library()
     models = fit_in_sim(library, cycles=8)
     goal = [(1.5, 1.0)]
-    sim = run_goal_episode(library, models, goal, max_cycles=12)
+    sim = run_goal_episode(library, models, goal, max_cycles=12, tolerance_m=0.4)
     assert sim.reached
     backend = _backend(rate_hz=200.0)
     emu = backend._owned[0]
     try:
-        runner = GoalRunner(library, models, goal, max_cycles=20, read_state=backend.read)
+        runner = GoalRunner(library, models, goal, max_cycles=20, tolerance_m=0.4, read_state=backend.read)
         loop = ControlLoop(backend, scheduler=runner)
         backend.enable()
         while not runner.done:
@@ -157,11 +157,18 @@ def test_cli_emulate_drive_walks_and_reports_an_injected_fault(tmp_path: Path) -
     assert figures["max_joint_speed_sent"] == 0.0
 
 
-def test_cli_emulate_rejects_bad_input() -> None:
-    r = _cli("emulate", "--fault", "explode")
-    assert r.returncode == 2 and "unknown fault kind" in r.stderr
-    r = _cli("emulate", "--config", "/nonexistent.toml")
-    assert r.returncode == 2 and "does not exist" in r.stderr
+def test_cli_emulate_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    from daisyd.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["emulate", "--fault", "explode"])
+    assert exc.value.code == 2 and "unknown fault kind" in capsys.readouterr().err
+    assert main(["emulate", "--config", "/nonexistent.toml"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["emulate", "--seconds", "-1"]) == 2
+    assert "--seconds" in capsys.readouterr().err
+    bad = _cli("emulate", "--drive", "--config", str(CONFIG_DIR / "emulated-multicast.toml"), "--seconds", "1")
+    assert bad.returncode == 2 and "virtual" in bad.stderr
 
 
 MULTICAST_CLIENT = textwrap.dedent("""

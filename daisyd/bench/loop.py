@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import replace
@@ -41,8 +42,19 @@ def _emulated(rate_hz: float) -> Backend:
     return backend
 
 
+def _realtime(priority: int) -> str:
+    """Put the calling (loop) thread on SCHED_FIFO, as ``daisyd serve`` does with ``realtime_priority``."""
+    if priority <= 0:
+        return "other"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as e:
+        return f"other (SCHED_FIFO refused: {e})"
+    return f"fifo {priority}"
+
+
 def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float = 10.0,
-        switch_interval_s: float | None = None) -> dict[str, float]:
+        switch_interval_s: float | None = None, realtime_priority: int = 0) -> dict[str, float]:
     from daisyd.clock import Pacer
     from daisyd.control import ControlLoop, CycleRequest
     from daisyd.defaults import TEST_PERIOD_S
@@ -60,6 +72,8 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
     else:
         raise ValueError(f"unknown backend {backend_kind!r}: emulated or sim")
     try:
+        # After the backend's own threads exist: only the loop's thread runs real-time.
+        scheduling = _realtime(realtime_priority)
         backend.enable()
         loop = ControlLoop(backend)
         pacer = Pacer(rate_hz, window=int(seconds * rate_hz) + 10)
@@ -77,6 +91,8 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
         missed = int(motors.stats.missed.sum()) if motors is not None else 0
         faults = list(backend.read().faults)
     finally:
+        if realtime_priority > 0:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         backend.close()
     stats = pacer.stats()
     w = np.array(work) * 1e3
@@ -86,7 +102,7 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
             "p50_tick_work_ms": round(float(np.percentile(w, 50)), 3),
             "p99_tick_work_ms": round(float(np.percentile(w, 99)), 3),
             "distance_m": round(float(np.hypot(end_pose.x - start_pose.x, end_pose.y - start_pose.y)), 3),
-            "missed_replies": missed, "faults": faults}  # type: ignore[dict-item]
+            "missed_replies": missed, "faults": faults, "scheduling": scheduling}  # type: ignore[dict-item]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -97,6 +113,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to run (default 10)")
     parser.add_argument("--switch-interval", type=float, default=None, metavar="S",
                         help="set the interpreter's thread switch interval (s) first (default: leave it, 0.005)")
+    parser.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                        help="run the loop's thread SCHED_FIFO at priority N, as daisyd serve does (needs root; "
+                             "default 0: off)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
@@ -106,7 +125,9 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError("--rate and --seconds must be > 0")
     if args.switch_interval is not None and not args.switch_interval > 0:
         raise ValueError("--switch-interval must be > 0")
-    figures = run(args.backend, args.rate, args.seconds, args.switch_interval)
+    if not 0 <= args.realtime_priority <= 99:
+        raise ValueError("--realtime-priority must be in 0..99")
+    figures = run(args.backend, args.rate, args.seconds, args.switch_interval, args.realtime_priority)
     if args.json:
         print(json.dumps(figures))
     else:
