@@ -16,7 +16,7 @@ from test_mpc import toy_models
 from daisyd.cli import main
 from daisyd.control import ControlLoop, CycleRecord
 from daisyd.library import PrimitiveLibrary
-from daisyd.planner.coarse import SECTION, fit_in_sim
+from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
 from daisyd.planner.goals import GOAL_TAG, GoalRunner, parse_waypoints
 from daisyd.planner.runner import run_goal_episode
 from daisyd.primitives import StandStill
@@ -62,6 +62,23 @@ def test_runner_walks_waypoints_in_order_and_gives_up_after_max_cycles() -> None
     assert runner(goal_record("turn_left", 1.0, 0.0, math.pi / 2)) is not None
     assert runner(goal_record("forward", 1.0, 1.0, math.pi / 2)) is None
     assert runner.status().state == "gave_up" and not runner.status().reached
+
+
+def test_runner_gives_up_when_no_sequence_makes_progress() -> None:
+    # Turns that barely turn and step forward: for a goal behind, nothing beats standing, even at H=6.
+    mean = np.array([[1.0, 0.0, 0.0], [0.1, 0.0, -0.05], [0.1, 0.0, 0.05], [0.0, 0.0, 0.0]])
+    models = CoarseModels(("forward", "turn_right", "turn_left", "stand"), mean, np.zeros((4, 3)),
+                          np.ones(4, dtype=int), 1.0)
+    runner = GoalRunner(gait_library(), models, [(-3.0, 0.0)], stuck_cycles=4, read_state=lambda: state(0, 0, 0))
+    names = [runner(None)]
+    while names[-1] is not None:
+        names.append(runner(goal_record("stand", 0.0, 0.0, 0.0)))
+    assert [r.name for r in names[:-1] if r is not None] == ["stand"] * 4
+    status = runner.status()
+    assert status.state == "stuck" and status.done and not status.reached and status.cycles == 4
+    # With a turn that turns, the deeper search finds the way round instead.
+    assert GoalRunner(gait_library(), toy_models(), [(-3.0, 0.0)],
+                      read_state=lambda: state(0, 0, 0))(None).name != "stand"  # type: ignore[union-attr]
 
 
 def test_runner_without_a_state_source_stands_first() -> None:

@@ -7,6 +7,10 @@ primitive (receding horizon). While the tracker's pose is invalid it asks for a 
 still and plans again once the pose is back (the paper's rule for tracking loss). It stops (returns
 None) when the last waypoint is reached or after ``max_cycles`` cycles, stand-still ones included.
 
+When no sequence of the horizon gets closer than standing (the best plan starts with stand still and
+predicts no progress: a goal behind a slow turn, say), it searches once more at twice the horizon;
+after ``stuck_cycles`` such stands in a row it gives up ("stuck") rather than stand until the cap.
+
 :meth:`GoalRunner.status` gives a snapshot for the dashboard: the current waypoint, the plan and its
 predicted poses, distance, cycles, and the path of tracked positions so far.
 """
@@ -32,6 +36,9 @@ from daisyd.types import RobotState
 GOAL_TAG = "goal"
 #: How close (m) the tracked body must come to a waypoint to count as there.
 DEFAULT_TOLERANCE_M = 0.3
+#: A plan that predicts less progress than this (m) counts as none.
+_NO_PROGRESS_M = 0.01
+_DONE = ("arrived", "gave_up", "stuck")
 
 
 def parse_waypoints(text: str) -> list[tuple[float, float]]:
@@ -60,7 +67,8 @@ def parse_waypoints(text: str) -> list[tuple[float, float]]:
 class GoalStatus:
     """A snapshot of a :class:`GoalRunner`.
 
-    ``state``: "running", "waiting_for_tracker", "arrived" or "gave_up". ``index``: the waypoint
+    ``state``: "running", "waiting_for_tracker", "arrived", "gave_up" (cycle cap) or "stuck" (no
+    primitive sequence makes progress). ``index``: the waypoint
     being walked to (== len(waypoints) once all are reached). ``distance_m``: tracked distance to it
     at the last decision. ``plan``/``predicted``: the last plan's names and (H + 1, 3) poses.
     ``path``: tracked (x, y) at each decision. ``cycles``: cycles played so far.
@@ -77,7 +85,7 @@ class GoalStatus:
 
     @property
     def done(self) -> bool:
-        return self.state in ("arrived", "gave_up")
+        return self.state in _DONE
 
     @property
     def reached(self) -> bool:
@@ -101,7 +109,7 @@ class GoalRunner:
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
                  waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
                  tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
-                 max_cycles: int = 200, period_s: float | None = None,
+                 max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
                  read_state: Callable[[], RobotState] | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
@@ -118,6 +126,9 @@ class GoalRunner:
         self.library = library
         self.models = models
         self.planner = CoarsePlanner(models, horizon, orientation_weight)
+        self._deep: CoarsePlanner | None = None
+        self.stuck_cycles = stuck_cycles
+        self._stuck = 0
         self.waypoints = [(float(x), float(y)) for x, y in pts]
         self.tolerance_m = float(tolerance_m)
         self.max_cycles = max_cycles
@@ -139,7 +150,7 @@ class GoalRunner:
 
     def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
         with self._lock:
-            if self._state in ("arrived", "gave_up"):
+            if self._state in _DONE:
                 return None
             if last is not None and last.tag == GOAL_TAG:
                 self._cycles += 1
@@ -172,10 +183,20 @@ class GoalRunner:
                 self._state = "gave_up"
                 return None
             self._state = "running"
-            self._plan = self.planner.plan(np.array([pose.x, pose.y, pose.yaw]),
-                                           np.asarray(self.waypoints[self._index]))
-            self.plans.append(self._plan)
-            return self._request(self._plan.first)
+            start, goal = np.array([pose.x, pose.y, pose.yaw]), np.asarray(self.waypoints[self._index])
+            plan = self.planner.plan(start, goal)
+            if plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M:
+                if self._deep is None:
+                    self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight)
+                plan = self._deep.plan(start, goal)
+            stuck = plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M
+            self._stuck = self._stuck + 1 if stuck else 0
+            if self._stuck > self.stuck_cycles:
+                self._state = "stuck"
+                return None
+            self._plan = plan
+            self.plans.append(plan)
+            return self._request(plan.first)
 
     def status(self) -> GoalStatus:
         with self._lock:
@@ -191,4 +212,4 @@ class GoalRunner:
     @property
     def done(self) -> bool:
         with self._lock:
-            return self._state in ("arrived", "gave_up")
+            return self._state in _DONE
