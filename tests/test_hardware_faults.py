@@ -142,12 +142,13 @@ class Rig:
             cmd *= -1 if k % 20 == 0 else 1
             self.backend.write(cmd)
 
-    def walk_until_tripped(self, max_ticks: int = 50) -> int:
+    def walk_until_tripped(self, max_ticks: int = 50, pause_s: float = 0.0) -> int:
         for k in range(max_ticks):
             try:
                 self.walk(1)
             except BackendInactive:
                 return k
+            time.sleep(pause_s)
         raise AssertionError(f"no trip after {max_ticks} ticks; events {self.backend.events.kinds()}")
 
     def first_exchange_after(self, kind: str) -> SentExchange:
@@ -204,11 +205,14 @@ def test_dropped_or_late_replies(rig: Rig, fault: Fault) -> None:
     rig.backend.enable()
     rig.walk(10)
     rig.emu.inject(fault)
-    rig.walk_until_tripped()
+    # Ticks 50 ms apart: a reply 30 ms late lands between exchanges, where the next one finds it late.
+    rig.walk_until_tripped(pause_s=0.05)
     rig.assert_zero_within_one_tick("motor_fault")
     assert "reply_missed" in rig.backend.events.kinds()
     i = robot.JOINT_NAMES.index(fault.target)
     assert rig.backend.motors.stats.missed[i] >= rig.cfg.watchdog.max_missed_replies
+    if fault.kind == "late":
+        assert rig.backend.motors.stats.late[i] >= rig.cfg.watchdog.max_missed_replies - 1
     # Once the replies come back, enable starts again.
     rig.emu.clear_faults()
     time.sleep(0.05)

@@ -6,7 +6,9 @@ the wire; here the frames of all buses go out first and the replies are collecte
 against one shared deadline. A reply that arrives after its deadline is counted *late* when the next
 exchange finds it; one that never comes is *missing*; both count as a *missed* reply, and a motor
 with ``watchdog.max_missed_replies`` consecutive misses is *faulted* (it latches until the next
-:meth:`MotorArray.enable`). A motor that reports a non-zero error code is faulted at once.
+:meth:`MotorArray.enable`). MIT replies carry no sequence number, so a reply delayed past the start
+of the next exchange is taken for that exchange's own: lateness is seen for replies that come after
+their deadline and before the next exchange (one tick), not beyond. A motor that reports a non-zero error code is faulted at once.
 
 Bus errors: a failed send is counted; three in a row, or a bus-off error frame from the interface
 (SocketCAN's ``CAN_ERR_BUSOFF`` class), mark the bus *off* and fault every motor on it. ``enable``
