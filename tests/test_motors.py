@@ -256,3 +256,17 @@ def test_exchange_rate_on_the_virtual_bus(rig) -> None:
         arr.command(np.zeros(robot.N_JOINTS))
     rate = n / (time.perf_counter() - start)
     assert rate > 100, rate
+
+
+def test_other_error_frames_are_counted_and_reported_once(rig) -> None:
+    cfg, _, arr = rig
+    arr.enable()
+    other = can.Bus(interface="virtual", channel=cfg.bus("front").channel, receive_own_messages=False)
+    try:
+        for _ in range(3):
+            other.send(can.Message(arbitration_id=0x04, is_error_frame=True, data=bytes(8)))  # controller problem
+        reading = arr.command(np.zeros(robot.N_JOINTS))
+    finally:
+        other.shutdown()
+    assert arr.stats.bus_errors["front"] == 3 and arr.events.kinds().count("bus_error") == 1
+    assert reading.faulted == () and not arr.off_buses

@@ -42,7 +42,7 @@ from daisyd.drivers.safety import EventHub
 #: SocketCAN error-class bits (linux/can/error.h) as python-can reports them in an error frame's id.
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
-#: Shortest time between two ``reply_missed`` events (s).
+#: Shortest time between two ``reply_missed`` events, or two ``bus_error`` events of one bus (s).
 MISSED_EVENT_INTERVAL_S = 1.0
 #: Attempts at each enable step before a motor counts as not answering.
 ENABLE_TRIES = 2
@@ -143,6 +143,7 @@ class MotorArray:
         self.sent_log: deque[SentExchange] = deque(maxlen=256)
         self._missed_reported_at = -np.inf
         self._missed_unreported = 0
+        self._bus_error_reported_at: dict[str, float] = {}
         for n in self.bus_names:
             self.stats.bus_errors[n] = 0
             self.stats.bus_off[n] = 0
@@ -197,11 +198,20 @@ class MotorArray:
             except can.CanError as e:
                 self.stats.bus_errors[bus] += 1
                 self._send_failures[bus] += 1
-                self.events.publish("bus_error", f"send failed on bus {bus}: {e}", bus=bus)
+                self._bus_error(bus, f"send failed: {e}")
                 if self._send_failures[bus] >= SEND_FAILURES_TO_BUS_OFF:
                     self._bus_off(bus, f"{SEND_FAILURES_TO_BUS_OFF} sends in a row failed")
                     break
         return sent
+
+    def _bus_error(self, bus: str, what: str) -> None:
+        """A ``bus_error`` event, at most one a second per bus (a noisy bus sends error frames by the
+        thousand; the counter has them all)."""
+        now = time.monotonic()
+        if now - self._bus_error_reported_at.get(bus, -np.inf) >= MISSED_EVENT_INTERVAL_S:
+            self._bus_error_reported_at[bus] = now
+            self.events.publish("bus_error", f"bus {bus}: {what} ({self.stats.bus_errors[bus]} errors so far)",
+                                bus=bus)
 
     def _bus_off(self, bus: str, why: str) -> list[str]:
         if bus in self.off_buses:
@@ -226,8 +236,7 @@ class MotorArray:
             if msg.arbitration_id & CAN_ERR_BUSOFF:
                 new_faults += self._bus_off(bus, "the interface reported bus-off")
             else:
-                self.events.publish("bus_error", f"error frame on bus {bus}: class 0x{msg.arbitration_id:x}",
-                                    bus=bus)
+                self._bus_error(bus, f"error frame, class 0x{msg.arbitration_id:x}")
             return
         fb = self.protocol.parse(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id), self._specs[bus])
         if fb is None:
