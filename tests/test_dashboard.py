@@ -103,6 +103,15 @@ def test_training_panel_starts_and_stops_a_run(page: object, served: Served) -> 
     p.wait_for_function("document.getElementById('message').textContent.includes('run stopped')",  # type: ignore[attr-defined]
                         timeout=30_000)
     assert served.call("GET", f"/api/runs/{run['run_id']}")["status"] == "stopped"
+    # The runs table offers to resume it; resuming keeps its samples and continues it.
+    button = f"#runs button.resume[data-run='{run['run_id']}']"
+    p.wait_for_selector(button, timeout=5_000)  # type: ignore[attr-defined]
+    p.click(button)  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('message').textContent.includes('resumed as run')",  # type: ignore[attr-defined]
+                        timeout=10_000)
+    resumed = served.call("GET", "/api/train")
+    assert resumed["active"] and served.call("GET", f"/api/runs/{resumed['run_id']}")["resumed_from"] == run["run_id"]
+    served.call("POST", "/api/runs/stop")
 
 
 def test_dashboard_files_are_served(served: Served, tmp_path: Path) -> None:

@@ -236,6 +236,31 @@ async function loadModels() {
   } catch (e) { /* the next frame tries again */ }
 }
 
+async function loadRuns() {
+  try {
+    const runs = await (await fetch("/api/runs?limit=8")).json();
+    const body = $("runs").querySelector("tbody");
+    body.innerHTML = "";
+    for (const r of runs) {
+      const tr = document.createElement("tr");
+      tr.innerHTML = `<td>${r.id}</td><td>${r.kind}</td><td class="run-status">${r.status}</td><td></td>`;
+      if ((r.status === "interrupted" || r.status === "stopped") && (r.kind === "train" || r.kind === "fit")) {
+        const b = document.createElement("button");
+        b.textContent = "Resume";
+        b.className = "resume";
+        b.dataset.run = r.id;
+        b.addEventListener("click", async () => {
+          try { const n = await api("POST", `/api/runs/${r.id}/resume`); say(`run ${r.id} resumed as run ${n.run_id}`, true); }
+          catch (e) { /* said already */ }
+          loadRuns();
+        });
+        tr.lastChild.appendChild(b);
+      }
+      body.appendChild(tr);
+    }
+  } catch (e) { /* the next event tries again */ }
+}
+
 function addEvent(ev) {
   const li = document.createElement("li");
   li.className = ev.level;
@@ -243,6 +268,7 @@ function addEvent(ev) {
   const ul = $("events");
   ul.insertBefore(li, ul.firstChild);
   while (ul.children.length > 100) ul.removeChild(ul.lastChild);
+  if (ev.kind && ev.kind.startsWith("run_")) loadRuns();
 }
 
 // -- WebSocket ----------------------------------------------------------------------------------
@@ -314,6 +340,7 @@ function setup() {
   });
   fetch("/api/events?limit=30").then((r) => r.json()).then((evs) => evs.reverse().forEach(addEvent));
   loadModels();
+  loadRuns();
   connect();
   // The camera view: a fresh JPEG a few times a second, only once the previous one has loaded.
   const cam = $("camera");
