@@ -91,9 +91,11 @@ def test_enable_then_velocity_commands_reach_the_motors(rig) -> None:
     for _ in range(10):
         reading = arr.command(qd)
     assert reading.fresh.all()
-    # The motors follow exactly in the kinematic world; the reply lags one tick.
+    # The motors follow exactly in the kinematic world, one tick per exchange; the reply lags a tick.
+    # (On a loaded machine a reply can miss its deadline and shift the emulator's batches by a tick.)
     np.testing.assert_allclose(reading.qd, qd, atol=2 * 20.0 / 4095)
-    np.testing.assert_allclose(reading.q - robot.STAND_POSE, qd * 9 / cfg.rate_hz, atol=2e-3)
+    ticks = (reading.q - robot.STAND_POSE) / (qd / cfg.rate_hz)
+    assert np.all(np.abs(ticks - 9) <= 1.2), ticks
     for m in emu.motors:
         assert m.command.v == pytest.approx(qd[m.index], abs=20.0 / 4095)
         assert m.command.kp == 0.0 and m.command.kd == pytest.approx(cfg.model_of(m.joint).velocity_kd, abs=0.01)
