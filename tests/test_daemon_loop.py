@@ -1,0 +1,72 @@
+"""The daemon's loop thread on the simulated Daisy: fixed rate, commands between ticks, e-stop, health."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from daisyd.control import CycleRequest
+from daisyd.daemon.loop import Conflict, LoopRunner
+from daisyd.gaits import tripod_forward
+from daisyd.sim.backend import PyBulletBackend
+
+
+@pytest.fixture
+def runner() -> Iterator[LoopRunner]:
+    backend = PyBulletBackend()
+    r = LoopRunner(backend, 240.0)
+    r.start()
+    yield r
+    r.stop()
+    backend.close()
+
+
+def test_ticks_at_the_rate_and_runs_calls_on_its_own_thread(runner: LoopRunner) -> None:
+    t0, n0 = time.perf_counter(), runner.control.ticks
+    time.sleep(1.0)
+    rate = (runner.control.ticks - n0) / (time.perf_counter() - t0)
+    assert rate == pytest.approx(240.0, rel=0.05)
+    ident = runner.call_on_loop(threading.get_ident).result(timeout=1.0)
+    assert ident != threading.get_ident() and ident == runner._thread.ident  # type: ignore[union-attr]
+    assert runner.health().healthy
+    assert runner.error_histogram.sum() > 200
+
+
+def test_nothing_moves_until_enabled_and_estop_stops_within_a_tick(runner: LoopRunner) -> None:
+    with pytest.raises(Conflict, match="enable"):
+        runner.start_cycle(CycleRequest("forward", tripod_forward(), 1.0))
+    q0 = runner.latest.state.q.copy()  # type: ignore[union-attr]
+    time.sleep(0.2)
+    assert np.allclose(runner.latest.state.q, q0, atol=1e-3)  # type: ignore[union-attr]
+    runner.enable()
+    runner.start_cycle(CycleRequest("forward", tripod_forward(), 1.0))
+    time.sleep(0.3)
+    assert runner.latest.primitive == "forward" and np.abs(runner.latest.command).max() > 0.1  # type: ignore[union-attr]
+    runner.estop("test")
+    tick = runner.control.ticks
+    assert not runner.backend.enabled
+    time.sleep(0.05)
+    after = runner.latest
+    assert after is not None and not after.enabled and not after.command.any() and after.tick >= tick
+    with pytest.raises(Conflict, match="e-stop"):
+        runner.enable()
+    runner.reset_estop()
+    assert not runner.backend.enabled  # a reset does not re-enable
+    runner.enable()
+    assert runner.backend.enabled
+
+
+def test_a_stalled_loop_is_unhealthy_until_it_ticks_again(runner: LoopRunner) -> None:
+    assert runner.health().healthy
+    with runner._lock:  # a tick that cannot proceed, as a stuck backend would leave it
+        time.sleep(0.3)
+        h = runner.health()
+    assert not h.healthy and "no tick" in h.reason
+    time.sleep(0.1)
+    assert runner.health().healthy
+    runner.stop()
+    assert not runner.health().healthy and "not running" in runner.health().reason
