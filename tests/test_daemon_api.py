@@ -189,3 +189,19 @@ def test_first_start_copies_the_shipped_library_and_fits_its_coarse_models(tmp_p
         assert "fitted" in note and lib.version == shipped.version + 1  # type: ignore[operator]
     assert set(lib.sections["coarse_models"]["models"]) == set(shipped.names)
     assert ensure_library(config.library_dir) == "existing"  # a restart keeps what it has
+
+
+def test_sim_reset_puts_the_robot_where_asked(client: TestClient) -> None:
+    r = client.post("/api/sim/reset", json={"x": 1.0, "y": -2.0, "yaw": 0.5})
+    assert r.status_code == 200 and not r.json()["enabled"]
+    time.sleep(0.1)
+    pose = client.get("/api/state").json()["pose"]
+    assert pose["x"] == pytest.approx(1.0, abs=0.05) and pose["y"] == pytest.approx(-2.0, abs=0.05)
+    assert pose["yaw"] == pytest.approx(0.5, abs=0.05)
+    assert client.post("/api/sim/reset", json={"x": 99.0, "y": 0.0}).status_code == 422
+    client.post("/api/enable")
+    client.post("/api/play", json={"primitive": "forward", "cycles": 3})
+    busy = client.post("/api/sim/reset", json={})
+    assert busy.status_code == 409 and "in progress" in busy.json()["detail"]
+    client.post("/api/runs/stop")
+    assert client.post("/api/sim/reset", json={}).status_code == 200
