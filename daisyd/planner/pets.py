@@ -376,7 +376,9 @@ def transitions_from_sac_runs(run_dirs: Sequence[str | Path], stride: int) -> Da
     each whole cycle; action = realised joint velocity (q' - q) / dt, clipped to the motor limits."""
     from daisyd.learning.storage import blob_to_state
 
-    data = Dataset()
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    nexts: list[np.ndarray] = []
     for run in run_dirs:
         path = Path(run) / "samples.sqlite"
         if not path.exists():
@@ -390,12 +392,14 @@ def transitions_from_sac_runs(run_dirs: Sequence[str | Path], stride: int) -> Da
         by_cycle: dict[int, list[Any]] = {}
         for cycle, _k, blob in rows:
             by_cycle.setdefault(cycle, []).append(blob_to_state(blob))
-        for states in by_cycle.values():
-            for a, b in zip(states[:-stride], states[stride:], strict=True):
+        for cycle_states in by_cycle.values():
+            for a, b in zip(cycle_states[:-stride], cycle_states[stride:], strict=True):
                 if not (a.pose_valid and b.pose_valid) or b.t <= a.t:
                     continue
-                s = np.concatenate([a.q, a.pose.as_array()])
-                s2 = np.concatenate([b.q, b.pose.as_array()])
-                act = np.clip((b.q - a.q) / (b.t - a.t), -robot.MAX_SPEED, robot.MAX_SPEED)
-                data.add(s, act, s2)
+                states.append(np.concatenate([a.q, a.pose.as_array()]))
+                nexts.append(np.concatenate([b.q, b.pose.as_array()]))
+                actions.append(np.clip((b.q - a.q) / (b.t - a.t), -robot.MAX_SPEED, robot.MAX_SPEED))
+    data = Dataset()
+    if states:
+        data.add(np.array(states), np.array(actions), np.array(nexts))
     return data
