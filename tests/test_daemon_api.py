@@ -132,6 +132,7 @@ def test_play_moves_the_robot_and_conflicts_get_409(client: TestClient) -> None:
     conflict = client.post("/api/goals", json={"x": 2.0, "y": 0.0})
     assert conflict.status_code == 409 and "in progress" in conflict.json()["detail"]
     assert client.post("/api/fit", json={"cycles": 4}).status_code == 409
+    assert client.post("/api/train/stop").status_code == 409  # the run in progress is no training run
     run_id = run.json()["run_id"]
     done = wait_for(lambda: client.get(f"/api/runs/{run_id}").json()["status"] == "done", timeout=15.0)
     assert done

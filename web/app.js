@@ -306,7 +306,7 @@ function setup() {
   });
   bind("estop-reset", async () => { await api("POST", "/api/estop/reset"); return "e-stop reset; enable to move"; });
   bind("goal-cancel", async () => { await api("POST", "/api/goals/cancel"); return "goal cancelled"; });
-  bind("run-stop", async () => { await api("POST", "/api/runs/stop"); return "run stopped"; });
+  bind("run-stop", async () => { await api("POST", "/api/train/stop"); return "run stopped"; });
   bind("train-start", async () => {
     const r = await api("POST", "/api/train", {
       primitive: $("train-primitive").value, controller: $("train-controller").value,

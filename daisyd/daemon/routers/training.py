@@ -39,3 +39,13 @@ def training(daemon: DaemonDep) -> dict[str, Any]:
             raise HTTPException(404, "no training run yet")
         return runs[0]
     return {**job.summary(), "active": job is daemon.jobs.active}
+
+
+@router.post("/train/stop", dependencies=[TokenDep],
+             summary="Stop the training run in progress (every sample collected is kept; it can be resumed)")
+def stop_training(daemon: DaemonDep) -> dict[str, Any]:
+    if not isinstance(daemon.jobs.active, TrainJob):
+        raise HTTPException(409, "no training run is in progress")
+    job = daemon.jobs.stop("training stopped through the API")
+    assert job is not None
+    return job.summary()
