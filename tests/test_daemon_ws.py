@@ -111,3 +111,21 @@ def test_events_are_streamed(served: Served, tmp_path: Path) -> None:
     kinds = asyncio.run(run())
     assert "estop" in kinds and "estop_reset" in kinds
     assert wait_for(lambda: not served.call("GET", "/api/status")["estop"], timeout=2.0)
+
+
+@pytest.mark.slow
+def test_bench_ws_prints_its_figures() -> None:
+    import subprocess
+    import sys
+
+    from test_daemon_support import REPO
+
+    r = subprocess.run([sys.executable, "-m", "daisyd", "bench", "ws", "--seconds", "6", "--clients", "4",
+                        "--camera-hz", "0", "--json"], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)
+    assert figures["rate_hz"] == 200.0 and figures["loop_ticks"] > 1000
+    assert figures["dropped_clients"] == 1 and figures["stuck_client_dropped_after_s"] is not None
+    assert figures["readers_min_rate_hz"] > 25.0 and figures["rest_requests"] > 50
+    assert figures["robot_cycles_played"] >= 3 and figures["robot_displacement"]["dx_m"] > 0.5
+    assert 0.0 <= figures["loop_p50_period_error_ms"] <= figures["loop_p99_period_error_ms"]
