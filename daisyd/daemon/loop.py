@@ -113,6 +113,9 @@ class LoopRunner:
         self.latest: Telemetry | None = None
         self.stats: dict[str, float] = self.pacer.stats()
         self.estopped = False
+        #: True from an enable until a stop was asked for: an enabled-looking loop whose backend
+        #: disabled itself (a hardware trip) is a fault, noticed after the tick.
+        self._want_enabled = False
         self.consecutive_failures = 0
         self.last_error: str | None = None
         self._lock = threading.Lock()
@@ -139,6 +142,7 @@ class LoopRunner:
 
     def stop_motors(self, reason: str) -> None:
         """Cut the active cycle short and disable the backend (zero velocity). Safe from any thread."""
+        self._want_enabled = False
         got = self._lock.acquire(timeout=0.5)
         try:
             if got:
@@ -166,6 +170,7 @@ class LoopRunner:
             if self.backend.enabled:
                 return
             self.backend.enable()
+            self._want_enabled = self.backend.enabled
         if self.events is not None:
             self.events.post("enabled", "robot enabled")
 
@@ -293,6 +298,20 @@ class LoopRunner:
         if not self.scheduling.startswith("fifo") and self.events is not None:
             self.events.post("loop_priority", f"control loop at normal priority: {self.scheduling}", level="warning")
 
+    def _backend_dropped_out(self) -> None:
+        """The backend disabled itself (a hardware trip: a motor fault, a bus-off, a limit)."""
+        self._want_enabled = False
+        tel = self.latest
+        faults = list(tel.state.faults) if tel is not None else []
+        with contextlib.suppress(Exception):
+            self.control.abort()
+        message = "the robot disabled itself" + (f" (faults: {', '.join(faults)})" if faults else "")
+        if self.events is not None:
+            self.events.post("loop_fault", f"{message}; motors stopped, enable to go on", level="error",
+                             faults=faults)
+        for listener in list(self.fault_listeners):
+            listener(message)
+
     def _run(self) -> None:
         self._raise_priority()
         n = 0
@@ -317,6 +336,8 @@ class LoopRunner:
                         self.events.post("loop_recovered", "control ticks succeed again")
                     self.consecutive_failures = 0
                     self._last_tick = time.perf_counter()
+                if self._want_enabled and not self.backend.enabled:
+                    self._backend_dropped_out()
             n += 1
             if n % self._stats_every == 0:
                 self.stats = self.pacer.stats()
