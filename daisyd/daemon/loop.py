@@ -277,6 +277,7 @@ class LoopRunner:
     def _fail(self, error: BaseException) -> None:
         self.consecutive_failures += 1
         self.last_error = f"{type(error).__name__}: {error}"
+        self._want_enabled = False
         # The backend may be what failed: each step is tried on its own, disabling matters most.
         with contextlib.suppress(Exception):
             self.control.abort()
