@@ -14,6 +14,7 @@ from pathlib import Path
 from daisyd.gaits import tripod_forward
 from daisyd.learning.evaluate import evaluate_primitive, measure_slip
 from daisyd.library import FORWARD, PrimitiveLibrary
+from daisyd.primitives import Primitive
 
 
 def main() -> None:
@@ -22,7 +23,7 @@ def main() -> None:
     ap.add_argument("--period", type=float, default=1.0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    prims = {"hand-written tripod (reference)": tripod_forward()}
+    prims: dict[str, Primitive] = {"hand-written tripod (reference)": tripod_forward()}
     for item in args.libraries:
         label, _, directory = item.partition("=")
         prims[label] = PrimitiveLibrary.load(directory)[FORWARD]
