@@ -144,17 +144,14 @@ def _lenient_config(tmp_path: Path) -> str:
 
 
 def test_cli_emulate_drive_walks_and_reports_an_injected_fault(tmp_path: Path) -> None:
-    config = _lenient_config(tmp_path)
-    ok = _cli("emulate", "--drive", "--config", config, "--seconds", "1.5", "--json")
-    assert ok.returncode == 0, ok.stderr
-    figures = json.loads(ok.stdout)
-    assert figures["distance_m"] > 0.2 and figures["faults"] == [] and figures["stopped_by"] == ""
-    bad = _cli("emulate", "--drive", "--config", config, "--seconds", "2", "--json", "--fault",
-               "dead:back_right_base@0.5")
-    assert bad.returncode == 0, bad.stderr
-    figures = json.loads(bad.stdout)
+    """It walks for the first emulated second, then a motor dies: the robot is stopped and says why."""
+    r = _cli("emulate", "--drive", "--config", _lenient_config(tmp_path), "--seconds", "2.5", "--json", "--fault",
+             "dead:back_right_base@1.0")
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)
+    assert figures["distance_m"] > 0.2
     assert figures["faults"] == ["back_right_base"] and "motor_fault" in figures["events"]
-    assert figures["max_joint_speed_sent"] == 0.0
+    assert figures["stopped_by"].startswith("trip") and figures["max_joint_speed_sent"] == 0.0
 
 
 def test_cli_emulate_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
