@@ -205,9 +205,10 @@ def test_between_processes_over_udp_multicast(tmp_path: Path) -> None:
     client = tmp_path / "client.py"
     client.write_text(MULTICAST_CLIENT)
     config = CONFIG_DIR / "emulated-multicast.toml"
-    script = (f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && "
-              f"({sys.executable} -m daisyd emulate --config {config} --seconds 40 > {tmp_path}/emu.log 2>&1 &) && "
-              f"sleep 1.5 && {sys.executable} {client} {config}")
+    # The emulator is ended by its pid once the client is done (it would stop by itself after 40 s).
+    script = (f"ip link set lo up && ip route add 224.0.0.0/4 dev lo || exit 3; "
+              f"{sys.executable} -m daisyd emulate --config {config} --seconds 40 --json > {tmp_path}/emu.log 2>&1 & "
+              f"emu=$!; sleep 1.5; {sys.executable} {client} {config}; rc=$?; kill $emu; wait $emu; exit $rc")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=60,
                        cwd=ROOT, env=env)
@@ -215,3 +216,5 @@ def test_between_processes_over_udp_multicast(tmp_path: Path) -> None:
     figures = json.loads(r.stdout.strip().splitlines()[-1])
     assert figures["valid"] and figures["faults"] == []
     assert figures["distance_m"] > 0.2
+    emulator = json.loads((tmp_path / "emu.log").read_text().strip().splitlines()[-1])
+    assert emulator["frames_received"] > 18 * 100 and emulator["ticks"] >= 100
