@@ -382,6 +382,8 @@ class FitJob(Job):
         return self.fitter(last if last is not None and self.owns(last) else None)
 
     def work(self) -> None:
+        from daisyd.planner.coarse import SECTION
+
         path = self.run_dir() / "cycles.jsonl"
         append_jsonl(path, self.previous_rows)
         while not self.stop_event.is_set() and not self.fitter.done:
@@ -391,17 +393,11 @@ class FitJob(Job):
             return
         models = self.fitter.result({"backend": self.ctx.backend_kind, "run_id": self.run_id})
         library = PrimitiveLibrary.from_json(self.library.to_json())
-        library.sections[self.library_section()] = models.to_section()
+        library.sections[SECTION] = models.to_section()
         library.provenance = {**library.provenance, "coarse_models": {"run_id": self.run_id,
                                                                       "cycles": len(self.fitter.records)}}
         self.version = self.ctx.library.save(library)
         self.models = models.to_section()
-
-    @staticmethod
-    def library_section() -> str:
-        from daisyd.planner.coarse import SECTION
-
-        return SECTION
 
     def progress(self) -> dict[str, Any]:
         p = self.fitter.progress()
