@@ -6,7 +6,9 @@ against ``1 / rate`` (p50, p99, max, in ms), plus how long a tick's own work tak
 
 ``--backend emulated``: the hardware backend over the emulated Daisy on in-process ``virtual``
 buses (both sides in this process: the emulator's threads and PyBullet compete with the loop for
-the interpreter, which a real robot's motors do not). ``--backend sim``: the PyBullet backend.
+the interpreter and the CPUs, which a real robot's motors do not). ``--backend sim``: the PyBullet
+backend. ``--realtime-priority N``: SCHED_FIFO for the loop and the backend's threads, as the
+daemon's ``realtime_priority`` gives its loop; on a shared machine this is what keeps the period.
 """
 
 from __future__ import annotations
@@ -62,6 +64,9 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
 
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
+    # Set before the backend exists, so that its threads inherit it: with the emulated backend those are
+    # the emulator's, which stand in for the motors' own processors, and the hardware backend's keeper.
+    scheduling = _realtime(realtime_priority)
     if backend_kind == "emulated":
         backend = _emulated(rate_hz)
     elif backend_kind == "sim":
@@ -72,8 +77,6 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
     else:
         raise ValueError(f"unknown backend {backend_kind!r}: emulated or sim")
     try:
-        # After the backend's own threads exist: only the loop's thread runs real-time.
-        scheduling = _realtime(realtime_priority)
         backend.enable()
         loop = ControlLoop(backend)
         pacer = Pacer(rate_hz, window=int(seconds * rate_hz) + 10)
@@ -113,9 +116,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to run (default 10)")
     parser.add_argument("--switch-interval", type=float, default=None, metavar="S",
                         help="set the interpreter's thread switch interval (s) first (default: leave it, 0.005)")
-    parser.add_argument("--realtime-priority", type=int, default=0, metavar="N",
-                        help="run the loop's thread SCHED_FIFO at priority N, as daisyd serve does (needs root; "
-                             "default 0: off)")
+    parser.add_argument("--realtime-priority", type=int, default=10, metavar="N",
+                        help="run the loop SCHED_FIFO at priority N, as daisyd serve does by default, and the "
+                             "backend's threads (the emulator's too) with it; needs root, else it runs as usual "
+                             "and says so (default 10; 0: off)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
