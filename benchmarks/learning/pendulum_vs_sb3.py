@@ -4,7 +4,8 @@ Both use SB3's default hyper-parameters (2x256 networks, batch 256, lr 3e-4, tau
 one update per step after 100 random steps, automatic entropy tuning); daisyd's KL penalty is off
 (``--kl-weight`` sets it). Each seed runs daisyd then SB3, so the two see the same machine load.
 The figure is the mean return of the deterministic policy over 10 evaluation episodes at the end;
-steps per second count training only (evaluation excluded for both).
+steps per second count training only (evaluation excluded for both), per wall-clock second and per
+CPU second of the process (the latter does not depend on what else the shared machine runs).
 
     .venv/bin/python benchmarks/learning/pendulum_vs_sb3.py --seeds 0 1 --steps 20000 \
         --out benchmarks/learning/results/pendulum_vs_sb3.json
@@ -28,19 +29,21 @@ def run_sb3(steps: int, seed: int, eval_episodes: int) -> dict[str, float]:
     from stable_baselines3 import SAC
 
     model = SAC("MlpPolicy", gym.make("Pendulum-v1"), seed=seed, device="cpu", learning_starts=100, verbose=0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model.learn(steps)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ret = evaluate_gym("Pendulum-v1", lambda o: model.predict(o, deterministic=True)[0], eval_episodes,
                        seed=10_000 + steps)
-    return {"final_return": round(ret, 1), "train_s": round(wall, 1), "steps_per_s": round(steps / wall, 1)}
+    return {"final_return": round(ret, 1), "train_s": round(wall, 1), "steps_per_s": round(steps / wall, 1),
+            "cpu_s": round(cpu, 1), "steps_per_cpu_s": round(steps / cpu, 1)}
 
 
 def run_ours(steps: int, seed: int, eval_episodes: int, kl_weight: float) -> dict[str, float]:
     r = train_gym("Pendulum-v1", steps, seed, SACConfig(kl_weight=kl_weight), learning_starts=100,
                   eval_every=steps, eval_episodes=eval_episodes)
+    cpu = r.cpu_s
     return {"final_return": round(r.final_return, 1), "train_s": round(r.wall_s, 1),
-            "steps_per_s": round(r.steps_per_s, 1)}
+            "steps_per_s": round(r.steps_per_s, 1), "cpu_s": round(cpu, 1), "steps_per_cpu_s": round(steps / cpu, 1)}
 
 
 def main() -> None:
@@ -65,7 +68,8 @@ def main() -> None:
     for impl in ("daisyd", "sb3"):
         mine = [r for r in rows if r["impl"] == impl]
         summary[impl] = {"mean_final_return": round(float(np.mean([r["final_return"] for r in mine])), 1),
-                         "mean_steps_per_s": round(float(np.mean([r["steps_per_s"] for r in mine])), 1)}
+                         "mean_steps_per_s": round(float(np.mean([r["steps_per_s"] for r in mine])), 1),
+                         "mean_steps_per_cpu_s": round(float(np.mean([r["steps_per_cpu_s"] for r in mine])), 1)}
     print(json.dumps({"summary": summary}))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -316,12 +316,14 @@ class SAC:
 # -- gymnasium driver ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class GymRunResult:
-    """A gymnasium run: (step, mean evaluation return) pairs, the final mean return, wall time (s)."""
+    """A gymnasium run: (step, mean evaluation return) pairs, the final mean return, training wall
+    time and CPU time of this process (s), evaluation excluded."""
 
     curve: list[tuple[int, float]]
     final_return: float
     wall_s: float
     steps_per_s: float
+    cpu_s: float = float("nan")
 
 
 def evaluate_gym(env_id: str, policy: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> float:
@@ -361,8 +363,8 @@ def train_gym(env_id: str = "Pendulum-v1", total_steps: int = 20_000, seed: int 
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     curve: list[tuple[int, float]] = []
-    train_s = 0.0
-    t0 = time.perf_counter()
+    train_s = cpu_s = 0.0
+    t0, c0 = time.perf_counter(), time.process_time()
     for step in range(1, total_steps + 1):
         action = rng.uniform(low, high).astype(np.float32) if step <= learning_starts else agent.act(obs)
         next_obs, reward, terminated, truncated, _ = env.step(action)
@@ -376,8 +378,9 @@ def train_gym(env_id: str = "Pendulum-v1", total_steps: int = 20_000, seed: int 
             agent.update(buffer.sample(agent.config.batch_size))
         if step % eval_every == 0 or step == total_steps:
             train_s += time.perf_counter() - t0
+            cpu_s += time.process_time() - c0
             curve.append((step, evaluate_gym(env_id, lambda o: agent.act(o, deterministic=True), eval_episodes,
                                              seed=10_000 + step)))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
     env.close()
-    return GymRunResult(curve, curve[-1][1], train_s, total_steps / train_s)
+    return GymRunResult(curve, curve[-1][1], train_s, total_steps / train_s, cpu_s)
