@@ -9,6 +9,11 @@ CPU second of the process (the latter does not depend on what else the shared ma
 
     .venv/bin/python benchmarks/learning/pendulum_vs_sb3.py --seeds 0 1 --steps 20000 \
         --out benchmarks/learning/results/pendulum_vs_sb3.json
+
+or, on a busy machine, the two side by side as two processes (compare ``steps_per_cpu_s``)::
+
+    .venv/bin/python benchmarks/learning/pendulum_vs_sb3.py --impls daisyd --out .../pendulum_daisyd.json &
+    .venv/bin/python benchmarks/learning/pendulum_vs_sb3.py --impls sb3 --out .../pendulum_sb3.json
 """
 
 from __future__ import annotations
@@ -53,19 +58,21 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--kl-weight", type=float, default=0.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--impls", nargs="+", choices=["daisyd", "sb3"], default=["daisyd", "sb3"],
+                    help="which implementations to run (two processes, one each, see the same load)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
     for seed in args.seeds:
-        for impl in ("daisyd", "sb3"):
+        for impl in args.impls:
             r = (run_ours(args.steps, seed, args.eval_episodes, args.kl_weight) if impl == "daisyd"
                  else run_sb3(args.steps, seed, args.eval_episodes))
             row = {"impl": impl, "seed": seed, "steps": args.steps, "threads": args.threads, **r}
             print(json.dumps(row), flush=True)
             rows.append(row)
     summary = {}
-    for impl in ("daisyd", "sb3"):
+    for impl in args.impls:
         mine = [r for r in rows if r["impl"] == impl]
         summary[impl] = {"mean_final_return": round(float(np.mean([r["final_return"] for r in mine])), 1),
                          "mean_steps_per_s": round(float(np.mean([r["steps_per_s"] for r in mine])), 1),
