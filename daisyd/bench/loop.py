@@ -44,7 +44,7 @@ def _emulated(rate_hz: float) -> Backend:
     return backend
 
 
-def _realtime(priority: int) -> str:
+def realtime_scheduling(priority: int) -> str:
     """Put the calling (loop) thread on SCHED_FIFO, as ``daisyd serve`` does with ``realtime_priority``."""
     if priority <= 0:
         return "other"
@@ -66,7 +66,7 @@ def run(backend_kind: str = "emulated", rate_hz: float = 200.0, seconds: float =
         sys.setswitchinterval(switch_interval_s)
     # Set before the backend exists, so that its threads inherit it: with the emulated backend those are
     # the emulator's, which stand in for the motors' own processors, and the hardware backend's keeper.
-    scheduling = _realtime(realtime_priority)
+    scheduling = realtime_scheduling(realtime_priority)
     if backend_kind == "emulated":
         backend = _emulated(rate_hz)
     elif backend_kind == "sim":
