@@ -63,6 +63,7 @@ def _table() -> dict:
     (lambda h: h["watchdog"].update(reply_timeout_s=0.01), "shorter than one tick"),
     (lambda h: h["tracker"].update(kind="gps"), "tracker.kind"),
     (lambda h: h.update(protocol="canopen"), "unknown protocol"),
+    (lambda h: (h.update(protocol="cansimple"), h["joints"]["back_right_elbow"].update(id=99)), "node id"),
     (lambda h: h.update(colour="red"), "unknown key"),
     (lambda h: h["limits"].update(velocity_scale=float("nan")), "finite"),
 ])
@@ -272,3 +273,91 @@ def test_other_error_frames_are_counted_and_reported_once(rig) -> None:
         other.shutdown()
     assert arr.stats.bus_errors["front"] == 3 and arr.events.kinds().count("bus_error") == 1
     assert reading.faulted == () and not arr.off_buses
+
+
+# -- the same array on another protocol ------------------------------------------------------------
+
+
+class FakeODrives:
+    """ODrives on one virtual bus, as far as CANSimple velocity control goes: the axis state, the
+    input velocity, and the encoder estimates answered to a remote request (position integrates the
+    velocity by the time between requests)."""
+
+    def __init__(self, channel: str, nodes: list[int], dead: tuple[int, ...] = ()):
+        import struct
+        import threading
+
+        self.struct = struct
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.state = dict.fromkeys(nodes, 1)
+        self.vel = dict.fromkeys(nodes, 0.0)
+        self.pos = dict.fromkeys(nodes, 0.1)
+        self.dead = set(dead)
+        self.running = True
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while self.running:
+            m = self.bus.recv(0.05)
+            if m is None:
+                continue
+            node, cmd = m.arbitration_id >> 5, m.arbitration_id & 0x1F
+            if node not in self.state or node in self.dead:
+                continue
+            if cmd == 0x007:
+                self.state[node] = self.struct.unpack("<I", bytes(m.data))[0]
+            elif cmd == 0x00D:
+                self.vel[node] = self.struct.unpack("<ff", bytes(m.data))[0] if self.state[node] == 8 else 0.0
+            elif cmd == 0x009 and m.is_remote_frame:
+                self.pos[node] += self.vel[node] * 0.01
+                data = self.struct.pack("<ff", self.pos[node], self.vel[node])
+                self.bus.send(can.Message(arbitration_id=m.arbitration_id, data=data, is_extended_id=False))
+
+    def close(self) -> None:
+        self.running = False
+        self.thread.join(1.0)
+        self.bus.shutdown()
+
+
+def _cansimple_config() -> HardwareConfig:
+    base = config()
+    one = replace(base.buses[0], name="odrive", channel=f"odrive-{next(_ids)}")
+    joints = tuple(replace(j, bus="odrive", motor_id=i + 1) for i, j in enumerate(base.joints))
+    return replace(base, protocol="cansimple", buses=(one,), joints=joints)
+
+
+def test_cansimple_array_without_touching_the_loop() -> None:
+    cfg = _cansimple_config()
+    odrives = FakeODrives(cfg.buses[0].channel, [j.motor_id for j in cfg.joints])
+    arr = MotorArray(cfg)
+    try:
+        reading = arr.enable()
+        assert set(odrives.state.values()) == {8} and reading.fresh.all()
+        assert reading.q == pytest.approx(np.full(robot.N_JOINTS, 0.1 * 2 * np.pi), abs=1e-6)
+        qd = np.linspace(-1.0, 1.0, robot.N_JOINTS)
+        for _ in range(5):
+            reading = arr.command(qd)
+        np.testing.assert_allclose(reading.qd, qd, atol=1e-6)  # floats on the wire: no quantisation
+        assert np.all(np.isnan(reading.tau))  # CANSimple's estimates carry no torque
+        arr.disable()
+        assert set(odrives.state.values()) == {1}
+    finally:
+        arr.close()
+        odrives.close()
+
+
+def test_cansimple_dead_node_is_faulted_by_the_same_rules() -> None:
+    cfg = _cansimple_config()
+    odrives = FakeODrives(cfg.buses[0].channel, [j.motor_id for j in cfg.joints])
+    arr = MotorArray(cfg)
+    try:
+        arr.enable()
+        odrives.dead.add(5)
+        faults: list[str] = []
+        for _ in range(4):
+            faults += arr.command(np.zeros(robot.N_JOINTS)).new_faults
+        assert faults == [robot.JOINT_NAMES[4]]
+    finally:
+        arr.close()
+        odrives.close()

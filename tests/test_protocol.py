@@ -145,4 +145,35 @@ def test_mit_protocol_parses_only_its_replies() -> None:
 
 def test_unknown_protocol_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown motor protocol"):
-        make_protocol("cansimple")
+        make_protocol("canopen")
+
+
+# -- ODrive CANSimple: the second protocol behind the same interface --------------------------------
+
+
+def test_cansimple_golden_frames() -> None:
+    proto = make_protocol("cansimple")
+    spec = MotorSpec(3, COMMON, 1.0)
+    vel, request = proto.velocity_frames(spec, 2.0 * math.pi)  # 1 turn/s
+    assert vel == Frame(0x6D, bytes.fromhex("0000803f00000000"))  # 3 << 5 | 0x00D; float32 1.0, 0.0
+    assert request == Frame(0x69, b"", remote=True)  # 3 << 5 | 0x009, remote request
+    enable = proto.enable_frames(spec)
+    assert [f.arbitration_id for f in enable] == [0x6D, 0x6B, 0x67, 0x69]
+    assert enable[1].data == bytes.fromhex("0200000001000000")  # velocity control, passthrough
+    assert enable[2].data == bytes.fromhex("08000000")  # closed loop
+    assert proto.disable_frames(spec)[0] == Frame(0x67, bytes.fromhex("01000000"))  # idle
+    assert proto.query_frames(spec) == [request]
+
+
+def test_cansimple_parses_encoder_estimates() -> None:
+    proto = make_protocol("cansimple")
+    specs = {3: MotorSpec(3, COMMON, 1.0)}
+    fb = proto.parse(Frame(0x69, bytes.fromhex("0000003f000080be")), specs)  # 0.5 turn, -0.25 turn/s
+    assert fb is not None and fb.motor_id == 3
+    assert fb.position == pytest.approx(math.pi) and fb.velocity == pytest.approx(-math.pi / 2)
+    assert math.isnan(fb.torque)
+    assert proto.parse(Frame(0x61, bytes(8)), specs) is None  # a heartbeat, not an estimate
+    assert proto.parse(Frame(0x89, bytes(8)), specs) is None  # node 4 is not ours
+    assert proto.parse(Frame(0x69, b"", remote=True), specs) is None
+    with pytest.raises(ValueError, match="NaN"):
+        proto.velocity_frames(specs[3], math.nan)

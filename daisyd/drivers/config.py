@@ -231,6 +231,8 @@ class HardwareConfig:
             if not 1 <= jm.motor_id <= 0x7FF or jm.motor_id == reply_id:
                 raise ValueError(f"hardware config: joints.{name}.id must be in 1..2047 and differ from "
                                  f"reply_id, got {jm.motor_id}")
+            if protocol == "cansimple" and jm.motor_id > 0x3F:
+                raise ValueError(f"hardware config: joints.{name}.id is a CANSimple node id, 1..63, got {jm.motor_id}")
             if protocol == "mit" and jm.motor_id > 0xFF:
                 raise ValueError(f"hardware config: joints.{name}.id must fit a byte in MIT mode, got {jm.motor_id}")
             if (jm.bus, jm.motor_id) in seen:

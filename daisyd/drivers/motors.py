@@ -192,7 +192,9 @@ class MotorArray:
         sent = 0
         for f in frames:
             try:
-                handle.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.extended))
+                handle.send(can.Message(arbitration_id=f.arbitration_id, data=None if f.remote else f.data,
+                                        is_extended_id=f.extended, is_remote_frame=f.remote,
+                                        dlc=8 if f.remote else len(f.data)))
                 sent += 1
                 self._send_failures[bus] = 0
             except can.CanError as e:
@@ -238,7 +240,8 @@ class MotorArray:
             else:
                 self._bus_error(bus, f"error frame, class 0x{msg.arbitration_id:x}")
             return
-        fb = self.protocol.parse(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id), self._specs[bus])
+        fb = self.protocol.parse(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame),
+                                 self._specs[bus])
         if fb is None:
             return
         m = self._index[bus][fb.motor_id]

@@ -2,8 +2,8 @@
 
 The array (:mod:`daisyd.drivers.motors`) never builds bytes itself: it asks a :class:`MotorProtocol`
 for the frames that enable, disable, query or command a motor and hands it every received frame to
-parse. MIT mode is implemented here; another protocol (ODrive CANSimple, say) is one more subclass
-and a ``protocol = "..."`` line in the configuration, with the loop untouched.
+parse. MIT mode is implemented here, and ODrive CANSimple as the proof that another protocol is one more
+subclass and a ``protocol = "..."`` line in the configuration, with the loop untouched.
 
 MIT mode (Mini Cheetah / CubeMars AK family and clones), classic CAN, standard 11-bit ids:
 
@@ -22,6 +22,7 @@ velocity arrives as ``-(max - min) / (2 (2^12 - 1))`` at worst (-0.0024 rad/s fo
 from __future__ import annotations
 
 import math
+import struct
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -166,11 +167,13 @@ def decode_reply(data: bytes, r: MotorRanges) -> MotorFeedback:
 
 @dataclass(frozen=True)
 class Frame:
-    """A classic CAN data frame: 11-bit (or 29-bit when ``extended``) id and up to 8 data bytes."""
+    """A classic CAN frame: 11-bit (or 29-bit when ``extended``) id and up to 8 data bytes; ``remote``
+    marks a remote (request) frame, which carries no data."""
 
     arbitration_id: int
     data: bytes
     extended: bool = False
+    remote: bool = False
 
 
 @dataclass(frozen=True)
@@ -252,11 +255,74 @@ class MitProtocol(MotorProtocol):
         return None if spec is None else decode_reply(frame.data, spec.ranges)
 
 
-PROTOCOLS: dict[str, type[MotorProtocol]] = {"mit": MitProtocol}
+# -- ODrive CANSimple --------------------------------------------------------------------------------
+
+#: CANSimple command ids (ODrive firmware 0.5): arbitration id = node id << 5 | command.
+CANSIMPLE_SET_AXIS_STATE = 0x007
+CANSIMPLE_GET_ENCODER_ESTIMATES = 0x009
+CANSIMPLE_SET_CONTROLLER_MODE = 0x00B
+CANSIMPLE_SET_INPUT_VEL = 0x00D
+AXIS_STATE_IDLE = 1
+AXIS_STATE_CLOSED_LOOP = 8
+CONTROL_MODE_VELOCITY = 2
+INPUT_MODE_PASSTHROUGH = 1
+TURN = 2.0 * math.pi
+
+
+class CanSimpleProtocol(MotorProtocol):
+    """ODrive CANSimple, little-endian floats in turns and turns/s. The ODrive does not answer commands,
+    so every batch ends with a remote request for the encoder estimates (``0x009``), whose answer is
+    the one reply per motor the array waits for. It reports no torque (NaN). The ranges of the motor
+    model are not used: CANSimple sends floats."""
+
+    name = "cansimple"
+
+    @staticmethod
+    def _id(motor: MotorSpec, cmd: int) -> int:
+        return (motor.motor_id << 5) | cmd
+
+    def _request(self, motor: MotorSpec) -> Frame:
+        return Frame(self._id(motor, CANSIMPLE_GET_ENCODER_ESTIMATES), b"", remote=True)
+
+    def enable_frames(self, motor: MotorSpec) -> list[Frame]:
+        return [Frame(self._id(motor, CANSIMPLE_SET_INPUT_VEL), struct.pack("<ff", 0.0, 0.0)),
+                Frame(self._id(motor, CANSIMPLE_SET_CONTROLLER_MODE),
+                      struct.pack("<II", CONTROL_MODE_VELOCITY, INPUT_MODE_PASSTHROUGH)),
+                Frame(self._id(motor, CANSIMPLE_SET_AXIS_STATE), struct.pack("<I", AXIS_STATE_CLOSED_LOOP)),
+                self._request(motor)]
+
+    def disable_frames(self, motor: MotorSpec) -> list[Frame]:
+        return [Frame(self._id(motor, CANSIMPLE_SET_AXIS_STATE), struct.pack("<I", AXIS_STATE_IDLE)),
+                self._request(motor)]
+
+    def velocity_frames(self, motor: MotorSpec, velocity: float) -> list[Frame]:
+        if math.isnan(velocity):
+            raise ValueError("cannot encode NaN into a motor frame")
+        return [Frame(self._id(motor, CANSIMPLE_SET_INPUT_VEL), struct.pack("<ff", velocity / TURN, 0.0)),
+                self._request(motor)]
+
+    def query_frames(self, motor: MotorSpec) -> list[Frame]:
+        return [self._request(motor)]
+
+    def parse(self, frame: Frame, motors: dict[int, MotorSpec]) -> MotorFeedback | None:
+        if frame.extended or frame.remote or len(frame.data) != 8:
+            return None
+        if frame.arbitration_id & 0x1F != CANSIMPLE_GET_ENCODER_ESTIMATES:
+            return None
+        node = frame.arbitration_id >> 5
+        if node not in motors:
+            return None
+        pos, vel = struct.unpack("<ff", frame.data)
+        return MotorFeedback(node, pos * TURN, vel * TURN, math.nan)
+
+
+PROTOCOLS: dict[str, type[MotorProtocol]] = {"mit": MitProtocol, "cansimple": CanSimpleProtocol}
 
 
 def make_protocol(name: str, reply_id: int = 0) -> MotorProtocol:
-    """The protocol named in the configuration."""
+    """The protocol named in the configuration (``reply_id``: MIT mode's host id)."""
     if name == "mit":
         return MitProtocol(reply_id)
+    if name == "cansimple":
+        return CanSimpleProtocol()
     raise ValueError(f"unknown motor protocol {name!r}; known: {sorted(PROTOCOLS)}")
