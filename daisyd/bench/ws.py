@@ -1,7 +1,7 @@
 """``daisyd bench ws``: the daemon's control loop under WebSocket and REST load.
 
 Starts a real ``daisyd serve`` (simulated Daisy, 200 Hz loop by default, walking a forward primitive the
-whole time), connects ``--clients`` WebSocket clients of which one completes the handshake and then never
+whole time, or with ``--train`` running a training run: cycles on the loop, SAC updates off it), connects ``--clients`` WebSocket clients of which one completes the handshake and then never
 reads, and polls the REST API (``/api/status`` and ``/api/state``) meanwhile. Prints the loop's period
 error over the run (from the daemon's lifetime histogram, the run's ticks only), each reader's frame rate,
 latency (server timestamp to receipt) and longest gap, the REST latencies, and when the stuck client was
@@ -129,7 +129,7 @@ async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
 
 
 def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
-        camera_hz: float = 5.0, realtime_priority: int = 10) -> dict[str, Any]:
+        camera_hz: float = 5.0, realtime_priority: int = 10, train: bool = False) -> dict[str, Any]:
     if clients < 2:
         raise ValueError("need at least 2 clients (one of them never reads)")
     if not np.isfinite(seconds) or seconds <= 0:
@@ -155,7 +155,12 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
             time.sleep(0.2)
         token = (tmp / "token").read_text().strip()
         _http(base + "/api/enable", "POST", token=token)
-        _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
+        if train:
+            # A training run instead: 2 s training cycles, 3 per iteration, then 500 SAC updates off the loop.
+            _http(base + "/api/train", "POST", {"primitive": "forward", "iterations": 500, "cycles_per_iteration": 3,
+                                                "updates_per_iteration": 500, "episode_cycles": 3}, token=token)
+        else:
+            _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
         time.sleep(2.0)  # past the first cycle's start
         before = _http(base + "/api/loop")
         stuck = stuck_client(port, token)
@@ -186,6 +191,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     bin_ms = float(after["bin_ms"])
     return {
         "rate_hz": rate_hz, "seconds": seconds, "clients": clients, "library": library_note,
+        "workload": "training run" if train else "forward primitive",
         "loop_ticks": int(hist.sum()),
         "loop_p50_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 50), 3),
         "loop_p99_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 99), 3),
@@ -214,17 +220,20 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     parser.add_argument("--camera-hz", type=float, default=5.0, help="camera view rate (default 5, 0 = off)")
     parser.add_argument("--realtime-priority", type=int, default=10,
                         help="the daemon's realtime_priority (default 10; 0 = normal scheduling)")
+    parser.add_argument("--train", action="store_true",
+                        help="run a training run (cycles on the loop, SAC updates off it) instead of walking")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz, args.realtime_priority)
+    figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz, args.realtime_priority,
+                  args.train)
     if args.json:
         print(json.dumps(figures))
         return 0
     f = figures
-    print(f"daisyd serve, {f['rate_hz']:g} Hz loop ({f['loop_scheduling']}), robot walking; {f['clients']} WebSocket "
+    print(f"daisyd serve, {f['rate_hz']:g} Hz loop ({f['loop_scheduling']}), {f['workload']}; {f['clients']} WebSocket "
           f"clients (1 never reads), REST polling; {f['seconds']:g} s, {f['loop_ticks']} ticks")
     print(f"  loop period error: p50 {f['loop_p50_period_error_ms']} ms, p99 {f['loop_p99_period_error_ms']} ms, "
           f"max {f['loop_max_period_error_ms']} ms, {f['loop_ticks_over_1ms']} ticks over 1 ms "
