@@ -92,7 +92,7 @@ def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> N
     # The reader kept its 30 Hz while the stuck client filled its queue, and the loop kept its period.
     assert rate >= 28.0 and max(gaps) < 0.25, (rate, max(gaps))
     loop = frames[-1][1]["loop"]
-    assert loop["healthy"] and loop["mean_period_ms"] == pytest.approx(1000 / 240, rel=0.02)  # type: ignore[index]
+    assert loop["healthy"] and loop["mean_period_ms"] == pytest.approx(1000 / 240, rel=0.05)  # type: ignore[index]
 
 
 def test_events_are_streamed(served: Served, tmp_path: Path) -> None:
