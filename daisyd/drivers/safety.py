@@ -14,7 +14,8 @@ queue with ``backend.events.drain()``. Event kinds:
 (a late or missing reply, counted before a fault), ``bus_error``, ``bus_off`` (``bus`` set),
 ``watchdog`` (no fresh command: zero velocity sent), ``watchdog_cleared``, ``estop`` (latched; needs
 ``reset_estop()``), ``estop_reset``, ``limit`` (a measured angle past a joint limit), ``overspeed``,
-``overtorque``, ``tracking_lost``, ``tracking_restored``, ``enabled``, ``disabled``.
+``overtorque``, ``tripped`` (the backend stopped the robot: zero velocity held until ``disable`` or a
+new ``enable``), ``enable_failed``, ``tracking_lost``, ``tracking_restored``, ``enabled``, ``disabled``.
 """
 
 from __future__ import annotations
