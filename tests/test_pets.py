@@ -23,6 +23,7 @@ from daisyd.planner.pets import (
     Dataset,
     PETSConfig,
     PETSModel,
+    sac_run_budget,
     train_own_loop,
     transitions_from_sac_runs,
 )
@@ -119,6 +120,7 @@ def test_transitions_from_a_real_sac_sample_store(tmp_path: Path) -> None:
     assert len(data) == 13
     np.testing.assert_allclose(data.actions, 0.5)  # 0.05 rad in 0.1 s
     np.testing.assert_allclose(data.next_states[:, robot.N_JOINTS] - data.states[:, robot.N_JOINTS], 0.05)
+    assert sac_run_budget([run]) == (20, pytest.approx(0.4))  # the whole cycle's samples, 2 s / 100 each
     with pytest.raises(FileNotFoundError):
         transitions_from_sac_runs([tmp_path / "missing"], stride=5)
 

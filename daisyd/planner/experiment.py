@@ -165,6 +165,7 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
         PETSConfig,
         PETSModel,
         run_pets_episode,
+        sac_run_budget,
         train_own_loop,
         transitions_from_sac_runs,
     )
@@ -245,9 +246,11 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                 infos[method] = MethodInfo(method, pets_samples, pets_samples * step_s,
                                            f"own PETS loop on goal {PETS_TRAIN_GOAL}", {"per_seed": per_seed})
             else:
-                infos[method] = MethodInfo(method, pets_samples, pets_samples * step_s,
-                                           f"{len(sac_runs)} SAC runs, states {cfg.pets_sac_stride} samples apart",
-                                           {"runs": [str(r) for r in sac_runs]})
+                raw, seconds = sac_run_budget(sac_runs)
+                infos[method] = MethodInfo(method, raw, seconds,
+                                           f"{len(sac_runs)} SAC runs' samples as {pets_samples} transitions "
+                                           f"(states {cfg.pets_sac_stride} samples apart)",
+                                           {"runs": [str(r) for r in sac_runs], "transitions": pets_samples})
 
     run = {"methods": list(cfg.methods), "config": asdict(cfg), "pets_config": asdict(pcfg),
            "wall_s": round(time.perf_counter() - t_start, 1)}

@@ -371,6 +371,24 @@ def train_own_loop(config: PETSConfig, goal: tuple[float, float], budget: int, *
     return model, OwnLoopResult(len(data), trial, distances, time.perf_counter() - t0, asdict(config))
 
 
+def sac_run_budget(run_dirs: Sequence[str | Path]) -> tuple[int, float]:
+    """Samples in the SAC runs' whole cycles and the robot time (s) they took: one sample per
+    ``period_s / 100`` of its cycle."""
+    from daisyd.defaults import SAMPLES_PER_CYCLE
+
+    samples, seconds = 0, 0.0
+    for run in run_dirs:
+        db = sqlite3.connect(f"file:{Path(run) / 'samples.sqlite'}?mode=ro", uri=True)
+        try:
+            n, total = db.execute("SELECT COUNT(*), SUM(c.period_s) FROM samples s JOIN cycles c ON s.cycle = c.id "
+                                  "WHERE c.complete = 1").fetchone()
+        finally:
+            db.close()
+        samples += int(n)
+        seconds += float(total or 0.0) / SAMPLES_PER_CYCLE
+    return samples, seconds
+
+
 def transitions_from_sac_runs(run_dirs: Sequence[str | Path], stride: int) -> Dataset:
     """PETS transitions from the SAC runs' ``samples.sqlite`` files: states ``stride`` samples apart within
     each whole cycle; action = realised joint velocity (q' - q) / dt, clipped to the motor limits."""
