@@ -164,6 +164,8 @@ def test_cli_emulate_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> No
     assert "does not exist" in capsys.readouterr().err
     assert main(["emulate", "--seconds", "-1"]) == 2
     assert "--seconds" in capsys.readouterr().err
+    assert main(["emulate", "--config", str(CONFIG_DIR / "emulated.toml")]) == 2
+    assert "virtual buses exist inside one process" in capsys.readouterr().err
     bad = _cli("emulate", "--drive", "--config", str(CONFIG_DIR / "emulated-multicast.toml"), "--seconds", "1")
     assert bad.returncode == 2 and "virtual" in bad.stderr
 

@@ -31,9 +31,9 @@ from daisyd.drivers.emulator import Fault, parse_fault
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("emulate", help="an emulated Daisy on the CAN bus (protocol + PyBullet + tracker)",
                             description=__doc__.split("\n\n")[0] if __doc__ else None)
-    parser.add_argument("--config", default=str(CONFIG_DIR / "emulated.toml"),
-                        help="hardware configuration (TOML with a [hardware] table; default: the in-process "
-                             "emulated.toml)")
+    parser.add_argument("--config", default=None,
+                        help="hardware configuration (TOML with a [hardware] table; default: emulated.toml with "
+                             "--drive, emulated-multicast.toml without)")
     parser.add_argument("--fault", action="append", default=[], metavar="SPEC", type=_fault,
                         help="inject a fault: KIND[:TARGET][=VALUE][@AT_S][+DURATION_S]; kinds: drop, late, dead, "
                              "bus_off, tracking_loss, noise, pose_noise (repeatable)")
@@ -59,9 +59,14 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError(f"--seconds must be > 0, got {args.seconds}")
     if args.tracker_port is not None and not 0 < args.tracker_port < 65536:
         raise ValueError(f"--tracker-port out of range: {args.tracker_port}")
+    if args.config is None:
+        args.config = str(CONFIG_DIR / ("emulated.toml" if args.drive else "emulated-multicast.toml"))
     cfg = load_config(args.config)
     if args.drive:
         return _drive(args, cfg)
+    if any(b.interface == "virtual" for b in cfg.buses):
+        raise ValueError("virtual buses exist inside one process only: use --drive, or a configuration with "
+                         "udp_multicast or socketcan buses (e.g. daisyd/drivers/configs/emulated-multicast.toml)")
     from daisyd.drivers.emulator import EmulatedDaisy
 
     port = cfg.tracker.port if args.tracker_port is None else args.tracker_port
