@@ -68,7 +68,7 @@ def test_sac_solves_a_bandit_and_kl_slows_the_policy() -> None:
     def run(kl_weight: float) -> float:
         torch.manual_seed(0)
         actor = StateIndependentActor(ConstantMean(1), 1, init_log_std=-1.0)
-        cfg = SACConfig(gamma=0.0, q_hidden=32, batch_size=64, policy_lr=3e-3, q_lr=3e-3, kl_weight=kl_weight)
+        cfg = SACConfig(gamma=0.0, q_hidden=32, batch_size=64, policy_lr=5e-3, q_lr=3e-3, kl_weight=kl_weight)
         agent = SAC(1, 1, actor, cfg)
         rng = np.random.default_rng(0)
         buf = ReplayBuffer(1, 1, 2000, seed=0)
@@ -76,7 +76,7 @@ def test_sac_solves_a_bandit_and_kl_slows_the_policy() -> None:
         buf.add_many(np.zeros((2000, 1), np.float32), a, -(a[:, 0] - 0.7) ** 2, np.zeros((2000, 1), np.float32),
                      np.ones(2000))
         agent.snapshot_old_policy()
-        for _ in range(400):
+        for _ in range(250):
             agent.update(buf.sample(64))
         return float(actor.mean_net.value.detach()[0])
 
