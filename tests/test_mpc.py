@@ -75,14 +75,16 @@ def test_prefix_tree_rollout_matches_the_sequence_rollout() -> None:
     start = np.array([0.5, -1.0, 2.0])
     for horizon in (1, 3, 5):
         seqs = all_sequences(4, horizon)
-        np.testing.assert_allclose(rollout_all(models, start, horizon), rollout(models, start, seqs)[:, -1],
-                                   atol=1e-12)
+        poses = rollout(models, start, seqs)
+        end, summed = rollout_all(models, start, horizon, np.array([1.0, 2.0]))
+        np.testing.assert_allclose(end, poses[:, -1], atol=1e-12)
+        np.testing.assert_allclose(summed, np.hypot(poses[:, 1:, 0] - 1.0, poses[:, 1:, 1] - 2.0).sum(axis=1))
 
 
 @pytest.mark.parametrize(("goal", "first"), [((3.0, 0.0), "forward"), ((0.0, 2.0), "turn_left"),
                                              ((0.0, -2.0), "turn_right")])
 def test_planner_picks_the_known_best_first_primitive(goal: tuple[float, float], first: str) -> None:
-    plan = CoarsePlanner(toy_models(), horizon=3).plan(np.zeros(3), np.array(goal))
+    plan = CoarsePlanner(toy_models(), horizon=3, progress_weight=0.0).plan(np.zeros(3), np.array(goal))
     assert plan.first == first
     if goal == (0.0, 2.0):
         assert plan.sequence == ("turn_left", "forward", "forward") and plan.cost == pytest.approx(0.0)
@@ -93,8 +95,9 @@ def test_planner_picks_the_known_best_first_primitive(goal: tuple[float, float],
 def test_goal_behind_needs_the_longer_horizon() -> None:
     # At H=1 no primitive gets closer to a goal 1 m behind; at H=3 the robot turns round and gets there.
     models = toy_models()
-    assert CoarsePlanner(models, horizon=1).plan(np.zeros(3), np.array([-1.0, 0.0])).cost == pytest.approx(1.0)
-    plan = CoarsePlanner(models, horizon=3).plan(np.zeros(3), np.array([-1.0, 0.0]))
+    assert CoarsePlanner(models, horizon=1, progress_weight=0.0).plan(np.zeros(3), np.array([-1.0, 0.0])).cost == \
+        pytest.approx(1.0)
+    plan = CoarsePlanner(models, horizon=3, progress_weight=0.0).plan(np.zeros(3), np.array([-1.0, 0.0]))
     assert plan.sequence[:2] in (("turn_left", "turn_left"), ("turn_right", "turn_right"))
     assert plan.cost == pytest.approx(0.0, abs=1e-12)
 
@@ -105,10 +108,23 @@ def test_orientation_term_prefers_ending_faced_to_the_goal() -> None:
     np.testing.assert_allclose(goal_cost(end, np.array([2.0, 0.0]), orientation_weight=1.0), [2.0, 2.0 + math.pi])
     # Goal (1, 1) at H=2: "forward, turn_right", "forward, turn_left" and "turn_left, forward" all end 1 m
     # from it; by distance alone any of them may win, and only the second ends facing the goal.
-    plain = CoarsePlanner(models, horizon=2).plan(np.zeros(3), np.array([1.0, 1.0]))
+    plain = CoarsePlanner(models, horizon=2, progress_weight=0.0).plan(np.zeros(3), np.array([1.0, 1.0]))
     assert plain.cost == pytest.approx(1.0) and plain.sequence != ("forward", "turn_left")
-    faced = CoarsePlanner(models, horizon=2, orientation_weight=1.0).plan(np.zeros(3), np.array([1.0, 1.0]))
+    faced = CoarsePlanner(models, horizon=2, orientation_weight=1.0, progress_weight=0.0).plan(
+        np.zeros(3), np.array([1.0, 1.0]))
     assert faced.sequence == ("forward", "turn_left") and faced.cost == pytest.approx(1.0)
+
+
+def test_running_term_stops_putting_progress_off() -> None:
+    # A stand whose fitted heading drifts 0.02 rad per cycle (tracker noise): with the end distance
+    # alone, standing twice and then walking ends on a goal just left of the forward line, so the
+    # planner stands at every decision; the running term makes it walk now.
+    mean = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -math.pi / 2], [0.0, 0.0, math.pi / 2], [0.0, 0.0, 0.02]])
+    models = CoarseModels(NAMES, mean, np.zeros((4, 3)), np.ones(4, dtype=int), 1.0)
+    goal = np.array([math.cos(0.04), math.sin(0.04)])
+    paper = CoarsePlanner(models, horizon=3, progress_weight=0.0).plan(np.zeros(3), goal)
+    assert paper.first == "stand" and paper.sequence[-1] == "forward"
+    assert CoarsePlanner(models, horizon=3).plan(np.zeros(3), goal).first == "forward"
 
 
 def test_planner_refuses_non_finite_input() -> None:
@@ -117,6 +133,8 @@ def test_planner_refuses_non_finite_input() -> None:
         planner.plan(np.array([0.0, np.nan, 0.0]), np.zeros(2))
     with pytest.raises(ValueError, match="orientation"):
         CoarsePlanner(toy_models(), orientation_weight=-1.0)
+    with pytest.raises(ValueError, match="progress"):
+        CoarsePlanner(toy_models(), progress_weight=math.nan)
 
 
 def test_decisions_are_fast() -> None:

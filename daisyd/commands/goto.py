@@ -8,6 +8,7 @@ import json
 from daisyd import defaults
 from daisyd.planner.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
+from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
 
 
@@ -33,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help=f"arrival tolerance at each waypoint (default {DEFAULT_TOLERANCE_M})")
     parser.add_argument("--orientation-weight", type=non_negative_float, default=0.0, metavar="M_PER_RAD",
                         help="weight of the heading-to-goal term of the cost (the paper's hardware cost; default 0)")
+    parser.add_argument("--progress-weight", type=non_negative_float, default=DEFAULT_PROGRESS_WEIGHT,
+                        help="weight of the running distance term that breaks ties towards progress now "
+                             f"(default {DEFAULT_PROGRESS_WEIGHT}; 0 = the paper's end-of-horizon cost alone)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
 
@@ -45,7 +49,8 @@ def _main(args: argparse.Namespace) -> int:
     result = run_goal_episode(library, models, waypoints, friction=args.friction,
                               tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
                               max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
-                              tolerance_m=args.tolerance, orientation_weight=args.orientation_weight)
+                              tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
+                              progress_weight=args.progress_weight)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

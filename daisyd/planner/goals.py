@@ -28,7 +28,7 @@ from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.planner.coarse import CoarseModels, planning_period_of
-from daisyd.planner.mpc import CoarsePlanner, Plan
+from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT, CoarsePlanner, Plan
 from daisyd.primitives import StandStill
 from daisyd.types import RobotState
 
@@ -109,7 +109,7 @@ class GoalRunner:
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
                  waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
                  tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
-                 max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
+                 progress_weight: float = DEFAULT_PROGRESS_WEIGHT, max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
                  read_state: Callable[[], RobotState] | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
@@ -125,7 +125,7 @@ class GoalRunner:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
         self.library = library
         self.models = models
-        self.planner = CoarsePlanner(models, horizon, orientation_weight)
+        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight)
         self._deep: CoarsePlanner | None = None
         self.stuck_cycles = stuck_cycles
         self._stuck = 0
@@ -187,7 +187,8 @@ class GoalRunner:
             plan = self.planner.plan(start, goal)
             if plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M:
                 if self._deep is None:
-                    self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight)
+                    self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight,
+                                               self.planner.progress_weight)
                 plan = self._deep.plan(start, goal)
             stuck = plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M
             self._stuck = self._stuck + 1 if stuck else 0

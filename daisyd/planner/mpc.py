@@ -72,16 +72,22 @@ def rollout(models: CoarseModels, start: np.ndarray, sequences: np.ndarray) -> n
     return out
 
 
-def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int) -> np.ndarray:
+def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int,
+                goal: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """End poses of every sequence, (K**H, 3), in :func:`all_sequences` order, sharing common prefixes:
     level k holds the K**k poses after k primitives, so the work is K**H * K / (K - 1) compositions
-    instead of H * K**H."""
+    instead of H * K**H. Also returns, per sequence (K**H,), the sum of the distances (m) to ``goal``
+    of its poses after 1..H primitives (zeros without a goal)."""
     k = len(models.names)
     level = np.asarray(start, dtype=float).reshape(1, 3)
+    summed = np.zeros(1)
     for _ in range(horizon):
         # Child i * K + a is parent i followed by primitive a: the first primitive varies slowest.
         level = compose(np.repeat(level, k, axis=0), np.tile(models.mean, (len(level), 1)))
-    return level
+        summed = np.repeat(summed, k)
+        if goal is not None:
+            summed = summed + np.hypot(level[:, 0] - goal[0], level[:, 1] - goal[1])
+    return level, summed
 
 
 def goal_cost(end_poses: np.ndarray, goal: np.ndarray, orientation_weight: float = 0.0) -> np.ndarray:
@@ -109,25 +115,45 @@ class Plan:
         return self.sequence[0]
 
 
+#: Default weight of the running term of the cost (see :class:`CoarsePlanner`).
+DEFAULT_PROGRESS_WEIGHT = 0.1
+
+
 class CoarsePlanner:
-    """MPC over the coarse models: exhaustive search at horizon ``horizon`` (the paper: 3)."""
+    """MPC over the coarse models: exhaustive search at horizon ``horizon`` (the paper: 3).
+
+    Cost of a sequence: the distance to the goal at the end of the horizon (the paper's), plus
+    ``orientation_weight`` times the heading error there (its hardware setting), plus
+    ``progress_weight`` times the mean distance after each of the H primitives. The last term is
+    small and only breaks near-ties: with the end distance alone, "stand, stand, forward" scores as
+    well as "forward, stand, stand" (better, if the fitted stand drifts the right way), and a
+    receding-horizon planner that puts progress off to the end of its horizon puts it off for ever.
+    ``progress_weight=0`` is the paper's cost exactly.
+    """
 
     def __init__(self, models: CoarseModels, horizon: int = defaults.PLANNER_HORIZON,
-                 orientation_weight: float = 0.0):
-        if not math.isfinite(orientation_weight) or orientation_weight < 0:
-            raise ValueError(f"orientation weight must be finite and >= 0, got {orientation_weight}")
+                 orientation_weight: float = 0.0, progress_weight: float = DEFAULT_PROGRESS_WEIGHT):
+        for label, w in (("orientation", orientation_weight), ("progress", progress_weight)):
+            if not math.isfinite(w) or w < 0:
+                raise ValueError(f"{label} weight must be finite and >= 0, got {w}")
         self.models = models
         self.horizon = horizon
         self.orientation_weight = orientation_weight
+        self.progress_weight = progress_weight
         self.search = ExhaustiveSearch(len(models.names), horizon)
 
     def score_fn(self, start: np.ndarray, goal: np.ndarray) -> ScoreFn:
         def score(sequences: np.ndarray) -> np.ndarray:
             if sequences is self.search.sequences:  # the full enumeration: roll out as a prefix tree
-                end = rollout_all(self.models, start, self.horizon)
+                end, summed = rollout_all(self.models, start, self.horizon, goal)
             else:
-                end = rollout(self.models, start, sequences)[:, -1]
-            return goal_cost(end, goal, self.orientation_weight)
+                poses = rollout(self.models, start, sequences)
+                end = poses[:, -1]
+                summed = np.hypot(poses[:, 1:, 0] - goal[0], poses[:, 1:, 1] - goal[1]).sum(axis=1)
+            cost = goal_cost(end, goal, self.orientation_weight)
+            if self.progress_weight:
+                cost = cost + self.progress_weight * summed / self.horizon
+            return cost
         return score
 
     def plan(self, start: np.ndarray, goal: np.ndarray) -> Plan:

@@ -20,6 +20,7 @@ from daisyd import defaults
 from daisyd.library import PrimitiveLibrary
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, GoalRunner, GoalStatus
+from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 
 CONTROLLERS = ("sinusoid", "nn")
 _PACKAGE = Path(__file__).resolve().parent.parent
@@ -106,6 +107,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      *, friction: float = 0.85, tracking_noise_m: float = 0.0, tracking_dropout: float = 0.0,
                      max_cycles: int = 200, seed: int = 0, horizon: int = defaults.PLANNER_HORIZON,
                      tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
+                     progress_weight: float = DEFAULT_PROGRESS_WEIGHT,
                      on_cycle: Callable[[GoalStatus], None] | None = None) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy."""
     from daisyd.control import ControlLoop
@@ -115,7 +117,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
-                            orientation_weight=orientation_weight, max_cycles=max_cycles, read_state=backend.read)
+                            orientation_weight=orientation_weight, progress_weight=progress_weight,
+                            max_cycles=max_cycles, read_state=backend.read)
         loop = ControlLoop(backend, scheduler=runner)
         start = backend.true_pose()
         path = [(start.x, start.y)]
