@@ -65,6 +65,27 @@ def test_fit_records_uses_the_body_frame_at_the_cycle_start() -> None:
     assert list(models.counts) == [2, 2]
 
 
+def test_fit_records_keeps_a_table_of_deltas_after_each_primitive() -> None:
+    def at(t: float, x: float, yaw: float) -> RobotState:
+        s = state(x, 0.0, yaw)
+        return RobotState(t, s.q, s.qd, s.pose, True)
+
+    # stand, turn (0.5 rad after stand), turn (0.1 rad after turn), stand, turn (0.5), turn (0.1), back to back.
+    recs, t, yaw = [], 0.0, 0.0
+    for name, dyaw in (("stand", 0.0), ("turn", 0.5), ("turn", 0.1)) * 2:
+        recs.append(record(name, at(t, 0.0, yaw), at(t + 1.0, 0.0, yaw + dyaw)))
+        t, yaw = t + 1.0, yaw + dyaw
+    models = fit_records(recs, ["turn", "stand"], 1.0)
+    assert models.after_mean is not None and models.after_counts is not None
+    assert models.after_mean[1, 0, 2] == pytest.approx(0.5) and models.after_mean[0, 0, 2] == pytest.approx(0.1)
+    assert models.after_counts[1, 0] == 2 and models.after_counts[0, 1] == 1
+    assert models.delta("turn")[2] == pytest.approx(0.3)
+    # stand after turn was seen once: too few, so the table falls back on stand's overall mean.
+    np.testing.assert_allclose(models.after_mean[0, 1], models.mean[1])
+    again = CoarseModels.from_section(models.to_section())
+    np.testing.assert_allclose(again.after_mean, models.after_mean)  # type: ignore[arg-type]
+
+
 def test_fit_records_needs_a_tracked_cycle_of_every_primitive() -> None:
     recs = [record("forward", state(0, 0, 0), state(0.3, 0, 0))]
     with pytest.raises(ValueError, match="stand"):

@@ -127,6 +127,27 @@ def test_running_term_stops_putting_progress_off() -> None:
     assert CoarsePlanner(models, horizon=3).plan(np.zeros(3), goal).first == "forward"
 
 
+def test_context_tables_let_the_planner_use_a_turn_that_only_works_once() -> None:
+    # A turn that turns a quarter on its first cycle after standing and hardly at all when repeated.
+    mean = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -0.1], [0.0, 0.0, 0.1], [0.0, 0.0, 0.0]])
+    after = np.repeat(mean[None], 4, axis=0)
+    after[3, 2] = [0.0, 0.0, math.pi / 2]  # turn_left after stand
+    after[3, 1] = [0.0, 0.0, -math.pi / 2]
+    models = CoarseModels(NAMES, mean, np.zeros((4, 3)), np.ones(4, dtype=int), 1.0, after_mean=after,
+                          after_counts=np.full((4, 4), 3))
+    goal = np.array([0.0, 2.0])
+    plain = CoarsePlanner(models, horizon=3, progress_weight=0.0).plan(np.zeros(3), goal, prev="stand")
+    ctx = CoarsePlanner(models, horizon=3, progress_weight=0.0, context=True).plan(np.zeros(3), goal, prev="stand")
+    assert ctx.sequence == ("turn_left", "forward", "forward") and ctx.cost == pytest.approx(0.0, abs=1e-9)
+    assert plain.cost > 1.0  # without the table a turn is worth 0.1 rad
+    # After a turn, the table says the next turn is the weak one: stand first, then turn.
+    again = CoarsePlanner(models, horizon=3, progress_weight=0.0, context=True).plan(np.zeros(3), goal,
+                                                                                    prev="turn_left")
+    assert again.sequence == ("stand", "turn_left", "forward") and again.cost == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="after-primitive"):
+        CoarsePlanner(toy_models(), context=True)
+
+
 def test_planner_refuses_non_finite_input() -> None:
     planner = CoarsePlanner(toy_models())
     with pytest.raises(ValueError, match="finite"):

@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="heading-to-goal term of the hierarchy's cost (the paper's hardware setting; default 0)")
     p.add_argument("--progress-weight", type=non_negative_float, default=0.1,
                    help="running distance term of the hierarchy's cost (default 0.1; 0 = the paper's cost alone)")
+    p.add_argument("--coarse-context", action="store_true",
+                   help="hierarchy predicts each cycle from the deltas after the previous primitive")
+    p.add_argument("--coarse-cycles", type=positive_int, default=50,
+                   help="cycles to fit coarse models from when the library has none (default 50)")
     p.add_argument("--max-cycles", type=positive_int, default=120, help="hierarchy cycle cap per task (default 120)")
     p.add_argument("--pets-budget", type=positive_int, default=600, help="PETS own-loop transitions (default 600)")
     p.add_argument("--pets-trial-steps", type=positive_int, default=100, help="steps per PETS trial (default 100)")
@@ -64,7 +68,8 @@ def _main(args: argparse.Namespace) -> int:
     cfg = ExperimentConfig(seeds=tuple(range(args.seeds)), tasks=args.tasks or tuple(TASKS),
                            methods=args.methods or METHODS, tracking_noise_m=args.tracking_noise,
                            horizon=args.horizon, orientation_weight=args.orientation_weight,
-                           progress_weight=args.progress_weight,
+                           progress_weight=args.progress_weight, coarse_context=args.coarse_context,
+                           coarse_cycles=args.coarse_cycles,
                            max_cycles=args.max_cycles, pets_budget=args.pets_budget,
                            pets_trial_steps=args.pets_trial_steps,
                            pets_random_steps=args.pets_random_steps, pets_max_steps=args.pets_max_steps,

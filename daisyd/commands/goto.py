@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--progress-weight", type=non_negative_float, default=DEFAULT_PROGRESS_WEIGHT,
                         help="weight of the running distance term that breaks ties towards progress now "
                              f"(default {DEFAULT_PROGRESS_WEIGHT}; 0 = the paper's end-of-horizon cost alone)")
+    parser.add_argument("--coarse-context", action="store_true",
+                        help="predict each cycle from the deltas after the previous primitive (needs models "
+                             "fitted by this daisyd)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
 
@@ -50,7 +53,7 @@ def _main(args: argparse.Namespace) -> int:
                               tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
                               max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
                               tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
-                              progress_weight=args.progress_weight)
+                              progress_weight=args.progress_weight, context=args.coarse_context)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

@@ -31,6 +31,8 @@ from daisyd.types import body_frame_delta, wrap_angle
 
 #: Key of the coarse models in ``PrimitiveLibrary.sections``.
 SECTION = "coarse_models"
+#: Cycles of a (previous, next) pair needed before its own mean replaces the primitive's overall mean.
+MIN_PAIR_CYCLES = 2
 #: Tag on the cycles the fitter asks for, so that it never mistakes another caller's cycle for its own.
 FIT_TAG = "coarse-fit"
 
@@ -60,6 +62,11 @@ class CoarseModels:
     counts: np.ndarray
     period_s: float
     info: Mapping[str, Any] = field(default_factory=dict)
+    #: Optional context tables: ``after_mean[p, a]`` (K, K, 3) is the mean delta of primitive ``a`` in
+    #: cycles that directly followed a cycle of ``p`` (the marginal mean where fewer than
+    #: ``MIN_PAIR_CYCLES`` such cycles were seen); ``after_counts`` (K, K) how many there were.
+    after_mean: np.ndarray | None = None
+    after_counts: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         k = len(self.names)
@@ -87,12 +94,15 @@ class CoarseModels:
 
     # -- the library section -----------------------------------------------------------------------
     def to_section(self) -> dict[str, Any]:
+        models: dict[str, Any] = {}
+        for i, n in enumerate(self.names):
+            models[n] = {"mean": self.mean[i].tolist(), "std": self.std[i].tolist(), "cycles": int(self.counts[i])}
+            if self.after_mean is not None and self.after_counts is not None:
+                models[n]["after"] = {p: {"mean": self.after_mean[j, i].tolist(), "cycles": int(self.after_counts[j, i])}
+                                      for j, p in enumerate(self.names)}
         return {
             "frame": "body frame at the cycle start: dx forward (m), dy left (m), dyaw counter-clockwise (rad)",
-            "period_s": self.period_s,
-            "models": {n: {"mean": self.mean[i].tolist(), "std": self.std[i].tolist(), "cycles": int(self.counts[i])}
-                       for i, n in enumerate(self.names)},
-            "info": dict(self.info),
+            "period_s": self.period_s, "models": models, "info": dict(self.info),
         }
 
     @classmethod
@@ -107,7 +117,12 @@ class CoarseModels:
             mean = np.array([models[n]["mean"] for n in names], dtype=float).reshape(len(names), 3)
             std = np.array([models[n]["std"] for n in names], dtype=float).reshape(len(names), 3)
             counts = np.array([int(models[n]["cycles"]) for n in names])
-            return cls(names, mean, std, counts, float(section["period_s"]), dict(section.get("info", {})))
+            after_mean = after_counts = None
+            if all("after" in models[n] and all(p in models[n]["after"] for p in names) for n in names):
+                after_mean = np.array([[models[a]["after"][p]["mean"] for a in names] for p in names], dtype=float)
+                after_counts = np.array([[int(models[a]["after"][p]["cycles"]) for a in names] for p in names])
+            return cls(names, mean, std, counts, float(section["period_s"]), dict(section.get("info", {})),
+                       after_mean, after_counts)
         except (KeyError, TypeError) as e:
             raise ValueError(f"malformed coarse-model section: {e!r}") from None
 
@@ -152,7 +167,22 @@ def fit_records(records: Sequence[CycleRecord], names: Sequence[str], period_s: 
         std[i, :2] = d[:, :2].std(axis=0)
         std[i, 2] = np.asarray(wrap_angle(d[:, 2] - mean[i, 2])).std()
     counts = np.array([len(deltas[n]) for n in names])
-    return CoarseModels(tuple(names), mean, std, counts, float(period_s), dict(info or {}))
+    index = {n: i for i, n in enumerate(names)}
+    pairs: dict[tuple[int, int], list[np.ndarray]] = {}
+    for prev, r in zip(records[:-1], records[1:], strict=True):
+        # Back to back: the cycle began where the previous one ended.
+        if (prev.name in index and r.name in index and r.complete and r.tracked and prev.end is not None
+                and prev.end.t == r.start.t):
+            pairs.setdefault((index[prev.name], index[r.name]), []).append(body_frame_delta(r.start_pose, r.end_pose))
+    after_mean = np.repeat(mean[None], len(names), axis=0)
+    after_counts = np.zeros((len(names), len(names)), dtype=int)
+    for (j, i), ds in pairs.items():
+        after_counts[j, i] = len(ds)
+        if len(ds) >= MIN_PAIR_CYCLES:
+            d = np.array(ds)
+            after_mean[j, i, :2] = d[:, :2].mean(axis=0)
+            after_mean[j, i, 2] = math.atan2(np.sin(d[:, 2]).mean(), np.cos(d[:, 2]).mean())
+    return CoarseModels(tuple(names), mean, std, counts, float(period_s), dict(info or {}), after_mean, after_counts)
 
 
 @dataclass(frozen=True)

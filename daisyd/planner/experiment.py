@@ -58,6 +58,7 @@ class ExperimentConfig:
     horizon: int = defaults.PLANNER_HORIZON
     orientation_weight: float = 0.0
     progress_weight: float = DEFAULT_PROGRESS_WEIGHT
+    coarse_context: bool = False
     max_cycles: int = 120
     pets_budget: int = 600
     pets_trial_steps: int = 100
@@ -208,7 +209,7 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                     r = run_goal_episode(library, models, TASKS[task], tracking_noise_m=cfg.tracking_noise_m,
                                          max_cycles=cfg.max_cycles, seed=seed, horizon=cfg.horizon,
                                          tolerance_m=cfg.tolerance_m, orientation_weight=cfg.orientation_weight,
-                                         progress_weight=cfg.progress_weight)
+                                         progress_weight=cfg.progress_weight, context=cfg.coarse_context)
                     episodes.append(Episode(method, task, seed,
                                             success_of(r.final_distance_m, r.waypoint_distances_m, cfg.success_m),
                                             r.final_distance_m, r.waypoint_distances_m, r.cycles, None,
@@ -340,7 +341,7 @@ def markdown_table(results: dict[str, Any]) -> str:
     for run in results["runs"]:
         c, p = run["config"], run["pets_config"]
         line = f"- {', '.join(run['methods'])}: {run['wall_s']:.0f} s wall; hierarchy H={c['horizon']}, " \
-               f"orientation weight {c['orientation_weight']}, progress weight {c.get('progress_weight', 0.0)}, tolerance {c['tolerance_m']} m, " \
+               f"orientation weight {c['orientation_weight']}, progress weight {c.get('progress_weight', 0.0)}, coarse context {c.get('coarse_context', False)}, tolerance {c['tolerance_m']} m, " \
                f"cap {c['max_cycles']} cycles"
         if any(m.startswith("pets") for m in run["methods"]):
             line += (f"; PETS ensemble {p['ensemble_size']} x {p['layers']}x{p['hidden']}, {p['particles']} particles "

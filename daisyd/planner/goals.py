@@ -109,7 +109,7 @@ class GoalRunner:
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
                  waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
                  tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
-                 progress_weight: float = DEFAULT_PROGRESS_WEIGHT, max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
+                 progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False, max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
                  read_state: Callable[[], RobotState] | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
@@ -125,7 +125,7 @@ class GoalRunner:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
         self.library = library
         self.models = models
-        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight)
+        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context)
         self._deep: CoarsePlanner | None = None
         self.stuck_cycles = stuck_cycles
         self._stuck = 0
@@ -184,12 +184,13 @@ class GoalRunner:
                 return None
             self._state = "running"
             start, goal = np.array([pose.x, pose.y, pose.yaw]), np.asarray(self.waypoints[self._index])
-            plan = self.planner.plan(start, goal)
+            prev = last.name if last is not None and last.tag == GOAL_TAG else None
+            plan = self.planner.plan(start, goal, prev)
             if plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M:
                 if self._deep is None:
                     self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight,
-                                               self.planner.progress_weight)
-                plan = self._deep.plan(start, goal)
+                                               self.planner.progress_weight, self.planner.context)
+                plan = self._deep.plan(start, goal, prev)
             stuck = plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M
             self._stuck = self._stuck + 1 if stuck else 0
             if self._stuck > self.stuck_cycles:

@@ -61,29 +61,45 @@ class ExhaustiveSearch:
         return self.sequences[best].copy(), float(costs[best])
 
 
-def rollout(models: CoarseModels, start: np.ndarray, sequences: np.ndarray) -> np.ndarray:
-    """Planar poses along each sequence: start (3,) (x, y, yaw), sequences (B, H) -> (B, H + 1, 3)."""
+def _step_deltas(models: CoarseModels, prev: np.ndarray | None, actions: np.ndarray, context: bool) -> np.ndarray:
+    """Deltas (N, 3) of ``actions`` (N,) after ``prev`` (N,) (None: unknown -> overall means)."""
+    if not context or prev is None or models.after_mean is None:
+        return models.mean[actions]
+    return models.after_mean[prev, actions]
+
+
+def rollout(models: CoarseModels, start: np.ndarray, sequences: np.ndarray, prev: int | None = None,
+            context: bool = False) -> np.ndarray:
+    """Planar poses along each sequence: start (3,) (x, y, yaw), sequences (B, H) -> (B, H + 1, 3).
+
+    With ``context`` (and the models' ``after_mean`` tables) each step uses the delta of its primitive
+    after the one before it; the first step's "before" is ``prev``, the primitive just played."""
     b, h = sequences.shape
     out = np.empty((b, h + 1, 3))
     out[:, 0] = start
-    deltas = models.mean[sequences]  # (B, H, 3)
+    last = None if prev is None else np.full(b, prev)
     for k in range(h):
-        out[:, k + 1] = compose(out[:, k], deltas[:, k])
+        out[:, k + 1] = compose(out[:, k], _step_deltas(models, last, sequences[:, k], context))
+        last = sequences[:, k]
     return out
 
 
-def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int,
-                goal: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int, goal: np.ndarray | None = None,
+                prev: int | None = None, context: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """End poses of every sequence, (K**H, 3), in :func:`all_sequences` order, sharing common prefixes:
     level k holds the K**k poses after k primitives, so the work is K**H * K / (K - 1) compositions
     instead of H * K**H. Also returns, per sequence (K**H,), the sum of the distances (m) to ``goal``
-    of its poses after 1..H primitives (zeros without a goal)."""
+    of its poses after 1..H primitives (zeros without a goal). ``prev``/``context`` as :func:`rollout`."""
     k = len(models.names)
     level = np.asarray(start, dtype=float).reshape(1, 3)
     summed = np.zeros(1)
+    last = None if prev is None else np.array([prev])
     for _ in range(horizon):
         # Child i * K + a is parent i followed by primitive a: the first primitive varies slowest.
-        level = compose(np.repeat(level, k, axis=0), np.tile(models.mean, (len(level), 1)))
+        actions = np.tile(np.arange(k), len(level))
+        parents = None if last is None else np.repeat(last, k)
+        level = compose(np.repeat(level, k, axis=0), _step_deltas(models, parents, actions, context))
+        last = actions
         summed = np.repeat(summed, k)
         if goal is not None:
             summed = summed + np.hypot(level[:, 0] - goal[0], level[:, 1] - goal[1])
@@ -129,10 +145,16 @@ class CoarsePlanner:
     well as "forward, stand, stand" (better, if the fitted stand drifts the right way), and a
     receding-horizon planner that puts progress off to the end of its horizon puts it off for ever.
     ``progress_weight=0`` is the paper's cost exactly.
+
+    ``context``: predict each primitive's cycle from the models' tables of deltas after each previous
+    primitive (``CoarseModels.after_mean``), starting from the primitive just played (``plan``'s
+    ``prev``), for primitives whose cycles depend on what came before; off, the paper's one delta per
+    primitive.
     """
 
     def __init__(self, models: CoarseModels, horizon: int = defaults.PLANNER_HORIZON,
-                 orientation_weight: float = 0.0, progress_weight: float = DEFAULT_PROGRESS_WEIGHT):
+                 orientation_weight: float = 0.0, progress_weight: float = DEFAULT_PROGRESS_WEIGHT,
+                 context: bool = False):
         for label, w in (("orientation", orientation_weight), ("progress", progress_weight)):
             if not math.isfinite(w) or w < 0:
                 raise ValueError(f"{label} weight must be finite and >= 0, got {w}")
@@ -140,14 +162,17 @@ class CoarsePlanner:
         self.horizon = horizon
         self.orientation_weight = orientation_weight
         self.progress_weight = progress_weight
+        if context and models.after_mean is None:
+            raise ValueError("context planning needs coarse models fitted with their after-primitive tables")
+        self.context = context
         self.search = ExhaustiveSearch(len(models.names), horizon)
 
-    def score_fn(self, start: np.ndarray, goal: np.ndarray) -> ScoreFn:
+    def score_fn(self, start: np.ndarray, goal: np.ndarray, prev: int | None = None) -> ScoreFn:
         def score(sequences: np.ndarray) -> np.ndarray:
             if sequences is self.search.sequences:  # the full enumeration: roll out as a prefix tree
-                end, summed = rollout_all(self.models, start, self.horizon, goal)
+                end, summed = rollout_all(self.models, start, self.horizon, goal, prev, self.context)
             else:
-                poses = rollout(self.models, start, sequences)
+                poses = rollout(self.models, start, sequences, prev, self.context)
                 end = poses[:, -1]
                 summed = np.hypot(poses[:, 1:, 0] - goal[0], poses[:, 1:, 1] - goal[1]).sum(axis=1)
             cost = goal_cost(end, goal, self.orientation_weight)
@@ -156,12 +181,14 @@ class CoarsePlanner:
             return cost
         return score
 
-    def plan(self, start: np.ndarray, goal: np.ndarray) -> Plan:
-        """Plan from planar pose ``start`` (x, y, yaw) towards ``goal`` (x, y)."""
+    def plan(self, start: np.ndarray, goal: np.ndarray, prev: str | None = None) -> Plan:
+        """Plan from planar pose ``start`` (x, y, yaw) towards ``goal`` (x, y); ``prev``: the primitive
+        just played (used with ``context``; None or an unknown name: no context for the first step)."""
         start = np.asarray(start, dtype=float).reshape(3)
         goal = np.asarray(goal, dtype=float).reshape(2)
         if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
             raise ValueError("planner start pose and goal must be finite")
-        seq, cost = self.search.optimize(self.score_fn(start, goal))
-        predicted = rollout(self.models, start, seq[None, :])[0]
+        last = self.models.names.index(prev) if prev in self.models.names else None
+        seq, cost = self.search.optimize(self.score_fn(start, goal, last))
+        predicted = rollout(self.models, start, seq[None, :], last, self.context)[0]
         return Plan(tuple(self.models.names[i] for i in seq), predicted, cost)

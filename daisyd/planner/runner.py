@@ -107,7 +107,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      *, friction: float = 0.85, tracking_noise_m: float = 0.0, tracking_dropout: float = 0.0,
                      max_cycles: int = 200, seed: int = 0, horizon: int = defaults.PLANNER_HORIZON,
                      tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
-                     progress_weight: float = DEFAULT_PROGRESS_WEIGHT,
+                     progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False,
                      on_cycle: Callable[[GoalStatus], None] | None = None) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy."""
     from daisyd.control import ControlLoop
@@ -117,7 +117,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
-                            orientation_weight=orientation_weight, progress_weight=progress_weight,
+                            orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
                             max_cycles=max_cycles, read_state=backend.read)
         loop = ControlLoop(backend, scheduler=runner)
         start = backend.true_pose()
