@@ -9,6 +9,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -88,7 +89,7 @@ def test_samples_are_committed_as_they_come_on_a_scheduled_loop(tmp_path: Path) 
     file by another connection the tick after it is taken, long before its cycle ends."""
     from daisyd.sim.backend import PyBulletBackend
 
-    session = TrainingSession(tmp_path / "run", replace(TINY, iterations=1))
+    session = TrainingSession(tmp_path / "run", replace(TINY, iterations=1, updates_per_iteration=100))
     backend = PyBulletBackend()
     try:
         loop = ControlLoop(backend, scheduler=lambda _record: session.next_request())
@@ -106,7 +107,21 @@ def test_samples_are_committed_as_they_come_on_a_scheduled_loop(tmp_path: Path) 
             if session.episode_over:
                 session.start_episode()
         assert loop.active_name in ("hold", "forward")
-        session.update()
+        # The update runs off the loop's thread, as in the daemon; the loop, paced at its rate as the
+        # daemon's is, keeps ticking meanwhile (a tick waiting on the update would take its whole length).
+        worker = threading.Thread(target=session.update)
+        t_start = time.perf_counter()
+        worker.start()
+        slowest, ticks = 0.0, 0
+        while worker.is_alive():
+            t0 = time.perf_counter()
+            loop.tick()
+            slowest = max(slowest, time.perf_counter() - t0)
+            ticks += 1
+            time.sleep(1.0 / 240.0)
+        worker.join()
+        update_s = time.perf_counter() - t_start
+        assert ticks >= 5 and slowest < max(0.5 * update_s, 0.05)
         assert session.finished and session.next_request() is None
     finally:
         backend.close()

@@ -5,6 +5,10 @@ The run lives in ``LIBRARY/runs/<primitive>_<controller>_seed<S>`` (or ``--run-d
 again with the same arguments after any interruption, even SIGKILL, it resumes where it was.
 Turn training also learns from every ``LIBRARY/runs/forward_*`` run's data, relabelled with the
 turn reward (``--prior`` chooses other runs, ``--no-prior`` none).
+
+``--json`` prints ``{"samples", "wall_s", "forward_speed_m_s"}`` (forward) or
+``{"samples", "wall_s", "turn_rate_rad_per_cycle"}`` (turn: the clockwise turn per cycle, negative
+when it turns the other way), both measured by ``daisyd eval`` at the test cycle period.
 """
 
 from __future__ import annotations

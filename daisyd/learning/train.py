@@ -292,6 +292,10 @@ class TrainingSession:
 
     def next_request(self) -> CycleRequest | None:
         """The next training cycle, or None (see the module docstring for why)."""
+        # Checked before taking the lock: a loop's scheduler asks every idle tick, also while
+        # update() holds the lock on another thread.
+        if self._stop or self.finished or self.update_due or self.episode_over or self._active is not None:
+            return None
         with self._lock:
             if self._stop or self.finished or self.update_due or self.episode_over or self._active is not None:
                 return None
@@ -323,6 +327,10 @@ class TrainingSession:
 
     def on_tick(self, telemetry: Telemetry) -> None:
         """Tick listener: commits the sample taken at this tick, if the explorer just took one."""
+        # Fast path without the lock: the loop calls this every tick, also while update() runs on
+        # another thread (no cycle is out then), and must never wait for it.
+        if self._active is None or self._active.pending is None:
+            return
         with self._lock:
             active = self._active
             if active is None or active.pending is None:
@@ -333,6 +341,8 @@ class TrainingSession:
 
     def on_cycle(self, record: CycleRecord) -> None:
         """Cycle listener: stores the cycle's transitions (fsynced) and advances the protocol."""
+        if self._active is None or record.tag != self._active.tag:
+            return  # not ours (the loop also plays other cycles); no lock taken
         with self._lock:
             active = self._active
             if active is None or record.tag != active.tag:
