@@ -33,13 +33,13 @@ def _render_main(conn: Connection, width: int, height: int) -> None:
     from PIL import Image
 
     from daisyd import robot
-    from daisyd.sim.model import write_daisy_urdf
+    from daisyd.sim.model import daisy_urdf_path
     from daisyd.sim.pybullet_import import pybullet as p
 
     client = p.connect(p.DIRECT)
     p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
     p.loadURDF("plane.urdf", physicsClientId=client)
-    body = p.loadURDF(str(write_daisy_urdf()), [0, 0, robot.stand_height()], physicsClientId=client)
+    body = p.loadURDF(str(daisy_urdf_path()), [0, 0, robot.stand_height()], physicsClientId=client)
     names = [p.getJointInfo(body, j, physicsClientId=client)[1].decode()
              for j in range(p.getNumJoints(body, physicsClientId=client))]
     joint_ids = [names.index(n) for n in robot.JOINT_NAMES]

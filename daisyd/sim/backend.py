@@ -16,7 +16,7 @@ import numpy as np
 
 from daisyd import robot, safety
 from daisyd.backend import Backend, BackendInactive, check_command
-from daisyd.sim.model import write_daisy_urdf
+from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
 from daisyd.types import Pose, RobotState
 
@@ -110,7 +110,7 @@ class PyBulletBackend(Backend):
         self._t = 0.0
         self._wall_start: float | None = None
         self._cmd = np.zeros(robot.N_JOINTS)
-        self._urdf = write_daisy_urdf()
+        self._urdf = daisy_urdf_path()
         self._build(friction)
         self.reset()
 

@@ -7,7 +7,10 @@ part of the chassis link.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import math
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -110,3 +113,11 @@ def write_daisy_urdf(directory: str | Path | None = None) -> Path:
     path = folder / "daisy.urdf"
     path.write_text(daisy_urdf())
     return path
+
+
+@functools.cache
+def daisy_urdf_path() -> Path:
+    """The URDF written once per process into a temporary folder that is removed when the process exits."""
+    folder = Path(tempfile.mkdtemp(prefix="daisyd-urdf-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return write_daisy_urdf(folder)
