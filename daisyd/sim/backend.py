@@ -180,11 +180,8 @@ class PyBulletBackend(Backend):
         self._enabled = False
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        states = p.getJointStates(self.body, self.joint_ids, physicsClientId=self.client)
-        q = np.array([s[0] for s in states])
-        qd = np.array([s[1] for s in states])
-        tau = np.array([s[3] for s in states])
-        return q, qd, tau
+        q, qd, _, tau = zip(*p.getJointStates(self.body, self.joint_ids, physicsClientId=self.client), strict=True)
+        return np.array(q), np.array(qd), np.array(tau)
 
     def true_pose(self) -> Pose:
         """Ground-truth body pose (simulation only; controllers must use ``read().pose``)."""
