@@ -11,7 +11,6 @@ import shutil
 import subprocess
 import sys
 import textwrap
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,9 +20,7 @@ import pytest
 from backend_contract import BackendContract
 from daisyd import robot
 from daisyd.drivers.config import CONFIG_DIR, load_config, with_channels
-from daisyd.drivers.emulator import EmulatedDaisy
-from daisyd.drivers.hardware import HardwareBackend, make_hardware_backend
-from daisyd.drivers.tracker import UdpPoseTracker
+from daisyd.drivers.hardware import HardwareBackend, emulated_backend, make_hardware_backend
 
 _ids = itertools.count()
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,14 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _backend(rate_hz: float = 100.0) -> HardwareBackend:
     cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-contract-{next(_ids)}")
     # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
-    cfg = replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008))
-    tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
-    emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
-    backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
-    deadline = time.monotonic() + 2.0
-    while not backend.read().pose_valid and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return backend
+    return emulated_backend(replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008)))
 
 
 class TestHardwareBackend(BackendContract):

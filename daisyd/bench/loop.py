@@ -27,21 +27,12 @@ from daisyd.backend import Backend
 
 def _emulated(rate_hz: float) -> Backend:
     from daisyd.drivers.config import CONFIG_DIR, load_config, with_channels
-    from daisyd.drivers.emulator import EmulatedDaisy
-    from daisyd.drivers.hardware import HardwareBackend
-    from daisyd.drivers.tracker import UdpPoseTracker
+    from daisyd.drivers.hardware import emulated_backend
 
     cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-bench-loop-{time.monotonic_ns()}")
     # The reply deadline stays inside one tick whatever the rate.
     reply = min(cfg.watchdog.reply_timeout_s, 0.8 / rate_hz)
-    cfg = replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=reply))
-    tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
-    emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
-    backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
-    deadline = time.monotonic() + 2.0
-    while not backend.read().pose_valid and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return backend
+    return emulated_backend(replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=reply)))
 
 
 def realtime_scheduling(priority: int) -> str:

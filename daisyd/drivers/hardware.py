@@ -37,7 +37,7 @@ from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.drivers.config import HardwareConfig, load_config
 from daisyd.drivers.motors import ArrayReading, MotorArray, MotorError
 from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, check_limits, safe_velocities
-from daisyd.drivers.tracker import Tracker, make_tracker
+from daisyd.drivers.tracker import Tracker, UdpPoseTracker, make_tracker
 from daisyd.types import Pose, RobotState
 
 
@@ -267,3 +267,18 @@ def make_hardware_backend(config: HardwareConfig | str | Path) -> HardwareBacken
         for thing in owned:
             thing.close()  # type: ignore[attr-defined]
         raise
+
+
+def emulated_backend(cfg: HardwareConfig, wait_for_pose_s: float = 2.0) -> HardwareBackend:
+    """A backend over an :class:`~daisyd.drivers.emulator.EmulatedDaisy` started on ``cfg``'s virtual buses in
+    this process, its tracker on an ephemeral loopback port that the emulator streams to (so that several can run
+    at once). Returns once the first pose has arrived, or after ``wait_for_pose_s``."""
+    from daisyd.drivers.emulator import EmulatedDaisy
+
+    tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
+    emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
+    backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
+    deadline = time.monotonic() + wait_for_pose_s
+    while not backend.read().pose_valid and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return backend
