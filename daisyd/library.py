@@ -35,6 +35,11 @@ from daisyd.primitives import (
 
 FORMAT = 1
 
+#: The libraries shipped inside the package: sinusoid primitives trained by ``daisyd train``, and the
+#: neural ones where present.
+SHIPPED_LIBRARY = Path(__file__).resolve().parent / "default_library"
+SHIPPED_NN_LIBRARY = Path(__file__).resolve().parent / "default_library_nn"
+
 #: The paper's library, in the order the planner enumerates it.
 FORWARD, TURN_RIGHT, TURN_LEFT, STAND = "forward", "turn_right", "turn_left", "stand"
 PAPER_PRIMITIVES = (FORWARD, TURN_RIGHT, TURN_LEFT, STAND)

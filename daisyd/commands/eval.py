@@ -9,8 +9,9 @@ import math
 from pathlib import Path
 
 from daisyd import defaults
+from daisyd.library import SHIPPED_LIBRARY
 
-DEFAULT_LIBRARY = Path(__file__).resolve().parent.parent / "default_library"
+DEFAULT_LIBRARY = SHIPPED_LIBRARY
 
 
 def register(sub: argparse._SubParsersAction) -> None:

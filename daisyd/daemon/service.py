@@ -27,14 +27,14 @@ from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
 from daisyd.daemon.loop import LoopRunner
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
-from daisyd.library import STAND, LibraryError, PrimitiveLibrary, list_versions
+from daisyd.library import SHIPPED_LIBRARY, STAND, LibraryError, PrimitiveLibrary, list_versions
 from daisyd.primitives import StandStill
 from daisyd.types import RobotState
 
 #: SCHED_FIFO priority of the job workers when the daemon runs real-time: the lowest, below the API's.
 WORKER_PRIORITY = 1
-#: The primitive library shipped with daisyd (issue 3's trained primitives).
-DEFAULT_LIBRARY = Path(__file__).resolve().parents[1] / "default_library"
+#: The library a first start copies into the data directory.
+DEFAULT_LIBRARY = SHIPPED_LIBRARY
 
 
 def make_backend(config: DaemonConfig) -> Backend:

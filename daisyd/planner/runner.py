@@ -17,15 +17,14 @@ from typing import Any
 import numpy as np
 
 from daisyd import defaults
-from daisyd.library import PrimitiveLibrary
+from daisyd.library import SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, PrimitiveLibrary
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, GoalRunner, GoalStatus
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 
 CONTROLLERS = ("sinusoid", "nn")
-_PACKAGE = Path(__file__).resolve().parent.parent
 #: Where each controller's shipped library lives when no ``--library`` is given.
-DEFAULT_LIBRARY_DIRS = {"sinusoid": _PACKAGE / "default_library", "nn": _PACKAGE / "default_library_nn"}
+DEFAULT_LIBRARY_DIRS = {"sinusoid": SHIPPED_LIBRARY, "nn": SHIPPED_NN_LIBRARY}
 #: Primitive kinds that count as each controller.
 _KINDS = {"sinusoid": "sinusoid", "nn": "nn"}
 
