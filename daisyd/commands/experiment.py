@@ -8,7 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from daisyd.planner.cliargs import non_negative_float, positive_int
+from daisyd.cliargs import non_negative_float, positive_int
 from daisyd.planner.runner import DEFAULT_LIBRARY_DIRS, load_library
 
 

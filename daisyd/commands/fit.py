@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from daisyd.planner.cliargs import non_negative_float, positive_float, positive_int
+from daisyd.cliargs import non_negative_float, positive_float, positive_int
 from daisyd.planner.coarse import fit_in_sim, save_models
 from daisyd.planner.runner import load_library
 

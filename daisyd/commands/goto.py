@@ -6,7 +6,7 @@ import argparse
 import json
 
 from daisyd import defaults
-from daisyd.planner.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
+from daisyd.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shlex
 import signal
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from daisyd import defaults
+from daisyd.cliargs import positive_float, positive_int
 
 
 def _override(text: str) -> tuple[str, Any]:
@@ -37,36 +37,22 @@ def _override(text: str) -> tuple[str, Any]:
         raise argparse.ArgumentTypeError(f"reward override value {value!r} is not JSON") from None
 
 
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text}")
-    return v
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="learn the forward or turn primitive with KL-constrained SAC (simulator)",
                        description=__doc__)
     p.add_argument("primitive", choices=["forward", "turn"])
     p.add_argument("--controller", choices=["sinusoid", "nn"], default="sinusoid")
-    p.add_argument("--iterations", type=_positive_int, default=50, help="iterations of 1,000 samples (default 50)")
+    p.add_argument("--iterations", type=positive_int, default=50, help="iterations of 1,000 samples (default 50)")
     p.add_argument("--library", required=True, help="primitive library directory to save into")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print only a JSON summary on stdout")
     p.add_argument("--run-dir", help="run directory (default LIBRARY/runs/<primitive>_<controller>_seed<S>)")
     p.add_argument("--updates-per-iteration", type=int, default=1000, help="SAC gradient steps per iteration")
     p.add_argument("--kl-weight", type=float, default=None, help="weight of the KL penalty (0 = plain SAC)")
-    p.add_argument("--episode-cycles", type=_positive_int, default=5, help="cycles per episode (default 5)")
-    p.add_argument("--train-period", type=_positive_float, default=defaults.TRAIN_PERIOD_S,
+    p.add_argument("--episode-cycles", type=positive_int, default=5, help="cycles per episode (default 5)")
+    p.add_argument("--train-period", type=positive_float, default=defaults.TRAIN_PERIOD_S,
                    help=f"cycle period while training, s (default {defaults.TRAIN_PERIOD_S})")
-    p.add_argument("--test-period", type=_positive_float, default=defaults.TEST_PERIOD_S,
+    p.add_argument("--test-period", type=positive_float, default=defaults.TEST_PERIOD_S,
                    help=f"cycle period for testing, s (default {defaults.TEST_PERIOD_S})")
     p.add_argument("--forward-preset", default="sim-forward", help="reward preset of forward (Table I)")
     p.add_argument("--turn-preset", default="sim-turn", help="reward preset of turn (Table I)")
@@ -75,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--turn-per-cycle", type=float, default=1.0, help="desired clockwise turn per cycle, rad")
     p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
     p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
-    p.add_argument("--eval-cycles", type=_positive_int, default=10, help="test cycles after each iteration")
+    p.add_argument("--eval-cycles", type=positive_int, default=10, help="test cycles after each iteration")
     p.set_defaults(func=_main)
 
 

@@ -1,4 +1,4 @@
-"""argparse value types shared by the planner's commands (``fit``, ``goto``, ``experiment``)."""
+"""argparse value types shared by the ``daisyd`` commands: each refuses bad input with a message that says why."""
 
 from __future__ import annotations
 
