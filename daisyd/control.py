@@ -24,7 +24,7 @@ import numpy as np
 
 from daisyd import robot, safety
 from daisyd.backend import Backend
-from daisyd.primitives import Primitive, StandStill
+from daisyd.primitives import Primitive
 from daisyd.types import Pose, RobotState
 
 #: At a sample tick: (sample index, phase, primitive target (18,)) -> action (18,) desired angles (rad).
@@ -226,11 +226,3 @@ class ControlLoop:
         while self._active is active:
             self.tick()
         return active.record
-
-    def play_many(self, name: str, primitive: Primitive, period_s: float, cycles: int,
-                  samples_per_cycle: int = 100) -> list[CycleRecord]:
-        return [self.play(CycleRequest(name, primitive, period_s, samples_per_cycle)) for _ in range(cycles)]
-
-    def stand(self, seconds: float) -> None:
-        """Hold the current joints for ``seconds`` (lockstep)."""
-        self.play(CycleRequest("stand", StandStill(), seconds, samples_per_cycle=1))
