@@ -21,7 +21,7 @@ import torch
 from daisyd import robot
 from daisyd.control import ControlLoop
 from daisyd.learning.sac import SACConfig
-from daisyd.learning.train import TrainingConfig, TrainingSession, run_lockstep
+from daisyd.learning.train import TrainingConfig, TrainingSession, colored_noise, run_lockstep
 from daisyd.library import PrimitiveLibrary
 from daisyd.primitives import MirroredPrimitive, SinusoidPrimitive, StandStill
 
@@ -206,3 +206,21 @@ def test_cli_eval_and_bad_input(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "daisyd", "train", "forward", "--iterations", "0", "--library",
                           str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--iterations" in bad.stderr
+
+
+def test_colored_noise_keeps_the_policy_marginal_and_correlates_along_the_cycle() -> None:
+    rng = np.random.default_rng(0)
+    white = colored_noise(rng, 4000, 0.0)
+    red = colored_noise(rng, 4000, 10.0)
+    assert white.shape == red.shape == (4000, robot.N_JOINTS)
+    # Each sample is still a draw from the policy's Gaussian: unit variance per joint.
+    assert np.allclose(red.std(axis=0), 1.0, atol=0.15)
+    assert np.allclose(white.std(axis=0), 1.0, atol=0.1)
+
+    def lag1(x: np.ndarray) -> float:
+        return float(np.mean([np.corrcoef(x[:-1, j], x[1:, j])[0, 1] for j in range(x.shape[1])]))
+
+    assert abs(lag1(white)) < 0.05
+    assert lag1(red) == pytest.approx(np.exp(-1 / 10.0), abs=0.03)
+    with pytest.raises(ValueError, match="noise_correlation_samples"):
+        TrainingConfig(noise_correlation_samples=-1.0)

@@ -53,6 +53,8 @@ def main() -> None:
                     help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
     ap.add_argument("--reward", action="append", default=[], metavar="NAME.wK=JSON",
                     help="reward weight override, as daisyd train --reward (repeatable)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                    help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
@@ -69,9 +71,12 @@ def main() -> None:
             base = (args.prior_library or args.work) / f"seed{seed}" / "runs"
             prior = tuple(sorted(str(d) for d in base.glob("forward_*") if (d / "samples.sqlite").exists()))
         overrides = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.reward)}
+        fields = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.set)}
+        run_sac = replace(sac, **{k[4:]: v for k, v in fields.items() if k.startswith("sac.")})
         config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
-                                seed=seed, sac=sac, prior_runs=prior,
-                                rewards=RewardConfig.from_presets(overrides=overrides))
+                                seed=seed, sac=run_sac, prior_runs=prior,
+                                rewards=RewardConfig.from_presets(overrides=overrides),
+                                **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         t0 = time.perf_counter()
         session = TrainingSession(run_dir, config, evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())
         run_lockstep(session)

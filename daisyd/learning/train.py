@@ -109,6 +109,11 @@ class TrainingConfig:
     updates_per_iteration: int = 1000
     #: Initial exploration spread, log of rad.
     init_log_std: float = math.log(0.1)
+    #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
+    #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
+    #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
+    #: for the joints to follow it (colored exploration noise). 0 gives white noise.
+    noise_correlation_samples: float = 0.0
     sac: SACConfig = field(default_factory=default_sac_config)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
@@ -125,6 +130,8 @@ class TrainingConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.updates_per_iteration < 0:
             raise ValueError("updates_per_iteration must be >= 0")
+        if not (math.isfinite(self.noise_correlation_samples) and self.noise_correlation_samples >= 0):
+            raise ValueError(f"noise_correlation_samples must be >= 0, got {self.noise_correlation_samples}")
         for name in ("train_period_s", "test_period_s"):
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
@@ -172,6 +179,21 @@ class _Active:
     cycle_id: int | None = None
     written: set[int] = field(default_factory=set)
     pending: tuple[int, float, np.ndarray, np.ndarray] | None = None
+
+
+def colored_noise(rng: np.random.Generator, n: int, correlation_samples: float) -> np.ndarray:
+    """(n, ACT_DIM) standard-normal draws, correlated along the first axis as an AR(1) process with
+    correlation time ``correlation_samples`` (0: independent). Every row is marginally N(0, I)."""
+    e = rng.standard_normal((n, ACT_DIM))
+    if correlation_samples <= 0:
+        return e
+    rho = math.exp(-1.0 / correlation_samples)
+    out = np.empty_like(e)
+    out[0] = e[0]
+    k = math.sqrt(1.0 - rho * rho)
+    for i in range(1, n):
+        out[i] = rho * out[i - 1] + k * e[i]
+    return out
 
 
 def git_commit() -> str:
@@ -302,7 +324,7 @@ class TrainingSession:
             self._counter += 1
             c = self.config
             rng = np.random.default_rng([c.seed, self._counter])
-            noise = rng.standard_normal((c.samples_per_cycle, ACT_DIM)) * actor_std(self.actor)
+            noise = colored_noise(rng, c.samples_per_cycle, c.noise_correlation_samples) * actor_std(self.actor)
             active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise)
             self._active = active
 
