@@ -156,3 +156,13 @@ def test_experiment_command_writes_results_table_and_plots(tmp_path: Path, capsy
     assert "episode" in done.stderr  # the progress bar
     assert main(["experiment", "paper", "--out", str(out), "--methods", "magic"]) == 2
     assert "unknown" in capsys.readouterr().err
+
+
+def test_pets_budget_matches_the_hierarchys_robot_time() -> None:
+    from daisyd.planner.experiment import ExperimentConfig, MethodInfo, matched_pets_budget
+
+    cfg = ExperimentConfig(methods=("hierarchy_sinusoid", "pets"))
+    infos = {"hierarchy_sinusoid": MethodInfo("hierarchy_sinusoid", 35_000, 700.0, "library")}
+    assert matched_pets_budget(cfg, {"sinusoid": None}, infos, 0.2) == 3500
+    with pytest.raises(ValueError, match="give its library or a PETS budget"):
+        matched_pets_budget(cfg, {"sinusoid": None}, {}, 0.2)

@@ -41,7 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--coarse-cycles", type=positive_int, default=50,
                    help="cycles to fit coarse models from when the library has none (default 50)")
     p.add_argument("--max-cycles", type=positive_int, default=120, help="hierarchy cycle cap per task (default 120)")
-    p.add_argument("--pets-budget", type=positive_int, default=600, help="PETS own-loop transitions (default 600)")
+    p.add_argument("--pets-budget", type=positive_int, default=None,
+                   help="PETS own-loop transitions (default: as much robot time as the sinusoid hierarchy learned in)")
     p.add_argument("--pets-trial-steps", type=positive_int, default=100, help="steps per PETS trial (default 100)")
     p.add_argument("--pets-random-steps", type=positive_int, default=50,
                    help="random-action steps before the first PETS trial (default 50)")

@@ -60,7 +60,9 @@ class ExperimentConfig:
     progress_weight: float = DEFAULT_PROGRESS_WEIGHT
     coarse_context: bool = False
     max_cycles: int = 120
-    pets_budget: int = 600
+    #: PETS own-loop transitions; None gives PETS the robot time the sinusoid hierarchy's library
+    #: and coarse models took to learn (the paper: "the same amount of data").
+    pets_budget: int | None = None
     pets_trial_steps: int = 100
     pets_random_steps: int = 50
     pets_max_steps: int = 150
@@ -148,6 +150,22 @@ def find_sac_runs(library_dirs: Sequence[Path]) -> list[Path]:
     return sorted({r.resolve() for r in runs})
 
 
+def matched_pets_budget(cfg: ExperimentConfig, libraries: dict[str, Path | None], infos: dict[str, MethodInfo],
+                        step_s: float) -> int:
+    """PETS steps of ``step_s`` that take as much robot time as the sinusoid hierarchy took to learn."""
+    info = infos.get("hierarchy_sinusoid")
+    seconds = info.robot_time_s if info is not None else None
+    if seconds is None:
+        lib_dir = libraries.get("sinusoid")
+        if lib_dir is None:
+            raise ValueError("PETS' budget matches the sinusoid hierarchy's: give its library or a PETS budget")
+        library = PrimitiveLibrary.load(lib_dir)
+        seconds = hierarchy_budget(library, _models_for(library, cfg, cfg.seeds[0])[0])[1]
+        if seconds is None:
+            raise ValueError(f"{lib_dir} records no training samples: give a PETS budget")
+    return max(cfg.pets_random_steps + 1, round(seconds / step_s))
+
+
 def _models_for(library: PrimitiveLibrary, cfg: ExperimentConfig, seed: int) -> tuple[CoarseModels, str]:
     if SECTION in library.sections:
         return CoarseModels.from_library(library), f"saved in library version {library.version}"
@@ -225,7 +243,8 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
             for seed in cfg.seeds:
                 seeded = replace(pcfg, seed=seed)
                 if method == "pets":
-                    model, own = train_own_loop(seeded, PETS_TRAIN_GOAL, cfg.pets_budget,
+                    budget = cfg.pets_budget or matched_pets_budget(cfg, libraries, infos, step_s)
+                    model, own = train_own_loop(seeded, PETS_TRAIN_GOAL, budget,
                                                 trial_steps=cfg.pets_trial_steps, random_steps=cfg.pets_random_steps,
                                                 tracking_noise_m=cfg.tracking_noise_m)
                     per_seed[str(seed)] = {"samples": own.samples, "trials": own.trials,
@@ -347,7 +366,8 @@ def markdown_table(results: dict[str, Any]) -> str:
             line += (f"; PETS ensemble {p['ensemble_size']} x {p['layers']}x{p['hidden']}, {p['particles']} particles "
                      f"(TS-inf), CEM population {p['population']}, {p['elites']} elites, {p['cem_iterations']} "
                      f"iterations, horizon {p['horizon']} steps, {p['train_steps']} gradient steps per training, "
-                     f"own-loop budget {c['pets_budget']} steps ({c['pets_random_steps']} random, trials of "
+                     f"own-loop budget {c['pets_budget'] or 'matched to the hierarchy'} steps "
+                     f"({c['pets_random_steps']} random, trials of "
                      f"{c['pets_trial_steps']}), cap {c['pets_max_steps']} steps, stall after "
                      f"{c['pets_stall_steps']} steps without 0.25 m of progress")
         lines.append(line)
