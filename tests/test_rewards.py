@@ -37,7 +37,7 @@ def test_presets_map_the_papers_axes_onto_daisyd() -> None:
     assert PRESETS["hw-forward"].w1 == (300.0, -50.0, -10.0)
     assert PRESETS["sim-turn"].w2 == (0.1, 0.1, 20.0)
     assert PRESETS["hw-turn"].w3 == 0.002
-    assert set(PRESETS) == {"sim-forward", "sim-turn", "hw-forward", "hw-turn"}
+    assert {"sim-forward", "sim-turn", "hw-forward", "hw-turn"} <= set(PRESETS)
 
 
 def test_forward_reward_rewards_forward_and_penalises_sideways() -> None:
@@ -106,33 +106,3 @@ def test_overrides_and_round_trip() -> None:
         RewardConfig.from_presets(overrides={"forward.w1": [1, 2]})
     with pytest.raises(ValueError):
         RewardWeights((1.0, float("nan"), 0.0), (0.0, 0.0, 0.0), 0.0)
-
-
-def swaying(lateral_net: float, yaw_net: float, n: int = 100) -> CycleStates:
-    """A body walking forward at 0.3 m/s over a 1 s cycle that sways 5 cm and wiggles 0.1 rad
-    about a line, and over the cycle drifts ``lateral_net`` metres left and turns ``yaw_net`` rad."""
-    c = straight((0.3, 0.0, 0.0), n=n)
-    pose = c.pose.copy()
-    s = np.sin(2 * np.pi * c.phase)
-    pose[:, 1] = 0.05 * s + lateral_net * c.phase
-    pose[:, 5] = 0.1 * s + yaw_net * c.phase
-    return CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
-
-
-def test_forward_charges_the_cycles_net_drift_and_turn_not_its_sway() -> None:
-    w = RewardWeights((5.0, -2.0, -0.1), (0.5, 0.5, 8.0), 0.0)
-    dt = 0.01
-    # Sway and wiggle that come back where they started cost nothing in all ...
-    assert forward_reward(swaying(0.0, 0.0), w).sum() * dt == pytest.approx(5 * 0.3, abs=1e-6)
-    # ... drifting and turning over the cycle cost |w| |net| (the cycle lasts 1 s), either way.
-    for sign in (1.0, -1.0):
-        assert forward_reward(swaying(sign * 0.1, 0.0), w).sum() * dt == pytest.approx(1.5 - 2 * 0.1, abs=1e-6)
-        assert forward_reward(swaying(0.0, sign * 0.2), w).sum() * dt == pytest.approx(1.5 - 8 * 0.2, abs=1e-6)
-
-
-def test_turn_charges_the_cycles_net_motion_and_rate_error() -> None:
-    w = RewardWeights((2.0, 2.0, 0.5), (0.5, 0.5, 20.0), 0.0)
-    c = swaying(0.1, -1.0)  # moves 0.3 m forward and 0.1 m left while turning 1 rad clockwise
-    total = turn_reward(c, w, turn_per_cycle_rad=1.0).sum() * 0.01
-    assert total == pytest.approx(-(2 * 0.3 + 2 * 0.1), abs=1e-6)
-    assert turn_reward(c, w, turn_per_cycle_rad=0.5).sum() * 0.01 == pytest.approx(total - 20 * 0.5, abs=1e-6)

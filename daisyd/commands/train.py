@@ -54,8 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"cycle period while training, s (default {defaults.TRAIN_PERIOD_S})")
     p.add_argument("--test-period", type=positive_float, default=defaults.TEST_PERIOD_S,
                    help=f"cycle period for testing, s (default {defaults.TEST_PERIOD_S})")
-    p.add_argument("--forward-preset", default="sim-forward", help="reward preset of forward (Table I)")
-    p.add_argument("--turn-preset", default="sim-turn", help="reward preset of turn (Table I)")
+    p.add_argument("--forward-preset", default="daisyd-forward",
+                   help="reward preset of forward: daisyd-forward (default) or Table I's sim-forward, hw-forward")
+    p.add_argument("--turn-preset", default="daisyd-turn",
+                   help="reward preset of turn: daisyd-turn (default) or Table I's sim-turn, hw-turn")
     p.add_argument("--reward", type=_override, action="append", default=[], metavar="NAME.wK=JSON",
                    help="override a reward weight in daisyd's frame, e.g. forward.w3=0.02 (repeatable)")
     p.add_argument("--turn-per-cycle", type=float, default=1.0, help="desired clockwise turn per cycle, rad")

@@ -512,7 +512,7 @@ class TrainJob(Job):
         name = "forward" if params["primitive"] == "forward" else "turn_right"
         if weights:
             overrides = {f"{name}.w1": weights["w1"], f"{name}.w2": weights["w2"], f"{name}.w3": weights["w3"][0]}
-        rewards = RewardConfig.from_presets("hw-forward" if hw else "sim-forward", "hw-turn" if hw else "sim-turn",
+        rewards = RewardConfig.from_presets("hw-forward" if hw else "daisyd-forward", "hw-turn" if hw else "daisyd-turn",
                                             overrides)
         sac = default_sac_config()
         if params.get("kl_weight") is not None:

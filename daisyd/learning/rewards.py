@@ -8,22 +8,22 @@ Per learning sample k (from sample k to the next sample, or to the cycle's end f
 Definitions and units (the paper leaves them open; these are daisyd's choices):
 
 * ``v`` (m/s, (3,)): the body's displacement over the sample, divided by its duration, in the frame
-  of the body's heading at the start of the cycle (x forward, y left, z up); rates rather than
-  displacements keep the weights independent of the cycle period and of the samples per cycle.
+  of the body's heading at the start of that sample (x forward, y left, z up). Rates rather than
+  displacements keep the weights independent of the cycle period and of the samples per cycle, and
+  the sample's own frame makes the reward depend on what the sample's action can change (SAC's
+  state is only the phase: the robot's heading is not in it). The x term of forward is signed
+  (forward is rewarded, backward penalised); the lateral and vertical terms use the magnitude
+  ``-|w| |v|`` (the paper's text: "penalty for lateral ... movements").
 * ``theta`` (3,): roll and pitch at the end of the sample (rad), and the heading as a rate error
-  ``dyaw/dt - omega_des`` over the sample (rad/s). Forward wants ``omega_des = 0``; turn *right*
-  (clockwise, negative yaw) wants ``omega_des = -turn_per_cycle_rad / period``: the best turn is on
-  the spot at a constant rate.
-* ``|.|`` of a motion (forward's lateral, vertical and heading terms; every term of turn but the
-  tilt) is taken of the *cycle's net* motion, and shared out over its samples by their own part:
-  sample k pays ``w sign(net) rate_k``, so the cycle pays ``w |net| / duration``. A straight gait
-  must not drift or turn over a cycle, but it sways and wiggles within one: the per-sample
-  magnitude ``|rate_k|`` costs the wiggle about as much as the drift (a gait learned with it turned
-  0.1 rad per cycle whatever its weight), and the heading error accumulated since the episode
-  began makes every sample pay for the samples before it, which a learner whose state is only the
-  phase cannot tell apart (a forward gait learned that way turned 0.2 rad per cycle; a turn anchored
-  once per cycle learned no turn in 5,000 samples). Forward's x term is signed (forward rewarded,
-  backward penalised) and needs no such care; roll and pitch stay per sample, ``|roll_k|``.
+  (rad/s): ``|dyaw/dt - omega_des|`` over the sample. Forward wants ``omega_des = 0``; turn *right*
+  (clockwise, negative yaw) wants ``omega_des = -turn_per_cycle_rad / period``, so the best turn is
+  on the spot at a constant rate. The heading error accumulated since the episode began (the
+  literal reading of the paper) is a poor signal for a learner that does not see it: every sample
+  pays for the errors of the samples before it. Here, a forward gait learned that way turned
+  0.2 rad per cycle (the rate form: 0.02-0.09), and a turn anchored once per cycle learned no turn
+  in 5,000 samples. (Charging instead the cycle's *net* drift and turn, shared over its samples by
+  their signed rates, gives each sample a reward dominated by the gait's sway and wiggle: with it
+  the forward gait did not learn to walk in 9,000 samples.)
 * ``|qdot|`` (rad/s): the sum over the 18 joints of the absolute joint velocity at the sample's end.
 
 The paper's simulator weights are written in its axis order: ``w1 = [-1, 5, -0.1]`` reads as
@@ -75,6 +75,11 @@ PRESETS: dict[str, RewardWeights] = {
     "hw-forward": RewardWeights.from_paper([-50, 300, -10], [1, 1, 1], 0.01),
     "hw-turn": RewardWeights.from_paper([1, 1, 1], [0.1, 0.1, 40], 0.002),
 }
+#: daisyd's simulator defaults (not the paper's; daisyd's frame). Table I's sim weights let the
+#: learned forward gait tilt ~0.2 rad and turn, and the turn slide ~0.2 m per cycle: these charge
+#: sideways motion, tilt and the turn rate more (benchmarks/learning/README.md).
+PRESETS["daisyd-forward"] = RewardWeights((5.0, -3.0, -0.1), (1.0, 1.0, 8.0), 0.01)
+PRESETS["daisyd-turn"] = RewardWeights((2.0, 2.0, 0.5), (1.0, 1.0, 20.0), 0.002)
 
 
 def preset(name: str) -> RewardWeights:
@@ -88,8 +93,8 @@ def preset(name: str) -> RewardWeights:
 class RewardConfig:
     """The weights of each primitive's reward and the turn's desired rate."""
 
-    forward: RewardWeights = field(default_factory=lambda: PRESETS["sim-forward"])
-    turn_right: RewardWeights = field(default_factory=lambda: PRESETS["sim-turn"])
+    forward: RewardWeights = field(default_factory=lambda: PRESETS["daisyd-forward"])
+    turn_right: RewardWeights = field(default_factory=lambda: PRESETS["daisyd-turn"])
     #: Desired clockwise turn over one cycle (rad); the desired heading falls linearly with phase.
     turn_per_cycle_rad: float = 1.0
 
@@ -98,7 +103,7 @@ class RewardConfig:
             raise ValueError("turn_per_cycle_rad must be finite")
 
     @classmethod
-    def from_presets(cls, forward: str = "sim-forward", turn: str = "sim-turn",
+    def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
@@ -157,49 +162,41 @@ class CycleStates:
                    np.array([s.qd for s in states]).reshape(-1, 18), cycle_start, episode_start)
 
 
-def _rates(c: CycleStates, omega_des: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per sample: velocity (N, 3) m/s in the frame of the cycle's starting heading, the heading
-    rate error ``dyaw/dt - omega_des`` (N,) rad/s, and the durations (N,) s."""
+def _velocities(c: CycleStates) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample velocity (N, 3) m/s in the frame of the heading at each sample's start, and the
+    durations (N,) s."""
     dt = np.diff(c.t)
     dt = np.where(dt > 0, dt, np.nan)
     d = np.diff(c.pose[:, :3], axis=0)
-    cy, sy = math.cos(c.cycle_start.yaw), math.sin(c.cycle_start.yaw)
+    yaw = c.pose[:-1, 5]
+    cy, sy = np.cos(yaw), np.sin(yaw)
     v = np.stack([cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=-1) / dt[:, None]
-    return v, wrap_angle(np.diff(c.pose[:, 5])) / dt - omega_des, dt
+    return v, dt
 
 
-def _against_net(rate: np.ndarray, dt: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """``rate`` (N,) or (N, K) times the sign of its net over the cycle's tracked samples: summed
-    over the cycle, ``|net|`` (see the module docstring)."""
-    w = np.where(valid, dt, 0.0)
-    net = np.nansum(rate * (w[:, None] if rate.ndim == 2 else w), axis=0)
-    return rate * np.sign(net)
-
-
-def _tilt(c: CycleStates) -> np.ndarray:
-    """|roll|, |pitch| at each sample's end, (N, 2) rad."""
-    return np.abs(c.pose[1:, 3:5])
+def _theta(c: CycleStates, dt: np.ndarray, omega_des: np.ndarray | float) -> np.ndarray:
+    """|roll|, |pitch| at each sample's end and the heading rate error |dyaw/dt - omega_des|, (N, 3)."""
+    end = c.pose[1:]
+    rate_error = wrap_angle(np.diff(c.pose[:, 5])) / dt - omega_des
+    return np.abs(np.stack([end[:, 3], end[:, 4], rate_error], axis=-1))
 
 
 def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
     """The move-forward reward of each of the cycle's N samples, (N,)."""
-    valid = c.valid[:-1] & c.valid[1:]
-    v, yaw_rate, dt = _rates(c, 0.0)
-    r = (w.w1[0] * v[:, 0] - _against_net(v[:, 1:], dt, valid) @ np.abs(np.asarray(w.w1[1:]))
-         - _tilt(c) @ np.asarray(w.w2[:2]) - w.w2[2] * _against_net(yaw_rate, dt, valid)
-         - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
-    return np.where(valid, r, np.nan)
+    v, dt = _velocities(c)
+    theta = _theta(c, dt, 0.0)
+    r = (w.w1[0] * v[:, 0] - abs(w.w1[1]) * np.abs(v[:, 1]) - abs(w.w1[2]) * np.abs(v[:, 2])
+         - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
+    return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
 def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float) -> np.ndarray:
     """The turn-right reward of each of the cycle's N samples, (N,)."""
-    valid = c.valid[:-1] & c.valid[1:]
-    dt = np.diff(c.t)
+    v, dt = _velocities(c)
     period = dt / np.where(np.diff(c.phase) > 0, np.diff(c.phase), np.nan)
-    v, rate_error, dt = _rates(c, -turn_per_cycle_rad / period)
-    r = (-_against_net(v, dt, valid) @ np.abs(np.asarray(w.w1)) - _tilt(c) @ np.asarray(w.w2[:2])
-         - w.w2[2] * _against_net(rate_error, dt, valid) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
-    return np.where(valid, r, np.nan)
+    theta = _theta(c, dt, -turn_per_cycle_rad / period)
+    r = -np.abs(v) @ np.abs(np.asarray(w.w1)) - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1)
+    return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:

@@ -112,8 +112,10 @@ class TrainingConfig:
     #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
     #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
     #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
-    #: for the joints to follow it (colored exploration noise). 0 gives white noise.
-    noise_correlation_samples: float = 0.0
+    #: for the joints to follow it (colored exploration noise). 0 gives white noise. With white
+    #: noise a forward gait reached 0.07 m/s after 4,000 samples; with 10, 0.23-0.30 m/s
+    #: (benchmarks/learning/README.md).
+    noise_correlation_samples: float = 10.0
     sac: SACConfig = field(default_factory=default_sac_config)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
@@ -153,6 +155,7 @@ class TrainingConfig:
         d["sac"] = SACConfig(**d["sac"])
         d["rewards"] = RewardConfig.from_json(d["rewards"])
         d["prior_runs"] = tuple(d.get("prior_runs", ()))
+        d.setdefault("noise_correlation_samples", 0.0)  # runs stored before it existed had white noise
         return cls(**d)
 
 
