@@ -62,7 +62,17 @@ def test_session_protocol_export_and_turn_from_forward_data(tmp_path: Path) -> N
     assert 0.01 < np.abs(acts - tgts).mean() < 0.5
     # Every transition carries the reward of every primitive.
     assert np.isfinite(tr.rewards["forward"]).all() and np.isfinite(tr.rewards["turn_right"]).all()
+    # Every update keeps its primitive; a run can ship an earlier iteration's.
+    first, last = fwd.primitive_at(1), fwd.primitive_at(2)
+    assert isinstance(first, SinusoidPrimitive) and isinstance(last, SinusoidPrimitive)
+    assert np.allclose(last.params, fwd.primitive.params) and not np.allclose(first.params, last.params)
+    with pytest.raises(ValueError, match="no primitive of iteration 3"):
+        fwd.primitive_at(3)
     lib_dir = tmp_path / "lib"
+    assert fwd.export_library(tmp_path / "early", command="test", iteration=1) == 1
+    early = PrimitiveLibrary.load(tmp_path / "early")
+    assert np.allclose(early["forward"].params, first.params)
+    assert early.provenance["forward"]["samples"] == 40 and early.provenance["forward"]["iterations"] == 1
     assert fwd.export_library(lib_dir, command="test") == 1
     fwd.close()
 

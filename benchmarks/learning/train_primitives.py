@@ -40,6 +40,26 @@ def meets_target(primitive: str, e: dict[str, Any]) -> bool:
                 and e["falls"] == 0)
 
 
+def score(primitive: str, e: dict[str, Any]) -> float:
+    """How good a test evaluation is when none meets the target: speed less what it drifts and
+    tilts; turn rate less what the body moves (m per cycle)."""
+    if e["falls"]:
+        return -math.inf
+    if primitive == "forward":
+        drift = min(e["lateral_drift_ratio"], 1.0) if math.isfinite(e["lateral_drift_ratio"]) else 1.0
+        return e["speed_m_s"] * (1.0 - drift) - max(0.0, e["max_tilt_rad"] - 0.15)
+    return -e["heading_change_rad_per_cycle"] - e["displacement_m_per_cycle"]
+
+
+def select(primitive: str, rows: list[dict[str, Any]]) -> tuple[int, str]:
+    """The iteration to ship: the first at the target, else the best score."""
+    for r in rows:
+        if meets_target(primitive, r["eval"]):
+            return int(r["iteration"]), "first iteration at the target"
+    best = max(rows, key=lambda r: score(primitive, r["eval"]))
+    return int(best["iteration"]), "best test score (no iteration met the target)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("primitive", choices=["forward", "turn"])
@@ -55,6 +75,9 @@ def main() -> None:
                     help="reward weight override, as daisyd train --reward (repeatable)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
+    ap.add_argument("--export", choices=["selected", "last"], default="selected",
+                    help="which iteration's primitive goes into the seed's library: the first at the target, "
+                         "else the best by test score (default), or the last")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
@@ -82,9 +105,14 @@ def main() -> None:
         run_lockstep(session)
         wall = time.perf_counter() - t0
         rows = session.store.iterations()
-        session.export_library(lib, command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}")
+        chosen, why = select(args.primitive, rows) if args.export == "selected" and rows else (session.iteration, "last")
+        session.export_library(lib, command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}",
+                               extra_provenance={"selected_iteration": chosen, "selected_by": why,
+                                                 "test_eval": rows[chosen - 1]["eval"] if rows else None},
+                               iteration=chosen if rows else None)
         first = next((r["samples"] for r in rows if meets_target(args.primitive, r["eval"])), None)
         res = {"seed": seed, "config": config.to_json(), "samples": session.samples, "prior_samples": session.prior_samples,
+               "exported_iteration": chosen, "exported_because": why,
                "wall_s": round(wall, 1), "wall_s_per_1000_samples": round(1000 * wall / max(session.samples, 1), 1),
                "first_samples_at_target": first, "final_eval": rows[-1]["eval"] if rows else None,
                "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"]} for r in rows]}

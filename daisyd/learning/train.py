@@ -66,6 +66,7 @@ from daisyd.learning.policies import (
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig
 from daisyd.learning.storage import SampleStore, TransitionArrays
+from daisyd.library import FORMAT as LIBRARY_FORMAT
 from daisyd.library import (
     FORWARD,
     STAND,
@@ -413,6 +414,8 @@ class TrainingSession:
                 "alpha": round(self.sac.alpha, 5), "std_mean_rad": round(float(actor_std(self.actor).mean()), 5),
                 "q_loss": round(info.get("q_loss", float("nan")), 5), "update_s": round(update_s, 2),
             }
+            self.store.set_meta(f"primitive:{self.iteration}",
+                                {"kind": self._primitive.kind, "config": self._primitive.to_config()})
             if self.evaluator is not None:
                 row["eval"] = self.evaluator(self._primitive)
             now = time.perf_counter()
@@ -519,10 +522,18 @@ class TrainingSession:
         atomic_write_text(self.run_dir / "learning_curve.csv", out.getvalue())
         plot_curve(rows, self.run_dir / "learning_curve.png", self.config.primitive)
 
+    def primitive_at(self, iteration: int) -> Primitive:
+        """The policy's mean as it was after ``iteration`` (1-based; every update keeps one)."""
+        entry = self.store.get_meta(f"primitive:{iteration}")
+        if entry is None:
+            raise ValueError(f"{self.run_dir} keeps no primitive of iteration {iteration}")
+        return PrimitiveLibrary.from_json({"format": LIBRARY_FORMAT, "primitives": {"p": entry}}).primitives["p"]
+
     def export_library(self, library_dir: str | os.PathLike[str], command: str = "",
-                       extra_provenance: Mapping[str, Any] | None = None) -> int:
-        """Save the trained primitive into the library at ``library_dir`` (a new version; other
-        primitives kept), with turn left as the mirror of turn right and stand as stand-still."""
+                       extra_provenance: Mapping[str, Any] | None = None, iteration: int | None = None) -> int:
+        """Save the trained primitive (the latest, or that of ``iteration``) into the library at
+        ``library_dir`` (a new version; other primitives kept), with turn left as the mirror of turn
+        right and stand as stand-still."""
         root = Path(library_dir)
         try:
             lib = PrimitiveLibrary.load(root)
@@ -530,7 +541,13 @@ class TrainingSession:
             lib = PrimitiveLibrary()
         c = self.config
         prims = dict(lib.primitives)
-        prims[c.library_name] = self._primitive
+        samples, iterations = self.samples, self.iteration
+        if iteration is not None:
+            prims[c.library_name] = self.primitive_at(iteration)
+            rows = {r["iteration"]: r for r in self.store.iterations()}
+            samples, iterations = int(rows[iteration]["samples"]), iteration
+        else:
+            prims[c.library_name] = self._primitive
         ordered: dict[str, Primitive] = {}
         for name in (FORWARD, TURN_RIGHT):
             if name in prims:
@@ -544,8 +561,8 @@ class TrainingSession:
                 new.primitives[name] = prim
         new.sections["timing"] = {"train_period_s": c.train_period_s, "test_period_s": c.test_period_s}
         new.provenance[c.library_name] = {
-            "command": command, "seed": c.seed, "commit": git_commit(), "samples": self.samples,
-            "prior_samples": self.prior_samples, "iterations": self.iteration, "controller": c.controller,
+            "command": command, "seed": c.seed, "commit": git_commit(), "samples": samples,
+            "prior_samples": self.prior_samples, "iterations": iterations, "controller": c.controller,
             "method": "SAC with KL penalty (daisyd.learning)", "run_dir": str(self.run_dir),
             **(dict(extra_provenance) if extra_provenance else {}),
         }
