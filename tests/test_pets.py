@@ -166,3 +166,18 @@ def test_pets_budget_matches_the_hierarchys_robot_time() -> None:
     assert matched_pets_budget(cfg, {"sinusoid": None}, infos, 0.2) == 3500
     with pytest.raises(ValueError, match="give its library or a PETS budget"):
         matched_pets_budget(cfg, {"sinusoid": None}, {}, 0.2)
+
+
+def test_hierarchy_budget_counts_the_forward_run_the_turn_learned_from() -> None:
+    from daisyd.library import PrimitiveLibrary
+    from daisyd.planner.coarse import CoarseModels
+    from daisyd.planner.experiment import hierarchy_budget
+
+    lib = PrimitiveLibrary(provenance={"forward": {"samples": 12_000}, "turn_right": {"samples": 11_000,
+                                                                                        "prior_samples": 20_000}},
+                           sections={"timing": {"train_period_s": 2.0, "test_period_s": 1.0}})
+    models = CoarseModels(("forward",), np.zeros((1, 3)), np.zeros((1, 3)), np.array([50]), 1.0, {"samples": 5000})
+    samples, seconds, parts = hierarchy_budget(lib, models)
+    assert samples == 12_000 + 11_000 + 8_000 + 5_000
+    assert seconds == pytest.approx(31_000 * 2.0 / 100 + 5000 * 1.0 / 100)
+    assert parts["forward_run_beyond_the_kept_iteration"] == 8_000

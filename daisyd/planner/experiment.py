@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from daisyd import defaults
-from daisyd.library import PrimitiveLibrary
+from daisyd.library import FORWARD, PrimitiveLibrary
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import run_goal_episode
@@ -121,11 +121,20 @@ def hierarchy_budget(library: PrimitiveLibrary, models: CoarseModels) -> tuple[i
     timing = library.sections.get("timing", {})
     train_period = float(timing.get("train_period_s", defaults.TRAIN_PERIOD_S)) if isinstance(timing, dict) \
         else defaults.TRAIN_PERIOD_S
+    prior = 0
     for name, prov in library.provenance.items():
         if isinstance(prov, dict) and isinstance(prov.get("samples"), int):
             samples += prov["samples"]
             seconds += prov["samples"] * train_period / defaults.SAMPLES_PER_CYCLE
             parts[name] = prov["samples"]
+            prior = max(prior, int(prov.get("prior_samples") or 0))
+    # Turn learns from the forward run's samples too; the forward run may have gone on past the
+    # iteration whose primitive the library keeps: those samples count as well.
+    beyond = prior - int(parts.get(FORWARD, 0))
+    if beyond > 0:
+        samples += beyond
+        seconds += beyond * train_period / defaults.SAMPLES_PER_CYCLE
+        parts["forward_run_beyond_the_kept_iteration"] = beyond
     coarse = models.info.get("samples")
     if isinstance(coarse, int):
         samples += coarse
