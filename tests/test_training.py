@@ -173,7 +173,7 @@ def test_sigkilled_train_resumes_with_every_sample(tmp_path: Path) -> None:
             if db.exists():
                 try:
                     seen = len(_keys(db))
-                except sqlite3.OperationalError:
+                except sqlite3.DatabaseError:  # the writer is still creating the file
                     seen = 0
                 if seen >= 1250:  # into the second iteration, mid-cycle most likely
                     break
