@@ -219,10 +219,12 @@ class JobManager:
                 self.last = job
         job._finished.set()
 
-    def stop(self, reason: str, status: str = dbm.STOPPED, timeout: float = 30.0) -> Job | None:
-        """Stop the active job (its cycle in progress is cut short; its samples are kept) and wait for it."""
+    def stop(self, reason: str, status: str = dbm.STOPPED, timeout: float = 30.0,
+             kind: type[Job] | None = None) -> Job | None:
+        """Stop the active job (its cycle in progress is cut short; its samples are kept) and wait for it.
+        With ``kind``, only a job of that class; None when there is no such job to stop."""
         job = self.active
-        if job is None:
+        if job is None or (kind is not None and not isinstance(job, kind)):
             return None
         job.final_status = status
         job.stop_event.set()

@@ -35,10 +35,9 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> dict[str, Any]:
 
 @router.post("/goals/cancel", dependencies=[TokenDep], summary="Cancel the goal in progress; the robot stands")
 def cancel(daemon: DaemonDep) -> dict[str, Any]:
-    if not isinstance(daemon.jobs.active, GoalJob):
+    job = daemon.jobs.stop("goal cancelled", kind=GoalJob)
+    if job is None:
         raise HTTPException(409, "no goal is in progress")
-    job = daemon.jobs.stop("goal cancelled")
-    assert job is not None
     return job.summary()
 
 

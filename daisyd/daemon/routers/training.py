@@ -44,8 +44,7 @@ def training(daemon: DaemonDep) -> dict[str, Any]:
 @router.post("/train/stop", dependencies=[TokenDep],
              summary="Stop the training run in progress (every sample collected is kept; it can be resumed)")
 def stop_training(daemon: DaemonDep) -> dict[str, Any]:
-    if not isinstance(daemon.jobs.active, TrainJob):
+    job = daemon.jobs.stop("training stopped through the API", kind=TrainJob)
+    if job is None:
         raise HTTPException(409, "no training run is in progress")
-    job = daemon.jobs.stop("training stopped through the API")
-    assert job is not None
     return job.summary()
