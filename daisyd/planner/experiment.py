@@ -249,10 +249,11 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
         else:
             sac_data = transitions_from_sac_runs(sac_runs, cfg.pets_sac_stride) if method == "pets_sac" else None
             per_seed: dict[str, Any] = {}
+            if method == "pets":
+                budget = cfg.pets_budget or matched_pets_budget(cfg, libraries, infos, step_s)
             for seed in cfg.seeds:
                 seeded = replace(pcfg, seed=seed)
                 if method == "pets":
-                    budget = cfg.pets_budget or matched_pets_budget(cfg, libraries, infos, step_s)
                     model, own = train_own_loop(seeded, PETS_TRAIN_GOAL, budget,
                                                 trial_steps=cfg.pets_trial_steps, random_steps=cfg.pets_random_steps,
                                                 tracking_noise_m=cfg.tracking_noise_m)
