@@ -75,9 +75,10 @@ PRESETS: dict[str, RewardWeights] = {
     "hw-forward": RewardWeights.from_paper([-50, 300, -10], [1, 1, 1], 0.01),
     "hw-turn": RewardWeights.from_paper([1, 1, 1], [0.1, 0.1, 40], 0.002),
 }
-#: daisyd's simulator defaults (not the paper's; daisyd's frame). Table I's sim weights let the
-#: learned forward gait tilt ~0.2 rad and turn, and the turn slide ~0.2 m per cycle: these charge
-#: sideways motion, tilt and the turn rate more (benchmarks/learning/README.md).
+#: daisyd's simulator defaults (not the paper's; daisyd's frame). With Table I's sim weights the
+#: learned forward gait turned ~0.4 rad per cycle, and the turn moved the body 0.06-0.14 m per
+#: cycle while turning under 0.15 rad: these charge sideways motion, tilt and the turn rate more
+#: (benchmarks/learning/README.md).
 PRESETS["daisyd-forward"] = RewardWeights((5.0, -3.0, -0.1), (1.0, 1.0, 8.0), 0.01)
 PRESETS["daisyd-turn"] = RewardWeights((2.0, 2.0, 0.5), (1.0, 1.0, 20.0), 0.002)
 
