@@ -140,6 +140,26 @@ def _mirror_maps() -> tuple[np.ndarray, np.ndarray]:
 MIRROR_PERMUTATION, MIRROR_SIGN = _mirror_maps()
 
 
+def _half_turn_maps() -> tuple[np.ndarray, np.ndarray]:
+    """Permutation and signs that turn a joint vector half a turn about the body's z axis.
+
+    Each leg takes the joints of the leg mounted opposite it (front left <-> back right, middle
+    left <-> middle right, back left <-> front right). A rotation keeps the sense of every yaw, so
+    no joint changes sign.
+    """
+    perm = np.zeros(N_JOINTS, dtype=int)
+    for i, mount in enumerate(MOUNTS):
+        opposite = [j for j, m in enumerate(MOUNTS)
+                    if m.radius == mount.radius and math.isclose(abs(m.angle - mount.angle), math.pi)]
+        if len(opposite) != 1:
+            raise ValueError(f"leg {mount.leg} has no single leg opposite it")
+        perm[3 * i: 3 * i + 3] = np.arange(3) + 3 * opposite[0]
+    return perm, np.ones(N_JOINTS)
+
+
+HALF_TURN_PERMUTATION, HALF_TURN_SIGN = _half_turn_maps()
+
+
 def mirror_joints(q: np.ndarray) -> np.ndarray:
     """Reflect joint values (..., 18) left <-> right: the mirrored robot does the same motion in the mirror.
 

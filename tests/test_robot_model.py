@@ -74,3 +74,20 @@ def test_mirror_swaps_sides_and_flips_yaw():
     assert m[sl] == q[sr]
     # A batch mirrors row by row.
     assert np.allclose(robot.mirror_joints(np.stack([q, 2 * q])), np.stack([m, 2 * m]))
+
+
+def test_half_turn_sends_each_foot_to_the_point_opposite():
+    q = np.tile([0.3, 0.5, 1.2], 6) + np.linspace(0, 0.1, 18)
+    qt = q[robot.HALF_TURN_PERMUTATION] * robot.HALF_TURN_SIGN
+    assert np.allclose(qt[robot.HALF_TURN_PERMUTATION] * robot.HALF_TURN_SIGN, q)  # an involution
+
+    def foot(i, joints):
+        mount = robot.MOUNTS[i]
+        f = robot.foot_position_leg_frame(joints[3 * i: 3 * i + 3])
+        ca, sa = math.cos(mount.angle), math.sin(mount.angle)
+        return mount.position + np.array([ca * f[0] - sa * f[1], sa * f[0] + ca * f[1], f[2]])
+
+    for i in range(robot.N_LEGS):
+        # Leg i with the opposite leg's joints stands where that leg's foot stands, turned by pi.
+        j = robot.HALF_TURN_PERMUTATION[3 * i] // 3
+        assert np.allclose(foot(i, qt), foot(j, q) * np.array([-1, -1, 1])), robot.LEGS[i]

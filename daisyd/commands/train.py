@@ -49,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", help="run directory (default LIBRARY/runs/<primitive>_<controller>_seed<S>)")
     p.add_argument("--updates-per-iteration", type=int, default=1000, help="SAC gradient steps per iteration")
     p.add_argument("--kl-weight", type=float, default=None, help="weight of the KL penalty (0 = plain SAC)")
+    p.add_argument("--symmetry", choices=["none", "mirror", "half_turn"], default=None,
+                   help="gait symmetry the sinusoid is held to (default: mirror for forward, half_turn for turn; "
+                        "none for the network)")
     p.add_argument("--episode-cycles", type=positive_int, default=5, help="cycles per episode (default 5)")
     p.add_argument("--train-period", type=positive_float, default=defaults.TRAIN_PERIOD_S,
                    help=f"cycle period while training, s (default {defaults.TRAIN_PERIOD_S})")
@@ -101,7 +104,7 @@ def _main(args: argparse.Namespace) -> int:
     config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                             seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
                             episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,
-                            sac=sac, rewards=rewards, prior_runs=tuple(prior))
+                            symmetry=args.symmetry, sac=sac, rewards=rewards, prior_runs=tuple(prior))
     if (run_dir / "samples.sqlite").exists():
         # A resumed run keeps the prior data it started with.
         from daisyd.learning.storage import SampleStore

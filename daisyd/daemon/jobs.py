@@ -529,7 +529,7 @@ class TrainJob(Job):
                               sac=sac, prior_runs=prior,
                               cycles_per_iteration=int(params.get("cycles_per_iteration", 10)),
                               updates_per_iteration=int(params.get("updates_per_iteration", 1000)),
-                              episode_cycles=int(params.get("episode_cycles", 5)))
+                              episode_cycles=int(params.get("episode_cycles", 5)), symmetry=params.get("symmetry"))
 
     def owns(self, record: CycleRecord) -> bool:
         return False  # the session's cycles come through _on_cycle, never through the base class

@@ -87,6 +87,8 @@ class TrainRequest(Strict):
     cycles_per_iteration: int = Field(10, ge=1, le=100, description="the paper: 10 (1,000 samples)")
     updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
     episode_cycles: int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
+    symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
+        None, description="gait symmetry of the sinusoid (default: mirror for forward, half_turn for turn)")
 
 
 class SimResetRequest(Strict):

@@ -11,6 +11,14 @@ phase 0); the means recover what they need from it exactly.
 
 Both start "randomly" as the paper's do, but near the standing pose (offsets at stand plus noise,
 small amplitudes), so that the robot does not start by throwing itself over.
+
+Either mean can be held to a gait symmetry (:class:`SymmetricMean`): the second half of every cycle
+is the first half played by the legs opposite, ``q(t + 1/2) = S q_P(t)`` (``P`` a permutation of the
+joints, ``S`` their signs). With the left/right mirror as ``P`` (``"mirror"``) the second half undoes
+the first half's turn and sideways step, so a forward gait cannot drift or turn over a cycle however
+it sways within it; with the half turn about the vertical (``"half_turn"``) the second half repeats
+the first half's turn and undoes its step, so a turn stays on the spot. Both are what a tripod gait
+is; the symmetry fixes only which leg copies which, half a cycle later, not the gait.
 """
 
 from __future__ import annotations
@@ -35,6 +43,11 @@ from daisyd.primitives import (
 OBS_DIM = 2
 ACT_DIM = robot.N_JOINTS
 CONTROLLERS = ("sinusoid", "nn")
+#: Gait symmetries a mean can be held to: name -> (joint permutation, signs); "none" for no symmetry.
+SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    "mirror": (robot.MIRROR_PERMUTATION, robot.MIRROR_SIGN),
+    "half_turn": (robot.HALF_TURN_PERMUTATION, robot.HALF_TURN_SIGN),
+}
 
 
 def phase_features(phase: np.ndarray | float) -> np.ndarray:
@@ -99,8 +112,47 @@ class PhaseMLPMean(nn.Module):
         return NeuralPrimitive(net)
 
 
-def make_actor(controller: str, rng: np.random.Generator, init_log_std: float) -> StateIndependentActor:
-    """A fresh policy for ``controller`` ("sinusoid" or "nn")."""
+class SymmetricMean(nn.Module):
+    """``inner`` held to a gait symmetry: ``q(t) = (f(t) + S f_P(t + 1/2)) / 2`` for the inner mean ``f``.
+
+    The average is the projection onto the symmetric gaits (the map ``f -> S f_P(. + 1/2)`` is an
+    involution), so gradients reach only the symmetric part of the inner parameters. Half a cycle
+    on is ``-(sin, cos)`` in the observation.
+    """
+
+    perm: torch.Tensor
+    sign: torch.Tensor
+
+    def __init__(self, inner: SinusoidMean, symmetry: str):
+        super().__init__()
+        if symmetry not in SYMMETRIES:
+            raise ValueError(f"unknown symmetry {symmetry!r}; choose from {['none', *SYMMETRIES]}")
+        perm, sign = SYMMETRIES[symmetry]
+        self.inner = inner
+        self.symmetry = symmetry
+        self.register_buffer("perm", torch.as_tensor(perm, dtype=torch.long), persistent=False)
+        self.register_buffer("sign", torch.as_tensor(sign, dtype=torch.float32), persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return 0.5 * (self.inner(obs) + self.inner(-obs)[:, self.perm] * self.sign)
+
+    def primitive(self) -> SinusoidPrimitive:
+        return symmetrize_sinusoid(self.inner.primitive(), self.symmetry)
+
+
+def symmetrize_sinusoid(prim: SinusoidPrimitive, symmetry: str) -> SinusoidPrimitive:
+    """The symmetric part of a sinusoid, again a sinusoid: with ``z = A e^{iB}``, half a cycle on
+    is ``-z``, so ``z <- (z - S z_P) / 2`` and ``C <- (C + S C_P) / 2``."""
+    perm, sign = SYMMETRIES[symmetry]
+    z = prim.amplitude * np.exp(1j * prim.phase_offset)
+    z_sym = 0.5 * (z - sign * z[perm])
+    c_sym = 0.5 * (prim.offset + sign * prim.offset[perm])
+    return SinusoidPrimitive(np.abs(z_sym), np.angle(z_sym), c_sym)
+
+
+def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
+               symmetry: str = "none") -> StateIndependentActor:
+    """A fresh policy for ``controller`` ("sinusoid" or "nn"), held to ``symmetry`` (see :data:`SYMMETRIES`)."""
     mean: nn.Module
     if controller == "sinusoid":
         mean = SinusoidMean.random(rng)
@@ -108,13 +160,17 @@ def make_actor(controller: str, rng: np.random.Generator, init_log_std: float) -
         mean = PhaseMLPMean.random(rng)
     else:
         raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
+    if symmetry != "none":
+        if not isinstance(mean, SinusoidMean):
+            raise ValueError(f"a gait symmetry needs the sinusoid controller, not {controller!r}")
+        mean = SymmetricMean(mean, symmetry)
     return StateIndependentActor(mean, ACT_DIM, init_log_std)
 
 
 def actor_primitive(actor: StateIndependentActor) -> Primitive:
     """The policy's mean as a playable primitive (a copy: later training does not change it)."""
     mean = actor.mean_net
-    if isinstance(mean, SinusoidMean | PhaseMLPMean):
+    if isinstance(mean, SinusoidMean | PhaseMLPMean | SymmetricMean):
         return mean.primitive()
     raise TypeError(f"actor mean {type(mean).__name__} is not a primitive")
 

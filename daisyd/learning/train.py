@@ -58,6 +58,7 @@ from daisyd.learning.policies import (
     ACT_DIM,
     CONTROLLERS,
     OBS_DIM,
+    SYMMETRIES,
     actor_primitive,
     actor_std,
     make_actor,
@@ -81,6 +82,10 @@ from daisyd.types import RobotState, body_frame_delta
 
 #: The primitives this module trains, and the library name each is saved under.
 PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
+#: The gait symmetry each primitive's sinusoid is held to unless a run says otherwise
+#: (:class:`daisyd.learning.policies.SymmetricMean`): forward is its own left/right mirror half a
+#: cycle on, a turn on the spot its own half turn.
+PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 
 
 def default_sac_config() -> SACConfig:
@@ -117,6 +122,9 @@ class TrainingConfig:
     #: noise a forward gait reached 0.07 m/s after 4,000 samples; with 10, 0.23-0.30 m/s
     #: (benchmarks/learning/README.md).
     noise_correlation_samples: float = 10.0
+    #: Gait symmetry of the policy's mean: "mirror", "half_turn" or "none"; ``None`` takes the
+    #: primitive's own (:data:`PRIMITIVE_SYMMETRY`) for the sinusoid and none for the network.
+    symmetry: str | None = None
     sac: SACConfig = field(default_factory=default_sac_config)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
@@ -139,6 +147,18 @@ class TrainingConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be > 0 s, got {v}")
+        if self.symmetry is not None and self.symmetry != "none":
+            if self.symmetry not in SYMMETRIES:
+                raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
+            if self.controller != "sinusoid":
+                raise ValueError(f"a gait symmetry needs the sinusoid controller, not {self.controller!r}")
+
+    @property
+    def gait_symmetry(self) -> str:
+        """The symmetry the policy's mean is held to ("none" for none)."""
+        if self.symmetry is not None:
+            return self.symmetry
+        return PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
 
     @property
     def library_name(self) -> str:
@@ -157,6 +177,7 @@ class TrainingConfig:
         d["rewards"] = RewardConfig.from_json(d["rewards"])
         d["prior_runs"] = tuple(d.get("prior_runs", ()))
         d.setdefault("noise_correlation_samples", 0.0)  # runs stored before it existed had white noise
+        d.setdefault("symmetry", "none")  # and no gait symmetry
         return cls(**d)
 
 
@@ -245,7 +266,8 @@ class TrainingSession:
         self._lock = threading.RLock()
         self._stop = False
         torch.manual_seed(config.seed)
-        self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std)
+        self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std,
+                                config.gait_symmetry)
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
         self.iteration = 0
         self.wall_s = 0.0

@@ -1,0 +1,74 @@
+"""The SAC policies' means: the sinusoid and the gait symmetries it can be held to."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from daisyd.learning.evaluate import evaluate_primitive
+from daisyd.learning.policies import (
+    SYMMETRIES,
+    SinusoidMean,
+    actor_primitive,
+    make_actor,
+    phase_features,
+    symmetrize_sinusoid,
+)
+from daisyd.learning.train import TrainingConfig
+
+T = np.linspace(0.0, 1.0, 20, endpoint=False)
+
+
+@pytest.mark.parametrize("symmetry", sorted(SYMMETRIES))
+def test_symmetric_mean_is_a_symmetric_sinusoid_and_stays_one_when_trained(symmetry: str) -> None:
+    torch.manual_seed(0)
+    actor = make_actor("sinusoid", np.random.default_rng(3), -2.0, symmetry)
+    perm, sign = SYMMETRIES[symmetry]
+    obs = torch.as_tensor(phase_features(T))
+    opt = torch.optim.Adam(actor.parameters(), lr=0.05)
+    target = torch.randn(len(T), 18)  # anything: a few steps towards it must keep the symmetry
+    for step in range(4):
+        prim = actor_primitive(actor)
+        q, _ = prim.evaluate(T, np.zeros(18))
+        with torch.no_grad():
+            assert np.allclose(actor.mean_net(obs).numpy(), q, atol=1e-5)
+        q_half, _ = prim.evaluate(T + 0.5, np.zeros(18))
+        assert np.allclose(q_half, q[:, perm] * sign, atol=1e-9), step
+        opt.zero_grad()
+        ((actor.mean_net(obs) - target) ** 2).mean().backward()
+        opt.step()
+
+
+def test_symmetrize_keeps_a_symmetric_sinusoid() -> None:
+    prim = SinusoidMean.random(np.random.default_rng(1), amplitude=0.3).primitive()
+    once = symmetrize_sinusoid(prim, "mirror")
+    twice = symmetrize_sinusoid(once, "mirror")
+    assert np.allclose(once.evaluate(T, np.zeros(18))[0], twice.evaluate(T, np.zeros(18))[0])
+    assert not np.allclose(once.evaluate(T, np.zeros(18))[0], prim.evaluate(T, np.zeros(18))[0])
+
+
+def test_symmetries_do_in_the_simulator_what_they_are_for() -> None:
+    """A random sinusoid turns and wanders; its mirror-symmetric part does not turn over a cycle and
+    its half-turn-symmetric part stays on the spot (the simulated robot is symmetric both ways)."""
+    prim = SinusoidMean.random(np.random.default_rng(2), amplitude=0.4).primitive()
+    raw = evaluate_primitive(prim, 1.0, 4)
+    mirror = evaluate_primitive(symmetrize_sinusoid(prim, "mirror"), 1.0, 4)
+    half_turn = evaluate_primitive(symmetrize_sinusoid(prim, "half_turn"), 1.0, 4)
+    assert abs(raw.heading_change_rad_per_cycle) > 0.1 and raw.displacement_m_per_cycle > 0.1
+    assert abs(mirror.heading_change_rad_per_cycle) < 0.02 and mirror.lateral_drift_ratio < 0.1
+    assert half_turn.displacement_m_per_cycle < 0.03 and abs(half_turn.heading_change_rad_per_cycle) > 0.1
+
+
+def test_training_config_symmetry_defaults_and_bad_values() -> None:
+    assert TrainingConfig(primitive="forward").gait_symmetry == "mirror"
+    assert TrainingConfig(primitive="turn").gait_symmetry == "half_turn"
+    assert TrainingConfig(primitive="turn", controller="nn").gait_symmetry == "none"
+    assert TrainingConfig(primitive="forward", symmetry="none").gait_symmetry == "none"
+    stored = TrainingConfig(primitive="forward").to_json()
+    del stored["symmetry"]  # a run stored before symmetries existed
+    assert TrainingConfig.from_json(stored).gait_symmetry == "none"
+    with pytest.raises(ValueError, match="unknown symmetry"):
+        TrainingConfig(symmetry="diagonal")
+    with pytest.raises(ValueError, match="sinusoid controller"):
+        TrainingConfig(controller="nn", symmetry="mirror")
