@@ -83,6 +83,32 @@ def test_turn_reward_is_best_on_the_spot_at_the_desired_rate() -> None:
     assert np.allclose(moving[0], -0.1 * 0.2, atol=1e-3)
 
 
+def test_turn_rate_form_pays_the_clockwise_rate_linearly() -> None:
+    w = PRESETS["sim-turn"]
+    still = turn_reward(straight((0, 0, 0)), w, 1.0, form="rate")
+    assert np.allclose(still, 0.0)
+    # 20 per rad/s clockwise, at any cycle period, beyond the desired rate too ...
+    assert np.allclose(turn_reward(straight((0, 0, 0), yaw_rate=-0.5, period=2.0), w, 1.0, form="rate"), 10.0)
+    assert np.allclose(turn_reward(straight((0, 0, 0), yaw_rate=-2.0), w, 1.0, form="rate"), 40.0)
+    # ... so a wiggle about a mean rate is paid its mean (the error form charges the wiggle).
+    t = np.linspace(0.0, 1.0, 101)
+    wiggle = straight((0, 0, 0), n=100)
+    pose = wiggle.pose.copy()
+    pose[:, 5] = -0.3 * t + 0.1 * np.sin(2 * np.pi * 3 * t)
+    wiggle = CycleStates(wiggle.t, wiggle.phase, pose, wiggle.valid, wiggle.qd, wiggle.cycle_start,
+                         wiggle.episode_start)
+    assert math.isclose(turn_reward(wiggle, w, 1.0, form="rate").mean(), 20 * 0.3, rel_tol=1e-6)
+    steady = turn_reward(straight((0, 0, 0), n=100, yaw_rate=-0.3), w, 1.0)
+    assert turn_reward(wiggle, w, 1.0).mean() < steady.mean() - 5.0
+    assert turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0, form="rate").mean() < 0
+    with pytest.raises(ValueError, match="turn reward form"):
+        RewardConfig(turn_form="heading")
+    assert RewardConfig.from_json(RewardConfig(turn_form="rate").to_json()).turn_form == "rate"
+    legacy = RewardConfig().to_json()
+    del legacy["turn_form"]
+    assert RewardConfig.from_json(legacy).turn_form == "error"
+
+
 def test_untracked_samples_have_no_reward() -> None:
     c = straight((0.3, 0, 0))
     valid = c.valid.copy()

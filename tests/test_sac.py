@@ -61,6 +61,26 @@ def test_mlp_actor_stays_in_its_box_and_corrects_the_density() -> None:
     assert torch.all(torch.isfinite(logp))
 
 
+def test_state_independent_actor_clips_into_its_box_as_the_robot_plays() -> None:
+    low, high = np.array([0.0, -1.0]), np.array([0.5, 1.0])
+    mean = ConstantMean(2)
+    with torch.no_grad():
+        mean.value.copy_(torch.tensor([0.45, 0.0]))
+    actor = StateIndependentActor(mean, 2, init_log_std=-1.0, low=low, high=high)
+    torch.manual_seed(0)
+    action, logp, det = actor.sample(torch.zeros(4000, 2))
+    assert torch.all(action >= torch.tensor(low, dtype=torch.float32) - 1e-7)
+    assert torch.all(action <= torch.tensor(high, dtype=torch.float32) + 1e-7)
+    assert torch.all(torch.isfinite(logp)) and torch.allclose(det, torch.tensor([[0.45, 0.0]]).expand(4000, 2))
+    # The critics' gradient reaches the mean only through samples inside the box.
+    action[:, 0].sum().backward()
+    inside = int(((action[:, 0] > 0.0) & (action[:, 0] < 0.5)).sum())
+    assert mean.value.grad is not None and float(mean.value.grad[0]) == inside
+    assert 0 < inside < 4000
+    with pytest.raises(ValueError, match="both"):
+        StateIndependentActor(ConstantMean(2), 2, low=low)
+
+
 def test_sac_solves_a_bandit_and_kl_slows_the_policy() -> None:
     """Reward -(a - 0.7)^2 whatever the state: the mean must move to 0.7; a heavy KL penalty to the
     policy it started from must keep it much closer to where it was."""

@@ -73,6 +73,8 @@ def main() -> None:
                     help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
     ap.add_argument("--reward", action="append", default=[], metavar="NAME.wK=JSON",
                     help="reward weight override, as daisyd train --reward (repeatable)")
+    ap.add_argument("--turn-form", choices=["error", "rate"], default="error",
+                    help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
     ap.add_argument("--export", choices=["selected", "last"], default="selected",
@@ -98,7 +100,7 @@ def main() -> None:
         run_sac = replace(sac, **{k[4:]: v for k, v in fields.items() if k.startswith("sac.")})
         config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                                 seed=seed, sac=run_sac, prior_runs=prior,
-                                rewards=RewardConfig.from_presets(overrides=overrides),
+                                rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form),
                                 **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         t0 = time.perf_counter()
         session = TrainingSession(run_dir, config, evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())

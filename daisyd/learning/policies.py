@@ -164,7 +164,7 @@ def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
         if not isinstance(mean, SinusoidMean):
             raise ValueError(f"a gait symmetry needs the sinusoid controller, not {controller!r}")
         mean = SymmetricMean(mean, symmetry)
-    return StateIndependentActor(mean, ACT_DIM, init_log_std)
+    return StateIndependentActor(mean, ACT_DIM, init_log_std, robot.JOINT_LOWER, robot.JOINT_UPPER)
 
 
 def actor_primitive(actor: StateIndependentActor) -> Primitive:

@@ -46,6 +46,7 @@ from daisyd.types import Pose, RobotState, wrap_angle
 
 #: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
 REWARD_NAMES = ("forward", "turn_right")
+TURN_FORMS = ("error", "rate")
 
 
 @dataclass(frozen=True)
@@ -98,14 +99,20 @@ class RewardConfig:
     turn_right: RewardWeights = field(default_factory=lambda: PRESETS["daisyd-turn"])
     #: Desired clockwise turn over one cycle (rad); the desired heading falls linearly with phase.
     turn_per_cycle_rad: float = 1.0
+    #: The turn's heading term: "error" charges ``w2[2] |dyaw/dt - omega_des|`` (the paper's form);
+    #: "rate" pays ``w2[2]`` per rad/s turned clockwise, linear in the rate as forward's speed term.
+    turn_form: str = "error"
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
+        if self.turn_form not in TURN_FORMS:
+            raise ValueError(f"unknown turn reward form {self.turn_form!r}; choose from {list(TURN_FORMS)}")
 
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
-                     overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0) -> RewardConfig:
+                     overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
+                     turn_form: str = "error") -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -120,13 +127,13 @@ class RewardConfig:
             if len(v) != 3:
                 raise ValueError(f"reward override {key!r} needs 3 values")
             weights[name] = replace(weights[name], **{term: (v[0], v[1], v[2])})  # type: ignore[arg-type]
-        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad)
+        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form)
 
     def to_json(self) -> dict[str, Any]:
         return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
                 "turn_right": {"w1": list(self.turn_right.w1), "w2": list(self.turn_right.w2),
                                "w3": self.turn_right.w3},
-                "turn_per_cycle_rad": self.turn_per_cycle_rad}
+                "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
@@ -134,7 +141,8 @@ class RewardConfig:
             w1, w2 = [float(x) for x in d["w1"]], [float(x) for x in d["w2"]]
             return RewardWeights((w1[0], w1[1], w1[2]), (w2[0], w2[1], w2[2]), float(d["w3"]))
 
-        return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]))
+        return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
+                   str(data.get("turn_form", "error")))
 
 
 @dataclass(frozen=True)
@@ -191,11 +199,13 @@ def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
-def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float) -> np.ndarray:
+def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, form: str = "error") -> np.ndarray:
     """The turn-right reward of each of the cycle's N samples, (N,)."""
     v, dt = _velocities(c)
     period = dt / np.where(np.diff(c.phase) > 0, np.diff(c.phase), np.nan)
     theta = _theta(c, dt, -turn_per_cycle_rad / period)
+    if form == "rate":
+        theta[:, 2] = wrap_angle(np.diff(c.pose[:, 5])) / dt  # charged +w per rad/s: clockwise pays
     r = -np.abs(v) @ np.abs(np.asarray(w.w1)) - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1)
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
@@ -203,4 +213,4 @@ def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float) -> 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
     return {"forward": forward_reward(c, config.forward),
-            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad)}
+            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}

@@ -127,12 +127,32 @@ class MLPActor(GaussianActor):
 
 
 class StateIndependentActor(GaussianActor):
-    """``N(mean_net(obs), exp(log_std)^2)`` with a learned log-std (A,) shared by every state."""
+    """``N(mean_net(obs), exp(log_std)^2)`` with a learned log-std (A,) shared by every state.
 
-    def __init__(self, mean_net: nn.Module, act_dim: int, init_log_std: float = -1.0):
+    With ``low`` and ``high`` its actions are clipped into that box, as an environment that clips
+    them plays them: the critics then never value an action beyond the box, which they have never
+    seen (a mean pushed past a joint limit by the critics' extrapolation would otherwise keep going).
+    A clipped sample has no gradient, so a mean outside the box is pulled back by the samples inside it.
+    """
+
+    low: torch.Tensor | None
+    high: torch.Tensor | None
+
+    def __init__(self, mean_net: nn.Module, act_dim: int, init_log_std: float = -1.0,
+                 low: np.ndarray | None = None, high: np.ndarray | None = None):
         super().__init__()
         self.mean_net = mean_net
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+        if (low is None) != (high is None):
+            raise ValueError("give both low and high, or neither")
+        for name, bound in (("low", low), ("high", high)):
+            self.register_buffer(name, None if bound is None else torch.as_tensor(bound, dtype=torch.float32),
+                                 persistent=False)
+
+    def squash(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.low is None or self.high is None:
+            return super().squash(u)
+        return torch.clamp(u, self.low, self.high), torch.zeros(u.shape[0], dtype=u.dtype)
 
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean = self.mean_net(obs)
