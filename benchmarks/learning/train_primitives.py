@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    sac = default_sac_config()
+    sac = default_sac_config(args.primitive)
     if args.kl_weight is not None:
         sac = replace(sac, kl_weight=args.kl_weight)
     results: list[dict[str, Any]] = []

@@ -64,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reward", type=_override, action="append", default=[], metavar="NAME.wK=JSON",
                    help="override a reward weight in daisyd's frame, e.g. forward.w3=0.02 (repeatable)")
     p.add_argument("--turn-per-cycle", type=float, default=1.0, help="desired clockwise turn per cycle, rad")
+    p.add_argument("--turn-form", choices=["error", "rate"], default="error",
+                   help="turn reward's heading term: error from the desired rate (the paper's, default) "
+                        "or the clockwise rate, paid linearly")
     p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
     p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
     p.add_argument("--eval-cycles", type=positive_int, default=10, help="test cycles after each iteration")
@@ -97,10 +100,11 @@ def _main(args: argparse.Namespace) -> int:
         prior = sorted(str(d.resolve()) for d in (library / "runs").glob("forward_*") if (d / "samples.sqlite").exists())
     else:
         prior = []
-    sac = default_sac_config()
+    sac = default_sac_config(args.primitive)
     if args.kl_weight is not None:
         sac = replace(sac, kl_weight=args.kl_weight)
-    rewards = RewardConfig.from_presets(args.forward_preset, args.turn_preset, dict(args.reward), args.turn_per_cycle)
+    rewards = RewardConfig.from_presets(args.forward_preset, args.turn_preset, dict(args.reward), args.turn_per_cycle,
+                                        args.turn_form)
     config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                             seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
                             episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,

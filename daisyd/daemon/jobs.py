@@ -516,7 +516,7 @@ class TrainJob(Job):
             overrides = {f"{name}.w1": weights["w1"], f"{name}.w2": weights["w2"], f"{name}.w3": weights["w3"][0]}
         rewards = RewardConfig.from_presets("hw-forward" if hw else "daisyd-forward", "hw-turn" if hw else "daisyd-turn",
                                             overrides)
-        sac = default_sac_config()
+        sac = default_sac_config(params["primitive"])
         if params.get("kl_weight") is not None:
             sac = dataclasses.replace(sac, kl_weight=float(params["kl_weight"]))
         prior: tuple[str, ...] = ()

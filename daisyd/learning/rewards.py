@@ -78,9 +78,10 @@ PRESETS: dict[str, RewardWeights] = {
 }
 #: daisyd's simulator defaults (not the paper's; daisyd's frame). With Table I's sim weights the
 #: learned forward gait turned ~0.4 rad per cycle, and the turn moved the body 0.06-0.14 m per
-#: cycle while turning under 0.15 rad: these charge sideways motion, tilt and the turn rate more
-#: (benchmarks/learning/README.md).
-PRESETS["daisyd-forward"] = RewardWeights((5.0, -3.0, -0.1), (1.0, 1.0, 8.0), 0.01)
+#: cycle while turning under 0.15 rad: these charge sideways motion, tilt and the turn rate more.
+#: Forward's roll and pitch weigh 5: a mirror-symmetric gait rocked or pitched 0.16-0.24 rad at 1
+#: and 0.16-0.19 at 3 (benchmarks/learning/README.md).
+PRESETS["daisyd-forward"] = RewardWeights((5.0, -3.0, -0.1), (5.0, 5.0, 8.0), 0.01)
 PRESETS["daisyd-turn"] = RewardWeights((2.0, 2.0, 0.5), (1.0, 1.0, 20.0), 0.002)
 
 

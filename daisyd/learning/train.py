@@ -88,10 +88,17 @@ PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
 PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 
 
-def default_sac_config() -> SACConfig:
-    """SAC settings for the primitives (chosen by the benchmarks in ``benchmarks/learning``)."""
+#: KL weight of each primitive. The turn's rewards are ~20 times forward's (its heading weight is 20),
+#: so its critics' gradients are too, and the same KL weight holds its policy far less: at 0.1 one
+#: iteration took a hand-written turn of 0.5 rad per cycle to none, and runs wandered; at 1.0 they
+#: climb steadily (benchmarks/learning/README.md).
+KL_WEIGHT = {"forward": 0.1, "turn": 1.0}
+
+
+def default_sac_config(primitive: str = "forward") -> SACConfig:
+    """SAC settings for ``primitive``'s runs (chosen by the benchmarks in ``benchmarks/learning``)."""
     return SACConfig(gamma=0.95, q_hidden=128, batch_size=256, policy_lr=1e-3, q_lr=1e-3, alpha_lr=1e-3,
-                     kl_weight=0.1, policy_frequency=2)
+                     kl_weight=KL_WEIGHT[primitive], policy_frequency=2)
 
 
 @dataclass(frozen=True)
