@@ -146,7 +146,7 @@ class StateIndependentActor(GaussianActor):
         if (low is None) != (high is None):
             raise ValueError("give both low and high, or neither")
         for name, bound in (("low", low), ("high", high)):
-            self.register_buffer(name, None if bound is None else torch.as_tensor(bound, dtype=torch.float32),
+            self.register_buffer(name, None if bound is None else torch.tensor(np.array(bound), dtype=torch.float32),
                                  persistent=False)
 
     def squash(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

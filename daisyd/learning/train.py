@@ -130,7 +130,8 @@ class TrainingConfig:
     #: (benchmarks/learning/README.md).
     noise_correlation_samples: float = 10.0
     #: Gait symmetry of the policy's mean: "mirror", "half_turn" or "none"; ``None`` takes the
-    #: primitive's own (:data:`PRIMITIVE_SYMMETRY`) for the sinusoid and none for the network.
+    #: primitive's own (:data:`PRIMITIVE_SYMMETRY`) for the sinusoid and none for the network, and
+    #: the configuration keeps the name it took.
     symmetry: str | None = None
     sac: SACConfig = field(default_factory=default_sac_config)
     rewards: RewardConfig = field(default_factory=RewardConfig)
@@ -154,7 +155,10 @@ class TrainingConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be > 0 s, got {v}")
-        if self.symmetry is not None and self.symmetry != "none":
+        if self.symmetry is None:
+            own = PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
+            object.__setattr__(self, "symmetry", own)
+        elif self.symmetry != "none":
             if self.symmetry not in SYMMETRIES:
                 raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
             if self.controller != "sinusoid":
@@ -163,9 +167,8 @@ class TrainingConfig:
     @property
     def gait_symmetry(self) -> str:
         """The symmetry the policy's mean is held to ("none" for none)."""
-        if self.symmetry is not None:
-            return self.symmetry
-        return PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
+        assert self.symmetry is not None  # set by __post_init__
+        return self.symmetry
 
     @property
     def library_name(self) -> str:
