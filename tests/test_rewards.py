@@ -68,17 +68,17 @@ def test_forward_penalises_the_turn_rate_not_the_heading_so_far() -> None:
 
 def test_turn_reward_is_best_on_the_spot_at_the_desired_rate() -> None:
     w = PRESETS["sim-turn"]
-    on_rate = turn_reward(straight((0, 0, 0), yaw_rate=-1.0), w, turn_per_cycle_rad=1.0)
+    on_rate = turn_reward(straight((0, 0, 0), yaw_rate=-1.0), w, turn_per_cycle_rad=1.0, form="error")
     assert np.allclose(on_rate, 0.0, atol=1e-9)
-    still = turn_reward(straight((0, 0, 0)), w, 1.0)
+    still = turn_reward(straight((0, 0, 0)), w, 1.0, "error")
     # Not turning at a 1 s cycle: 1 rad/s short of the desired rate, 20 per rad/s.
     assert np.allclose(still, -20 * 1.0)
     # At a 2 s cycle the desired rate is half as fast.
-    assert np.allclose(turn_reward(straight((0, 0, 0), period=2.0), w, 1.0), -20 * 0.5)
-    wrong_way = turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0)
+    assert np.allclose(turn_reward(straight((0, 0, 0), period=2.0), w, 1.0, "error"), -20 * 0.5)
+    wrong_way = turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0, "error")
     assert np.all(wrong_way < still)
     # Moving costs w1 |v| (summed over the axes of the body frame at each sample's start).
-    moving = turn_reward(straight((0.2, 0, 0), yaw_rate=-1.0), w, 1.0)
+    moving = turn_reward(straight((0.2, 0, 0), yaw_rate=-1.0), w, 1.0, "error")
     assert np.all(moving < -0.1 * 0.2 + 1e-9) and np.all(moving > -0.1 * 0.2 * math.sqrt(2) - 1e-9)
     assert np.allclose(moving[0], -0.1 * 0.2, atol=1e-3)
 
@@ -98,8 +98,8 @@ def test_turn_rate_form_pays_the_clockwise_rate_linearly() -> None:
     wiggle = CycleStates(wiggle.t, wiggle.phase, pose, wiggle.valid, wiggle.qd, wiggle.cycle_start,
                          wiggle.episode_start)
     assert math.isclose(turn_reward(wiggle, w, 1.0, form="rate").mean(), 20 * 0.3, rel_tol=1e-6)
-    steady = turn_reward(straight((0, 0, 0), n=100, yaw_rate=-0.3), w, 1.0)
-    assert turn_reward(wiggle, w, 1.0).mean() < steady.mean() - 5.0
+    steady = turn_reward(straight((0, 0, 0), n=100, yaw_rate=-0.3), w, 1.0, "error")
+    assert turn_reward(wiggle, w, 1.0, "error").mean() < steady.mean() - 5.0
     assert turn_reward(straight((0, 0, 0), yaw_rate=1.0), w, 1.0, form="rate").mean() < 0
     with pytest.raises(ValueError, match="turn reward form"):
         RewardConfig(turn_form="heading")

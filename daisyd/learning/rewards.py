@@ -3,7 +3,9 @@
 Per learning sample k (from sample k to the next sample, or to the cycle's end for the last one):
 
 * forward: ``r = w1 . v - w2 . |theta| - w3 |qdot|``
-* turn:    ``r = -w1 . |v| - w2 . |theta - theta_des| - w3 |qdot|``
+* turn:    ``r = -w1 . |v| - w2 . |theta - theta_des| - w3 |qdot|`` (the paper's, ``turn_form="error"``),
+  or with the heading term as the clockwise rate paid linearly, ``+w2[2] (-dyaw/dt)``
+  (``turn_form="rate"``, daisyd's default)
 
 Definitions and units (the paper leaves them open; these are daisyd's choices):
 
@@ -101,8 +103,11 @@ class RewardConfig:
     #: Desired clockwise turn over one cycle (rad); the desired heading falls linearly with phase.
     turn_per_cycle_rad: float = 1.0
     #: The turn's heading term: "error" charges ``w2[2] |dyaw/dt - omega_des|`` (the paper's form);
-    #: "rate" pays ``w2[2]`` per rad/s turned clockwise, linear in the rate as forward's speed term.
-    turn_form: str = "error"
+    #: "rate" (the default) pays ``w2[2]`` per rad/s turned clockwise, linear in the rate as forward's
+    #: speed term. A gait's heading rate wiggles within a cycle by more than its mean; the error's
+    #: magnitude then hardly changes with the mean, and the turn learned with it turned less
+    #: (benchmarks/learning/README.md).
+    turn_form: str = "rate"
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.turn_per_cycle_rad):
@@ -113,7 +118,7 @@ class RewardConfig:
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "error") -> RewardConfig:
+                     turn_form: str = "rate") -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -143,7 +148,7 @@ class RewardConfig:
             return RewardWeights((w1[0], w1[1], w1[2]), (w2[0], w2[1], w2[2]), float(d["w3"]))
 
         return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
-                   str(data.get("turn_form", "error")))
+                   str(data.get("turn_form", "error")))  # stored before the rate form existed
 
 
 @dataclass(frozen=True)
@@ -200,7 +205,7 @@ def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
-def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, form: str = "error") -> np.ndarray:
+def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, form: str) -> np.ndarray:
     """The turn-right reward of each of the cycle's N samples, (N,)."""
     v, dt = _velocities(c)
     period = dt / np.where(np.diff(c.phase) > 0, np.diff(c.phase), np.nan)

@@ -91,8 +91,8 @@ PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 #: KL weight of each primitive. The turn's rewards are ~20 times forward's (its heading weight is 20),
 #: so its critics' gradients are too, and the same KL weight holds its policy far less: at 0.1 one
 #: iteration took a hand-written turn of 0.5 rad per cycle to none, and runs wandered; at 1.0 they
-#: climb steadily (benchmarks/learning/README.md).
-KL_WEIGHT = {"forward": 0.1, "turn": 1.0}
+#: climbed steadily but slowly; 0.3 did best (benchmarks/learning/README.md).
+KL_WEIGHT = {"forward": 0.1, "turn": 0.3}
 
 
 def default_sac_config(primitive: str = "forward") -> SACConfig:
