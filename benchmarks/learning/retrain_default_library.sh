@@ -5,6 +5,9 @@
 # score) kept; then measure both and ship the result into daisyd/default_library
 # (CONTROLLER=sinusoid, the default) or daisyd/default_library_nn (CONTROLLER=nn, white exploration
 # noise as it was trained). One run at a time, one torch thread (the machine has 2 shared cores).
+# The shipped neural library was trained before actions were clipped inside SAC, forward's tilt
+# weighed 5 and the turn's reward took the rate form with KL 0.3: re-training it now trains with
+# those and gives another library.
 #
 #   benchmarks/learning/retrain_default_library.sh [WORK_DIR]
 #   CONTROLLER=nn benchmarks/learning/retrain_default_library.sh /tmp/daisyd_default_library_nn
