@@ -15,7 +15,7 @@ from daisyd.learning.policies import (
     phase_features,
     symmetrize_sinusoid,
 )
-from daisyd.learning.train import TrainingConfig
+from daisyd.learning.train import TrainingConfig, exploration_noise
 
 T = np.linspace(0.0, 1.0, 20, endpoint=False)
 
@@ -72,3 +72,21 @@ def test_training_config_symmetry_defaults_and_bad_values() -> None:
         TrainingConfig(symmetry="diagonal")
     with pytest.raises(ValueError, match="sinusoid controller"):
         TrainingConfig(controller="nn", symmetry="mirror")
+
+
+def test_symmetric_exploration_noise_follows_the_gait_symmetry() -> None:
+    config = TrainingConfig(primitive="turn")
+    assert config.symmetric_noise and not TrainingConfig(primitive="forward").symmetric_noise
+    std = np.linspace(0.05, 0.2, 18)
+    noise = exploration_noise(np.random.default_rng(0), config, std)
+    perm, sign = SYMMETRIES["half_turn"]
+    half = config.samples_per_cycle // 2
+    assert noise.shape == (config.samples_per_cycle, 18)
+    assert np.allclose(noise[half:] / std, (noise[:half] / std)[:, perm] * sign)
+    # Each sample is still a draw from the policy's Gaussian: spread std per joint.
+    draws = np.concatenate([exploration_noise(np.random.default_rng(s), config, std) for s in range(200)])
+    assert np.allclose(draws.std(axis=0), std, rtol=0.1)
+    free = exploration_noise(np.random.default_rng(0), TrainingConfig(primitive="turn", symmetric_noise=False), std)
+    assert not np.allclose(free[half:] / std, (free[:half] / std)[:, perm] * sign)
+    with pytest.raises(ValueError, match="even number"):
+        TrainingConfig(primitive="turn", samples_per_cycle=101)

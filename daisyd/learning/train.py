@@ -86,6 +86,9 @@ PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
 #: (:class:`daisyd.learning.policies.SymmetricMean`): forward is its own left/right mirror half a
 #: cycle on, a turn on the spot its own half turn.
 PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
+#: Whether each primitive explores along its symmetry only (measured for the turn, where it gave
+#: the one run that reached 0.5 rad per cycle; forward's shipped runs explored in every direction).
+SYMMETRIC_NOISE = {"forward": False, "turn": True}
 
 
 #: KL weight of each primitive. The turn's rewards are ~20 times forward's (its heading weight is 20),
@@ -133,6 +136,10 @@ class TrainingConfig:
     #: primitive's own (:data:`PRIMITIVE_SYMMETRY`) for the sinusoid and none for the network, and
     #: the configuration keeps the name it took.
     symmetry: str | None = None
+    #: With a gait symmetry, explore only along it: the second half-cycle's noise is the first's
+    #: carried to the legs opposite (each sample's marginal unchanged), so no exploration goes into
+    #: motions the policy cannot make. ``None`` takes the primitive's own (:data:`SYMMETRIC_NOISE`).
+    symmetric_noise: bool | None = None
     sac: SACConfig = field(default_factory=default_sac_config)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
@@ -163,6 +170,10 @@ class TrainingConfig:
                 raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
             if self.controller != "sinusoid":
                 raise ValueError(f"a gait symmetry needs the sinusoid controller, not {self.controller!r}")
+        if self.symmetric_noise is None:
+            object.__setattr__(self, "symmetric_noise", SYMMETRIC_NOISE[self.primitive] and self.symmetry != "none")
+        if self.symmetric_noise and self.samples_per_cycle % 2:
+            raise ValueError("symmetric exploration noise needs an even number of samples per cycle")
 
     @property
     def gait_symmetry(self) -> str:
@@ -188,6 +199,7 @@ class TrainingConfig:
         d["prior_runs"] = tuple(d.get("prior_runs", ()))
         d.setdefault("noise_correlation_samples", 0.0)  # runs stored before it existed had white noise
         d.setdefault("symmetry", "none")  # and no gait symmetry
+        d.setdefault("symmetric_noise", False)
         return cls(**d)
 
 
@@ -229,6 +241,18 @@ def colored_noise(rng: np.random.Generator, n: int, correlation_samples: float) 
     for i in range(1, n):
         out[i] = rho * out[i - 1] + k * e[i]
     return out
+
+
+def exploration_noise(rng: np.random.Generator, config: TrainingConfig, std: np.ndarray) -> np.ndarray:
+    """One cycle's exploration noise (samples_per_cycle, ACT_DIM), rad: colored (:func:`colored_noise`)
+    and scaled by the policy's spread ``std`` (ACT_DIM,); with ``symmetric_noise`` the second half
+    of the cycle repeats the first on the legs opposite, as the gait symmetry has the mean do."""
+    unit = colored_noise(rng, config.samples_per_cycle, config.noise_correlation_samples)
+    if config.symmetric_noise and config.gait_symmetry != "none":
+        perm, sign = SYMMETRIES[config.gait_symmetry]
+        half = config.samples_per_cycle // 2
+        unit[half:] = unit[:half][:, perm] * sign
+    return unit * std
 
 
 def git_commit() -> str:
@@ -360,7 +384,7 @@ class TrainingSession:
             self._counter += 1
             c = self.config
             rng = np.random.default_rng([c.seed, self._counter])
-            noise = colored_noise(rng, c.samples_per_cycle, c.noise_correlation_samples) * actor_std(self.actor)
+            noise = exploration_noise(rng, c, actor_std(self.actor))
             active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise)
             self._active = active
 
