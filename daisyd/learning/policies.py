@@ -12,7 +12,7 @@ phase 0); the means recover what they need from it exactly.
 Both start "randomly" as the paper's do, but near the standing pose (offsets at stand plus noise,
 small amplitudes), so that the robot does not start by throwing itself over.
 
-Either mean can be held to a gait symmetry (:class:`SymmetricMean`): the second half of every cycle
+The sinusoid can be held to a gait symmetry (:class:`SymmetricMean`): the second half of every cycle
 is the first half played by the legs opposite, ``q(t + 1/2) = S q_P(t)`` (``P`` a permutation of the
 joints, ``S`` their signs). With the left/right mirror as ``P`` (``"mirror"``) the second half undoes
 the first half's turn and sideways step, so a forward gait cannot drift or turn over a cycle however

@@ -140,7 +140,8 @@ class TrainingConfig:
     #: carried to the legs opposite (each sample's marginal unchanged), so no exploration goes into
     #: motions the policy cannot make. ``None`` takes the primitive's own (:data:`SYMMETRIC_NOISE`).
     symmetric_noise: bool | None = None
-    sac: SACConfig = field(default_factory=default_sac_config)
+    #: ``None`` takes the primitive's defaults (:func:`default_sac_config`).
+    sac: SACConfig | None = None
     rewards: RewardConfig = field(default_factory=RewardConfig)
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
     #: from too (turn training starts from the forward run's data).
@@ -162,6 +163,8 @@ class TrainingConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be > 0 s, got {v}")
+        if self.sac is None:
+            object.__setattr__(self, "sac", default_sac_config(self.primitive))
         if self.symmetry is None:
             own = PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
             object.__setattr__(self, "symmetry", own)
@@ -458,9 +461,9 @@ class TrainingSession:
             torch.manual_seed(c.seed * 100_003 + self.iteration)
             self.buffer.rng = np.random.default_rng([c.seed, self.iteration, 7])
             info: dict[str, float] = {}
-            if len(self.buffer) >= c.sac.batch_size:
+            if len(self.buffer) >= self.sac.config.batch_size:
                 for _ in range(c.updates_per_iteration):
-                    info = self.sac.update(self.buffer.sample(c.sac.batch_size))
+                    info = self.sac.update(self.buffer.sample(self.sac.config.batch_size))
             update_s = time.perf_counter() - t0
             stats = self._iteration_stats(self.iteration)
             self.iteration += 1
