@@ -18,7 +18,6 @@ import json
 import shlex
 import signal
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -78,17 +77,11 @@ def _main(args: argparse.Namespace) -> int:
 
     from daisyd.learning.evaluate import evaluate_primitive
     from daisyd.learning.rewards import RewardConfig
-    from daisyd.learning.train import (
-        Progress,
-        TrainingConfig,
-        TrainingSession,
-        default_sac_config,
-        run_lockstep,
-    )
+    from daisyd.learning.train import Progress, TrainingConfig, default_sac_config
+    from daisyd.learning.trainer import default_run_dir, forward_runs, train_primitive
 
     torch.set_num_threads(1)
     library = Path(args.library)
-    run_dir = Path(args.run_dir) if args.run_dir else library / "runs" / f"{args.primitive}_{args.controller}_seed{args.seed}"
     if args.no_prior:
         prior: list[str] = []
     elif args.prior is not None:
@@ -97,7 +90,7 @@ def _main(args: argparse.Namespace) -> int:
             if not (Path(d) / "samples.sqlite").exists():
                 raise ValueError(f"prior run {d} has no samples.sqlite")
     elif args.primitive == "turn":
-        prior = sorted(str(d.resolve()) for d in (library / "runs").glob("forward_*") if (d / "samples.sqlite").exists())
+        prior = list(forward_runs(library))
     else:
         prior = []
     sac = default_sac_config(args.primitive)
@@ -109,6 +102,7 @@ def _main(args: argparse.Namespace) -> int:
                             seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
                             episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,
                             symmetry=args.symmetry, sac=sac, rewards=rewards, prior_runs=tuple(prior))
+    run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(library, config)
     if (run_dir / "samples.sqlite").exists():
         # A resumed run keeps the prior data it started with.
         from daisyd.learning.storage import SampleStore
@@ -138,35 +132,36 @@ def _main(args: argparse.Namespace) -> int:
     def evaluator(primitive: Any) -> dict[str, Any]:
         return evaluate_primitive(primitive, config.test_period_s, cycles=args.eval_cycles, seed=args.seed).to_json()
 
-    t0 = time.perf_counter()
-    session = TrainingSession(run_dir, config, on_progress=progress, evaluator=evaluator)
-    previous = signal.signal(signal.SIGTERM, lambda *_: session.stop())
-    try:
+    def on_session(session: Any) -> None:
+        signal.signal(signal.SIGTERM, lambda *_: session.stop())
         bar.n = min(session.iteration * per_iteration + session.cycles_in_iteration * config.samples_per_cycle,
                     bar.total)
         bar.refresh()
-        run_lockstep(session)
-        bar.close()
-        if not session.finished:
-            print(f"daisyd train: stopped at iteration {session.iteration}; run again to resume", file=sys.stderr)
-            return 1
-        command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        version = session.export_library(library, command=command)
-        final = evaluate_primitive(session.primitive, config.test_period_s, cycles=10, seed=args.seed)
+
+    previous = signal.getsignal(signal.SIGTERM)
+    command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        result = train_primitive(library, config, run_dir=run_dir, command=command, on_progress=progress,
+                                 evaluator=evaluator, on_session=on_session)
     finally:
         signal.signal(signal.SIGTERM, previous)
-        samples = session.samples
-        session.close()
-    summary: dict[str, Any] = {"samples": samples, "wall_s": round(time.perf_counter() - t0, 1)}
+        bar.close()
+    if not result.finished:
+        print(f"daisyd train: stopped at {result.samples} samples; run again to resume", file=sys.stderr)
+        return 1
+    final = result.final_eval
+    samples = result.samples
+    summary: dict[str, Any] = {"samples": samples, "wall_s": round(result.wall_s, 1)}
     if args.primitive == "forward":
-        summary["forward_speed_m_s"] = round(final.speed_m_s, 4)
+        summary["forward_speed_m_s"] = round(final["speed_m_s"], 4)
     else:
-        summary["turn_rate_rad_per_cycle"] = round(-final.heading_change_rad_per_cycle, 4)
+        summary["turn_rate_rad_per_cycle"] = round(-final["heading_change_rad_per_cycle"], 4)
     if args.json:
         print(json.dumps(summary))
     else:
         print(f"trained {config.library_name} ({args.controller}) in {samples} samples, {summary['wall_s']} s; "
-              f"saved library version {version} in {library}")
-        print(f"test at {config.test_period_s} s per cycle: {json.dumps(final.to_json())}")
+              f"kept iteration {result.exported_iteration} ({result.selected_by}); "
+              f"saved library version {result.version} in {library}")
+        print(f"test at {config.test_period_s} s per cycle: {json.dumps(final)}")
         print(f"learning curve: {run_dir / 'learning_curve.png'}")
     return 0

@@ -581,6 +581,12 @@ class TrainingSession:
         atomic_write_text(self.run_dir / "learning_curve.csv", out.getvalue())
         plot_curve(rows, self.run_dir / "learning_curve.png", self.config.primitive)
 
+    def selected_iteration(self) -> tuple[int, str]:
+        """The iteration whose primitive the run keeps (1-based), and why."""
+        if self.iteration < 1:
+            raise ValueError(f"{self.run_dir} has no finished iteration")
+        return self.iteration, "last iteration"
+
     def primitive_at(self, iteration: int) -> Primitive:
         """The policy's mean as it was after ``iteration`` (1-based; every update keeps one)."""
         entry = self.store.get_meta(f"primitive:{iteration}")
