@@ -29,7 +29,7 @@ torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parent.parent
 
 TINY = TrainingConfig(iterations=2, cycles_per_iteration=2, samples_per_cycle=20, train_period_s=0.5,
-                      episode_cycles=2, updates_per_iteration=20,
+                      episode_cycles=2, updates_per_iteration=20, validation_cycles=0,
                       sac=SACConfig(q_hidden=16, batch_size=16, kl_weight=1.0))
 
 
@@ -72,7 +72,8 @@ def test_session_protocol_export_and_turn_from_forward_data(tmp_path: Path) -> N
     assert fwd.export_library(tmp_path / "early", command="test", iteration=1) == 1
     early = PrimitiveLibrary.load(tmp_path / "early")
     assert np.allclose(early["forward"].params, first.params)
-    assert early.provenance["forward"]["samples"] == 40 and early.provenance["forward"]["iterations"] == 1
+    # The whole run's samples count, also those after the kept iteration.
+    assert early.provenance["forward"]["samples"] == 80 and early.provenance["forward"]["iterations"] == 1
     assert fwd.export_library(lib_dir, command="test") == 1
     fwd.close()
 
@@ -193,10 +194,12 @@ def test_sigkilled_train_resumes_with_every_sample(tmp_path: Path) -> None:
     after = _keys(db)
     assert kept <= after
     con = sqlite3.connect(db)
-    complete = con.execute("SELECT COUNT(*) FROM cycles WHERE complete = 1").fetchone()[0]
+    complete = dict(con.execute("SELECT purpose, COUNT(*) FROM cycles WHERE complete = 1 GROUP BY purpose"))
     iterations = con.execute("SELECT COUNT(*) FROM iterations").fetchone()[0]
     con.close()
-    assert complete == 20 and iterations == 2
+    # 10 training cycles per iteration; a warm-up and 2 validation cycles after each update (a
+    # validation cut short by the kill is played again: its finished cycles are kept too).
+    assert complete["train"] == 20 and complete["validate"] >= 6 and iterations == 2
     assert summary["samples"] == len(after) >= 2000
     lib_loaded = PrimitiveLibrary.load(lib)
     assert isinstance(lib_loaded["forward"], SinusoidPrimitive)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,7 +28,8 @@ import torch
 
 from daisyd.learning.evaluate import evaluate_primitive
 from daisyd.learning.rewards import RewardConfig
-from daisyd.learning.train import TrainingConfig, TrainingSession, default_sac_config, run_lockstep
+from daisyd.learning.train import TrainingConfig, default_sac_config
+from daisyd.learning.trainer import train_primitive
 
 
 def meets_target(primitive: str, e: dict[str, Any]) -> bool:
@@ -40,24 +40,9 @@ def meets_target(primitive: str, e: dict[str, Any]) -> bool:
                 and e["falls"] == 0)
 
 
-def score(primitive: str, e: dict[str, Any]) -> float:
-    """How good a test evaluation is when none meets the target: speed less what it drifts and
-    tilts; turn rate less what the body moves (m per cycle)."""
-    if e["falls"]:
-        return -math.inf
-    if primitive == "forward":
-        drift = min(e["lateral_drift_ratio"], 1.0) if math.isfinite(e["lateral_drift_ratio"]) else 1.0
-        return e["speed_m_s"] * (1.0 - drift) - max(0.0, e["max_tilt_rad"] - 0.15)
-    return -e["heading_change_rad_per_cycle"] - e["displacement_m_per_cycle"]
-
-
-def select(primitive: str, rows: list[dict[str, Any]]) -> tuple[int, str]:
-    """The iteration to ship: the first at the target, else the best score."""
-    for r in rows:
-        if meets_target(primitive, r["eval"]):
-            return int(r["iteration"]), "first iteration at the target"
-    best = max(rows, key=lambda r: score(primitive, r["eval"]))
-    return int(best["iteration"]), "best test score (no iteration met the target)"
+def headline(primitive: str, e: dict[str, Any]) -> float:
+    """The target's main figure: forward speed (m/s) or clockwise turn (rad per cycle)."""
+    return float(e["speed_m_s"]) if primitive == "forward" else float(-e["heading_change_rad_per_cycle"])
 
 
 def main() -> None:
@@ -77,9 +62,6 @@ def main() -> None:
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
-    ap.add_argument("--export", choices=["selected", "last"], default="selected",
-                    help="which iteration's primitive goes into the seed's library: the first at the target, "
-                         "else the best by test score (default), or the last")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
@@ -102,29 +84,34 @@ def main() -> None:
                                 seed=seed, sac=run_sac, prior_runs=prior,
                                 rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form),
                                 **{k: v for k, v in fields.items() if not k.startswith("sac.")})
-        t0 = time.perf_counter()
-        session = TrainingSession(run_dir, config, evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())
-        run_lockstep(session)
-        wall = time.perf_counter() - t0
-        rows = session.store.iterations()
-        chosen, why = select(args.primitive, rows) if args.export == "selected" and rows else (session.iteration, "last")
-        session.export_library(lib, command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}",
-                               extra_provenance={"selected_iteration": chosen, "selected_by": why,
-                                                 "test_eval": rows[chosen - 1]["eval"] if rows else None},
-                               iteration=chosen if rows else None)
+        # The test evaluation after each iteration is for the curve only: the run keeps the
+        # iteration its own validation cycles chose (TrainingSession.selected_iteration).
+        out = train_primitive(lib, config, run_dir=run_dir,
+                              command=f"benchmarks/learning/train_primitives.py {args.primitive} seed {seed}",
+                              evaluator=lambda p: evaluate_primitive(p, 1.0, 10).to_json())
+        rows = out.curve
+        wall = out.wall_s
         first = next((r["samples"] for r in rows if meets_target(args.primitive, r["eval"])), None)
-        res = {"seed": seed, "config": config.to_json(), "samples": session.samples, "prior_samples": session.prior_samples,
-               "exported_iteration": chosen, "exported_because": why,
-               "wall_s": round(wall, 1), "wall_s_per_1000_samples": round(1000 * wall / max(session.samples, 1), 1),
+        best = max(headline(args.primitive, r["eval"]) for r in rows)
+        kept = headline(args.primitive, out.final_eval)
+        res = {"seed": seed, "config": config.to_json(), "samples": out.samples, "prior_samples": out.prior_samples,
+               "exported_iteration": out.exported_iteration, "exported_because": out.selected_by,
+               "kept_eval": out.final_eval, "kept_meets_target": meets_target(args.primitive, out.final_eval),
+               "best_test_headline": best, "kept_over_best": round(kept / best, 3) if best > 0 else None,
+               "wall_s": round(wall, 1), "wall_s_per_1000_samples": round(1000 * wall / max(out.samples, 1), 1),
                "first_samples_at_target": first, "final_eval": rows[-1]["eval"] if rows else None,
-               "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"]} for r in rows]}
-        session.close()
+               "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"],
+                          **{f"validation_{k}": v for k, v in (r.get("validation") or {}).items()}} for r in rows]}
         print(json.dumps({k: v for k, v in res.items() if k != "curve"}), flush=True)
         results.append(res)
     firsts = [r["first_samples_at_target"] for r in results]
     summary = {"primitive": args.primitive, "controller": args.controller, "seeds": args.seeds,
                "reward_overrides": args.reward, "config": results[0].get("config"),
-               "iterations": args.iterations, "seeds_at_target": sum(f is not None for f in firsts),
+               "iterations": args.iterations, "seeds_kept_at_target": sum(r["kept_meets_target"] for r in results),
+               "worst_kept_headline": min(headline(args.primitive, r["kept_eval"]) for r in results),
+               "worst_kept_over_best": min((r["kept_over_best"] for r in results if r["kept_over_best"] is not None),
+                                           default=None),
+               "seeds_at_target": sum(f is not None for f in firsts),
                "fewest_samples_at_target": min((f for f in firsts if f is not None), default=None),
                "median_wall_s_per_1000_samples": float(np.median([r["wall_s_per_1000_samples"] for r in results]))}
     print(json.dumps(summary))

@@ -80,24 +80,39 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
                 segment.append(pose)
                 done += 1
             loop.tick_listeners.remove(watch)
-            d = body_frame_delta(origin, segment[-1])
-            forward += float(d[0])
-            lateral += float(d[1])
-            for a, b in zip(segment[:-1], segment[1:], strict=True):
-                heading += float(wrap_angle(b.yaw - a.yaw))
-                distance += float(np.hypot(b.x - a.x, b.y - a.y))
+            f, lat, head, dist = measure_segment(segment)
+            forward, lateral, heading, distance = forward + f, lateral + lat, heading + head, distance + dist
             if fell:
                 falls += 1
                 done += 1
                 backend.reset()
                 if falls > cycles:
                     break
-        measured = max(done - falls, 1)
-        drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
-        return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
-                          max_tilt, falls, done, period_s)
+        return eval_result(forward, lateral, heading, distance, max_tilt, falls, done, period_s)
     finally:
         backend.close()
+
+
+def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float]:
+    """What the body did over a run of cycles, from its pose at each cycle boundary (at least one):
+    forward and lateral displacement (m) in the frame of the first pose, the summed heading change
+    (rad, counter-clockwise positive) and the summed planar distance between consecutive boundaries (m)."""
+    d = body_frame_delta(poses[0], poses[-1])
+    heading = distance = 0.0
+    for a, b in zip(poses[:-1], poses[1:], strict=True):
+        heading += float(wrap_angle(b.yaw - a.yaw))
+        distance += float(np.hypot(b.x - a.x, b.y - a.y))
+    return float(d[0]), float(d[1]), heading, distance
+
+
+def eval_result(forward: float, lateral: float, heading: float, distance: float, max_tilt: float, falls: int,
+                cycles: int, period_s: float) -> EvalResult:
+    """The figures of :class:`EvalResult` from the sums of :func:`measure_segment` over ``cycles``
+    cycles (``falls`` of them ended in a fall and are not measured)."""
+    measured = max(cycles - falls, 1)
+    drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
+    return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
+                      max_tilt, falls, cycles, period_s)
 
 
 @dataclass(frozen=True)

@@ -184,13 +184,16 @@ def gaussian_kl(mean: torch.Tensor, log_std: torch.Tensor, mean_old: torch.Tenso
 @dataclass(frozen=True)
 class Batch:
     """A batch of transitions as float32 tensors: obs (B, O), actions (B, A), rewards (B,),
-    next_obs (B, O), dones (B,) (1 where the episode terminated: no bootstrap)."""
+    next_obs (B, O), dones (B,) (1 where the episode terminated: no bootstrap), and steps (B,): the
+    number of steps from obs to next_obs (an n-step transition's reward is the discounted sum over
+    its steps, and it bootstraps with ``gamma ** steps``; None means one step each)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
     next_obs: torch.Tensor
     dones: torch.Tensor
+    steps: torch.Tensor | None = None
 
 
 class ReplayBuffer:
@@ -203,6 +206,7 @@ class ReplayBuffer:
         self.actions = np.zeros((self.capacity, act_dim), np.float32)
         self.rewards = np.zeros(self.capacity, np.float32)
         self.dones = np.zeros(self.capacity, np.float32)
+        self.steps = np.ones(self.capacity, np.float32)
         self.size = 0
         self._next = 0
         self.rng = np.random.default_rng(seed)
@@ -214,14 +218,18 @@ class ReplayBuffer:
         self.add_many(obs[None], action[None], np.array([reward]), next_obs[None], np.array([float(done)]))
 
     def add_many(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                 dones: np.ndarray) -> None:
-        """Append N transitions (arrays with a leading axis N). Non-finite rewards are refused."""
+                 dones: np.ndarray, steps: np.ndarray | None = None) -> None:
+        """Append N transitions (arrays with a leading axis N; ``steps`` (N,) >= 1 for n-step
+        transitions, default 1). Non-finite rewards are refused."""
         n = len(rewards)
         if not np.all(np.isfinite(rewards)):
             raise ValueError("rewards must be finite (drop transitions without a reward before adding)")
+        if steps is not None and not np.all(np.asarray(steps) >= 1):
+            raise ValueError("steps must be >= 1")
         idx = (self._next + np.arange(n)) % self.capacity
         self.obs[idx], self.actions[idx], self.rewards[idx] = obs, actions, rewards
         self.next_obs[idx], self.dones[idx] = next_obs, dones
+        self.steps[idx] = 1.0 if steps is None else steps
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
@@ -229,7 +237,7 @@ class ReplayBuffer:
         idx = self.rng.integers(0, self.size, batch_size)
         return Batch(torch.from_numpy(self.obs[idx]), torch.from_numpy(self.actions[idx]),
                      torch.from_numpy(self.rewards[idx]), torch.from_numpy(self.next_obs[idx]),
-                     torch.from_numpy(self.dones[idx]))
+                     torch.from_numpy(self.dones[idx]), torch.from_numpy(self.steps[idx]))
 
 
 class SAC:
@@ -275,7 +283,8 @@ class SAC:
         with torch.no_grad():
             next_a, next_logp, _ = self.actor.sample(batch.next_obs)
             q_next = torch.min(self.qf1_target(batch.next_obs, next_a), self.qf2_target(batch.next_obs, next_a))
-            target = batch.rewards + c.gamma * (1.0 - batch.dones) * (q_next - alpha * next_logp)
+            discount = c.gamma if batch.steps is None else torch.pow(c.gamma, batch.steps)
+            target = batch.rewards + discount * (1.0 - batch.dones) * (q_next - alpha * next_logp)
         q1, q2 = self.qf1(batch.obs, batch.actions), self.qf2(batch.obs, batch.actions)
         q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.q_optimizer.zero_grad()

@@ -8,7 +8,9 @@ at most the current cycle could be lost to a power cut, never to a crash.
 Tables:
 
 * ``cycles``: one row per cycle played: iteration, episode, primitive, period (s), the episode's
-  and the cycle's start states, its end state, and whether it completed.
+  and the cycle's start states, its end state, whether it completed, and its ``purpose``:
+  ``"train"`` (exploring, the iteration's data) or ``"validate"`` (the policy's mean after the
+  update of that iteration, played to choose which iteration to keep).
 * ``samples``: every learning sample: (cycle, k), phase, robot state, action and the primitive's
   own target (18 desired angles each, rad).
 * ``transitions``: (cycle, k) -> next phase, ``done`` (always 0: a fall is followed by a reset,
@@ -42,7 +44,8 @@ CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS cycles (
     id INTEGER PRIMARY KEY, iteration INTEGER NOT NULL, episode INTEGER NOT NULL, primitive TEXT NOT NULL,
     period_s REAL NOT NULL, episode_start BLOB NOT NULL, start BLOB NOT NULL, end_state BLOB,
-    complete INTEGER NOT NULL DEFAULT 0, closed INTEGER NOT NULL DEFAULT 0, fell INTEGER NOT NULL DEFAULT 0);
+    complete INTEGER NOT NULL DEFAULT 0, closed INTEGER NOT NULL DEFAULT 0, fell INTEGER NOT NULL DEFAULT 0,
+    purpose TEXT NOT NULL DEFAULT 'train');
 CREATE TABLE IF NOT EXISTS samples (
     cycle INTEGER NOT NULL, k INTEGER NOT NULL, phase REAL NOT NULL, state BLOB NOT NULL, action BLOB NOT NULL,
     target BLOB NOT NULL, PRIMARY KEY (cycle, k));
@@ -52,6 +55,8 @@ CREATE TABLE IF NOT EXISTS transitions (
 CREATE TABLE IF NOT EXISTS iterations (iteration INTEGER PRIMARY KEY, data TEXT NOT NULL);
 """
 
+#: What a stored cycle was played for.
+PURPOSES = ("train", "validate")
 #: A body tilted further than this (rad), or lower than this fraction of its stand height, has fallen.
 FALL_TILT_RAD = 0.8
 FALL_HEIGHT_FRACTION = 0.45
@@ -100,6 +105,9 @@ class SampleStore:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(_SCHEMA)
+        columns = {r[1] for r in self.db.execute("PRAGMA table_info(cycles)")}
+        if "purpose" not in columns:  # a run stored before validation cycles existed: all are training
+            self.db.execute("ALTER TABLE cycles ADD COLUMN purpose TEXT NOT NULL DEFAULT 'train'")
 
     def close(self) -> None:
         self.db.close()
@@ -124,10 +132,13 @@ class SampleStore:
 
     # -- writing, as the robot moves -----------------------------------------------------------------
     def begin_cycle(self, iteration: int, episode: int, primitive: str, period_s: float,
-                    episode_start: RobotState, start: RobotState) -> int:
+                    episode_start: RobotState, start: RobotState, purpose: str = "train") -> int:
+        if purpose not in PURPOSES:
+            raise ValueError(f"unknown cycle purpose {purpose!r}; choose from {PURPOSES}")
         cur = self.db.execute(
-            "INSERT INTO cycles (iteration, episode, primitive, period_s, episode_start, start) VALUES (?,?,?,?,?,?)",
-            (iteration, episode, primitive, period_s, state_to_blob(episode_start), state_to_blob(start)))
+            "INSERT INTO cycles (iteration, episode, primitive, period_s, episode_start, start, purpose) "
+            "VALUES (?,?,?,?,?,?,?)",
+            (iteration, episode, primitive, period_s, state_to_blob(episode_start), state_to_blob(start), purpose))
         assert cur.lastrowid is not None
         return int(cur.lastrowid)
 
@@ -197,9 +208,9 @@ class SampleStore:
     def count_samples(self) -> int:
         return int(self.db.execute("SELECT COUNT(*) FROM samples").fetchone()[0])
 
-    def count_complete_cycles(self, iteration: int) -> int:
-        return int(self.db.execute("SELECT COUNT(*) FROM cycles WHERE iteration = ? AND complete = 1",
-                                   (iteration,)).fetchone()[0])
+    def count_complete_cycles(self, iteration: int, purpose: str = "train") -> int:
+        return int(self.db.execute("SELECT COUNT(*) FROM cycles WHERE iteration = ? AND complete = 1 AND purpose = ?",
+                                   (iteration, purpose)).fetchone()[0])
 
     def max_episode(self) -> int:
         row = self.db.execute("SELECT MAX(episode) FROM cycles").fetchone()
@@ -209,23 +220,30 @@ class SampleStore:
         row = self.db.execute("SELECT MAX(id) FROM cycles").fetchone()
         return 0 if row[0] is None else int(row[0])
 
-    def cycle_rows(self, iteration: int | None = None) -> Iterator[tuple[int, RobotState, RobotState | None, float]]:
-        """(id, start, end, period_s) of closed cycles, of one iteration or all."""
-        q = "SELECT id, start, end_state, period_s FROM cycles WHERE closed = 1"
-        args: tuple[Any, ...] = ()
+    def cycle_rows(self, iteration: int | None = None,
+                   purpose: str = "train") -> Iterator[tuple[int, RobotState, RobotState | None, float]]:
+        """(id, start, end, period_s) of closed cycles of ``purpose``, of one iteration or all."""
+        q = "SELECT id, start, end_state, period_s FROM cycles WHERE closed = 1 AND purpose = ?"
+        args: tuple[Any, ...] = (purpose,)
         if iteration is not None:
             q += " AND iteration = ?"
-            args = (iteration,)
+            args = (purpose, iteration)
         for cid, start, end, period in self.db.execute(q + " ORDER BY id", args):
             yield int(cid), blob_to_state(start), None if end is None else blob_to_state(end), float(period)
 
-    def transitions(self, after_cycle: int = 0, relabel: RewardConfig | None = None) -> TransitionArrays:
-        """Usable transitions of cycles with id > ``after_cycle``. With ``relabel``, every reward is
-        computed anew from the stored states with those weights (the off-policy relabel)."""
-        rows = self.db.execute(
-            "SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right "
-            "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k "
-            "WHERE t.usable = 1 AND t.cycle > ? ORDER BY t.cycle, t.k", (after_cycle,)).fetchall()
+    def transitions(self, after_cycle: int = 0, relabel: RewardConfig | None = None,
+                    period_s: float | None = None) -> TransitionArrays:
+        """Usable transitions of cycles with id > ``after_cycle`` (of cycles played at ``period_s``
+        only, if given). With ``relabel``, every reward is computed anew from the stored states with
+        those weights (the off-policy relabel)."""
+        q = ("SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right "
+             "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k JOIN cycles c ON c.id = t.cycle "
+             "WHERE t.usable = 1 AND t.cycle > ?")
+        args: tuple[Any, ...] = (after_cycle,)
+        if period_s is not None:
+            q += " AND abs(c.period_s - ?) < 1e-9"
+            args += (float(period_s),)
+        rows = self.db.execute(q + " ORDER BY t.cycle, t.k", args).fetchall()
         n = len(rows)
         action = np.frombuffer(b"".join(r[4] for r in rows), dtype=np.float64).reshape(n, robot.N_JOINTS)
         rewards = {"forward": np.array([_nan(r[6]) for r in rows], dtype=float),

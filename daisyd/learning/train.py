@@ -67,6 +67,7 @@ from daisyd.learning.policies import (
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig
 from daisyd.learning.storage import SampleStore, TransitionArrays
+from daisyd.learning.validation import select_iteration, validation_figures, validation_score
 from daisyd.library import FORMAT as LIBRARY_FORMAT
 from daisyd.library import (
     FORWARD,
@@ -146,6 +147,17 @@ class TrainingConfig:
     #: Run directories whose transitions are relabelled with this primitive's reward and learned
     #: from too (turn training starts from the forward run's data).
     prior_runs: tuple[str, ...] = ()
+    #: After each update, the policy's mean is played for this many measured cycles at the test
+    #: period (after ``validation_warmup_cycles`` unmeasured ones) and scored from the tracked pose
+    #: (:mod:`daisyd.learning.validation`); the run keeps the best-scoring iteration. Their samples
+    #: count in the run's samples like any other. 0: no validation, the run keeps its last iteration.
+    validation_cycles: int = 2
+    validation_warmup_cycles: int = 1
+    #: Steps summed into each of the critics' targets. SAC's state is the phase alone, so the next
+    #: state does not depend on the action: with one-step targets the critics learn only what an
+    #: action does to its own sample's reward, while a joint target moves the body through the
+    #: joints' lag over the samples after it. n-step targets give them those samples too.
+    n_step: int = 1
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -157,6 +169,10 @@ class TrainingConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.updates_per_iteration < 0:
             raise ValueError("updates_per_iteration must be >= 0")
+        if self.n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {self.n_step}")
+        if self.validation_cycles < 0 or self.validation_warmup_cycles < 0:
+            raise ValueError("validation_cycles and validation_warmup_cycles must be >= 0")
         if not (math.isfinite(self.noise_correlation_samples) and self.noise_correlation_samples >= 0):
             raise ValueError(f"noise_correlation_samples must be >= 0, got {self.noise_correlation_samples}")
         for name in ("train_period_s", "test_period_s"):
@@ -203,6 +219,8 @@ class TrainingConfig:
         d.setdefault("noise_correlation_samples", 0.0)  # runs stored before it existed had white noise
         d.setdefault("symmetry", "none")  # and no gait symmetry
         d.setdefault("symmetric_noise", False)
+        d.setdefault("validation_cycles", 0)  # nor validation cycles
+        d.setdefault("n_step", 1)
         return cls(**d)
 
 
@@ -226,6 +244,8 @@ class Progress:
 class _Active:
     tag: str
     noise: np.ndarray
+    purpose: str = "train"
+    iteration: int = 0
     cycle_id: int | None = None
     written: set[int] = field(default_factory=set)
     pending: tuple[int, float, np.ndarray, np.ndarray] | None = None
@@ -256,6 +276,36 @@ def exploration_noise(rng: np.random.Generator, config: TrainingConfig, std: np.
         half = config.samples_per_cycle // 2
         unit[half:] = unit[:half][:, perm] * sign
     return unit * std
+
+
+def n_step_returns(rewards: np.ndarray, next_phase: np.ndarray, cycle: np.ndarray, n: int,
+                   gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n-step transitions from one-step ones (N,), in the order stored (by cycle, then sample):
+    for each, the discounted sum of its reward and the next ``n - 1`` rewards of the same cycle,
+    the phase it then reaches, and the number of steps summed (fewer at the cycle's end, or where a
+    reward is missing). Returns (rewards (N,), next phases (N,), steps (N,))."""
+    count = len(rewards)
+    total = np.where(np.isfinite(rewards), rewards, 0.0).astype(float)
+    reach = next_phase.astype(float).copy()
+    steps = np.ones(count)
+    alive = np.isfinite(rewards)
+    scale = 1.0
+    for j in range(1, max(1, n)):
+        scale *= gamma
+        idx = np.arange(count) + j
+        inside = idx < count
+        same = np.zeros(count, bool)
+        same[inside] = cycle[idx[inside]] == cycle[inside]
+        ok = np.zeros(count, bool)
+        ok[inside] = np.isfinite(rewards[idx[inside]])
+        alive &= same & ok
+        if not alive.any():
+            break
+        k = idx[alive]
+        total[alive] += scale * rewards[k]
+        reach[alive] = next_phase[k]
+        steps[alive] += 1
+    return total, reach, steps
 
 
 def git_commit() -> str:
@@ -315,7 +365,8 @@ class TrainingSession:
         for prior in config.prior_runs:
             other = SampleStore(Path(prior) / "samples.sqlite")
             try:
-                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards))
+                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards,
+                                                                            period_s=config.train_period_s))
             finally:
                 other.close()
         self._loaded_upto = 0
@@ -329,6 +380,13 @@ class TrainingSession:
         self._counter = self.store.max_cycle()
         self._primitive = actor_primitive(self.actor)
         self._started = time.perf_counter()
+        # The iteration whose primitive is being validated (None: none), and its cycles so far.
+        self._validating: int | None = None
+        self._validation_records: list[CycleRecord] = []
+        if config.validation_cycles and self.iteration >= 1:
+            row = next((r for r in self.store.iterations() if r["iteration"] == self.iteration), None)
+            if row is not None and "validation" not in row:
+                self._validating = self.iteration  # killed while validating: validate again
 
     # -- state the driver reads ------------------------------------------------------------------------
     @property
@@ -338,11 +396,17 @@ class TrainingSession:
 
     @property
     def update_due(self) -> bool:
-        return self.cycles_in_iteration >= self.config.cycles_per_iteration and not self.finished
+        return (self.cycles_in_iteration >= self.config.cycles_per_iteration and self._validating is None
+                and self.iteration < self.config.iterations)
+
+    @property
+    def validating(self) -> bool:
+        """The cycles handed out are validation cycles of the last update's primitive."""
+        return self._validating is not None
 
     @property
     def finished(self) -> bool:
-        return self.iteration >= self.config.iterations
+        return self.iteration >= self.config.iterations and self._validating is None
 
     @property
     def stopped(self) -> bool:
@@ -386,9 +450,15 @@ class TrainingSession:
                 return None
             self._counter += 1
             c = self.config
-            rng = np.random.default_rng([c.seed, self._counter])
-            noise = exploration_noise(rng, c, actor_std(self.actor))
-            active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise)
+            if self._validating is not None:
+                active = _Active(f"validate:{uuid.uuid4().hex[:12]}", np.zeros((c.samples_per_cycle, ACT_DIM)),
+                                 "validate", self._validating)
+                period = c.test_period_s
+            else:
+                rng = np.random.default_rng([c.seed, self._counter])
+                noise = exploration_noise(rng, c, actor_std(self.actor))
+                active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise, "train", self.iteration)
+                period = c.train_period_s
             self._active = active
 
             def explorer(k: int, phase: float, target: np.ndarray) -> np.ndarray:
@@ -396,16 +466,16 @@ class TrainingSession:
                 active.pending = (k, phase, action, target.copy())
                 return action
 
-            return CycleRequest(c.library_name, self._primitive, c.train_period_s, c.samples_per_cycle,
-                                explorer, active.tag)
+            return CycleRequest(c.library_name, self._primitive, period, c.samples_per_cycle, explorer, active.tag)
 
     def _write_sample(self, active: _Active, k: int, phase: float, state: RobotState, action: np.ndarray,
                       target: np.ndarray) -> None:
         if active.cycle_id is None:
             if self._episode_start is None:
                 self._episode_start = state
-            active.cycle_id = self.store.begin_cycle(self.iteration, self.episode, self.config.library_name,
-                                                     self.config.train_period_s, self._episode_start, state)
+            period = self.config.test_period_s if active.purpose == "validate" else self.config.train_period_s
+            active.cycle_id = self.store.begin_cycle(active.iteration, self.episode, self.config.library_name,
+                                                     period, self._episode_start, state, active.purpose)
         if k not in active.written:
             self.store.add_sample(active.cycle_id, k, phase, state, action, target)
             active.written.add(k)
@@ -440,14 +510,49 @@ class TrainingSession:
                 return
             fell = self.store.close_cycle(active.cycle_id, record.end, record.complete, self.config.rewards)
             self._load_new_transitions()
-            if record.complete:
-                self.cycles_in_iteration += 1
-                self._episode_cycles += 1
-            if fell or not record.complete or self._episode_cycles >= self.config.episode_cycles:
-                self.episode_over = True
-            progress = self._progress("cycle")
-        if self.on_progress is not None:
+            progress: Progress | None
+            if active.purpose == "validate":
+                progress = self._validation_cycle(record, fell)
+            else:
+                if record.complete:
+                    self.cycles_in_iteration += 1
+                    self._episode_cycles += 1
+                if fell or not record.complete or self._episode_cycles >= self.config.episode_cycles:
+                    self.episode_over = True
+                progress = self._progress("cycle")
+        if self.on_progress is not None and progress is not None:
             self.on_progress(progress)
+
+    def _validation_cycle(self, record: CycleRecord, fell: bool) -> Progress | None:
+        """A validation cycle is in: score the iteration once all its cycles are (lock held)."""
+        c = self.config
+        if not record.complete:
+            # Cut short (a stop, a fault): validate again from a fresh start; its samples are kept.
+            self._validation_records = []
+            self.episode_over = True
+            return None
+        self._validation_records.append(record)
+        if not fell and len(self._validation_records) < c.validation_warmup_cycles + c.validation_cycles:
+            return None
+        figures = validation_figures(self._validation_records, c.validation_warmup_cycles)
+        if figures is None and not fell:
+            entry: dict[str, Any] = {"score": None, "note": "tracking lost during validation"}
+        elif figures is None:
+            entry = {"score": None, "falls": 1, "note": "fell during the warm-up"}
+        else:
+            score = validation_score(c.primitive, figures)
+            entry = {**figures.to_json(), "score": round(score, 5) if math.isfinite(score) else None}
+        entry["samples"] = self.samples
+        assert self._validating is not None
+        rows = {r["iteration"]: r for r in self.store.iterations()}
+        row = rows.get(self._validating, {"iteration": self._validating})
+        row["validation"] = entry
+        self.store.add_iteration(self._validating, row)
+        self._validating = None
+        self._validation_records = []
+        self.episode_over = True
+        self.write_curve()
+        return self._progress("validation", row.get("eval"))
 
     # -- learning -------------------------------------------------------------------------------------
     def update(self) -> dict[str, Any]:
@@ -484,6 +589,10 @@ class TrainingSession:
             self.store.add_iteration(self.iteration, row)
             self._save_checkpoint()
             self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
+            if c.validation_cycles:
+                self._validating = self.iteration
+                self._validation_records = []
+                self.episode_over = True
             self.write_curve()
             progress = self._progress("update", row.get("eval"))
         if self.on_progress is not None:
@@ -512,18 +621,23 @@ class TrainingSession:
         r = tr.rewards[self._reward_name]
         ok = np.isfinite(r)
         if ok.any():
-            self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), r[ok],
-                                 phase_features(tr.next_phase[ok]), tr.done[ok])
+            reward, next_phase, steps = n_step_returns(r, tr.next_phase, tr.cycle, self.config.n_step,
+                                                       self.sac.config.gamma)
+            self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), reward[ok],
+                                 phase_features(next_phase[ok]), tr.done[ok], steps[ok])
         return int(ok.sum())
 
     def _load_new_transitions(self) -> None:
-        tr = self.store.transitions(after_cycle=self._loaded_upto)
+        # Validation cycles at another period than training are stored, not learned from: SAC's
+        # state is the phase alone, so their transitions would teach it another gait's timing.
+        tr = self.store.transitions(after_cycle=self._loaded_upto, period_s=self.config.train_period_s)
         self._add_to_buffer(tr)
         if len(tr):
             self._loaded_upto = int(tr.cycle.max())
 
     def _progress(self, event: str, ev: dict[str, Any] | None = None) -> Progress:
-        rows = list(self.store.cycle_rows(self.iteration if event == "cycle" else self.iteration - 1))
+        rows = [] if event == "validation" else \
+            list(self.store.cycle_rows(self.iteration if event == "cycle" else self.iteration - 1))
         speed = float("nan")
         vals = [body_frame_delta(s.pose, e.pose) for _, s, e, _ in rows if e is not None]
         if vals:
@@ -585,7 +699,9 @@ class TrainingSession:
         """The iteration whose primitive the run keeps (1-based), and why."""
         if self.iteration < 1:
             raise ValueError(f"{self.run_dir} has no finished iteration")
-        return self.iteration, "last iteration"
+        if not self.config.validation_cycles:
+            return self.iteration, "last iteration (the run has no validation cycles)"
+        return select_iteration(self.store.iterations(), self.iteration)
 
     def primitive_at(self, iteration: int) -> Primitive:
         """The policy's mean as it was after ``iteration`` (1-based; every update keeps one)."""
@@ -606,11 +722,12 @@ class TrainingSession:
             lib = PrimitiveLibrary()
         c = self.config
         prims = dict(lib.primitives)
+        # Every sample of the run counts, also those after the kept iteration: choosing it took
+        # every iteration's validation cycles.
         samples, iterations = self.samples, self.iteration
         if iteration is not None:
             prims[c.library_name] = self.primitive_at(iteration)
-            rows = {r["iteration"]: r for r in self.store.iterations()}
-            samples, iterations = int(rows[iteration]["samples"]), iteration
+            iterations = iteration
         else:
             prims[c.library_name] = self._primitive
         ordered: dict[str, Primitive] = {}

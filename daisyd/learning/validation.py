@@ -1,0 +1,77 @@
+"""Which iteration of a training run to keep: validation cycles of the run's own, and their score.
+
+After each iteration's update a :class:`~daisyd.learning.train.TrainingSession` plays the policy's
+mean (no exploration noise) at the test cycle period for ``validation_warmup_cycles`` +
+``validation_cycles`` cycles from a fresh episode start, on the robot it trains on. Their samples are
+stored and counted like any others (they are part of the run's budget); the figures come from the
+*tracked* pose at the cycle boundaries and samples, as they would on hardware, never from the
+simulator's ground truth or from the test evaluation (:mod:`daisyd.learning.evaluate`), which is
+kept for reporting.
+
+The score ranks iterations by the primitive's targets: forward, the net forward speed less the net
+sideways speed and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
+what the body moves per cycle and the tilt past the limit. A fall scores minus infinity.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from daisyd.control import CycleRecord
+from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment
+from daisyd.learning.storage import has_fallen
+
+#: Tilt (rad) a gait may reach before its score pays for it (the forward target's limit).
+TILT_LIMIT_RAD = 0.15
+#: Score paid per rad of tilt past the limit.
+TILT_COST_PER_RAD = 2.0
+#: Turn: score paid per metre the body moves per cycle (0.05 m per cycle costs 0.25 rad per cycle).
+TURN_DISPLACEMENT_COST_PER_M = 5.0
+
+
+def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
+    """The :class:`EvalResult` figures of validation cycles from their tracked poses, the first
+    ``warmup_cycles`` not measured. None when the tracker lost the body at a measured sample or
+    boundary (the figures would not mean anything), or when no cycle is measured."""
+    measured = list(records[warmup_cycles:])
+    if not measured or any(r.end is None for r in measured):
+        return None
+    states = [measured[0].start] + [s.state for r in measured for s in r.samples] + \
+        [r.end for r in measured if r.end is not None]
+    if not all(s.pose_valid for s in states):
+        return None
+    boundaries = [measured[0].start.pose] + [r.end.pose for r in measured if r.end is not None]
+    fell = any(has_fallen(s.pose) for s in states)
+    forward, lateral, heading, distance = measure_segment(boundaries)
+    max_tilt = max(s.pose.tilt for s in states)
+    return eval_result(forward, lateral, heading, distance, max_tilt, int(fell), len(measured),
+                       measured[0].period_s)
+
+
+def validation_score(primitive: str, e: EvalResult) -> float:
+    """Higher is better (see the module docstring): m/s for forward, rad per cycle for turn."""
+    if e.falls:
+        return -math.inf
+    tilt_cost = TILT_COST_PER_RAD * max(0.0, e.max_tilt_rad - TILT_LIMIT_RAD)
+    if primitive == "forward":
+        lateral = e.lateral_drift_ratio * abs(e.speed_m_s) if math.isfinite(e.lateral_drift_ratio) else 0.0
+        return float(e.speed_m_s - lateral - tilt_cost)
+    if primitive == "turn":
+        return float(-e.heading_change_rad_per_cycle - TURN_DISPLACEMENT_COST_PER_M * e.displacement_m_per_cycle
+                     - tilt_cost)
+    raise ValueError(f"unknown primitive {primitive!r}")
+
+
+def select_iteration(rows: Sequence[dict], last: int) -> tuple[int, str]:
+    """The iteration (1-based) with the best validation score among the learning-curve ``rows``
+    (ties: the later one), or ``last`` when none was validated."""
+    scored = [(float(r["validation"]["score"]), int(r["iteration"])) for r in rows
+              if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
+              and np.isfinite(r["validation"]["score"])]
+    if not scored:
+        return last, "last iteration (no validated iteration)"
+    score, iteration = max(scored)
+    return iteration, f"best validation score ({score:.4f}) of {len(scored)} validated iterations"

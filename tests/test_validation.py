@@ -1,0 +1,196 @@
+"""Choosing the iteration a run keeps: validation cycles of its own, counted in its samples, scored
+from the tracked pose; the test evaluation is never read. Also the n-step critic targets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from daisyd.control import CycleRecord, Sample
+from daisyd.learning.evaluate import EvalResult
+from daisyd.learning.sac import SAC, Batch, ReplayBuffer, SACConfig, StateIndependentActor
+from daisyd.learning.train import TrainingConfig, TrainingSession, n_step_returns, run_lockstep
+from daisyd.learning.trainer import train_primitive
+from daisyd.learning.validation import select_iteration, validation_figures, validation_score
+from daisyd.library import PrimitiveLibrary
+from daisyd.robot import STAND_POSE
+from daisyd.types import Pose, RobotState
+
+torch.set_num_threads(1)
+
+TINY = TrainingConfig(iterations=3, cycles_per_iteration=2, samples_per_cycle=20, train_period_s=0.5,
+                      episode_cycles=2, updates_per_iteration=20, validation_cycles=1, validation_warmup_cycles=1,
+                      sac=SACConfig(q_hidden=16, batch_size=16, kl_weight=1.0))
+
+
+def _state(t: float, x: float, y: float = 0.0, yaw: float = 0.0, roll: float = 0.0, valid: bool = True) -> RobotState:
+    return RobotState(t=t, q=STAND_POSE.copy(), qd=np.zeros(18), pose=Pose(x, y, 0.2, roll, 0.0, yaw),
+                      pose_valid=valid)
+
+
+def _record(x0: float, x1: float, period: float = 1.0, y1: float = 0.0, roll: float = 0.0,
+            valid: bool = True) -> CycleRecord:
+    """A cycle in which the body goes from x0 to (x1, y1) in a straight line, 10 samples."""
+    samples = [Sample(k, k / 10, _state(k * period / 10, x0 + (x1 - x0) * k / 10, y1 * k / 10, roll=roll,
+                                        valid=valid or k != 5), STAND_POSE, STAND_POSE) for k in range(10)]
+    return CycleRecord("forward", period, _state(0.0, x0), samples, _state(period, x1, y1), complete=True)
+
+
+def test_validation_figures_come_from_the_tracked_pose_after_the_warm_up() -> None:
+    records = [_record(0.0, 0.5), _record(0.5, 0.8), _record(0.8, 1.1, y1=0.03)]
+    e = validation_figures(records, warmup_cycles=1)
+    assert e is not None and e.cycles == 2 and e.falls == 0
+    assert e.speed_m_s == pytest.approx(0.3, abs=1e-6)
+    assert e.lateral_drift_ratio == pytest.approx(0.05, abs=1e-6)
+    assert e.displacement_m_per_cycle == pytest.approx((0.3 + math.hypot(0.3, 0.03)) / 2, abs=1e-6)
+    # A sample the tracker lost makes the figures meaningless; warm-up cycles are not measured.
+    assert validation_figures([_record(0.0, 0.5, valid=False), _record(0.5, 0.8)], warmup_cycles=1) is not None
+    assert validation_figures([_record(0.0, 0.5), _record(0.5, 0.8, valid=False)], warmup_cycles=1) is None
+    assert validation_figures([_record(0.0, 0.5)], warmup_cycles=1) is None
+    fallen = validation_figures([_record(0.0, 0.3, roll=1.2)], warmup_cycles=0)
+    assert fallen is not None and fallen.falls == 1
+
+
+def _eval(speed: float = 0.3, drift: float = 0.0, turn: float = 0.0, disp: float = 0.0, tilt: float = 0.05,
+          falls: int = 0) -> EvalResult:
+    return EvalResult(speed, drift, turn, disp, tilt, falls, 2, 1.0)
+
+
+def test_validation_score_ranks_by_the_targets() -> None:
+    assert validation_score("forward", _eval(0.3)) > validation_score("forward", _eval(0.2))
+    assert validation_score("forward", _eval(0.3, drift=0.3)) < validation_score("forward", _eval(0.3))
+    assert validation_score("forward", _eval(0.3, tilt=0.25)) < validation_score("forward", _eval(0.3, tilt=0.14))
+    assert validation_score("forward", _eval(0.3, tilt=0.14)) == validation_score("forward", _eval(0.3, tilt=0.05))
+    assert validation_score("forward", _eval(0.5, falls=1)) == -math.inf
+    # Turn right: the clockwise turn (negative heading change) less what the body moves.
+    assert validation_score("turn", _eval(0.0, turn=-0.6, disp=0.01)) > validation_score("turn", _eval(0.0, turn=-0.6,
+                                                                                                      disp=0.1))
+    assert validation_score("turn", _eval(0.0, turn=-0.6)) > validation_score("turn", _eval(0.0, turn=0.6))
+    with pytest.raises(ValueError):
+        validation_score("jump", _eval())
+
+
+def test_select_iteration_takes_the_best_validated_one() -> None:
+    rows: list[dict[str, Any]] = [{"iteration": 1, "validation": {"score": 0.1}}, {"iteration": 2, "validation": {"score": 0.4}},
+                                  {"iteration": 3, "validation": {"score": None}}, {"iteration": 4, "eval": {"speed": 9}}]
+    assert select_iteration(rows, 4)[0] == 2
+    assert select_iteration([{"iteration": 1}], 5) == (5, "last iteration (no validated iteration)")
+
+
+def test_the_kept_iteration_is_chosen_by_validation_never_by_the_test_evaluation(tmp_path: Path) -> None:
+    """Two identical runs whose test evaluations say opposite things keep the same iteration: the
+    one their validation cycles score best. The validation cycles are stored and counted."""
+    calls: list[int] = []
+
+    def liar(sign: float) -> Any:
+        def evaluate(_primitive: Any) -> dict[str, Any]:
+            calls.append(1)
+            return {"speed_m_s": sign * len(calls), "lateral_drift_ratio": 0.0, "heading_change_rad_per_cycle": 0.0,
+                    "displacement_m_per_cycle": 0.0, "max_tilt_rad": 0.0, "falls": 0, "cycles": 10, "period_s": 1.0}
+        return evaluate
+
+    kept = []
+    for i, sign in enumerate((1.0, -1.0)):
+        calls.clear()
+        out = train_primitive(tmp_path / f"lib{i}", TINY, command="test", evaluator=liar(sign), eval_cycles=1)
+        assert out.finished and len(calls) == TINY.iterations
+        # 2 training cycles + 1 warm-up + 1 measured validation cycle per iteration, 20 samples each.
+        assert out.samples == TINY.iterations * (2 + 2) * 20
+        scores = [r["validation"]["score"] for r in out.curve]
+        assert all(s is not None for s in scores)
+        assert out.exported_iteration == max(range(len(scores)), key=lambda j: (scores[j], j)) + 1
+        assert "validation" in out.selected_by
+        lib = PrimitiveLibrary.load(tmp_path / f"lib{i}")
+        prov = lib.provenance["forward"]
+        assert prov["selected_iteration"] == out.exported_iteration and prov["samples"] == out.samples
+        kept.append((out.exported_iteration, lib["forward"].params.copy(), scores))
+    assert kept[0][0] == kept[1][0]
+    assert np.allclose(kept[0][1], kept[1][1]) and kept[0][2] == kept[1][2]
+
+
+def test_validation_cycles_are_stored_apart_and_a_killed_validation_is_run_again(tmp_path: Path) -> None:
+    from daisyd.control import ControlLoop
+    from daisyd.sim.backend import PyBulletBackend
+
+    config = replace(TINY, iterations=1)
+    session = TrainingSession(tmp_path / "run", config)
+    backend = PyBulletBackend(rate_hz=240.0, physics_hz=240.0)
+    loop = ControlLoop(backend)
+    session.attach(loop)
+    backend.enable()
+    try:
+        while not session.update_due:
+            if session.episode_over:
+                backend.reset()
+                session.start_episode()
+            request = session.next_request()
+            assert request is not None
+            loop.play(request)
+        session.update()
+        assert session.validating and not session.finished and session.episode_over
+        backend.reset()
+        session.start_episode()
+        request = session.next_request()
+        assert request is not None and request.period_s == config.test_period_s and request.tag.startswith("validate:")
+        loop.play(request)  # the warm-up; then the process "dies"
+    finally:
+        backend.close()
+    session.close()
+    import sqlite3
+
+    con = sqlite3.connect(tmp_path / "run" / "samples.sqlite")
+    purposes = dict(con.execute("SELECT purpose, COUNT(*) FROM cycles GROUP BY purpose").fetchall())
+    con.close()
+    assert purposes == {"train": 2, "validate": 1}
+    again = TrainingSession(tmp_path / "run")
+    assert again.validating and again.samples == 3 * 20
+    run_lockstep(again)
+    assert again.finished
+    row = again.store.iterations()[0]
+    assert row["validation"]["score"] is not None and row["validation"]["cycles"] == 1
+    assert again.samples == (2 + 1 + 2) * 20  # the killed warm-up is kept, the validation played again
+    # Validation cycles at another period than training are not in the replay buffer.
+    assert len(again.buffer) == len(again.store.transitions(period_s=config.train_period_s))
+    again.close()
+
+
+def test_n_step_returns_sum_within_a_cycle_and_stop_at_missing_rewards() -> None:
+    r = np.array([1.0, 2.0, 3.0, 4.0, 5.0, np.nan, 7.0])
+    cycle = np.array([1, 1, 1, 1, 2, 2, 2])
+    nxt = np.arange(1, 8) / 10
+    total, reach, steps = n_step_returns(r, nxt, cycle, 3, 0.5)
+    assert total[:5].tolist() == [1 + 1 + 0.75, 2 + 1.5 + 1, 3 + 2, 4, 5]
+    assert reach[:5].tolist() == pytest.approx([0.3, 0.4, 0.4, 0.4, 0.5])
+    assert steps.tolist() == [3, 3, 2, 1, 1, 1, 1]
+    one = n_step_returns(r, nxt, cycle, 1, 0.5)
+    assert np.allclose(one[0][np.isfinite(r)], r[np.isfinite(r)]) and (one[2] == 1).all()
+
+
+def test_sac_bootstraps_an_n_step_transition_with_gamma_to_the_n() -> None:
+    """With zero rewards and every Q at the same value, a k-step target is gamma^k times it."""
+    torch.manual_seed(0)
+    actor = StateIndependentActor(torch.nn.Linear(1, 1), 1, -1.0)
+    sac = SAC(1, 1, actor, SACConfig(gamma=0.5, q_hidden=4, batch_size=2, alpha=1e-9, autotune=False, tau=1.0))
+    for q in (sac.qf1_target, sac.qf2_target):
+        torch.nn.init.zeros_(q.net[-1].weight)
+        torch.nn.init.constant_(q.net[-1].bias, 8.0)
+    for q in (sac.qf1, sac.qf2):
+        torch.nn.init.zeros_(q.net[-1].weight)
+        torch.nn.init.constant_(q.net[-1].bias, 0.0)
+    z = torch.zeros(2, 1)
+    batch = Batch(z, z, torch.zeros(2), z, torch.zeros(2), torch.tensor([1.0, 3.0]))
+    info = sac.update(batch)
+    # q_loss is the sum of the two critics' MSE to the targets 4 and 1: 2 * (16 + 1) / 2.
+    assert info["q_loss"] == pytest.approx(17.0, rel=1e-4)
+    buf = ReplayBuffer(1, 1, capacity=4)
+    buf.add_many(np.zeros((2, 1), np.float32), np.zeros((2, 1), np.float32), np.zeros(2), np.zeros((2, 1), np.float32),
+                 np.zeros(2), np.array([1.0, 4.0]))
+    assert sorted(buf.sample(64).steps.unique().tolist()) == [1.0, 4.0]
+    with pytest.raises(ValueError, match="steps"):
+        buf.add_many(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))
