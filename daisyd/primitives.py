@@ -111,17 +111,32 @@ class PhaseMLP(nn.Module):
 
 
 class NeuralPrimitive(Primitive):
-    """A :class:`PhaseMLP` played as a primitive; its phase derivative comes from autograd."""
+    """A :class:`PhaseMLP` played as a primitive; its phase derivative comes from autograd.
+
+    With a ``symmetry`` (a name of :data:`daisyd.robot.GAIT_SYMMETRIES`) it plays the network's
+    symmetric part ``(f(t) + S f_P(t + 1/2)) / 2``, whose second half-cycle is its first played by
+    the legs opposite (as :class:`daisyd.learning.policies.SymmetricMean` trains it)."""
 
     kind = "nn"
 
-    def __init__(self, net: PhaseMLP | None = None):
+    def __init__(self, net: PhaseMLP | None = None, symmetry: str = "none"):
+        if symmetry != "none" and symmetry not in robot.GAIT_SYMMETRIES:
+            raise ValueError(f"unknown symmetry {symmetry!r}; choose from {['none', *robot.GAIT_SYMMETRIES]}")
         self.net = net if net is not None else PhaseMLP()
+        self.symmetry = symmetry
+
+    def _angles(self, t: torch.Tensor) -> torch.Tensor:
+        q = self.net(t)
+        if self.symmetry == "none":
+            return q
+        perm, sign = robot.GAIT_SYMMETRIES[self.symmetry]
+        half = self.net(torch.remainder(t + 0.5, 1.0))[:, torch.as_tensor(perm)]
+        return 0.5 * (q + half * torch.as_tensor(sign, dtype=q.dtype))
 
     def evaluate(self, phase: np.ndarray | float, q_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = torch.as_tensor(_phases(phase), dtype=torch.float32)[:, None].requires_grad_(True)
         with torch.enable_grad():
-            q = self.net(t)
+            q = self._angles(t)
             # Each output depends only on its own row's phase, so one backward per joint gives dq/dt.
             dq = torch.stack(
                 [torch.autograd.grad(q[:, j].sum(), t, retain_graph=True)[0][:, 0] for j in range(q.shape[1])],
@@ -130,13 +145,16 @@ class NeuralPrimitive(Primitive):
         return q.detach().double().numpy(), dq.detach().double().numpy()
 
     def to_config(self) -> dict[str, Any]:
-        return {"state_dict": {k: v.tolist() for k, v in self.net.state_dict().items()}}
+        cfg: dict[str, Any] = {"state_dict": {k: v.tolist() for k, v in self.net.state_dict().items()}}
+        if self.symmetry != "none":
+            cfg["symmetry"] = self.symmetry
+        return cfg
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> NeuralPrimitive:
         net = PhaseMLP()
         net.load_state_dict({k: torch.tensor(v, dtype=torch.float32) for k, v in cfg["state_dict"].items()})
-        return cls(net)
+        return cls(net, str(cfg.get("symmetry", "none")))
 
 
 class MirroredPrimitive(Primitive):

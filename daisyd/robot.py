@@ -158,6 +158,12 @@ def _half_turn_maps() -> tuple[np.ndarray, np.ndarray]:
 
 
 HALF_TURN_PERMUTATION, HALF_TURN_SIGN = _half_turn_maps()
+#: Gait symmetries a primitive can be held to: name -> (joint permutation, signs), so that the
+#: second half of a cycle is the first played by the legs opposite, ``q(t + 1/2) = S q_P(t)``.
+GAIT_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    "mirror": (MIRROR_PERMUTATION, MIRROR_SIGN),
+    "half_turn": (HALF_TURN_PERMUTATION, HALF_TURN_SIGN),
+}
 
 
 def mirror_joints(q: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from daisyd import robot
 from daisyd.learning.evaluate import evaluate_primitive
 from daisyd.learning.policies import (
     SYMMETRIES,
@@ -70,8 +71,41 @@ def test_training_config_symmetry_defaults_and_bad_values() -> None:
     assert TrainingConfig.from_json(stored).gait_symmetry == "none"
     with pytest.raises(ValueError, match="unknown symmetry"):
         TrainingConfig(symmetry="diagonal")
-    with pytest.raises(ValueError, match="sinusoid controller"):
-        TrainingConfig(controller="nn", symmetry="mirror")
+    assert TrainingConfig(controller="nn", symmetry="mirror").gait_symmetry == "mirror"
+
+
+@pytest.mark.parametrize("symmetry", sorted(SYMMETRIES))
+def test_a_symmetric_network_plays_as_it_was_trained_and_is_symmetric(symmetry: str) -> None:
+    """The phase network held to a symmetry: the exported primitive (saved and loaded again) gives the
+    policy's mean, and its second half-cycle is its first on the legs opposite."""
+    from daisyd.library import PrimitiveLibrary
+    from daisyd.primitives import NeuralPrimitive
+
+    actor = make_actor("nn", np.random.default_rng(4), -2.0, symmetry)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    # Off the cycle's ends: the network's phase is in [0, 1), and 0 and 1 are not the same input.
+    T = np.linspace(0.0, 1.0, 40, endpoint=False) + 0.0123
+    target = torch.randn(len(T), 18) * 0.3
+    for _ in range(5):
+        mean, _ = actor.distribution(torch.from_numpy(phase_features(T)))
+        loss = ((mean - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    prim = actor_primitive(actor)
+    assert isinstance(prim, NeuralPrimitive) and prim.symmetry == symmetry
+    loaded = PrimitiveLibrary.from_json(PrimitiveLibrary({"p": prim}).to_json()).primitives["p"]
+    with torch.no_grad():
+        mean = actor.distribution(torch.from_numpy(phase_features(T)))[0].double().numpy()
+    q, dq = loaded.evaluate(T, robot.STAND_POSE)
+    assert np.allclose(q, mean, atol=1e-5)
+    perm, sign = SYMMETRIES[symmetry]
+    q_half, _ = loaded.evaluate((T + 0.5) % 1.0, robot.STAND_POSE)
+    assert np.allclose(q_half, q[:, perm] * sign, atol=1e-5)
+    # The phase derivative is that of the symmetric angles.
+    eps = 1e-3
+    q_next, _ = loaded.evaluate(T + eps, robot.STAND_POSE)
+    assert np.allclose((q_next - q) / eps, dq, atol=5e-2)
 
 
 def test_symmetric_exploration_noise_follows_the_gait_symmetry() -> None:

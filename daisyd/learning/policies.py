@@ -44,10 +44,7 @@ OBS_DIM = 2
 ACT_DIM = robot.N_JOINTS
 CONTROLLERS = ("sinusoid", "nn")
 #: Gait symmetries a mean can be held to: name -> (joint permutation, signs); "none" for no symmetry.
-SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
-    "mirror": (robot.MIRROR_PERMUTATION, robot.MIRROR_SIGN),
-    "half_turn": (robot.HALF_TURN_PERMUTATION, robot.HALF_TURN_SIGN),
-}
+SYMMETRIES = robot.GAIT_SYMMETRIES
 
 
 def phase_features(phase: np.ndarray | float) -> np.ndarray:
@@ -106,14 +103,15 @@ class PhaseMLPMean(nn.Module):
         t = torch.remainder(torch.atan2(obs[:, :1], obs[:, 1:2]) / (2 * math.pi), 1.0)
         return self.net(t)
 
-    def primitive(self) -> NeuralPrimitive:
+    def primitive(self, symmetry: str = "none") -> NeuralPrimitive:
         net = PhaseMLP()
         net.load_state_dict(self.net.state_dict())
-        return NeuralPrimitive(net)
+        return NeuralPrimitive(net, symmetry)
 
 
 class SymmetricMean(nn.Module):
-    """``inner`` held to a gait symmetry: ``q(t) = (f(t) + S f_P(t + 1/2)) / 2`` for the inner mean ``f``.
+    """``inner`` (a sinusoid or the phase network) held to a gait symmetry:
+    ``q(t) = (f(t) + S f_P(t + 1/2)) / 2`` for the inner mean ``f``.
 
     The average is the projection onto the symmetric gaits (the map ``f -> S f_P(. + 1/2)`` is an
     involution), so gradients reach only the symmetric part of the inner parameters. Half a cycle
@@ -123,7 +121,7 @@ class SymmetricMean(nn.Module):
     perm: torch.Tensor
     sign: torch.Tensor
 
-    def __init__(self, inner: SinusoidMean, symmetry: str):
+    def __init__(self, inner: SinusoidMean | PhaseMLPMean, symmetry: str):
         super().__init__()
         if symmetry not in SYMMETRIES:
             raise ValueError(f"unknown symmetry {symmetry!r}; choose from {['none', *SYMMETRIES]}")
@@ -136,7 +134,9 @@ class SymmetricMean(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return 0.5 * (self.inner(obs) + self.inner(-obs)[:, self.perm] * self.sign)
 
-    def primitive(self) -> SinusoidPrimitive:
+    def primitive(self) -> SinusoidPrimitive | NeuralPrimitive:
+        if isinstance(self.inner, PhaseMLPMean):
+            return self.inner.primitive(self.symmetry)
         return symmetrize_sinusoid(self.inner.primitive(), self.symmetry)
 
 
@@ -161,8 +161,6 @@ def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
     else:
         raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
     if symmetry != "none":
-        if not isinstance(mean, SinusoidMean):
-            raise ValueError(f"a gait symmetry needs the sinusoid controller, not {controller!r}")
         mean = SymmetricMean(mean, symmetry)
     return StateIndependentActor(mean, ACT_DIM, init_log_std, robot.JOINT_LOWER, robot.JOINT_UPPER)
 

@@ -187,8 +187,6 @@ class TrainingConfig:
         elif self.symmetry != "none":
             if self.symmetry not in SYMMETRIES:
                 raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
-            if self.controller != "sinusoid":
-                raise ValueError(f"a gait symmetry needs the sinusoid controller, not {self.controller!r}")
         if self.symmetric_noise is None:
             object.__setattr__(self, "symmetric_noise", SYMMETRIC_NOISE[self.primitive] and self.symmetry != "none")
         if self.symmetric_noise and self.samples_per_cycle % 2:
