@@ -184,9 +184,8 @@ class TrainingConfig:
         if self.symmetry is None:
             own = PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
             object.__setattr__(self, "symmetry", own)
-        elif self.symmetry != "none":
-            if self.symmetry not in SYMMETRIES:
-                raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
+        elif self.symmetry != "none" and self.symmetry not in SYMMETRIES:
+            raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
         if self.symmetric_noise is None:
             object.__setattr__(self, "symmetric_noise", SYMMETRIC_NOISE[self.primitive] and self.symmetry != "none")
         if self.symmetric_noise and self.samples_per_cycle % 2:
