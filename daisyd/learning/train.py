@@ -92,6 +92,10 @@ PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 SYMMETRIC_NOISE = {"forward": False, "turn": True}
 
 
+#: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
+TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
+SESSION_TAGS = (TRAIN_TAG, VALIDATE_TAG)
+
 #: KL weight of each primitive. The turn's rewards are ~20 times forward's (its heading weight is 20),
 #: so its critics' gradients are too, and the same KL weight holds its policy far less: at 0.1 one
 #: iteration took a hand-written turn of 0.5 rad per cycle to none, and runs wandered; at 1.0 they
@@ -158,13 +162,15 @@ class TrainingConfig:
     #: action does to its own sample's reward, while a joint target moves the body through the
     #: joints' lag over the samples after it. n-step targets give them those samples too.
     n_step: int = 1
+    #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
+    replay_capacity: int = 200_000
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
             raise ValueError(f"unknown primitive {self.primitive!r}; choose from {sorted(PRIMITIVES)}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose from {list(CONTROLLERS)}")
-        for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles"):
+        for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles", "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.updates_per_iteration < 0:
@@ -357,7 +363,7 @@ class TrainingSession:
         self.wall_s = 0.0
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
-        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=200_000, seed=config.seed)
+        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed)
         self.prior_samples = 0
         for prior in config.prior_runs:
             other = SampleStore(Path(prior) / "samples.sqlite")
@@ -448,13 +454,13 @@ class TrainingSession:
             self._counter += 1
             c = self.config
             if self._validating is not None:
-                active = _Active(f"validate:{uuid.uuid4().hex[:12]}", np.zeros((c.samples_per_cycle, ACT_DIM)),
+                active = _Active(f"{VALIDATE_TAG}{uuid.uuid4().hex[:12]}", np.zeros((c.samples_per_cycle, ACT_DIM)),
                                  "validate", self._validating)
                 period = c.test_period_s
             else:
                 rng = np.random.default_rng([c.seed, self._counter])
                 noise = exploration_noise(rng, c, actor_std(self.actor))
-                active = _Active(f"train:{uuid.uuid4().hex[:12]}", noise, "train", self.iteration)
+                active = _Active(f"{TRAIN_TAG}{uuid.uuid4().hex[:12]}", noise, "train", self.iteration)
                 period = c.train_period_s
             self._active = active
 
@@ -699,6 +705,14 @@ class TrainingSession:
         if not self.config.validation_cycles:
             return self.iteration, "last iteration (the run has no validation cycles)"
         return select_iteration(self.store.iterations(), self.iteration)
+
+    def export_selected(self, library_dir: str | os.PathLike[str], command: str = "") -> tuple[int, int, str]:
+        """Save the iteration :meth:`selected_iteration` chooses into the library (a new version);
+        returns (version, iteration, why)."""
+        chosen, why = self.selected_iteration()
+        version = self.export_library(library_dir, command=command, iteration=chosen,
+                                      extra_provenance={"selected_iteration": chosen, "selected_by": why})
+        return version, chosen, why
 
     def primitive_at(self, iteration: int) -> Primitive:
         """The policy's mean as it was after ``iteration`` (1-based; every update keeps one)."""

@@ -72,9 +72,7 @@ def train_primitive(library: str | os.PathLike[str], config: TrainingConfig, *, 
         if not session.finished:
             return TrainResult(rd, False, session.samples, session.prior_samples, time.perf_counter() - t0,
                                curve=session.store.iterations())
-        chosen, why = session.selected_iteration()
-        version = session.export_library(library, command=command, iteration=chosen,
-                                         extra_provenance={"selected_iteration": chosen, "selected_by": why})
+        version, chosen, why = session.export_selected(library, command=command)
         final = evaluate_primitive(session.primitive_at(chosen), session.config.test_period_s, cycles=eval_cycles,
                                    seed=session.config.seed).to_json()
         return TrainResult(rd, True, session.samples, session.prior_samples, time.perf_counter() - t0, version,

@@ -26,8 +26,8 @@ from daisyd.learning.storage import has_fallen
 
 #: Tilt (rad) a gait may reach before its score pays for it (the forward target's limit).
 TILT_LIMIT_RAD = 0.15
-#: Score paid per rad of tilt past the limit.
-TILT_COST_PER_RAD = 2.0
+#: Score paid per rad of tilt past the limit (steep: the limit is a constraint, not a preference).
+TILT_COST_PER_RAD = 10.0
 #: Turn: score paid per metre the body moves per cycle (0.05 m per cycle costs 0.25 rad per cycle).
 TURN_DISPLACEMENT_COST_PER_M = 5.0
 
