@@ -17,6 +17,7 @@ such as coarse models) and ``provenance`` (how the primitives were made).
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import os
 import tempfile
@@ -47,6 +48,22 @@ PAPER_PRIMITIVES = (FORWARD, TURN_RIGHT, TURN_LEFT, STAND)
 
 class LibraryError(ValueError):
     """A library on disk is missing, malformed, or of an unknown format."""
+
+
+def fingerprint(primitive: Primitive) -> str:
+    """A sha256 (64 hex digits) of what ``primitive`` does: its kind and its canonical JSON config.
+
+    A mirror's is taken over its source's fingerprint, not its source's name, so that turn left
+    changes with the turn right it mirrors. Stand still has no parameters: its fingerprint is fixed.
+    A primitive saved and loaded again keeps its fingerprint (configs hold floats that round-trip).
+    """
+    if isinstance(primitive, MirroredPrimitive):
+        config: Any = {"source": fingerprint(primitive.source)}
+    else:
+        config = primitive.to_config()
+    text = json.dumps({"kind": primitive.kind, "config": config}, sort_keys=True, separators=(",", ":"),
+                      allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def fsync_dir(path: Path) -> None:
@@ -97,6 +114,10 @@ class PrimitiveLibrary:
     @property
     def names(self) -> list[str]:
         return list(self.primitives)
+
+    def fingerprints(self) -> dict[str, str]:
+        """Name -> :func:`fingerprint` of every primitive, in planning order."""
+        return {name: fingerprint(p) for name, p in self.primitives.items()}
 
     def with_mirror(self, name: str, source: str) -> PrimitiveLibrary:
         """Add ``name`` as the mirror of ``source`` (turn left from turn right)."""

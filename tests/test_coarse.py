@@ -164,3 +164,66 @@ def test_fit_command_saves_a_new_library_version(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "daisyd", "fit", "--library", str(tmp_path), "--cycles", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "cycles" in bad.stderr
+
+
+def test_fingerprint_follows_what_a_primitive_does(tmp_path: Path) -> None:
+    from daisyd.library import fingerprint
+    from daisyd.primitives import NeuralPrimitive
+
+    lib = gait_library()
+    lib.primitives["nn"] = NeuralPrimitive()
+    before = lib.fingerprints()
+    assert list(before) == lib.names and all(len(f) == 64 for f in before.values())
+    lib.save(tmp_path)
+    assert PrimitiveLibrary.load(tmp_path).fingerprints() == before  # a save and a load keep them
+    assert before["stand"] == fingerprint(StandStill())  # stand has nothing to change
+    assert before["turn_left"] != before["turn_right"]
+    # A mirror follows its source: a new turn right is a new turn left too.
+    lib.primitives["turn_right"] = tripod_turn_right(angle=0.4)
+    lib.with_mirror("turn_left", "turn_right")
+    after = lib.fingerprints()
+    assert after["turn_right"] != before["turn_right"] and after["turn_left"] != before["turn_left"]
+    assert after["forward"] == before["forward"] and after["nn"] == before["nn"]
+    # The name does not count, what the primitive does does.
+    renamed = PrimitiveLibrary({"walk": tripod_forward()})
+    assert renamed.fingerprints()["walk"] == before["forward"]
+
+
+def test_models_record_the_primitives_they_were_fitted_on(tmp_path: Path) -> None:
+    lib = gait_library()
+    fitter = CoarseFitter(lib, cycles=4, seed=0)
+    request = fitter(None)
+    while request is not None:
+        request = fitter(record(request.name, state(0, 0, 0), state(0.1, 0, 0)))
+    models = fitter.result()
+    assert models.fitted_on == lib.fingerprints()
+    lib.sections[SECTION] = models.to_section()
+    lib.save(tmp_path)
+    again = CoarseModels.from_library(PrimitiveLibrary.load(tmp_path))
+    assert again.fitted_on == lib.fingerprints()
+
+
+def test_models_of_a_changed_or_unrecorded_primitive_are_refused() -> None:
+    from daisyd.planner.coarse import StaleModelsError, stale_models_problem
+
+    lib = gait_library()
+    recs = [record(n, state(0, 0, 0), state(0.1, 0, 0)) for n in lib.names]
+    lib.sections[SECTION] = fit_records(recs, lib.names, 1.0, fitted_on=lib.fingerprints()).to_section()
+    assert stale_models_problem(lib, CoarseModels.from_library(lib)) is None
+    # What ``daisyd train`` leaves: a new primitive beside the old section.
+    lib.primitives["forward"] = tripod_forward(stride=0.1)
+    lib.version = 3
+    with pytest.raises(StaleModelsError, match=r"'forward' of library version 3 has changed.*run `daisyd fit`"):
+        CoarseModels.from_library(lib)
+    # A new turn right changes its mirror as well: both are named.
+    lib.primitives["forward"] = tripod_forward()
+    lib.primitives["turn_right"] = tripod_turn_right(angle=0.3)
+    lib.with_mirror("turn_left", "turn_right")
+    with pytest.raises(StaleModelsError, match=r"'turn_right', 'turn_left' \(the mirror of 'turn_right'\)"):
+        CoarseModels.from_library(lib)
+    # Models saved before fingerprints were recorded say nothing about what they were fitted on.
+    old = dict(lib.sections[SECTION])
+    del old["fitted_on"]
+    lib.sections[SECTION] = old
+    with pytest.raises(StaleModelsError, match="predate.*must be refitted: run `daisyd fit`"):
+        CoarseModels.from_library(lib)

@@ -12,6 +12,11 @@ Fitting plays cycles of randomly chosen primitives back to back (the paper: 50 c
 through a :class:`daisyd.control.ControlLoop` on any backend. :class:`CoarseFitter` is the loop's
 *scheduler*: the daemon plugs it into its own loop, the CLI drives it in lockstep on a private
 simulator (:func:`fit_in_sim`). Only cycles the tracker saw at both ends count.
+
+The models record the :func:`daisyd.library.fingerprint` of every primitive they were fitted on
+(``fitted_on``). A library whose primitives have changed since (``daisyd train`` saves a new primitive
+beside the old models) is refused for planning by :func:`check_fitted_on`, and so by
+:meth:`CoarseModels.from_library`: a model of another primitive would send the planner the wrong way.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import numpy as np
 
 from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
-from daisyd.library import PrimitiveLibrary
+from daisyd.library import MirroredPrimitive, PrimitiveLibrary, fingerprint
 from daisyd.types import body_frame_delta, wrap_angle
 
 #: Key of the coarse models in ``PrimitiveLibrary.sections``.
@@ -67,6 +72,9 @@ class CoarseModels:
     #: ``MIN_PAIR_CYCLES`` such cycles were seen); ``after_counts`` (K, K) how many there were.
     after_mean: np.ndarray | None = None
     after_counts: np.ndarray | None = None
+    #: Primitive name -> :func:`daisyd.library.fingerprint` of the primitive each model was fitted on;
+    #: None for models saved before fingerprints were recorded (or built by hand).
+    fitted_on: Mapping[str, str] | None = None
 
     def __post_init__(self) -> None:
         k = len(self.names)
@@ -100,10 +108,13 @@ class CoarseModels:
             if self.after_mean is not None and self.after_counts is not None:
                 models[n]["after"] = {p: {"mean": self.after_mean[j, i].tolist(), "cycles": int(self.after_counts[j, i])}
                                       for j, p in enumerate(self.names)}
-        return {
+        section: dict[str, Any] = {
             "frame": "body frame at the cycle start: dx forward (m), dy left (m), dyaw counter-clockwise (rad)",
             "period_s": self.period_s, "models": models, "info": dict(self.info),
         }
+        if self.fitted_on is not None:
+            section["fitted_on"] = dict(self.fitted_on)
+        return section
 
     @classmethod
     def from_section(cls, section: Mapping[str, Any], order: Sequence[str] | None = None) -> CoarseModels:
@@ -121,17 +132,72 @@ class CoarseModels:
             if all("after" in models[n] and all(p in models[n]["after"] for p in names) for n in names):
                 after_mean = np.array([[models[a]["after"][p]["mean"] for a in names] for p in names], dtype=float)
                 after_counts = np.array([[int(models[a]["after"][p]["cycles"]) for a in names] for p in names])
+            fitted_on = section.get("fitted_on")
+            if fitted_on is not None:
+                fitted_on = {str(n): str(f) for n, f in dict(fitted_on).items()}
             return cls(names, mean, std, counts, float(section["period_s"]), dict(section.get("info", {})),
-                       after_mean, after_counts)
+                       after_mean, after_counts, fitted_on)
         except (KeyError, TypeError) as e:
             raise ValueError(f"malformed coarse-model section: {e!r}") from None
 
     @classmethod
     def from_library(cls, library: PrimitiveLibrary) -> CoarseModels:
-        """The coarse models saved in ``library``, in the library's primitive order."""
+        """The coarse models saved in ``library``, in the library's primitive order, for planning.
+
+        Raises :class:`StaleModelsError` when they were not fitted on the primitives the library holds
+        now (see :func:`check_fitted_on`), ValueError when there are none or they are malformed."""
         if SECTION not in library.sections:
             raise ValueError("the library has no coarse models; run `daisyd fit` first")
-        return cls.from_section(library.sections[SECTION], order=library.names)
+        models = cls.from_section(library.sections[SECTION], order=library.names)
+        check_fitted_on(library, models)
+        return models
+
+
+class StaleModelsError(ValueError):
+    """The coarse models were fitted on other primitives than those the library holds now."""
+
+
+def _label(library: PrimitiveLibrary, name: str) -> str:
+    p = library[name]
+    if isinstance(p, MirroredPrimitive) and p.source_name:
+        return f"{name!r} (the mirror of {p.source_name!r})"
+    return repr(name)
+
+
+def stale_models_problem(library: PrimitiveLibrary, models: CoarseModels) -> str | None:
+    """Why ``models`` must not plan for ``library``'s primitives, or None when they may.
+
+    They may when every model's recorded fingerprint is that of the library's primitive of the same
+    name now. Models without fingerprints (saved before they were recorded) may not: nothing says
+    which primitives they describe."""
+    where = f"library version {library.version}" if library.version is not None else "the library"
+    missing = [n for n in models.names if n not in library]
+    if missing:
+        return f"the coarse models name primitives {where} lacks: {missing}; run `daisyd fit` to refit them"
+    if models.fitted_on is None:
+        return (f"the coarse models of {where} predate the check of which primitives they were fitted on "
+                "(they record no primitive fingerprints) and must be refitted: run `daisyd fit`")
+    unrecorded = [n for n in models.names if n not in models.fitted_on]
+    changed = [n for n in models.names if n in models.fitted_on and models.fitted_on[n] != fingerprint(library[n])]
+    if not unrecorded and not changed:
+        return None
+    parts = []
+    if changed:
+        names = ", ".join(_label(library, n) for n in changed)
+        parts.append(f"{'primitive' if len(changed) == 1 else 'primitives'} {names} of {where} "
+                     f"{'has' if len(changed) == 1 else 'have'} changed since the coarse models were fitted "
+                     "(a primitive trained after the fit?)")
+    if unrecorded:
+        parts.append(f"the coarse models record no fingerprint for {', '.join(map(repr, unrecorded))}")
+    return "; ".join(parts) + ": the models do not describe what the primitives do now; run `daisyd fit` to refit them"
+
+
+def check_fitted_on(library: PrimitiveLibrary, models: CoarseModels) -> None:
+    """Raise :class:`StaleModelsError` unless ``models`` were fitted on ``library``'s primitives as they
+    are now (:func:`stale_models_problem`)."""
+    problem = stale_models_problem(library, models)
+    if problem is not None:
+        raise StaleModelsError(problem)
 
 
 def compose(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
@@ -145,9 +211,10 @@ def compose(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
 
 
 def fit_records(records: Sequence[CycleRecord], names: Sequence[str], period_s: float,
-                info: Mapping[str, Any] | None = None) -> CoarseModels:
+                info: Mapping[str, Any] | None = None, fitted_on: Mapping[str, str] | None = None) -> CoarseModels:
     """Fit the models from finished cycle records. Cycles that were cut short, not tracked at both
-    ends, or of a primitive not in ``names`` are left out. Every name needs at least one cycle."""
+    ends, or of a primitive not in ``names`` are left out. Every name needs at least one cycle.
+    ``fitted_on``: the fingerprints of the primitives that played the cycles (kept in the models)."""
     deltas: dict[str, list[np.ndarray]] = {n: [] for n in names}
     for r in records:
         if r.name in deltas and r.complete and r.tracked:
@@ -182,7 +249,8 @@ def fit_records(records: Sequence[CycleRecord], names: Sequence[str], period_s: 
             d = np.array(ds)
             after_mean[j, i, :2] = d[:, :2].mean(axis=0)
             after_mean[j, i, 2] = math.atan2(np.sin(d[:, 2]).mean(), np.cos(d[:, 2]).mean())
-    return CoarseModels(tuple(names), mean, std, counts, float(period_s), dict(info or {}), after_mean, after_counts)
+    return CoarseModels(tuple(names), mean, std, counts, float(period_s), dict(info or {}), after_mean, after_counts,
+                        dict(fitted_on) if fitted_on is not None else None)
 
 
 @dataclass(frozen=True)
@@ -269,7 +337,8 @@ class CoarseFitter:
         with self._lock:
             meta = {"cycles_played": len(self.records), "seed": self.seed,
                     "samples": sum(len(r.samples) for r in self.records), **(info or {})}
-            return fit_records(self.records, self.names, self.period_s, meta)
+            return fit_records(self.records, self.names, self.period_s, meta,
+                               {n: fingerprint(self.library[n]) for n in self.names})
 
 
 def save_models(library: PrimitiveLibrary, models: CoarseModels, directory: str) -> int:

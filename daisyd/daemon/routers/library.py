@@ -36,15 +36,20 @@ def version(daemon: DaemonDep, version: int) -> dict[str, Any]:
     return data
 
 
-@router.get("/models", summary="The current library's coarse models: per primitive, the pose change per cycle")
+@router.get("/models", summary="The current library's coarse models: per primitive, the pose change per cycle; "
+                               "``stale``: why goals refuse them (null when they fit the primitives)")
 def models(daemon: DaemonDep) -> dict[str, Any]:
-    from daisyd.planner.coarse import SECTION
+    from daisyd.planner.coarse import SECTION, CoarseModels, stale_models_problem
 
     library = daemon.library.current()
     section = library.sections.get(SECTION)
     if section is None:
-        return {"library_version": library.version, "models": None}
-    return {"library_version": library.version, **section}
+        return {"library_version": library.version, "models": None, "stale": None}
+    try:
+        stale = stale_models_problem(library, CoarseModels.from_section(section, order=library.names))
+    except ValueError as e:
+        stale = str(e)
+    return {"library_version": library.version, **section, "stale": stale}
 
 
 @router.post("/fit", dependencies=[TokenDep], status_code=201,
