@@ -208,3 +208,70 @@ def test_sim_reset_puts_the_robot_where_asked(client: TestClient) -> None:
     assert busy.status_code == 409 and "in progress" in busy.json()["detail"]
     client.post("/api/runs/stop")
     assert client.post("/api/sim/reset", json={}).status_code == 200
+
+
+@pytest.fixture(scope="module")
+def wrong_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """A daemon whose coarse models were fitted on its primitives but say forward walks backwards."""
+    from daisyd.library import PrimitiveLibrary
+    from daisyd.planner.coarse import SECTION
+
+    d = tmp_path_factory.mktemp("daemon-wrong-models")
+    gait_library(d / "library")
+    lib = PrimitiveLibrary.load(d / "library")
+    models = lib.sections[SECTION]["models"]
+    models["forward"]["mean"] = [-v for v in models["forward"]["mean"]]
+    for entry in models["forward"]["after"].values():
+        entry["mean"] = [-v for v in entry["mean"]]
+    lib.save(d / "library")
+    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        yield c
+        daemon.jobs.stop("test over")
+        daemon.runner.disable()
+
+
+def test_goal_on_wrong_models_ends_diverging_with_the_reason(wrong_client: TestClient) -> None:
+    c = wrong_client
+    assert c.get("/api/models").json()["stale"] is None  # fitted on these primitives: accepted
+    c.post("/api/enable")
+    # The goal is behind: the models say forward gets there, the robot walks away from it.
+    r = c.post("/api/goals", json={"x": -3.0, "y": 0.0, "max_cycles": 40})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    run = wait_for(lambda: (lambda j: j if j["status"] == "done" else None)(c.get(f"/api/runs/{run_id}").json()),
+                   timeout=30.0)
+    progress = run["progress"]
+    assert progress["state"] == "diverging" and progress["cycles"] <= 8, progress
+    assert "the coarse models do not match the robot" in progress["reason"]
+    plan = c.get("/api/plan").json()
+    assert plan["state"] == "diverging" and plan["reason"] == progress["reason"]
+    event = wait_for(lambda: [e for e in c.get("/api/events").json() if e["kind"] == "goal_diverging"], timeout=5.0)[0]
+    assert event["level"] == "warning" and progress["reason"] in event["message"]
+    assert event["data"]["reason"] == progress["reason"] and event["data"]["state"] == "diverging"
+    goal = c.get("/api/goals").json()[0]
+    assert goal["status"] == "done" and goal["reached"] is False
+
+
+def test_goal_on_stale_or_unfingerprinted_models_is_refused(wrong_client: TestClient) -> None:
+    from daisyd.gaits import tripod_forward
+    from daisyd.planner.coarse import SECTION
+
+    c = wrong_client
+    daemon: Daemon = c.app.state.daemon  # type: ignore[attr-defined]
+    c.post("/api/enable")
+    goals = len(c.get("/api/goals").json())
+    lib = daemon.library.current()
+    lib.primitives["forward"] = tripod_forward(stride=0.15)  # trained anew; the old models copied beside it
+    version = daemon.library.save(lib)
+    refused = c.post("/api/goals", json={"x": 1.0, "y": 0.0})
+    assert refused.status_code == 409
+    detail = refused.json()["detail"]
+    assert f"'forward' of library version {version} has changed" in detail and "daisyd fit" in detail, detail
+    assert "POST /api/fit" in detail and "forward" in c.get("/api/models").json()["stale"]
+    lib.sections[SECTION] = {k: v for k, v in lib.sections[SECTION].items() if k != "fitted_on"}
+    daemon.library.save(lib)
+    refused = c.post("/api/goals", json={"x": 1.0, "y": 0.0})
+    assert refused.status_code == 409 and "predate" in refused.json()["detail"]
+    assert len(c.get("/api/goals").json()) == goals  # nothing was started

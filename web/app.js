@@ -165,9 +165,13 @@ function showFrame(f) {
   const cl = f.clients || {};
   $("loop-clients").textContent = `${cl.clients} (${cl.dropped_clients})`;
   const plan = f.plan;
-  $("goal-status").textContent = plan
-    ? `${plan.state} ${plan.index < plan.waypoints.length ? "to waypoint " + (plan.index + 1) : ""} ` +
+  const gs = $("goal-status");
+  gs.textContent = plan
+    ? `${plan.state.replace("_", " ")} ${plan.index < plan.waypoints.length ? "to waypoint " + (plan.index + 1) : ""} ` +
       `(${fmt(plan.distance_m)} m, ${plan.cycles} cycles)` : "none";
+  // Why a goal stopped short (cap, stuck, diverging: the coarse models do not match the robot).
+  gs.className = plan && plan.state === "diverging" ? "bad" : "";
+  $("goal-reason").textContent = plan && plan.reason ? plan.reason : "";
   $("plan-seq").textContent = plan && plan.sequence.length ? plan.sequence.join(" → ") : "-";
   showJob(f.job);
   if (f.library_version !== state.modelsVersion) loadModels();
@@ -228,6 +232,7 @@ async function loadModels() {
       body.appendChild(tr);
     }
     if (!data.models) body.innerHTML = "<tr><td colspan=5>no coarse models yet: fit them</td></tr>";
+    $("models-stale").textContent = data.stale || "";
     const lib = await (await fetch("/api/library")).json();
     const cur = lib.versions.find((v) => v.version === lib.current);
     const sel = $("play-primitive");

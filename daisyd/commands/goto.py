@@ -1,4 +1,10 @@
-"""``daisyd goto X Y``: walk the simulated Daisy from the origin to (X, Y) with MPC over the library's primitives."""
+"""``daisyd goto X Y``: walk the simulated Daisy from the origin to (X, Y) with MPC over the library's primitives.
+
+``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path"}``. The run stops
+at arrival, at the cycle cap ("gave_up"), when no sequence makes progress ("stuck") or when the robot
+walks away while the plans predict progress ("diverging": the coarse models are wrong); any of these
+exits 0. A library whose coarse models were not fitted on its primitives as they are now is refused
+(exit 2: run ``daisyd fit``)."""
 
 from __future__ import annotations
 
@@ -61,4 +67,7 @@ def _main(args: argparse.Namespace) -> int:
         verdict = "reached" if result.reached else "did not reach"
         print(f"{verdict} ({args.x:g}, {args.y:g}) after {result.cycles} cycles; "
               f"final distance {result.final_distance_m:.3f} m")
+        if not result.reached:
+            print(f"stopped: {result.state.replace('_', ' ')}: {result.reason}")
+    # A run that does not arrive (cap, stuck, diverging) is a result, not an error: exit 0 all the same.
     return 0

@@ -411,7 +411,12 @@ class FitJob(Job):
 # Goals (daisyd.planner.goals.GoalRunner on the daemon's loop)
 # --------------------------------------------------------------------------------------------------
 class GoalJob(Job):
-    """Walk to a goal or through waypoints with the MPC planner over the library's coarse models."""
+    """Walk to a goal or through waypoints with the MPC planner over the library's coarse models.
+
+    Refused (:class:`Conflict`, HTTP 409) when the library has no coarse models or its models were not
+    fitted on its primitives as they are now (a primitive trained after the fit). The run ends ``done``
+    whatever the runner's final state (arrived, gave_up, stuck, diverging); the state and its reason
+    are in the run's progress and in a ``goal_<state>`` event (a warning for anything but arrival)."""
 
     kind = "goal"
 
@@ -458,14 +463,16 @@ class GoalJob(Job):
         if s.done:
             self.ctx.events.post("goal_" + s.state, f"goal run {self.run_id} {s.state.replace('_', ' ')} "
                                  f"after {s.cycles} cycles, {distance if distance is not None else float('nan'):.2f} m "
-                                 "from the waypoint", run_id=self.run_id, reached=s.reached)
+                                 "from the waypoint" + (f": {s.reason}" if s.reason else ""),
+                                 level="info" if s.reached else "warning", run_id=self.run_id, reached=s.reached,
+                                 state=s.state, reason=s.reason)
 
     def plan(self) -> dict[str, Any]:
         s = self.runner.status()
         return {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
                 "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
                 "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
-                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]]}
+                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason}
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, **self.plan()}

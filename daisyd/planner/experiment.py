@@ -96,6 +96,8 @@ class Episode:
     path: list[tuple[float, float]]
     fell: bool = False
     note: str = ""
+    #: How the hierarchy's run ended (``GoalStatus.state``: arrived, gave_up, stuck, diverging); "" for PETS.
+    state: str = ""
 
 
 @dataclass
@@ -176,6 +178,7 @@ def matched_pets_budget(cfg: ExperimentConfig, libraries: dict[str, Path | None]
 
 
 def _models_for(library: PrimitiveLibrary, cfg: ExperimentConfig, seed: int) -> tuple[CoarseModels, str]:
+    """The library's saved models (refused when stale: ``CoarseModels.from_library``), or models fitted now."""
     if SECTION in library.sections:
         return CoarseModels.from_library(library), f"saved in library version {library.version}"
     return (fit_in_sim(library, cycles=cfg.coarse_cycles, seed=seed, tracking_noise_m=cfg.tracking_noise_m),
@@ -200,6 +203,13 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
         transitions_from_sac_runs,
     )
 
+    for method in cfg.methods:
+        # Refuse a library with stale coarse models now, not after the methods before it have run.
+        lib_dir = libraries.get(method.split("_", 1)[1]) if method.startswith("hierarchy") else None
+        if lib_dir is not None:
+            library = PrimitiveLibrary.load(lib_dir)
+            if SECTION in library.sections:
+                CoarseModels.from_library(library)
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
     if merge:
@@ -240,7 +250,8 @@ def run_paper(cfg: ExperimentConfig, out: Path, libraries: dict[str, Path | None
                     episodes.append(Episode(method, task, seed,
                                             success_of(r.final_distance_m, r.waypoint_distances_m, cfg.success_m),
                                             r.final_distance_m, r.waypoint_distances_m, r.cycles, None,
-                                            r.cycles * models.period_s, time.perf_counter() - t0, r.fine_path))
+                                            r.cycles * models.period_s, time.perf_counter() - t0, r.fine_path,
+                                            note=r.reason, state=r.state))
                     tick(f"{method} {task} seed {seed}: {r.final_distance_m:.2f} m")
         elif method == "pets_sac" and not sac_runs:
             infos[method] = MethodInfo(method, None, None, "no SAC run data found", available=False)
@@ -324,7 +335,8 @@ def _earlier_results(out: Path, cfg: ExperimentConfig) -> dict[str, Any] | None:
 
 
 def summarise(episodes: Sequence[Episode], cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
-    """Per method and task: successes out of seeds, final distance mean and std (m), cycles or steps."""
+    """Per method and task: successes out of seeds, final distance mean and std (m), cycles or steps, falls,
+    and the hierarchy's runs stopped as diverging."""
     table: dict[str, dict[str, Any]] = {}
     for method in cfg.methods:
         for task in cfg.tasks:
@@ -339,6 +351,7 @@ def summarise(episodes: Sequence[Episode], cfg: ExperimentConfig) -> dict[str, d
                 "steps_mean": round(float(np.mean([e.steps for e in eps])), 1) if eps[0].steps is not None else None,
                 "robot_time_mean_s": round(float(np.mean([e.robot_time_s for e in eps])), 1),
                 "falls": int(sum(e.fell for e in eps)),
+                "diverging": int(sum(e.state == "diverging" for e in eps)),
             }
     return table
 

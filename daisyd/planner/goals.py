@@ -11,6 +11,14 @@ When no sequence of the horizon gets closer than standing (the best plan starts 
 predicts no progress: a goal behind a slow turn, say), it searches once more at twice the horizon;
 after ``stuck_cycles`` such stands in a row it gives up ("stuck") rather than stand until the cap.
 
+When the coarse models are wrong (a primitive does not do what its model says) the plans keep
+predicting progress while the robot walks away. The runner stops then ("diverging"): when, over its
+last ``diverge_cycles`` moving cycles towards the same waypoint, the tracked distance to it grew by
+more than ``diverge_margin_m``, and by more than that beyond what the chosen first steps predicted
+(so that detours the plans chose, such as a turn that drifts, do not count), while every chosen plan
+predicted getting closer by the end of its horizon. Cycles the plan stood for, and the stand-stills
+while tracking is lost, are not moving cycles and do not count; a new waypoint starts a new window.
+
 :meth:`GoalRunner.status` gives a snapshot for the dashboard: the current waypoint, the plan and its
 predicted poses, distance, cycles, and the path of tracked positions so far.
 """
@@ -38,7 +46,10 @@ GOAL_TAG = "goal"
 DEFAULT_TOLERANCE_M = 0.3
 #: A plan that predicts less progress than this (m) counts as none.
 _NO_PROGRESS_M = 0.01
-_DONE = ("arrived", "gave_up", "stuck")
+#: Moving cycles over which the divergence stop compares distances, and the growth (m) it needs.
+DEFAULT_DIVERGE_CYCLES = 6
+DEFAULT_DIVERGE_MARGIN_M = 0.5
+_DONE = ("arrived", "gave_up", "stuck", "diverging")
 
 
 def parse_waypoints(text: str) -> list[tuple[float, float]]:
@@ -67,8 +78,10 @@ def parse_waypoints(text: str) -> list[tuple[float, float]]:
 class GoalStatus:
     """A snapshot of a :class:`GoalRunner`.
 
-    ``state``: "running", "waiting_for_tracker", "arrived", "gave_up" (cycle cap) or "stuck" (no
-    primitive sequence makes progress). ``index``: the waypoint
+    ``state``: "running", "waiting_for_tracker", "arrived", "gave_up" (cycle cap), "stuck" (no
+    primitive sequence makes progress) or "diverging" (the robot walks away from the waypoint while
+    the plans predict progress: the coarse models are wrong). ``reason``: why a run that did not arrive
+    stopped, in words ("" otherwise). ``index``: the waypoint
     being walked to (== len(waypoints) once all are reached). ``distance_m``: tracked distance to it
     at the last decision. ``plan``/``predicted``: the last plan's names and (H + 1, 3) poses.
     ``path``: tracked (x, y) at each decision. ``cycles``: cycles played so far.
@@ -82,6 +95,7 @@ class GoalStatus:
     plan: tuple[str, ...]
     predicted: tuple[tuple[float, float, float], ...]
     path: tuple[tuple[float, float], ...]
+    reason: str = ""
 
     @property
     def done(self) -> bool:
@@ -96,7 +110,8 @@ class GoalStatus:
         return {"state": self.state, "waypoints": [list(w) for w in self.waypoints], "index": self.index,
                 "distance_m": self.distance_m if math.isfinite(self.distance_m) else None, "cycles": self.cycles,
                 "plan": list(self.plan), "predicted": [list(p) for p in self.predicted],
-                "path": [list(p) for p in self.path], "reached": self.reached, "done": self.done}
+                "path": [list(p) for p in self.path], "reached": self.reached, "done": self.done,
+                "reason": self.reason}
 
 
 class GoalRunner:
@@ -104,12 +119,20 @@ class GoalRunner:
 
     ``read_state`` (e.g. ``backend.read``) gives the pose for the first decision; without it the
     runner stands for one cycle to get a record with a pose first.
+
+    ``stuck_cycles``: decisions in a row with no progress possible before "stuck".
+    ``diverge_cycles`` (moving cycles, >= 2) and ``diverge_margin_m`` (m, > 0): the divergence stop's
+    window and the growth of the distance it needs (see the module docstring). The defaults, 6 cycles
+    and 0.5 m, sit far above tracker noise of 0.03 m (0.04 m on a difference of two fixes) and the
+    0.3 m the shipped turns drift over 6 cycles, and below the 2 m a 0.36 m/cycle forward walks the
+    wrong way in 6 cycles.
     """
 
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
                  waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
                  tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
                  progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False, max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
+                 diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                  read_state: Callable[[], RobotState] | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
@@ -120,6 +143,10 @@ class GoalRunner:
             raise ValueError(f"tolerance must be > 0 m, got {tolerance_m}")
         if max_cycles < 1:
             raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
+        if diverge_cycles < 2:
+            raise ValueError(f"diverge_cycles must be >= 2 moving cycles, got {diverge_cycles}")
+        if not math.isfinite(diverge_margin_m) or diverge_margin_m <= 0:
+            raise ValueError(f"diverge_margin_m must be > 0 m, got {diverge_margin_m}")
         missing = [n for n in models.names if n not in library]
         if missing:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
@@ -129,6 +156,12 @@ class GoalRunner:
         self._deep: CoarsePlanner | None = None
         self.stuck_cycles = stuck_cycles
         self._stuck = 0
+        self.diverge_cycles = diverge_cycles
+        self.diverge_margin_m = float(diverge_margin_m)
+        #: Moving decisions towards the current waypoint: (distance there (m), progress the plan's first
+        #: step predicted (m), progress the whole plan predicted (m)).
+        self._moving: list[tuple[float, float, float]] = []
+        self._reason = ""
         self.waypoints = [(float(x), float(y)) for x, y in pts]
         self.tolerance_m = float(tolerance_m)
         self.max_cycles = max_cycles
@@ -166,6 +199,7 @@ class GoalRunner:
             if not (state.pose_valid and pose.is_finite()):
                 if self._cycles >= self.max_cycles:
                     self._state = "gave_up"
+                    self._reason = f"the cap of {self.max_cycles} cycles came while tracking was lost"
                     return None
                 self._state = "waiting_for_tracker"
                 return self._request(STAND)
@@ -176,11 +210,18 @@ class GoalRunner:
                 if self._distance > self.tolerance_m:
                     break
                 self._index += 1
+                self._moving.clear()  # distances to another waypoint do not compare
             if self._index >= len(self.waypoints):
                 self._state = "arrived"
                 return None
+            reason = self._divergence()
+            if reason:
+                self._state, self._reason = "diverging", reason
+                return None
             if self._cycles >= self.max_cycles:
                 self._state = "gave_up"
+                self._reason = (f"waypoint {self._index + 1} not reached within the cap of {self.max_cycles} cycles "
+                                f"({self._distance:.2f} m from it)")
                 return None
             self._state = "running"
             start, goal = np.array([pose.x, pose.y, pose.yaw]), np.asarray(self.waypoints[self._index])
@@ -195,10 +236,36 @@ class GoalRunner:
             self._stuck = self._stuck + 1 if stuck else 0
             if self._stuck > self.stuck_cycles:
                 self._state = "stuck"
+                self._reason = (f"no sequence of {self.planner.horizon} or {2 * self.planner.horizon} primitives gets "
+                                f"closer to waypoint {self._index + 1} ({self._distance:.2f} m away) than standing, "
+                                f"for {self._stuck} decisions in a row")
                 return None
             self._plan = plan
             self.plans.append(plan)
+            if plan.first != STAND:
+                ahead = np.hypot(*(plan.predicted[:, :2] - goal).T)
+                self._moving.append((self._distance, self._distance - float(ahead[1]),
+                                     self._distance - float(ahead[-1])))
             return self._request(plan.first)
+
+    def _divergence(self) -> str:
+        """Why the run diverges (see the module docstring), or "" (call with the lock held, after the
+        distance to the current waypoint has been measured)."""
+        n = self.diverge_cycles
+        if len(self._moving) < n:
+            return ""
+        window = self._moving[-n:]
+        then = window[0][0]
+        grown = self._distance - then
+        predicted = sum(first for _, first, _ in window)  # progress, m: > 0 means the plans expected to get closer
+        if not (grown > self.diverge_margin_m and grown + predicted > self.diverge_margin_m
+                and all(whole > _NO_PROGRESS_M for _, _, whole in window)):
+            return ""
+        expected = (f"predicted {predicted:.1f} m of progress" if predicted >= 0
+                    else f"predicted it would grow by only {-predicted:.1f} m")
+        return (f"distance to waypoint {self._index + 1} grew from {then:.1f} m to {self._distance:.1f} m over the "
+                f"last {n} moving cycles while the plans {expected}: the coarse models do not match the robot; "
+                "refit them (daisyd fit)")
 
     def status(self) -> GoalStatus:
         with self._lock:
@@ -208,7 +275,7 @@ class GoalRunner:
                 distance_m=self._distance, cycles=self._cycles,
                 plan=plan.sequence if plan else (),
                 predicted=tuple(tuple(float(v) for v in p) for p in plan.predicted) if plan else (),  # type: ignore[misc]
-                path=tuple(self._path),
+                path=tuple(self._path), reason=self._reason,
             )
 
     @property

@@ -2,7 +2,9 @@
 
 :func:`run_goal_episode` drives a :class:`daisyd.planner.goals.GoalRunner` in lockstep on a private
 :class:`daisyd.sim.backend.PyBulletBackend` and reports the true (simulator) path and final distance,
-so that tracker noise affects the decisions but not the scoring of the result.
+so that tracker noise affects the decisions but not the scoring of the result. It refuses models
+that were not fitted on the library's primitives as they are now
+(:func:`daisyd.planner.coarse.check_fitted_on`).
 """
 
 from __future__ import annotations
@@ -18,8 +20,14 @@ import numpy as np
 
 from daisyd import defaults
 from daisyd.library import SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, PrimitiveLibrary
-from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim
-from daisyd.planner.goals import DEFAULT_TOLERANCE_M, GoalRunner, GoalStatus
+from daisyd.planner.coarse import SECTION, CoarseModels, check_fitted_on, fit_in_sim
+from daisyd.planner.goals import (
+    DEFAULT_DIVERGE_CYCLES,
+    DEFAULT_DIVERGE_MARGIN_M,
+    DEFAULT_TOLERANCE_M,
+    GoalRunner,
+    GoalStatus,
+)
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 
 CONTROLLERS = ("sinusoid", "nn")
@@ -56,7 +64,10 @@ def load_library(directory: str | Path | None, controller: str | None) -> tuple[
 
 def coarse_models_for(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, friction: float = 0.85,
                       log: Callable[[str], None] | None = None) -> CoarseModels:
-    """The library's saved coarse models, or (when it has none) models fitted now in the simulator."""
+    """The library's saved coarse models, or (when it has none) models fitted now in the simulator.
+
+    Saved models that were not fitted on the library's primitives as they are now are refused
+    (:class:`daisyd.planner.coarse.StaleModelsError`), never refitted behind the caller's back."""
     if SECTION in library.sections:
         return CoarseModels.from_library(library)
     if log is not None:
@@ -69,6 +80,8 @@ class EpisodeResult:
     """A goal episode as scored in the simulator.
 
     ``reached``: the runner arrived at the last waypoint (by its tracker) within its cycle budget.
+    ``state``: the runner's final state ("arrived", "gave_up", "stuck" or "diverging") and ``reason``
+    why it stopped when it did not arrive (``GoalStatus.reason``).
     ``final_distance_m``: true distance from the body to the last waypoint at the end.
     ``path``: true (x, y) at the start and after every cycle. ``samples``: learning samples the
     episode's cycles would have produced (100 per cycle), for comparison with PETS.
@@ -84,9 +97,12 @@ class EpisodeResult:
     tracked_path: list[tuple[float, float]] = field(default_factory=list)
     #: True (x, y) every 0.1 s, for plots.
     fine_path: list[tuple[float, float]] = field(default_factory=list)
+    state: str = ""
+    reason: str = ""
 
     def summary(self) -> dict[str, Any]:
-        return {"reached": self.reached, "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
+        return {"reached": self.reached, "state": self.state, "reason": self.reason,
+                "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
                 "path": [[round(x, 4), round(y, 4)] for x, y in self.path]}
 
 
@@ -107,17 +123,23 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      max_cycles: int = 200, seed: int = 0, horizon: int = defaults.PLANNER_HORIZON,
                      tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
                      progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False,
+                     diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                      on_cycle: Callable[[GoalStatus], None] | None = None) -> EpisodeResult:
-    """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy."""
+    """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
+
+    Raises :class:`daisyd.planner.coarse.StaleModelsError` when ``models`` were not fitted on
+    ``library``'s primitives as they are now, before anything is simulated."""
     from daisyd.control import ControlLoop
     from daisyd.sim.backend import PyBulletBackend
 
+    check_fitted_on(library, models)
     tracker = tracker_config(tracking_noise_m, tracking_dropout)
     backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
-                            max_cycles=max_cycles, read_state=backend.read)
+                            max_cycles=max_cycles, diverge_cycles=diverge_cycles, diverge_margin_m=diverge_margin_m,
+                            read_state=backend.read)
         loop = ControlLoop(backend, scheduler=runner)
         start = backend.true_pose()
         path = [(start.x, start.y)]
@@ -156,7 +178,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     (gx, gy), (fx, fy) = wps[-1], path[-1]
     return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(fx - gx, fy - gy)),
                          cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
-                         primitives=names, tracked_path=list(status.path), fine_path=fine)
+                         primitives=names, tracked_path=list(status.path), fine_path=fine, state=status.state,
+                         reason=status.reason)
 
 
 def log_stderr(message: str) -> None:
