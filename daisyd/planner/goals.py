@@ -125,7 +125,8 @@ class GoalRunner:
     window and the growth of the distance it needs (see the module docstring). The defaults, 6 cycles
     and 0.5 m, sit far above tracker noise of 0.03 m (0.04 m on a difference of two fixes) and the
     0.3 m the shipped turns drift over 6 cycles, and below the 2 m a 0.36 m/cycle forward walks the
-    wrong way in 6 cycles.
+    wrong way in 6 cycles. In the shipped libraries' paper goal runs (tracker noise 0.03 m) the smaller
+    of the two growths stayed below 0.1 m over every window of 6 moving cycles.
     """
 
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
