@@ -155,8 +155,8 @@ def test_validation_cycles_are_stored_apart_and_a_killed_validation_is_run_again
     row = again.store.iterations()[0]
     assert row["validation"]["score"] is not None and row["validation"]["cycles"] == 1
     assert again.samples == (2 + 1 + 2) * 20  # the killed warm-up is kept, the validation played again
-    # Validation cycles at another period than training are not in the replay buffer.
-    assert len(again.buffer) == len(again.store.transitions(period_s=config.train_period_s))
+    # Validation cycles are not in the replay buffer.
+    assert len(again.buffer) == len(again.store.transitions(purpose="train")) < len(again.store.transitions())
     again.close()
 
 

@@ -232,17 +232,17 @@ class SampleStore:
             yield int(cid), blob_to_state(start), None if end is None else blob_to_state(end), float(period)
 
     def transitions(self, after_cycle: int = 0, relabel: RewardConfig | None = None,
-                    period_s: float | None = None) -> TransitionArrays:
-        """Usable transitions of cycles with id > ``after_cycle`` (of cycles played at ``period_s``
-        only, if given). With ``relabel``, every reward is computed anew from the stored states with
-        those weights (the off-policy relabel)."""
+                    purpose: str | None = None) -> TransitionArrays:
+        """Usable transitions of cycles with id > ``after_cycle`` (of cycles of ``purpose`` only, if
+        given). With ``relabel``, every reward is computed anew from the stored states with those
+        weights (the off-policy relabel)."""
         q = ("SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right "
              "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k JOIN cycles c ON c.id = t.cycle "
              "WHERE t.usable = 1 AND t.cycle > ?")
         args: tuple[Any, ...] = (after_cycle,)
-        if period_s is not None:
-            q += " AND abs(c.period_s - ?) < 1e-9"
-            args += (float(period_s),)
+        if purpose is not None:
+            q += " AND c.purpose = ?"
+            args += (purpose,)
         rows = self.db.execute(q + " ORDER BY t.cycle, t.k", args).fetchall()
         n = len(rows)
         action = np.frombuffer(b"".join(r[4] for r in rows), dtype=np.float64).reshape(n, robot.N_JOINTS)

@@ -368,8 +368,7 @@ class TrainingSession:
         for prior in config.prior_runs:
             other = SampleStore(Path(prior) / "samples.sqlite")
             try:
-                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards,
-                                                                            period_s=config.train_period_s))
+                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards, purpose="train"))
             finally:
                 other.close()
         self._loaded_upto = 0
@@ -631,9 +630,9 @@ class TrainingSession:
         return int(ok.sum())
 
     def _load_new_transitions(self) -> None:
-        # Validation cycles at another period than training are stored, not learned from: SAC's
-        # state is the phase alone, so their transitions would teach it another gait's timing.
-        tr = self.store.transitions(after_cycle=self._loaded_upto, period_s=self.config.train_period_s)
+        # Validation cycles are stored, not learned from: they are how the run is judged, and the
+        # mean's noise-free samples are not the policy's (with them the same seeds learned slower).
+        tr = self.store.transitions(after_cycle=self._loaded_upto, purpose="train")
         self._add_to_buffer(tr)
         if len(tr):
             self._loaded_upto = int(tr.cycle.max())
