@@ -1,14 +1,17 @@
-"""``daisyd experiment paper``: the paper's simulation goal experiments for the hierarchy and PETS."""
+"""``daisyd experiment paper``: the paper's simulation goal experiments for the hierarchy and PETS.
+``daisyd experiment pipeline``: the whole method from scratch per seed (train forward, train turn,
+fit the coarse models, walk the goal tasks), seeds side by side on local processes or on Ray."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from dataclasses import replace
 from pathlib import Path
 
-from daisyd.cliargs import non_negative_float, positive_int
+from daisyd.cliargs import non_negative_float, non_negative_int, positive_int
 from daisyd.planner.runner import DEFAULT_LIBRARY_DIRS, load_library
 
 
@@ -58,6 +61,61 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="keep the other methods of an earlier results.json in --out (same seeds, tasks, noise)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_main)
+    _register_pipeline(inner)
+
+
+def _register_pipeline(inner: argparse._SubParsersAction) -> None:
+    p = inner.add_parser("pipeline", help="from scratch per seed: train forward and turn, fit, walk the goal tasks",
+                         description="Per seed, from nothing: train forward, train turn on the forward run's data, "
+                                     "fit the coarse models, run the paper's goal tasks; each seed in OUT/seed<S> "
+                                     "(durable: the same command again resumes). Writes OUT/results.json and "
+                                     "OUT/results.md.")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", required=True, help="seeds to run, e.g. 0 1 2 3 4")
+    p.add_argument("--controller", choices=["sinusoid", "nn"], default="sinusoid")
+    p.add_argument("--out", required=True, help="directory for the seeds' libraries and runs, results.json, results.md")
+    p.add_argument("--forward-iterations", type=positive_int, default=20,
+                   help="forward iterations of 1,000 samples (default 20)")
+    p.add_argument("--turn-iterations", type=positive_int, default=15, help="turn iterations (default 15)")
+    p.add_argument("--cycles-per-iteration", type=positive_int, default=None,
+                   help="training cycles of 100 samples per iteration (default: the training default, 10)")
+    p.add_argument("--eval-cycles", type=positive_int, default=10,
+                   help="test cycles per evaluation of a primitive (default 10)")
+    p.add_argument("--coarse-cycles", type=positive_int, default=50,
+                   help="cycles to fit the coarse models from (default 50)")
+    p.add_argument("--tasks", type=_names, help="comma-separated subset of the goal tasks (default: all 7)")
+    p.add_argument("--max-cycles", type=positive_int, default=120, help="cycle cap per goal task (default 120)")
+    p.add_argument("--tracking-noise", type=non_negative_float, default=0.03, metavar="METRES",
+                   help="tracker noise std while fitting and walking to goals, m (and rad); default 0.03")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="local processes, one seed each (default: the number of cores)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run each seed as a Ray task on the cluster at ADDRESS (auto, local, HOST:PORT, ray://HOST:PORT)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.set_defaults(func=_pipeline)
+
+
+def _pipeline(args: argparse.Namespace) -> int:
+    from daisyd.planner.experiment import TASKS
+    from daisyd.planner.pipeline import PipelineConfig, check_ray_address, run_pipeline
+
+    if args.ray is not None:
+        check_ray_address(args.ray)
+    if args.ray is not None and args.workers is not None:
+        raise ValueError("--workers is for local processes; on Ray each seed is a task of one CPU")
+    command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    cfg = PipelineConfig(seeds=tuple(args.seeds), controller=args.controller,
+                         forward_iterations=args.forward_iterations, turn_iterations=args.turn_iterations,
+                         coarse_cycles=args.coarse_cycles, tasks=args.tasks or tuple(TASKS),
+                         max_cycles=args.max_cycles, tracking_noise_m=args.tracking_noise,
+                         eval_cycles=args.eval_cycles, cycles_per_iteration=args.cycles_per_iteration,
+                         command=command)
+    results = run_pipeline(cfg, Path(args.out), workers=args.workers, ray_address=args.ray)
+    if args.json:
+        print(json.dumps({"seeds": results["seeds"], "summary": results["summary"], "config": results["config"],
+                          "wall_s": results["wall_s"]}))
+    else:
+        print((Path(args.out) / "results.md").read_text())
+    return 0
 
 
 def _main(args: argparse.Namespace) -> int:
