@@ -563,7 +563,9 @@ class TrainJob(Job):
             session.on_tick(telemetry)
 
     def _on_cycle(self, record: CycleRecord) -> None:
-        if record.tag.startswith("train:"):
+        from daisyd.learning.train import SESSION_TAGS
+
+        if record.tag.startswith(SESSION_TAGS):
             self._busy.set()
             self._cycles.put(record)
 
@@ -628,7 +630,7 @@ class TrainJob(Job):
             self._drain(session, timeout=0.0)
         if session.finished:
             command = f"POST /api/train {json.dumps(self.params)} (daemon run {self.run_id})"
-            self.version = self.ctx.library.write(lambda d: int(session.export_library(d, command=command)))
+            self.version = self.ctx.library.write(lambda d: int(session.export_selected(d, command=command)[0]))
         else:
             self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
 

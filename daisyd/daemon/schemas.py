@@ -88,7 +88,8 @@ class TrainRequest(Strict):
     updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
     episode_cycles: int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
-        None, description="gait symmetry of the sinusoid (default: mirror for forward, half_turn for turn)")
+        None, description="gait symmetry of the primitive (default for the sinusoid: mirror for forward, half_turn for "
+                    "turn; none for the network)")
 
 
 class SimResetRequest(Strict):
