@@ -194,3 +194,39 @@ def test_sac_bootstraps_an_n_step_transition_with_gamma_to_the_n() -> None:
     assert sorted(buf.sample(64).steps.unique().tolist()) == [1.0, 4.0]
     with pytest.raises(ValueError, match="steps"):
         buf.add_many(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 1)), np.zeros(1), np.zeros(1))
+
+
+def test_rollback_sends_the_policy_back_to_the_best_validated_iteration(tmp_path: Path) -> None:
+    """With a rollback on every drop, an iteration that validates worse than the best is followed by
+    training cycles played with the best iteration's primitive (its stored targets say so), and a
+    session reopened on the run has that policy too."""
+    import sqlite3
+
+    config = replace(TINY, iterations=5, rollback_fraction=0.01, rollback_min=1e-9)
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    rows = session.store.iterations()
+    back = [r for r in rows if r["validation"].get("rolled_back_to")]
+    assert back, "no iteration validated worse than the best: the test needs another seed"
+    con = sqlite3.connect(tmp_path / "run" / "samples.sqlite")
+    for r in back:
+        if r["iteration"] == config.iterations:
+            continue
+        target = session.primitive_at(int(r["validation"]["rolled_back_to"]))
+        scores = {x["iteration"]: x["validation"]["score"] for x in rows if x["iteration"] <= r["iteration"]}
+        assert scores[r["validation"]["rolled_back_to"]] == max(s for s in scores.values() if s is not None)
+        # The next iteration's training cycles played the target's primitive.
+        phase, want = con.execute(
+            "SELECT s.phase, s.target FROM samples s JOIN cycles c ON c.id = s.cycle "
+            "WHERE c.iteration = ? AND c.purpose = 'train' ORDER BY s.cycle, s.k LIMIT 1", (r["iteration"],)).fetchone()
+        q, _ = target.evaluate(np.array([phase]), STAND_POSE)
+        assert np.allclose(q[0], np.frombuffer(want), atol=1e-5)
+    con.close()
+    last = rows[-1]["validation"].get("rolled_back_to")
+    primitive = session.primitive
+    session.close()
+    again = TrainingSession(tmp_path / "run")
+    if last:
+        assert np.allclose(again.primitive.params, again.primitive_at(int(last)).params)
+    assert np.allclose(again.primitive.params, primitive.params)
+    again.close()

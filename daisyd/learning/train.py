@@ -164,6 +164,12 @@ class TrainingConfig:
     n_step: int = 1
     #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
     replay_capacity: int = 200_000
+    #: With validation, an iteration that scores worse than the best one so far by more than this
+    #: fraction of the best score (and at least ``rollback_min``, in score units) sends the policy
+    #: back to the best iteration's, and learning goes on from there (its data and critics kept).
+    #: None: never.
+    rollback_fraction: float | None = None
+    rollback_min: float = 0.02
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -175,6 +181,8 @@ class TrainingConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.updates_per_iteration < 0:
             raise ValueError("updates_per_iteration must be >= 0")
+        if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
+            raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.n_step < 1:
             raise ValueError(f"n_step must be >= 1, got {self.n_step}")
         if self.validation_cycles < 0 or self.validation_warmup_cycles < 0:
@@ -361,6 +369,8 @@ class TrainingSession:
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
         self.iteration = 0
         self.wall_s = 0.0
+        #: The iteration after whose validation the policy was last sent back (see rollback_fraction).
+        self._restored_after: int | None = None
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed)
@@ -389,6 +399,8 @@ class TrainingSession:
             row = next((r for r in self.store.iterations() if r["iteration"] == self.iteration), None)
             if row is not None and "validation" not in row:
                 self._validating = self.iteration  # killed while validating: validate again
+            elif row is not None and row["validation"].get("rolled_back_to") and self._restored_after != self.iteration:
+                self._restore_actor(int(row["validation"]["rolled_back_to"]))  # killed before the checkpoint
 
     # -- state the driver reads ------------------------------------------------------------------------
     @property
@@ -548,13 +560,42 @@ class TrainingSession:
         assert self._validating is not None
         rows = {r["iteration"]: r for r in self.store.iterations()}
         row = rows.get(self._validating, {"iteration": self._validating})
+        target = self._rollback_target(self._validating, entry["score"])
+        if target is not None:
+            entry["rolled_back_to"] = target
         row["validation"] = entry
         self.store.add_iteration(self._validating, row)
+        if target is not None:
+            self._restore_actor(target)
+            self._restored_after = self._validating
+            self._save_checkpoint()
         self._validating = None
         self._validation_records = []
         self.episode_over = True
         self.write_curve()
         return self._progress("validation", row.get("eval"))
+
+    def _rollback_target(self, iteration: int, score: float | None) -> int | None:
+        """The iteration to send the policy back to after ``iteration`` scored ``score``, or None."""
+        c = self.config
+        if c.rollback_fraction is None:
+            return None
+        best, why = select_iteration([r for r in self.store.iterations() if r["iteration"] != iteration], 0)
+        if best == 0:
+            return None  # nothing validated before
+        best_score = float(next(r for r in self.store.iterations() if r["iteration"] == best)["validation"]["score"])
+        margin = max(c.rollback_fraction * abs(best_score), c.rollback_min)
+        return best if score is None or score < best_score - margin else None
+
+    def _restore_actor(self, iteration: int) -> None:
+        """The policy as it was after ``iteration`` (its Adam moments start afresh)."""
+        saved = self.store.get_meta(f"actor:{iteration}")
+        if saved is None:
+            raise ValueError(f"{self.run_dir} keeps no policy of iteration {iteration}")
+        self.actor.load_state_dict({k: torch.tensor(v, dtype=torch.float32) for k, v in saved.items()})
+        self.sac.snapshot_old_policy()
+        self.sac.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.sac.config.policy_lr)
+        self._primitive = actor_primitive(self.actor)
 
     # -- learning -------------------------------------------------------------------------------------
     def update(self) -> dict[str, Any]:
@@ -582,6 +623,9 @@ class TrainingSession:
             }
             self.store.set_meta(f"primitive:{self.iteration}",
                                 {"kind": self._primitive.kind, "config": self._primitive.to_config()})
+            if c.rollback_fraction is not None:
+                self.store.set_meta(f"actor:{self.iteration}",
+                                    {k: v.tolist() for k, v in self.actor.state_dict().items()})
             if self.evaluator is not None:
                 row["eval"] = self.evaluator(self._primitive)
             now = time.perf_counter()
@@ -664,7 +708,8 @@ class TrainingSession:
 
     def _save_checkpoint(self) -> None:
         buf = io.BytesIO()
-        torch.save({"iteration": self.iteration, "sac": self.sac.state_dict(), "wall_s": self.wall_s}, buf)
+        torch.save({"iteration": self.iteration, "sac": self.sac.state_dict(), "wall_s": self.wall_s,
+                    "restored_after": self._restored_after}, buf)
         tmp = self.checkpoint_path.with_suffix(".pt.tmp")
         with open(tmp, "wb") as f:
             f.write(buf.getvalue())
@@ -680,6 +725,7 @@ class TrainingSession:
         self.sac.load_state_dict(state["sac"])
         self.iteration = int(state["iteration"])
         self.wall_s = float(state.get("wall_s", 0.0))
+        self._restored_after = state.get("restored_after")
 
     def write_curve(self) -> None:
         """``learning_curve.csv`` and ``learning_curve.png`` in the run directory, from the iterations so far."""
