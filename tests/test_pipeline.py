@@ -7,6 +7,9 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +20,7 @@ from daisyd.cli import main
 from daisyd.library import PrimitiveLibrary, list_versions
 from daisyd.planner.experiment import TASKS
 
+REPO = Path(__file__).resolve().parent.parent
 #: 1 iteration of 1 cycle (100 samples) per primitive, coarse models from 4 cycles, 2 short goal tasks.
 TINY = ["--forward-iterations", "1", "--turn-iterations", "1", "--cycles-per-iteration", "1", "--eval-cycles", "1",
         "--coarse-cycles", "4", "--tasks", "goal_5_0,square", "--max-cycles", "3"]
@@ -129,6 +133,31 @@ def test_a_second_run_resumes_from_the_durable_state(local_run: tuple[Path, dict
     assert redone["seeds"][0]["ran"] == ["fit", "goal:goal_5_0", "goal:square"]
     assert figures(redone["seeds"][0]) == figures(first["seeds"][0])
     assert list_versions(out / "seed0") == [1, 2, 3, 4]
+
+
+def test_a_seed_killed_midway_resumes(local_run: tuple[Path, dict[str, Any], float], tmp_path: Path) -> None:
+    _, first, _ = local_run
+    out = tmp_path / "out"
+    state = out / "seed0" / "state.json"
+    cmd = [sys.executable, "-m", "daisyd", "experiment", "pipeline", "--seeds", "0", *TINY, "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            if state.exists() and "forward" in json.loads(state.read_text())["stages"]:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the pipeline ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert set(json.loads(state.read_text())["stages"]) <= {"forward", "turn"}
+    resumed, _ = pipeline("--seeds", "0", *TINY, "--out", str(out))
+    row = resumed["seeds"][0]
+    assert "forward" not in row["ran"] and row["ran"][-2:] == ["goal:goal_5_0", "goal:square"]
+    assert row["forward"] == first["seeds"][0]["forward"]
 
 
 @pytest.mark.parametrize("args, message", [

@@ -33,6 +33,7 @@ import contextlib
 import hashlib
 import json
 import math
+import operator
 import os
 import re
 import sys
@@ -182,14 +183,15 @@ class SeedState:
                                      "use another output directory")
                 self.data = saved
 
-    def get(self, stage: str, key: str) -> dict[str, Any] | None:
+    def get(self, stage: str, key: Any, same: Callable[[Any, Any], bool] = operator.eq) -> dict[str, Any] | None:
+        """The result ``stage`` was done with, if it was done for ``key`` (``same(saved key, key)``)."""
         entry = self.data["stages"].get(stage)
-        if entry is None or entry.get("key") != key:
+        if entry is None or not same(entry.get("key"), key):
             return None
         result: dict[str, Any] = entry["result"]
         return result
 
-    def put(self, stage: str, key: str, result: dict[str, Any]) -> None:
+    def put(self, stage: str, key: Any, result: dict[str, Any]) -> None:
         self.data["stages"][stage] = {"key": key, "result": result}
         atomic_write_text(self.path, json.dumps(self.data, indent=1))
 
@@ -198,13 +200,30 @@ def _log_stderr(message: str) -> None:
     print(f"daisyd pipeline: {message}", file=sys.stderr, flush=True)
 
 
-def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, seed: int, key: str,
-           ran: list[str], log: Callable[[str], None], prior_runs: Sequence[str] = ()) -> dict[str, Any]:
+def _same_training(saved: Any, key: Mapping[str, Any]) -> bool:
+    """Whether a training stage saved with key ``saved`` was done for ``key``: the same configuration
+    (read back as a :class:`TrainingConfig`, so that a field added since with its default still
+    matches) after the same earlier stage."""
+    from daisyd.learning.train import TrainingConfig
+
+    if not isinstance(saved, Mapping) or saved.get("after") != key["after"]:
+        return False
+    try:
+        return bool(TrainingConfig.from_json(saved["config"]) == TrainingConfig.from_json(key["config"]))
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, seed: int, ran: list[str],
+           log: Callable[[str], None], prior_runs: Sequence[str] = (), after: Any = None) -> dict[str, Any]:
+    """Train ``primitive`` (or resume its run), unless ``state`` holds it done with the same
+    configuration after the same earlier stage (``after``). Returns the stage's result."""
     from daisyd.learning.evaluate import evaluate_primitive
     from daisyd.learning.trainer import train_primitive
 
     config = cfg.training_config(primitive, seed, prior_runs)
-    done = state.get(primitive, key)
+    key = {"config": config.to_json(), "after": after}
+    done = state.get(primitive, key, _same_training)
     if done is not None and done["version"] in list_versions(lib):
         return done
 
@@ -243,11 +262,9 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
     state = SeedState(lib, cfg.controller)
     ran: list[str] = []
 
-    fwd_key = _key("forward", cfg.training_config("forward", seed).to_json())
-    forward = _train(cfg, lib, state, "forward", seed, fwd_key, ran, log)
-    prior = forward_runs(lib)
-    turn_key = _key("turn", cfg.training_config("turn", seed, prior).to_json(), fwd_key)
-    turn = _train(cfg, lib, state, "turn", seed, turn_key, ran, log, prior)
+    forward = _train(cfg, lib, state, "forward", seed, ran, log)
+    turn = _train(cfg, lib, state, "turn", seed, ran, log, forward_runs(lib),
+                  after={"forward_version": forward["version"], "forward_samples": forward["samples"]})
 
     trained = PrimitiveLibrary.load(lib, version=turn["version"])
     fit_key = _key("fit", trained.to_json()["primitives"], cfg.coarse_cycles, seed, cfg.tracking_noise_m)
