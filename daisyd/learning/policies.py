@@ -151,11 +151,12 @@ def symmetrize_sinusoid(prim: SinusoidPrimitive, symmetry: str) -> SinusoidPrimi
 
 
 def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
-               symmetry: str = "none") -> StateIndependentActor:
-    """A fresh policy for ``controller`` ("sinusoid" or "nn"), held to ``symmetry`` (see :data:`SYMMETRIES`)."""
+               symmetry: str = "none", amplitude: float = 0.1) -> StateIndependentActor:
+    """A fresh policy for ``controller`` ("sinusoid" or "nn"), held to ``symmetry`` (see :data:`SYMMETRIES`);
+    a sinusoid's amplitudes start uniform in [0, ``amplitude``] rad."""
     mean: nn.Module
     if controller == "sinusoid":
-        mean = SinusoidMean.random(rng)
+        mean = SinusoidMean.random(rng, amplitude)
     elif controller == "nn":
         mean = PhaseMLPMean.random(rng)
     else:

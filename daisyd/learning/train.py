@@ -130,6 +130,8 @@ class TrainingConfig:
     updates_per_iteration: int = 1000
     #: Initial exploration spread, log of rad.
     init_log_std: float = math.log(0.1)
+    #: The sinusoid starts with amplitudes uniform in [0, this] rad (random phases, offsets near stand).
+    init_amplitude_rad: float = 0.1
     #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
     #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
     #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
@@ -365,7 +367,7 @@ class TrainingSession:
         self._stop = False
         torch.manual_seed(config.seed)
         self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std,
-                                config.gait_symmetry)
+                                config.gait_symmetry, config.init_amplitude_rad)
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
         self.iteration = 0
         self.wall_s = 0.0

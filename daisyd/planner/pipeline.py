@@ -111,8 +111,11 @@ class PipelineConfig:
 
     seeds: tuple[int, ...]
     controller: str = "sinusoid"
-    forward_iterations: int = 20
-    turn_iterations: int = 15
+    #: An iteration is 1,000 training samples and 300 validation samples (a warm-up and two cycles
+    #: of the mean): 15 forward iterations are 19,500 samples (the target's budget: 20,000), 11 turn
+    #: iterations 14,300 (15,000).
+    forward_iterations: int = 15
+    turn_iterations: int = 11
     coarse_cycles: int = 50
     tasks: tuple[str, ...] = tuple(TASKS)
     max_cycles: int = PAPER.max_cycles
