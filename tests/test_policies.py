@@ -64,7 +64,7 @@ def test_symmetries_do_in_the_simulator_what_they_are_for() -> None:
 def test_training_config_symmetry_defaults_and_bad_values() -> None:
     assert TrainingConfig(primitive="forward").gait_symmetry == "mirror"
     assert TrainingConfig(primitive="turn").gait_symmetry == "half_turn"
-    assert TrainingConfig(primitive="turn", controller="nn").gait_symmetry == "none"
+    assert TrainingConfig(primitive="turn", controller="nn").gait_symmetry == "half_turn"
     assert TrainingConfig(primitive="forward", symmetry="none").gait_symmetry == "none"
     stored = TrainingConfig(primitive="forward").to_json()
     del stored["symmetry"]  # a run stored before symmetries existed
@@ -110,7 +110,8 @@ def test_a_symmetric_network_plays_as_it_was_trained_and_is_symmetric(symmetry: 
 
 def test_symmetric_exploration_noise_follows_the_gait_symmetry() -> None:
     config = TrainingConfig(primitive="turn")
-    assert config.symmetric_noise and not TrainingConfig(primitive="forward").symmetric_noise
+    assert config.symmetric_noise and TrainingConfig(primitive="forward").symmetric_noise
+    assert not TrainingConfig(primitive="forward", symmetry="none").symmetric_noise
     std = np.linspace(0.05, 0.2, 18)
     noise = exploration_noise(np.random.default_rng(0), config, std)
     perm, sign = SYMMETRIES["half_turn"]

@@ -83,13 +83,13 @@ from daisyd.types import RobotState, body_frame_delta
 
 #: The primitives this module trains, and the library name each is saved under.
 PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
-#: The gait symmetry each primitive's sinusoid is held to unless a run says otherwise
-#: (:class:`daisyd.learning.policies.SymmetricMean`): forward is its own left/right mirror half a
-#: cycle on, a turn on the spot its own half turn.
+#: The gait symmetry each primitive is held to unless a run says otherwise, sinusoid and network
+#: alike (:class:`daisyd.learning.policies.SymmetricMean`): forward is its own left/right mirror half
+#: a cycle on, a turn on the spot its own half turn.
 PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
-#: Whether each primitive explores along its symmetry only (measured for the turn, where it gave
-#: the one run that reached 0.5 rad per cycle; forward's shipped runs explored in every direction).
-SYMMETRIC_NOISE = {"forward": False, "turn": True}
+#: Whether each primitive explores along its symmetry only: noise the symmetric mean cannot follow
+#: only blurs what the critics learn (forward's measurements with and without: benchmarks/learning).
+SYMMETRIC_NOISE = {"forward": True, "turn": True}
 
 
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
@@ -198,7 +198,7 @@ class TrainingConfig:
         if self.sac is None:
             object.__setattr__(self, "sac", default_sac_config(self.primitive))
         if self.symmetry is None:
-            own = PRIMITIVE_SYMMETRY[self.primitive] if self.controller == "sinusoid" else "none"
+            own = PRIMITIVE_SYMMETRY[self.primitive]
             object.__setattr__(self, "symmetry", own)
         elif self.symmetry != "none" and self.symmetry not in SYMMETRIES:
             raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
