@@ -4,7 +4,9 @@ it into a primitive library.
 The run lives in ``LIBRARY/runs/<primitive>_<controller>_seed<S>`` (or ``--run-dir``): started
 again with the same arguments after any interruption, even SIGKILL, it resumes where it was.
 Turn training also learns from every ``LIBRARY/runs/forward_*`` run's data, relabelled with the
-turn reward (``--prior`` chooses other runs, ``--no-prior`` none).
+turn reward (``--prior`` chooses other runs, ``--no-prior`` none). After each update the run plays the
+policy's mean for a warm-up and ``--validation-cycles`` cycles at the test period and saves the
+iteration that those cycles score best (never the test evaluation, which is reported only).
 
 ``--json`` prints ``{"samples", "wall_s", "forward_speed_m_s"}`` (forward) or
 ``{"samples", "wall_s", "turn_rate_rad_per_cycle"}`` (turn: the clockwise turn per cycle, negative
@@ -23,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from daisyd import defaults
-from daisyd.cliargs import positive_float, positive_int
+from daisyd.cliargs import non_negative_int, positive_float, positive_int
 
 
 def _override(text: str) -> tuple[str, Any]:
@@ -69,6 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
     p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
     p.add_argument("--eval-cycles", type=positive_int, default=10, help="test cycles after each iteration")
+    p.add_argument("--validation-cycles", type=non_negative_int, default=2,
+                   help="cycles of the policy's mean played after each update (after a warm-up cycle) to choose "
+                        "the iteration the run keeps; counted in the samples (default 2; 0: keep the last)")
     p.set_defaults(func=_main)
 
 
@@ -101,7 +106,8 @@ def _main(args: argparse.Namespace) -> int:
     config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                             seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
                             episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,
-                            symmetry=args.symmetry, sac=sac, rewards=rewards, prior_runs=tuple(prior))
+                            symmetry=args.symmetry, sac=sac, rewards=rewards, prior_runs=tuple(prior),
+                            validation_cycles=args.validation_cycles)
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(library, config)
     if (run_dir / "samples.sqlite").exists():
         # A resumed run keeps the prior data it started with.
