@@ -130,8 +130,10 @@ class TrainingConfig:
     updates_per_iteration: int = 1000
     #: Initial exploration spread, log of rad.
     init_log_std: float = math.log(0.1)
-    #: The sinusoid starts with amplitudes uniform in [0, this] rad (random phases, offsets near stand).
-    init_amplitude_rad: float = 0.1
+    #: The sinusoid starts with amplitudes uniform in [0, this] rad (random phases, offsets near
+    #: stand). Small, so that no seed starts from a gait that already walks some way: from 0.1 rad
+    #: some seeds first learned to walk backwards or sideways, which the reward then only refined.
+    init_amplitude_rad: float = 0.02
     #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
     #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
     #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
