@@ -92,6 +92,13 @@ PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 SYMMETRIC_NOISE = {"forward": True, "turn": True}
 
 
+#: The sinusoid's initial amplitudes (rad) per primitive. Forward starts small, so that no seed
+#: starts from a gait that already walks some way: from 0.1 rad some seeds first learned to walk
+#: backwards, which the reward then only refined. The turn starts large: from 0.02 rad its runs
+#: hardly turned in 14,000 samples (0.02-0.13 rad per cycle), from 0.3 seed 0 turned 0.41
+#: (benchmarks/learning/README.md).
+INIT_AMPLITUDE_RAD = {"forward": 0.02, "turn": 0.3}
+
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
 SESSION_TAGS = (TRAIN_TAG, VALIDATE_TAG)
@@ -131,9 +138,8 @@ class TrainingConfig:
     #: Initial exploration spread, log of rad.
     init_log_std: float = math.log(0.1)
     #: The sinusoid starts with amplitudes uniform in [0, this] rad (random phases, offsets near
-    #: stand). Small, so that no seed starts from a gait that already walks some way: from 0.1 rad
-    #: some seeds first learned to walk backwards or sideways, which the reward then only refined.
-    init_amplitude_rad: float = 0.02
+    #: stand); ``None`` takes the primitive's own (:data:`INIT_AMPLITUDE_RAD`).
+    init_amplitude_rad: float | None = None
     #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
     #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
     #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
@@ -199,6 +205,10 @@ class TrainingConfig:
                 raise ValueError(f"{name} must be > 0 s, got {v}")
         if self.sac is None:
             object.__setattr__(self, "sac", default_sac_config(self.primitive))
+        amplitude = INIT_AMPLITUDE_RAD[self.primitive] if self.init_amplitude_rad is None else self.init_amplitude_rad
+        if not (math.isfinite(amplitude) and amplitude >= 0):
+            raise ValueError(f"init_amplitude_rad must be >= 0 rad, got {amplitude}")
+        object.__setattr__(self, "init_amplitude_rad", float(amplitude))
         if self.symmetry is None:
             own = PRIMITIVE_SYMMETRY[self.primitive]
             object.__setattr__(self, "symmetry", own)
@@ -236,6 +246,7 @@ class TrainingConfig:
         d.setdefault("symmetric_noise", False)
         d.setdefault("validation_cycles", 0)  # nor validation cycles
         d.setdefault("n_step", 1)
+        d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         return cls(**d)
 
 
@@ -368,6 +379,7 @@ class TrainingSession:
         self._lock = threading.RLock()
         self._stop = False
         torch.manual_seed(config.seed)
+        assert config.init_amplitude_rad is not None  # set by __post_init__
         self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std,
                                 config.gait_symmetry, config.init_amplitude_rad)
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
