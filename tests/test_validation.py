@@ -230,3 +230,58 @@ def test_rollback_sends_the_policy_back_to_the_best_validated_iteration(tmp_path
         assert np.allclose(again.primitive.params, again.primitive_at(int(last)).params)
     assert np.allclose(again.primitive.params, primitive.params)
     again.close()
+
+
+def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_path: Path) -> None:
+    """K initial draws are each validated (counted in the samples, stored as validation cycles of
+    iteration 0); the run starts from the best, also when killed between two candidates."""
+    import sqlite3
+
+    from daisyd.learning.policies import actor_primitive, make_actor
+
+    config = replace(TINY, primitive="turn", iterations=1, init_candidates=3)
+    with pytest.raises(ValueError, match="validation"):
+        replace(config, validation_cycles=0)
+    session = TrainingSession(tmp_path / "run", config)
+    assert session.validating and not session.update_due
+    # Play the first candidate's warm-up and validation cycle, then "die".
+    from daisyd.control import ControlLoop
+    from daisyd.sim.backend import PyBulletBackend
+
+    backend = PyBulletBackend(rate_hz=240.0, physics_hz=240.0)
+    loop = ControlLoop(backend)
+    session.attach(loop)
+    backend.enable()
+    try:
+        for _ in range(2):
+            if session.episode_over:
+                backend.reset()
+                session.start_episode()
+            request = session.next_request()
+            assert request is not None and request.tag.startswith("validate:")
+            loop.play(request)
+    finally:
+        backend.close()
+    first = session.store.get_meta("init:0")
+    assert first is not None and session.store.get_meta("init:1") is None
+    session.close()
+    again = TrainingSession(tmp_path / "run")
+    run_lockstep(again)
+    init = again.store.get_meta("init")
+    assert init["scores"][0] == first["score"] and len(init["scores"]) == 3
+    best = int(np.argmax([s if s is not None else -np.inf for s in init["scores"]]))
+    assert init["chosen"] == best
+    # The first iteration's training cycles played the chosen draw.
+    c = config
+    draw = make_actor(c.controller, np.random.default_rng(c.seed if best == 0 else [c.seed, best]), c.init_log_std,
+                      c.gait_symmetry, c.init_amplitude_rad or 0.0)
+    con = sqlite3.connect(tmp_path / "run" / "samples.sqlite")
+    phase, want = con.execute("SELECT s.phase, s.target FROM samples s JOIN cycles c ON c.id = s.cycle "
+                              "WHERE c.purpose = 'train' ORDER BY s.cycle, s.k LIMIT 1").fetchone()
+    counts = dict(con.execute("SELECT purpose, COUNT(*) FROM cycles GROUP BY purpose").fetchall())
+    con.close()
+    q, _ = actor_primitive(draw).evaluate(np.array([phase]), STAND_POSE)
+    assert np.allclose(q[0], np.frombuffer(want), atol=1e-5)
+    # 3 candidates x (warm-up + 1), 2 training cycles, then the iteration's warm-up + 1.
+    assert counts == {"validate": 3 * 2 + 2, "train": 2} and again.samples == (3 * 2 + 2 + 2) * 20
+    again.close()

@@ -180,6 +180,10 @@ class TrainingConfig:
     #: None: never.
     rollback_fraction: float | None = None
     rollback_min: float = 0.02
+    #: Initial policies drawn before learning starts (the first is the seed's own): each one's mean
+    #: is played and scored as a validation (a warm-up and ``validation_cycles`` cycles, counted in
+    #: the samples), and SAC starts from the best. 1: start from the seed's own draw.
+    init_candidates: int = 1
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -193,6 +197,10 @@ class TrainingConfig:
             raise ValueError("updates_per_iteration must be >= 0")
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
+        if self.init_candidates < 1:
+            raise ValueError(f"init_candidates must be >= 1, got {self.init_candidates}")
+        if self.init_candidates > 1 and not self.validation_cycles:
+            raise ValueError("init_candidates > 1 needs validation cycles to score them")
         if self.n_step < 1:
             raise ValueError(f"n_step must be >= 1, got {self.n_step}")
         if self.validation_cycles < 0 or self.validation_warmup_cycles < 0:
@@ -247,6 +255,7 @@ class TrainingConfig:
         d.setdefault("validation_cycles", 0)  # nor validation cycles
         d.setdefault("n_step", 1)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
+        d.setdefault("init_candidates", 1)
         return cls(**d)
 
 
@@ -417,6 +426,10 @@ class TrainingSession:
                 self._validating = self.iteration  # killed while validating: validate again
             elif row is not None and row["validation"].get("rolled_back_to") and self._restored_after != self.iteration:
                 self._restore_actor(int(row["validation"]["rolled_back_to"]))  # killed before the checkpoint
+        # The initial candidate being scored (None: none, or chosen already).
+        self._candidate: int | None = None
+        if self.iteration == 0 and config.init_candidates > 1:
+            self._next_candidate()
 
     # -- state the driver reads ------------------------------------------------------------------------
     @property
@@ -573,6 +586,12 @@ class TrainingSession:
             score = validation_score(c.primitive, figures)
             entry = {**figures.to_json(), "score": round(score, 5) if math.isfinite(score) else None}
         entry["samples"] = self.samples
+        self._validation_records = []
+        self.episode_over = True
+        if self._candidate is not None:
+            self.store.set_meta(f"init:{self._candidate}", entry)
+            self._next_candidate()
+            return None
         assert self._validating is not None
         rows = {r["iteration"]: r for r in self.store.iterations()}
         row = rows.get(self._validating, {"iteration": self._validating})
@@ -586,10 +605,35 @@ class TrainingSession:
             self._restored_after = self._validating
             self._save_checkpoint()
         self._validating = None
-        self._validation_records = []
-        self.episode_over = True
         self.write_curve()
         return self._progress("validation", row.get("eval"))
+
+    def _candidate_actor(self, k: int) -> None:
+        """Make the policy initial candidate ``k`` (0: the seed's own draw), drawn afresh."""
+        c = self.config
+        assert c.init_amplitude_rad is not None
+        draw = make_actor(c.controller, np.random.default_rng(c.seed if k == 0 else [c.seed, k]), c.init_log_std,
+                          c.gait_symmetry, c.init_amplitude_rad)
+        self.actor.load_state_dict(draw.state_dict())
+        self.sac.snapshot_old_policy()
+        self._primitive = actor_primitive(self.actor)
+
+    def _next_candidate(self) -> None:
+        """Validate the next initial candidate not scored yet, or start from the best one."""
+        c = self.config
+        scores = [self.store.get_meta(f"init:{k}") for k in range(c.init_candidates)]
+        pending = [k for k, s in enumerate(scores) if s is None]
+        if pending:
+            self._candidate = pending[0]
+            self._validating = 0
+            self._candidate_actor(pending[0])
+            return
+        values = [s["score"] if s["score"] is not None else -math.inf for s in scores]
+        chosen = int(np.argmax(values))
+        self.store.set_meta("init", {"chosen": chosen, "scores": [s["score"] for s in scores]})
+        self._candidate = None
+        self._validating = None
+        self._candidate_actor(chosen)
 
     def _rollback_target(self, iteration: int, score: float | None) -> int | None:
         """The iteration to send the policy back to after ``iteration`` scored ``score``, or None."""
