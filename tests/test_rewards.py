@@ -109,6 +109,22 @@ def test_turn_rate_form_pays_the_clockwise_rate_linearly() -> None:
     assert RewardConfig.from_json(legacy).turn_form == "error"
 
 
+def test_turn_cycle_form_pays_every_sample_the_cycles_mean_rate() -> None:
+    """Each sample is paid the cycle's net clockwise rate, however the heading wiggles within it."""
+    w = PRESETS["sim-turn"]
+    t = np.linspace(0.0, 1.0, 101)
+    wiggle = straight((0, 0, 0), n=100)
+    pose = wiggle.pose.copy()
+    pose[:, 5] = -0.3 * t + 0.1 * np.sin(2 * np.pi * 3 * t)
+    wiggle = CycleStates(wiggle.t, wiggle.phase, pose, wiggle.valid, wiggle.qd, wiggle.cycle_start,
+                         wiggle.episode_start)
+    cycle = turn_reward(wiggle, w, 1.0, form="cycle")
+    rate = turn_reward(wiggle, w, 1.0, form="rate")
+    heading_part = cycle - turn_reward(straight((0, 0, 0), n=100), w, 1.0, form="cycle")
+    assert np.allclose(heading_part, 20 * 0.3, atol=1e-6)
+    assert math.isclose(cycle.mean(), rate.mean(), rel_tol=1e-6)
+
+
 def test_untracked_samples_have_no_reward() -> None:
     c = straight((0.3, 0, 0))
     valid = c.valid.copy()

@@ -58,7 +58,7 @@ def main() -> None:
                     help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
     ap.add_argument("--reward", action="append", default=[], metavar="NAME.wK=JSON",
                     help="reward weight override, as daisyd train --reward (repeatable)")
-    ap.add_argument("--turn-form", choices=["error", "rate"], default="rate",
+    ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="rate",
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")

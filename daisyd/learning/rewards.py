@@ -48,7 +48,7 @@ from daisyd.types import Pose, RobotState, wrap_angle
 
 #: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
 REWARD_NAMES = ("forward", "turn_right")
-TURN_FORMS = ("error", "rate")
+TURN_FORMS = ("error", "rate", "cycle")
 
 
 @dataclass(frozen=True)
@@ -212,6 +212,12 @@ def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, for
     theta = _theta(c, dt, -turn_per_cycle_rad / period)
     if form == "rate":
         theta[:, 2] = wrap_angle(np.diff(c.pose[:, 5])) / dt  # charged +w per rad/s: clockwise pays
+    elif form == "cycle":
+        # Every sample is paid the cycle's mean rate: what a sample's action does to the heading
+        # shows over the cycle (a target held higher now moves the joint now and back later).
+        turned = wrap_angle(np.diff(c.pose[:, 5]))
+        ok = np.isfinite(turned) & np.isfinite(dt)
+        theta[:, 2] = turned[ok].sum() / dt[ok].sum() if ok.any() else np.nan
     r = -np.abs(v) @ np.abs(np.asarray(w.w1)) - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1)
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
