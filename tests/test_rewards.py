@@ -51,6 +51,26 @@ def test_forward_reward_rewards_forward_and_penalises_sideways() -> None:
     assert np.allclose(forward_reward(straight((0.0, 0.0, 0.0), tilt=0.1, qd=1.0), w), -0.1 * 0.1 - 0.01 * 18)
 
 
+def test_forward_cycle_form_pays_every_sample_the_cycles_net_motion() -> None:
+    """A body that sways sideways and back while it walks 0.3 m forward: the sample form charges the
+    sway at every sample, the cycle form pays each sample the net 0.3 m/s and charges no sway."""
+    w = PRESETS["daisyd-forward"]
+    c = straight((0.3, 0.0, 0.0), n=100)
+    pose = c.pose.copy()
+    pose[:, 1] = 0.05 * np.sin(2 * np.pi * c.phase)
+    pose[:, 5] = 0.05 * np.sin(2 * np.pi * c.phase)
+    sway = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    cycle = forward_reward(sway, w, "cycle")
+    assert np.allclose(cycle, 5.0 * 0.3, atol=1e-6)
+    assert forward_reward(sway, w, "sample").mean() < cycle.mean() - 0.5
+    # A net sideways step is still charged, in the frame of the cycle's start.
+    side = forward_reward(straight((0.3, 0.1, 0.0), n=100), w, "cycle")
+    assert np.allclose(side, 5.0 * 0.3 - 3.0 * 0.1, atol=1e-6)
+    assert RewardConfig.from_json(RewardConfig(forward_form="cycle").to_json()).forward_form == "cycle"
+    with pytest.raises(ValueError, match="forward reward form"):
+        RewardConfig(forward_form="stride")
+
+
 def test_forward_is_measured_in_the_heading_of_each_sample() -> None:
     # Facing +y (yaw 90 deg) and moving along world +y is forward.
     c = straight((0.0, 0.3, 0.0), yaw0=math.pi / 2)

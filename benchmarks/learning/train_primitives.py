@@ -60,6 +60,8 @@ def main() -> None:
                     help="reward weight override, as daisyd train --reward (repeatable)")
     ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="rate",
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
+    ap.add_argument("--forward-form", choices=["sample", "cycle"], default="sample",
+                    help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
     ap.add_argument("--tag", default="", help="suffix of the result files")
@@ -82,7 +84,8 @@ def main() -> None:
         run_sac = replace(sac, **{k[4:]: v for k, v in fields.items() if k.startswith("sac.")})
         config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                                 seed=seed, sac=run_sac, prior_runs=prior,
-                                rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form),
+                                rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form,
+                                                                  forward_form=args.forward_form),
                                 **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         # The test evaluation after each iteration is for the curve only: the run keeps the
         # iteration its own validation cycles chose (TrainingSession.selected_iteration).

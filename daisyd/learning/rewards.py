@@ -49,6 +49,7 @@ from daisyd.types import Pose, RobotState, wrap_angle
 #: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
 REWARD_NAMES = ("forward", "turn_right")
 TURN_FORMS = ("error", "rate", "cycle")
+FORWARD_FORMS = ("sample", "cycle")
 
 
 @dataclass(frozen=True)
@@ -108,17 +109,23 @@ class RewardConfig:
     #: magnitude then hardly changes with the mean, and the turn learned with it turned less
     #: (benchmarks/learning/README.md).
     turn_form: str = "rate"
+    #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
+    #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
+    #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
+    forward_form: str = "sample"
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
         if self.turn_form not in TURN_FORMS:
             raise ValueError(f"unknown turn reward form {self.turn_form!r}; choose from {list(TURN_FORMS)}")
+        if self.forward_form not in FORWARD_FORMS:
+            raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
 
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "rate") -> RewardConfig:
+                     turn_form: str = "rate", forward_form: str = "sample") -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -133,13 +140,14 @@ class RewardConfig:
             if len(v) != 3:
                 raise ValueError(f"reward override {key!r} needs 3 values")
             weights[name] = replace(weights[name], **{term: (v[0], v[1], v[2])})  # type: ignore[arg-type]
-        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form)
+        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form, forward_form)
 
     def to_json(self) -> dict[str, Any]:
         return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
                 "turn_right": {"w1": list(self.turn_right.w1), "w2": list(self.turn_right.w2),
                                "w3": self.turn_right.w3},
-                "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form}
+                "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form,
+                "forward_form": self.forward_form}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
@@ -148,7 +156,8 @@ class RewardConfig:
             return RewardWeights((w1[0], w1[1], w1[2]), (w2[0], w2[1], w2[2]), float(d["w3"]))
 
         return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
-                   str(data.get("turn_form", "error")))  # stored before the rate form existed
+                   str(data.get("turn_form", "error")),  # stored before the rate form existed
+                   str(data.get("forward_form", "sample")))
 
 
 @dataclass(frozen=True)
@@ -196,10 +205,29 @@ def _theta(c: CycleStates, dt: np.ndarray, omega_des: np.ndarray | float) -> np.
     return np.abs(np.stack([end[:, 3], end[:, 4], rate_error], axis=-1))
 
 
-def forward_reward(c: CycleStates, w: RewardWeights) -> np.ndarray:
+def _cycle_means(c: CycleStates, dt: np.ndarray) -> tuple[np.ndarray, float]:
+    """The cycle's net velocity (3,) m/s in the frame of its first sample's heading, and its net
+    heading rate (rad/s), over the samples tracked."""
+    ok = np.isfinite(dt) & c.valid[:-1] & c.valid[1:]
+    if not ok.any():
+        return np.full(3, np.nan), math.nan
+    seconds = float(dt[ok].sum())
+    d = c.pose[-1, :3] - c.pose[0, :3]
+    yaw = c.pose[0, 5]
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    v = np.array([cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2]]) / seconds
+    turned = wrap_angle(np.diff(c.pose[:, 5]))
+    return v, float(turned[ok].sum()) / seconds
+
+
+def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample") -> np.ndarray:
     """The move-forward reward of each of the cycle's N samples, (N,)."""
     v, dt = _velocities(c)
     theta = _theta(c, dt, 0.0)
+    if form == "cycle":
+        net, rate = _cycle_means(c, dt)
+        v = np.broadcast_to(net, v.shape)
+        theta[:, 2] = abs(rate)
     r = (w.w1[0] * v[:, 0] - abs(w.w1[1]) * np.abs(v[:, 1]) - abs(w.w1[2]) * np.abs(v[:, 2])
          - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
@@ -224,5 +252,5 @@ def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, for
 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
-    return {"forward": forward_reward(c, config.forward),
+    return {"forward": forward_reward(c, config.forward, config.forward_form),
             "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
