@@ -10,7 +10,8 @@ kept for reporting.
 
 The score ranks iterations by the primitive's targets: forward, the net forward speed less the net
 sideways speed and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
-what the body moves per cycle and the tilt past the limit. A fall scores minus infinity.
+what the body moves per cycle (steeply past a limit) and the tilt past the limit. A fall scores minus
+infinity.
 """
 
 from __future__ import annotations
@@ -28,8 +29,12 @@ from daisyd.learning.storage import has_fallen
 TILT_LIMIT_RAD = 0.15
 #: Score paid per rad of tilt past the limit (steep: the limit is a constraint, not a preference).
 TILT_COST_PER_RAD = 10.0
-#: Turn: score paid per metre the body moves per cycle (0.05 m per cycle costs 0.25 rad per cycle).
+#: Turn: score paid per metre the body moves per cycle (0.05 m per cycle costs 0.25 rad per cycle),
+#: and steeply past :data:`TURN_DISPLACEMENT_LIMIT_M` (a turn on the spot is a constraint; the limit
+#: sits under the target's 0.05 m because two validation cycles see less than ten test cycles).
 TURN_DISPLACEMENT_COST_PER_M = 5.0
+TURN_DISPLACEMENT_LIMIT_M = 0.04
+TURN_DISPLACEMENT_EXCESS_COST_PER_M = 20.0
 
 
 def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
@@ -60,8 +65,9 @@ def validation_score(primitive: str, e: EvalResult) -> float:
         lateral = e.lateral_drift_ratio * abs(e.speed_m_s) if math.isfinite(e.lateral_drift_ratio) else 0.0
         return float(e.speed_m_s - lateral - tilt_cost)
     if primitive == "turn":
+        excess = max(0.0, e.displacement_m_per_cycle - TURN_DISPLACEMENT_LIMIT_M)
         return float(-e.heading_change_rad_per_cycle - TURN_DISPLACEMENT_COST_PER_M * e.displacement_m_per_cycle
-                     - tilt_cost)
+                     - TURN_DISPLACEMENT_EXCESS_COST_PER_M * excess - tilt_cost)
     raise ValueError(f"unknown primitive {primitive!r}")
 
 
