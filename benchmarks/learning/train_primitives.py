@@ -58,7 +58,7 @@ def main() -> None:
                     help="turn: reuse the forward runs of <this>/seed<S>/runs (default: --work)")
     ap.add_argument("--reward", action="append", default=[], metavar="NAME.wK=JSON",
                     help="reward weight override, as daisyd train --reward (repeatable)")
-    ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="rate",
+    ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="cycle",
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
     ap.add_argument("--forward-form", choices=["sample", "cycle"], default="sample",
                     help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")

@@ -65,9 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reward", type=_override, action="append", default=[], metavar="NAME.wK=JSON",
                    help="override a reward weight in daisyd's frame, e.g. forward.w3=0.02 (repeatable)")
     p.add_argument("--turn-per-cycle", type=float, default=1.0, help="desired clockwise turn per cycle, rad")
-    p.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="rate",
-                   help="turn reward's heading term: the clockwise rate, paid linearly (default), "
-                        "or the error from the desired rate (the paper's)")
+    p.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="cycle",
+                   help="turn reward's heading term: the cycle's mean clockwise rate paid to each of its samples "
+                        "(default), each sample's own rate, or the error from the desired rate (the paper's)")
     p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
     p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
     p.add_argument("--eval-cycles", type=positive_int, default=10, help="test cycles after each iteration")

@@ -5,7 +5,15 @@ Per learning sample k (from sample k to the next sample, or to the cycle's end f
 * forward: ``r = w1 . v - w2 . |theta| - w3 |qdot|``
 * turn:    ``r = -w1 . |v| - w2 . |theta - theta_des| - w3 |qdot|`` (the paper's, ``turn_form="error"``),
   or with the heading term as the clockwise rate paid linearly, ``+w2[2] (-dyaw/dt)``
-  (``turn_form="rate"``, daisyd's default)
+  (``turn_form="rate"``), or as the cycle's mean clockwise rate paid to every sample of the cycle
+  (``turn_form="cycle"``, daisyd's default)
+
+Why the cycle form: SAC's state is the phase alone, so the next state does not depend on the action,
+and the critics learn only what an action does to its own sample's reward. A joint target held
+higher at one phase turns the body at that sample, and the joint comes back later in the cycle:
+per-sample rates credit the first and never see the second. Paid per sample, turn runs that started
+from a turning gait unlearned it (seed 1: 0.21 to 0.01 rad per cycle in three iterations); paid
+the cycle's mean, the same starts climbed to 0.69 and 0.87 (benchmarks/learning/README.md).
 
 Definitions and units (the paper leaves them open; these are daisyd's choices):
 
@@ -104,11 +112,12 @@ class RewardConfig:
     #: Desired clockwise turn over one cycle (rad); the desired heading falls linearly with phase.
     turn_per_cycle_rad: float = 1.0
     #: The turn's heading term: "error" charges ``w2[2] |dyaw/dt - omega_des|`` (the paper's form);
-    #: "rate" (the default) pays ``w2[2]`` per rad/s turned clockwise, linear in the rate as forward's
-    #: speed term. A gait's heading rate wiggles within a cycle by more than its mean; the error's
-    #: magnitude then hardly changes with the mean, and the turn learned with it turned less
-    #: (benchmarks/learning/README.md).
-    turn_form: str = "rate"
+    #: "rate" pays ``w2[2]`` per rad/s turned clockwise at each sample, linear in the rate as
+    #: forward's speed term; "cycle" (the default) pays every sample the cycle's mean clockwise rate
+    #: (see the module docstring). A gait's heading rate wiggles within a cycle by more than its
+    #: mean; the error's magnitude then hardly changes with the mean, and the turn learned with it
+    #: turned less (benchmarks/learning/README.md).
+    turn_form: str = "cycle"
     #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
@@ -125,7 +134,7 @@ class RewardConfig:
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "rate", forward_form: str = "sample") -> RewardConfig:
+                     turn_form: str = "cycle", forward_form: str = "sample") -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
