@@ -75,8 +75,8 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="directory for the seeds' libraries and runs, results.json, results.md")
     p.add_argument("--forward-iterations", type=positive_int, default=15,
                    help="forward iterations of 1,000 training and 300 validation samples (default 15: 19,500 samples)")
-    p.add_argument("--turn-iterations", type=positive_int, default=11,
-                   help="turn iterations (default 11: 14,300 samples)")
+    p.add_argument("--turn-iterations", type=positive_int, default=10,
+                   help="turn iterations (default 10: 14,500 samples with its 5 validated initial draws)")
     p.add_argument("--cycles-per-iteration", type=positive_int, default=None,
                    help="training cycles of 100 samples per iteration (default: the training default, 10)")
     p.add_argument("--eval-cycles", type=positive_int, default=10,

@@ -98,6 +98,11 @@ SYMMETRIC_NOISE = {"forward": True, "turn": True}
 #: hardly turned in 14,000 samples (0.02-0.13 rad per cycle), from 0.3 seed 0 turned 0.41
 #: (benchmarks/learning/README.md).
 INIT_AMPLITUDE_RAD = {"forward": 0.02, "turn": 0.3}
+#: Initial policies drawn and validated per primitive: random turn sinusoids of 0.3 rad turn
+#: anything from the wrong way to a quarter of a radian per cycle, and the best of five starts
+#: nearer the goal (1,500 samples); forward's small draws hardly move at all, so there is nothing
+#: to choose between.
+INIT_CANDIDATES = {"forward": 1, "turn": 5}
 
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
@@ -182,8 +187,9 @@ class TrainingConfig:
     rollback_min: float = 0.02
     #: Initial policies drawn before learning starts (the first is the seed's own): each one's mean
     #: is played and scored as a validation (a warm-up and ``validation_cycles`` cycles, counted in
-    #: the samples), and SAC starts from the best. 1: start from the seed's own draw.
-    init_candidates: int = 1
+    #: the samples), and SAC starts from the best. 1: start from the seed's own draw. ``None`` takes
+    #: the primitive's own (:data:`INIT_CANDIDATES`).
+    init_candidates: int | None = None
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -197,9 +203,11 @@ class TrainingConfig:
             raise ValueError("updates_per_iteration must be >= 0")
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
-        if self.init_candidates < 1:
+        if self.init_candidates is None:
+            object.__setattr__(self, "init_candidates", INIT_CANDIDATES[self.primitive] if self.validation_cycles else 1)
+        if self.candidates < 1:
             raise ValueError(f"init_candidates must be >= 1, got {self.init_candidates}")
-        if self.init_candidates > 1 and not self.validation_cycles:
+        if self.candidates > 1 and not self.validation_cycles:
             raise ValueError("init_candidates > 1 needs validation cycles to score them")
         if self.n_step < 1:
             raise ValueError(f"n_step must be >= 1, got {self.n_step}")
@@ -218,14 +226,19 @@ class TrainingConfig:
             raise ValueError(f"init_amplitude_rad must be >= 0 rad, got {amplitude}")
         object.__setattr__(self, "init_amplitude_rad", float(amplitude))
         if self.symmetry is None:
-            own = PRIMITIVE_SYMMETRY[self.primitive]
-            object.__setattr__(self, "symmetry", own)
+            object.__setattr__(self, "symmetry", PRIMITIVE_SYMMETRY[self.primitive])
         elif self.symmetry != "none" and self.symmetry not in SYMMETRIES:
             raise ValueError(f"unknown symmetry {self.symmetry!r}; choose from {['none', *SYMMETRIES]}")
         if self.symmetric_noise is None:
             object.__setattr__(self, "symmetric_noise", SYMMETRIC_NOISE[self.primitive] and self.symmetry != "none")
         if self.symmetric_noise and self.samples_per_cycle % 2:
             raise ValueError("symmetric exploration noise needs an even number of samples per cycle")
+
+    @property
+    def candidates(self) -> int:
+        """Initial policies drawn (:attr:`init_candidates` as resolved)."""
+        assert self.init_candidates is not None  # set by __post_init__
+        return self.init_candidates
 
     @property
     def gait_symmetry(self) -> str:
@@ -428,7 +441,7 @@ class TrainingSession:
                 self._restore_actor(int(row["validation"]["rolled_back_to"]))  # killed before the checkpoint
         # The initial candidate being scored (None: none, or chosen already).
         self._candidate: int | None = None
-        if self.iteration == 0 and config.init_candidates > 1:
+        if self.iteration == 0 and config.candidates > 1:
             self._next_candidate()
 
     # -- state the driver reads ------------------------------------------------------------------------
@@ -621,7 +634,7 @@ class TrainingSession:
     def _next_candidate(self) -> None:
         """Validate the next initial candidate not scored yet, or start from the best one."""
         c = self.config
-        scores = [self.store.get_meta(f"init:{k}") for k in range(c.init_candidates)]
+        scores = [self.store.get_meta(f"init:{k}") for k in range(c.candidates)]
         pending = [k for k, s in enumerate(scores) if s is None]
         if pending:
             self._candidate = pending[0]

@@ -112,10 +112,10 @@ class PipelineConfig:
     seeds: tuple[int, ...]
     controller: str = "sinusoid"
     #: An iteration is 1,000 training samples and 300 validation samples (a warm-up and two cycles
-    #: of the mean): 15 forward iterations are 19,500 samples (the target's budget: 20,000), 11 turn
-    #: iterations 14,300 (15,000).
+    #: of the mean): 15 forward iterations are 19,500 samples (the target's budget: 20,000); the turn
+    #: also validates 5 initial draws (1,500 samples), so 10 turn iterations are 14,500 (15,000).
     forward_iterations: int = 15
-    turn_iterations: int = 11
+    turn_iterations: int = 10
     coarse_cycles: int = 50
     tasks: tuple[str, ...] = tuple(TASKS)
     max_cycles: int = PAPER.max_cycles
