@@ -167,3 +167,22 @@ def test_decisions_are_fast() -> None:
         for _ in range(10):
             planner.plan(np.zeros(3), np.array([4.0, 3.0]))
         assert (time.perf_counter() - t0) / 10 < bound_s
+
+
+def test_switch_cost_commits_to_the_turn_just_played_for_a_goal_behind() -> None:
+    """A goal straight behind: turning either way costs the same, so a planner without commitment
+    picks by noise; with a switch cost it keeps turning the way it just turned, and it still walks
+    as soon as walking is clearly better."""
+    models = toy_models()
+    behind = np.array([-3.0, 0.0])
+    for prev in ("turn_right", "turn_left"):
+        plan = CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), behind, prev)
+        assert plan.first == prev
+    # A tie the other way is broken by the switch cost; a clear gain is not.
+    assert CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), np.array([3.0, 0.0]),
+                                                                    "turn_left").first == "forward"
+    # After stand still there is nothing to commit to: the cost is the paper's.
+    free = CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), behind, "stand")
+    assert free.cost == CoarsePlanner(models, horizon=3).plan(np.zeros(3), behind, "stand").cost
+    with pytest.raises(ValueError, match="switch"):
+        CoarsePlanner(models, switch_cost_m=-1.0)

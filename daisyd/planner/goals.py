@@ -36,7 +36,7 @@ from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.planner.coarse import CoarseModels, planning_period_of
-from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT, CoarsePlanner, Plan
+from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT, DEFAULT_SWITCH_COST_M, CoarsePlanner, Plan
 from daisyd.primitives import StandStill
 from daisyd.types import RobotState
 
@@ -132,7 +132,8 @@ class GoalRunner:
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
                  waypoints: Sequence[tuple[float, float]], *, horizon: int = defaults.PLANNER_HORIZON,
                  tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
-                 progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False, max_cycles: int = 200, period_s: float | None = None, stuck_cycles: int = 10,
+                 progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False, max_cycles: int = 200,
+                 period_s: float | None = None, stuck_cycles: int = 10, switch_cost_m: float = DEFAULT_SWITCH_COST_M,
                  diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                  read_state: Callable[[], RobotState] | None = None):
         if not waypoints:
@@ -153,7 +154,7 @@ class GoalRunner:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
         self.library = library
         self.models = models
-        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context)
+        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context, switch_cost_m)
         self._deep: CoarsePlanner | None = None
         self.stuck_cycles = stuck_cycles
         self._stuck = 0
@@ -231,7 +232,8 @@ class GoalRunner:
             if plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M:
                 if self._deep is None:
                     self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight,
-                                               self.planner.progress_weight, self.planner.context)
+                                               self.planner.progress_weight, self.planner.context,
+                                               self.planner.switch_cost_m)
                 plan = self._deep.plan(start, goal, prev)
             stuck = plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M
             self._stuck = self._stuck + 1 if stuck else 0

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from daisyd import defaults
+from daisyd.library import STAND as STAND_NAME
 from daisyd.planner.coarse import CoarseModels, compose
 from daisyd.types import wrap_angle
 
@@ -133,6 +134,8 @@ class Plan:
 
 #: Default weight of the running term of the cost (see :class:`CoarsePlanner`).
 DEFAULT_PROGRESS_WEIGHT = 0.1
+#: Default cost (m) of a plan whose first primitive is not the one just played (see :class:`CoarsePlanner`).
+DEFAULT_SWITCH_COST_M = 0.1
 
 
 class CoarsePlanner:
@@ -146,6 +149,12 @@ class CoarsePlanner:
     receding-horizon planner that puts progress off to the end of its horizon puts it off for ever.
     ``progress_weight=0`` is the paper's cost exactly.
 
+    ``switch_cost_m``: added to every sequence whose first primitive is not the one just played
+    (``plan``'s ``prev``; not after stand still). For a goal straight behind, turning left and
+    turning right cost about the same, and with tracker noise the best of the two flips from one
+    decision to the next: each cycle's turn undoes the last one's and the robot stays where it is.
+    The switch cost commits to a turn (or to walking) until another plan is clearly better.
+
     ``context``: predict each primitive's cycle from the models' tables of deltas after each previous
     primitive (``CoarseModels.after_mean``), starting from the primitive just played (``plan``'s
     ``prev``), for primitives whose cycles depend on what came before; off, the paper's one delta per
@@ -154,14 +163,16 @@ class CoarsePlanner:
 
     def __init__(self, models: CoarseModels, horizon: int = defaults.PLANNER_HORIZON,
                  orientation_weight: float = 0.0, progress_weight: float = DEFAULT_PROGRESS_WEIGHT,
-                 context: bool = False):
-        for label, w in (("orientation", orientation_weight), ("progress", progress_weight)):
+                 context: bool = False, switch_cost_m: float = 0.0):
+        for label, w in (("orientation", orientation_weight), ("progress", progress_weight),
+                         ("switch", switch_cost_m)):
             if not math.isfinite(w) or w < 0:
                 raise ValueError(f"{label} weight must be finite and >= 0, got {w}")
         self.models = models
         self.horizon = horizon
         self.orientation_weight = orientation_weight
         self.progress_weight = progress_weight
+        self.switch_cost_m = switch_cost_m
         if context and models.after_mean is None:
             raise ValueError("context planning needs coarse models fitted with their after-primitive tables")
         self.context = context
@@ -178,6 +189,8 @@ class CoarsePlanner:
             cost = goal_cost(end, goal, self.orientation_weight)
             if self.progress_weight:
                 cost = cost + self.progress_weight * summed / self.horizon
+            if self.switch_cost_m and prev is not None and self.models.names[prev] != STAND_NAME:
+                cost = cost + self.switch_cost_m * (sequences[:, 0] != prev)
             return cost
         return score
 

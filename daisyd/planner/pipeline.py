@@ -48,6 +48,7 @@ import numpy as np
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim, save_models
 from daisyd.planner.experiment import TASKS, ExperimentConfig, success_of
+from daisyd.planner.mpc import DEFAULT_SWITCH_COST_M
 from daisyd.planner.runner import CONTROLLERS, run_goal_episode
 
 #: How the goal tasks are planned and scored: as ``daisyd experiment paper`` does by default.
@@ -289,7 +290,8 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
     for task in cfg.tasks:
         goal_key = _key("goal", fit_key, fit["version"], library.sections[SECTION], TASKS[task],
                         cfg.tracking_noise_m, cfg.max_cycles, seed, PAPER.success_m, PAPER.tolerance_m,
-                        PAPER.horizon, PAPER.orientation_weight, PAPER.progress_weight, PAPER.coarse_context)
+                        PAPER.horizon, PAPER.orientation_weight, PAPER.progress_weight, PAPER.coarse_context,
+                        DEFAULT_SWITCH_COST_M)
         goal = state.get(f"goal:{task}", goal_key)
         if goal is None:
             log(f"seed {seed}: goal task {task}")
