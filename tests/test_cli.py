@@ -14,7 +14,8 @@ def test_bench_sim_prints_only_json():
     assert out.returncode == 0, out.stderr
     figures = json.loads(out.stdout)  # the whole of stdout is one JSON object
     assert set(figures) == {"steps_per_s", "realtime_factor", "cpu_steps_per_s"}
-    assert figures["steps_per_s"] > 0 and figures["realtime_factor"] == round(figures["steps_per_s"] / 240, 2)
+    # Both figures are rounded from the same unrounded rate: they agree to the rounding.
+    assert figures["steps_per_s"] > 0 and abs(figures["realtime_factor"] - figures["steps_per_s"] / 240) <= 0.011
 
 
 def test_walk_reports_how_far_the_robot_went():
