@@ -178,9 +178,11 @@ def test_switch_cost_commits_to_the_turn_just_played_for_a_goal_behind() -> None
     for prev in ("turn_right", "turn_left"):
         plan = CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), behind, prev)
         assert plan.first == prev
-    # A tie the other way is broken by the switch cost; a clear gain is not.
+    # Walking after a turn is free; only reversing the turn pays.
     assert CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), np.array([3.0, 0.0]),
                                                                     "turn_left").first == "forward"
+    ahead = CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), np.array([3.0, 0.0]), "turn_left")
+    assert ahead.cost == CoarsePlanner(models, horizon=3).plan(np.zeros(3), np.array([3.0, 0.0]), "turn_left").cost
     # After stand still there is nothing to commit to: the cost is the paper's.
     free = CoarsePlanner(models, horizon=3, switch_cost_m=0.1).plan(np.zeros(3), behind, "stand")
     assert free.cost == CoarsePlanner(models, horizon=3).plan(np.zeros(3), behind, "stand").cost

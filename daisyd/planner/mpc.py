@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from daisyd import defaults
-from daisyd.library import STAND as STAND_NAME
 from daisyd.planner.coarse import CoarseModels, compose
 from daisyd.types import wrap_angle
 
@@ -134,8 +133,11 @@ class Plan:
 
 #: Default weight of the running term of the cost (see :class:`CoarsePlanner`).
 DEFAULT_PROGRESS_WEIGHT = 0.1
-#: Default cost (m) of a plan whose first primitive is not the one just played (see :class:`CoarsePlanner`).
+#: Default cost (m) of a plan whose first primitive turns the other way from the one just played
+#: (see :class:`CoarsePlanner`).
 DEFAULT_SWITCH_COST_M = 0.1
+#: A primitive whose coarse model turns more than this (rad per cycle) counts as a turn for the switch cost.
+TURN_RAD = 0.1
 
 
 class CoarsePlanner:
@@ -149,11 +151,13 @@ class CoarsePlanner:
     receding-horizon planner that puts progress off to the end of its horizon puts it off for ever.
     ``progress_weight=0`` is the paper's cost exactly.
 
-    ``switch_cost_m``: added to every sequence whose first primitive is not the one just played
-    (``plan``'s ``prev``; not after stand still). For a goal straight behind, turning left and
-    turning right cost about the same, and with tracker noise the best of the two flips from one
-    decision to the next: each cycle's turn undoes the last one's and the robot stays where it is.
-    The switch cost commits to a turn (or to walking) until another plan is clearly better.
+    ``switch_cost_m``: added to every sequence whose first primitive turns the other way from the one
+    just played (``plan``'s ``prev``; primitives whose models turn more than :data:`TURN_RAD` per
+    cycle). For a goal straight behind, turning left and turning right cost about the same, and with
+    tracker noise the best of the two flips from one decision to the next: each cycle's turn undoes
+    the last one's and the robot stays where it is. The cost commits to a turning direction until the
+    other is clearly better; going from a turn to walking is free. (Charging every change of primitive
+    instead kept a library whose turns also move the body 0.1 m per cycle circling.)
 
     ``context``: predict each primitive's cycle from the models' tables of deltas after each previous
     primitive (``CoarseModels.after_mean``), starting from the primitive just played (``plan``'s
@@ -173,6 +177,8 @@ class CoarsePlanner:
         self.orientation_weight = orientation_weight
         self.progress_weight = progress_weight
         self.switch_cost_m = switch_cost_m
+        yaw = models.mean[:, 2]
+        self._turn_sign = np.where(np.abs(yaw) > TURN_RAD, np.sign(yaw), 0.0)
         if context and models.after_mean is None:
             raise ValueError("context planning needs coarse models fitted with their after-primitive tables")
         self.context = context
@@ -189,8 +195,8 @@ class CoarsePlanner:
             cost = goal_cost(end, goal, self.orientation_weight)
             if self.progress_weight:
                 cost = cost + self.progress_weight * summed / self.horizon
-            if self.switch_cost_m and prev is not None and self.models.names[prev] != STAND_NAME:
-                cost = cost + self.switch_cost_m * (sequences[:, 0] != prev)
+            if self.switch_cost_m and prev is not None and self._turn_sign[prev]:
+                cost = cost + self.switch_cost_m * (self._turn_sign[sequences[:, 0]] == -self._turn_sign[prev])
             return cost
         return score
 

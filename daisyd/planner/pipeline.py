@@ -291,7 +291,7 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
         goal_key = _key("goal", fit_key, fit["version"], library.sections[SECTION], TASKS[task],
                         cfg.tracking_noise_m, cfg.max_cycles, seed, PAPER.success_m, PAPER.tolerance_m,
                         PAPER.horizon, PAPER.orientation_weight, PAPER.progress_weight, PAPER.coarse_context,
-                        DEFAULT_SWITCH_COST_M)
+                        DEFAULT_SWITCH_COST_M, "switch cost: reversing a turn")
         goal = state.get(f"goal:{task}", goal_key)
         if goal is None:
             log(f"seed {seed}: goal task {task}")
