@@ -31,6 +31,15 @@ def straight(v: tuple[float, float, float], n: int = 10, period: float = 1.0, ya
     return CycleStates(t, t / period, pose, np.ones(n + 1, bool), np.full((n + 1, 18), qd), start, start)
 
 
+def wiggling_turn() -> CycleStates:
+    """A body on the spot turning clockwise at 0.3 rad/s on average, its heading wiggling 0.1 rad
+    three times a cycle (100 samples, 1 s)."""
+    c = straight((0, 0, 0), n=100)
+    pose = c.pose.copy()
+    pose[:, 5] = -0.3 * c.t + 0.1 * np.sin(2 * np.pi * 3 * c.t)
+    return CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+
+
 def test_presets_map_the_papers_axes_onto_daisyd() -> None:
     # Paper w1 = [-1, 5, -0.1] is (lateral, forward, vertical): forward is 5.
     assert PRESETS["sim-forward"].w1 == (5.0, -1.0, -0.1)
@@ -111,12 +120,7 @@ def test_turn_rate_form_pays_the_clockwise_rate_linearly() -> None:
     assert np.allclose(turn_reward(straight((0, 0, 0), yaw_rate=-0.5, period=2.0), w, 1.0, form="rate"), 10.0)
     assert np.allclose(turn_reward(straight((0, 0, 0), yaw_rate=-2.0), w, 1.0, form="rate"), 40.0)
     # ... so a wiggle about a mean rate is paid its mean (the error form charges the wiggle).
-    t = np.linspace(0.0, 1.0, 101)
-    wiggle = straight((0, 0, 0), n=100)
-    pose = wiggle.pose.copy()
-    pose[:, 5] = -0.3 * t + 0.1 * np.sin(2 * np.pi * 3 * t)
-    wiggle = CycleStates(wiggle.t, wiggle.phase, pose, wiggle.valid, wiggle.qd, wiggle.cycle_start,
-                         wiggle.episode_start)
+    wiggle = wiggling_turn()
     assert math.isclose(turn_reward(wiggle, w, 1.0, form="rate").mean(), 20 * 0.3, rel_tol=1e-6)
     steady = turn_reward(straight((0, 0, 0), n=100, yaw_rate=-0.3), w, 1.0, "error")
     assert turn_reward(wiggle, w, 1.0, "error").mean() < steady.mean() - 5.0
@@ -132,12 +136,7 @@ def test_turn_rate_form_pays_the_clockwise_rate_linearly() -> None:
 def test_turn_cycle_form_pays_every_sample_the_cycles_mean_rate() -> None:
     """Each sample is paid the cycle's net clockwise rate, however the heading wiggles within it."""
     w = PRESETS["sim-turn"]
-    t = np.linspace(0.0, 1.0, 101)
-    wiggle = straight((0, 0, 0), n=100)
-    pose = wiggle.pose.copy()
-    pose[:, 5] = -0.3 * t + 0.1 * np.sin(2 * np.pi * 3 * t)
-    wiggle = CycleStates(wiggle.t, wiggle.phase, pose, wiggle.valid, wiggle.qd, wiggle.cycle_start,
-                         wiggle.episode_start)
+    wiggle = wiggling_turn()
     cycle = turn_reward(wiggle, w, 1.0, form="cycle")
     rate = turn_reward(wiggle, w, 1.0, form="rate")
     heading_part = cycle - turn_reward(straight((0, 0, 0), n=100), w, 1.0, form="cycle")
