@@ -175,14 +175,15 @@ class TrainingConfig:
     #: Steps summed into each of the critics' targets. SAC's state is the phase alone, so the next
     #: state does not depend on the action: with one-step targets the critics learn only what an
     #: action does to its own sample's reward, while a joint target moves the body through the
-    #: joints' lag over the samples after it. n-step targets give them those samples too.
+    #: joints' lag over the samples after it. n-step targets give them those samples too. 1 by
+    #: default: 4 and 10 steps learned worse for forward (benchmarks/learning/README.md, variants).
     n_step: int = 1
     #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
     replay_capacity: int = 200_000
     #: With validation, an iteration that scores worse than the best one so far by more than this
     #: fraction of the best score (and at least ``rollback_min``, in score units) sends the policy
     #: back to the best iteration's, and learning goes on from there (its data and critics kept).
-    #: None: never.
+    #: None (the default): never; at 0.3, forward seeds 3 and 4 did not learn (benchmarks/learning).
     rollback_fraction: float | None = None
     rollback_min: float = 0.02
     #: Initial policies drawn before learning starts (the first is the seed's own): each one's mean
