@@ -183,7 +183,7 @@ class TrainingConfig:
     #: With validation, an iteration that scores worse than the best one so far by more than this
     #: fraction of the best score (and at least ``rollback_min``, in score units) sends the policy
     #: back to the best iteration's, and learning goes on from there (its data and critics kept).
-    #: None (the default): never; at 0.3, forward seeds 3 and 4 did not learn (benchmarks/learning).
+    #: None (the default): never; at 0.3, forward seed 4 did not learn (benchmarks/learning).
     rollback_fraction: float | None = None
     rollback_min: float = 0.02
     #: Initial policies drawn before learning starts (the first is the seed's own): each one's mean
