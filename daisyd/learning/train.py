@@ -654,10 +654,11 @@ class TrainingSession:
         c = self.config
         if c.rollback_fraction is None:
             return None
-        best, why = select_iteration([r for r in self.store.iterations() if r["iteration"] != iteration], 0)
+        rows = [r for r in self.store.iterations() if r["iteration"] != iteration]
+        best, _ = select_iteration(rows, 0)
         if best == 0:
             return None  # nothing validated before
-        best_score = float(next(r for r in self.store.iterations() if r["iteration"] == best)["validation"]["score"])
+        best_score = float(next(r for r in rows if r["iteration"] == best)["validation"]["score"])
         margin = max(c.rollback_fraction * abs(best_score), c.rollback_min)
         return best if score is None or score < best_score - margin else None
 
