@@ -65,7 +65,7 @@ from daisyd.learning.policies import (
     phase_features,
 )
 from daisyd.learning.rewards import RewardConfig
-from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig
+from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
 from daisyd.learning.storage import SampleStore, TransitionArrays
 from daisyd.learning.validation import select_iteration, validation_figures, validation_score
 from daisyd.library import FORMAT as LIBRARY_FORMAT
@@ -293,8 +293,9 @@ class Progress:
 class _Active:
     tag: str
     noise: np.ndarray
-    purpose: str = "train"
-    iteration: int = 0
+    purpose: str
+    iteration: int
+    period_s: float
     cycle_id: int | None = None
     written: set[int] = field(default_factory=set)
     pending: tuple[int, float, np.ndarray, np.ndarray] | None = None
@@ -357,6 +358,14 @@ def n_step_returns(rewards: np.ndarray, next_phase: np.ndarray, cycle: np.ndarra
     return total, reach, steps
 
 
+def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
+    """Initial policy draw ``k`` of ``config``'s run: 0 is the seed's own, the others are the
+    candidates validated before learning starts (``init_candidates``)."""
+    assert config.init_amplitude_rad is not None  # set by __post_init__
+    rng = np.random.default_rng(config.seed if k == 0 else [config.seed, k])
+    return make_actor(config.controller, rng, config.init_log_std, config.gait_symmetry, config.init_amplitude_rad)
+
+
 def git_commit() -> str:
     """The commit daisyd's source is at, or "unknown"."""
     try:
@@ -402,9 +411,7 @@ class TrainingSession:
         self._lock = threading.RLock()
         self._stop = False
         torch.manual_seed(config.seed)
-        assert config.init_amplitude_rad is not None  # set by __post_init__
-        self.actor = make_actor(config.controller, np.random.default_rng(config.seed), config.init_log_std,
-                                config.gait_symmetry, config.init_amplitude_rad)
+        self.actor = initial_actor(config, 0)
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
         self.iteration = 0
         self.wall_s = 0.0
@@ -509,13 +516,11 @@ class TrainingSession:
             c = self.config
             if self._validating is not None:
                 active = _Active(f"{VALIDATE_TAG}{uuid.uuid4().hex[:12]}", np.zeros((c.samples_per_cycle, ACT_DIM)),
-                                 "validate", self._validating)
-                period = c.test_period_s
+                                 "validate", self._validating, c.test_period_s)
             else:
                 rng = np.random.default_rng([c.seed, self._counter])
                 noise = exploration_noise(rng, c, actor_std(self.actor))
-                active = _Active(f"{TRAIN_TAG}{uuid.uuid4().hex[:12]}", noise, "train", self.iteration)
-                period = c.train_period_s
+                active = _Active(f"{TRAIN_TAG}{uuid.uuid4().hex[:12]}", noise, "train", self.iteration, c.train_period_s)
             self._active = active
 
             def explorer(k: int, phase: float, target: np.ndarray) -> np.ndarray:
@@ -523,16 +528,16 @@ class TrainingSession:
                 active.pending = (k, phase, action, target.copy())
                 return action
 
-            return CycleRequest(c.library_name, self._primitive, period, c.samples_per_cycle, explorer, active.tag)
+            return CycleRequest(c.library_name, self._primitive, active.period_s, c.samples_per_cycle, explorer,
+                                active.tag)
 
     def _write_sample(self, active: _Active, k: int, phase: float, state: RobotState, action: np.ndarray,
                       target: np.ndarray) -> None:
         if active.cycle_id is None:
             if self._episode_start is None:
                 self._episode_start = state
-            period = self.config.test_period_s if active.purpose == "validate" else self.config.train_period_s
             active.cycle_id = self.store.begin_cycle(active.iteration, self.episode, self.config.library_name,
-                                                     period, self._episode_start, state, active.purpose)
+                                                     active.period_s, self._episode_start, state, active.purpose)
         if k not in active.written:
             self.store.add_sample(active.cycle_id, k, phase, state, action, target)
             active.written.add(k)
@@ -623,12 +628,8 @@ class TrainingSession:
         return self._progress("validation", row.get("eval"))
 
     def _candidate_actor(self, k: int) -> None:
-        """Make the policy initial candidate ``k`` (0: the seed's own draw), drawn afresh."""
-        c = self.config
-        assert c.init_amplitude_rad is not None
-        draw = make_actor(c.controller, np.random.default_rng(c.seed if k == 0 else [c.seed, k]), c.init_log_std,
-                          c.gait_symmetry, c.init_amplitude_rad)
-        self.actor.load_state_dict(draw.state_dict())
+        """Make the policy initial candidate ``k`` (:func:`initial_actor`), drawn afresh."""
+        self.actor.load_state_dict(initial_actor(self.config, k).state_dict())
         self.sac.snapshot_old_policy()
         self._primitive = actor_primitive(self.actor)
 
