@@ -13,7 +13,7 @@ and the critics learn only what an action does to its own sample's reward. A joi
 higher at one phase turns the body at that sample, and the joint comes back later in the cycle:
 per-sample rates credit the first and never see the second. Paid per sample, turn runs that started
 from a turning gait unlearned it (seed 1: 0.21 to 0.01 rad per cycle in three iterations); paid
-the cycle's mean, the same starts climbed to 0.69 and 0.87 (benchmarks/learning/README.md).
+the cycle's mean, the same starts climbed to 0.70 and 1.00 (benchmarks/learning/README.md).
 
 Definitions and units (the paper leaves them open; these are daisyd's choices):
 
