@@ -165,6 +165,34 @@ def test_goal_is_planned_and_cancelled(client: TestClient) -> None:
     assert client.get("/api/state").json()["primitive"] in ("hold", "idle")
 
 
+def test_a_horizon_6_goal_is_planned_off_the_loops_thread(client: TestClient,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from daisyd.planner import mpc
+
+    threads: set[str] = set()
+    plan = mpc.CoarsePlanner.plan
+
+    def spy(self: mpc.CoarsePlanner, *a: object, **kw: object) -> mpc.Plan:
+        threads.add(threading.current_thread().name)
+        return plan(self, *a, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mpc.CoarsePlanner, "plan", spy)
+    client.post("/api/enable")
+    r = client.post("/api/goals", json={"x": 4.0, "y": -3.0, "horizon": 6})
+    assert r.status_code == 201, r.text
+    plan6 = wait_for(lambda: p if len((p := client.get("/api/plan").json())["sequence"]) == 6 else None, timeout=5.0)
+    assert len(plan6["predicted"]) == 7
+    wait_for(lambda: client.get("/api/plan").json()["cycles"] >= 2 or None, timeout=10.0)
+    assert client.get("/api/health").status_code == 200
+    assert threads and all(name.startswith("daisyd-plan") for name in threads), threads
+    client.post("/api/goals/cancel")
+    # Past what one search may afford: refused when asked, before anything moves.
+    bad = client.post("/api/goals", json={"x": 4.0, "y": -3.0, "horizon": 9})
+    assert bad.status_code == 422
+
+
 def test_library_versions(client: TestClient) -> None:
     lib = client.get("/api/library").json()
     assert lib["current"] == 1 and lib["versions"][0]["primitives"] == ["forward", "turn_right", "stand", "turn_left"]

@@ -7,6 +7,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,17 @@ def test_runner_gives_up_when_no_sequence_makes_progress() -> None:
                       read_state=lambda: state(0, 0, 0))(None).name != "stand"  # type: ignore[union-attr]
 
 
+def test_horizons_the_search_cannot_afford_are_refused_and_the_deeper_search_is_capped() -> None:
+    from daisyd.planner.mpc import MAX_PLAN_SEQUENCES
+
+    assert MAX_PLAN_SEQUENCES == 4 ** 8
+    with pytest.raises(ValueError, match="at most 8"):
+        GoalRunner(gait_library(), toy_models(), [(3.0, 0.0)], horizon=9)
+    assert GoalRunner(gait_library(), toy_models(), [(3.0, 0.0)], horizon=6).deep_horizon == 8
+    assert GoalRunner(gait_library(), toy_models(), [(3.0, 0.0)], horizon=3).deep_horizon == 6
+    assert GoalRunner(gait_library(), toy_models(), [(3.0, 0.0)], horizon=8).deep_horizon == 0
+
+
 #: Mean cycle deltas (dx m, dy m, dyaw rad) like the shipped sinusoid library's, and their spread from
 #: cycle to cycle: the toy world below walks like that library does.
 LIKE_SHIPPED = np.array([[0.36, -0.012, -0.066], [-0.055, 0.010, -0.70], [-0.010, -0.071, 0.81], [0.015, 0.0, 0.006]])
@@ -128,6 +140,67 @@ class ToyWorld:
             request = runner(CycleRecord(request.name, 1.0, start, end=end, complete=True, tag=GOAL_TAG))
             start = end
         return runner.status()
+
+
+def drive_waiting(world: ToyWorld, runner: GoalRunner, max_cycles: int = 500) -> list[str]:
+    """Drive ``runner`` as a control loop on its own thread would: a None while the runner is not done
+    holds the joints for a tick and asks again; each cycle lasts until the search made ahead is done
+    (a cycle is a second; a search, milliseconds). Returns the names of every call's answer."""
+    from daisyd.planner.coarse import compose
+
+    answers: list[str] = []
+    start = world.seen(True)
+    request = runner(None)
+    while len(world.played) < max_cycles:
+        while request is None and not runner.done:
+            answers.append("hold")
+            time.sleep(0.001)
+            request = runner(None)
+        if request is None:
+            break
+        answers.append(request.name)
+        assert runner.planned(5.0)
+        world.pose = compose(world.pose, world.deltas[request.name])
+        world.played.append(request.name)
+        end = world.seen(True)
+        request = runner(CycleRecord(request.name, 1.0, start, end=end, complete=True, tag=GOAL_TAG))
+        start = end
+    return answers
+
+
+def test_planning_ahead_on_its_thread_decides_as_in_lockstep_and_never_on_the_callers_thread() -> None:
+    import threading
+
+    from daisyd.planner import mpc
+
+    deltas = dict(zip(("forward", "turn_right", "turn_left", "stand"), LIKE_SHIPPED, strict=True))
+    waypoints = [(4.0, 3.0), (0.0, 5.0), (-3.0, 0.0)]
+    lockstep = GoalRunner(gait_library(), like_shipped_models(), waypoints, horizon=6, max_cycles=200)
+    world = ToyWorld(deltas, noise_m=0.03, seed=3)
+    expected = drive_waiting(world, lockstep)
+    assert lockstep.status().reached and "hold" not in expected
+
+    threads: list[str] = []
+    plan = mpc.CoarsePlanner.plan
+
+    def spy(self: mpc.CoarsePlanner, *a: object, **kw: object) -> mpc.Plan:
+        threads.append(threading.current_thread().name)
+        return plan(self, *a, **kw)  # type: ignore[arg-type]
+
+    mpc.CoarsePlanner.plan = spy  # type: ignore[method-assign]
+    try:
+        threaded = GoalRunner(gait_library(), like_shipped_models(), waypoints, horizon=6, max_cycles=200,
+                              planning_thread=True)
+        answers = drive_waiting(ToyWorld(deltas, noise_m=0.03, seed=3), threaded)
+    finally:
+        mpc.CoarsePlanner.plan = plan  # type: ignore[method-assign]
+        threaded.close()
+    assert threaded.status().reached
+    # The same decisions; the caller held the joints only while a search from the tracked pose ran
+    # (nothing planned ahead yet, or a waypoint reached sooner than predicted).
+    assert [a for a in answers if a != "hold"] == expected
+    assert 0 < answers.count("hold") < len(waypoints) + 10
+    assert threads and all(name.startswith("daisyd-plan") for name in threads)
 
 
 def negated_forward(deltas: np.ndarray) -> dict[str, np.ndarray]:

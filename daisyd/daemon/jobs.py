@@ -435,7 +435,8 @@ class GoalJob(Job):
         self.runner = GoalRunner(library, models, self.waypoints, horizon=int(params["horizon"]),
                                  tolerance_m=float(params["tolerance_m"]),
                                  orientation_weight=float(params["orientation_weight"]),
-                                 max_cycles=int(params["max_cycles"]), read_state=read_state)  # type: ignore[arg-type]
+                                 max_cycles=int(params["max_cycles"]), read_state=read_state,  # type: ignore[arg-type]
+                                 planning_thread=True)
         self.goal_id: int | None = None
 
     def owns(self, record: CycleRecord) -> bool:
@@ -449,11 +450,14 @@ class GoalJob(Job):
                                                float(self.params["tolerance_m"]))
         path = self.run_dir() / "cycles.jsonl"
         last_progress = 0.0
-        while not self.stop_event.is_set() and not self.runner.done:
-            append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
-            if time.monotonic() - last_progress > PROGRESS_EVERY_S:
-                self.ctx.db.update_progress(self.run_id, self.progress())
-                last_progress = time.monotonic()
+        try:
+            while not self.stop_event.is_set() and not self.runner.done:
+                append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
+                if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                    self.ctx.db.update_progress(self.run_id, self.progress())
+                    last_progress = time.monotonic()
+        finally:
+            self.runner.close()
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         s = self.runner.status()
         status = dbm.DONE if s.done else self.final_status

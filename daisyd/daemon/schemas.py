@@ -36,7 +36,8 @@ class GoalRequest(Strict):
     waypoints: list[Point] | None = Field(None, min_length=1, max_length=100)
     tolerance_m: FiniteFloat = Field(0.3, gt=0.0, le=5.0, description="arrival tolerance (m)")
     max_cycles: int = Field(200, ge=1, le=5000, description="give up after this many cycles")
-    horizon: int = Field(3, ge=1, le=6, description="planner horizon (primitives)")
+    horizon: int = Field(3, ge=1, le=8, description="planner horizon (primitives); a search the planner cannot afford "
+                                                  "over the library's primitives (more than 4**8 sequences) is a 422")
     orientation_weight: FiniteFloat = Field(0.0, ge=0.0, le=100.0,
                                             description="the paper's hardware orientation term (0 = off)")
 

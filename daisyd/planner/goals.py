@@ -8,8 +8,26 @@ still and plans again once the pose is back (the paper's rule for tracking loss)
 None) when the last waypoint is reached or after ``max_cycles`` cycles, stand-still ones included.
 
 When no sequence of the horizon gets closer than standing (the best plan starts with stand still and
-predicts no progress: a goal behind a slow turn, say), it searches once more at twice the horizon;
-after ``stuck_cycles`` such stands in a row it gives up ("stuck") rather than stand until the cap.
+predicts no progress: a goal behind a slow turn, say), it searches once more at twice the horizon (or
+the longest horizon :data:`daisyd.planner.mpc.MAX_PLAN_SEQUENCES` affords, if shorter; a horizon
+that cannot be afforded at all is refused when the runner is made); after ``stuck_cycles`` such
+stands in a row it gives up ("stuck") rather than stand until the cap.
+
+**Planning ahead** (``plan_ahead``, the default): the decision at the end of cycle N is planned while
+cycle N plays, from the pose the coarse model of cycle N's primitive predicts for its end, so the
+loop never waits for the search; at the boundary the runner only checks the tracked pose (arrival,
+divergence, tracking) and hands out the plan made ahead. This is the usual compensation of a
+controller's computation delay, and one cycle's model error is corrected at the next decision.
+With ``planning_thread`` the search runs on a thread of its own (the daemon: nothing but the checks
+on the control loop's thread); without it, at the boundary, with the same decisions (lockstep runs,
+tests and benchmarks). Where no plan made ahead fits (the first decision, tracking just regained, a
+waypoint reached sooner than predicted, or a tracked pose further than ``replan_m`` / ``replan_rad``
+from the prediction: a coarse model that is off) the runner plans from the tracked pose and, on the
+thread, holds the joints for the ticks the search takes (the scheduler returns None until it is
+done; a millisecond at the paper's horizon, 21 ms at the largest search allowed). The thresholds
+(0.1 m, 0.1 rad) sit above the tracker's noise and below what changes a decision: with a neural
+library whose left turn turns a third of what its model says, planning from predictions alone
+missed the waypoint square that re-planning reaches.
 
 When the coarse models are wrong (a primitive does not do what its model says) the plans keep
 predicting progress while the robot walks away. The runner stops then ("diverging"): when, over its
@@ -25,6 +43,7 @@ predicted poses, distance, cycles, and the path of tracked positions so far.
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 import threading
 from collections.abc import Callable, Sequence
@@ -36,9 +55,17 @@ from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.planner.coarse import CoarseModels, planning_period_of
-from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT, DEFAULT_SWITCH_COST_M, CoarsePlanner, Plan
+from daisyd.planner.mpc import (
+    DEFAULT_PROGRESS_WEIGHT,
+    DEFAULT_SWITCH_COST_M,
+    CoarsePlanner,
+    Plan,
+    check_search_size,
+    max_affordable_horizon,
+    rollout,
+)
 from daisyd.primitives import StandStill
-from daisyd.types import RobotState
+from daisyd.types import RobotState, wrap_angle
 
 #: Tag on the cycles the runner asks for.
 GOAL_TAG = "goal"
@@ -49,6 +76,10 @@ _NO_PROGRESS_M = 0.01
 #: Moving cycles over which the divergence stop compares distances, and the growth (m) it needs.
 DEFAULT_DIVERGE_CYCLES = 6
 DEFAULT_DIVERGE_MARGIN_M = 0.5
+#: A plan made ahead is used when the tracked pose at the boundary is within this of the pose it was
+#: planned from (m, rad); else the runner plans again from the tracked pose.
+DEFAULT_REPLAN_M = 0.1
+DEFAULT_REPLAN_RAD = 0.1
 _DONE = ("arrived", "gave_up", "stuck", "diverging")
 
 
@@ -114,6 +145,20 @@ class GoalStatus:
                 "reason": self.reason}
 
 
+@dataclass(frozen=True)
+class _Decision:
+    """A plan made from a (predicted) start pose, and what it was made for."""
+
+    plan: Plan
+    #: The planar pose (x, y, yaw) it starts from: tracked, or predicted for the boundary it is for.
+    start: np.ndarray
+    #: The waypoint it heads for and the primitive played before its first step.
+    index: int
+    prev: str | None
+    #: Distance (m) from its start pose to that waypoint.
+    start_distance_m: float
+
+
 class GoalRunner:
     """Scheduler that walks through ``waypoints`` (world x, y in m) with MPC over the library's primitives.
 
@@ -135,7 +180,9 @@ class GoalRunner:
                  progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False, max_cycles: int = 200,
                  period_s: float | None = None, stuck_cycles: int = 10, switch_cost_m: float = DEFAULT_SWITCH_COST_M,
                  diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
-                 read_state: Callable[[], RobotState] | None = None):
+                 read_state: Callable[[], RobotState] | None = None, plan_ahead: bool = True,
+                 planning_thread: bool = False, replan_m: float = DEFAULT_REPLAN_M,
+                 replan_rad: float = DEFAULT_REPLAN_RAD):
         if not waypoints:
             raise ValueError("give at least one waypoint")
         pts = np.asarray(waypoints, dtype=float)
@@ -152,10 +199,25 @@ class GoalRunner:
         missing = [n for n in models.names if n not in library]
         if missing:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
+        check_search_size(len(models.names), horizon)
         self.library = library
         self.models = models
         self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context, switch_cost_m)
+        #: Horizon of the second search when the first finds no progress (0: none longer is affordable).
+        deep = min(2 * horizon, max_affordable_horizon(len(models.names)))
+        self.deep_horizon = deep if deep > horizon else 0
         self._deep: CoarsePlanner | None = None
+        self.plan_ahead = plan_ahead
+        if not (math.isfinite(replan_m) and replan_m >= 0 and math.isfinite(replan_rad) and replan_rad >= 0):
+            raise ValueError(f"replan thresholds must be finite and >= 0, got {replan_m} m, {replan_rad} rad")
+        self.replan_m, self.replan_rad = float(replan_m), float(replan_rad)
+        self._executor = (concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="daisyd-plan")
+                          if planning_thread else None)
+        #: The decision being made (ahead, or from the tracked pose) and the boundary it is for.
+        self._pending: concurrent.futures.Future[_Decision] | None = None
+        self._pending_from_tracked = False
+        #: The tracked planar pose at the boundary being decided.
+        self._tracked_start = np.zeros(3)
         self.stuck_cycles = stuck_cycles
         self._stuck = 0
         self.diverge_cycles = diverge_cycles
@@ -189,6 +251,11 @@ class GoalRunner:
                 return None
             if last is not None and last.tag == GOAL_TAG:
                 self._cycles += 1
+            elif last is None and self._pending_from_tracked and self._pending is not None:
+                # Asked again while the search from the tracked pose runs: its checks are done.
+                if not self._pending.done():
+                    return None
+                return self._act(self._take_pending())
             state: RobotState | None
             if last is not None and last.end is not None:
                 state = last.end
@@ -199,6 +266,7 @@ class GoalRunner:
                 return self._request(STAND)
             pose = state.pose
             if not (state.pose_valid and pose.is_finite()):
+                self._pending = None  # what was planned ahead was for a cycle that is not played
                 if self._cycles >= self.max_cycles:
                     self._state = "gave_up"
                     self._reason = f"the cap of {self.max_cycles} cycles came while tracking was lost"
@@ -226,30 +294,112 @@ class GoalRunner:
                                 f"({self._distance:.2f} m from it)")
                 return None
             self._state = "running"
-            start, goal = np.array([pose.x, pose.y, pose.yaw]), np.asarray(self.waypoints[self._index])
             prev = last.name if last is not None and last.tag == GOAL_TAG else None
-            plan = self.planner.plan(start, goal, prev)
-            if plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M:
-                if self._deep is None:
-                    self._deep = CoarsePlanner(self.models, 2 * self.planner.horizon, self.planner.orientation_weight,
-                                               self.planner.progress_weight, self.planner.context,
-                                               self.planner.switch_cost_m)
-                plan = self._deep.plan(start, goal, prev)
-            stuck = plan.first == STAND and plan.cost > self._distance - _NO_PROGRESS_M
-            self._stuck = self._stuck + 1 if stuck else 0
-            if self._stuck > self.stuck_cycles:
-                self._state = "stuck"
-                self._reason = (f"no sequence of {self.planner.horizon} or {2 * self.planner.horizon} primitives gets "
-                                f"closer to waypoint {self._index + 1} ({self._distance:.2f} m away) than standing, "
-                                f"for {self._stuck} decisions in a row")
-                return None
-            self._plan = plan
-            self.plans.append(plan)
-            if plan.first != STAND:
-                ahead = np.hypot(*(plan.predicted[:, :2] - goal).T)
-                self._moving.append((self._distance, self._distance - float(ahead[1]),
-                                     self._distance - float(ahead[-1])))
-            return self._request(plan.first)
+            self._tracked_start = np.array([pose.x, pose.y, pose.yaw])
+            decision = self._decision(self._tracked_start, prev)
+            if decision is None:
+                return None  # the search from the tracked pose is still running: hold the joints a tick
+            return self._act(decision)
+
+    def _act(self, decision: _Decision) -> CycleRequest | None:
+        """Play ``decision``'s first primitive (and plan the next boundary ahead), or stop as stuck
+        (with the lock held, after the boundary's checks)."""
+        plan = decision.plan
+        stuck = plan.first == STAND and plan.cost > decision.start_distance_m - _NO_PROGRESS_M
+        self._stuck = self._stuck + 1 if stuck else 0
+        if self._stuck > self.stuck_cycles:
+            self._state = "stuck"
+            longer = f" or {self.deep_horizon}" if self.deep_horizon else ""
+            self._reason = (f"no sequence of {self.planner.horizon}{longer} primitives gets "
+                            f"closer to waypoint {self._index + 1} ({self._distance:.2f} m away) than standing, "
+                            f"for {self._stuck} decisions in a row")
+            return None
+        self._plan = plan
+        self.plans.append(plan)
+        if plan.first != STAND:
+            goal = np.asarray(self.waypoints[self._index])
+            ahead = np.hypot(*(plan.predicted[:, :2] - goal).T)
+            d0 = decision.start_distance_m
+            self._moving.append((self._distance, d0 - float(ahead[1]), d0 - float(ahead[-1])))
+        if self.plan_ahead:
+            self._plan_next(self._tracked_start, plan.first, decision.prev)
+        return self._request(plan.first)
+
+    # -- planning ------------------------------------------------------------------------------------
+    def _decide(self, start: np.ndarray, index: int, prev: str | None) -> _Decision:
+        """Search from ``start`` towards waypoint ``index`` (any thread: reads only what never changes)."""
+        goal = np.asarray(self.waypoints[index])
+        distance = float(np.hypot(*(goal - start[:2])))
+        plan = self.planner.plan(start, goal, prev)
+        if plan.first == STAND and plan.cost > distance - _NO_PROGRESS_M and self.deep_horizon:
+            if self._deep is None:
+                self._deep = CoarsePlanner(self.models, self.deep_horizon, self.planner.orientation_weight,
+                                           self.planner.progress_weight, self.planner.context,
+                                           self.planner.switch_cost_m)
+            plan = self._deep.plan(start, goal, prev)
+        return _Decision(plan, start, index, prev, distance)
+
+    def _submit(self, start: np.ndarray, index: int, prev: str | None) -> concurrent.futures.Future[_Decision]:
+        if self._executor is not None:
+            return self._executor.submit(self._decide, start, index, prev)
+        future: concurrent.futures.Future[_Decision] = concurrent.futures.Future()
+        future.set_result(self._decide(start, index, prev))
+        return future
+
+    def _decision(self, start: np.ndarray, prev: str | None) -> _Decision | None:
+        """The decision for this boundary: the one planned ahead if it was made for this waypoint after
+        this primitive, else one from the tracked ``start`` (None while its search runs on the thread)."""
+        pending = self._pending
+        if pending is not None and not self._pending_from_tracked and pending.done():
+            made = pending.result()
+            miss = start - made.start
+            if (made.index == self._index and made.prev == prev and math.hypot(miss[0], miss[1]) <= self.replan_m
+                    and abs(float(wrap_angle(miss[2]))) <= self.replan_rad):
+                self._pending = None
+                return made
+            pending = None
+        elif pending is not None and not self._pending_from_tracked:
+            pending = None  # planned ahead but not finished in a whole cycle: plan from the tracked pose
+        if pending is None:
+            pending = self._pending = self._submit(start, self._index, prev)
+            self._pending_from_tracked = True
+        if not pending.done():
+            return None
+        return self._take_pending()
+
+    def _take_pending(self) -> _Decision:
+        assert self._pending is not None
+        made = self._pending.result()
+        self._pending, self._pending_from_tracked = None, False
+        return made
+
+    def _plan_next(self, start: np.ndarray, first: str, prev: str | None) -> None:
+        """Start the next boundary's search from the pose the model of ``first`` predicts for the end
+        of the cycle now starting, towards the waypoint the runner will then be walking to."""
+        names = self.models.names
+        if first not in names:
+            return
+        last = names.index(prev) if prev in names else None
+        end = rollout(self.models, start, np.array([[names.index(first)]]), last, self.planner.context)[0, -1]
+        index = self._index
+        while index < len(self.waypoints) - 1 and math.hypot(*(np.asarray(self.waypoints[index]) - end[:2])) \
+                <= self.tolerance_m:
+            index += 1
+        self._pending = self._submit(end, index, first)
+        self._pending_from_tracked = False
+
+    def planned(self, timeout: float | None = None) -> bool:
+        """Wait up to ``timeout`` s for the search in progress (if any); True when none is running."""
+        pending = self._pending
+        if pending is None:
+            return True
+        concurrent.futures.wait([pending], timeout)
+        return pending.done()
+
+    def close(self) -> None:
+        """Stop the planning thread (a search in progress is finished, its result dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
 
     def _divergence(self) -> str:
         """Why the run diverges (see the module docstring), or "" (call with the lock held, after the

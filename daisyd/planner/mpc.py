@@ -27,15 +27,34 @@ from daisyd.types import wrap_angle
 
 #: (B, H) int sequences of primitive indices -> (B,) costs (lower is better).
 ScoreFn = Callable[[np.ndarray], np.ndarray]
+#: Most sequences one exhaustive search may score: 4 primitives at horizon 8. One plan of this many
+#: took 21 ms on a 2-core machine under load (``benchmarks/planner/plan_time.py``); a horizon whose
+#: search would exceed it is refused when the goal is given, not found out while walking.
+MAX_PLAN_SEQUENCES = 4 ** 8
+
+
+def check_search_size(n_actions: int, horizon: int) -> None:
+    """Raise ValueError when ``n_actions ** horizon`` sequences exceed :data:`MAX_PLAN_SEQUENCES`."""
+    if n_actions < 1 or horizon < 1:
+        raise ValueError(f"need n_actions >= 1 and horizon >= 1, got {n_actions}, {horizon}")
+    if n_actions ** horizon > MAX_PLAN_SEQUENCES:
+        largest = max_affordable_horizon(n_actions)
+        raise ValueError(f"horizon {horizon} over {n_actions} primitives is {n_actions ** horizon:,} sequences, more "
+                         f"than the {MAX_PLAN_SEQUENCES:,} one plan may search: use a horizon of at most {largest}")
+
+
+def max_affordable_horizon(n_actions: int) -> int:
+    """The longest horizon whose exhaustive search fits :data:`MAX_PLAN_SEQUENCES` (at least 1)."""
+    h = 1
+    while n_actions > 1 and n_actions ** (h + 1) <= MAX_PLAN_SEQUENCES:
+        h += 1
+    return h
 
 
 def all_sequences(n_actions: int, horizon: int) -> np.ndarray:
     """Every sequence of ``horizon`` actions out of ``n_actions``: int array (n_actions**horizon, horizon),
     in lexicographic order (the first action varies slowest)."""
-    if n_actions < 1 or horizon < 1:
-        raise ValueError(f"need n_actions >= 1 and horizon >= 1, got {n_actions}, {horizon}")
-    if n_actions ** horizon > 5_000_000:
-        raise ValueError(f"{n_actions}**{horizon} sequences is too many for exhaustive search")
+    check_search_size(n_actions, horizon)
     return np.array(list(itertools.product(range(n_actions), repeat=horizon)), dtype=np.int64).reshape(-1, horizon)
 
 
