@@ -48,17 +48,12 @@ def create_app(daemon: Daemon) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         daemon.attach(asyncio.get_running_loop())
         daemon.start()
-        tasks = [asyncio.create_task(daemon.telemetry_task(), name="telemetry"),
-                 asyncio.create_task(daemon.camera_task(), name="camera")]
+        daemon.start_background_tasks()
         try:
             yield
         finally:
             daemon.stop_motors("server stopping")
-            for task in tasks:
-                task.cancel()
-            for task in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+            await daemon.supervisor.stop()
             await asyncio.to_thread(daemon.shutdown, "server stopped")
 
     app = FastAPI(title="daisyd", version=__version__, lifespan=lifespan,

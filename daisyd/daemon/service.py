@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
 from daisyd.daemon.loop import LoopRunner
+from daisyd.daemon.supervisor import TaskSupervisor
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
 from daisyd.library import SHIPPED_LIBRARY, STAND, LibraryError, PrimitiveLibrary, list_versions
 from daisyd.primitives import StandStill
@@ -124,6 +124,8 @@ class Daemon:
                                           config.realtime_priority > 0 else 0))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
+        #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.
+        self.supervisor = TaskSupervisor(self.events)
         self.started_at = time.time()
         self._shut = False
         self._aio: asyncio.AbstractEventLoop | None = None
@@ -225,18 +227,37 @@ class Daemon:
                 delay = 0.0
             await asyncio.sleep(max(0.0, delay))
 
+    def start_background_tasks(self) -> None:
+        """Start the telemetry broadcast (and the camera view, if on) under the supervisor (on the
+        server's event loop)."""
+        self.supervisor.start("telemetry", self.telemetry_task)
+        if self.camera is not None:
+            self.supervisor.start("camera", self.camera_task)
+
+    def health(self) -> tuple[bool, str]:
+        """The control loop's health, then the background tasks': (healthy, reason)."""
+        h = self.runner.health()
+        if not h.healthy:
+            return False, h.reason
+        return self.supervisor.health()
+
     async def camera_task(self) -> None:
         camera = self.camera
         if camera is None:
-            return
+            raise RuntimeError("the camera view is off")
         period = 1.0 / self.config.camera_hz
         while True:
             started = time.perf_counter()
             state = self.latest_state()
-            if state is not None and camera.alive:
+            if not camera.alive:
+                # The renderer's process died: a new one for the next run of this task.
+                self.camera = CameraView()
+                raise RuntimeError("the camera's render process is not running")
+            if state is not None:
                 try:
                     await asyncio.to_thread(camera.render, state.pose.as_array(), state.q)
                 except (TimeoutError, OSError, EOFError) as e:
-                    print(f"daisyd: camera view stopped: {e}", file=sys.stderr)
-                    return
+                    camera.close()
+                    self.camera = CameraView()
+                    raise RuntimeError(f"camera view stopped: {e}") from e
             await asyncio.sleep(max(0.0, period - (time.perf_counter() - started)))

@@ -13,12 +13,13 @@ from daisyd.daemon.app import DaemonDep
 router = APIRouter(prefix="/api", tags=["health"])
 
 
-@router.get("/health", summary="Is the control loop running as it should? 200 if so, 503 if not")
+@router.get("/health", summary="Are the control loop and every background task running as they should? "
+                               "200 if so, 503 if not")
 def health(daemon: DaemonDep) -> JSONResponse:
-    h = daemon.runner.health()
-    body = {"healthy": h.healthy, "reason": h.reason, "ticks": h.ticks, "enabled": daemon.runner.enabled,
-            "estop": daemon.runner.estopped}
-    return JSONResponse(status_code=200 if h.healthy else 503, content=body)
+    healthy, reason = daemon.health()
+    body = {"healthy": healthy, "reason": reason, "ticks": daemon.runner.control.ticks,
+            "enabled": daemon.runner.enabled, "estop": daemon.runner.estopped, "tasks": daemon.supervisor.status()}
+    return JSONResponse(status_code=200 if healthy else 503, content=body)
 
 
 @router.get("/status", summary="Everything at a glance: loop, robot, active run, plan, clients")
