@@ -186,7 +186,8 @@ class Batch:
     """A batch of transitions as float32 tensors: obs (B, O), actions (B, A), rewards (B,),
     next_obs (B, O), dones (B,) (1 where the episode terminated: no bootstrap), and steps (B,): the
     number of steps from obs to next_obs (an n-step transition's reward is the discounted sum over
-    its steps, and it bootstraps with ``gamma ** steps``; None means one step each)."""
+    its steps, and it bootstraps with ``gamma ** steps``; None means one step each); optionally the
+    critics' own observations (B, C) (see :class:`SAC`'s ``critic_obs_dim``)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -194,15 +195,22 @@ class Batch:
     next_obs: torch.Tensor
     dones: torch.Tensor
     steps: torch.Tensor | None = None
+    #: What the critics see instead of ``obs`` / ``next_obs`` (an asymmetric actor-critic), or None.
+    critic_obs: torch.Tensor | None = None
+    next_critic_obs: torch.Tensor | None = None
 
 
 class ReplayBuffer:
     """A fixed-capacity ring buffer of transitions in numpy, sampled uniformly."""
 
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000, seed: int = 0):
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000, seed: int = 0,
+                 critic_obs_dim: int | None = None):
         self.capacity = int(capacity)
         self.obs = np.zeros((self.capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.critic_obs = None if critic_obs_dim is None else np.zeros((self.capacity, critic_obs_dim), np.float32)
+        self.next_critic_obs = None if critic_obs_dim is None else np.zeros((self.capacity, critic_obs_dim),
+                                                                            np.float32)
         self.actions = np.zeros((self.capacity, act_dim), np.float32)
         self.rewards = np.zeros(self.capacity, np.float32)
         self.dones = np.zeros(self.capacity, np.float32)
@@ -218,39 +226,51 @@ class ReplayBuffer:
         self.add_many(obs[None], action[None], np.array([reward]), next_obs[None], np.array([float(done)]))
 
     def add_many(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                 dones: np.ndarray, steps: np.ndarray | None = None) -> None:
+                 dones: np.ndarray, steps: np.ndarray | None = None, critic_obs: np.ndarray | None = None,
+                 next_critic_obs: np.ndarray | None = None) -> None:
         """Append N transitions (arrays with a leading axis N; ``steps`` (N,) >= 1 for n-step
-        transitions, default 1). Non-finite rewards are refused."""
+        transitions, default 1; the critics' observations exactly when the buffer keeps them).
+        Non-finite rewards are refused."""
         n = len(rewards)
         if not np.all(np.isfinite(rewards)):
             raise ValueError("rewards must be finite (drop transitions without a reward before adding)")
         if steps is not None and not np.all(np.asarray(steps) >= 1):
             raise ValueError("steps must be >= 1")
+        if (critic_obs is None or next_critic_obs is None) != (self.critic_obs is None):
+            raise ValueError("give the critics' observations exactly when the buffer was made with critic_obs_dim")
         idx = (self._next + np.arange(n)) % self.capacity
         self.obs[idx], self.actions[idx], self.rewards[idx] = obs, actions, rewards
         self.next_obs[idx], self.dones[idx] = next_obs, dones
+        if self.critic_obs is not None and self.next_critic_obs is not None:
+            self.critic_obs[idx], self.next_critic_obs[idx] = critic_obs, next_critic_obs
         self.steps[idx] = 1.0 if steps is None else steps
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
     def sample(self, batch_size: int) -> Batch:
         idx = self.rng.integers(0, self.size, batch_size)
+        critic = (None, None) if self.critic_obs is None or self.next_critic_obs is None else \
+            (torch.from_numpy(self.critic_obs[idx]), torch.from_numpy(self.next_critic_obs[idx]))
         return Batch(torch.from_numpy(self.obs[idx]), torch.from_numpy(self.actions[idx]),
                      torch.from_numpy(self.rewards[idx]), torch.from_numpy(self.next_obs[idx]),
-                     torch.from_numpy(self.dones[idx]), torch.from_numpy(self.steps[idx]))
+                     torch.from_numpy(self.dones[idx]), torch.from_numpy(self.steps[idx]), *critic)
 
 
 class SAC:
     """The learner: ``update(batch)`` is one gradient step of the critics (and, every
     ``policy_frequency`` steps, of the actor and the temperature)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, actor: GaussianActor, config: SACConfig | None = None):
+    def __init__(self, obs_dim: int, act_dim: int, actor: GaussianActor, config: SACConfig | None = None,
+                 critic_obs_dim: int | None = None):
         self.config = config or SACConfig()
         c = self.config
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        #: The critics' input size when they see more than the actor (batches then carry critic_obs).
+        self.critic_obs_dim = critic_obs_dim
+        q_in = obs_dim if critic_obs_dim is None else critic_obs_dim
         self.actor = actor
         self.actor_old = copy.deepcopy(actor).requires_grad_(False)
-        self.qf1, self.qf2 = QNetwork(obs_dim, act_dim, c.q_hidden), QNetwork(obs_dim, act_dim, c.q_hidden)
+        self.qf1, self.qf2 = QNetwork(q_in, act_dim, c.q_hidden), QNetwork(q_in, act_dim, c.q_hidden)
         self.qf1_target, self.qf2_target = copy.deepcopy(self.qf1), copy.deepcopy(self.qf2)
         self.q_optimizer = torch.optim.Adam(list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=c.q_lr)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.policy_lr)
@@ -280,12 +300,16 @@ class SAC:
         """One gradient step; returns the losses (floats) for logging."""
         c = self.config
         alpha = self.alpha
+        if (batch.critic_obs is None) != (self.critic_obs_dim is None):
+            raise ValueError("the batch must carry the critics' observations exactly when critic_obs_dim is set")
+        q_obs = batch.obs if batch.critic_obs is None else batch.critic_obs
+        q_next_obs = batch.next_obs if batch.next_critic_obs is None else batch.next_critic_obs
         with torch.no_grad():
             next_a, next_logp, _ = self.actor.sample(batch.next_obs)
-            q_next = torch.min(self.qf1_target(batch.next_obs, next_a), self.qf2_target(batch.next_obs, next_a))
+            q_next = torch.min(self.qf1_target(q_next_obs, next_a), self.qf2_target(q_next_obs, next_a))
             discount = c.gamma if batch.steps is None else torch.pow(c.gamma, batch.steps)
             target = batch.rewards + discount * (1.0 - batch.dones) * (q_next - alpha * next_logp)
-        q1, q2 = self.qf1(batch.obs, batch.actions), self.qf2(batch.obs, batch.actions)
+        q1, q2 = self.qf1(q_obs, batch.actions), self.qf2(q_obs, batch.actions)
         q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.q_optimizer.zero_grad()
         q_loss.backward()
@@ -295,7 +319,7 @@ class SAC:
         if self.updates % c.policy_frequency == 0:
             for _ in range(c.policy_frequency):
                 action, logp, _ = self.actor.sample(batch.obs)
-                q_pi = torch.min(self.qf1(batch.obs, action), self.qf2(batch.obs, action))
+                q_pi = torch.min(self.qf1(q_obs, action), self.qf2(q_obs, action))
                 actor_loss = (alpha * logp - q_pi).mean()
                 if c.kl_weight > 0:
                     mean, log_std = self.actor.distribution(batch.obs)

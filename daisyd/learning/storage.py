@@ -23,6 +23,7 @@ States are stored as float64 blobs ``[t, x, y, z, roll, pitch, yaw, pose_valid, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sqlite3
@@ -90,6 +91,12 @@ class TransitionArrays:
     done: np.ndarray
     rewards: dict[str, np.ndarray]
     cycle: np.ndarray
+    #: With ``states``: the robot's state (N, STATE_LEN, as stored) at each transition's sample, at
+    #: the sample before it (the cycle's start state for the first) and at the next one (the cycle's
+    #: end state for the last).
+    prev_state: np.ndarray | None = None
+    state: np.ndarray | None = None
+    next_state: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.phase)
@@ -232,13 +239,16 @@ class SampleStore:
             yield int(cid), blob_to_state(start), None if end is None else blob_to_state(end), float(period)
 
     def transitions(self, after_cycle: int = 0, relabel: RewardConfig | None = None,
-                    purpose: str | None = None) -> TransitionArrays:
+                    purpose: str | None = None, states: bool = False) -> TransitionArrays:
         """Usable transitions of cycles with id > ``after_cycle`` (of cycles of ``purpose`` only, if
         given). With ``relabel``, every reward is computed anew from the stored states with those
-        weights (the off-policy relabel)."""
-        q = ("SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right "
-             "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k JOIN cycles c ON c.id = t.cycle "
-             "WHERE t.usable = 1 AND t.cycle > ?")
+        weights (the off-policy relabel). With ``states``, the robot's states around each sample too."""
+        q = ("SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right"
+             + (", COALESCE(b.state, c.start), s.state, COALESCE(n.state, c.end_state, s.state) " if states else " ")
+             + "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k JOIN cycles c ON c.id = t.cycle "
+             + ("LEFT JOIN samples b ON b.cycle = t.cycle AND b.k = t.k - 1 "
+                "LEFT JOIN samples n ON n.cycle = t.cycle AND n.k = t.k + 1 " if states else "")
+             + "WHERE t.usable = 1 AND t.cycle > ?")
         args: tuple[Any, ...] = (after_cycle,)
         if purpose is not None:
             q += " AND c.purpose = ?"
@@ -251,6 +261,10 @@ class SampleStore:
         out = TransitionArrays(np.array([r[2] for r in rows], dtype=float), np.array([r[3] for r in rows], float),
                                action.copy(), np.array([r[5] for r in rows], float), rewards,
                                np.array([r[0] for r in rows], dtype=np.int64))
+        if states:
+            blobs = [np.frombuffer(b"".join(r[col] for r in rows), dtype=np.float64).reshape(n, STATE_LEN).copy()
+                     for col in (8, 9, 10)]
+            out = dataclasses.replace(out, prev_state=blobs[0], state=blobs[1], next_state=blobs[2])
         if relabel is not None and n:
             out = self._relabelled(out, np.array([r[1] for r in rows], dtype=np.int64), relabel)
         return out
@@ -277,7 +291,7 @@ class SampleStore:
                 if j is not None:
                     for name in REWARD_NAMES:
                         new[name][j] = r[name][i]
-        return TransitionArrays(tr.phase, tr.next_phase, tr.action, tr.done, new, tr.cycle)
+        return dataclasses.replace(tr, rewards=new)
 
 
 def _real(x: float) -> float | None:

@@ -54,6 +54,7 @@ import torch
 from daisyd import defaults, robot
 from daisyd.backend import Backend
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Telemetry
+from daisyd.learning.critic import CRITIC_DIM, critic_features
 from daisyd.learning.policies import (
     ACT_DIM,
     CONTROLLERS,
@@ -178,6 +179,10 @@ class TrainingConfig:
     #: joints' lag over the samples after it. n-step targets give them those samples too. 1 by
     #: default: 4 and 10 steps learned worse for forward (benchmarks/learning/README.md, variants).
     n_step: int = 1
+    #: The critics see the robot's body as well as the phase (:mod:`daisyd.learning.critic`): its
+    #: tilt, height, joint angles and speeds and its velocity at each sample. The policy still acts
+    #: on the phase alone. One-step targets only (``n_step`` 1).
+    critic_state: bool = False
     #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
     replay_capacity: int = 200_000
     #: With validation, an iteration that scores worse than the best one so far by more than this
@@ -210,6 +215,8 @@ class TrainingConfig:
             raise ValueError(f"init_candidates must be >= 1, got {self.init_candidates}")
         if self.candidates > 1 and not self.validation_cycles:
             raise ValueError("init_candidates > 1 needs validation cycles to score them")
+        if self.critic_state and self.n_step != 1:
+            raise ValueError("critic_state learns from one-step targets: n_step must be 1")
         if self.n_step < 1:
             raise ValueError(f"n_step must be >= 1, got {self.n_step}")
         if self.validation_cycles < 0 or self.validation_warmup_cycles < 0:
@@ -270,6 +277,7 @@ class TrainingConfig:
         d.setdefault("n_step", 1)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
+        d.setdefault("critic_state", False)
         return cls(**d)
 
 
@@ -412,19 +420,22 @@ class TrainingSession:
         self._stop = False
         torch.manual_seed(config.seed)
         self.actor = initial_actor(config, 0)
-        self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac)
+        critic_dim = CRITIC_DIM if config.critic_state else None
+        self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac, critic_obs_dim=critic_dim)
         self.iteration = 0
         self.wall_s = 0.0
         #: The iteration after whose validation the policy was last sent back (see rollback_fraction).
         self._restored_after: int | None = None
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
-        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed)
+        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed,
+                                   critic_obs_dim=critic_dim)
         self.prior_samples = 0
         for prior in config.prior_runs:
             other = SampleStore(Path(prior) / "samples.sqlite")
             try:
-                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards, purpose="train"))
+                self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards, purpose="train",
+                                                                            states=config.critic_state))
             finally:
                 other.close()
         self._loaded_upto = 0
@@ -745,14 +756,19 @@ class TrainingSession:
         if ok.any():
             reward, next_phase, steps = n_step_returns(r, tr.next_phase, tr.cycle, self.config.n_step,
                                                        self.sac.config.gamma)
+            critic: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
+            if self.config.critic_state:
+                assert tr.prev_state is not None and tr.state is not None and tr.next_state is not None
+                critic = (critic_features(tr.phase[ok], tr.state[ok], tr.prev_state[ok]),
+                          critic_features(tr.next_phase[ok], tr.next_state[ok], tr.state[ok]))
             self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), reward[ok],
-                                 phase_features(next_phase[ok]), tr.done[ok], steps[ok])
+                                 phase_features(next_phase[ok]), tr.done[ok], steps[ok], *critic)
         return int(ok.sum())
 
     def _load_new_transitions(self) -> None:
         # Validation cycles are stored, not learned from: they are how the run is judged, and the
         # mean's noise-free samples are not the policy's (with them the same seeds learned slower).
-        tr = self.store.transitions(after_cycle=self._loaded_upto, purpose="train")
+        tr = self.store.transitions(after_cycle=self._loaded_upto, purpose="train", states=self.config.critic_state)
         self._add_to_buffer(tr)
         if len(tr):
             self._loaded_upto = int(tr.cycle.max())
