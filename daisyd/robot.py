@@ -37,16 +37,29 @@ N_JOINTS = len(JOINT_NAMES)
 
 @dataclass(frozen=True)
 class ActuatorModel:
-    """A HEBI X-series actuator. Speed in rad/s, torque in N m, mass in kg."""
+    """A HEBI X-series actuator. Speed in rad/s, torque in N m, mass in kg.
+
+    ``backdrive_friction_nm`` (Coulomb, N m) and ``backdrive_damping_nms`` (viscous, N m s / rad): what
+    resists the joint, at the joint, when the motor gives no torque (out of motor mode, unpowered). The
+    hardware path drives backdrivable MIT-mode motors (quasi-direct drive: 9:1 and 16:1 gearboxes):
+    their back-drive torque is a few tenths of a N m (0.37 N m measured on a 6:1 quasi-direct-drive
+    actuator, Perez-Diaz et al. 2024, "Design and experimental characterisation of a novel quasi-direct
+    drive actuator"), about 2 % of peak here, reflected friction growing with the gear ratio. Standing
+    needs 2-7 N m at the shoulders, so an unpowered Daisy folds onto its belly.
+    """
 
     name: str
     max_speed: float
     max_torque: float
     mass: float
+    backdrive_friction_nm: float = 0.0
+    backdrive_damping_nms: float = 0.0
 
 
-X8_9 = ActuatorModel("X8-9", max_speed=3.14, max_torque=20.0, mass=0.480)
-X8_16 = ActuatorModel("X8-16", max_speed=1.57, max_torque=38.0, mass=0.500)
+X8_9 = ActuatorModel("X8-9", max_speed=3.14, max_torque=20.0, mass=0.480, backdrive_friction_nm=0.4,
+                     backdrive_damping_nms=0.05)
+X8_16 = ActuatorModel("X8-16", max_speed=1.57, max_torque=38.0, mass=0.500, backdrive_friction_nm=0.8,
+                      backdrive_damping_nms=0.1)
 
 #: Which actuator drives each joint kind.
 ACTUATOR_OF_KIND: dict[str, ActuatorModel] = {"base": X8_9, "shoulder": X8_16, "elbow": X8_9}
@@ -114,7 +127,10 @@ JOINT_UPPER: np.ndarray = np.array([JOINT_LIMITS_OF_KIND[k][1] for _ in LEGS for
 MAX_SPEED: np.ndarray = _per_joint({k: a.max_speed for k, a in ACTUATOR_OF_KIND.items()})
 MAX_TORQUE: np.ndarray = _per_joint({k: a.max_torque for k, a in ACTUATOR_OF_KIND.items()})
 STAND_POSE: np.ndarray = _per_joint(STAND_OF_KIND)
-for _arr in (JOINT_LOWER, JOINT_UPPER, MAX_SPEED, MAX_TORQUE, STAND_POSE):
+#: Back-drive friction of each joint's motor out of motor mode: Coulomb (N m) and viscous (N m s / rad).
+BACKDRIVE_FRICTION: np.ndarray = _per_joint({k: a.backdrive_friction_nm for k, a in ACTUATOR_OF_KIND.items()})
+BACKDRIVE_DAMPING: np.ndarray = _per_joint({k: a.backdrive_damping_nms for k, a in ACTUATOR_OF_KIND.items()})
+for _arr in (JOINT_LOWER, JOINT_UPPER, MAX_SPEED, MAX_TORQUE, STAND_POSE, BACKDRIVE_FRICTION, BACKDRIVE_DAMPING):
     _arr.setflags(write=False)
 
 

@@ -67,3 +67,138 @@ def command_law(q_des: np.ndarray, q: np.ndarray, qd: np.ndarray, qd_ff: np.ndar
 
 
 _NEG_MAX_SPEED = -robot.MAX_SPEED
+
+
+# -- stops -------------------------------------------------------------------------------------------
+
+#: Phases of a stop, in order: the hold, the stand-down (the hold yields), and the end: ``held`` (the
+#: hold kept for good) or ``off`` (the motors left motor mode: zero torque).
+STOP_PHASES = ("hold", "stand_down", "held", "off")
+
+
+@dataclass(frozen=True)
+class StopSettings:
+    """How a stop lays the robot down. Every stop (e-stop, trip, disable) is the same sequence.
+
+    ``kp`` (N m / rad) and ``kd`` (N m s / rad): each motor holds the joint angle it had when the
+    stop began, ``tau = kp (q_target - q) - kd qd``; ``kp = 0`` is damping alone (the Mini Cheetah's
+    damping mode). The hold lasts until the robot rests (every joint slower than
+    ``rest_speed_rad_s`` for ``rest_s``) or ``max_s`` has passed. Then, with ``exit_motor_mode``,
+    the stand-down: each target follows its joint at at most ``stand_down_speed_rad_s``, so a joint
+    gives way where the robot's weight pushes it, that slowly, and an unloaded one stays (the motors
+    only yield, they never drive a joint), until the robot rests again, on its belly, or
+    ``stand_down_max_s`` has passed; then the motors leave motor mode. ``stand_down_speed_rad_s = 0``
+    leaves motor mode straight after the hold (a robot on its belly or on a stand). Without
+    ``exit_motor_mode`` the hold is kept until the robot is enabled again. ``max_s = 0`` with no
+    stand-down leaves motor mode at once.
+    """
+
+    kp: float = 200.0
+    kd: float = 3.0
+    rest_speed_rad_s: float = 0.05
+    rest_s: float = 0.5
+    max_s: float = 5.0
+    stand_down_speed_rad_s: float = 0.15
+    stand_down_max_s: float = 10.0
+    exit_motor_mode: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd", "rest_s", "max_s", "stand_down_speed_rad_s", "stand_down_max_s"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"stop {name} must be finite and >= 0, got {v}")
+        if not (np.isfinite(self.rest_speed_rad_s) and self.rest_speed_rad_s > 0):
+            raise ValueError(f"stop rest_speed_rad_s must be finite and > 0, got {self.rest_speed_rad_s}")
+        if 0 < self.stand_down_speed_rad_s <= self.rest_speed_rad_s:
+            # A joint giving way slower than the rest threshold would read as resting: the stand-down would end at once.
+            raise ValueError(f"stop stand_down_speed_rad_s ({self.stand_down_speed_rad_s}) must be above "
+                             f"rest_speed_rad_s ({self.rest_speed_rad_s})")
+
+    @property
+    def longest_s(self) -> float:
+        """The longest a stop that ends in ``off`` can take (s)."""
+        return self.max_s + (self.stand_down_max_s if self.stand_down_speed_rad_s > 0 else 0.0)
+
+
+@dataclass(frozen=True)
+class StopStep:
+    """What the motors do on one tick of a stop: the ``phase`` (:data:`STOP_PHASES`), the target angles
+    ``q`` (rad, (18,); NaN where a joint was never read) and the hold's gains ``kp`` (N m / rad) and ``kd``
+    (N m s / rad). In phase ``off`` the motors leave motor mode."""
+
+    phase: str
+    q: np.ndarray
+    kp: float
+    kd: float
+
+    @property
+    def off(self) -> bool:
+        return self.phase == "off"
+
+
+class StopSequence:
+    """One stop as a state machine: each tick, :meth:`update` takes the time (s, any monotonic clock) and the
+    measured joint angles (rad) and speeds (rad/s), each (18,), and says what the motors are to do.
+    ``q_hold``: the joint angles (rad, (18,)) measured when the stop began, which the hold keeps."""
+
+    def __init__(self, settings: StopSettings, q_hold: np.ndarray, t: float):
+        self.settings = settings
+        self.q_target = clamp_positions(np.array(q_hold, dtype=float))
+        self.t0 = t
+        self.phase = "hold"
+        self._t = t
+        self._phase_t = t
+        self._rest_since: float | None = None
+        self._release = settings.exit_motor_mode
+
+    @property
+    def done(self) -> bool:
+        """The motors are out of motor mode."""
+        return self.phase == "off"
+
+    def release(self) -> None:
+        """Go on to the stand-down and the exit from motor mode even where ``exit_motor_mode`` is false (the
+        host is going away: motors left in motor mode would stop on their own timeout, with zero torque)."""
+        self._release = True
+
+    def _go(self, phase: str, t: float) -> None:
+        self.phase, self._phase_t, self._rest_since = phase, t, None
+
+    def update(self, t: float, q: np.ndarray, qd: np.ndarray, valid: np.ndarray | None = None) -> StopStep:
+        """Advance to time ``t`` with joint angles ``q`` and speeds ``qd``; ``valid`` masks the joints whose
+        reading is current (a faulted motor's is not). Returns this tick's :class:`StopStep`."""
+        s = self.settings
+        q = np.asarray(q, dtype=float)
+        speed = np.abs(np.asarray(qd, dtype=float))
+        known = np.isfinite(speed) & np.isfinite(q)
+        if valid is not None:
+            known &= np.asarray(valid, bool)
+        if np.all(speed[known] < s.rest_speed_rad_s):
+            if self._rest_since is None:
+                self._rest_since = t
+        else:
+            self._rest_since = None
+        rested = self._rest_since is not None and t - self._rest_since >= s.rest_s
+        elapsed = t - self._phase_t
+        dt, self._t = max(t - self._t, 0.0), t
+        if self.phase in ("hold", "held"):
+            ready = self.phase == "held" or rested or elapsed >= s.max_s
+            if self._release and ready:
+                self._go("stand_down" if s.stand_down_speed_rad_s > 0 else "off", t)
+            elif self.phase == "hold" and ready:
+                self._go("held", t)
+        elif self.phase == "stand_down":
+            if rested or elapsed >= s.stand_down_max_s:
+                self._go("off", t)
+            else:
+                # Yield: each target moves towards where its joint is pushed, never further.
+                step = np.clip(q - self.q_target, -s.stand_down_speed_rad_s * dt, s.stand_down_speed_rad_s * dt)
+                self.q_target = clamp_positions(np.where(known, self.q_target + step, self.q_target))
+        return self.step()
+
+    def step(self) -> StopStep:
+        """What the motors do in the current phase."""
+        s = self.settings
+        if self.phase == "off":
+            return StopStep("off", self.q_target.copy(), 0.0, 0.0)
+        return StopStep(self.phase, self.q_target.copy(), s.kp, s.kd)

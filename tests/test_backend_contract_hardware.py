@@ -28,8 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _backend(rate_hz: float = 100.0) -> HardwareBackend:
     cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-contract-{next(_ids)}")
-    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
-    return emulated_backend(replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008)))
+    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work. A short stop: closing
+    # waits for it (tests/test_stops.py tries the robot's).
+    return emulated_backend(replace(cfg, rate_hz=rate_hz, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008),
+                                    stop=replace(cfg.stop, max_s=1.0, stand_down_max_s=1.0)))
 
 
 class TestHardwareBackend(BackendContract):

@@ -1,6 +1,6 @@
 """The safety layer: pure checks, then every injected fault on the hardware backend over the emulated
-Daisy (PyBullet behind python-can virtual buses): each must end with zero velocity commanded within
-one tick of its detection, and an event."""
+Daisy (PyBullet behind python-can virtual buses): each must end with the robot stopped (every motor told
+zero velocity and, from a trip on, to hold its angle) within one tick of its detection, and an event."""
 
 from __future__ import annotations
 
@@ -112,9 +112,11 @@ ZERO_TOL = 20.0 / 4095  # one velocity count of the emulated models' +-10 rad/s 
 
 def _config() -> HardwareConfig:
     cfg = with_channels(load_config(CONFIG_DIR / "emulated.toml"), f"-faults-{next(_ids)}")
-    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work.
+    # 100 Hz and an 8 ms reply deadline: margin for a machine shared with other work. A short stop: closing
+    # waits for it (tests/test_stops.py tries the robot's).
     return replace(cfg, rate_hz=100.0, watchdog=replace(cfg.watchdog, reply_timeout_s=0.008, max_missed_replies=5,
-                                                        command_timeout_s=0.05, motor_timeout_s=0.3))
+                                                        command_timeout_s=0.05, motor_timeout_s=0.3),
+                   stop=replace(cfg.stop, max_s=1.0, stand_down_max_s=1.0))
 
 
 class Rig:

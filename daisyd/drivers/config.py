@@ -8,6 +8,10 @@ names the key, before anything is opened or moved.
 
 Joint -> motor mapping: the motor's position is ``p``, the joint's ``q = sign * p + offset_rad``;
 velocities and torques take the sign alone.
+
+``[hardware.stop]`` is how every stop lays the robot down (:class:`daisyd.safety.StopSettings`: the
+hold's ``kp`` / ``kd``, ``rest_speed_rad_s``, ``rest_s``, ``max_s``, ``stand_down_s``,
+``exit_motor_mode``); see :mod:`daisyd.drivers.hardware`.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from typing import Any
 from daisyd import robot
 from daisyd.defaults import HARDWARE_RATE_HZ
 from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
+from daisyd.safety import StopSettings
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -35,6 +40,12 @@ def _finite(name: str, v: Any, *, positive: bool = False, nonneg: bool = False) 
     return float(v)
 
 
+def _bool(name: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"hardware config: {name} must be true or false, got {v!r}")
+    return v
+
+
 def _only(name: str, table: dict[str, Any], allowed: set[str]) -> None:
     extra = set(table) - allowed
     if extra:
@@ -43,11 +54,18 @@ def _only(name: str, table: dict[str, Any], allowed: set[str]) -> None:
 
 @dataclass(frozen=True)
 class MotorModel:
-    """A motor model: its MIT scaling ranges and the damping gain of its velocity loop (N m s/rad)."""
+    """A motor model: its MIT scaling ranges and the damping gain of its velocity loop (N m s/rad).
+
+    ``backdrive_friction_nm`` (Coulomb, N m) and ``backdrive_damping_nms`` (viscous, N m s / rad): what
+    resists the joint when the motor gives no torque (out of motor mode, timed out, unpowered). The host
+    never uses them; the emulator does, so that a stop that lets go of the robot shows as a fall.
+    """
 
     name: str
     ranges: MotorRanges
     velocity_kd: float
+    backdrive_friction_nm: float = 0.0
+    backdrive_damping_nms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -95,9 +113,9 @@ class TrackerSettings:
 class WatchdogSettings:
     """Timings (s).
 
-    ``command_timeout_s``: no ``write`` for this long while enabled -> zero velocity (first line).
-    ``motor_timeout_s``: the motors' own command timeout set in their firmware (second line; the
-    emulator models it). ``reply_timeout_s``: how long one exchange waits for all replies.
+    ``command_timeout_s``: no ``write`` for this long while enabled -> joints held (first line).
+    ``motor_timeout_s``: the motors' own command timeout set in their firmware (second line: a motor
+    that times out gives no torque, so the robot falls; the emulator models it). ``reply_timeout_s``: how long one exchange waits for all replies.
     ``max_missed_replies``: consecutive late or missing replies after which a motor is faulted.
     ``enable_timeout_s``: how long each motor has to answer while enabling.
     """
@@ -116,7 +134,7 @@ class LimitSettings:
     ``velocity_scale``: fraction of each motor's top speed that may be commanded.
     ``position_margin_rad``: a measured angle this far outside the joint range is a limit event.
     ``overspeed_factor``/``overtorque_factor``: a measured speed / torque above this multiple of the
-    motor's rating for ``persist_ticks`` ticks in a row trips the backend (zero velocity held). One
+    motor's rating for ``persist_ticks`` ticks in a row trips the backend (the robot is stopped). One
     tick is not enough: a foot striking the ground back-drives a joint for a moment.
     """
 
@@ -155,6 +173,7 @@ class HardwareConfig:
     watchdog: WatchdogSettings = field(default_factory=WatchdogSettings)
     limits: LimitSettings = field(default_factory=LimitSettings)
     emulator: EmulatorSettings | None = None
+    stop: StopSettings = field(default_factory=StopSettings)
 
     def bus(self, name: str) -> BusConfig:
         for b in self.buses:
@@ -171,7 +190,7 @@ class HardwareConfig:
         if "hardware" in d and isinstance(d["hardware"], dict):
             d = d["hardware"]
         _only("[hardware]", d, {"protocol", "reply_id", "rate_hz", "buses", "joints", "models", "tracker",
-                                "watchdog", "limits", "emulator"})
+                                "watchdog", "limits", "emulator", "stop"})
         protocol = str(d.get("protocol", "mit"))
         if protocol not in PROTOCOLS:
             raise ValueError(f"hardware config: unknown protocol {protocol!r}; known: {sorted(PROTOCOLS)}")
@@ -180,14 +199,18 @@ class HardwareConfig:
 
         models: dict[str, MotorModel] = {}
         for name, m in dict(d.get("models", {})).items():
+            extra = ("velocity_kd", "backdrive_friction_nm", "backdrive_damping_nms")
             _only(f"models.{name}", m, {f"{k}_{e}" for k in ("p", "v", "kp", "kd", "t") for e in ("min", "max")}
-                  | {"velocity_kd"})
-            rng = {k: _finite(f"models.{name}.{k}", v) for k, v in m.items() if k != "velocity_kd"}
+                  | set(extra))
+            rng = {k: _finite(f"models.{name}.{k}", v) for k, v in m.items() if k not in extra}
             kd = _finite(f"models.{name}.velocity_kd", m.get("velocity_kd", 1.0), positive=True)
             ranges = MotorRanges(**rng)
             if not ranges.kd_min <= kd <= ranges.kd_max:
                 raise ValueError(f"hardware config: models.{name}.velocity_kd {kd} is outside [kd_min, kd_max]")
-            models[name] = MotorModel(name, ranges, kd)
+            models[name] = MotorModel(
+                name, ranges, kd,
+                _finite(f"models.{name}.backdrive_friction_nm", m.get("backdrive_friction_nm", 0.0), nonneg=True),
+                _finite(f"models.{name}.backdrive_damping_nms", m.get("backdrive_damping_nms", 0.0), nonneg=True))
         if not models:
             raise ValueError("hardware config: at least one [hardware.models.NAME] table is needed")
 
@@ -271,6 +294,20 @@ class HardwareConfig:
         if limits.velocity_scale > 1.0:
             raise ValueError("hardware config: limits.velocity_scale must be <= 1")
 
+        st = dict(d.get("stop", {}))
+        _only("stop", st, set(StopSettings.__dataclass_fields__))
+        values: dict[str, Any] = {k: (_bool(f"stop.{k}", v) if k == "exit_motor_mode" else _finite(f"stop.{k}", v, nonneg=True))
+                                  for k, v in st.items()}
+        try:
+            stop = StopSettings(**values)
+        except ValueError as e:
+            raise ValueError(f"hardware config: {e}") from None
+        for m in models.values():
+            r = m.ranges
+            if not (r.kp_min <= stop.kp <= r.kp_max and r.kd_min <= stop.kd <= r.kd_max):
+                raise ValueError(f"hardware config: stop.kp {stop.kp} / stop.kd {stop.kd} outside model {m.name}'s "
+                                 f"ranges [{r.kp_min}, {r.kp_max}] / [{r.kd_min}, {r.kd_max}]")
+
         emulator = None
         if "emulator" in d:
             em = dict(d["emulator"])
@@ -287,7 +324,7 @@ class HardwareConfig:
             if emulator.in_process and any(b.interface != "virtual" for b in buses):
                 raise ValueError("hardware config: emulator.in_process needs every bus on the 'virtual' interface")
         return HardwareConfig(tuple(buses), tuple(joints), models, protocol, reply_id, rate, tracker, watchdog,
-                              limits, emulator)
+                              limits, emulator, stop)
 
 
 def load_config(path: str | Path) -> HardwareConfig:

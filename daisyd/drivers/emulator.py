@@ -7,14 +7,23 @@ from the robot except by what it is told here.
 
 Motors: each answers every frame at once with its latest state (6- or 8-byte reply; the 8-byte
 form carries temperature and an error code). A motor starts in rest mode; ``FF..FC`` enters motor
-mode, ``FF..FD`` leaves it, ``FF..FE`` sets its zero (refused in motor mode). In motor mode a command
-with ``kp = 0, kd > 0`` drives the joint as a velocity servo (target ``v``, force capped at the
-actuator's peak torque), any other command is the MIT torque law
-``kp (p - q) + kd (v - qd) + t`` evaluated every physics step. In rest mode the joint is held
-where it was (a stiff position hold at peak torque): the emulated robot is taken to stand on braked
-joints while inactive.
+mode, ``FF..FD`` leaves it, ``FF..FE`` sets its zero (refused in motor mode). In motor mode the host's
+velocity command (``kp = 0`` and ``kd`` = the model's ``velocity_kd``, to one count) drives the joint
+as a velocity servo (target ``v``, force capped at the actuator's peak torque): the motor's velocity
+loop, taken as ideal, stiffer than ``kd`` alone would be. Any other command, a stop's hold or damping
+included, is the MIT torque law ``kp (p - q) + kd (v - qd) + t``, capped at the peak torque and
+evaluated every physics step, as the motor evaluates it far faster than the bus carries commands.
+
+A motor out of motor mode gives no torque, as these motors do: no brake, only its gearbox's
+back-drive friction, Coulomb (``backdrive_friction_nm``, N m) plus viscous (``backdrive_damping_nms``,
+N m s / rad) per motor model in the configuration. The same friction is there in motor mode under the
+torque law. So a robot let go of standing folds onto its belly in a fraction of a second, and a stop
+that lets go shows as a fall. Before any motor has first entered motor mode the world does not move
+(the robot is taken to be set down standing and steadied until it is first enabled); from then on time
+passes whenever the host exchanges frames, enabled or not.
 A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latches a timeout
-(error code 1, joint held) until it is told to enter motor mode again: the motors' own watchdog.
+(error code 1, zero torque like rest mode) until it is told to enter motor mode again: the motors' own
+watchdog, as moteus latches a timeout fault and an ODrive disarms.
 
 Physics runs in lockstep with the commands: once every motor has been commanded since the last
 step the world advances one control tick, ``1 / rate_hz``. A partial batch (a motor or a bus that
@@ -26,7 +35,7 @@ Replies carry the state before the tick they start, as a real motor's would.
 
 Faults (:class:`Fault`, also from text with :func:`parse_fault`): ``drop`` (replies dropped with
 probability ``value``, default 1), ``late`` (replies delayed by ``value`` s), ``dead`` (no replies
-and no torque), ``bus_off`` (the bus reports bus-off and carries nothing either way, so its motors
+and no torque: back-drive friction only), ``bus_off`` (the bus reports bus-off and carries nothing either way, so its motors
 keep their last command until their own timeout), ``tracking_loss`` (pose
 packets say invalid), ``noise`` (Gaussian noise of std ``value`` on reported angles, rad, and
 velocities, rad/s), ``pose_noise`` (std ``value`` m / rad on the tracked pose). Each starts at
@@ -63,8 +72,6 @@ from daisyd.drivers.tracker import PosePacket, encode_pose_packet
 from daisyd.types import Pose
 
 FAULT_KINDS = ("drop", "late", "dead", "bus_off", "tracking_loss", "noise", "pose_noise")
-#: Stiffness of a resting motor's brake: velocity (rad/s) per rad of position error.
-BRAKE_GAIN = 20.0
 #: Error code an emulated motor reports after its own command timeout.
 ERROR_TIMEOUT = 1
 
@@ -130,11 +137,36 @@ class _EmuMotor:
     model: MotorModel
     bus: str
     mode: str = "rest"  # rest | motor | timeout
-    hold: float = math.nan  # joint angle a resting motor holds (rad); NaN: where it is now
     command: MitCommand = MitCommand()
     last_frame: float = -math.inf
     zero_offset: float = 0.0  # motor-side position zero (rad, motor frame)
     temperature: float = 30.0
+
+
+@dataclass(frozen=True)
+class Drive:
+    """What the motors do over the next control tick, joint side, (18,) arrays.
+
+    ``servo`` joints track ``velocity`` (rad/s) with at most ``force`` (N m). The others follow the MIT
+    law ``clip(kp (q_target - q) + kd (qd_target - qd) + torque, +-peak)`` (N m / rad, N m s / rad, rad,
+    rad/s, N m), evaluated every physics step, against back-drive ``friction`` (Coulomb, N m) and
+    ``damping`` (viscous, N m s / rad). A motor that gives no torque has all its gains zero."""
+
+    servo: np.ndarray
+    velocity: np.ndarray
+    force: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    q_target: np.ndarray
+    qd_target: np.ndarray
+    torque: np.ndarray
+    friction: np.ndarray
+    damping: np.ndarray
+
+    def law(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """The torque-law joints' motor torque minus the viscous friction (N m), at state ``q``, ``qd``."""
+        tau = self.kp * (self.q_target - q) + self.kd * (self.qd_target - qd) + self.torque
+        return np.where(self.servo, 0.0, np.clip(tau, -robot.MAX_TORQUE, robot.MAX_TORQUE) - self.damping * qd)
 
 
 class KinematicWorld:
@@ -150,8 +182,8 @@ class KinematicWorld:
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.q, self.qd, np.zeros(robot.N_JOINTS)
 
-    def step(self, velocity: np.ndarray, servo: np.ndarray, torque: np.ndarray, force: np.ndarray) -> None:
-        self.qd = np.where(servo, velocity, 0.0)
+    def step(self, drive: Drive) -> None:
+        self.qd = np.where(drive.servo, drive.velocity, 0.0)
         self.q = self.q + self.qd * self.dt
         self.t += self.dt
 
@@ -184,18 +216,24 @@ class PyBulletWorld:
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self._state
 
-    def step(self, velocity: np.ndarray, servo: np.ndarray, torque: np.ndarray, force: np.ndarray) -> None:
-        """One control tick. ``servo`` joints track ``velocity`` with at most ``force`` (N m); the others
-        get ``torque`` (N m; a function of the state, so re-evaluated each substep by the caller's law)."""
+    def step(self, drive: Drive) -> None:
+        """One control tick of ``drive``: the torque law is evaluated again at every physics step."""
         p, body, c = self.p, self.sim.body, self.sim.client
         ids = self.sim.joint_ids
-        forces = np.where(servo, force, 0.0)
-        p.setJointMotorControlArray(body, ids, p.VELOCITY_CONTROL, targetVelocities=velocity.tolist(),
-                                    forces=forces.tolist(), physicsClientId=c)
-        for _ in range(self.sim.substeps):
-            if not np.all(servo):
-                p.setJointMotorControlArray(body, ids, p.TORQUE_CONTROL,
-                                            forces=np.where(servo, 0.0, torque).tolist(), physicsClientId=c)
+        # A velocity motor held at zero with at most the Coulomb friction is PyBullet's friction joint: it
+        # sticks under a smaller load and slips at the friction torque under a larger one.
+        p.setJointMotorControlArray(body, ids, p.VELOCITY_CONTROL,
+                                    targetVelocities=np.where(drive.servo, drive.velocity, 0.0).tolist(),
+                                    forces=np.where(drive.servo, drive.force, drive.friction).tolist(),
+                                    physicsClientId=c)
+        law = not np.all(drive.servo)
+        q, qd, _ = self._state
+        for k in range(self.sim.substeps):
+            if law:
+                if k:
+                    q, qd, _ = self._read()
+                p.setJointMotorControlArray(body, ids, p.TORQUE_CONTROL, forces=drive.law(q, qd).tolist(),
+                                            physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
         self.t += self.dt
         self._state = self._read()
@@ -230,6 +268,10 @@ class EmulatedDaisy:
             PyBulletWorld(config.rate_hz, s.physics_hz, s.seed, s.tracker_noise_m, s.tracker_noise_rad)
             if physics else KinematicWorld(self.dt))
         self.motors = [_EmuMotor(i, jm, config.model_of(jm), jm.bus) for i, jm in enumerate(config.joints)]
+        self._friction = np.array([m.model.backdrive_friction_nm for m in self.motors])
+        self._damping = np.array([m.model.backdrive_damping_nms for m in self.motors])
+        #: False until a motor first enters motor mode: till then the world does not move.
+        self.started = False
         self._by_id = {(m.bus, m.joint.motor_id): m for m in self.motors}
         self.faults: list[Fault] = list(faults)
         self._lock = threading.RLock()
@@ -347,8 +389,9 @@ class EmulatedDaisy:
             m.last_frame = now
             if data == ENTER_MOTOR_MODE:
                 m.mode, m.command = "motor", MitCommand()
+                self.started = True
             elif data == EXIT_MOTOR_MODE:
-                m.mode, m.command, m.hold = "rest", MitCommand(), math.nan
+                m.mode, m.command = "rest", MitCommand()
             elif data == SET_ZERO_POSITION:
                 if m.mode == "rest":
                     q = self.world.joint_state()[0][m.index]
@@ -363,34 +406,31 @@ class EmulatedDaisy:
             if len(self._batch) == len(self.motors):
                 self._step()
 
-    def _drive(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per-joint drive for the next tick: velocity targets, servo mask, torques, servo force caps."""
-        q, qd, _ = self.world.joint_state()
-        velocity = np.zeros(robot.N_JOINTS)
-        servo = np.ones(robot.N_JOINTS, bool)
-        torque = np.zeros(robot.N_JOINTS)
-        force = robot.MAX_TORQUE.copy()
+    def _drive(self) -> Drive:
+        """Per-joint drive for the next tick, from each motor's mode and latest command."""
+        n = robot.N_JOINTS
+        servo = np.zeros(n, bool)
+        velocity, kp, kd, q_target, qd_target, torque = (np.zeros(n) for _ in range(6))
         dead = {m.index for m in self.motors for f in self._active("dead") if f.hits(m.joint.joint)}
         for m in self.motors:
             i, c, sign = m.index, m.command, m.joint.sign
-            if i in dead:
-                servo[i], torque[i] = False, 0.0
-            elif m.mode != "motor":
-                # Braked: a stiff position hold at peak torque (a bare zero-velocity servo creeps under load).
-                if math.isnan(m.hold):
-                    m.hold = float(q[i])
-                velocity[i] = float(np.clip(BRAKE_GAIN * (m.hold - q[i]), -robot.MAX_SPEED[i], robot.MAX_SPEED[i]))
-            elif c.kp == 0.0 and c.kd > 0.0:
-                velocity[i] = sign * c.v
+            if i in dead or m.mode != "motor":
+                continue  # no torque: back-drive friction only
+            if c.kp == 0.0 and abs(c.kd - m.model.velocity_kd) <= m.model.ranges.quantum("kd"):
+                servo[i], velocity[i] = True, sign * c.v
             else:
-                servo[i] = False
-                p_motor = sign * (q[i] - m.joint.offset_rad) - m.zero_offset
-                t_motor = c.kp * (c.p - p_motor) + c.kd * (c.v - sign * qd[i]) + c.t
-                torque[i] = sign * float(np.clip(t_motor, -robot.MAX_TORQUE[i], robot.MAX_TORQUE[i]))
-        return velocity, servo, torque, force
+                # The motor's law, joint side: p_motor = sign (q - offset) - zero, torque_joint = sign torque_motor.
+                kp[i], kd[i] = c.kp, c.kd
+                q_target[i] = sign * (c.p + m.zero_offset) + m.joint.offset_rad
+                qd_target[i], torque[i] = sign * c.v, sign * c.t
+        return Drive(servo, velocity, robot.MAX_TORQUE, kp, kd, q_target, qd_target, torque, self._friction,
+                     self._damping)
 
     def _step(self) -> None:
-        self.world.step(*self._drive())
+        if not self.started:
+            self._batch.clear()  # set down standing and steadied: nothing moves before the first enable
+            return
+        self.world.step(self._drive())
         self.steps += 1
         self._batch.clear()
         self._observe()
@@ -443,7 +483,7 @@ class EmulatedDaisy:
                     self._send(bus, data)
                 for m in self.motors:
                     if m.mode == "motor" and now - m.last_frame > timeout:
-                        m.mode, m.command, m.hold = "timeout", MitCommand(), math.nan
+                        m.mode, m.command = "timeout", MitCommand()
                 for k, f in enumerate(self.faults):
                     if f.kind == "bus_off" and f.active(self.t) and k not in self._bus_off_sent:
                         self._bus_off_sent.add(k)

@@ -2,22 +2,45 @@
 
 Lifecycle: inactive (``read`` polls the motors without asking torque of them) -> ``enable()``
 (motors enabled one by one, see :mod:`daisyd.drivers.motors`) -> active (each ``write`` is one
-exchange) -> ``disable()`` (zero velocity, motors out of closed loop).
+exchange) -> ``disable()`` (inactive at once; the robot is stopped as below).
 
 Safety, in the order a command meets it: NaN / shape checks (``check_command``), the core clamps
 (:func:`daisyd.drivers.safety.safe_velocities`: speed, joint limits), zero on faulted motors, zero
 while tracking is lost (``tracker.hold_when_lost``). After every exchange the readings are checked
 (:func:`daisyd.drivers.safety.check_limits`).
 
-*Trips*: a motor fault, a bus-off, an overspeed / overtorque lasting ``limits.persist_ticks``, or :meth:`HardwareBackend.estop`
-trip the backend: a zero-velocity exchange follows the one that detected it at once; from then on
-``enabled`` is False, ``write`` raises ``BackendInactive``, and a keeper thread commands zero
-velocity to every motor each tick until ``disable()``. ``enable()`` starts again (it re-tests every motor); after an e-stop it
-first needs :meth:`HardwareBackend.reset_estop`.
+*Stops*. These are MIT-mode motors on backdrivable gearboxes: out of motor mode a motor gives no
+torque (no brake), so a standing robot whose motors leave motor mode falls onto its belly in about
+0.2 s. Zero velocity is no better: on these motors it is damping alone (``kp = 0, kd``; the Mini
+Cheetah's damping mode), and at the ``kd`` the firmware allows the 16 kg body still reaches the floor
+within half a second. So every stop is one sequence, :class:`daisyd.safety.StopSequence` with the
+``[hardware.stop]`` settings, run by a keeper thread one exchange per tick:
 
-Watchdog: while active, a keeper thread commands zero velocity each tick whenever no ``write`` came
-for ``watchdog.command_timeout_s`` (event ``watchdog``); the next ``write`` takes over again
-(``watchdog_cleared``). If this process stops altogether, the motors' own timeout is the second line.
+1. *hold*: at once (the exchange that detected the cause is followed straight away by a stop exchange),
+   every motor holds the angle last measured, ``kp (q_stop - q) - kd qd`` on the motor; until the
+   robot rests (every joint slower than ``rest_speed_rad_s`` for ``rest_s``) or ``max_s`` passed;
+2. *stand-down* (with ``exit_motor_mode``): each target follows its joint at at most
+   ``stand_down_speed_rad_s``, so the joints give way slowly to the robot's weight and it settles onto
+   its belly (the motors only yield: none drives a joint), until it rests there (at most
+   ``stand_down_max_s``);
+3. *off*: the motors leave motor mode (event ``motors_off``). Without ``exit_motor_mode`` the hold is
+   kept (phase ``held``) until ``enable()``.
+
+Who stops: :meth:`HardwareBackend.estop` (latched: ``enable()`` is refused until
+:meth:`HardwareBackend.reset_estop`; nothing but the stop itself moves the robot until then), a *trip*
+(a motor fault, a bus-off, an overspeed / overtorque lasting ``limits.persist_ticks``: ``write``
+raises ``BackendInactive`` until ``disable()`` or a new ``enable()``, which re-tests every motor), and
+``disable()``. A stop under way is never restarted or cut short by another (the daemon's e-stop calls
+``estop()`` then ``disable()``); ``enable()`` ends it (the motors go back to velocity control), and
+:meth:`HardwareBackend.close` waits for it to end with the motors off, ``exit_motor_mode`` or not.
+``stop_phase`` says where a stop is.
+
+Watchdog: while active, a keeper thread makes every motor hold the angle it had when no ``write``
+had come for ``watchdog.command_timeout_s`` (the stop's ``kp`` / ``kd``, event ``watchdog``), each
+tick, in motor mode; the next ``write`` takes over again (``watchdog_cleared``). If this process stops
+altogether, the motors' own timeout (``watchdog.motor_timeout_s``, their firmware's) is the second
+line: a motor that hears nothing for that long latches a timeout fault and gives no torque, so the
+robot falls; it guards against a runaway, not against a fall.
 
 Faults reach :attr:`RobotState.faults` (joint names of faulted motors, plus ``"estop"`` while the
 latch is set) and :attr:`HardwareBackend.events` (:class:`daisyd.drivers.safety.EventHub`; the
@@ -38,6 +61,7 @@ from daisyd.drivers.config import HardwareConfig, load_config
 from daisyd.drivers.motors import ArrayReading, MotorArray, MotorError
 from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, check_limits, safe_velocities
 from daisyd.drivers.tracker import Tracker, UdpPoseTracker, make_tracker
+from daisyd.safety import StopSequence, StopStep
 from daisyd.types import Pose, RobotState
 
 
@@ -69,6 +93,10 @@ class HardwareBackend(Backend):
         self._t0 = time.monotonic()
         self._violations: dict[tuple[str, str], int] = {}
         self._closed = False
+        #: The stop under way (motors still in motor mode, told the stop each tick), else None.
+        self._stop: StopSequence | None = None
+        #: The angles the watchdog holds while it fires (rad, (18,)).
+        self._watchdog_hold: np.ndarray | None = None
         self.last_sent = np.zeros(robot.N_JOINTS)
         self._reading: ArrayReading = self.motors.query()
         self._stop_keeper = threading.Event()
@@ -82,8 +110,14 @@ class HardwareBackend(Backend):
 
     @property
     def tripped(self) -> bool:
-        """True after a fault tripped the backend (zero velocity held until ``disable``/``enable``)."""
+        """True after a fault tripped the backend (the robot stopped until ``disable``/``enable``)."""
         return self._tripped
+
+    @property
+    def stop_phase(self) -> str:
+        """The phase of the stop under way (:data:`daisyd.safety.STOP_PHASES`), or "" when none is."""
+        with self._lock:
+            return "" if self._stop is None else self._stop.phase
 
     def _pose(self) -> tuple[Pose, bool]:
         pose, valid = self.tracker.latest()
@@ -99,7 +133,9 @@ class HardwareBackend(Backend):
         with self._lock:
             if self._closed:
                 raise BackendError("the hardware backend is closed")
-            if not self._active and time.monotonic() - self._reading.t > self.dt:
+            # Only a robot that nothing commands is polled: a query asks no torque of a motor, so it would let
+            # go of a stop's hold for a tick.
+            if not self.enabled and self._stop is None and time.monotonic() - self._reading.t > self.dt:
                 self._after(self.motors.query())
             r = self._reading
             pose, valid = self._pose()
@@ -110,15 +146,36 @@ class HardwareBackend(Backend):
 
     # -- trips -------------------------------------------------------------------------------------
     def _trip(self, reason: str) -> None:
-        """Stop the robot: zero velocity goes out at once (the detecting exchange is followed straight
-        away by a stop exchange), then on every tick from the keeper thread."""
+        """Stop the robot: the stop's hold goes out at once (the detecting exchange is followed straight
+        away by a stop exchange), then the stop goes on from the keeper thread."""
         if self._active and not self._tripped:
             self._tripped = True
-            self.events.publish("tripped", f"zero velocity held: {reason}")
-            self._after(self.motors.stop())
+            self.events.publish("tripped", f"robot stopped: {reason}")
+            self._begin_stop(reason)
+
+    def _begin_stop(self, reason: str) -> None:
+        """Start the stop (unless one is under way or the motors are out of motor mode): every motor holds
+        the angle last measured, from this very exchange on."""
+        if self._stop is not None or not self.motors.enabled:
+            return
+        st = self.config.stop
+        self._stop = StopSequence(st, self._reading.q, time.monotonic())
+        self._watchdog_hold = None
+        self.events.publish("stop", f"{reason}: joints held (kp {st.kp:g} N m/rad, kd {st.kd:g} N m s/rad)")
+        self._send_stop(self._stop.step())
+
+    def _send_stop(self, step: StopStep) -> None:
+        """One exchange of the stop under way: its hold, or the exit from motor mode that ends it."""
+        if step.off:
+            self._stop = None
+            self._after(self.motors.exit_motor_mode())
+            self.events.publish("motors_off", "the motors left motor mode: zero torque")
+        else:
+            self._after(self.motors.stop(step.q, step.kp, step.kd))
 
     def estop(self, reason: str = "e-stop") -> None:
-        """Latch the e-stop: zero velocity at once; ``reset_estop()`` then ``enable()`` to go on."""
+        """Latch the e-stop: every motor holds its angle at once and the stop goes on (see the module
+        docstring); nothing else moves the robot until ``reset_estop()`` then ``enable()``."""
         with self._lock:
             if self.estop_latch.trip(reason):
                 self.events.publish("estop", f"e-stop latched: {reason}")
@@ -163,6 +220,8 @@ class HardwareBackend(Backend):
                 raise BackendError(f"the e-stop is latched ({self.estop_latch.reason}): reset it first")
             if self.enabled:
                 return
+            # Enabling ends a stop under way: the motors are still in motor mode and go over to velocity control.
+            was_stopping, self._stop = self._stop is not None, None
             try:
                 reading = self.motors.enable()
             except MotorError as e:
@@ -172,27 +231,34 @@ class HardwareBackend(Backend):
             off = check_limits(reading.q, np.zeros(robot.N_JOINTS), None, self.config.limits.position_margin_rad,
                                np.inf, np.inf)
             if off:
-                self.motors.disable()
+                if was_stopping:
+                    self._reading = reading
+                    self._begin_stop("enable refused")  # the robot was held up: lay it down again
+                else:
+                    self.motors.disable()  # they were out of motor mode a moment ago: back to that
                 raise BackendError("refusing to enable: joints outside their range (check calibration): "
                                    + ", ".join(f"{v.joint}={v.value:.2f}" for v in off))
             self._reading = reading
             self.watchdog.clear()
             self._active, self._tripped, self._watchdog_firing = True, False, False
+            self._watchdog_hold = None
             self.events.publish("enabled", "motors enabled")
 
     def disable(self) -> None:
+        """Go inactive at once (``write`` refused) and stop the robot: the stop's hold goes out now and the
+        stop goes on from the keeper thread (a stop already under way goes on unchanged)."""
         with self._lock:
             was = self._active
             self._active, self._tripped = False, False
             self.watchdog.clear()
+            self._watchdog_hold = None
             if self._closed:
                 return
             try:
-                self._reading = self.motors.disable()
-                self.last_sent = np.zeros(robot.N_JOINTS)
+                self._begin_stop("disable")
             finally:
                 if was:
-                    self.events.publish("disabled", "motors disabled")
+                    self.events.publish("disabled", "motors disabled: the robot is being stopped")
 
     def write(self, qd_des: np.ndarray) -> None:
         cmd = check_command(qd_des)
@@ -200,12 +266,12 @@ class HardwareBackend(Backend):
             if not self._active:
                 raise BackendInactive("the hardware backend is not enabled")
             if self._tripped:
-                raise BackendInactive("the hardware backend tripped on a fault: zero velocity held; "
+                raise BackendInactive("the hardware backend tripped on a fault: the robot is stopped; "
                                       "disable() or enable() again")
             now = time.monotonic()
             self.watchdog.feed(now)
             if self._watchdog_firing:
-                self._watchdog_firing = False
+                self._watchdog_firing, self._watchdog_hold = False, None
                 self.events.publish("watchdog_cleared", "fresh commands again")
             r = self._reading
             blocked = np.array([j in r.faulted for j in robot.JOINT_NAMES])
@@ -219,32 +285,49 @@ class HardwareBackend(Backend):
         period = self.dt
         while not self._stop_keeper.wait(period / 2):
             with self._lock:
-                if not self._active or self._closed:
-                    continue
                 now = time.monotonic()
-                if self._tripped:
-                    if now - self._reading.t >= period:
-                        self._after(self.motors.stop())
-                elif self.watchdog.expired(now) and now - self._reading.t >= period:
+                if self._closed or now - self._reading.t < period:
+                    continue
+                if self._stop is not None:
+                    r = self._reading
+                    before = self._stop.phase
+                    step = self._stop.update(now, r.q, r.qd, r.fresh)
+                    if step.phase == "stand_down" and before != "stand_down":
+                        self.events.publish("stand_down", "the robot rests: the hold gives way at "
+                                                          f"{self.config.stop.stand_down_speed_rad_s:g} rad/s")
+                    self._send_stop(step)
+                elif self._active and not self._tripped and self.watchdog.expired(now):
                     if not self._watchdog_firing:
                         self._watchdog_firing = True
+                        self._watchdog_hold = self._reading.q.copy()
                         self.events.publish("watchdog", f"no command for {self.watchdog.timeout_s * 1e3:.0f} ms: "
-                                                        "zero velocity")
-                    self._after(self.motors.stop())
+                                                        "joints held")
+                    st = self.config.stop
+                    self._after(self.motors.stop(self._watchdog_hold, st.kp, st.kd))
 
     def close(self) -> None:
+        """Stop the robot and wait for the stop to end with the motors out of motor mode (at most the stop's
+        longest, see :class:`daisyd.safety.StopSettings`), even where ``stop.exit_motor_mode`` is false: left
+        in motor mode without a host, the motors would stop on their own timeout and let the robot fall."""
         if self._closed:
             return
+        with self._lock:
+            if self._active:
+                self.disable()
+            if self._stop is not None:
+                self._stop.release()
+        deadline = time.monotonic() + self.config.stop.longest_s + 1.0
+        while self._stop is not None and self._keeper.is_alive() and time.monotonic() < deadline:
+            time.sleep(self.dt)
         self._stop_keeper.set()
         self._keeper.join(timeout=1.0)
         with self._lock:
+            self._stop = None
+            self._closed = True
             try:
-                if self._active:
-                    self.disable()
-            finally:
-                self._closed = True
-                self.motors.close()
+                self.motors.close()  # exits motor mode if the stop did not get to it in time
                 self.tracker.close()
+            finally:
                 for thing in self._owned:
                     close = getattr(thing, "close", None)
                     if close is not None:

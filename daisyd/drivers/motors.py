@@ -349,11 +349,28 @@ class MotorArray:
             frames = {m.index: self.protocol.velocity_frames(m.spec, m.sign * sent[m.index]) for m in self.motors}
             return self._exchange(frames, self.config.watchdog.reply_timeout_s, sent, "command")
 
-    def stop(self) -> ArrayReading:
-        """One exchange commanding zero velocity to every motor (faulted ones too)."""
+    def stop(self, q_hold: np.ndarray | None = None, kp: float = 0.0, kd: float = 0.0) -> ArrayReading:
+        """One exchange that stops every motor (faulted ones too). Without ``q_hold``: zero velocity (each
+        motor's velocity loop). With ``q_hold`` (joint angles, rad, (18,)): each motor holds its angle with
+        stiffness ``kp`` (N m / rad) and damping ``kd`` (N m s / rad); a NaN angle (a motor never read) gets
+        zero velocity."""
         with self._lock:
-            frames = {m.index: self.protocol.velocity_frames(m.spec, 0.0) for m in self.motors}
+            frames: dict[int, list[Frame]] = {}
+            for m in self.motors:
+                q = np.nan if q_hold is None else float(q_hold[m.index])
+                frames[m.index] = (self.protocol.velocity_frames(m.spec, 0.0) if not np.isfinite(q) else
+                                   self.protocol.hold_frames(m.spec, m.sign * (q - m.offset), kp, kd))
             return self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS), "stop")
+
+    def exit_motor_mode(self) -> ArrayReading:
+        """One exchange taking every motor out of closed-loop control at once (zero torque from then on:
+        the robot is left to its gearboxes' back-drive friction). :meth:`disable` first stops."""
+        with self._lock:
+            frames = {m.index: self.protocol.disable_frames(m.spec) for m in self.motors}
+            reading = self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS),
+                                     "disable")
+            self.enabled = False
+            return reading
 
     def query(self) -> ArrayReading:
         """One exchange that only reads (no torque asked of any motor)."""
@@ -404,14 +421,12 @@ class MotorArray:
             return self.stop()
 
     def disable(self) -> ArrayReading:
-        """Zero velocity, then take every motor out of closed-loop control. Always attempted."""
+        """Zero velocity, then take every motor out of closed-loop control at once. Always attempted. A robot
+        standing on backdrivable motors falls: the hardware backend stops it first (see
+        :mod:`daisyd.drivers.hardware`)."""
         with self._lock:
             self.stop()
-            frames = {m.index: self.protocol.disable_frames(m.spec) for m in self.motors}
-            reading = self._exchange(frames, self.config.watchdog.reply_timeout_s, np.zeros(robot.N_JOINTS),
-                                     "disable")
-            self.enabled = False
-            return reading
+            return self.exit_motor_mode()
 
     def close(self) -> None:
         """Disable (if enabled) and shut down the buses this array opened."""

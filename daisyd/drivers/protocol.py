@@ -210,6 +210,11 @@ class MotorProtocol(ABC):
         """Frames that command a joint velocity (rad/s, motor side)."""
 
     @abstractmethod
+    def hold_frames(self, motor: MotorSpec, position: float, kp: float, kd: float) -> list[Frame]:
+        """Frames that make the motor hold ``position`` (rad, motor side) with stiffness ``kp`` (N m / rad)
+        and damping ``kd`` (N m s / rad): the command of a stop."""
+
+    @abstractmethod
     def query_frames(self, motor: MotorSpec) -> list[Frame]:
         """Frames that make the motor report its state without making it produce torque."""
 
@@ -244,6 +249,10 @@ class MitProtocol(MotorProtocol):
         v = float_to_uint(velocity, r.v_min, r.v_max, 12)
         data = bytes((fixed[0], fixed[1], v >> 4, ((v & 0xF) << 4) | (fixed[3] & 0xF))) + fixed[4:]
         return [Frame(motor.motor_id, data)]
+
+    def hold_frames(self, motor: MotorSpec, position: float, kp: float, kd: float) -> list[Frame]:
+        # The MIT law with v = 0, t = 0: kp (position - p) - kd p_dot on the motor, at its own rate.
+        return [Frame(motor.motor_id, encode_command(MitCommand(p=position, kp=kp, kd=kd), motor.ranges))]
 
     def query_frames(self, motor: MotorSpec) -> list[Frame]:
         return [Frame(motor.motor_id, encode_command(MitCommand(), motor.ranges))]
@@ -300,6 +309,11 @@ class CanSimpleProtocol(MotorProtocol):
             raise ValueError("cannot encode NaN into a motor frame")
         return [Frame(self._id(motor, CANSIMPLE_SET_INPUT_VEL), struct.pack("<ff", velocity / TURN, 0.0)),
                 self._request(motor)]
+
+    def hold_frames(self, motor: MotorSpec, position: float, kp: float, kd: float) -> list[Frame]:
+        # The ODrive's velocity loop has an integrator (its own gains), so zero velocity holds under load;
+        # CANSimple has no per-command gains to send.
+        return self.velocity_frames(motor, 0.0)
 
     def query_frames(self, motor: MotorSpec) -> list[Frame]:
         return [self._request(motor)]

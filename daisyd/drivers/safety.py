@@ -12,10 +12,12 @@ queue with ``backend.events.drain()``. Event kinds:
 
 ``motor_fault`` (a motor stopped answering, or reported an error; ``joint`` set), ``reply_missed``
 (a late or missing reply, counted before a fault), ``bus_error``, ``bus_off`` (``bus`` set),
-``watchdog`` (no fresh command: zero velocity sent), ``watchdog_cleared``, ``estop`` (latched; needs
+``watchdog`` (no fresh command: joints held), ``watchdog_cleared``, ``estop`` (latched; needs
 ``reset_estop()``), ``estop_reset``, ``limit`` (a measured angle past a joint limit), ``overspeed``,
-``overtorque``, ``tripped`` (the backend stopped the robot: zero velocity held until ``disable`` or a
-new ``enable``), ``enable_failed``, ``tracking_lost``, ``tracking_restored``, ``enabled``, ``disabled``.
+``overtorque``, ``tripped`` (the backend stopped the robot; ``write`` refused until ``disable`` or a
+new ``enable``), ``stop`` (a stop began: joints held), ``stand_down`` (the hold gives way),
+``motors_off`` (the stop ended with the motors out of motor mode), ``enable_failed``,
+``tracking_lost``, ``tracking_restored``, ``enabled``, ``disabled``.
 """
 
 from __future__ import annotations

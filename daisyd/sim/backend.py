@@ -3,22 +3,36 @@
 Joints are velocity controlled each physics step, with the command clipped to the motors' speed
 limits and the motor force capped at their peak torque. The body pose is reported through a
 simulated tracker with configurable noise, drift and dropouts, as the Vive tracker would.
+
+The world is lockstep: simulated time passes in ``write`` (one tick each) and in ``reset``'s settle,
+never with the wall clock. Stopping (``disable``, ``estop``) is the hardware's stop
+(:class:`daisyd.safety.StopSequence`), played out in simulated time when it is asked for: every motor
+holds its joint with the MIT law ``kp (q_target - q) - kd qd`` (capped at peak torque, evaluated every
+physics step) until the robot rests, then, as the :class:`~daisyd.safety.StopSettings` say, the
+stand-down and the exit from motor mode, after which the motors give no torque and only their
+gearboxes' back-drive friction (:data:`daisyd.robot.BACKDRIVE_FRICTION`, ``BACKDRIVE_DAMPING``) holds
+the joints: a robot let go of then folds onto its belly, which is played out too, until it rests.
+Disabled then means what the stop left: joints held in motor mode (the default here,
+:data:`SIM_STOP`: no exit, so that a disable between runs leaves the robot standing where learning and
+the planner go on from) or motors off; the world waits until the next ``write`` or ``reset``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from daisyd import robot, safety
-from daisyd.backend import Backend, BackendInactive, check_command
+from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
 from daisyd.types import Pose, RobotState
+from daisyd.workspace import Area
 
 
 @dataclass(frozen=True)
@@ -42,6 +56,16 @@ class TrackerConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"tracker {name} must be finite and >= 0, got {v}")
+
+
+#: The simulator's default stop: the hardware's hold, kept (no stand-down, no exit from motor mode).
+SIM_STOP = safety.StopSettings(exit_motor_mode=False)
+#: The longest a robot let go of (motors out of motor mode) is played out after a stop, waiting for it to rest (s).
+LIMP_SETTLE_S = 3.0
+
+
+class TeleportRefused(RuntimeError):
+    """A reset asked of a simulated robot that behaves as hardware (``teleport=False``)."""
 
 
 class SimTracker:
@@ -87,11 +111,14 @@ class PyBulletBackend(Backend):
     between the two on flat ground.
     ``paced``: when True ``write`` waits so that simulated time keeps up with the wall clock, never
     runs ahead of it; when False the simulation runs in lockstep, as fast as the CPU allows.
+    ``stop``: how ``disable`` and ``estop`` stop the robot (default :data:`SIM_STOP`; the robot's own is
+    ``daisyd.drivers.config.load_config(...).stop``). Thread-safe: one call at a time.
     """
 
     def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
                  tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
-                 solver_iterations: int = 10, gui: bool = False):
+                 solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None,
+                 teleport: bool = True, tracked_area: Area | None = None):
         substeps = physics_hz / rate_hz
         if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
@@ -105,12 +132,27 @@ class PyBulletBackend(Backend):
         self.solver_iterations = int(solver_iterations)
         self.rng = np.random.default_rng(seed)
         self.tracker = SimTracker(tracker or TrackerConfig(), self.rng)
+        self.stop_settings = stop or SIM_STOP
         self.client = p.connect(p.GUI if gui else p.DIRECT)
+        self._lock = threading.RLock()
         self._enabled = False
+        self._estop_reason = ""
+        #: What the motors do while disabled: "held" (in motor mode, the stop's hold) or "off" (zero torque).
+        self.motors = "off"
+        #: The phases the last stop went through, with the simulated time each began (s).
+        self.last_stop: list[tuple[str, float]] = []
         self._t = 0.0
         self._wall_start: float | None = None
         self._cmd = np.zeros(robot.N_JOINTS)
         self._urdf = daisy_urdf_path()
+        #: False: the simulator behaves as hardware does: ``reset`` is refused once the robot stands
+        #: (nothing moves it but its motors, or :meth:`operator_place`, a person carrying it).
+        self.teleport = teleport
+        #: Where the simulated tracker sees the body (None: everywhere); outside, the pose is invalid.
+        self.tracked_area = tracked_area
+        #: Times a person put the robot down (:meth:`operator_place`).
+        self.operator_placements = 0
+        self._placed = False
         self._build(friction)
         self.reset()
 
@@ -145,7 +187,23 @@ class PyBulletBackend(Backend):
 
     def reset(self, pose: Pose | None = None, q: np.ndarray | None = None, settle_s: float = 0.5) -> RobotState:
         """Put the robot at ``pose`` (x, y, yaw used; default origin) with joints ``q`` (default stand),
-        let it settle on the floor holding that pose for ``settle_s`` seconds, and restart the clock."""
+        let it settle on the floor holding that pose for ``settle_s`` seconds, and restart the clock.
+
+        Without ``teleport`` only the first placement (at construction) is allowed: a reset after it
+        raises :class:`TeleportRefused`, as hardware has no such thing."""
+        if self._placed and not self.teleport:
+            raise TeleportRefused("this simulated robot behaves as hardware (teleport off): nothing puts it back but "
+                                  "its own legs or a person (operator_place)")
+        return self._place(pose, q, settle_s)
+
+    def operator_place(self, pose: Pose | None = None, settle_s: float = 0.5) -> RobotState:
+        """A person picks the robot up and puts it down standing at ``pose`` (default: the origin);
+        allowed with teleport off, and counted (:attr:`operator_placements`)."""
+        self.operator_placements += 1
+        return self._place(pose, None, settle_s)
+
+    def _place(self, pose: Pose | None, q: np.ndarray | None, settle_s: float) -> RobotState:
+        self._placed = True
         pose = pose or Pose(0.0, 0.0, robot.stand_height())
         q0 = robot.STAND_POSE if q is None else np.asarray(q, dtype=float)
         c = self.client
@@ -172,12 +230,75 @@ class PyBulletBackend(Backend):
     def enabled(self) -> bool:
         return self._enabled
 
+    @property
+    def estop_latched(self) -> bool:
+        return bool(self._estop_reason)
+
     def enable(self) -> None:
-        self._enabled = True
+        with self._lock:
+            if self._estop_reason:
+                raise BackendError(f"the e-stop is latched ({self._estop_reason}): reset it first")
+            self._enabled = True
+            self.motors = "on"
 
     def disable(self) -> None:
-        self._apply(np.zeros(robot.N_JOINTS))
-        self._enabled = False
+        """Stop the robot (played out in simulated time, see the module docstring) and go inactive."""
+        with self._lock:
+            if self._enabled:
+                self._enabled = False
+                self._play_stop()
+
+    def estop(self, reason: str = "e-stop") -> None:
+        """Latch the e-stop and stop the robot as :meth:`disable` does; ``reset_estop()`` then ``enable()``."""
+        with self._lock:
+            self._estop_reason = self._estop_reason or reason
+            self.disable()
+
+    def reset_estop(self) -> None:
+        """Clear the e-stop latch. The robot stays disabled."""
+        with self._lock:
+            self._estop_reason = ""
+
+    def _play_stop(self) -> None:
+        """Run the stop in lockstep from the current state until it is held or the motors are off and the
+        robot let go of rests. Simulated time advances by as long as it takes."""
+        c, ids = self.client, self.joint_ids
+        settings = self.stop_settings
+        stop = safety.StopSequence(settings, self._q, self._t)
+        self.last_stop = [("hold", self._t)]
+        limp_until = math.inf
+        rest_since: float | None = None
+        while True:
+            step = stop.update(self._t, self._q, self._qd)
+            if step.phase != self.last_stop[-1][0]:
+                self.last_stop.append((step.phase, self._t))
+            if step.phase == "held":
+                self.motors = "held"
+                return
+            if step.off and limp_until == math.inf:
+                limp_until = self._t + LIMP_SETTLE_S
+            if step.off:
+                # Motors out of motor mode: the robot is let go of; play it until it rests.
+                if np.all(np.abs(self._qd) < settings.rest_speed_rad_s):
+                    rest_since = self._t if rest_since is None else rest_since
+                else:
+                    rest_since = None
+                if self._t >= limp_until or (rest_since is not None and self._t - rest_since >= settings.rest_s):
+                    self.motors = "off"
+                    return
+            # Coulomb friction as a velocity motor held at zero with at most the friction torque (it sticks
+            # under a smaller load), the motors' law and the viscous friction as joint torques.
+            p.setJointMotorControlArray(self.body, ids, p.VELOCITY_CONTROL, targetVelocities=[0.0] * len(ids),
+                                        forces=robot.BACKDRIVE_FRICTION.tolist(), physicsClientId=c)
+            for _ in range(self.substeps):
+                q, qd = self._joint_state()[:2]
+                tau = np.clip(step.kp * (step.q - q) - step.kd * qd, -robot.MAX_TORQUE, robot.MAX_TORQUE)
+                p.setJointMotorControlArray(self.body, ids, p.TORQUE_CONTROL,
+                                            forces=(tau - robot.BACKDRIVE_DAMPING * qd).tolist(), physicsClientId=c)
+                p.stepSimulation(physicsClientId=c)
+            self._t += self.dt
+            self._wall_start = None  # a paced robot takes the wall clock up again from here
+            self._observe()
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         q, qd, _, tau = zip(*p.getJointStates(self.body, self.joint_ids, physicsClientId=self.client), strict=True)
@@ -190,12 +311,17 @@ class PyBulletBackend(Backend):
         return Pose(pos[0], pos[1], pos[2], roll, pitch, yaw)
 
     def _observe(self) -> None:
-        self._pose, self._pose_valid = self.tracker.observe(self.true_pose(), self._t, self.dt)
+        true = self.true_pose()
+        self._pose, self._pose_valid = self.tracker.observe(true, self._t, self.dt)
+        if self.tracked_area is not None and not self.tracked_area.contains(true.x, true.y):
+            self._pose, self._pose_valid = self.tracker.last, False
         self._q, self._qd, self._tau = self._joint_state()
 
     def read(self) -> RobotState:
-        return RobotState(t=self._t, q=self._q.copy(), qd=self._qd.copy(), pose=self._pose,
-                          pose_valid=self._pose_valid, tau=self._tau.copy())
+        with self._lock:
+            return RobotState(t=self._t, q=self._q.copy(), qd=self._qd.copy(), pose=self._pose,
+                              pose_valid=self._pose_valid, tau=self._tau.copy(),
+                              faults=("estop",) if self._estop_reason else ())
 
     def _apply(self, qd_des: np.ndarray) -> None:
         self._cmd = safety.clamp_velocities(qd_des)
@@ -204,20 +330,21 @@ class PyBulletBackend(Backend):
                                     physicsClientId=self.client)
 
     def write(self, qd_des: np.ndarray) -> None:
-        if not self._enabled:
-            raise BackendInactive("the simulated robot is not enabled")
-        self._apply(check_command(qd_des))
-        for _ in range(self.substeps):
-            p.stepSimulation(physicsClientId=self.client)
-        self._t += self.dt
-        if self.paced:
-            now = time.monotonic()
-            if self._wall_start is None:
-                self._wall_start = now - self._t
-            ahead = self._wall_start + self._t - now
-            if ahead > 0:
-                time.sleep(ahead)
-        self._observe()
+        with self._lock:
+            if not self._enabled:
+                raise BackendInactive("the simulated robot is not enabled")
+            self._apply(check_command(qd_des))
+            for _ in range(self.substeps):
+                p.stepSimulation(physicsClientId=self.client)
+            self._t += self.dt
+            if self.paced:
+                now = time.monotonic()
+                if self._wall_start is None:
+                    self._wall_start = now - self._t
+                ahead = self._wall_start + self._t - now
+                if ahead > 0:
+                    time.sleep(ahead)
+            self._observe()
 
     def close(self) -> None:
         if self.client >= 0:
