@@ -1,8 +1,10 @@
 """The interface between the robot (simulated or real) and everything above it.
 
 Lifecycle, as ros2_control has it: a backend starts *inactive* (reading allowed, nothing moves);
-``enable()`` makes it *active* (``write`` may move the robot); ``disable()`` stops the motors and
-returns to inactive. ``write`` on an inactive backend raises :class:`BackendInactive`.
+``enable()`` makes it *active* (``write`` may move the robot); ``disable()`` stops the robot and
+returns to inactive. ``write`` on an inactive backend raises :class:`BackendInactive`. A stop holds
+the joints where they are first: a legged robot whose motors simply let go falls (see
+:class:`daisyd.safety.StopSettings`).
 
 One control tick is ``read()`` then ``write()``: ``write`` carries the tick's command and advances
 the backend by one tick (the simulator steps its physics; the hardware exchanges frames on the bus).
@@ -47,7 +49,8 @@ class Backend(ABC):
 
     @abstractmethod
     def disable(self) -> None:
-        """Command zero velocity, then go inactive. Always safe to call."""
+        """Go inactive and stop the robot (each backend says how: the joints held, not let go of). Always
+        safe to call."""
 
     @abstractmethod
     def read(self) -> RobotState:

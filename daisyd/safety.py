@@ -3,6 +3,10 @@
 The paper's command law turns desired joint angles into desired joint velocities:
 ``qd_des = kp (q_des - q) - kd qd + qd_ff``. The clamps keep the targets inside the joint range and
 the velocities inside the motors' speed limits, and never drive a joint further past a limit.
+
+Stops: :class:`StopSequence` is how every backend stops the robot (hold the joints, stand down by
+yielding, then let go), a state machine told the time and the joint readings, so that the hardware
+backend and the simulator run the same one.
 """
 
 from __future__ import annotations

@@ -6,11 +6,12 @@ Layers, each in its module (data flows down to up):
 * :mod:`~daisyd.drivers.protocol`: pure MIT-mode ``encode_*`` / ``decode_*`` frame functions and the
   :class:`~daisyd.drivers.protocol.MotorProtocol` interface (a new protocol is one subclass);
 * :mod:`~daisyd.drivers.config`: the ``[hardware]`` TOML table (joint -> bus, id, model; buses; motor
-  ranges; tracker; limits; watchdog); examples in ``daisyd/drivers/configs/``;
+  ranges and back-drive friction; tracker; limits; watchdog; stop); examples in ``daisyd/drivers/configs/``;
 * :mod:`~daisyd.drivers.motors`: :class:`~daisyd.drivers.motors.MotorArray`, one batched exchange per tick
   over any python-can interface, reply deadlines, missed-reply faults, bus-off, enable sequencing;
 * :mod:`~daisyd.drivers.tracker`: the Vive tracker (OpenVR) and a UDP pose stream;
-* :mod:`~daisyd.drivers.safety`: watchdog, e-stop latch, limit checks, the event hub;
+* :mod:`~daisyd.drivers.safety`: watchdog, e-stop latch, limit checks, the event hub (the stop sequence
+  itself is :class:`daisyd.safety.StopSequence`, shared with the simulator);
 * :mod:`~daisyd.drivers.hardware`: :class:`~daisyd.drivers.hardware.HardwareBackend` and
   :func:`~daisyd.drivers.hardware.make_hardware_backend`;
 * :mod:`~daisyd.drivers.emulator`: the emulated Daisy (PyBullet behind the protocol) with fault injection.
@@ -25,6 +26,10 @@ reference gait over the protocol and prints figures; ``daisyd emulate --config
 configs/emulated-multicast.toml`` serves the emulator to another process (inside a network namespace
 with a multicast route on lo). ``daisyd bench can`` and ``daisyd bench loop`` measure the exchange
 rate and the loop's period error.
+
+Stops: an e-stop, a trip, ``disable()`` and ``close()`` hold every joint, stand the robot down and only then
+take the motors out of motor mode (out of it these backdrivable motors give no torque: the robot
+would fall); ``[hardware.stop]`` sets how (see :mod:`~daisyd.drivers.hardware`).
 
 The daemon's hook: ``backend.events`` is an :class:`~daisyd.drivers.safety.EventHub`
 (``subscribe(callback)`` or ``drain()``); faulted joints and ``"estop"`` appear in

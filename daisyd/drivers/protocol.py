@@ -224,8 +224,9 @@ class MotorProtocol(ABC):
 
 
 class MitProtocol(MotorProtocol):
-    """MIT mode. Velocity control is ``kp = 0, kd = velocity_kd, v = velocity, t = 0``; a query is the
-    all-zero-gain command (the motor replies and, in motor mode, produces no torque)."""
+    """MIT mode. Velocity control is ``kp = 0, kd = velocity_kd, v = velocity, t = 0``; a hold is
+    ``p = position, kp, kd, v = 0, t = 0``; a query is the all-zero-gain command (the motor replies and,
+    in motor mode, produces no torque)."""
 
     name = "mit"
 
