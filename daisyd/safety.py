@@ -147,7 +147,7 @@ class StopSequence:
 
     def __init__(self, settings: StopSettings, q_hold: np.ndarray, t: float):
         self.settings = settings
-        self.q_target = clamp_positions(np.array(q_hold, dtype=float))
+        self.q_target = np.array(q_hold, dtype=float)  # where the joints are, in range or not: a stop moves nothing
         self.t0 = t
         self.phase = "hold"
         self._t = t
@@ -195,9 +195,12 @@ class StopSequence:
             if rested or elapsed >= s.stand_down_max_s:
                 self._go("off", t)
             else:
-                # Yield: each target moves towards where its joint is pushed, never further.
+                # Yield: each target moves towards where its joint is pushed, never further, and not out of the
+                # joint's range (a target already outside it stays where it is).
                 step = np.clip(q - self.q_target, -s.stand_down_speed_rad_s * dt, s.stand_down_speed_rad_s * dt)
-                self.q_target = clamp_positions(np.where(known, self.q_target + step, self.q_target))
+                moved = np.clip(self.q_target + step, np.minimum(robot.JOINT_LOWER, self.q_target),
+                                np.maximum(robot.JOINT_UPPER, self.q_target))
+                self.q_target = np.where(known, moved, self.q_target)
         return self.step()
 
     def step(self) -> StopStep:

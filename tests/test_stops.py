@@ -84,6 +84,11 @@ def test_stand_down_yields_towards_the_joint_never_beyond() -> None:
     for k in range(20, 200):
         step = seq.update(0.1 * k, far, _moving(0.3))
     assert step.q[4] == robot.JOINT_UPPER[4]  # never past the joint's range
+    outside = robot.STAND_POSE.copy()
+    outside[5] = robot.JOINT_UPPER[5] + 0.05  # a joint already past its range when the stop began
+    seq = safety.StopSequence(s, outside, t=0.0)
+    assert seq.update(0.0, outside, STILL).q[5] == outside[5]  # held there, not pulled back in
+    assert seq.update(0.1, outside, STILL).q[5] == outside[5]
 
 
 def test_exit_at_once_and_bad_settings() -> None:
