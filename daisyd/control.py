@@ -153,6 +153,13 @@ class ControlLoop:
                 self._finish(state, complete=False)
             self._active = _ActiveCycle(request, state, self.backend.rate_hz)
 
+    def hold_here(self) -> None:
+        """From the next tick, hold the joints where they are then (after the backend was reset under
+        the loop: a simulator's episode reset puts the joints somewhere else than the last cycle left
+        them)."""
+        with self._lock:
+            self._hold = None
+
     def abort(self) -> CycleRecord | None:
         """Cut the active cycle short (its samples are kept and reported) and hold the joints."""
         with self._lock:

@@ -188,6 +188,10 @@ function showJob(job) {
       `${p.iteration || 0}/${its}, ${p.samples || 0} samples, return ${fmt(p.last_return, 3)}` +
       (job.error ? ` — ${job.error}` : "");
     if (Array.isArray(p.curve)) { state.curve = p.curve; drawCurve(); }
+    // A run that nothing teleports waits for the operator where the reset gait cannot bring the robot back.
+    const waiting = job.active !== false && typeof p.waiting_for === "string" && p.waiting_for.startsWith("operator");
+    $("train-wait").hidden = !waiting;
+    $("train-wait-text").textContent = waiting ? `Waiting for you: ${p.waiting_for.slice("operator: ".length)}` : "";
   } else if (job.kind === "fit") {
     $("fit-info").textContent = `run ${job.run_id}: ${p.state}, ${p.played}/${p.of} cycles` +
       (p.library_version ? `, saved as version ${p.library_version}` : "");
@@ -312,6 +316,7 @@ function setup() {
   bind("estop-reset", async () => { await api("POST", "/api/estop/reset"); return "e-stop reset; enable to move"; });
   bind("goal-cancel", async () => { await api("POST", "/api/goals/cancel"); return "goal cancelled"; });
   bind("run-stop", async () => { await api("POST", "/api/train/stop"); return "run stopped"; });
+  bind("train-continue", async () => { await api("POST", "/api/train/continue"); return "training continues"; });
   bind("train-start", async () => {
     const r = await api("POST", "/api/train", {
       primitive: $("train-primitive").value, controller: $("train-controller").value,

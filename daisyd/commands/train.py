@@ -74,7 +74,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--validation-cycles", type=non_negative_int, default=2,
                    help="cycles of the policy's mean played after each update (after a warm-up cycle) to choose "
                         "the iteration the run keeps; counted in the samples (default 2; 0: keep the last)")
+    p.add_argument("--area", type=_area, default=None, metavar="X0,Y0,X1,Y1",
+                   help="the tracked area (m): an episode ends near its edge, on a tilt or when tracking is lost")
+    p.add_argument("--area-margin", type=positive_float, default=0.5,
+                   help="distance (m) from the area's edge at which an episode ends (default 0.5)")
+    p.add_argument("--no-teleport", action="store_true",
+                   help="the simulator behaves as hardware: nothing puts the robot back between episodes; the reset "
+                        "gait walks it to the area's centre, and a person (here: the simulator, counted) helps "
+                        "where it cannot")
     p.set_defaults(func=_main)
+
+
+def _area(text: str) -> Any:
+    from daisyd.workspace import Area
+
+    try:
+        a = Area.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return (a.x_min, a.y_min, a.x_max, a.y_max)
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -107,7 +125,10 @@ def _main(args: argparse.Namespace) -> int:
                             seed=args.seed, train_period_s=args.train_period, test_period_s=args.test_period,
                             episode_cycles=args.episode_cycles, updates_per_iteration=args.updates_per_iteration,
                             symmetry=args.symmetry, sac=sac, rewards=rewards, prior_runs=tuple(prior),
-                            validation_cycles=args.validation_cycles)
+                            validation_cycles=args.validation_cycles, area=args.area, area_margin_m=args.area_margin,
+                            teleport=not args.no_teleport)
+    if args.no_teleport and args.area is None:
+        raise ValueError("--no-teleport needs --area X0,Y0,X1,Y1: the area the robot is walked back into")
     run_dir = Path(args.run_dir) if args.run_dir else default_run_dir(library, config)
     if (run_dir / "samples.sqlite").exists():
         # A resumed run keeps the prior data it started with.
@@ -158,6 +179,9 @@ def _main(args: argparse.Namespace) -> int:
     final = result.final_eval
     samples = result.samples
     summary: dict[str, Any] = {"samples": samples, "wall_s": round(result.wall_s, 1)}
+    if not config.teleport:
+        summary["reset_samples"] = result.reset_samples
+        summary["operator_calls"] = len(result.operator_calls)
     if args.primitive == "forward":
         summary["forward_speed_m_s"] = round(final["speed_m_s"], 4)
     else:

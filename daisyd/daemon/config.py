@@ -44,28 +44,9 @@ from pathlib import Path
 from typing import Any
 
 from daisyd import defaults
+from daisyd.workspace import Area
 
 BACKENDS = ("sim", "hardware")
-
-
-@dataclass(frozen=True)
-class Area:
-    """The rectangle (world frame, m) that goals and waypoints must lie in."""
-
-    x_min: float = -10.0
-    x_max: float = 10.0
-    y_min: float = -10.0
-    y_max: float = 10.0
-
-    def __post_init__(self) -> None:
-        for name in ("x_min", "x_max", "y_min", "y_max"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"area.{name} must be finite")
-        if self.x_min >= self.x_max or self.y_min >= self.y_max:
-            raise ValueError(f"area is empty: x [{self.x_min}, {self.x_max}], y [{self.y_min}, {self.y_max}]")
-
-    def contains(self, x: float, y: float) -> bool:
-        return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
 
 
 @dataclass(frozen=True)
@@ -79,6 +60,9 @@ class SimConfig:
     tracker_drift_m_per_sqrt_s: float = 0.0
     tracker_dropout_rate_hz: float = 0.0
     tracker_dropout_duration_s: float = 1.0
+    #: False: the simulated robot behaves as hardware (no resets from nowhere; the tracker sees it
+    #: inside the configured [area] only), and training walks it back between episodes.
+    teleport: bool = True
 
 
 @dataclass(frozen=True)

@@ -40,9 +40,13 @@ from daisyd.daemon.loop import Conflict, LoopRunner, set_thread_scheduling
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.primitives import StandStill
 from daisyd.types import Pose, RobotState, body_frame_delta
+from daisyd.workspace import RESET_TAG, Area, Homing, home_pose
 
 #: How often (s) a worker writes its job's progress to the database.
 PROGRESS_EVERY_S = 1.0
+#: Time (s) the simulated robot holds its stand after an episode reset before the next episode starts
+#: (what the simulator's own reset settles for when it settles inside the call).
+EPISODE_SETTLE_S = 0.5
 
 
 class LibraryStore:
@@ -83,6 +87,8 @@ class JobContext:
     backend_kind: str
     #: SCHED_FIFO priority of job workers (0: normal scheduling).
     worker_priority: int = 0
+    #: The tracked area (training keeps the robot inside it where nothing teleports it).
+    area: Area | None = None
 
 
 class Job(ABC):
@@ -514,6 +520,14 @@ class TrainJob(Job):
         self.latest: dict[str, Any] = {}
         self.curve: list[list[float]] = []
         self.version: int | None = None
+        #: While the reset gait walks the robot back between episodes: its scheduler.
+        self._homing: Homing | None = None
+        self._reset_records: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        #: What the run waits for ("" while it runs): the reset walk, or the operator and why.
+        self.waiting_for = ""
+        self._continue = threading.Event()
+        #: Times this run asked the operator to put the robot back.
+        self.operator_calls = 0
 
     def _config(self, params: dict[str, Any]) -> Any:
         from daisyd.learning.rewards import RewardConfig
@@ -535,7 +549,13 @@ class TrainJob(Job):
             prior = tuple(r["run_dir"] for r in self.ctx.db.list_runs("train")
                           if r["run_dir"] and r["params"].get("primitive") == "forward"
                           and (Path(r["run_dir"]) / "samples.sqlite").exists())
-        return TrainingConfig(primitive=params["primitive"], controller=params["controller"],
+        # Where nothing puts the robot back (hardware, or a simulator that behaves as it), episodes stay
+        # inside the configured area and the reset gait walks the robot back between them.
+        teleport = bool(getattr(self.ctx.runner.backend, "teleport", False))
+        area = self.ctx.area
+        workspace = None if teleport or area is None else (area.x_min, area.y_min, area.x_max, area.y_max)
+        return TrainingConfig(primitive=params["primitive"], controller=params["controller"], teleport=teleport,
+                              area=workspace,
                               iterations=int(params["iterations"]), seed=int(params["seed"]), rewards=rewards,
                               sac=sac, prior_runs=prior,
                               cycles_per_iteration=int(params.get("cycles_per_iteration", 10)),
@@ -547,6 +567,9 @@ class TrainJob(Job):
 
     # -- loop thread ---------------------------------------------------------------------------------
     def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        homing = self._homing
+        if homing is not None and not self.stop_event.is_set():
+            return homing(last)
         if self.stop_event.is_set() or self.session is None or self._busy.is_set():
             return None
         request: CycleRequest | None = self.session.next_request()
@@ -569,7 +592,9 @@ class TrainJob(Job):
     def _on_cycle(self, record: CycleRecord) -> None:
         from daisyd.learning.train import SESSION_TAGS
 
-        if record.tag.startswith(SESSION_TAGS):
+        if record.tag == RESET_TAG:
+            self._reset_records.put(record)
+        elif record.tag.startswith(SESSION_TAGS):
             self._busy.set()
             self._cycles.put(record)
 
@@ -602,6 +627,7 @@ class TrainJob(Job):
                       if r.get("return") is not None and math.isfinite(float(r["return"]))]
         self.latest.update({"samples": session.samples, "iteration": session.iteration,
                             "iterations": session.config.iterations})
+        self.operator_calls = len(session.operator_calls())
         runner = self.ctx.runner
         runner.add_listeners(tick=self._on_tick, cycle=self._on_cycle)
         self.session = session
@@ -616,9 +642,10 @@ class TrainJob(Job):
                         session.update()  # seconds of SAC; the robot holds its joints meanwhile
                         self.ctx.db.update_progress(self.run_id, self.progress())
                     elif session.episode_over:
-                        reset = getattr(runner.backend, "reset", None)
-                        if callable(reset):
-                            runner.call_on_loop(reset).result(timeout=30.0)
+                        if session.config.teleport:
+                            self._reset_episode(runner)
+                        elif not self._walk_home(session):
+                            break  # stopped while walking back or waiting for the operator
                         session.start_episode()
                     self._busy.clear()
                 if time.monotonic() - last_progress > PROGRESS_EVERY_S:
@@ -638,6 +665,83 @@ class TrainJob(Job):
         else:
             self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
 
+    def _walk_home(self, session: Any) -> bool:
+        """Walk the robot back to the area's centre with the reset gait (its cycles stored apart); where
+        it cannot, wait for the operator (``POST /api/train/continue``). False if stopped meanwhile."""
+        home = home_pose(session.config.workspace)
+
+        def tracked() -> RobotState | None:
+            latest = self.ctx.runner.latest
+            return latest.state if latest is not None else None
+
+        homing = Homing(home, read_state=tracked)  # type: ignore[arg-type]
+        self.waiting_for = "reset: the reset gait walks the robot back to the start"
+        self._homing = homing
+        try:
+            while not homing.done and not self.stop_event.is_set():
+                self._store_reset_cycles(session, timeout=0.05)
+        finally:
+            self._homing = None
+            # The reset cycle in progress, if any, ends at the next boundary or with the stop.
+        deadline = time.monotonic() + 5.0
+        while self.ctx.runner.control.active_name.startswith("reset_") and time.monotonic() < deadline:
+            self._store_reset_cycles(session, timeout=0.05)
+        self._store_reset_cycles(session, timeout=0.0)
+        if self.stop_event.is_set():
+            return False
+        if homing.needs_operator:
+            reason = homing.needs_operator
+            session.ask_operator(reason)
+            self.operator_calls += 1
+            self.waiting_for = f"operator: {reason}; put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing " \
+                               f"{home[2]:.2f} rad and continue (POST /api/train/continue)"
+            self.ctx.events.post("train_waiting", f"training run {self.run_id} waits for the operator: {reason}",
+                                 level="warning", run_id=self.run_id, reason=reason)
+            self.ctx.db.update_progress(self.run_id, self.progress())
+            while not self._continue.wait(0.1):
+                if self.stop_event.is_set():
+                    return False
+            self._continue.clear()
+            self.ctx.runner.control.hold_here()
+            self.ctx.events.post("train_continued", f"training run {self.run_id} continues", run_id=self.run_id)
+        self.waiting_for = ""
+        return True
+
+    def _store_reset_cycles(self, session: Any, timeout: float) -> None:
+        try:
+            record = self._reset_records.get(timeout=timeout) if timeout > 0 else self._reset_records.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            session.on_reset_cycle(record)
+            try:
+                record = self._reset_records.get_nowait()
+            except queue.Empty:
+                return
+
+    def continue_after_operator(self) -> None:
+        """The operator put the robot back: go on (Conflict when the run is not waiting for them)."""
+        if not self.waiting_for.startswith("operator"):
+            raise Conflict("the training run is not waiting for the operator"
+                           + (f" ({self.waiting_for})" if self.waiting_for else ""))
+        self._continue.set()
+
+    def _reset_episode(self, runner: Any) -> None:
+        """The simulator's episode reset: the robot put back at the origin between two ticks, then
+        left to settle on the loop's own ticks, holding its stand, for EPISODE_SETTLE_S. Settling
+        inside the reset (hundreds of physics steps in one call) held the loop's thread for 50 ms.
+        On hardware there is nothing to reset here: the next episode starts where the robot is."""
+        reset = getattr(runner.backend, "reset", None)
+        if not callable(reset):
+            return
+
+        def teleport() -> None:
+            reset(settle_s=0.0)
+            runner.control.hold_here()
+
+        runner.call_on_loop(teleport).result(timeout=30.0)
+        self.stop_event.wait(EPISODE_SETTLE_S)
+
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
         try:
             record = self._cycles.get(timeout=timeout)
@@ -655,4 +759,5 @@ class TrainJob(Job):
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
-                "curve": self.curve[-500:], "library_version": self.version}
+                "curve": self.curve[-500:], "library_version": self.version, "waiting_for": self.waiting_for,
+                "operator_calls": self.operator_calls}

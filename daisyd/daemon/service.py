@@ -52,7 +52,8 @@ def make_backend(config: DaemonConfig) -> Backend:
                                 dropout_duration_s=s.tracker_dropout_duration_s)
         # Not paced by the backend: the daemon's loop paces every tick with daisyd.clock.Pacer.
         return PyBulletBackend(rate_hz=rate, physics_hz=rate * substeps, friction=s.friction, tracker=tracker,
-                               seed=s.seed, paced=False)
+                               seed=s.seed, paced=False, teleport=s.teleport,
+                               tracked_area=None if s.teleport else config.area)
     if not config.hardware:
         raise ValueError("--backend hardware needs a [hardware] table in the --config file "
                          "(examples: daisyd/drivers/configs/)")
@@ -121,7 +122,7 @@ class Daemon:
                                  realtime_priority=config.realtime_priority)
         self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
                                           config.backend, worker_priority=WORKER_PRIORITY if
-                                          config.realtime_priority > 0 else 0))
+                                          config.realtime_priority > 0 else 0, area=config.area))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.

@@ -122,8 +122,17 @@ class RewardConfig:
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
     forward_form: str = "sample"
+    #: Each sample of either primitive is charged ``tilt_limit_weight`` per rad that the body's tilt
+    #: (from vertical) at its end exceeds ``tilt_limit_rad``: the paper's roll and pitch terms are
+    #: linear, so a learner trades a little more rocking for a little more speed without end, while
+    #: what a gait must meet is a peak (0.15 rad). 0: off (the paper's reward).
+    tilt_limit_rad: float = 0.12
+    tilt_limit_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.tilt_limit_rad) and self.tilt_limit_rad >= 0
+                and math.isfinite(self.tilt_limit_weight) and self.tilt_limit_weight >= 0):
+            raise ValueError("tilt_limit_rad and tilt_limit_weight must be finite and >= 0")
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
         if self.turn_form not in TURN_FORMS:
@@ -134,7 +143,8 @@ class RewardConfig:
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "cycle", forward_form: str = "sample") -> RewardConfig:
+                     turn_form: str = "cycle", forward_form: str = "sample",
+                     tilt_limit_weight: float | None = None) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -149,14 +159,16 @@ class RewardConfig:
             if len(v) != 3:
                 raise ValueError(f"reward override {key!r} needs 3 values")
             weights[name] = replace(weights[name], **{term: (v[0], v[1], v[2])})  # type: ignore[arg-type]
-        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form, forward_form)
+        return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form, forward_form,
+                   **({} if tilt_limit_weight is None else {"tilt_limit_weight": float(tilt_limit_weight)}))
 
     def to_json(self) -> dict[str, Any]:
         return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
                 "turn_right": {"w1": list(self.turn_right.w1), "w2": list(self.turn_right.w2),
                                "w3": self.turn_right.w3},
                 "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form,
-                "forward_form": self.forward_form}
+                "forward_form": self.forward_form, "tilt_limit_rad": self.tilt_limit_rad,
+                "tilt_limit_weight": self.tilt_limit_weight}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
@@ -166,7 +178,8 @@ class RewardConfig:
 
         return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
                    str(data.get("turn_form", "error")),  # stored before the rate form existed
-                   str(data.get("forward_form", "sample")))
+                   str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
+                   float(data.get("tilt_limit_weight", 0.0)))  # stored before the tilt limit existed: off
 
 
 @dataclass(frozen=True)
@@ -259,7 +272,18 @@ def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, for
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
+def tilt_excess(c: CycleStates, limit_rad: float) -> np.ndarray:
+    """How far (rad) the body's tilt from vertical at each sample's end exceeds ``limit_rad``, (N,)."""
+    end = c.pose[1:]
+    tilt = np.arccos(np.clip(np.cos(end[:, 3]) * np.cos(end[:, 4]), -1.0, 1.0))
+    return np.maximum(tilt - limit_rad, 0.0)
+
+
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
-    return {"forward": forward_reward(c, config.forward, config.forward_form),
-            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
+    out = {"forward": forward_reward(c, config.forward, config.forward_form),
+           "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
+    if config.tilt_limit_weight:
+        cost = config.tilt_limit_weight * tilt_excess(c, config.tilt_limit_rad)
+        out = {name: r - cost for name, r in out.items()}
+    return out

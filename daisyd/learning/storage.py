@@ -9,8 +9,10 @@ Tables:
 
 * ``cycles``: one row per cycle played: iteration, episode, primitive, period (s), the episode's
   and the cycle's start states, its end state, whether it completed, and its ``purpose``:
-  ``"train"`` (exploring, the iteration's data) or ``"validate"`` (the policy's mean after the
-  update of that iteration, played to choose which iteration to keep).
+  ``"train"`` (exploring, the iteration's data), ``"validate"`` (the policy's mean after the
+  update of that iteration, played to choose which iteration to keep) or ``"reset"`` (the reset
+  gait walking the robot back between episodes where nothing teleports it: kept, never learned
+  from, not counted in the run's samples).
 * ``samples``: every learning sample: (cycle, k), phase, robot state, action and the primitive's
   own target (18 desired angles each, rad).
 * ``transitions``: (cycle, k) -> next phase, ``done`` (always 0: a fall is followed by a reset,
@@ -57,7 +59,7 @@ CREATE TABLE IF NOT EXISTS iterations (iteration INTEGER PRIMARY KEY, data TEXT 
 """
 
 #: What a stored cycle was played for.
-PURPOSES = ("train", "validate")
+PURPOSES = ("train", "validate", "reset")
 #: A body tilted further than this (rad), or lower than this fraction of its stand height, has fallen.
 FALL_TILT_RAD = 0.8
 FALL_HEIGHT_FRACTION = 0.45
@@ -212,8 +214,11 @@ class SampleStore:
     def iterations(self) -> list[dict[str, Any]]:
         return [json.loads(r[0]) for r in self.db.execute("SELECT data FROM iterations ORDER BY iteration")]
 
-    def count_samples(self) -> int:
-        return int(self.db.execute("SELECT COUNT(*) FROM samples").fetchone()[0])
+    def count_samples(self, reset: bool = False) -> int:
+        """Samples of the run's training and validation cycles (``reset``: of its reset cycles instead)."""
+        op = "=" if reset else "!="
+        return int(self.db.execute(f"SELECT COUNT(*) FROM samples s JOIN cycles c ON c.id = s.cycle "
+                                   f"WHERE c.purpose {op} 'reset'").fetchone()[0])
 
     def count_complete_cycles(self, iteration: int, purpose: str = "train") -> int:
         return int(self.db.execute("SELECT COUNT(*) FROM cycles WHERE iteration = ? AND complete = 1 AND purpose = ?",

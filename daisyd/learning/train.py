@@ -80,7 +80,8 @@ from daisyd.library import (
     fsync_dir,
 )
 from daisyd.primitives import Primitive, StandStill
-from daisyd.types import RobotState, body_frame_delta
+from daisyd.types import Pose, RobotState, body_frame_delta
+from daisyd.workspace import Area, Homing, home_pose, near_edge
 
 #: The primitives this module trains, and the library name each is saved under.
 PRIMITIVES = {"forward": FORWARD, "turn": TURN_RIGHT}
@@ -183,6 +184,18 @@ class TrainingConfig:
     #: tilt, height, joint angles and speeds and its velocity at each sample. The policy still acts
     #: on the phase alone. One-step targets only (``n_step`` 1).
     critic_state: bool = False
+    #: The tracked area (x_min, y_min, x_max, y_max, m, world frame), or None. With one, an episode
+    #: ends at the end of a cycle that leaves the body within ``area_margin_m`` of its edge, tilted
+    #: past ``max_tilt_rad`` at any sample, or unseen by the tracker at any sample (its samples stay
+    #: stored; those without a tracked pose get no reward and are not learned from). The margin is
+    #: what one cycle may carry the body (0.45 m at the fastest forward gaits measured here at 1 s).
+    area: tuple[float, float, float, float] | None = None
+    area_margin_m: float = 0.5
+    max_tilt_rad: float = 0.5
+    #: True: the simulator puts the robot back between episodes. False (hardware, or a simulator
+    #: that behaves as hardware): the driver walks it back to the area's centre with the reset gait
+    #: (:class:`daisyd.workspace.Homing`), or waits for the operator when it cannot.
+    teleport: bool = True
     #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
     replay_capacity: int = 200_000
     #: With validation, an iteration that scores worse than the best one so far by more than this
@@ -215,6 +228,14 @@ class TrainingConfig:
             raise ValueError(f"init_candidates must be >= 1, got {self.init_candidates}")
         if self.candidates > 1 and not self.validation_cycles:
             raise ValueError("init_candidates > 1 needs validation cycles to score them")
+        if self.area is not None:
+            object.__setattr__(self, "area", tuple(float(v) for v in self.area))
+            if len(self.area) != 4:
+                raise ValueError(f"area must be (x_min, y_min, x_max, y_max), got {self.area}")
+            Area(self.area[0], self.area[2], self.area[1], self.area[3])  # validates
+        for name in ("area_margin_m", "max_tilt_rad"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.critic_state and self.n_step != 1:
             raise ValueError("critic_state learns from one-step targets: n_step must be 1")
         if self.n_step < 1:
@@ -255,6 +276,14 @@ class TrainingConfig:
         return self.symmetry
 
     @property
+    def workspace(self) -> Area | None:
+        """:attr:`area` as an :class:`~daisyd.workspace.Area` (None without one)."""
+        if self.area is None:
+            return None
+        x0, y0, x1, y1 = self.area
+        return Area(x0, x1, y0, y1)
+
+    @property
     def library_name(self) -> str:
         return PRIMITIVES[self.primitive]
 
@@ -278,6 +307,8 @@ class TrainingConfig:
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("critic_state", False)
+        if d.get("area") is not None:
+            d["area"] = tuple(d["area"])
         return cls(**d)
 
 
@@ -443,6 +474,8 @@ class TrainingSession:
         self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
         self.episode = self.store.max_episode() + 1
         self.episode_over = True
+        #: Why the tracked-area rules (or a fall) ended the last episode early ("" if none did).
+        self.episode_end_reason = ""
         self._episode_cycles = 0
         self._episode_start: RobotState | None = None
         self._active: _Active | None = None
@@ -504,6 +537,7 @@ class TrainingSession:
         """Begin a new episode (after a simulator reset, or at once on hardware)."""
         with self._lock:
             self.episode_over = False
+            self.episode_end_reason = ""
             self._episode_cycles = 0
             self._episode_start = None
             self.episode = max(self.episode, self.store.max_episode() + 1)
@@ -590,11 +624,57 @@ class TrainingSession:
                 if record.complete:
                     self.cycles_in_iteration += 1
                     self._episode_cycles += 1
-                if fell or not record.complete or self._episode_cycles >= self.config.episode_cycles:
+                why = "fell" if fell else self._workspace_end(record)
+                if why:
+                    self.episode_end_reason = why
+                if why or not record.complete or self._episode_cycles >= self.config.episode_cycles:
                     self.episode_over = True
                 progress = self._progress("cycle")
         if self.on_progress is not None and progress is not None:
             self.on_progress(progress)
+
+    def _workspace_end(self, record: CycleRecord) -> str:
+        """Why the tracked-area rules end the episode after ``record`` ("" if they do not; only with
+        an area)."""
+        c = self.config
+        area = c.workspace
+        if area is None:
+            return ""
+        states = [s.state for s in record.samples] + ([record.end] if record.end is not None else [])
+        if not states or not all(s.pose_valid for s in states):
+            return "tracking lost"
+        tilt = max(s.pose.tilt for s in states)
+        if tilt > c.max_tilt_rad:
+            return f"tilted {tilt:.2f} rad"
+        end = states[-1].pose
+        if near_edge(area, end, c.area_margin_m):
+            return f"near the area's edge at ({end.x:.2f}, {end.y:.2f})"
+        return ""
+
+    def on_reset_cycle(self, record: CycleRecord) -> None:
+        """Store a cycle of the reset gait (purpose "reset": kept, not learned from, not counted)."""
+        with self._lock:
+            cycle = self.store.begin_cycle(self.iteration, self.episode, record.name, record.period_s, record.start,
+                                           record.start, "reset")
+            for smp in record.samples:
+                self.store.add_sample(cycle, smp.index, smp.phase, smp.state, smp.action, smp.target)
+            self.store.close_cycle(cycle, record.end, record.complete, self.config.rewards)
+
+    def ask_operator(self, reason: str) -> None:
+        """Record that a person was asked to put the robot back (stored: the run's record of help)."""
+        with self._lock:
+            calls = self.operator_calls()
+            calls.append({"samples": self.samples, "iteration": self.iteration, "reason": reason})
+            self.store.set_meta("operator_calls", calls)
+
+    def operator_calls(self) -> list[dict[str, Any]]:
+        """Every time a person was asked to help, with the samples collected by then and why."""
+        return list(self.store.get_meta("operator_calls") or [])
+
+    @property
+    def reset_samples(self) -> int:
+        """Samples of the reset cycles stored in this run."""
+        return self.store.count_samples(reset=True)
 
     def _validation_cycle(self, record: CycleRecord, fell: bool) -> Progress | None:
         """A validation cycle is in: score the iteration once all its cycles are (lock held)."""
@@ -940,16 +1020,25 @@ def plot_curve(rows: list[dict[str, Any]], path: Path, primitive: str) -> None:
     os.replace(tmp, path)
 
 
-def run_lockstep(session: TrainingSession, backend: Backend | None = None) -> TrainingSession:
+def run_lockstep(session: TrainingSession, backend: Backend | None = None,
+                 operator: Callable[[str], None] | None = None) -> TrainingSession:
     """Drive ``session`` to its end (or its stop) on ``backend`` in lockstep; by default a private
-    :class:`~daisyd.sim.backend.PyBulletBackend`, reset at every episode end."""
+    :class:`~daisyd.sim.backend.PyBulletBackend`, reset at every episode end.
+
+    With ``config.teleport`` off the backend is never reset: between episodes the reset gait walks the
+    robot back to the area's centre (:func:`walk_home`), its cycles stored apart, and where it cannot
+    (a fall, tracking lost, too far) ``operator(reason)`` is called, which must see that the robot
+    stands at the start again (default: a simulator's :meth:`operator_place`, a person carrying it).
+    """
     own = backend is None
+    config = session.config
     if backend is None:
         from daisyd.sim.backend import PyBulletBackend
 
-        backend = PyBulletBackend(rate_hz=defaults.SIM_RATE_HZ, physics_hz=defaults.SIM_RATE_HZ,
-                                  seed=session.config.seed)
-    reset = getattr(backend, "reset", None)
+        area = config.workspace
+        backend = PyBulletBackend(rate_hz=defaults.SIM_RATE_HZ, physics_hz=defaults.SIM_RATE_HZ, seed=config.seed,
+                                  teleport=config.teleport, tracked_area=area)
+    reset = getattr(backend, "reset", None) if config.teleport else None
     try:
         loop = ControlLoop(backend)
         session.attach(loop)
@@ -961,6 +1050,8 @@ def run_lockstep(session: TrainingSession, backend: Backend | None = None) -> Tr
             if session.episode_over:
                 if reset is not None:
                     reset()
+                elif not config.teleport:
+                    walk_home(session, loop, operator)
                 session.start_episode()
                 continue
             request = session.next_request()
@@ -972,3 +1063,30 @@ def run_lockstep(session: TrainingSession, backend: Backend | None = None) -> Tr
         if own:
             backend.close()
     return session
+
+
+def walk_home(session: TrainingSession, loop: ControlLoop, operator: Callable[[str], None] | None = None,
+              ) -> str:
+    """Walk the robot back to the start of an episode with the reset gait (lockstep), storing the
+    reset cycles in ``session``; where the gait cannot, ask ``operator`` (see :func:`run_lockstep`).
+    Returns "" if the gait brought it back, else the reason the operator was asked."""
+    home = home_pose(session.config.workspace)
+    homing = Homing(home, read_state=loop.backend.read)
+    request = homing(None)
+    while request is not None:
+        record = loop.play(request)
+        session.on_reset_cycle(record)
+        request = homing(record)
+    if not homing.needs_operator:
+        return ""
+    reason = homing.needs_operator
+    session.ask_operator(reason)
+    if operator is not None:
+        operator(reason)
+    else:
+        place = getattr(loop.backend, "operator_place", None)
+        if not callable(place):
+            raise RuntimeError(f"the robot needs a person to put it back ({reason}) and none was given")
+        place(Pose(home[0], home[1], robot.stand_height(), yaw=home[2]))
+    loop.hold_here()
+    return reason

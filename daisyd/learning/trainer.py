@@ -47,6 +47,9 @@ class TrainResult:
     selected_by: str = ""
     final_eval: dict[str, Any] = field(default_factory=dict)
     curve: list[dict[str, Any]] = field(default_factory=list)
+    #: Without teleports: samples of the reset gait's cycles, and the times a person was asked to help.
+    reset_samples: int = 0
+    operator_calls: list[dict[str, Any]] = field(default_factory=list)
 
 
 def train_primitive(library: str | os.PathLike[str], config: TrainingConfig, *, run_dir: str | os.PathLike[str] | None = None,
@@ -71,11 +74,13 @@ def train_primitive(library: str | os.PathLike[str], config: TrainingConfig, *, 
         run_lockstep(session)
         if not session.finished:
             return TrainResult(rd, False, session.samples, session.prior_samples, time.perf_counter() - t0,
-                               curve=session.store.iterations())
+                               curve=session.store.iterations(), reset_samples=session.reset_samples,
+                               operator_calls=session.operator_calls())
         version, chosen, why = session.export_selected(library, command=command)
         final = evaluate_primitive(session.primitive_at(chosen), session.config.test_period_s, cycles=eval_cycles,
                                    seed=session.config.seed).to_json()
         return TrainResult(rd, True, session.samples, session.prior_samples, time.perf_counter() - t0, version,
-                           chosen, why, final, session.store.iterations())
+                           chosen, why, final, session.store.iterations(), session.reset_samples,
+                           session.operator_calls())
     finally:
         session.close()

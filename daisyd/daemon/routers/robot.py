@@ -54,6 +54,34 @@ def estop_reset(daemon: DaemonDep) -> dict[str, Any]:
     return {"estop": daemon.runner.estopped, "enabled": daemon.runner.enabled}
 
 
+@router.post("/sim/place", dependencies=[TokenDep],
+             summary="Simulator only: a person puts the robot down standing at a pose (what an operator does when a "
+                     "training run waits for them; allowed then, or with no run active)")
+def sim_place(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[str, Any]:
+    body = body or SimResetRequest.model_validate({})
+    if daemon.config.backend != "sim":
+        raise HTTPException(404, "only the simulated robot can be carried by the API")
+    if not daemon.config.area.contains(body.x, body.y):
+        raise HTTPException(422, f"({body.x}, {body.y}) is outside the configured area")
+    from daisyd.daemon.jobs import TrainJob
+    from daisyd.sim.backend import PyBulletBackend
+
+    active = daemon.jobs.active
+    if active is not None and not (isinstance(active, TrainJob) and active.waiting_for.startswith("operator")):
+        raise Conflict(f"a {active.kind} run (id {active.run_id}) is in progress and does not wait for the operator")
+    backend = daemon.backend
+    assert isinstance(backend, PyBulletBackend)
+    pose = Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
+
+    def place() -> None:
+        backend.operator_place(pose)
+        daemon.runner.control.hold_here()
+
+    daemon.runner.call_on_loop(place).result(timeout=10.0)
+    daemon.events.post("sim_placed", f"simulated robot put down at ({body.x:.2f}, {body.y:.2f}, yaw {body.yaw:.2f})")
+    return {"enabled": daemon.runner.enabled, "pose": {"x": body.x, "y": body.y, "yaw": body.yaw}}
+
+
 @router.post("/sim/reset", dependencies=[TokenDep], summary="Simulator only: stand the robot at a pose, disabled")
 def sim_reset(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[str, Any]:
     body = body or SimResetRequest.model_validate({})
@@ -70,6 +98,7 @@ def sim_reset(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[st
     assert isinstance(backend, PyBulletBackend)
     daemon.runner.stop_motors("simulator reset")
     pose = Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
-    daemon.runner.call_on_loop(lambda: backend.reset(pose)).result(timeout=10.0)
+    place = backend.reset if backend.teleport else backend.operator_place
+    daemon.runner.call_on_loop(lambda: place(pose)).result(timeout=10.0)
     daemon.events.post("sim_reset", f"simulated robot reset to ({body.x:.2f}, {body.y:.2f}, yaw {body.yaw:.2f})")
     return {"enabled": daemon.runner.enabled, "pose": {"x": body.x, "y": body.y, "yaw": body.yaw}}

@@ -41,6 +41,17 @@ def training(daemon: DaemonDep) -> dict[str, Any]:
     return {**job.summary(), "active": job is daemon.jobs.active}
 
 
+@router.post("/train/continue", dependencies=[TokenDep],
+             summary="The operator put the robot back at the start: the waiting training run goes on (409 if none "
+                     "waits)")
+def continue_training(daemon: DaemonDep) -> dict[str, Any]:
+    job = daemon.jobs.active
+    if not isinstance(job, TrainJob):
+        raise HTTPException(409, "no training run is in progress")
+    job.continue_after_operator()
+    return job.summary()
+
+
 @router.post("/train/stop", dependencies=[TokenDep],
              summary="Stop the training run in progress (every sample collected is kept; it can be resumed)")
 def stop_training(daemon: DaemonDep) -> dict[str, Any]:
