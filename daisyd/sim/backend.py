@@ -32,6 +32,7 @@ from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
 from daisyd.types import Pose, RobotState
+from daisyd.workspace import Area
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,10 @@ class TrackerConfig:
 SIM_STOP = safety.StopSettings(exit_motor_mode=False)
 #: The longest a robot let go of (motors out of motor mode) is played out after a stop, waiting for it to rest (s).
 LIMP_SETTLE_S = 3.0
+
+
+class TeleportRefused(RuntimeError):
+    """A reset asked of a simulated robot that behaves as hardware (``teleport=False``)."""
 
 
 class SimTracker:
@@ -112,7 +117,8 @@ class PyBulletBackend(Backend):
 
     def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
                  tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
-                 solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None):
+                 solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None,
+                 teleport: bool = True, tracked_area: Area | None = None):
         substeps = physics_hz / rate_hz
         if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
@@ -139,6 +145,14 @@ class PyBulletBackend(Backend):
         self._wall_start: float | None = None
         self._cmd = np.zeros(robot.N_JOINTS)
         self._urdf = daisy_urdf_path()
+        #: False: the simulator behaves as hardware does: ``reset`` is refused once the robot stands
+        #: (nothing moves it but its motors, or :meth:`operator_place`, a person carrying it).
+        self.teleport = teleport
+        #: Where the simulated tracker sees the body (None: everywhere); outside, the pose is invalid.
+        self.tracked_area = tracked_area
+        #: Times a person put the robot down (:meth:`operator_place`).
+        self.operator_placements = 0
+        self._placed = False
         self._build(friction)
         self.reset()
 
@@ -173,7 +187,23 @@ class PyBulletBackend(Backend):
 
     def reset(self, pose: Pose | None = None, q: np.ndarray | None = None, settle_s: float = 0.5) -> RobotState:
         """Put the robot at ``pose`` (x, y, yaw used; default origin) with joints ``q`` (default stand),
-        let it settle on the floor holding that pose for ``settle_s`` seconds, and restart the clock."""
+        let it settle on the floor holding that pose for ``settle_s`` seconds, and restart the clock.
+
+        Without ``teleport`` only the first placement (at construction) is allowed: a reset after it
+        raises :class:`TeleportRefused`, as hardware has no such thing."""
+        if self._placed and not self.teleport:
+            raise TeleportRefused("this simulated robot behaves as hardware (teleport off): nothing puts it back but "
+                                  "its own legs or a person (operator_place)")
+        return self._place(pose, q, settle_s)
+
+    def operator_place(self, pose: Pose | None = None, settle_s: float = 0.5) -> RobotState:
+        """A person picks the robot up and puts it down standing at ``pose`` (default: the origin);
+        allowed with teleport off, and counted (:attr:`operator_placements`)."""
+        self.operator_placements += 1
+        return self._place(pose, None, settle_s)
+
+    def _place(self, pose: Pose | None, q: np.ndarray | None, settle_s: float) -> RobotState:
+        self._placed = True
         pose = pose or Pose(0.0, 0.0, robot.stand_height())
         q0 = robot.STAND_POSE if q is None else np.asarray(q, dtype=float)
         c = self.client
@@ -281,7 +311,10 @@ class PyBulletBackend(Backend):
         return Pose(pos[0], pos[1], pos[2], roll, pitch, yaw)
 
     def _observe(self) -> None:
-        self._pose, self._pose_valid = self.tracker.observe(self.true_pose(), self._t, self.dt)
+        true = self.true_pose()
+        self._pose, self._pose_valid = self.tracker.observe(true, self._t, self.dt)
+        if self.tracked_area is not None and not self.tracked_area.contains(true.x, true.y):
+            self._pose, self._pose_valid = self.tracker.last, False
         self._q, self._qd, self._tau = self._joint_state()
 
     def read(self) -> RobotState:
