@@ -10,8 +10,8 @@ Joint -> motor mapping: the motor's position is ``p``, the joint's ``q = sign * 
 velocities and torques take the sign alone.
 
 ``[hardware.stop]`` is how every stop lays the robot down (:class:`daisyd.safety.StopSettings`: the
-hold's ``kp`` / ``kd``, ``rest_speed_rad_s``, ``rest_s``, ``max_s``, ``stand_down_s``,
-``exit_motor_mode``); see :mod:`daisyd.drivers.hardware`.
+hold's ``kp`` / ``kd``, ``rest_speed_rad_s``, ``rest_s``, ``max_s``, ``stand_down_speed_rad_s``,
+``stand_down_max_s``, ``exit_motor_mode``); see :mod:`daisyd.drivers.hardware`.
 """
 
 from __future__ import annotations
