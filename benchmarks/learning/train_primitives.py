@@ -108,6 +108,8 @@ def main() -> None:
                "first_samples_at_target": first, "final_eval": rows[-1]["eval"] if rows else None,
                "curve": [{"samples": r["samples"], "return": r["return"], **r["eval"],
                           **{f"validation_{k}": v for k, v in (r.get("validation") or {}).items()}} for r in rows]}
+        if config.area is not None:
+            res.update(workspace_figures(run_dir, config, out))
         print(json.dumps({k: v for k, v in res.items() if k != "curve"}), flush=True)
         results.append(res)
     firsts = [r["first_samples_at_target"] for r in results]
@@ -125,6 +127,32 @@ def main() -> None:
     stem = f"{args.primitive}_{args.controller}{args.tag}"
     (args.out / f"{stem}.json").write_text(json.dumps({"summary": summary, "runs": results}, indent=1) + "\n")
     plot(results, args.primitive, args.out / f"{stem}.png")
+
+
+def workspace_figures(run_dir: Path, config: TrainingConfig, out: Any) -> dict[str, Any]:
+    """For a run inside a tracked area: whether any stored state was outside it (or untracked), the
+    share of robot time the reset gait took, and when the operator was asked to help."""
+    from daisyd.learning.storage import SampleStore, blob_to_state
+
+    area = config.workspace
+    assert area is not None
+    store = SampleStore(run_dir / "samples.sqlite")
+    try:
+        rows = store.db.execute("SELECT s.state, c.purpose FROM samples s JOIN cycles c ON c.id = s.cycle").fetchall()
+        seconds = dict(store.db.execute("SELECT purpose, SUM(period_s) FROM cycles GROUP BY purpose").fetchall())
+    finally:
+        store.close()
+    states = [blob_to_state(b) for b, _ in rows]
+    outside = sum(1 for st in states if not st.pose_valid or not area.contains(st.pose.x, st.pose.y))
+    edge = min(area.edge_distance(st.pose.x, st.pose.y) for st in states if st.pose_valid)
+    total = sum(seconds.values())
+    per_iteration = config.cycles_per_iteration * config.samples_per_cycle
+    return {"area": list(config.area or ()), "teleport": config.teleport, "states_stored": len(states),
+            "states_outside_or_untracked": outside, "closest_to_edge_m": round(edge, 3),
+            "reset_samples": out.reset_samples, "reset_time_share": round(seconds.get("reset", 0.0) / total, 3),
+            "operator_calls": out.operator_calls,
+            "operator_calls_after_iteration_3": sum(1 for c in out.operator_calls
+                                                    if c["samples"] > 3 * per_iteration)}
 
 
 def plot(results: list[dict[str, Any]], primitive: str, path: Path) -> None:

@@ -189,13 +189,18 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     hist[:len(after["counts"])] += np.asarray(after["counts"], dtype=np.int64)
     hist[:len(before["counts"])] -= np.asarray(before["counts"], dtype=np.int64)
     bin_ms = float(after["bin_ms"])
+    # The histogram's last bin holds every error past its range: the measured window's stalls say by how much.
+    stalls = [st for st in after.get("stalls", []) if st["tick"] > before["ticks"]]
+    window_max = max((float(st["error_ms"]) for st in stalls), default=0.0)
     return {
         "rate_hz": rate_hz, "seconds": seconds, "clients": clients, "library": library_note,
         "workload": "training run" if train else "forward primitive",
         "loop_ticks": int(hist.sum()),
         "loop_p50_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 50), 3),
         "loop_p99_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 99), 3),
-        "loop_max_period_error_ms": round((int(np.flatnonzero(hist).max()) + 1) * bin_ms, 3) if hist.any() else 0.0,
+        "loop_max_period_error_ms": round(max(window_max, (int(np.flatnonzero(hist[:-1]).max()) + 1) * bin_ms
+                                              if hist[:-1].any() else 0.0), 3),
+        "loop_worst_stalls": sorted(stalls, key=lambda st: -st["error_ms"])[:5],
         "loop_ticks_over_1ms": int(hist[int(round(1.0 / bin_ms)):].sum()),
         "loop_scheduling": after.get("scheduling"),
         "readers_min_rate_hz": round(min(r["rate_hz"] for r in readers), 2),

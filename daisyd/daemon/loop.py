@@ -22,6 +22,7 @@ update keeps one core busy (the kernel's real-time throttling leaves others 5 % 
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import math
@@ -55,6 +56,13 @@ HIST_BIN_MS = 0.05
 HIST_BINS = 1000
 #: The loop counts as stalled when no tick completed for this long (s), or 20 periods if longer.
 STALL_S = 0.1
+#: Ticks whose period error exceeds this (ms) are kept in :attr:`LoopRunner.stalls` (the last STALLS_KEPT):
+#: when, by how much, what was playing, and how long the tick before took inside the loop's own work
+#: (a long one there means something the tick called waited, and calls_before_ms how much of it went
+#: to work handed to the loop by call_on_loop; a short one, that the thread was not running: the GIL,
+#: or the CPU).
+STALL_RECORD_MS = 2.0
+STALLS_KEPT = 100
 
 
 def set_thread_scheduling(priority: int) -> str:
@@ -127,6 +135,13 @@ class LoopRunner:
         self._stats_every = max(1, int(round(STATS_EVERY_S * rate_hz)))
         #: Counts of |period - 1/rate| since the start, in HIST_BIN_MS bins (the last bin: that or more).
         self.error_histogram = np.zeros(HIST_BINS + 1, dtype=np.int64)
+        #: The largest period error since the start (ms): the histogram's last bin only says "50 or more".
+        self.max_error_ms = 0.0
+        #: Recent ticks late by more than STALL_RECORD_MS: dicts of tick, wall time, error_ms,
+        #: playing (the cycle's name) and work_before_ms (the tick before, inside the loop's work).
+        self.stalls: collections.deque[dict[str, Any]] = collections.deque(maxlen=STALLS_KEPT)
+        self._work_ms = 0.0
+        self._calls_ms = 0.0
         self.control.tick_listeners.append(self._on_tick)
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -317,12 +332,19 @@ class LoopRunner:
         self._raise_priority()
         n = 0
         while not self._stop.is_set():
-            self.pacer.wait()
+            woke = self.pacer.wait()
             if self.pacer.periods:
                 err_ms = abs(self.pacer.periods[-1] - self.pacer.period) * 1e3
                 self.error_histogram[min(int(err_ms / HIST_BIN_MS), HIST_BINS)] += 1
+                self.max_error_ms = max(self.max_error_ms, err_ms)
+                if err_ms > STALL_RECORD_MS:
+                    self.stalls.append({"tick": self.control.ticks, "time": time.time(), "error_ms": round(err_ms, 3),
+                                        "playing": self.control.active_name,
+                                        "work_before_ms": round(self._work_ms, 3),
+                                        "calls_before_ms": round(self._calls_ms, 3)})
             with self._lock:
                 self._run_calls()
+                calls_done = time.perf_counter()
                 try:
                     self.control.tick()
                 except BackendInactive:
@@ -339,6 +361,8 @@ class LoopRunner:
                     self._last_tick = time.perf_counter()
                 if self._want_enabled and not self.backend.enabled:
                     self._backend_dropped_out()
+            self._work_ms = (time.perf_counter() - woke) * 1e3
+            self._calls_ms = (calls_done - woke) * 1e3
             n += 1
             if n % self._stats_every == 0:
                 self.stats = self.pacer.stats()

@@ -37,6 +37,29 @@ WORKER_PRIORITY = 1
 DEFAULT_LIBRARY = SHIPPED_LIBRARY
 
 
+def preload_heavy_modules() -> None:
+    """Import what the jobs import lazily (torch, the learning stack, matplotlib for the learning
+    curve) before the control loop starts. A C extension's first import runs its initialisation
+    holding the interpreter lock: the first training run's ``import torch`` stopped the loop's
+    thread for 276 ms (``daisyd bench ws --train``: ``loop_worst_stalls``), and its first optimiser
+    (``torch.optim.Adam``: the first one imports and initialises torch's compiler machinery, 2.2 s
+    with the lock held for up to 301 ms at a time) another 48 ms."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+    import torch
+
+    weight = torch.zeros(1, requires_grad=True)
+    optimizer = torch.optim.Adam([weight], lr=1e-3)
+    (2.0 * weight).sum().backward()
+    optimizer.step()
+
+    import daisyd.learning.train  # noqa: F401
+    import daisyd.planner.coarse  # noqa: F401
+    import daisyd.planner.goals  # noqa: F401
+
+
 def make_backend(config: DaemonConfig) -> Backend:
     """The robot the daemon owns: the simulated Daisy or the hardware (``[hardware]`` table)."""
     if config.backend == "sim":
@@ -136,6 +159,7 @@ class Daemon:
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def start(self) -> None:
+        preload_heavy_modules()
         self.runner.start()
         if self.config.camera_hz > 0:
             self.camera = CameraView()

@@ -34,4 +34,6 @@ def loop_histogram(daemon: DaemonDep) -> dict[str, Any]:
     counts = daemon.runner.error_histogram.copy()
     used = int(np.flatnonzero(counts).max()) + 1 if counts.any() else 0
     return {"bin_ms": HIST_BIN_MS, "counts": counts[:used].tolist(), "last_bin_is_overflow": used == counts.size,
-            "ticks": daemon.runner.control.ticks, "rate_hz": daemon.runner.rate_hz, **daemon.loop_status()}
+            "ticks": daemon.runner.control.ticks, "rate_hz": daemon.runner.rate_hz,
+            "max_period_error_ms": round(daemon.runner.max_error_ms, 3), "stalls": list(daemon.runner.stalls),
+            **daemon.loop_status()}
