@@ -193,6 +193,17 @@ def test_a_horizon_6_goal_is_planned_off_the_loops_thread(client: TestClient,
     assert bad.status_code == 422
 
 
+def test_ids_and_cursors_past_what_the_database_holds_are_refused_not_server_errors(client: TestClient) -> None:
+    huge = 12490043773507522560  # past 2**63
+    assert client.get(f"/api/events?after_id={huge}").status_code == 422
+    assert client.get(f"/api/runs/{huge}").status_code == 422
+    assert client.post(f"/api/runs/{huge}/resume").status_code == 422
+    assert client.get(f"/api/library/{huge}").status_code == 422
+    assert client.get("/api/runs/0").status_code == 422
+    assert client.get(f"/api/runs/{2 ** 63 - 1}").status_code == 404  # the largest id: there is no such run
+    assert client.post("/api/train", json={"primitive": "forward", "seed": 2 ** 40}).status_code == 422
+
+
 def test_library_versions(client: TestClient) -> None:
     lib = client.get("/api/library").json()
     assert lib["current"] == 1 and lib["versions"][0]["primitives"] == ["forward", "turn_right", "stand", "turn_left"]

@@ -9,8 +9,13 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, model_validator
 
+#: The largest integer the database stores (SQLite's signed 64 bits): ids and cursors are bounded by it.
+MAX_ID = 2 ** 63 - 1
+#: A run id, event id or library version in a path: a positive integer the database can hold.
+Id = Annotated[int, Path(ge=1, le=MAX_ID, description="an id (1 or more)")]
 Metres = Annotated[FiniteFloat, Field(description="metres, world frame")]
 Point = Annotated[list[Metres], Field(min_length=2, max_length=2, description="[x, y] in metres, world frame")]
 
@@ -63,7 +68,7 @@ class FitRequest(Strict):
     """Fit the coarse models from cycles of randomly chosen primitives (the paper: 50)."""
 
     cycles: int = Field(50, ge=1, le=1000)
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=2 ** 32 - 1)
 
 
 class RewardWeights(Strict):
@@ -82,7 +87,7 @@ class TrainRequest(Strict):
     primitive: Literal["forward", "turn"]
     controller: Literal["sinusoid", "nn"] = "sinusoid"
     iterations: int = Field(1, ge=1, le=500)
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=2 ** 32 - 1)
     reward_weights: RewardWeights | None = None
     kl_weight: FiniteFloat | None = Field(None, ge=0.0, description="KL penalty to the previous policy (0 = off)")
     cycles_per_iteration: int = Field(10, ge=1, le=100, description="the paper: 10 (1,000 samples)")

@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException
 from daisyd.daemon.app import DaemonDep, TokenDep
 from daisyd.daemon.jobs import FitJob
 from daisyd.daemon.loop import Conflict
-from daisyd.daemon.schemas import FitRequest
+from daisyd.daemon.schemas import FitRequest, Id
 from daisyd.library import current_version, list_versions
 
 router = APIRouter(prefix="/api", tags=["library"])
@@ -28,7 +28,7 @@ def versions(daemon: DaemonDep) -> dict[str, Any]:
 
 
 @router.get("/library/{version}", summary="One library version as saved (primitives, sections, provenance)")
-def version(daemon: DaemonDep, version: int) -> dict[str, Any]:
+def version(daemon: DaemonDep, version: Id) -> dict[str, Any]:
     path = daemon.config.library_dir / "versions" / f"{version:04d}" / "library.json"
     if not path.exists():
         raise HTTPException(404, f"no library version {version}")

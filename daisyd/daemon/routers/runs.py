@@ -10,7 +10,7 @@ from daisyd.daemon import db as dbm
 from daisyd.daemon.app import DaemonDep, TokenDep
 from daisyd.daemon.jobs import FitJob, Job, PlayJob, read_jsonl
 from daisyd.daemon.loop import Conflict
-from daisyd.daemon.schemas import PlayRequest
+from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest
 from daisyd.library import STAND
 from daisyd.planner.coarse import planning_period_of
 
@@ -31,7 +31,7 @@ def active_run(daemon: DaemonDep) -> dict[str, Any]:
 
 
 @router.get("/runs/{run_id}", summary="One run")
-def get_run(daemon: DaemonDep, run_id: int) -> dict[str, Any]:
+def get_run(daemon: DaemonDep, run_id: Id) -> dict[str, Any]:
     run = daemon.db.get_run(run_id)
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
@@ -48,7 +48,7 @@ def stop_run(daemon: DaemonDep) -> dict[str, Any]:
 
 @router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201,
              summary="Resume an interrupted or stopped training or fitting run, keeping every sample it collected")
-def resume_run(daemon: DaemonDep, run_id: int) -> dict[str, Any]:
+def resume_run(daemon: DaemonDep, run_id: Id) -> dict[str, Any]:
     run = daemon.db.get_run(run_id)
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
@@ -68,7 +68,7 @@ def resume_run(daemon: DaemonDep, run_id: int) -> dict[str, Any]:
 
 
 @router.get("/events", summary="Events, newest first")
-def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000), after_id: int = Query(0, ge=0)) -> list[dict[str, Any]]:
+def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000), after_id: int = Query(0, ge=0, le=MAX_ID)) -> list[dict[str, Any]]:
     return daemon.db.list_events(limit, after_id)
 
 
