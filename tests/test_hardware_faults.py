@@ -262,9 +262,10 @@ def test_tracking_loss_holds_still_until_tracking_returns(rig: Rig) -> None:
     deadline = time.monotonic() + 1.0
     while "tracking_lost" not in rig.seen and time.monotonic() < deadline:
         rig.walk(1)
-    # Zero velocity from the very exchange that followed the loss; the backend stays enabled (no latch).
+    # The joints held where they were from the very exchange that followed the loss (a position hold:
+    # zero velocity alone would let the body sink); the backend stays enabled (no latch).
     first = rig.first_exchange_after("tracking_lost")
-    assert first.kind == "command" and np.all(first.velocities == 0.0)
+    assert first.kind == "stop" and np.all(first.velocities == 0.0)
     assert rig.backend.enabled and not rig.backend.read().pose_valid
     rig.eventually(lambda: all(abs(m.command.v) <= ZERO_TOL for m in rig.emu.motors))
     deadline = time.monotonic() + 3.0

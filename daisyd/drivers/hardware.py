@@ -5,8 +5,8 @@ Lifecycle: inactive (``read`` polls the motors without asking torque of them) ->
 exchange) -> ``disable()`` (inactive at once; the robot is stopped as below).
 
 Safety, in the order a command meets it: NaN / shape checks (``check_command``), the core clamps
-(:func:`daisyd.drivers.safety.safe_velocities`: speed, joint limits), zero on faulted motors, zero
-while tracking is lost (``tracker.hold_when_lost``). After every exchange the readings are checked
+(:func:`daisyd.drivers.safety.safe_velocities`: speed, joint limits), zero on faulted motors, and
+while tracking is lost (``tracker.hold_when_lost``) the joints held at the angles they had then. After every exchange the readings are checked
 (:func:`daisyd.drivers.safety.check_limits`).
 
 *Stops*. These are MIT-mode motors on backdrivable gearboxes: out of motor mode a motor gives no
@@ -90,6 +90,8 @@ class HardwareBackend(Backend):
         self._tripped = False
         self._watchdog_firing = False
         self._tracking = False
+        #: The joint angles held while tracking is lost (None while it is not).
+        self._lost_hold: np.ndarray | None = None
         self._t0 = time.monotonic()
         self._violations: dict[tuple[str, str], int] = {}
         self._closed = False
@@ -277,7 +279,14 @@ class HardwareBackend(Backend):
             blocked = np.array([j in r.faulted for j in robot.JOINT_NAMES])
             safe = safe_velocities(cmd, r.q, self.config.limits.velocity_scale, blocked)
             if self.config.tracker.hold_when_lost and self.config.tracker.kind != "none" and not self._pose()[1]:
-                safe = np.zeros(robot.N_JOINTS)
+                # Hold the angles the joints had when tracking went: zero velocity alone is damping
+                # without stiffness on these motors, and the body would sink under its weight.
+                if self._lost_hold is None:
+                    self._lost_hold = r.q.copy()
+                st = self.config.stop
+                self._after(self.motors.stop(self._lost_hold, st.kp, st.kd))
+                return
+            self._lost_hold = None
             self._after(self.motors.command(safe))
 
     # -- keeper thread: watchdog and trips ---------------------------------------------------------
