@@ -125,9 +125,11 @@ class RewardConfig:
     #: Each sample of either primitive is charged ``tilt_limit_weight`` per rad that the body's tilt
     #: (from vertical) at its end exceeds ``tilt_limit_rad``: the paper's roll and pitch terms are
     #: linear, so a learner trades a little more rocking for a little more speed without end, while
-    #: what a gait must meet is a peak (0.15 rad). 0: off (the paper's reward).
+    #: what a gait must meet is a peak (0.15 rad). 0: off (the paper's reward). At 50 per rad past
+    #: 0.12, forward seeds whose fast gaits tilted 0.18-0.23 rad kept 0.48 and 0.34 m/s at 0.13 and
+    #: 0.11 rad (against 0.16 and 0.21 m/s without; benchmarks/learning/README.md).
     tilt_limit_rad: float = 0.12
-    tilt_limit_weight: float = 0.0
+    tilt_limit_weight: float = 50.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tilt_limit_rad) and self.tilt_limit_rad >= 0
