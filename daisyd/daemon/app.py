@@ -10,35 +10,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import AsyncIterator
-from typing import Annotated
 
-from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from daisyd import __version__
-from daisyd.daemon.auth import bearer_of, token_matches
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.service import Daemon
 from daisyd.library import LibraryError
-
-
-def get_daemon(request: Request) -> Daemon:
-    daemon: Daemon = request.app.state.daemon
-    return daemon
-
-
-def require_token(request: Request) -> None:
-    """Every command that can move the robot or change its library needs the bearer token."""
-    daemon = get_daemon(request)
-    if not token_matches(daemon.token, bearer_of(request.headers.get("authorization"))):
-        raise HTTPException(401, "this command needs the bearer token (Authorization: Bearer TOKEN; the token "
-                                 "is in DATA_DIR/token)", headers={"WWW-Authenticate": "Bearer"})
-
-
-DaemonDep = Annotated[Daemon, Depends(get_daemon)]
-TokenDep = Depends(require_token)
 
 
 def create_app(daemon: Daemon) -> FastAPI:

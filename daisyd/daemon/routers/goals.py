@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query
 
-from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.jobs import GoalJob
 from daisyd.daemon.schemas import GoalRequest
 

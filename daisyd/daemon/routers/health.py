@@ -8,7 +8,7 @@ import numpy as np
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from daisyd.daemon.app import DaemonDep
+from daisyd.daemon.deps import DaemonDep
 
 router = APIRouter(prefix="/api", tags=["health"])
 

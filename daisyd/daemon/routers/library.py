@@ -7,7 +7,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException
 
-from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.jobs import FitJob
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.schemas import FitRequest, Id

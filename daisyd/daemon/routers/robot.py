@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 
 from daisyd import robot as description
-from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.schemas import SimResetRequest
 from daisyd.types import Pose

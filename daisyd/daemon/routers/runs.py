@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Query
 
 from daisyd.daemon import db as dbm
-from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.jobs import FitJob, Job, PlayJob, read_jsonl
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest

@@ -8,8 +8,8 @@ import contextlib
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
-from daisyd.daemon.app import DaemonDep
 from daisyd.daemon.auth import bearer_of, token_matches
+from daisyd.daemon.deps import DaemonDep
 from daisyd.daemon.telemetry import hello_message
 
 router = APIRouter(tags=["telemetry"])

@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException
 
-from daisyd.daemon.app import DaemonDep, TokenDep
+from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.jobs import Job, TrainJob
 from daisyd.daemon.schemas import TrainRequest
 from daisyd.daemon.service import Daemon
