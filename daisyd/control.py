@@ -5,10 +5,13 @@ angles into joint velocities with the paper's command law and writes them. A cyc
 ``period_s`` seconds (``round(period_s * rate_hz)`` ticks) whatever the number of learning samples
 per cycle; the samples (the paper: 100 per cycle) fall on evenly spread ticks.
 
-At a sample tick an optional *explorer* (the learner's stochastic policy) may replace the desired
-angles with an action ``a_k``; the offset ``a_k - mu(t_k)`` from the primitive's own target is then
-held until the next sample while the primitive's target keeps moving, so exploration does not
-disturb the feed-forward velocity.
+A cycle may carry *exploration*: a table of offsets, one per sample (the learner's stochastic
+policy drawn ahead for the whole cycle: its state is the phase, so every action of the cycle is known
+before it starts). At sample ``k`` the action is ``a_k = mu(t_k) + noise[k]``, clipped into the joint
+range; the offset ``a_k - mu(t_k)`` is then held until the next sample while the primitive's target
+keeps moving, so exploration does not disturb the feed-forward velocity. A request is plain data
+(primitive parameters and arrays, no callbacks), so it can be handed to a control loop anywhere.
+The tick that takes a sample reports it in its :class:`Telemetry`.
 
 Between cycles the loop asks its *scheduler* for the next cycle. With none to play, an enabled
 robot holds the joint angles it has (stand still); an inactive one is only read.
@@ -27,19 +30,17 @@ from daisyd.backend import Backend
 from daisyd.primitives import Primitive
 from daisyd.types import Pose, RobotState
 
-#: At a sample tick: (sample index, phase, primitive target (18,)) -> action (18,) desired angles (rad).
-Explorer = Callable[[int, float, np.ndarray], np.ndarray]
-
 
 @dataclass(frozen=True)
 class CycleRequest:
-    """One cycle to play: a primitive, its name, the cycle period (s), and an optional explorer."""
+    """One cycle to play: a primitive, its name, the cycle period (s), and optional exploration:
+    ``noise`` (samples_per_cycle, 18), the offsets (rad) added to the primitive's target at each sample."""
 
     name: str
     primitive: Primitive
     period_s: float
     samples_per_cycle: int = 100
-    explorer: Explorer | None = None
+    noise: np.ndarray | None = None
     tag: str = ""
 
     def __post_init__(self) -> None:
@@ -47,6 +48,12 @@ class CycleRequest:
             raise ValueError(f"cycle period must be > 0 s, got {self.period_s}")
         if self.samples_per_cycle < 1:
             raise ValueError("samples_per_cycle must be >= 1")
+        if self.noise is not None:
+            noise = np.asarray(self.noise, dtype=float)
+            if noise.shape != (self.samples_per_cycle, robot.N_JOINTS) or not np.all(np.isfinite(noise)):
+                raise ValueError(f"exploration noise must be finite, of shape ({self.samples_per_cycle}, "
+                                 f"{robot.N_JOINTS}); got {noise.shape}")
+            object.__setattr__(self, "noise", noise)
 
 
 @dataclass(frozen=True)
@@ -101,6 +108,9 @@ class Telemetry:
     primitive: str
     phase: float
     enabled: bool
+    #: The learning sample this tick took (None on the others), and the tag of the cycle it belongs to.
+    sample: Sample | None = None
+    cycle_tag: str = ""
 
 
 Scheduler = Callable[[CycleRecord | None], CycleRequest | None]
@@ -190,6 +200,7 @@ class ControlLoop:
                     self._active = _ActiveCycle(request, state, self.backend.rate_hz)
             cycle = self._active
             phase = 0.0
+            sample: Sample | None = None
             if cycle is not None:
                 i = cycle.tick
                 phase = i / cycle.n_ticks
@@ -197,10 +208,12 @@ class ControlLoop:
                 k = cycle.sample_ticks.get(i)
                 if k is not None:
                     action = target
-                    if cycle.request.explorer is not None:
-                        action = np.asarray(cycle.request.explorer(k, phase, target), dtype=float)
+                    noise = cycle.request.noise
+                    if noise is not None:
+                        action = np.clip(target + noise[k], robot.JOINT_LOWER, robot.JOINT_UPPER)
                         cycle.offset = action - target
-                    cycle.record.samples.append(Sample(k, phase, state, action.copy(), target.copy()))
+                    sample = Sample(k, phase, state, action.copy(), target.copy())
+                    cycle.record.samples.append(sample)
                 command = safety.command_law(target + cycle.offset, state.q, state.qd, cycle.qd_ff_table[i],
                                              self.gains)
             else:
@@ -213,7 +226,8 @@ class ControlLoop:
             else:
                 command = np.zeros(robot.N_JOINTS)
                 self._hold = None
-            telemetry = Telemetry(self.ticks, state, command, self.active_name, phase, enabled)
+            telemetry = Telemetry(self.ticks, state, command, self.active_name, phase, enabled, sample,
+                                  cycle.request.tag if cycle is not None else "")
             self.ticks += 1
             if cycle is not None:
                 cycle.tick += 1

@@ -35,20 +35,22 @@ def test_the_primitive_is_tracked(sim):
     assert np.sqrt(np.mean(err ** 2)) < 0.08  # rad: the feed-forward keeps the PD lag small
 
 
-def test_explorer_actions_are_recorded_and_held(sim):
+def test_exploration_offsets_are_recorded_held_and_reported_by_their_ticks(sim):
     sim.enable()
     loop = ControlLoop(sim)
     offset = np.zeros(18)
     offset[robot.joint_index("front_right", "base")] = 0.2
-    calls = []
-
-    def explorer(k, phase, target):
-        calls.append(k)
-        return target + offset
-
-    record = loop.play(CycleRequest("explore", _still(), 1.0, samples_per_cycle=10, explorer=explorer))
-    assert calls == list(range(10))
+    ticks = []
+    loop.tick_listeners.append(ticks.append)
+    request = CycleRequest("explore", _still(), 1.0, samples_per_cycle=10, noise=np.tile(offset, (10, 1)), tag="x")
+    record = loop.play(request)
+    assert [s.index for s in record.samples] == list(range(10))
     assert all(np.allclose(s.action - s.target, offset) for s in record.samples)
+    taken = [t for t in ticks if t.sample is not None]
+    assert [t.sample.index for t in taken] == list(range(10)) and all(t.cycle_tag == "x" for t in taken)
+    assert all(t.sample is s for t, s in zip(taken, record.samples, strict=True))
+    with pytest.raises(ValueError, match="shape"):
+        CycleRequest("explore", _still(), 1.0, samples_per_cycle=10, noise=np.zeros((9, 18)))
     j = robot.joint_index("front_right", "base")
     assert record.end.q[j] - robot.STAND_POSE[j] == pytest.approx(0.2, abs=0.03)
 

@@ -13,7 +13,7 @@ private simulator)::
     session = TrainingSession(run_dir, config, on_progress=callback)   # resumes if run_dir has a run
     session.attach(loop)          # adds session.on_tick / session.on_cycle to the loop's listeners
     # the loop's scheduler, while training:
-    #     request = session.next_request()   # a CycleRequest with the explorer, or None
+    #     request = session.next_request()   # a CycleRequest with its exploration, or None
     # None means one of:
     #     session.finished       -> all iterations done (or session.stop() was called)
     #     session.update_due     -> the iteration's 10 cycles are in: hold the robot still and call
@@ -337,7 +337,6 @@ class _Active:
     period_s: float
     cycle_id: int | None = None
     written: set[int] = field(default_factory=set)
-    pending: tuple[int, float, np.ndarray, np.ndarray] | None = None
 
 
 def colored_noise(rng: np.random.Generator, n: int, correlation_samples: float) -> np.ndarray:
@@ -567,13 +566,7 @@ class TrainingSession:
                 noise = exploration_noise(rng, c, actor_std(self.actor))
                 active = _Active(f"{TRAIN_TAG}{uuid.uuid4().hex[:12]}", noise, "train", self.iteration, c.train_period_s)
             self._active = active
-
-            def explorer(k: int, phase: float, target: np.ndarray) -> np.ndarray:
-                action = np.clip(target + active.noise[k], robot.JOINT_LOWER, robot.JOINT_UPPER)
-                active.pending = (k, phase, action, target.copy())
-                return action
-
-            return CycleRequest(c.library_name, self._primitive, active.period_s, c.samples_per_cycle, explorer,
+            return CycleRequest(c.library_name, self._primitive, active.period_s, c.samples_per_cycle, active.noise,
                                 active.tag)
 
     def _write_sample(self, active: _Active, k: int, phase: float, state: RobotState, action: np.ndarray,
@@ -588,18 +581,17 @@ class TrainingSession:
             active.written.add(k)
 
     def on_tick(self, telemetry: Telemetry) -> None:
-        """Tick listener: commits the sample taken at this tick, if the explorer just took one."""
+        """Tick listener: commits the sample taken at this tick, if it took one of this session's."""
         # Fast path without the lock: the loop calls this every tick, also while update() runs on
         # another thread (no cycle is out then), and must never wait for it.
-        if self._active is None or self._active.pending is None:
+        sample = telemetry.sample
+        if sample is None or self._active is None or telemetry.cycle_tag != self._active.tag:
             return
         with self._lock:
             active = self._active
-            if active is None or active.pending is None:
+            if active is None or telemetry.cycle_tag != active.tag:
                 return
-            k, phase, action, target = active.pending
-            active.pending = None
-            self._write_sample(active, k, phase, telemetry.state, action, target)
+            self._write_sample(active, sample.index, sample.phase, sample.state, sample.action, sample.target)
 
     def on_cycle(self, record: CycleRecord) -> None:
         """Cycle listener: stores the cycle's transitions (fsynced) and advances the protocol."""
