@@ -28,7 +28,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def client(data_dir: Path) -> Iterator[TestClient]:
-    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0)
+    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0, allowed_hosts=["testserver"])
     daemon = Daemon(config)
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
@@ -219,7 +219,7 @@ def test_first_start_copies_the_shipped_library_and_fits_its_coarse_models(tmp_p
 
     if not list_versions(DEFAULT_LIBRARY):
         pytest.skip("no default library is shipped")
-    config = load_config(None, data_dir=str(tmp_path), camera_hz=0.0)
+    config = load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"])
     assert ensure_library(config.library_dir) == "default"
     shipped = PrimitiveLibrary.load(DEFAULT_LIBRARY)
     assert PrimitiveLibrary.load(config.library_dir).names == shipped.names
@@ -263,7 +263,7 @@ def wrong_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
     for entry in models["forward"]["after"].values():
         entry["mean"] = [-v for v in entry["mean"]]
     lib.save(d / "library")
-    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0))
+    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"]))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         yield c
@@ -314,3 +314,21 @@ def test_goal_on_stale_or_unfingerprinted_models_is_refused(wrong_client: TestCl
     refused = c.post("/api/goals", json={"x": 1.0, "y": 0.0})
     assert refused.status_code == 409 and "predate" in refused.json()["detail"]
     assert len(c.get("/api/goals").json()) == goals  # nothing was started
+
+
+def test_other_host_names_and_cross_site_commands_are_refused(client: TestClient) -> None:
+    # A DNS-rebinding page reaches the daemon under its own name: refused, nothing is read.
+    assert client.get("/api/state", headers={"Host": "attacker.example"}).status_code == 421
+    assert client.get("/api/state", headers={"Host": "127.0.0.1:8080"}).status_code == 200
+    assert client.get("/api/state", headers={"Host": "[::1]:8080"}).status_code == 200
+    assert client.get("/api/state", headers={"Host": "localhost:8080"}).status_code == 200
+    # A page of another site may not post, not even the e-stop; the daemon's own page may.
+    other = client.post("/api/estop", headers={"Origin": "http://attacker.example"})
+    assert other.status_code == 403 and not client.get("/api/status").json()["estop"]
+    assert client.post("/api/estop", headers={"Origin": "null"}).status_code == 403
+    own = client.post("/api/estop", headers={"Origin": "http://testserver"})
+    assert own.status_code == 200 and client.get("/api/status").json()["estop"]
+    # Reading from another page's script is a GET: allowed by Origin (the browser's CORS keeps the
+    # response from that page, as the daemon sends no CORS headers).
+    assert client.get("/api/health", headers={"Origin": "http://attacker.example"}).status_code == 200
+    assert "access-control-allow-origin" not in client.get("/api/health").headers

@@ -50,7 +50,7 @@ def test_a_dead_motor_stops_the_run_and_reaches_state_and_events(tmp_path: Path)
     gait_library(tmp_path / "library", fit_cycles=0)
     config = tmp_path / "emulated.toml"
     config.write_text(re.sub(r"(?m)^port = \d+", f"port = {free_port()}", EMULATED.read_text()))
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0))
+    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"]))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         assert c.post("/api/enable").status_code == 200

@@ -99,7 +99,7 @@ def test_sigkill_mid_training_then_resume_keeps_every_sample(tmp_path: Path) -> 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
     gait_library(tmp_path / "library", fit_cycles=0)
-    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0))
+    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"]))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         yield c

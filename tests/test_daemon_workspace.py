@@ -25,7 +25,7 @@ def test_a_robot_outside_the_tracked_area_waits_for_the_operator_then_trains_and
     # reset gait cannot bring it in and the run asks for the operator.
     (tmp_path / "daisyd.toml").write_text("[area]\nx_min = 1.0\nx_max = 5.0\ny_min = -2.0\ny_max = 2.0\n"
                                           "[sim]\nteleport = false\n")
-    config = load_config(tmp_path / "daisyd.toml", data_dir=str(tmp_path), camera_hz=0.0)
+    config = load_config(tmp_path / "daisyd.toml", data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"])
     daemon = Daemon(config)
     with TestClient(create_app(daemon)) as client:
         client.headers["Authorization"] = f"Bearer {daemon.token}"

@@ -19,7 +19,7 @@ from daisyd.daemon.supervisor import TaskSupervisor
 def test_a_dead_telemetry_task_turns_health_to_503_until_it_runs_again(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     gait_library(tmp_path / "library")
-    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0))
+    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"]))
     daemon.supervisor.restart_delay_s = 0.5
     frame = service.telemetry_frame
     broken = {"on": False}

@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 
 from daisyd import __version__
 from daisyd.daemon.loop import Conflict
+from daisyd.daemon.origin import OriginGuard
 from daisyd.daemon.service import Daemon
 from daisyd.library import LibraryError
 
@@ -41,6 +42,7 @@ def create_app(daemon: Daemon) -> FastAPI:
                   description="Hierarchical locomotion daemon for a Daisy-class hexapod. Commands that move the "
                               "robot or change its library need `Authorization: Bearer TOKEN`; e-stop never does.")
     app.state.daemon = daemon
+    app.add_middleware(OriginGuard, allowed_hosts=daemon.config.allowed_hosts)
 
     @app.exception_handler(Conflict)
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:

@@ -80,6 +80,9 @@ class DaemonConfig:
     camera_hz: float = 5.0
     realtime_priority: int = 10
     web_dir: Path | None = None
+    #: Host names the API answers to besides ``localhost``, IP addresses and this machine's own name
+    #: (what a browser sends in ``Host``: a page on another name, as a DNS-rebinding one, is refused).
+    allowed_hosts: tuple[str, ...] = ()
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
@@ -154,7 +157,7 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 
 
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
-                "camera_hz", "web_dir", "realtime_priority")
+                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -197,6 +200,11 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
             p = Path(str(value)).expanduser()
             kwargs[key] = (p if p.is_absolute() else (Path.cwd() if key in overrides else base) / p).resolve()
     kwargs.setdefault("data_dir", (Path.cwd() / "data").resolve())
+    if "allowed_hosts" in daemon:
+        hosts = daemon["allowed_hosts"]
+        if isinstance(hosts, str) or not all(isinstance(h, str) and h for h in hosts):
+            raise ValueError(f"allowed_hosts must be a list of host names, got {hosts!r}")
+        kwargs["allowed_hosts"] = tuple(h.lower() for h in hosts)
     hardware = data.get("hardware", {})
     if not isinstance(hardware, Mapping):
         raise ValueError("[hardware] must be a table")
