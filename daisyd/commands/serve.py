@@ -102,8 +102,12 @@ def _main(args: argparse.Namespace) -> int:
             if self.should_exit:
                 return
             url = f"http://{config.host}:{config.port}/"
+            # The token opens every command: shown to a person at a terminal, never written to a log
+            # (under systemd stderr is the journal, which other users of the machine may read).
+            where = (f"{url}#token={daemon.token}" if sys.stderr.isatty()
+                     else f"{url} (the token is in {config.token_path})")
             print(f"daisyd: serving {url} ({config.backend} backend, {daemon.rate_hz:g} Hz loop); "
-                  f"dashboard: {url}#token={daemon.token}", file=sys.stderr, flush=True)
+                  f"dashboard: {where}", file=sys.stderr, flush=True)
             notifier.ready(f"control loop at {daemon.rate_hz:g} Hz; API on {url}")
 
     uv_config = uvicorn.Config(app, host=config.host, port=config.port, log_level="warning", ws="websockets-sansio",
