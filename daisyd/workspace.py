@@ -9,7 +9,10 @@ it, and training ends an episode when the body comes within a margin of its edge
 gait (the hand-written tripod gaits of :mod:`daisyd.gaits`, slow and symmetric; the learned
 primitives are what is being trained and may not walk yet): at each cycle boundary it turns towards
 the start point while the bearing is off by more than ``turn_within_rad`` and walks forward
-otherwise, until the body is within ``tolerance_m``; then it turns to the start heading. It is a
+otherwise, until the body is within ``tolerance_m``; then it turns to the start heading. Given the
+area, it walks only as far as it must: as soon as the robot, facing the start point, has
+``room_m`` ahead inside the area's margin it turns to face it and the episode begins there (an
+episode that ended at one edge begins again turned towards the other). It is a
 control-loop scheduler like the goal runner: cycles tagged :data:`RESET_TAG`, None once done. It
 gives up (``needs_operator``, with the reason) when the body fell or tilts past ``max_tilt_rad``,
 when it has not arrived within ``max_cycles``, or when tracking stays lost for ``max_blind_cycles``:
@@ -33,6 +36,9 @@ RESET_TAG = "reset"
 RESET_STRIDE_M = 0.16
 RESET_TURN_RAD = 0.4
 RESET_PERIOD_S = 1.0
+#: Room (m) ahead that lets an episode begin where the robot is, facing the area's centre: 5 cycles
+#: of the reset walk's forward or about 4 of a learned one.
+ROOM_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -91,10 +97,19 @@ class Homing:
     def __init__(self, home: tuple[float, float, float], *, read_state: Callable[[], RobotState] | None = None,
                  tolerance_m: float = 0.3, heading_tolerance_rad: float = 0.5, turn_within_rad: float = 0.4,
                  max_cycles: int = 60, max_blind_cycles: int = 5, max_tilt_rad: float = 0.5,
-                 period_s: float = RESET_PERIOD_S):
+                 period_s: float = RESET_PERIOD_S, area: Area | None = None, margin_m: float = 0.5,
+                 room_m: float = ROOM_M):
         self.home = (float(home[0]), float(home[1]), float(home[2]))
         if not all(math.isfinite(v) for v in self.home):
             raise ValueError(f"home pose must be finite, got {home}")
+        #: With an area: the robot is ready as soon as it faces ``home`` with this much room ahead
+        #: (m, inside the margin), capped at 90 % of the margin-shrunk area's shorter side.
+        self.area = area
+        self.margin_m = float(margin_m)
+        self.room_m = 0.0
+        if area is not None:
+            short = min(area.x_max - area.x_min, area.y_max - area.y_min) - 2 * self.margin_m
+            self.room_m = max(0.0, min(float(room_m), 0.9 * short))
         self.read_state = read_state
         self.tolerance_m = tolerance_m
         self.heading_tolerance_rad = heading_tolerance_rad
@@ -135,6 +150,17 @@ class Homing:
             return None
         dx, dy = self.home[0] - pose.x, self.home[1] - pose.y
         distance = math.hypot(dx, dy)
+        bearing = math.atan2(dy, dx)
+        if distance > self.tolerance_m and self.room_m > 0 and self.room_ahead(pose.x, pose.y, bearing) >= self.room_m:
+            # Room enough towards the start point: face it and begin there, no walk.
+            err = float(wrap_angle(bearing - pose.yaw))
+            if abs(err) <= self.heading_tolerance_rad:
+                self.done = True
+                return None
+            if self.cycles >= self.max_cycles:
+                self._give_up(f"not turned towards the start within {self.max_cycles} reset cycles")
+                return None
+            return "turn_left" if err > 0 else "turn_right"
         if distance <= self.tolerance_m:
             err = float(wrap_angle(self.home[2] - pose.yaw))
             if abs(err) <= self.heading_tolerance_rad:
@@ -148,6 +174,22 @@ class Homing:
         if abs(err) > (self.turn_within_rad if distance > self.tolerance_m else self.heading_tolerance_rad):
             return "turn_left" if err > 0 else "turn_right"
         return "forward"
+
+    def room_ahead(self, x: float, y: float, heading: float) -> float:
+        """Distance (m) from (x, y) along ``heading`` to the area's edge less the margin (0 outside it)."""
+        if self.area is None:
+            return math.inf
+        a, m = self.area, self.margin_m
+        lo, hi = (a.x_min + m, a.y_min + m), (a.x_max - m, a.y_max - m)
+        if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+            return 0.0
+        room = math.inf
+        for p, d, low, high in ((x, math.cos(heading), lo[0], hi[0]), (y, math.sin(heading), lo[1], hi[1])):
+            if d > 1e-9:
+                room = min(room, (high - p) / d)
+            elif d < -1e-9:
+                room = min(room, (low - p) / d)
+        return room
 
     def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
         """Control-loop scheduler: the next reset cycle, or None when done."""

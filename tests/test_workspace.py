@@ -124,10 +124,29 @@ def test_without_teleports_training_stays_in_the_area_and_resets_are_stored_apar
     purposes = dict(con.execute("SELECT purpose, COUNT(*) FROM cycles GROUP BY purpose").fetchall())
     states = [blob_to_state(b) for (b,) in con.execute("SELECT state FROM samples")]
     con.close()
-    assert purposes["reset"] >= 3 and purposes["train"] == 4
+    assert purposes["reset"] >= 1 and purposes["train"] == 4
     a = Area(area[0], area[2], area[1], area[3])
     assert all(s.pose_valid and a.contains(s.pose.x, s.pose.y) for s in states)
-    # Training began at the centre, where the reset gait left it.
+    # Training began where the reset gait left it: inside the margin, facing the centre with room ahead.
     first = session.store.transitions(purpose="train", states=True)
     session.close()
-    assert first.state is not None and math.hypot(first.state[0, 1] - 1.25, first.state[0, 2] - 1.25) < 0.35
+    assert first.state is not None
+    x, y, yaw = first.state[0, 1], first.state[0, 2], first.state[0, 6]
+    homing = Homing((1.25, 1.25, 0.0), area=a, margin_m=0.6)
+    assert a.edge_distance(x, y) >= 0.6 and homing.room_ahead(x, y, yaw) >= 1.0
+    assert abs(math.remainder(math.atan2(1.25 - y, 1.25 - x) - yaw, 2 * math.pi)) < 0.6
+
+
+def test_room_ahead_and_the_turn_that_starts_an_episode_where_the_robot_is() -> None:
+    area = Area(-2.0, 2.0, -2.0, 2.0)
+    homing = Homing((0.0, 0.0, 0.0), area=area, margin_m=0.5)
+    assert homing.room_m == pytest.approx(1.5)
+    assert homing.room_ahead(1.4, 0.0, math.pi) == pytest.approx(2.9)  # across to the far margin
+    assert homing.room_ahead(1.4, 0.0, 0.0) == pytest.approx(0.1)
+    assert homing.room_ahead(1.8, 0.0, math.pi) == 0.0  # inside the margin: no room
+    # Near the +x edge facing it: turn round towards the centre, no walk.
+    assert homing.decide(standing(1.4, 0.0, yaw=0.0)) in ("turn_left", "turn_right")
+    assert homing.decide(standing(1.4, 0.0, yaw=math.pi - 0.2)) is None and not homing.needs_operator
+    # Inside the margin: walk in first.
+    walker = Homing((0.0, 0.0, 0.0), area=area, margin_m=0.5)
+    assert walker.decide(standing(1.8, 0.0, yaw=math.pi)) == "forward"

@@ -674,7 +674,8 @@ class TrainJob(Job):
             latest = self.ctx.runner.latest
             return latest.state if latest is not None else None
 
-        homing = Homing(home, read_state=tracked)  # type: ignore[arg-type]
+        homing = Homing(home, read_state=tracked, area=session.config.workspace,  # type: ignore[arg-type]
+                        margin_m=session.config.area_margin_m)
         self.waiting_for = "reset: the reset gait walks the robot back to the start"
         self._homing = homing
         try:

@@ -1062,8 +1062,9 @@ def walk_home(session: TrainingSession, loop: ControlLoop, operator: Callable[[s
     """Walk the robot back to the start of an episode with the reset gait (lockstep), storing the
     reset cycles in ``session``; where the gait cannot, ask ``operator`` (see :func:`run_lockstep`).
     Returns "" if the gait brought it back, else the reason the operator was asked."""
-    home = home_pose(session.config.workspace)
-    homing = Homing(home, read_state=loop.backend.read)
+    config = session.config
+    home = home_pose(config.workspace)
+    homing = Homing(home, read_state=loop.backend.read, area=config.workspace, margin_m=config.area_margin_m)
     request = homing(None)
     while request is not None:
         record = loop.play(request)
