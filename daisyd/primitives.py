@@ -8,6 +8,8 @@ the cycle period to get the feed-forward velocity, so the same primitive plays a
 * :class:`NeuralPrimitive`: t -> 64 ReLU -> 64 ReLU -> 18 tanh, mapped into the joint range.
 * :class:`MirroredPrimitive`: the left/right mirror of another primitive (turn left from turn right).
 * :class:`StandStill`: holds the joint angles the robot had when the cycle began.
+* :class:`ToPose`: from the angles the cycle began with to a fixed pose, smoothly (not cyclic: a
+  transition, e.g. onto all six feet before the motors rest; never kept in a library).
 """
 
 from __future__ import annotations
@@ -186,3 +188,24 @@ class StandStill(Primitive):
 
     def to_config(self) -> dict[str, Any]:
         return {}
+
+
+class ToPose(Primitive):
+    """Moves every joint from where the cycle began to ``target`` (rad, (18,), clipped into the joint
+    range) along a smoothstep, ``q_start + (target - q_start) (3 t^2 - 2 t^3)``: it starts and ends at
+    rest, and ends on ``target`` whatever the cycle period."""
+
+    kind = "to_pose"
+
+    def __init__(self, target: np.ndarray):
+        self.target = np.clip(np.asarray(target, dtype=float).reshape(robot.N_JOINTS), robot.JOINT_LOWER,
+                              robot.JOINT_UPPER)
+
+    def evaluate(self, phase: np.ndarray | float, q_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.clip(_phases(phase), 0.0, 1.0)[:, None]
+        start = np.clip(np.asarray(q_start, dtype=float), robot.JOINT_LOWER, robot.JOINT_UPPER)
+        span = self.target - start
+        return start + span * (3 * t ** 2 - 2 * t ** 3), span * (6 * t * (1 - t))
+
+    def to_config(self) -> dict[str, Any]:
+        return {"target": self.target.tolist()}

@@ -67,6 +67,8 @@ class RobotState:
     ``tau``: joint torques (N m), (18,), when the backend measures them.
     ``pose``: the tracker's body pose; only meaningful while ``pose_valid``.
     ``faults``: joint names that are faulted (hardware), empty when all is well.
+    ``temperature``: each motor's own temperature report (deg C), (18,), NaN where a motor does not
+    report one; None where the backend has no temperatures at all.
     """
 
     t: float
@@ -76,3 +78,4 @@ class RobotState:
     pose_valid: bool
     tau: np.ndarray | None = None
     faults: tuple[str, ...] = field(default_factory=tuple)
+    temperature: np.ndarray | None = None

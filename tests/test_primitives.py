@@ -6,7 +6,7 @@ import torch
 
 from daisyd import robot
 from daisyd.library import LibraryError, PrimitiveLibrary, current_version, list_versions
-from daisyd.primitives import MirroredPrimitive, NeuralPrimitive, SinusoidPrimitive, StandStill
+from daisyd.primitives import MirroredPrimitive, NeuralPrimitive, SinusoidPrimitive, StandStill, ToPose
 
 
 def _random_sinusoid(rng):
@@ -71,6 +71,17 @@ def test_stand_still_holds_the_cycle_start():
     q0 = robot.STAND_POSE + 0.1
     q, dq = StandStill().evaluate(np.linspace(0, 1, 5), q0)
     assert np.allclose(q, q0) and np.all(dq == 0)
+
+
+def test_to_pose_moves_from_the_cycle_start_to_its_target_and_rests_at_both_ends():
+    start = robot.STAND_POSE + 0.2 * np.sin(np.arange(18))
+    prim = ToPose(robot.STAND_POSE)
+    t = np.linspace(0.0, 1.0, 201)
+    q, dq = prim.evaluate(t, start)
+    assert np.allclose(q[0], np.clip(start, robot.JOINT_LOWER, robot.JOINT_UPPER)) and np.allclose(q[-1], robot.STAND_POSE)
+    assert np.allclose(dq[0], 0.0) and np.allclose(dq[-1], 0.0)
+    assert np.allclose(np.gradient(q, t, axis=0)[1:-1], dq[1:-1], atol=1e-3)
+    assert np.all(q >= robot.JOINT_LOWER) and np.all(q <= robot.JOINT_UPPER)
 
 
 def test_library_saves_versions_and_loads_them_back(tmp_path, rng):

@@ -12,6 +12,9 @@ velocities and torques take the sign alone.
 ``[hardware.stop]`` is how every stop lays the robot down (:class:`daisyd.safety.StopSettings`: the
 hold's ``kp`` / ``kd``, ``rest_speed_rad_s``, ``rest_s``, ``max_s``, ``stand_down_speed_rad_s``,
 ``stand_down_max_s``, ``exit_motor_mode``); see :mod:`daisyd.drivers.hardware`.
+
+``[hardware.motor_care]`` is when a training run rests the motors (:class:`daisyd.motorcare.MotorCareSettings`:
+``pause_above_c``, ``resume_below_c``, deg C of the motors' own temperature reports).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Any
 from daisyd import robot
 from daisyd.defaults import HARDWARE_RATE_HZ
 from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
+from daisyd.motorcare import MotorCareSettings
 from daisyd.safety import StopSettings
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -59,6 +63,11 @@ class MotorModel:
     ``backdrive_friction_nm`` (Coulomb, N m) and ``backdrive_damping_nms`` (viscous, N m s / rad): what
     resists the joint when the motor gives no torque (out of motor mode, timed out, unpowered). The host
     never uses them; the emulator does, so that a stop that lets go of the robot shows as a fall.
+
+    ``heating_c_per_nm2_s`` (deg C / s per N m squared) and ``cooling_time_constant_s`` (s): the emulator's
+    first-order thermal model of the motor, ``dT/dt = heating tau^2 - (T - ambient) / time_constant``
+    (winding losses go with the square of the current, so of the torque). 0 heating: the motor stays at
+    ambient. The host does not use them either; it reads what the motors report.
     """
 
     name: str
@@ -66,6 +75,8 @@ class MotorModel:
     velocity_kd: float
     backdrive_friction_nm: float = 0.0
     backdrive_damping_nms: float = 0.0
+    heating_c_per_nm2_s: float = 0.0
+    cooling_time_constant_s: float = 120.0
 
 
 @dataclass(frozen=True)
@@ -148,7 +159,8 @@ class LimitSettings:
 @dataclass(frozen=True)
 class EmulatorSettings:
     """An emulated Daisy that :func:`daisyd.drivers.hardware.make_hardware_backend` starts in the same
-    process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies."""
+    process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies (the 8-byte one carries
+    the temperature). ``ambient_c``: the room, where the motors' temperatures start and cool to (deg C)."""
 
     in_process: bool = False
     seed: int = 0
@@ -157,6 +169,7 @@ class EmulatorSettings:
     tracker_rate_hz: float = 100.0
     tracker_noise_m: float = 0.0
     tracker_noise_rad: float = 0.0
+    ambient_c: float = 25.0
 
 
 @dataclass(frozen=True)
@@ -174,6 +187,7 @@ class HardwareConfig:
     limits: LimitSettings = field(default_factory=LimitSettings)
     emulator: EmulatorSettings | None = None
     stop: StopSettings = field(default_factory=StopSettings)
+    motor_care: MotorCareSettings = field(default_factory=MotorCareSettings)
 
     def bus(self, name: str) -> BusConfig:
         for b in self.buses:
@@ -190,7 +204,7 @@ class HardwareConfig:
         if "hardware" in d and isinstance(d["hardware"], dict):
             d = d["hardware"]
         _only("[hardware]", d, {"protocol", "reply_id", "rate_hz", "buses", "joints", "models", "tracker",
-                                "watchdog", "limits", "emulator", "stop"})
+                                "watchdog", "limits", "emulator", "stop", "motor_care"})
         protocol = str(d.get("protocol", "mit"))
         if protocol not in PROTOCOLS:
             raise ValueError(f"hardware config: unknown protocol {protocol!r}; known: {sorted(PROTOCOLS)}")
@@ -199,7 +213,8 @@ class HardwareConfig:
 
         models: dict[str, MotorModel] = {}
         for name, m in dict(d.get("models", {})).items():
-            extra = ("velocity_kd", "backdrive_friction_nm", "backdrive_damping_nms")
+            extra = ("velocity_kd", "backdrive_friction_nm", "backdrive_damping_nms", "heating_c_per_nm2_s",
+                     "cooling_time_constant_s")
             _only(f"models.{name}", m, {f"{k}_{e}" for k in ("p", "v", "kp", "kd", "t") for e in ("min", "max")}
                   | set(extra))
             rng = {k: _finite(f"models.{name}.{k}", v) for k, v in m.items() if k not in extra}
@@ -210,7 +225,10 @@ class HardwareConfig:
             models[name] = MotorModel(
                 name, ranges, kd,
                 _finite(f"models.{name}.backdrive_friction_nm", m.get("backdrive_friction_nm", 0.0), nonneg=True),
-                _finite(f"models.{name}.backdrive_damping_nms", m.get("backdrive_damping_nms", 0.0), nonneg=True))
+                _finite(f"models.{name}.backdrive_damping_nms", m.get("backdrive_damping_nms", 0.0), nonneg=True),
+                _finite(f"models.{name}.heating_c_per_nm2_s", m.get("heating_c_per_nm2_s", 0.0), nonneg=True),
+                _finite(f"models.{name}.cooling_time_constant_s", m.get("cooling_time_constant_s", 120.0),
+                        positive=True))
         if not models:
             raise ValueError("hardware config: at least one [hardware.models.NAME] table is needed")
 
@@ -318,13 +336,20 @@ class HardwareConfig:
                 physics_hz=_finite("emulator.physics_hz", em.get("physics_hz", 400.0), positive=True),
                 tracker_rate_hz=_finite("emulator.tracker_rate_hz", em.get("tracker_rate_hz", 100.0), positive=True),
                 tracker_noise_m=_finite("emulator.tracker_noise_m", em.get("tracker_noise_m", 0.0), nonneg=True),
-                tracker_noise_rad=_finite("emulator.tracker_noise_rad", em.get("tracker_noise_rad", 0.0), nonneg=True))
+                tracker_noise_rad=_finite("emulator.tracker_noise_rad", em.get("tracker_noise_rad", 0.0), nonneg=True),
+                ambient_c=_finite("emulator.ambient_c", em.get("ambient_c", 25.0)))
             if emulator.reply_length not in (6, 8):
                 raise ValueError("hardware config: emulator.reply_length must be 6 or 8")
             if emulator.in_process and any(b.interface != "virtual" for b in buses):
                 raise ValueError("hardware config: emulator.in_process needs every bus on the 'virtual' interface")
+        mc = dict(d.get("motor_care", {}))
+        _only("motor_care", mc, set(MotorCareSettings.__dataclass_fields__))
+        try:
+            motor_care = MotorCareSettings(**{k: _finite(f"motor_care.{k}", v) for k, v in mc.items()})
+        except ValueError as e:
+            raise ValueError(f"hardware config: {e}") from None
         return HardwareConfig(tuple(buses), tuple(joints), models, protocol, reply_id, rate, tracker, watchdog,
-                              limits, emulator, stop)
+                              limits, emulator, stop, motor_care)
 
 
 def load_config(path: str | Path) -> HardwareConfig:

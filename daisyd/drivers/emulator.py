@@ -21,6 +21,12 @@ torque law. So a robot let go of standing folds onto its belly in a fraction of 
 that lets go shows as a fall. Before any motor has first entered motor mode the world does not move
 (the robot is taken to be set down standing and steadied until it is first enabled); from then on time
 passes whenever the host exchanges frames, enabled or not.
+Temperature: each motor's winding warms with its losses and cools towards the room, a first-order
+model (:func:`thermal_step`) with the motor model's ``heating_c_per_nm2_s`` and ``cooling_time_constant_s``
+(see :class:`daisyd.drivers.config.MotorModel`) from ``ambient_c``, stepped with the physics (emulated
+time). The losses go with the square of the torque the motor gives (its current), so a motor out of
+motor mode, or dead, only cools; so does one whose joint the gearbox's friction holds. The 8-byte reply
+reports it in whole degrees, as the protocol's byte does.
 A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latches a timeout
 (error code 1, zero torque like rest mode) until it is told to enter motor mode again: the motors' own
 watchdog, as moteus latches a timeout fault and an ODrive disarms.
@@ -140,7 +146,6 @@ class _EmuMotor:
     command: MitCommand = MitCommand()
     last_frame: float = -math.inf
     zero_offset: float = 0.0  # motor-side position zero (rad, motor frame)
-    temperature: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -168,6 +173,23 @@ class Drive:
         tau = self.kp * (self.q_target - q) + self.kd * (self.qd_target - qd) + self.torque
         return np.where(self.servo, 0.0, np.clip(tau, -robot.MAX_TORQUE, robot.MAX_TORQUE) - self.damping * qd)
 
+    def law_motor_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """What the torque-law joints' motors give at ``q``, ``qd`` (N m; the friction is the gearbox's)."""
+        tau = self.kp * (self.q_target - q) + self.kd * (self.qd_target - qd) + self.torque
+        return np.where(self.servo, 0.0, np.clip(tau, -robot.MAX_TORQUE, robot.MAX_TORQUE))
+
+
+def thermal_step(temperature: np.ndarray, torque: np.ndarray, dt: float, heating: np.ndarray,
+                 time_constant: np.ndarray, ambient: float) -> np.ndarray:
+    """Motor temperatures (deg C, (n,)) after ``dt`` s at ``torque`` (N m, (n,)), held over the step.
+
+    First order, ``dT/dt = heating tau^2 - (T - ambient) / time_constant`` (deg C / s per N m squared,
+    s), solved exactly over the step: the temperature relaxes towards its steady state
+    ``ambient + heating time_constant tau^2`` with the time constant, so any step length is stable.
+    """
+    steady = ambient + heating * time_constant * np.square(torque)
+    return steady + (temperature - steady) * np.exp(-dt / time_constant)
+
 
 class KinematicWorld:
     """Motors without a robot: each joint follows its velocity command exactly (for protocol
@@ -178,6 +200,8 @@ class KinematicWorld:
         self.q = robot.STAND_POSE.copy()
         self.qd = np.zeros(robot.N_JOINTS)
         self.t = 0.0
+        #: What each motor gave over the last tick (N m): none here, nothing carries a load.
+        self.motor_torque = np.zeros(robot.N_JOINTS)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.q, self.qd, np.zeros(robot.N_JOINTS)
@@ -207,6 +231,9 @@ class PyBulletWorld:
         self.dt = 1.0 / rate_hz
         self.t = 0.0
         self._state = self._read()
+        #: What each motor gave at the end of the last tick (N m): the velocity servo's force, or the torque
+        #: law's (without the gearbox's friction, which heats no winding).
+        self.motor_torque = np.zeros(robot.N_JOINTS)
 
     def _read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         states = self.p.getJointStates(self.sim.body, self.sim.joint_ids, physicsClientId=self.sim.client)
@@ -237,6 +264,9 @@ class PyBulletWorld:
             p.stepSimulation(physicsClientId=c)
         self.t += self.dt
         self._state = self._read()
+        # PyBullet reports a velocity motor's force; under TORQUE_CONTROL the torque is what was set.
+        servo_torque = np.where(drive.servo, self._state[2], 0.0)
+        self.motor_torque = servo_torque + (drive.law_motor_torque(q, qd) if law else 0.0)
 
     def observe(self) -> tuple[Pose, bool]:
         return self.sim.tracker.observe(self.sim.true_pose(), self.t, self.dt)
@@ -270,6 +300,10 @@ class EmulatedDaisy:
         self.motors = [_EmuMotor(i, jm, config.model_of(jm), jm.bus) for i, jm in enumerate(config.joints)]
         self._friction = np.array([m.model.backdrive_friction_nm for m in self.motors])
         self._damping = np.array([m.model.backdrive_damping_nms for m in self.motors])
+        self._heating = np.array([m.model.heating_c_per_nm2_s for m in self.motors])
+        self._cooling_s = np.array([m.model.cooling_time_constant_s for m in self.motors])
+        #: Each motor's winding temperature (deg C), in joint order; the motors start at room temperature.
+        self.temperature = np.full(len(self.motors), float(s.ambient_c))
         #: False until a motor first enters motor mode: till then the world does not move.
         self.started = False
         self._by_id = {(m.bus, m.joint.motor_id): m for m in self.motors}
@@ -364,7 +398,7 @@ class EmulatedDaisy:
     def _encode(self, m: _EmuMotor, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> bytes:
         i, sign, off = m.index, m.joint.sign, m.joint.offset_rad
         fb = MotorFeedback(m.joint.motor_id, sign * (float(q[i]) - off) - m.zero_offset, sign * float(qd[i]),
-                           sign * float(tau[i]), m.temperature, ERROR_TIMEOUT if m.mode == "timeout" else 0)
+                           sign * float(tau[i]), float(self.temperature[i]), ERROR_TIMEOUT if m.mode == "timeout" else 0)
         return encode_reply(fb, m.model.ranges, self.settings.reply_length)
 
     def _send(self, bus: str, data: bytes) -> None:
@@ -431,6 +465,8 @@ class EmulatedDaisy:
             self._batch.clear()  # set down standing and steadied: nothing moves before the first enable
             return
         self.world.step(self._drive())
+        self.temperature = thermal_step(self.temperature, self.world.motor_torque, self.dt, self._heating,
+                                        self._cooling_s, self.settings.ambient_c)
         self.steps += 1
         self._batch.clear()
         self._observe()
@@ -507,6 +543,11 @@ class EmulatedDaisy:
     def motor_modes(self) -> dict[str, str]:
         with self._lock:
             return {m.joint.joint: m.mode for m in self.motors}
+
+    def temperatures(self) -> dict[str, float]:
+        """Each motor's winding temperature (deg C), unrounded."""
+        with self._lock:
+            return {m.joint.joint: float(self.temperature[m.index]) for m in self.motors}
 
     def close(self) -> None:
         self._running = False

@@ -42,6 +42,9 @@ altogether, the motors' own timeout (``watchdog.motor_timeout_s``, their firmwar
 line: a motor that hears nothing for that long latches a timeout fault and gives no torque, so the
 robot falls; it guards against a runaway, not against a fall.
 
+Temperatures reach :attr:`RobotState.temperature` as the motors last reported them (deg C; NaN for a
+motor whose replies carry none, e.g. 6-byte MIT replies).
+
 Faults reach :attr:`RobotState.faults` (joint names of faulted motors, plus ``"estop"`` while the
 latch is set) and :attr:`HardwareBackend.events` (:class:`daisyd.drivers.safety.EventHub`; the
 daemon subscribes with ``backend.events.subscribe(callback)`` or drains ``backend.events.drain()``).
@@ -144,7 +147,8 @@ class HardwareBackend(Backend):
             faults = r.faulted + (("estop",) if self.estop_latch.tripped else ())
             return RobotState(t=r.t - self._t0, q=np.where(np.isfinite(r.q), r.q, 0.0),
                               qd=np.where(np.isfinite(r.qd), r.qd, 0.0), pose=pose, pose_valid=valid,
-                              tau=np.where(np.isfinite(r.tau), r.tau, 0.0), faults=faults)
+                              tau=np.where(np.isfinite(r.tau), r.tau, 0.0), faults=faults,
+                              temperature=r.temperature.copy())
 
     # -- trips -------------------------------------------------------------------------------------
     def _trip(self, reason: str) -> None:
