@@ -167,3 +167,26 @@ def test_overrides_and_round_trip() -> None:
         RewardConfig.from_presets(overrides={"forward.w1": [1, 2]})
     with pytest.raises(ValueError):
         RewardWeights((1.0, float("nan"), 0.0), (0.0, 0.0, 0.0), 0.0)
+
+
+def test_the_tilt_limit_charges_each_primitive_past_the_limit_only() -> None:
+    from daisyd.learning.rewards import CycleStates, RewardConfig, all_rewards, tilt_excess
+    from daisyd.types import Pose
+
+    n = 5
+    roll = np.array([0.0, 0.05, 0.12, 0.2, 0.3, 0.1])  # the tilt at each sample's end: 0.05 ... 0.1
+    pose = np.zeros((n + 1, 6))
+    pose[:, 3] = roll
+    c = CycleStates(np.linspace(0.0, 0.5, n + 1), np.linspace(0.0, 1.0, n + 1), pose, np.ones(n + 1, bool),
+                    np.zeros((n + 1, 18)), Pose(0, 0, 0), Pose(0, 0, 0))
+    assert np.allclose(tilt_excess(c, 0.12), [0.0, 0.0, 0.08, 0.18, 0.0])
+    off = all_rewards(c, RewardConfig(tilt_limit_weight=0.0, turn_tilt_limit_weight=0.0))
+    on = all_rewards(c, RewardConfig(tilt_limit_weight=50.0, turn_tilt_limit_weight=200.0))
+    assert np.allclose(off["forward"] - on["forward"], 50.0 * np.array([0.0, 0.0, 0.08, 0.18, 0.0]))
+    assert np.allclose(off["turn_right"] - on["turn_right"], 200.0 * np.array([0.0, 0.0, 0.08, 0.18, 0.0]))
+    # Stored configurations: before the limit, off; before the turn had its own, the same as forward's.
+    old = RewardConfig().to_json()
+    del old["turn_tilt_limit_weight"]
+    assert RewardConfig.from_json(old).turn_tilt_limit_weight == 50.0
+    del old["tilt_limit_weight"]
+    assert RewardConfig.from_json(old).tilt_limit_weight == 0.0

@@ -63,7 +63,8 @@ def main() -> None:
     ap.add_argument("--forward-form", choices=["sample", "cycle"], default="sample",
                     help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")
     ap.add_argument("--tilt-limit-weight", type=float, default=None,
-                    help="reward cost per rad of tilt past RewardConfig.tilt_limit_rad (default: the config's)")
+                    help="reward cost per rad of tilt past RewardConfig.tilt_limit_rad, for both primitives "
+                         "(default: the config's, RewardConfig.tilt_limit_weight and turn_tilt_limit_weight)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
     ap.add_argument("--tag", default="", help="suffix of the result files")
@@ -88,7 +89,8 @@ def main() -> None:
                                 seed=seed, sac=run_sac, prior_runs=prior,
                                 rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form,
                                                                   forward_form=args.forward_form,
-                                                                  tilt_limit_weight=args.tilt_limit_weight),
+                                                                  tilt_limit_weight=args.tilt_limit_weight,
+                                                                  turn_tilt_limit_weight=args.tilt_limit_weight),
                                 **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         # The test evaluation after each iteration is for the curve only: the run keeps the
         # iteration its own validation cycles chose (TrainingSession.selected_iteration).

@@ -122,19 +122,24 @@ class RewardConfig:
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
     forward_form: str = "sample"
-    #: Each sample of either primitive is charged ``tilt_limit_weight`` per rad that the body's tilt
-    #: (from vertical) at its end exceeds ``tilt_limit_rad``: the paper's roll and pitch terms are
-    #: linear, so a learner trades a little more rocking for a little more speed without end, while
-    #: what a gait must meet is a peak (0.15 rad). 0: off (the paper's reward). At 50 per rad past
-    #: 0.12, forward seeds whose fast gaits tilted 0.18-0.23 rad kept 0.48 and 0.34 m/s at 0.13 and
-    #: 0.11 rad (against 0.16 and 0.21 m/s without; benchmarks/learning/README.md).
+    #: Each sample is charged, per rad that the body's tilt (from vertical) at its end exceeds
+    #: ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and ``turn_tilt_limit_weight``
+    #: in the turn's: the paper's roll and pitch terms are linear, so a learner trades a little more
+    #: rocking for a little more speed without end, while what a gait must meet is a peak (0.15 rad).
+    #: The two are ten times each primitive's main weight (forward 5 per m/s, the turn 20 per rad/s):
+    #: the same trade against what each is paid for. 0: off (the paper's reward). At 50 per rad,
+    #: forward seeds whose fast gaits tilted 0.18-0.23 rad kept 0.48 and 0.34 m/s at 0.13 and 0.11 rad
+    #: (against 0.16 and 0.21 m/s without); at 50 the turn still tilted past 0.15 to turn faster, at
+    #: 200 four turns of five were as fast or faster (benchmarks/learning/README.md).
     tilt_limit_rad: float = 0.12
     tilt_limit_weight: float = 50.0
+    turn_tilt_limit_weight: float = 200.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.tilt_limit_rad) and self.tilt_limit_rad >= 0
-                and math.isfinite(self.tilt_limit_weight) and self.tilt_limit_weight >= 0):
-            raise ValueError("tilt_limit_rad and tilt_limit_weight must be finite and >= 0")
+        for name in ("tilt_limit_rad", "tilt_limit_weight", "turn_tilt_limit_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
         if self.turn_form not in TURN_FORMS:
@@ -146,7 +151,8 @@ class RewardConfig:
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
                      turn_form: str = "cycle", forward_form: str = "sample",
-                     tilt_limit_weight: float | None = None) -> RewardConfig:
+                     tilt_limit_weight: float | None = None,
+                     turn_tilt_limit_weight: float | None = None) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -162,7 +168,9 @@ class RewardConfig:
                 raise ValueError(f"reward override {key!r} needs 3 values")
             weights[name] = replace(weights[name], **{term: (v[0], v[1], v[2])})  # type: ignore[arg-type]
         return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form, forward_form,
-                   **({} if tilt_limit_weight is None else {"tilt_limit_weight": float(tilt_limit_weight)}))
+                   **({} if tilt_limit_weight is None else {"tilt_limit_weight": float(tilt_limit_weight)}),
+                   **({} if turn_tilt_limit_weight is None else
+                      {"turn_tilt_limit_weight": float(turn_tilt_limit_weight)}))
 
     def to_json(self) -> dict[str, Any]:
         return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
@@ -170,7 +178,7 @@ class RewardConfig:
                                "w3": self.turn_right.w3},
                 "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form,
                 "forward_form": self.forward_form, "tilt_limit_rad": self.tilt_limit_rad,
-                "tilt_limit_weight": self.tilt_limit_weight}
+                "tilt_limit_weight": self.tilt_limit_weight, "turn_tilt_limit_weight": self.turn_tilt_limit_weight}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
@@ -181,7 +189,9 @@ class RewardConfig:
         return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
                    str(data.get("turn_form", "error")),  # stored before the rate form existed
                    str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
-                   float(data.get("tilt_limit_weight", 0.0)))  # stored before the tilt limit existed: off
+                   # stored before the tilt limit existed: off; before the turn had its own: the same
+                   float(data.get("tilt_limit_weight", 0.0)),
+                   float(data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))))
 
 
 @dataclass(frozen=True)
@@ -285,7 +295,8 @@ def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
     out = {"forward": forward_reward(c, config.forward, config.forward_form),
            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
-    if config.tilt_limit_weight:
-        cost = config.tilt_limit_weight * tilt_excess(c, config.tilt_limit_rad)
-        out = {name: r - cost for name, r in out.items()}
+    if config.tilt_limit_weight or config.turn_tilt_limit_weight:
+        excess = tilt_excess(c, config.tilt_limit_rad)
+        out["forward"] = out["forward"] - config.tilt_limit_weight * excess
+        out["turn_right"] = out["turn_right"] - config.turn_tilt_limit_weight * excess
     return out
