@@ -5,6 +5,8 @@ the hardware's own events reach the daemon's events table."""
 from __future__ import annotations
 
 import re
+import sqlite3
+import time
 from pathlib import Path
 
 import pytest
@@ -69,3 +71,83 @@ def test_a_dead_motor_stops_the_run_and_reaches_state_and_events(tmp_path: Path)
         # The loop itself still ticks (reading only): it stays healthy, so systemd does not restart it.
         assert c.get("/api/health").json()["healthy"]
         assert c.post("/api/play", json={"primitive": "forward"}).status_code == 409  # disabled until enabled
+
+
+def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> None:
+    """Training on the emulated Daisy with the hardware's defaults (500 samples per iteration, Table I's
+    hardware rewards), its shoulder motors made to heat and cool in seconds rather than minutes: a
+    shoulder past the limit rests the run, the robot standing, and the run goes on by itself once every
+    motor cooled, with every sample kept and each motor's work and peak temperature in its record."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+    from daisyd.learning.rewards import PRESETS
+
+    gait_library(tmp_path / "library", fit_cycles=0)
+    text = re.sub(r"(?m)^port = \d+", f"port = {free_port()}", EMULATED.read_text())
+    # Margins for a machine shared with other work: 100 Hz, 8 ms per exchange, half a second of misses.
+    text = text.replace("rate_hz = 200.0", "rate_hz = 100.0").replace("reply_timeout_s = 0.004", "reply_timeout_s = 0.008")
+    text = text.replace("max_missed_replies = 20", "max_missed_replies = 50")
+    text = text.replace("command_timeout_s = 0.05 ", "command_timeout_s = 0.2 ").replace("motor_timeout_s = 0.3", "motor_timeout_s = 1.0")
+    # Only the X8-16 (shoulder) motors heat, 90 times as fast with a 2 s time constant: their steady
+    # temperatures rise 1.5 times as far as the shipped model's (a stand's 7 N m settles near 40 deg C,
+    # a stride's 15 N m far past 60), reached in seconds.
+    text = text.replace("heating_c_per_nm2_s = 0.0051", "heating_c_per_nm2_s = 0.0")
+    text = text.replace("heating_c_per_nm2_s = 0.0016", f"heating_c_per_nm2_s = {0.0016 * 90}")
+    text = text.replace("cooling_time_constant_s = 120.0", "cooling_time_constant_s = 2.0")
+    text = text.replace("pause_above_c = 70.0", "pause_above_c = 60.0").replace("resume_below_c = 55.0",
+                                                                              "resume_below_c = 48.0")
+    config = tmp_path / "emulated.toml"
+    config.write_text(text)
+    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
+                                allowed_hosts=["testserver"]))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        assert c.post("/api/enable").status_code == 200
+        r = c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10})
+        assert r.status_code == 201, r.text
+        run_id = r.json()["run_id"]
+        assert r.json()["params"]["cycles_per_iteration"] == 5  # the paper's 500 samples per iteration
+        job = daemon.jobs.active
+        assert job is not None and job.config is not None
+        assert job.config.rewards.forward == PRESETS["hw-forward"] and job.config.rewards.turn_right == PRESETS["hw-turn"]
+        resting = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                           .startswith("cooling") else None, timeout=60.0)
+        assert re.match(r"cooling: motor \w+_shoulder at \d+ deg C", resting["waiting_for"]), resting["waiting_for"]
+        samples_at_rest = resting["samples"]
+        # While its motors cool the robot moves onto six feet and stands there: no training cycle plays.
+        seen = set()
+        while True:
+            playing = c.get("/api/state").json()["primitive"]
+            p = c.get("/api/train").json()["progress"]
+            if not p["waiting_for"].startswith("cooling"):
+                break
+            seen.add(playing)
+            assert p["samples"] == samples_at_rest
+            time.sleep(0.05)
+        assert seen and seen <= {"rest_stand", "hold"}, seen
+        # It went on by itself: the next training cycle plays. Stopped there, the run keeps what it has.
+        wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples_at_rest, timeout=30.0)
+        assert c.post("/api/train/stop").status_code == 200
+        done = c.get(f"/api/runs/{run_id}").json()
+        assert done["status"] == "stopped", done
+        p = done["progress"]
+        assert p["waiting_for"] == "" and p["cooling"]["pauses"] >= 1 and p["cooling"]["seconds"] > 1.0
+        motors = p["motors"]
+        assert motors["joints"] == [j.joint for j in daemon.backend.config.joints]  # type: ignore[attr-defined]
+        shoulders = [i for i, j in enumerate(motors["joints"]) if j.endswith("shoulder")]
+        assert max(motors["peak_c"][i] for i in shoulders) > 60.0
+        assert all(motors["peak_c"][i] == 25.0 for i in range(18) if i not in shoulders)  # they do not heat here
+        assert all(w > 0.0 for w in motors["work_j"]) and all(h > 0.0 for h in motors["heat_nm2s"])
+        kinds = [e["kind"] for e in c.get("/api/events?limit=500").json()]
+        assert "train_cooling" in kinds and "train_cooled" in kinds and "loop_fault" not in kinds
+    # Every sample kept: each complete cycle has its 100, and the run has what it had when it rested and more.
+    store = sqlite3.connect(Path(done["run_dir"]) / "samples.sqlite")
+    short = store.execute("SELECT COUNT(*) FROM cycles c WHERE complete = 1 AND purpose != 'reset' AND "
+                          "(SELECT COUNT(*) FROM samples s WHERE s.cycle = c.id) != 100").fetchone()[0]
+    stored = store.execute("SELECT COUNT(*) FROM samples s JOIN cycles c ON c.id = s.cycle "
+                           "WHERE c.purpose != 'reset'").fetchone()[0]
+    store.close()
+    assert short == 0 and stored > samples_at_rest and stored >= p["samples"]

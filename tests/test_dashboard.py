@@ -99,6 +99,9 @@ def test_training_panel_starts_and_stops_a_run(page: object, served: Served) -> 
     assert run["active"] and run["params"]["iterations"] == 2 and run["params"]["primitive"] == "forward"
     p.wait_for_function("document.getElementById('train-info').textContent.includes('iteration')",  # type: ignore[attr-defined]
                         timeout=20_000)
+    # The motors' table: one row per motor, the run's work on it (the simulator reports no temperatures).
+    p.wait_for_function("document.querySelectorAll('#motors tbody tr').length == 18", timeout=5_000)  # type: ignore[attr-defined]
+    assert "pause above 70" in p.text_content("#motors-note")  # type: ignore[attr-defined]
     p.click("#run-stop")  # type: ignore[attr-defined]
     p.wait_for_function("document.getElementById('message').textContent.includes('run stopped')",  # type: ignore[attr-defined]
                         timeout=30_000)

@@ -10,6 +10,7 @@ const state = {
   frames: 0,
   curve: [],          // [samples, return] of the training run shown
   modelsVersion: null,
+  motorsKey: "",      // what the motors table shows (redrawn only when it changes)
 };
 
 // -- token --------------------------------------------------------------------------------------
@@ -192,10 +193,37 @@ function showJob(job) {
     const waiting = job.active !== false && typeof p.waiting_for === "string" && p.waiting_for.startsWith("operator");
     $("train-wait").hidden = !waiting;
     $("train-wait-text").textContent = waiting ? `Waiting for you: ${p.waiting_for.slice("operator: ".length)}` : "";
+    // A run rests its motors (the robot standing) while one is too hot, and goes on by itself.
+    const cooling = job.active !== false && typeof p.waiting_for === "string" && p.waiting_for.startsWith("cooling");
+    $("train-cooling").hidden = !cooling;
+    $("train-cooling").textContent = cooling ? `Resting the motors: ${p.waiting_for.slice("cooling: ".length)}` : "";
+    showMotors(p.motors, p.cooling);
   } else if (job.kind === "fit") {
     $("fit-info").textContent = `run ${job.run_id}: ${p.state}, ${p.played}/${p.of} cycles` +
       (p.library_version ? `, saved as version ${p.library_version}` : "");
   }
+}
+
+// Per motor: the latest and peak temperature the motor reported, the run's work on it, and a bar of the
+// peak against the pause limit (red once past it).
+function showMotors(m, cooling) {
+  if (!m || !Array.isArray(m.joints)) return;
+  const key = JSON.stringify([m.temperature_c, m.peak_c, m.work_j, cooling]);
+  if (key === state.motorsKey) return;
+  state.motorsKey = key;
+  const rests = cooling && cooling.pauses ? `, ${cooling.pauses} rest(s), ${fmt(cooling.seconds, 0)} s` : "";
+  $("motors-note").textContent = `pause above ${m.pause_above_c} °C, resume below ${m.resume_below_c} °C${rests}`;
+  const body = $("motors").querySelector("tbody");
+  body.innerHTML = "";
+  m.joints.forEach((name, i) => {
+    const peak = m.peak_c[i];
+    const width = peak === null ? 0 : Math.max(0, Math.min(100, 100 * peak / m.pause_above_c));
+    const tr = document.createElement("tr");
+    tr.innerHTML = `<td>${name}</td><td>${fmt(m.temperature_c[i], 0)}</td><td>${fmt(peak, 0)}</td>` +
+      `<td>${fmt(m.work_j[i], 0)}</td><td><span class="bar${peak !== null && peak > m.pause_above_c ? " hot" : ""}" ` +
+      `style="width:${width.toFixed(0)}px"></span></td>`;
+    body.appendChild(tr);
+  });
 }
 
 function drawCurve() {

@@ -33,12 +33,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from daisyd import defaults
+from daisyd import defaults, robot
 from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, LoopRunner, set_thread_scheduling
 from daisyd.library import STAND, PrimitiveLibrary
-from daisyd.primitives import StandStill
+from daisyd.motorcare import MotorCare, MotorCareSettings
+from daisyd.primitives import StandStill, ToPose
 from daisyd.types import Pose, RobotState, body_frame_delta
 from daisyd.workspace import RESET_TAG, Area, Homing, home_pose
 
@@ -47,6 +48,14 @@ PROGRESS_EVERY_S = 1.0
 #: Time (s) the simulated robot holds its stand after an episode reset before the next episode starts
 #: (what the simulator's own reset settles for when it settles inside the call).
 EPISODE_SETTLE_S = 0.5
+#: Cycles per training iteration on the hardware: the paper's hardware runs collected 500 samples per
+#: iteration (its Fig. 5), half of its simulator's 1,000 (``defaults.CYCLES_PER_ITERATION``).
+HARDWARE_CYCLES_PER_ITERATION = 5
+#: Before the motors rest, the robot moves onto all six feet (the stand pose) over this long (s): a gait's
+#: cycle can end on three of them, whose motors would then carry the robot alone and never cool.
+REST_TRANSITION_S = 2.0
+#: Tag of that transition's cycle (not a training sample: nothing stores it).
+REST_TAG = "rest"
 
 
 class LibraryStore:
@@ -89,6 +98,8 @@ class JobContext:
     worker_priority: int = 0
     #: The tracked area (training keeps the robot inside it where nothing teleports it).
     area: Area | None = None
+    #: When a training run rests the motors (the hardware configuration's ``[hardware.motor_care]``).
+    motor_care: MotorCareSettings = dataclasses.field(default_factory=MotorCareSettings)
 
 
 class Job(ABC):
@@ -503,6 +514,15 @@ class TrainJob(Job):
 
     A resumed run reopens the run directory of the run it resumes: every sample stored there is kept.
     Turn training learns from the daemon's earlier forward runs' data too (relabelled), as the paper does.
+
+    Motor care: every tick feeds a :class:`daisyd.motorcare.MotorCare` (per-motor temperature, work and
+    heating over the run, in its progress as ``motors``). When a motor reports more than
+    ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, or the update or
+    the walk back under way): the robot moves onto all six feet and stands there holding its joints,
+    ``waiting_for`` says which motor is how hot, until every motor is below ``resume_below_c``; then it
+    goes on by itself, every sample kept (the next cycle starts from the stand).
+    On the hardware an iteration is :data:`HARDWARE_CYCLES_PER_ITERATION` cycles unless asked otherwise,
+    and the rewards are the paper's hardware weights (Table I's hw-forward / hw-turn).
     """
 
     kind = "train"
@@ -528,12 +548,28 @@ class TrainJob(Job):
         self._continue = threading.Event()
         #: Times this run asked the operator to put the robot back.
         self.operator_calls = 0
+        self.motor_care = MotorCare(ctx.motor_care)
+        if resumed_from is not None:
+            earlier = ctx.db.get_run(resumed_from)
+            motors = ((earlier or {}).get("progress") or {}).get("motors")
+            if isinstance(motors, dict):
+                self.motor_care.restore(motors)
+        #: Rests to cool the motors: how many, and how long in all (s).
+        self.cooling_pauses = 0
+        self.cooling_s = 0.0
+        #: The move onto all six feet before a rest, until the scheduler hands it out; set when it ended.
+        self._rest: CycleRequest | None = None
+        self._rested = threading.Event()
 
     def _config(self, params: dict[str, Any]) -> Any:
         from daisyd.learning.rewards import RewardConfig
         from daisyd.learning.train import TrainingConfig, default_sac_config
 
         hw = self.ctx.backend_kind == "hardware"
+        cycles = params.get("cycles_per_iteration")
+        if cycles is None:
+            cycles = HARDWARE_CYCLES_PER_ITERATION if hw else defaults.CYCLES_PER_ITERATION
+            self.params = params = {**params, "cycles_per_iteration": cycles}
         overrides: dict[str, Any] = {}
         weights = params.get("reward_weights")
         name = "forward" if params["primitive"] == "forward" else "turn_right"
@@ -558,7 +594,7 @@ class TrainJob(Job):
                               area=workspace,
                               iterations=int(params["iterations"]), seed=int(params["seed"]), rewards=rewards,
                               sac=sac, prior_runs=prior,
-                              cycles_per_iteration=int(params.get("cycles_per_iteration", 10)),
+                              cycles_per_iteration=int(cycles),
                               updates_per_iteration=int(params.get("updates_per_iteration", 1000)),
                               episode_cycles=int(params.get("episode_cycles", 5)), symmetry=params.get("symmetry"))
 
@@ -567,6 +603,10 @@ class TrainJob(Job):
 
     # -- loop thread ---------------------------------------------------------------------------------
     def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        rest = self._rest
+        if rest is not None and not self.stop_event.is_set():
+            self._rest = None
+            return rest
         homing = self._homing
         if homing is not None and not self.stop_event.is_set():
             return homing(last)
@@ -585,6 +625,7 @@ class TrainJob(Job):
         # While the worker is inside the session (closing a cycle, updating) no sample is pending, and
         # the session's lock is the worker's: skip rather than wait for it. A sample taken on a cycle's
         # last tick is in the cycle's record, which on_cycle stores.
+        self.motor_care.observe(telemetry.state)
         session = self.session
         if session is not None and not self._busy.is_set():
             session.on_tick(telemetry)
@@ -592,7 +633,9 @@ class TrainJob(Job):
     def _on_cycle(self, record: CycleRecord) -> None:
         from daisyd.learning.train import SESSION_TAGS
 
-        if record.tag == RESET_TAG:
+        if record.tag == REST_TAG:
+            self._rested.set()
+        elif record.tag == RESET_TAG:
             self._reset_records.put(record)
         elif record.tag.startswith(SESSION_TAGS):
             self._busy.set()
@@ -647,6 +690,8 @@ class TrainJob(Job):
                         elif not self._walk_home(session):
                             break  # stopped while walking back or waiting for the operator
                         session.start_episode()
+                    if not session.finished and not self._cool_down():
+                        break  # stopped while the motors cooled
                     self._busy.clear()
                 if time.monotonic() - last_progress > PROGRESS_EVERY_S:
                     self.ctx.db.update_progress(self.run_id, self.progress())
@@ -708,6 +753,69 @@ class TrainJob(Job):
         self.waiting_for = ""
         return True
 
+    def _cool_down(self) -> bool:
+        """Between cycles (the scheduler hands out none while ``_busy`` is set): if a motor is too hot,
+        rest the motors (:meth:`_rest_motors`). False if the run was stopped meanwhile."""
+        hot = self.motor_care.too_hot()
+        if hot is None:
+            return True
+        started = time.monotonic()
+        try:
+            return self._rest_motors(*hot)
+        finally:
+            self.cooling_s += time.monotonic() - started
+            self.waiting_for = ""
+
+    def _rest_motors(self, joint: str, temp: float) -> bool:
+        """``joint`` is at ``temp`` deg C: onto six feet, then stand until every motor is below
+        ``resume_below_c`` (``waiting_for`` says which motor is how hot meanwhile)."""
+        care = self.motor_care.settings
+        started = time.monotonic()
+        self.cooling_pauses += 1
+
+        def say(joint: str, temp: float) -> None:
+            self.waiting_for = (f"cooling: motor {joint} at {temp:.0f} deg C; the robot stands until every motor "
+                                f"is below {care.resume_below_c:g} deg C")
+
+        say(joint, temp)
+        self.ctx.events.post("train_cooling", f"training run {self.run_id} rests the motors: {joint} at {temp:.0f} "
+                             f"deg C (above {care.pause_above_c:g})", level="warning", run_id=self.run_id,
+                             joint=joint, temperature_c=round(temp, 1))
+        self.ctx.db.update_progress(self.run_id, self.progress())
+        # Where a cycle ends is no place to rest. On the emulated Daisy, a tripod gait's cycle ends on three
+        # feet, whose elbows then carry 10 N m each (an X8-9's continuous rating is 9); and the hold taken as
+        # it ended can be one the joints cannot reach (the body's momentum carried a middle leg's base 0.3
+        # rad past it, foot stuck), its motor pushing at its peak torque for as long as the robot stood. So
+        # the robot moves onto all six feet first, then, settled, holds where it stands: its motors carry
+        # 1-7 N m there (the stand), which cools an X8 motor to 35-45 deg C.
+        self._rested.clear()
+        self._rest = CycleRequest("rest_stand", ToPose(robot.STAND_POSE), REST_TRANSITION_S,
+                                  defaults.SAMPLES_PER_CYCLE, tag=REST_TAG)
+        deadline = time.monotonic() + REST_TRANSITION_S + 5.0
+        while not self._rested.is_set() and time.monotonic() < deadline:
+            if self.stop_event.wait(0.05):
+                self._rest = None
+                return False
+        self._rest = None
+        if self.stop_event.wait(EPISODE_SETTLE_S):
+            return False
+        self.ctx.runner.control.hold_here()
+        last_progress = time.monotonic()
+        while not self.motor_care.cooled():
+            if self.stop_event.wait(0.1):
+                return False
+            hottest = self.motor_care.hottest()
+            if hottest is not None:
+                say(*hottest)
+            if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                self.ctx.db.update_progress(self.run_id, self.progress())
+                last_progress = time.monotonic()
+        rested = time.monotonic() - started
+        self.ctx.events.post("train_cooled", f"training run {self.run_id} goes on after {rested:.0f} s of rest "
+                             f"(every motor below {care.resume_below_c:g} deg C)", run_id=self.run_id,
+                             rested_s=round(rested, 1))
+        return True
+
     def _store_reset_cycles(self, session: Any, timeout: float) -> None:
         try:
             record = self._reset_records.get(timeout=timeout) if timeout > 0 else self._reset_records.get_nowait()
@@ -755,10 +863,12 @@ class TrainJob(Job):
                 record = self._cycles.get_nowait()
             except queue.Empty:
                 break
-        if not session.update_due and not session.episode_over and not session.finished:
-            self._busy.clear()
+        if (not session.update_due and not session.episode_over and not session.finished
+                and self.motor_care.too_hot() is None):
+            self._busy.clear()  # else the worker sees to it (and rests the motors first if they are hot)
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
                 "curve": self.curve[-500:], "library_version": self.version, "waiting_for": self.waiting_for,
-                "operator_calls": self.operator_calls}
+                "operator_calls": self.operator_calls, "motors": self.motor_care.summary(),
+                "cooling": {"pauses": self.cooling_pauses, "seconds": round(self.cooling_s, 1)}}

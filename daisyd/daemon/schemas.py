@@ -90,7 +90,8 @@ class TrainRequest(Strict):
     seed: int = Field(0, ge=0, le=2 ** 32 - 1)
     reward_weights: RewardWeights | None = None
     kl_weight: FiniteFloat | None = Field(None, ge=0.0, description="KL penalty to the previous policy (0 = off)")
-    cycles_per_iteration: int = Field(10, ge=1, le=100, description="the paper: 10 (1,000 samples)")
+    cycles_per_iteration: int | None = Field(None, ge=1, le=100, description="default: the paper's, 10 (1,000 samples) "
+                                             "in the simulator and 5 (500) on the hardware")
     updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
     episode_cycles: int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(

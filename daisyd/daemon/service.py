@@ -28,6 +28,7 @@ from daisyd.daemon.loop import LoopRunner
 from daisyd.daemon.supervisor import TaskSupervisor
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
 from daisyd.library import SHIPPED_LIBRARY, STAND, LibraryError, PrimitiveLibrary, list_versions
+from daisyd.motorcare import MotorCareSettings
 from daisyd.primitives import StandStill
 from daisyd.types import RobotState
 
@@ -143,9 +144,12 @@ class Daemon:
         self.rate_hz = config.rate_hz if config.rate_hz > 0 else float(self.backend.rate_hz)
         self.runner = LoopRunner(self.backend, self.rate_hz, self.events,
                                  realtime_priority=config.realtime_priority)
+        # The hardware's [hardware.motor_care] limits (the simulator reports no temperatures: the defaults).
+        motor_care = getattr(getattr(self.backend, "config", None), "motor_care", None) or MotorCareSettings()
         self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
                                           config.backend, worker_priority=WORKER_PRIORITY if
-                                          config.realtime_priority > 0 else 0, area=config.area))
+                                          config.realtime_priority > 0 else 0, area=config.area,
+                                          motor_care=motor_care))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.
