@@ -9,9 +9,7 @@ it, and training ends an episode when the body comes within a margin of its edge
 gait (the hand-written tripod gaits of :mod:`daisyd.gaits`, slow and symmetric; the learned
 primitives are what is being trained and may not walk yet): at each cycle boundary it turns towards
 the start point while the bearing is off by more than ``turn_within_rad`` and walks forward
-otherwise, until the body is within ``tolerance_m``; then it turns to the start heading, and ends
-with one cycle that brings every joint to the stand pose (an episode then starts from a stand, as
-after a simulator's reset). Given the
+otherwise, until the body is within ``tolerance_m``; then it turns to the start heading. Given the
 area, it walks only as far as it must: as soon as the robot, facing the start point, has
 ``room_m`` ahead inside the area's margin it turns to face it and the episode begins there (an
 episode that ended at one edge begins again turned towards the other). It is a
@@ -27,9 +25,9 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from daisyd import defaults, gaits, robot
+from daisyd import defaults, gaits
 from daisyd.control import CycleRecord, CycleRequest
-from daisyd.primitives import MirroredPrimitive, Primitive, StandStill, ToPose
+from daisyd.primitives import MirroredPrimitive, Primitive, StandStill
 from daisyd.types import Pose, RobotState, wrap_angle
 
 #: Tag of the cycles that walk the robot back between episodes.
@@ -87,11 +85,10 @@ class Area:
 
 
 def reset_gaits() -> dict[str, Primitive]:
-    """The conservative reset gait: forward, turn right and its mirror, stand, and the settle into the
-    stand pose that ends a reset (an episode starts from the stand, as after a simulator's reset)."""
+    """The conservative reset gait: forward, turn right and its mirror, and stand."""
     right = gaits.tripod_turn_right(RESET_TURN_RAD)
     return {"forward": gaits.tripod_forward(RESET_STRIDE_M), "turn_right": right,
-            "turn_left": MirroredPrimitive(right), "stand": StandStill(), "settle": ToPose(robot.STAND_POSE)}
+            "turn_left": MirroredPrimitive(right), "stand": StandStill()}
 
 
 class Homing:
@@ -125,20 +122,11 @@ class Homing:
         self.cycles = 0
         self.blind = 0
         self.done = False
-        self._settled = False
         #: Why a person must help ("" while homing works or once it arrived).
         self.needs_operator = ""
 
     def _request(self, name: str) -> CycleRequest:
         return CycleRequest(f"reset_{name}", self.gaits[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=RESET_TAG)
-
-    def _ready(self) -> str | None:
-        """Where the episode may begin: one cycle settling into the stand pose, then done."""
-        if not self._settled:
-            self._settled = True
-            return "settle"
-        self.done = True
-        return None
 
     def _give_up(self, reason: str) -> None:
         self.done = True
@@ -167,7 +155,8 @@ class Homing:
             # Room enough towards the start point: face it and begin there, no walk.
             err = float(wrap_angle(bearing - pose.yaw))
             if abs(err) <= self.heading_tolerance_rad:
-                return self._ready()
+                self.done = True
+                return None
             if self.cycles >= self.max_cycles:
                 self._give_up(f"not turned towards the start within {self.max_cycles} reset cycles")
                 return None
@@ -175,7 +164,8 @@ class Homing:
         if distance <= self.tolerance_m:
             err = float(wrap_angle(self.home[2] - pose.yaw))
             if abs(err) <= self.heading_tolerance_rad:
-                return self._ready()
+                self.done = True
+                return None
         else:
             err = float(wrap_angle(math.atan2(dy, dx) - pose.yaw))
         if self.cycles >= self.max_cycles:

@@ -146,9 +146,7 @@ def test_room_ahead_and_the_turn_that_starts_an_episode_where_the_robot_is() -> 
     assert homing.room_ahead(1.8, 0.0, math.pi) == 0.0  # inside the margin: no room
     # Near the +x edge facing it: turn round towards the centre, no walk.
     assert homing.decide(standing(1.4, 0.0, yaw=0.0)) in ("turn_left", "turn_right")
-    # Facing it: one cycle settles into the stand pose, and the episode may begin.
-    assert homing.decide(standing(1.4, 0.0, yaw=math.pi - 0.2)) == "settle"
-    assert homing.decide(standing(1.4, 0.0, yaw=math.pi - 0.2)) is None and homing.done and not homing.needs_operator
+    assert homing.decide(standing(1.4, 0.0, yaw=math.pi - 0.2)) is None and not homing.needs_operator
     # Inside the margin: walk in first.
     walker = Homing((0.0, 0.0, 0.0), area=area, margin_m=0.5)
     assert walker.decide(standing(1.8, 0.0, yaw=math.pi)) == "forward"
