@@ -10,6 +10,7 @@ from daisyd import robot as description
 from daisyd.daemon.deps import DaemonDep, TokenDep
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.schemas import SimResetRequest
+from daisyd.daemon.service import Daemon
 from daisyd.types import Pose
 
 router = APIRouter(prefix="/api", tags=["robot"])
@@ -54,24 +55,30 @@ def estop_reset(daemon: DaemonDep) -> dict[str, Any]:
     return {"estop": daemon.runner.estopped, "enabled": daemon.runner.enabled}
 
 
+def _sim_pose(daemon: Daemon, body: SimResetRequest | None) -> tuple[Any, SimResetRequest, Pose]:
+    """The simulated backend and the standing pose a simulator route asks for (404 off the simulator,
+    422 outside the configured area)."""
+    from daisyd.sim.backend import PyBulletBackend
+
+    body = body or SimResetRequest.model_validate({})
+    backend = daemon.backend
+    if daemon.config.backend != "sim" or not isinstance(backend, PyBulletBackend):
+        raise HTTPException(404, "only the simulated robot can be put down or reset through the API")
+    if not daemon.config.area.contains(body.x, body.y):
+        raise HTTPException(422, f"({body.x}, {body.y}) is outside the configured area")
+    return backend, body, Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
+
+
 @router.post("/sim/place", dependencies=[TokenDep],
              summary="Simulator only: a person puts the robot down standing at a pose (what an operator does when a "
                      "training run waits for them; allowed then, or with no run active)")
 def sim_place(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[str, Any]:
-    body = body or SimResetRequest.model_validate({})
-    if daemon.config.backend != "sim":
-        raise HTTPException(404, "only the simulated robot can be carried by the API")
-    if not daemon.config.area.contains(body.x, body.y):
-        raise HTTPException(422, f"({body.x}, {body.y}) is outside the configured area")
     from daisyd.daemon.jobs import TrainJob
-    from daisyd.sim.backend import PyBulletBackend
 
+    backend, body, pose = _sim_pose(daemon, body)
     active = daemon.jobs.active
     if active is not None and not (isinstance(active, TrainJob) and active.waiting_for.startswith("operator")):
         raise Conflict(f"a {active.kind} run (id {active.run_id}) is in progress and does not wait for the operator")
-    backend = daemon.backend
-    assert isinstance(backend, PyBulletBackend)
-    pose = Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
 
     def place() -> None:
         backend.operator_place(pose)
@@ -84,20 +91,11 @@ def sim_place(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[st
 
 @router.post("/sim/reset", dependencies=[TokenDep], summary="Simulator only: stand the robot at a pose, disabled")
 def sim_reset(daemon: DaemonDep, body: SimResetRequest | None = None) -> dict[str, Any]:
-    body = body or SimResetRequest.model_validate({})
-    if daemon.config.backend != "sim":
-        raise HTTPException(404, "only the simulated robot can be reset")
-    if not daemon.config.area.contains(body.x, body.y):
-        raise HTTPException(422, f"({body.x}, {body.y}) is outside the configured area")
+    backend, body, pose = _sim_pose(daemon, body)
     if daemon.jobs.active is not None:
         a = daemon.jobs.active
         raise Conflict(f"a {a.kind} run (id {a.run_id}) is in progress: stop it first")
-    from daisyd.sim.backend import PyBulletBackend
-
-    backend = daemon.backend
-    assert isinstance(backend, PyBulletBackend)
     daemon.runner.stop_motors("simulator reset")
-    pose = Pose(body.x, body.y, description.stand_height(), yaw=body.yaw)
     place = backend.reset if backend.teleport else backend.operator_place
     daemon.runner.call_on_loop(lambda: place(pose)).result(timeout=10.0)
     daemon.events.post("sim_reset", f"simulated robot reset to ({body.x:.2f}, {body.y:.2f}, yaw {body.yaw:.2f})")
