@@ -42,8 +42,10 @@ class MotorCareSettings:
     windings are rated well above 100 deg C, but what the motor reports is a sensor next to the winding
     that lags it, the firmware's own thermal limiting cuts torque near its limit (on a standing robot
     that means sagging, not a clean stop), and the magnets and grease age faster the hotter they run.
-    70 deg C leaves that margin; resuming at 55 gives a 15 deg C rest, one to two minutes of cooling
-    on the emulated motors (:mod:`daisyd.drivers.emulator`), so a pause is rare and not short.
+    70 deg C leaves that margin; resuming at 55 gives a 15 deg C rest, about two minutes of cooling
+    on the emulated motors (:mod:`daisyd.drivers.emulator`), so a pause is rare and not short. A rest
+    is spent standing, so ``resume_below_c`` must lie above what the stand's own load settles a motor
+    at (on the emulated Daisy 50 deg C or below): else the run waits until someone stops it.
     """
 
     pause_above_c: float = 70.0

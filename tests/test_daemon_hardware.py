@@ -4,6 +4,7 @@ the hardware's own events reach the daemon's events table."""
 
 from __future__ import annotations
 
+import json
 import re
 import sqlite3
 import time
@@ -91,12 +92,13 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
     text = text.replace("rate_hz = 200.0", "rate_hz = 100.0").replace("reply_timeout_s = 0.004", "reply_timeout_s = 0.008")
     text = text.replace("max_missed_replies = 20", "max_missed_replies = 50")
     text = text.replace("command_timeout_s = 0.05 ", "command_timeout_s = 0.2 ").replace("motor_timeout_s = 0.3", "motor_timeout_s = 1.0")
-    # Only the X8-16 (shoulder) motors heat, 90 times as fast with a 2 s time constant: their steady
-    # temperatures rise 1.5 times as far as the shipped model's (a stand's 7 N m settles near 40 deg C,
-    # a stride's 15 N m far past 60), reached in seconds.
-    text = text.replace("heating_c_per_nm2_s = 0.0051", "heating_c_per_nm2_s = 0.0")
-    text = text.replace("heating_c_per_nm2_s = 0.0016", f"heating_c_per_nm2_s = {0.0016 * 90}")
-    text = text.replace("cooling_time_constant_s = 120.0", "cooling_time_constant_s = 2.0")
+    # Only the X8-16 (shoulder) motors heat, with a 2 s time constant: a stand's 7 N m settles near 40
+    # deg C, a stride's 15 N m far past 60, within seconds.
+    x8_9, x8_16 = text.split("[hardware.models.x8-16]")
+    x8_9 = re.sub(r"(?m)^heating_c_per_nm2_s = .*$", "heating_c_per_nm2_s = 0.0", x8_9)
+    x8_16 = re.sub(r"(?m)^heating_c_per_nm2_s = .*$", "heating_c_per_nm2_s = 0.15", x8_16)
+    text = re.sub(r"(?m)^cooling_time_constant_s = .*$", "cooling_time_constant_s = 2.0",
+                  x8_9 + "[hardware.models.x8-16]" + x8_16)
     text = text.replace("pause_above_c = 70.0", "pause_above_c = 60.0").replace("resume_below_c = 55.0",
                                                                               "resume_below_c = 48.0")
     config = tmp_path / "emulated.toml"
@@ -143,6 +145,15 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
         assert all(w > 0.0 for w in motors["work_j"]) and all(h > 0.0 for h in motors["heat_nm2s"])
         kinds = [e["kind"] for e in c.get("/api/events?limit=500").json()]
         assert "train_cooling" in kinds and "train_cooled" in kinds and "loop_fault" not in kinds
+        # The run directory keeps the same record beside the samples; a resumed run carries the totals on.
+        record = json.loads((Path(done["run_dir"]) / "motor_care.json").read_text())
+        assert record["peak_c"] == motors["peak_c"] and record["cooling"]["pauses"] == p["cooling"]["pauses"]
+        resumed = c.post(f"/api/runs/{run_id}/resume")
+        assert resumed.status_code == 201, resumed.text
+        again = c.get("/api/train").json()["progress"]
+        assert all(w >= w0 for w, w0 in zip(again["motors"]["work_j"], motors["work_j"], strict=True))
+        assert again["cooling"]["pauses"] >= p["cooling"]["pauses"]
+        assert c.post("/api/train/stop").status_code == 200
     # Every sample kept: each complete cycle has its 100, and the run has what it had when it rested and more.
     store = sqlite3.connect(Path(done["run_dir"]) / "samples.sqlite")
     short = store.execute("SELECT COUNT(*) FROM cycles c WHERE complete = 1 AND purpose != 'reset' AND "

@@ -40,24 +40,29 @@ def config(heating_scale: float = 1.0, time_constant_s: float | None = None, **e
 
 
 def test_thermal_step_rises_under_torque_settles_and_cools_at_rest() -> None:
-    heating, tc, ambient = np.array([0.0051]), np.array([120.0]), 25.0
+    x8_9 = load_config(CONFIG_DIR / "emulated.toml").models["x8-9"]  # the shipped model of an X8-9
+    heating, tc, ambient = np.array([x8_9.heating_c_per_nm2_s]), np.array([x8_9.cooling_time_constant_s]), 25.0
+
+    def after(seconds: float, torque: float, start: float = ambient) -> float:
+        return float(thermal_step(np.array([start]), np.array([torque]), seconds, heating, tc, ambient)[0])
+
+    # 9 N m held (its continuous torque): 35 deg C above the room once settled, reached step by step.
     t = np.array([ambient])
-    # 9 N m held (an X8-9's continuous torque): 50 deg C above the room once settled.
     for _ in range(int(600 / 0.005)):
         t = thermal_step(t, np.array([9.0]), 0.005, heating, tc, ambient)
-    assert t[0] == pytest.approx(ambient + 0.0051 * 120 * 81, abs=0.5)  # 74.6 deg C
+    assert t[0] == pytest.approx(60.0, abs=0.5)
     # The step is the exact solution: one 60 s step equals 12,000 short ones.
-    one = thermal_step(np.array([ambient]), np.array([15.0]), 60.0, heating, tc, ambient)
     many = np.array([ambient])
     for _ in range(12_000):
         many = thermal_step(many, np.array([15.0]), 0.005, heating, tc, ambient)
-    assert one[0] == pytest.approx(many[0], rel=1e-9)
-    # At 20 N m (the X8-9's peak) the 70 deg C pause comes within half a minute; at 5 N m never.
-    assert thermal_step(np.array([ambient]), np.array([20.0]), 30.0, heating, tc, ambient)[0] > 70.0
-    assert thermal_step(np.array([ambient]), np.array([5.0]), 1e6, heating, tc, ambient)[0] < 55.0
+    assert after(60.0, 15.0) == pytest.approx(many[0], rel=1e-9)
+    # The 70 deg C pause: at 12 N m within 3 minutes, at 20 N m (the peak) within a minute; never at the
+    # six-foot stand's 7.5 N m, which settles under the 55 that ends a rest.
+    assert after(180.0, 12.0) > 70.0 > after(120.0, 12.0)
+    assert after(60.0, 20.0) > 70.0
+    assert after(1e6, 7.5) < 50.0
     # At rest it cools towards the room with the time constant: from 70, e^-1 of the way after 120 s.
-    cooled = thermal_step(np.array([70.0]), np.array([0.0]), 120.0, heating, tc, ambient)
-    assert cooled[0] == pytest.approx(ambient + 45.0 / math.e)
+    assert after(120.0, 0.0, start=70.0) == pytest.approx(ambient + 45.0 / math.e)
 
 
 def test_the_emulated_motors_heat_under_torque_and_cool_at_rest_in_their_replies() -> None:

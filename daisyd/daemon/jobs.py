@@ -549,14 +549,17 @@ class TrainJob(Job):
         #: Times this run asked the operator to put the robot back.
         self.operator_calls = 0
         self.motor_care = MotorCare(ctx.motor_care)
-        if resumed_from is not None:
-            earlier = ctx.db.get_run(resumed_from)
-            motors = ((earlier or {}).get("progress") or {}).get("motors")
-            if isinstance(motors, dict):
-                self.motor_care.restore(motors)
         #: Rests to cool the motors: how many, and how long in all (s).
         self.cooling_pauses = 0
         self.cooling_s = 0.0
+        if resumed_from is not None:
+            # A resumed run carries on the totals of the runs it resumes.
+            earlier = (ctx.db.get_run(resumed_from) or {}).get("progress") or {}
+            if isinstance(earlier.get("motors"), dict):
+                self.motor_care.restore(earlier["motors"])
+            cooling = earlier.get("cooling") or {}
+            self.cooling_pauses = int(cooling.get("pauses", 0))
+            self.cooling_s = float(cooling.get("seconds", 0.0))
         #: The move onto all six feet before a rest, until the scheduler hands it out; set when it ended.
         self._rest: CycleRequest | None = None
         self._rested = threading.Event()
@@ -664,6 +667,16 @@ class TrainJob(Job):
             self._train(session)
         finally:
             session.close()  # releases the run directory's lock, so the run can be resumed at once
+            self._write_motor_care(run_dir)
+
+    def _write_motor_care(self, run_dir: Path) -> None:
+        """``motor_care.json`` beside the run's samples: each motor's work, heating and peak temperature
+        over the run (a resumed run's totals include the runs it resumes) and the rests it took."""
+        record = {"run_id": self.run_id, **self.motor_care.summary(),
+                  "cooling": {"pauses": self.cooling_pauses, "seconds": round(self.cooling_s, 1)}}
+        tmp = run_dir / "motor_care.json.tmp"
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
+        os.replace(tmp, run_dir / "motor_care.json")
 
     def _train(self, session: Any) -> None:
         self.curve = [[int(r["samples"]), float(r["return"])] for r in session.store.iterations()
