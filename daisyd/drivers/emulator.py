@@ -25,8 +25,8 @@ Temperature: each motor's winding warms with its losses and cools towards the ro
 model (:func:`thermal_step`) with the motor model's ``heating_c_per_nm2_s`` and ``cooling_time_constant_s``
 (see :class:`daisyd.drivers.config.MotorModel`) from ``ambient_c``, stepped with the physics (emulated
 time). The losses go with the square of the torque the motor gives (its current), so a motor out of
-motor mode, or dead, only cools; so does one whose joint the gearbox's friction holds. The 8-byte reply
-reports it in whole degrees, as the protocol's byte does.
+motor mode, or dead, only cools (the gearbox's friction that then holds its joint heats no winding). The
+8-byte reply reports it in whole degrees, as the protocol's byte does.
 A motor in motor mode that hears nothing for ``watchdog.motor_timeout_s`` latches a timeout
 (error code 1, zero torque like rest mode) until it is told to enter motor mode again: the motors' own
 watchdog, as moteus latches a timeout fault and an ODrive disarms.
@@ -170,8 +170,7 @@ class Drive:
 
     def law(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """The torque-law joints' motor torque minus the viscous friction (N m), at state ``q``, ``qd``."""
-        tau = self.kp * (self.q_target - q) + self.kd * (self.qd_target - qd) + self.torque
-        return np.where(self.servo, 0.0, np.clip(tau, -robot.MAX_TORQUE, robot.MAX_TORQUE) - self.damping * qd)
+        return self.law_motor_torque(q, qd) - np.where(self.servo, 0.0, self.damping * qd)
 
     def law_motor_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """What the torque-law joints' motors give at ``q``, ``qd`` (N m; the friction is the gearbox's)."""
