@@ -1,0 +1,86 @@
+"""Goals (daisyd.planner.goals.GoalRunner on the daemon's loop)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from daisyd.control import CycleRecord, CycleRequest
+from daisyd.daemon import db as dbm
+from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext, append_jsonl, cycle_summary
+from daisyd.daemon.loop import Conflict
+from daisyd.types import RobotState
+
+
+class GoalJob(Job):
+    """Walk to a goal or through waypoints with the MPC planner over the library's coarse models.
+
+    Refused (:class:`Conflict`, HTTP 409) when the library has no coarse models or its models were not
+    fitted on its primitives as they are now (a primitive trained after the fit). The run ends ``done``
+    whatever the runner's final state (arrived, gave_up, stuck, diverging); the state and its reason
+    are in the run's progress and in a ``goal_<state>`` event (a warning for anything but arrival)."""
+
+    kind = "goal"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], read_state: Callable[[], RobotState | None]):
+        from daisyd.planner.coarse import CoarseModels
+        from daisyd.planner.goals import GOAL_TAG, GoalRunner
+
+        super().__init__(ctx, params)
+        library = ctx.library.current()
+        try:
+            models = CoarseModels.from_library(library)
+        except ValueError as e:
+            raise Conflict(f"{e} (POST /api/fit)") from None
+        self.goal_tag = GOAL_TAG
+        self.waypoints = [(float(x), float(y)) for x, y in params["waypoints"]]
+        self.runner = GoalRunner(library, models, self.waypoints, horizon=int(params["horizon"]),
+                                 tolerance_m=float(params["tolerance_m"]),
+                                 orientation_weight=float(params["orientation_weight"]),
+                                 max_cycles=int(params["max_cycles"]), read_state=read_state,  # type: ignore[arg-type]
+                                 planning_thread=True)
+        self.goal_id: int | None = None
+
+    def owns(self, record: CycleRecord) -> bool:
+        return record.tag == self.goal_tag
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.runner(last if last is not None and self.owns(last) else None)
+
+    def work(self) -> None:
+        self.goal_id = self.ctx.db.create_goal(self.run_id, [list(w) for w in self.waypoints],
+                                               float(self.params["tolerance_m"]))
+        path = self.run_dir() / "cycles.jsonl"
+        last_progress = 0.0
+        try:
+            while not self.stop_event.is_set() and not self.runner.done:
+                append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
+                if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                    self.ctx.db.update_progress(self.run_id, self.progress())
+                    last_progress = time.monotonic()
+        finally:
+            self.runner.close()
+        append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
+        s = self.runner.status()
+        status = dbm.DONE if s.done else self.final_status
+        distance = s.distance_m if math.isfinite(s.distance_m) else None
+        self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,
+                                [list(p) for p in s.path])
+        if s.done:
+            self.ctx.events.post("goal_" + s.state, f"goal run {self.run_id} {s.state.replace('_', ' ')} "
+                                 f"after {s.cycles} cycles, {distance if distance is not None else float('nan'):.2f} m "
+                                 "from the waypoint" + (f": {s.reason}" if s.reason else ""),
+                                 level="info" if s.reached else "warning", run_id=self.run_id, reached=s.reached,
+                                 state=s.state, reason=s.reason)
+
+    def plan(self) -> dict[str, Any]:
+        s = self.runner.status()
+        return {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
+                "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
+                "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
+                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason}
+
+    def progress(self) -> dict[str, Any]:
+        return {"state": self.state, **self.plan()}

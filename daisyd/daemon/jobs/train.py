@@ -1,0 +1,420 @@
+"""Training (daisyd.learning.train.TrainingSession on the daemon's loop)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from daisyd import defaults, robot
+from daisyd.control import CycleRecord, CycleRequest, Telemetry
+from daisyd.daemon import db as dbm
+from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext
+from daisyd.daemon.loop import Conflict
+from daisyd.motorcare import MotorCare
+from daisyd.primitives import ToPose
+from daisyd.types import RobotState
+from daisyd.workspace import RESET_TAG, Homing, home_pose
+
+#: (what the simulator's own reset settles for when it settles inside the call).
+EPISODE_SETTLE_S = 0.5
+#: Cycles per training iteration on the hardware: the paper's hardware runs collected 500 samples per
+#: iteration (its Fig. 5), half of its simulator's 1,000 (``defaults.CYCLES_PER_ITERATION``).
+HARDWARE_CYCLES_PER_ITERATION = 5
+#: Before the motors rest, the robot moves onto all six feet (the stand pose) over this long (s): a gait's
+#: cycle can end on three of them, whose motors would then carry the robot alone and never cool.
+REST_TRANSITION_S = 2.0
+#: Tag of that transition's cycle (not a training sample: nothing stores it).
+REST_TAG = "rest"
+
+
+
+class TrainJob(Job):
+    """Train the move-forward or turn primitive on the daemon's own robot.
+
+    The loop's thread only hands out the session's cycles (``next_request``) and commits each sample
+    the tick it is taken (``on_tick``: one SQLite commit, no fsync). Everything else runs on the
+    worker: closing each cycle (``on_cycle``: transitions with every primitive's reward, fsync), the SAC
+    updates with the robot standing, the simulator's episode resets (between two ticks), and saving the
+    trained primitive as a new library version when the run ends. While the worker is inside the
+    session the scheduler does not touch it, so the loop never waits on the session's lock.
+
+    A resumed run reopens the run directory of the run it resumes: every sample stored there is kept.
+    Turn training learns from the daemon's earlier forward runs' data too (relabelled), as the paper does.
+
+    Motor care: every tick feeds a :class:`daisyd.motorcare.MotorCare` (per-motor temperature, work and
+    heating over the run, in its progress as ``motors``). When a motor reports more than
+    ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, or the update or
+    the walk back under way): the robot moves onto all six feet and stands there holding its joints,
+    ``waiting_for`` says which motor is how hot, until every motor is below ``resume_below_c``; then it
+    goes on by itself, every sample kept (the next cycle starts from the stand).
+    On the hardware an iteration is :data:`HARDWARE_CYCLES_PER_ITERATION` cycles unless asked otherwise,
+    and the rewards are the paper's hardware weights (Table I's hw-forward / hw-turn).
+    """
+
+    kind = "train"
+
+    def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None,
+                 run_dir: str | None = None):
+        from daisyd.learning.train import TrainingConfig
+
+        super().__init__(ctx, params, resumed_from)
+        self.session: Any = None
+        self.resume_dir = Path(run_dir) if run_dir else None
+        self.config: TrainingConfig | None = None if self.resume_dir else self._config(params)
+        self._busy = threading.Event()
+        self._cycles: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        self.latest: dict[str, Any] = {}
+        self.curve: list[list[float]] = []
+        self.version: int | None = None
+        #: While the reset gait walks the robot back between episodes: its scheduler.
+        self._homing: Homing | None = None
+        self._reset_records: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        #: What the run waits for ("" while it runs): the reset walk, or the operator and why.
+        self.waiting_for = ""
+        self._continue = threading.Event()
+        #: Times this run asked the operator to put the robot back.
+        self.operator_calls = 0
+        self.motor_care = MotorCare(ctx.motor_care)
+        #: Rests to cool the motors: how many, and how long in all (s).
+        self.cooling_pauses = 0
+        self.cooling_s = 0.0
+        if resumed_from is not None:
+            # A resumed run carries on the totals of the runs it resumes.
+            earlier = (ctx.db.get_run(resumed_from) or {}).get("progress") or {}
+            if isinstance(earlier.get("motors"), dict):
+                self.motor_care.restore(earlier["motors"])
+            cooling = earlier.get("cooling") or {}
+            self.cooling_pauses = int(cooling.get("pauses", 0))
+            self.cooling_s = float(cooling.get("seconds", 0.0))
+        #: The move onto all six feet before a rest, until the scheduler hands it out; set when it ended.
+        self._rest: CycleRequest | None = None
+        self._rested = threading.Event()
+
+    def _config(self, params: dict[str, Any]) -> Any:
+        from daisyd.learning.rewards import RewardConfig
+        from daisyd.learning.train import TrainingConfig, default_sac_config
+
+        hw = self.ctx.backend_kind == "hardware"
+        cycles = params.get("cycles_per_iteration")
+        if cycles is None:
+            cycles = HARDWARE_CYCLES_PER_ITERATION if hw else defaults.CYCLES_PER_ITERATION
+            self.params = params = {**params, "cycles_per_iteration": cycles}
+        overrides: dict[str, Any] = {}
+        weights = params.get("reward_weights")
+        name = "forward" if params["primitive"] == "forward" else "turn_right"
+        if weights:
+            overrides = {f"{name}.w1": weights["w1"], f"{name}.w2": weights["w2"], f"{name}.w3": weights["w3"][0]}
+        rewards = RewardConfig.from_presets("hw-forward" if hw else "daisyd-forward", "hw-turn" if hw else "daisyd-turn",
+                                            overrides)
+        sac = default_sac_config(params["primitive"])
+        if params.get("kl_weight") is not None:
+            sac = dataclasses.replace(sac, kl_weight=float(params["kl_weight"]))
+        prior: tuple[str, ...] = ()
+        if params["primitive"] == "turn":
+            prior = tuple(r["run_dir"] for r in self.ctx.db.list_runs("train")
+                          if r["run_dir"] and r["params"].get("primitive") == "forward"
+                          and (Path(r["run_dir"]) / "samples.sqlite").exists())
+        # Where nothing puts the robot back (hardware, or a simulator that behaves as it), episodes stay
+        # inside the configured area and the reset gait walks the robot back between them.
+        teleport = bool(getattr(self.ctx.runner.backend, "teleport", False))
+        area = self.ctx.area
+        workspace = None if teleport or area is None else (area.x_min, area.y_min, area.x_max, area.y_max)
+        return TrainingConfig(primitive=params["primitive"], controller=params["controller"], teleport=teleport,
+                              area=workspace,
+                              iterations=int(params["iterations"]), seed=int(params["seed"]), rewards=rewards,
+                              sac=sac, prior_runs=prior,
+                              cycles_per_iteration=int(cycles),
+                              updates_per_iteration=int(params.get("updates_per_iteration", 1000)),
+                              episode_cycles=int(params.get("episode_cycles", 5)), symmetry=params.get("symmetry"))
+
+    def owns(self, record: CycleRecord) -> bool:
+        return False  # the session's cycles come through _on_cycle, never through the base class
+
+    # -- loop thread ---------------------------------------------------------------------------------
+    def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        rest = self._rest
+        if rest is not None and not self.stop_event.is_set():
+            self._rest = None
+            return rest
+        homing = self._homing
+        if homing is not None and not self.stop_event.is_set():
+            return homing(last)
+        if self.stop_event.is_set() or self.session is None or self._busy.is_set():
+            return None
+        request: CycleRequest | None = self.session.next_request()
+        if request is None:
+            # An update is due, an episode is over, or the run is finished: the worker sees to it.
+            self._busy.set()
+        return request
+
+    def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.schedule(last)
+
+    def _on_tick(self, telemetry: Telemetry) -> None:
+        # While the worker is inside the session (closing a cycle, updating) no sample is pending, and
+        # the session's lock is the worker's: skip rather than wait for it. A sample taken on a cycle's
+        # last tick is in the cycle's record, which on_cycle stores.
+        self.motor_care.observe(telemetry.state)
+        session = self.session
+        if session is not None and not self._busy.is_set():
+            session.on_tick(telemetry)
+
+    def _on_cycle(self, record: CycleRecord) -> None:
+        from daisyd.learning.train import SESSION_TAGS
+
+        if record.tag == REST_TAG:
+            self._rested.set()
+        elif record.tag == RESET_TAG:
+            self._reset_records.put(record)
+        elif record.tag.startswith(SESSION_TAGS):
+            self._busy.set()
+            self._cycles.put(record)
+
+    def _on_progress(self, p: Any) -> None:
+        ret = float(p.ret)
+        self.latest = {"event": p.event, "samples": p.samples, "iteration": p.iteration, "iterations": p.iterations,
+                       "cycles_in_iteration": p.cycles_in_iteration,
+                       "last_return": round(ret, 5) if math.isfinite(ret) else None,
+                       "speed": round(float(p.speed), 4) if math.isfinite(p.speed) else None}
+        if p.event == "update" and math.isfinite(ret):
+            self.curve.append([int(p.samples), round(ret, 5)])
+
+    # -- worker thread -------------------------------------------------------------------------------
+    def work(self) -> None:
+        import torch
+
+        from daisyd.learning.train import TrainingSession
+
+        torch.set_num_threads(1)  # the simulator and the API share the machine's cores
+        run_dir = self.resume_dir or self.run_dir()
+        self.ctx.db.set_run_dir(self.run_id, str(run_dir))
+        session = TrainingSession(run_dir, self.config, on_progress=self._on_progress)
+        try:
+            self._train(session)
+        finally:
+            session.close()  # releases the run directory's lock, so the run can be resumed at once
+            self._write_motor_care(run_dir)
+
+    def _write_motor_care(self, run_dir: Path) -> None:
+        """``motor_care.json`` beside the run's samples: each motor's work, heating and peak temperature
+        over the run (a resumed run's totals include the runs it resumes) and the rests it took."""
+        record = {"run_id": self.run_id, **self.motor_care.summary(),
+                  "cooling": {"pauses": self.cooling_pauses, "seconds": round(self.cooling_s, 1)}}
+        tmp = run_dir / "motor_care.json.tmp"
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
+        os.replace(tmp, run_dir / "motor_care.json")
+
+    def _train(self, session: Any) -> None:
+        self.curve = [[int(r["samples"]), float(r["return"])] for r in session.store.iterations()
+                      if r.get("return") is not None and math.isfinite(float(r["return"]))]
+        self.latest.update({"samples": session.samples, "iteration": session.iteration,
+                            "iterations": session.config.iterations})
+        self.operator_calls = len(session.operator_calls())
+        runner = self.ctx.runner
+        runner.add_listeners(tick=self._on_tick, cycle=self._on_cycle)
+        self.session = session
+        last_progress = 0.0
+        try:
+            while not self.stop_event.is_set():
+                self._drain(session)
+                if self._busy.is_set():
+                    if session.finished:
+                        break
+                    if session.update_due:
+                        session.update()  # seconds of SAC; the robot holds its joints meanwhile
+                        self.ctx.db.update_progress(self.run_id, self.progress())
+                    elif session.episode_over:
+                        if session.config.teleport:
+                            self._reset_episode(runner)
+                        elif not self._walk_home(session):
+                            break  # stopped while walking back or waiting for the operator
+                        session.start_episode()
+                    if not session.finished and not self._cool_down():
+                        break  # stopped while the motors cooled
+                    self._busy.clear()
+                if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                    self.ctx.db.update_progress(self.run_id, self.progress())
+                    last_progress = time.monotonic()
+            session.stop()
+            # The cycle cut short by a stop reaches us after the stop: keep its samples too.
+            deadline = time.monotonic() + 2.0
+            while session.busy and time.monotonic() < deadline:
+                self._drain(session, timeout=0.05)
+        finally:
+            runner.remove_listeners(tick=self._on_tick, cycle=self._on_cycle)
+            self._drain(session, timeout=0.0)
+        if session.finished:
+            command = f"POST /api/train {json.dumps(self.params)} (daemon run {self.run_id})"
+            self.version = self.ctx.library.write(lambda d: int(session.export_selected(d, command=command)[0]))
+        else:
+            self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
+
+    def _walk_home(self, session: Any) -> bool:
+        """Walk the robot back to the area's centre with the reset gait (its cycles stored apart); where
+        it cannot, wait for the operator (``POST /api/train/continue``). False if stopped meanwhile."""
+        home = home_pose(session.config.workspace)
+
+        def tracked() -> RobotState | None:
+            latest = self.ctx.runner.latest
+            return latest.state if latest is not None else None
+
+        homing = Homing(home, read_state=tracked, area=session.config.workspace,  # type: ignore[arg-type]
+                        margin_m=session.config.area_margin_m)
+        self.waiting_for = "reset: the reset gait walks the robot back to the start"
+        self._homing = homing
+        try:
+            while not homing.done and not self.stop_event.is_set():
+                self._store_reset_cycles(session, timeout=0.05)
+        finally:
+            self._homing = None
+            # The reset cycle in progress, if any, ends at the next boundary or with the stop.
+        deadline = time.monotonic() + 5.0
+        while self.ctx.runner.control.active_name.startswith("reset_") and time.monotonic() < deadline:
+            self._store_reset_cycles(session, timeout=0.05)
+        self._store_reset_cycles(session, timeout=0.0)
+        if self.stop_event.is_set():
+            return False
+        if homing.needs_operator:
+            reason = homing.needs_operator
+            session.ask_operator(reason)
+            self.operator_calls += 1
+            self.waiting_for = f"operator: {reason}; put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing " \
+                               f"{home[2]:.2f} rad and continue (POST /api/train/continue)"
+            self.ctx.events.post("train_waiting", f"training run {self.run_id} waits for the operator: {reason}",
+                                 level="warning", run_id=self.run_id, reason=reason)
+            self.ctx.db.update_progress(self.run_id, self.progress())
+            while not self._continue.wait(0.1):
+                if self.stop_event.is_set():
+                    return False
+            self._continue.clear()
+            self.ctx.runner.control.hold_here()
+            self.ctx.events.post("train_continued", f"training run {self.run_id} continues", run_id=self.run_id)
+        self.waiting_for = ""
+        return True
+
+    def _cool_down(self) -> bool:
+        """Between cycles (the scheduler hands out none while ``_busy`` is set): if a motor is too hot,
+        rest the motors (:meth:`_rest_motors`). False if the run was stopped meanwhile."""
+        hot = self.motor_care.too_hot()
+        if hot is None:
+            return True
+        started = time.monotonic()
+        try:
+            return self._rest_motors(*hot)
+        finally:
+            self.cooling_s += time.monotonic() - started
+            self.waiting_for = ""
+
+    def _rest_motors(self, joint: str, temp: float) -> bool:
+        """``joint`` is at ``temp`` deg C: onto six feet, then stand until every motor is below
+        ``resume_below_c`` (``waiting_for`` says which motor is how hot meanwhile)."""
+        care = self.motor_care.settings
+        started = time.monotonic()
+        self.cooling_pauses += 1
+
+        def say(joint: str, temp: float) -> None:
+            self.waiting_for = (f"cooling: motor {joint} at {temp:.0f} deg C; the robot stands until every motor "
+                                f"is below {care.resume_below_c:g} deg C")
+
+        say(joint, temp)
+        self.ctx.events.post("train_cooling", f"training run {self.run_id} rests the motors: {joint} at {temp:.0f} "
+                             f"deg C (above {care.pause_above_c:g})", level="warning", run_id=self.run_id,
+                             joint=joint, temperature_c=round(temp, 1))
+        self.ctx.db.update_progress(self.run_id, self.progress())
+        # Where a cycle ends is no place to rest. On the emulated Daisy, a tripod gait's cycle ends on three
+        # feet, whose elbows then carry 10 N m each (an X8-9's continuous rating is 9); and the hold taken as
+        # it ended can be one the joints cannot reach (the body's momentum carried a middle leg's base 0.3
+        # rad past it, foot stuck), its motor pushing at its peak torque for as long as the robot stood. So
+        # the robot moves onto all six feet first, then, settled, holds where it stands: its motors carry
+        # 1-7 N m there (the stand), which cools an X8 motor to 35-45 deg C.
+        self._rested.clear()
+        self._rest = CycleRequest("rest_stand", ToPose(robot.STAND_POSE), REST_TRANSITION_S,
+                                  defaults.SAMPLES_PER_CYCLE, tag=REST_TAG)
+        deadline = time.monotonic() + REST_TRANSITION_S + 5.0
+        while not self._rested.is_set() and time.monotonic() < deadline:
+            if self.stop_event.wait(0.05):
+                self._rest = None
+                return False
+        self._rest = None
+        if self.stop_event.wait(EPISODE_SETTLE_S):
+            return False
+        self.ctx.runner.control.hold_here()
+        last_progress = time.monotonic()
+        while not self.motor_care.cooled():
+            if self.stop_event.wait(0.1):
+                return False
+            hottest = self.motor_care.hottest()
+            if hottest is not None:
+                say(*hottest)
+            if time.monotonic() - last_progress > PROGRESS_EVERY_S:
+                self.ctx.db.update_progress(self.run_id, self.progress())
+                last_progress = time.monotonic()
+        rested = time.monotonic() - started
+        self.ctx.events.post("train_cooled", f"training run {self.run_id} goes on after {rested:.0f} s of rest "
+                             f"(every motor below {care.resume_below_c:g} deg C)", run_id=self.run_id,
+                             rested_s=round(rested, 1))
+        return True
+
+    def _store_reset_cycles(self, session: Any, timeout: float) -> None:
+        try:
+            record = self._reset_records.get(timeout=timeout) if timeout > 0 else self._reset_records.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            session.on_reset_cycle(record)
+            try:
+                record = self._reset_records.get_nowait()
+            except queue.Empty:
+                return
+
+    def continue_after_operator(self) -> None:
+        """The operator put the robot back: go on (Conflict when the run is not waiting for them)."""
+        if not self.waiting_for.startswith("operator"):
+            raise Conflict("the training run is not waiting for the operator"
+                           + (f" ({self.waiting_for})" if self.waiting_for else ""))
+        self._continue.set()
+
+    def _reset_episode(self, runner: Any) -> None:
+        """The simulator's episode reset: the robot put back at the origin between two ticks, then
+        left to settle on the loop's own ticks, holding its stand, for EPISODE_SETTLE_S. Settling
+        inside the reset (hundreds of physics steps in one call) held the loop's thread for 50 ms.
+        On hardware there is nothing to reset here: the next episode starts where the robot is."""
+        reset = getattr(runner.backend, "reset", None)
+        if not callable(reset):
+            return
+
+        def teleport() -> None:
+            reset(settle_s=0.0)
+            runner.control.hold_here()
+
+        runner.call_on_loop(teleport).result(timeout=30.0)
+        self.stop_event.wait(EPISODE_SETTLE_S)
+
+    def _drain(self, session: Any, timeout: float = 0.05) -> None:
+        try:
+            record = self._cycles.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            session.on_cycle(record)
+            self.cycles_done += int(record.complete)
+            try:
+                record = self._cycles.get_nowait()
+            except queue.Empty:
+                break
+        if (not session.update_due and not session.episode_over and not session.finished
+                and self.motor_care.too_hot() is None):
+            self._busy.clear()  # else the worker sees to it (and rests the motors first if they are hot)
+
+    def progress(self) -> dict[str, Any]:
+        return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
+                "curve": self.curve[-500:], "library_version": self.version, "waiting_for": self.waiting_for,
+                "operator_calls": self.operator_calls, "motors": self.motor_care.summary(),
+                "cooling": {"pauses": self.cooling_pauses, "seconds": round(self.cooling_s, 1)}}
