@@ -185,7 +185,7 @@ def test_the_tilt_limit_charges_each_primitive_past_the_limit_only() -> None:
     assert np.allclose(off["forward"] - on["forward"], 50.0 * np.array([0.0, 0.0, 0.08, 0.18, 0.0]))
     assert np.allclose(off["turn_right"] - on["turn_right"], 200.0 * np.array([0.0, 0.0, 0.08, 0.18, 0.0]))
     # Stored configurations: before the limit, off; before the turn had its own, the same as forward's.
-    old = RewardConfig().to_json()
+    old = RewardConfig(tilt_limit_weight=50.0, turn_tilt_limit_weight=200.0).to_json()
     del old["turn_tilt_limit_weight"]
     assert RewardConfig.from_json(old).turn_tilt_limit_weight == 50.0
     del old["tilt_limit_weight"]

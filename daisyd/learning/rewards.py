@@ -122,18 +122,17 @@ class RewardConfig:
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
     forward_form: str = "sample"
-    #: Each sample is charged, per rad that the body's tilt (from vertical) at its end exceeds
-    #: ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and ``turn_tilt_limit_weight``
-    #: in the turn's: the paper's roll and pitch terms are linear, so a learner trades a little more
-    #: rocking for a little more speed without end, while what a gait must meet is a peak (0.15 rad).
-    #: The two are ten times each primitive's main weight (forward 5 per m/s, the turn 20 per rad/s):
-    #: the same trade against what each is paid for. 0: off (the paper's reward). At 50 per rad,
-    #: forward seeds whose fast gaits tilted 0.18-0.23 rad kept 0.48 and 0.34 m/s at 0.13 and 0.11 rad
-    #: (against 0.16 and 0.21 m/s without); at 50 the turn still tilted past 0.15 to turn faster, at
-    #: 200 four turns of five were as fast or faster (benchmarks/learning/README.md).
+    #: Optionally each sample is charged, per rad that the body's tilt (from vertical) at its end
+    #: exceeds ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and
+    #: ``turn_tilt_limit_weight`` in the turn's: the paper's roll and pitch terms are linear, so a
+    #: learner may trade more rocking for more speed, while what a gait must meet is a peak (0.15 rad).
+    #: Off by default (the paper's reward). Measured at 50 and 200 (ten times each primitive's main
+    #: weight): on seeds 0-4, which the values were chosen on, forward 2 of 5 at the target instead of
+    #: 1 and the turn 4 of 5 instead of 2; on held-out seeds 5, 7, 8 and 9 no better (forward 0 of 4
+    #: against 1, the turn 2 against 3; benchmarks/learning/README.md), so not the default.
     tilt_limit_rad: float = 0.12
-    tilt_limit_weight: float = 50.0
-    turn_tilt_limit_weight: float = 200.0
+    tilt_limit_weight: float = 0.0
+    turn_tilt_limit_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("tilt_limit_rad", "tilt_limit_weight", "turn_tilt_limit_weight"):
