@@ -50,10 +50,16 @@ class MotorCareSettings:
 
     pause_above_c: float = 70.0
     resume_below_c: float = 55.0
+    #: A rest longer than this (s) asks the operator instead of waiting on: a motor the stand itself
+    #: keeps warm, or one that no longer cools, needs a person (15 minutes: several times the two
+    #: minutes an emulated X8 takes from 70 to 55).
+    max_rest_s: float = 900.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.pause_above_c) and math.isfinite(self.resume_below_c)):
             raise ValueError("motor_care: pause_above_c and resume_below_c must be finite")
+        if not (math.isfinite(self.max_rest_s) and self.max_rest_s > 0):
+            raise ValueError(f"motor_care: max_rest_s must be > 0, got {self.max_rest_s}")
         if not self.resume_below_c < self.pause_above_c:
             raise ValueError(f"motor_care: resume_below_c ({self.resume_below_c}) must be below pause_above_c "
                              f"({self.pause_above_c})")

@@ -74,18 +74,9 @@ def test_a_dead_motor_stops_the_run_and_reaches_state_and_events(tmp_path: Path)
         assert c.post("/api/play", json={"primitive": "forward"}).status_code == 409  # disabled until enabled
 
 
-def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> None:
-    """Training on the emulated Daisy with the hardware's defaults (500 samples per iteration, Table I's
-    hardware rewards), its shoulder motors made to heat and cool in seconds rather than minutes: a
-    shoulder past the limit rests the run, the robot standing, and the run goes on by itself once every
-    motor cooled, with every sample kept and each motor's work and peak temperature in its record."""
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
-    from daisyd.learning.rewards import PRESETS
-
+def hot_shoulders_config(tmp_path: Path, **changes: float) -> Path:
+    """The emulated Daisy's configuration with margins for a shared machine and shoulder motors that heat
+    and cool in seconds (``changes``: [hardware.motor_care] values to set)."""
     gait_library(tmp_path / "library", fit_cycles=0)
     text = re.sub(r"(?m)^port = \d+", f"port = {free_port()}", EMULATED.read_text())
     # Margins for a machine shared with other work: 100 Hz, 8 ms per exchange, half a second of misses.
@@ -101,8 +92,26 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
                   x8_9 + "[hardware.models.x8-16]" + x8_16)
     text = text.replace("pause_above_c = 70.0", "pause_above_c = 60.0").replace("resume_below_c = 55.0",
                                                                               "resume_below_c = 48.0")
+    for key, value in changes.items():
+        text = re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text)
     config = tmp_path / "emulated.toml"
     config.write_text(text)
+    return config
+
+
+def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> None:
+    """Training on the emulated Daisy with the hardware's defaults (500 samples per iteration, Table I's
+    hardware rewards), its shoulder motors made to heat and cool in seconds rather than minutes: a
+    shoulder past the limit rests the run, the robot standing, and the run goes on by itself once every
+    motor cooled, with every sample kept and each motor's work and peak temperature in its record."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+    from daisyd.learning.rewards import PRESETS
+
+    config = hot_shoulders_config(tmp_path)
     daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
                                 allowed_hosts=["testserver"]))
     with TestClient(create_app(daemon)) as c:
@@ -162,3 +171,30 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
                            "WHERE c.purpose != 'reset'").fetchone()[0]
     store.close()
     assert short == 0 and stored > samples_at_rest and stored >= p["samples"]
+
+
+def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
+    """A motor the stand keeps warmer than resume_below_c: after max_rest_s the run asks the operator
+    instead of waiting for ever, and goes on once they continue."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+
+    config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=1.0)
+    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
+                                allowed_hosts=["testserver"]))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        assert c.post("/api/enable").status_code == 200
+        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1,
+                                          "updates_per_iteration": 10}).status_code == 201
+        asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                         .startswith("operator") else None, timeout=60.0)
+        assert re.search(r"motor \w+ still at \d+ deg C after 1 s of rest", asked["waiting_for"]), asked["waiting_for"]
+        assert asked["operator_calls"] == 1
+        samples = asked["samples"]
+        assert c.post("/api/train/continue").status_code == 200
+        wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples, timeout=30.0)
+        assert c.post("/api/train/stop").status_code == 200

@@ -281,22 +281,28 @@ class TrainJob(Job):
         self._store_reset_cycles(session, timeout=0.0)
         if self.stop_event.is_set():
             return False
-        if homing.needs_operator:
-            reason = homing.needs_operator
-            session.ask_operator(reason)
-            self.operator_calls += 1
-            self.waiting_for = f"operator: {reason}; put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing " \
-                               f"{home[2]:.2f} rad and continue (POST /api/train/continue)"
-            self.ctx.events.post("train_waiting", f"training run {self.run_id} waits for the operator: {reason}",
-                                 level="warning", run_id=self.run_id, reason=reason)
-            self.ctx.db.update_progress(self.run_id, self.progress())
-            while not self._continue.wait(0.1):
-                if self.stop_event.is_set():
-                    return False
-            self._continue.clear()
-            self.ctx.runner.control.hold_here()
-            self.ctx.events.post("train_continued", f"training run {self.run_id} continues", run_id=self.run_id)
+        if homing.needs_operator and not self._wait_for_operator(
+                homing.needs_operator, f"put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing {home[2]:.2f} rad"):
+            return False
         self.waiting_for = ""
+        return True
+
+    def _wait_for_operator(self, reason: str, what: str) -> bool:
+        """Ask the operator to help (``reason``; ``what`` they should do) and wait for
+        ``POST /api/train/continue``, the robot holding its joints. False if the run was stopped meanwhile."""
+        if self.session is not None:
+            self.session.ask_operator(reason)
+        self.operator_calls += 1
+        self.waiting_for = f"operator: {reason}; {what} and continue (POST /api/train/continue)"
+        self.ctx.events.post("train_waiting", f"training run {self.run_id} waits for the operator: {reason}",
+                             level="warning", run_id=self.run_id, reason=reason)
+        self.ctx.db.update_progress(self.run_id, self.progress())
+        while not self._continue.wait(0.1):
+            if self.stop_event.is_set():
+                return False
+        self._continue.clear()
+        self.ctx.runner.control.hold_here()
+        self.ctx.events.post("train_continued", f"training run {self.run_id} continues", run_id=self.run_id)
         return True
 
     def _cool_down(self) -> bool:
@@ -351,6 +357,11 @@ class TrainJob(Job):
             if self.stop_event.wait(0.1):
                 return False
             hottest = self.motor_care.hottest()
+            if time.monotonic() - started > care.max_rest_s:
+                joint, temp = hottest if hottest is not None else (joint, temp)
+                return self._wait_for_operator(
+                    f"motor {joint} still at {temp:.0f} deg C after {care.max_rest_s:g} s of rest (it should fall below "
+                    f"{care.resume_below_c:g})", "check what keeps it warm, let it cool")
             if hottest is not None:
                 say(*hottest)
             if time.monotonic() - last_progress > PROGRESS_EVERY_S:
