@@ -156,7 +156,8 @@ class LoopRunner:
             raise RuntimeError(f"the control loop did not tick within {timeout_s} s")
 
     def stop_motors(self, reason: str) -> None:
-        """Cut the active cycle short and disable the backend (zero velocity). Safe from any thread."""
+        """Cut the active cycle short and disable the backend (its stop: held, then let down; see
+        :class:`daisyd.safety.StopSettings`). Safe from any thread."""
         self._want_enabled = False
         got = self._lock.acquire(timeout=0.5)
         try:
@@ -197,7 +198,7 @@ class LoopRunner:
         self.estopped = True
         latch = getattr(self.backend, "estop", None)
         if callable(latch):
-            # The hardware backend has its own latch (zero velocity from its keeper thread at once).
+            # The hardware backend has its own latch: its keeper thread starts the stop at once.
             latch(f"e-stop ({source})")
         self.stop_motors(f"e-stop ({source})")
         if self.events is not None:
