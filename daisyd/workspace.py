@@ -94,7 +94,7 @@ def reset_gaits() -> dict[str, Primitive]:
 class Homing:
     """Walks the robot to ``home`` (x, y, yaw) with the reset gait (see the module docstring)."""
 
-    def __init__(self, home: tuple[float, float, float], *, read_state: Callable[[], RobotState] | None = None,
+    def __init__(self, home: tuple[float, float, float], *, read_state: Callable[[], RobotState | None] | None = None,
                  tolerance_m: float = 0.3, heading_tolerance_rad: float = 0.5, turn_within_rad: float = 0.4,
                  max_cycles: int = 60, max_blind_cycles: int = 5, max_tilt_rad: float = 0.5,
                  period_s: float = RESET_PERIOD_S, area: Area | None = None, margin_m: float = 0.5,

@@ -42,6 +42,7 @@ from daisyd.clock import Pacer
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Scheduler, Telemetry
 from daisyd.daemon.db import EventLog
 from daisyd.safety import Gains
+from daisyd.types import RobotState
 
 T = TypeVar("T")
 
@@ -273,6 +274,11 @@ class LoopRunner:
     def _schedule(self, last: CycleRecord | None) -> CycleRequest | None:
         scheduler = self.scheduler
         return scheduler(last) if scheduler is not None else None
+
+    def latest_state(self) -> RobotState | None:
+        """The robot's state at the last tick (None before the first)."""
+        tel = self.latest
+        return tel.state if tel is not None else None
 
     def _on_tick(self, telemetry: Telemetry) -> None:
         self.latest = telemetry

@@ -207,8 +207,7 @@ class Daemon:
 
     # -- views ---------------------------------------------------------------------------------------
     def latest_state(self) -> RobotState | None:
-        tel = self.runner.latest
-        return tel.state if tel is not None else None
+        return self.runner.latest_state()
 
     def goal_job(self) -> GoalJob | None:
         job = self.jobs.active or self.jobs.last

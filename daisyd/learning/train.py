@@ -663,6 +663,13 @@ class TrainingSession:
         """Every time a person was asked to help, with the samples collected by then and why."""
         return list(self.store.get_meta("operator_calls") or [])
 
+    def homing(self, read_state: Callable[[], RobotState | None]) -> Homing:
+        """The reset walk between this run's episodes: to the centre of its area (the origin without
+        one), done once the robot faces it with room ahead inside the area's margin."""
+        c = self.config
+        return Homing(home_pose(c.workspace), read_state=read_state, area=c.workspace,
+                      margin_m=c.area_margin_m)
+
     @property
     def reset_samples(self) -> int:
         """Samples of the reset cycles stored in this run."""
@@ -1062,9 +1069,8 @@ def walk_home(session: TrainingSession, loop: ControlLoop, operator: Callable[[s
     """Walk the robot back to the start of an episode with the reset gait (lockstep), storing the
     reset cycles in ``session``; where the gait cannot, ask ``operator`` (see :func:`run_lockstep`).
     Returns "" if the gait brought it back, else the reason the operator was asked."""
-    config = session.config
-    home = home_pose(config.workspace)
-    homing = Homing(home, read_state=loop.backend.read, area=config.workspace, margin_m=config.area_margin_m)
+    homing = session.homing(loop.backend.read)
+    home = homing.home
     request = homing(None)
     while request is not None:
         record = loop.play(request)

@@ -19,8 +19,7 @@ from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext
 from daisyd.daemon.loop import Conflict
 from daisyd.motorcare import MotorCare
 from daisyd.primitives import ToPose
-from daisyd.types import RobotState
-from daisyd.workspace import RESET_TAG, Homing, home_pose
+from daisyd.workspace import RESET_TAG, Homing
 
 #: (what the simulator's own reset settles for when it settles inside the call).
 EPISODE_SETTLE_S = 0.5
@@ -259,14 +258,8 @@ class TrainJob(Job):
     def _walk_home(self, session: Any) -> bool:
         """Walk the robot back to the area's centre with the reset gait (its cycles stored apart); where
         it cannot, wait for the operator (``POST /api/train/continue``). False if stopped meanwhile."""
-        home = home_pose(session.config.workspace)
-
-        def tracked() -> RobotState | None:
-            latest = self.ctx.runner.latest
-            return latest.state if latest is not None else None
-
-        homing = Homing(home, read_state=tracked, area=session.config.workspace,  # type: ignore[arg-type]
-                        margin_m=session.config.area_margin_m)
+        homing = session.homing(self.ctx.runner.latest_state)
+        home = homing.home
         self.waiting_for = "reset: the reset gait walks the robot back to the start"
         self._homing = homing
         try:
