@@ -349,21 +349,20 @@ class GoalRunner:
     def _decision(self, start: np.ndarray, prev: str | None) -> _Decision | None:
         """The decision for this boundary: the one planned ahead if it was made for this waypoint after
         this primitive, else one from the tracked ``start`` (None while its search runs on the thread)."""
-        pending = self._pending
-        if pending is not None and not self._pending_from_tracked and pending.done():
-            made = pending.result()
-            miss = start - made.start
-            if (made.index == self._index and made.prev == prev and math.hypot(miss[0], miss[1]) <= self.replan_m
-                    and abs(float(wrap_angle(miss[2]))) <= self.replan_rad):
-                self._pending = None
-                return made
-            pending = None
-        elif pending is not None and not self._pending_from_tracked:
-            pending = None  # planned ahead but not finished in a whole cycle: plan from the tracked pose
-        if pending is None:
-            pending = self._pending = self._submit(start, self._index, prev)
+        ahead = self._pending if not self._pending_from_tracked else None
+        if ahead is not None:
+            # Used if it was made for this waypoint after this primitive, from about where the robot is;
+            # else (or not finished within a whole cycle) the search starts again from the tracked pose.
+            self._pending = None
+            made = ahead.result() if ahead.done() else None
+            if made is not None and made.index == self._index and made.prev == prev:
+                miss = start - made.start
+                if math.hypot(miss[0], miss[1]) <= self.replan_m and abs(float(wrap_angle(miss[2]))) <= self.replan_rad:
+                    return made
+        if self._pending is None:
+            self._pending = self._submit(start, self._index, prev)
             self._pending_from_tracked = True
-        if not pending.done():
+        if not self._pending.done():
             return None
         return self._take_pending()
 
