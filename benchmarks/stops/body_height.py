@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 
@@ -50,39 +52,38 @@ def measure(kind: str, seconds: float) -> dict[str, object]:
     out: dict[str, object] = {"stop": kind, "before_enable_m": round(emu.true_pose().z, 4)}
     samples: list[tuple[float, float]] = []
     phases: list[str] = []
+    # The same protocol for both: stand a second, then the stop, then read on (emulated time passes
+    # only as the host exchanges frames) for ``seconds``.
+    zero = np.zeros(robot.N_JOINTS)
+    device: MotorArray | HardwareBackend
+    hold: Callable[[], object]
+    stop: Callable[[], object]
+    poll: Callable[[], object]
+    phase: Callable[[], str] | None = None
     try:
         if kind == "exit_at_once":
             arr = MotorArray(cfg)
-            try:
-                arr.enable()
-                for _ in range(int(cfg.rate_hz)):
-                    arr.command(np.zeros(robot.N_JOINTS))
-                out["standing_m"] = round(emu.true_pose().z, 4)
-                t0 = emu.t
-                samples.append((0.0, emu.true_pose().z))
-                arr.disable()
-                while emu.t - t0 < seconds:
-                    arr.query()  # the host goes on reading, so emulated time passes
-                    samples.append((emu.t - t0, emu.true_pose().z))
-            finally:
-                arr.close()
+            device, hold, stop, poll = arr, partial(arr.command, zero), arr.disable, arr.query
         else:
             backend = HardwareBackend(cfg, tracker=UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s))
-            try:
-                backend.enable()
-                for _ in range(int(cfg.rate_hz)):
-                    backend.write(np.zeros(robot.N_JOINTS))
-                out["standing_m"] = round(emu.true_pose().z, 4)
-                t0 = emu.t
-                samples.append((0.0, emu.true_pose().z))
-                backend.estop("benchmark")
-                while emu.t - t0 < seconds:
-                    backend.read()  # the keeper commands the stop every tick; reading samples it
-                    samples.append((emu.t - t0, emu.true_pose().z))
-                    if not phases or phases[-1] != backend.stop_phase:
-                        phases.append(backend.stop_phase)
-            finally:
-                backend.close()
+            device, hold, stop = backend, partial(backend.write, zero), partial(backend.estop, "benchmark")
+            poll = backend.read  # the keeper commands the stop every tick; reading samples it
+            phase = partial(getattr, backend, "stop_phase")
+        try:
+            device.enable()
+            for _ in range(int(cfg.rate_hz)):
+                hold()
+            out["standing_m"] = round(emu.true_pose().z, 4)
+            t0 = emu.t
+            samples.append((0.0, emu.true_pose().z))
+            stop()
+            while emu.t - t0 < seconds:
+                poll()
+                samples.append((emu.t - t0, emu.true_pose().z))
+                if phase is not None and (not phases or phases[-1] != phase()):
+                    phases.append(phase())
+        finally:
+            device.close()
     finally:
         emu.close()
     for at in AT_S:
