@@ -7,10 +7,10 @@ part of the chassis link.
 
 from __future__ import annotations
 
-import atexit
 import functools
+import hashlib
 import math
-import shutil
+import os
 import tempfile
 from pathlib import Path
 
@@ -117,7 +117,19 @@ def write_daisy_urdf(directory: str | Path | None = None) -> Path:
 
 @functools.cache
 def daisy_urdf_path() -> Path:
-    """The URDF written once per process into a temporary folder that is removed when the process exits."""
-    folder = Path(tempfile.mkdtemp(prefix="daisyd-urdf-"))
-    atexit.register(shutil.rmtree, folder, ignore_errors=True)
-    return write_daisy_urdf(folder)
+    """The URDF in the temporary folder, named by its content: one file shared by every process.
+
+    A folder per process removed at exit would leak one folder for every process that does not run
+    its exit handlers (worker processes, a killed run); a file named by the model's hash is written
+    once per model and re-used. It is written to a private name and renamed, so a process never
+    reads another's half-written file.
+    """
+    text = daisy_urdf()
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    path = Path(tempfile.gettempdir()) / f"daisyd-{os.getuid()}-{digest}.urdf"  # per user: /tmp is sticky
+    if not path.exists() or path.read_text() != text:
+        fd, partial = tempfile.mkstemp(prefix=f".daisyd-{digest}-", suffix=".urdf", dir=path.parent)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(partial, path)
+    return path
