@@ -125,3 +125,20 @@ def test_symmetric_exploration_noise_follows_the_gait_symmetry() -> None:
     assert not np.allclose(free[half:] / std, (free[:half] / std)[:, perm] * sign)
     with pytest.raises(ValueError, match="even number"):
         TrainingConfig(primitive="turn", samples_per_cycle=101)
+
+
+def test_a_network_starts_as_the_sinusoid_drawn_from_the_same_generator() -> None:
+    """Both controllers share one prior over initial gaits: the network's draw is fitted to the
+    sinusoid that the same generator state draws, amplitude included (not a near-constant output)."""
+    from daisyd.learning.policies import PhaseMLPMean
+
+    for amplitude in (0.02, 0.3):
+        net = PhaseMLPMean.random(np.random.default_rng(7), amplitude)
+        sinusoid = SinusoidMean.random(np.random.default_rng(7), amplitude)
+        obs = torch.as_tensor(phase_features(np.linspace(0.01, 0.99, 50)))
+        with torch.no_grad():
+            q_net, q_sin = net(obs).numpy(), sinusoid(obs).numpy()
+        assert np.abs(q_net - q_sin).max() < 0.06
+        swing = (q_sin.max(axis=0) - q_sin.min(axis=0)) / 2
+        assert swing.mean() > amplitude / 4  # the draw moves: what is fitted is a real gait
+        assert np.allclose((q_net.max(axis=0) - q_net.min(axis=0)) / 2, swing, atol=0.06)

@@ -32,8 +32,6 @@ from torch import nn
 from daisyd import robot
 from daisyd.learning.sac import StateIndependentActor
 from daisyd.primitives import (
-    JOINT_HALF_RANGE,
-    JOINT_MID,
     NeuralPrimitive,
     PhaseMLP,
     Primitive,
@@ -43,6 +41,9 @@ from daisyd.primitives import (
 OBS_DIM = 2
 ACT_DIM = robot.N_JOINTS
 CONTROLLERS = ("sinusoid", "nn")
+#: Adam steps that fit a network's initial draw to its sinusoid: largest error ~0.04 rad (at the
+#: cycle's wrap, where the network on the phase is not continuous), 0.6 s on one core.
+FIT_STEPS = 600
 #: Gait symmetries a mean can be held to: name -> (joint permutation, signs); "none" for no symmetry.
 SYMMETRIES = robot.GAIT_SYMMETRIES
 
@@ -86,18 +87,38 @@ class PhaseMLPMean(nn.Module):
         self.net = net
 
     @classmethod
-    def random(cls, rng: np.random.Generator, output_scale: float = 0.1) -> PhaseMLPMean:
-        """Default torch initialisation with the output layer scaled by ``output_scale`` and biased so
-        that the untrained network outputs about the standing pose."""
+    def random(cls, rng: np.random.Generator, amplitude: float = 0.1, offset_noise: float = 0.05,
+               fit_steps: int = FIT_STEPS) -> PhaseMLPMean:
+        """A network drawn as the sinusoid's initial policies are: fitted to
+        ``SinusoidMean.random(rng, amplitude, offset_noise)`` over the cycle.
+
+        The same prior over initial gaits for both controllers. The default torch initialisation
+        instead gives a near-constant output that ramps over the cycle and jumps back at its end, and
+        scaled down to start near the stand it moves far less than the turn's 0.3 rad draws, which is
+        where the turn's learning starts (benchmarks/learning/README.md)."""
+        target = SinusoidMean.random(rng, amplitude, offset_noise)
         torch.manual_seed(int(rng.integers(0, 2**31 - 1)))
-        net = PhaseMLP()
-        last = net.body[-1]
-        assert isinstance(last, nn.Linear)
+        mean = cls(PhaseMLP())
+        mean.fit(target, fit_steps)
+        return mean
+
+    def fit(self, target: nn.Module, steps: int = FIT_STEPS, points: int = 64) -> float:
+        """Fit the network by least squares to ``target`` (obs -> angles) at ``points`` phases;
+        returns the largest error (rad) on a finer grid."""
+        obs = torch.as_tensor(phase_features(np.arange(points) / points))
         with torch.no_grad():
-            last.weight.mul_(output_scale)
-            stand = np.clip((robot.STAND_POSE - JOINT_MID) / JOINT_HALF_RANGE, -0.95, 0.95)
-            last.bias.copy_(torch.as_tensor(np.arctanh(stand), dtype=torch.float32))
-        return cls(net)
+            want = target(obs)
+        opt = torch.optim.Adam(self.net.parameters(), lr=1e-2)
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+        for _ in range(steps):
+            loss = (self(obs) - want).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            schedule.step()
+        fine = torch.as_tensor(phase_features(np.arange(10 * points + 1) / (10 * points + 1)))
+        with torch.no_grad():
+            return float((self(fine) - target(fine)).abs().max())
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         t = torch.remainder(torch.atan2(obs[:, :1], obs[:, 1:2]) / (2 * math.pi), 1.0)
@@ -153,12 +174,13 @@ def symmetrize_sinusoid(prim: SinusoidPrimitive, symmetry: str) -> SinusoidPrimi
 def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
                symmetry: str = "none", amplitude: float = 0.1) -> StateIndependentActor:
     """A fresh policy for ``controller`` ("sinusoid" or "nn"), held to ``symmetry`` (see :data:`SYMMETRIES`);
-    a sinusoid's amplitudes start uniform in [0, ``amplitude``] rad."""
+    its mean starts as a sinusoid whose amplitudes are uniform in [0, ``amplitude``] rad (the network
+    fitted to one)."""
     mean: nn.Module
     if controller == "sinusoid":
         mean = SinusoidMean.random(rng, amplitude)
     elif controller == "nn":
-        mean = PhaseMLPMean.random(rng)
+        mean = PhaseMLPMean.random(rng, amplitude)
     else:
         raise ValueError(f"unknown controller {controller!r}; choose from {CONTROLLERS}")
     if symmetry != "none":
