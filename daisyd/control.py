@@ -152,6 +152,12 @@ class ControlLoop:
         self._last_record: CycleRecord | None = None
 
     @property
+    def playing(self) -> CycleRequest | None:
+        """The cycle in progress (None while holding or idle)."""
+        active = self._active
+        return active.request if active is not None else None
+
+    @property
     def active_name(self) -> str:
         return self._active.request.name if self._active else ("hold" if self._hold is not None else "idle")
 

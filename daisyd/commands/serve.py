@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                         help="control loop rate (default: sim 240, hardware 200)")
     parser.add_argument("--telemetry-hz", type=float, default=None, help="WebSocket frames per second (default 30)")
     parser.add_argument("--camera-hz", type=float, default=None, help="camera view frames per second (0 = off)")
+    parser.add_argument("--control-process", action=argparse.BooleanOptionalAction, default=None,
+                        help="run the control loop and the backend in a control-core process of their own "
+                             "([daemon] control_process; default off)")
     parser.set_defaults(func=_main)
 
 
@@ -68,10 +71,12 @@ def _main(args: argparse.Namespace) -> int:
     from daisyd.daemon.service import Daemon
 
     config = load_config(args.config, backend=args.backend, data_dir=args.data_dir, host=args.host, port=args.port,
-                         rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz)
+                         rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz,
+                         control_process=args.control_process)
     listener = bind_socket(config.host, config.port)
-    if config.realtime_priority > 0:
-        # Before any thread starts, so that they all inherit it (see daisyd.daemon.loop).
+    if config.realtime_priority > 0 and not config.control_process:
+        # Before any thread starts, so that they all inherit it (see daisyd.daemon.loop). With the control
+        # core the loop is in its own process, which takes real-time priority; the daemon keeps normal priority.
         set_thread_scheduling(max(1, config.realtime_priority - API_PRIORITY_BELOW))
     daemon = Daemon(config)
     app = create_app(daemon)

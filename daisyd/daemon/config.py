@@ -14,6 +14,8 @@ default on a robot). Example::
     client_queue = 32          # frames queued per WebSocket client before it is dropped
     camera_hz = 5              # camera view frames per second (0 = off)
     realtime_priority = 10     # SCHED_FIFO priority of the loop's thread (0 = normal scheduling)
+    control_process = false    # the loop in a control-core process of its own (daisyd.core); the daemon at normal priority
+    core_timeout_ms = 100      # the core stands the robot when no message came from the daemon for this long
 
     [area]                     # goals and waypoints must lie inside (world frame, m)
     x_min = -10.0
@@ -83,6 +85,11 @@ class DaemonConfig:
     #: Host names the API answers to besides ``localhost``, IP addresses and this machine's own name
     #: (what a browser sends in ``Host``: a page on another name, as a DNS-rebinding one, is refused).
     allowed_hosts: tuple[str, ...] = ()
+    #: The control loop and the backend in a process of their own (:mod:`daisyd.core`), at real-time
+    #: priority; the daemon's own threads then stay at normal priority.
+    control_process: bool = False
+    #: The control core holds the robot when the daemon is silent this long (ms; a closed connection at once).
+    core_timeout_ms: float = 100.0
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
@@ -102,6 +109,8 @@ class DaemonConfig:
             raise ValueError(f"camera_hz must be in [0, 30], got {self.camera_hz}")
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
+        if not math.isfinite(self.core_timeout_ms) or not 10.0 <= self.core_timeout_ms <= 10000.0:
+            raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
 
     @property
     def loop_rate_hz(self) -> float:
@@ -157,7 +166,7 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 
 
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
-                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts")
+                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "control_process", "core_timeout_ms")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -183,12 +192,16 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
     for key in ("backend", "host"):
         if key in daemon:
             kwargs[key] = str(daemon[key])
+    if daemon.get("control_process") is not None:
+        if not isinstance(daemon["control_process"], bool):
+            raise ValueError(f"control_process must be true or false, got {daemon['control_process']!r}")
+        kwargs["control_process"] = daemon["control_process"]
     for key in ("port", "client_queue", "realtime_priority"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
                 raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")
             kwargs[key] = daemon[key]
-    for key in ("rate_hz", "telemetry_hz", "camera_hz"):
+    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int | float):
                 raise ValueError(f"{key} must be a number, got {daemon[key]!r}")

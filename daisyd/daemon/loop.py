@@ -33,14 +33,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
 from daisyd.backend import Backend, BackendInactive
 from daisyd.clock import Pacer
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Scheduler, Telemetry
-from daisyd.daemon.db import EventLog
 from daisyd.safety import Gains
 from daisyd.types import RobotState
 
@@ -86,6 +85,13 @@ class Conflict(RuntimeError):
     """A command conflicts with the robot's state or with a command in progress (HTTP 409)."""
 
 
+class EventSink(Protocol):
+    """Where the loop posts its events (the daemon's :class:`daisyd.daemon.db.EventLog`, or the control
+    core's forwarder to the daemon)."""
+
+    def post(self, kind: str, message: str, level: str = "info", **data: Any) -> None: ...
+
+
 @dataclass(frozen=True)
 class LoopHealth:
     """Whether the control loop is running as it should, and why not."""
@@ -104,7 +110,7 @@ class LoopRunner:
     thread) with a message when a tick fails; the backend is disabled first.
     """
 
-    def __init__(self, backend: Backend, rate_hz: float, events: EventLog | None = None,
+    def __init__(self, backend: Backend, rate_hz: float, events: EventSink | None = None,
                  gains: Gains | None = None, realtime_priority: int = 0):
         if not math.isfinite(rate_hz) or rate_hz <= 0:
             raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
@@ -374,3 +380,72 @@ class LoopRunner:
             if n % self._stats_every == 0:
                 self.stats = self.pacer.stats()
             self._first_tick.set()
+
+
+class LoopControl(Protocol):
+    """The parts of :class:`daisyd.control.ControlLoop` the daemon reads or asks for."""
+
+    @property
+    def ticks(self) -> int: ...
+
+    @property
+    def active_name(self) -> str: ...
+
+    def hold_here(self) -> None: ...
+
+
+class Runner(Protocol):
+    """What the daemon (its jobs, API and telemetry) sees of the control loop: :class:`LoopRunner` on a
+    thread of the daemon's process, or :class:`daisyd.core.CoreClient` for the control core in a process
+    of its own (``[daemon] control_process``)."""
+
+    backend: Backend
+    rate_hz: float
+    scheduler: Scheduler | None
+    fault_listeners: list[Callable[[str], None]]
+    latest: Telemetry | None
+    stats: dict[str, float]
+    estopped: bool
+    scheduling: str
+    error_histogram: np.ndarray
+    max_error_ms: float
+    stalls: collections.deque[dict[str, Any]]
+
+    @property
+    def control(self) -> LoopControl: ...
+
+    @property
+    def enabled(self) -> bool: ...
+
+    @property
+    def running(self) -> bool: ...
+
+    def start(self, timeout_s: float = 5.0) -> None: ...
+
+    def stop_motors(self, reason: str) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def enable(self) -> None: ...
+
+    def disable(self) -> None: ...
+
+    def estop(self, source: str = "api") -> None: ...
+
+    def reset_estop(self) -> None: ...
+
+    def start_cycle(self, request: CycleRequest) -> None: ...
+
+    def abort_cycle(self) -> CycleRecord | None: ...
+
+    def add_listeners(self, tick: Callable[[Telemetry], None] | None = None,
+                      cycle: Callable[[CycleRecord], None] | None = None) -> None: ...
+
+    def remove_listeners(self, tick: Callable[[Telemetry], None] | None = None,
+                         cycle: Callable[[CycleRecord], None] | None = None) -> None: ...
+
+    def call_on_loop(self, fn: Callable[[], T]) -> concurrent.futures.Future[T]: ...
+
+    def health(self) -> LoopHealth: ...
+
+    def latest_state(self) -> RobotState | None: ...

@@ -24,7 +24,7 @@ from daisyd.daemon.auth import ensure_token
 from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
-from daisyd.daemon.loop import LoopRunner
+from daisyd.daemon.loop import LoopRunner, Runner
 from daisyd.daemon.supervisor import TaskSupervisor
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
 from daisyd.library import SHIPPED_LIBRARY, STAND, LibraryError, PrimitiveLibrary, list_versions
@@ -136,19 +136,28 @@ class Daemon:
         if config.backend == "sim" and self.library_origin != "existing":
             self.library_origin += fit_first_models(config)
         self.library = LibraryStore(config.library_dir)
-        self.backend = make_backend(config)
+        self.runner: Runner
+        if config.control_process:
+            from daisyd.core import CoreClient
+
+            # The backend and its loop live in the control core's process; this is its proxy.
+            self.runner = CoreClient(config, self.events, self.token.encode())
+            self.backend = self.runner.backend
+        else:
+            self.backend = make_backend(config)
         hub = getattr(self.backend, "events", None)
         if hub is not None and hasattr(hub, "subscribe"):
             # The hardware's faults and state changes (daisyd.drivers.safety.EventHub) join the events table.
             hub.subscribe(self._hardware_event)
         self.rate_hz = config.rate_hz if config.rate_hz > 0 else float(self.backend.rate_hz)
-        self.runner = LoopRunner(self.backend, self.rate_hz, self.events,
-                                 realtime_priority=config.realtime_priority)
+        if not config.control_process:
+            self.runner = LoopRunner(self.backend, self.rate_hz, self.events,
+                                     realtime_priority=config.realtime_priority)
         # The hardware's [hardware.motor_care] limits (the simulator reports no temperatures: the defaults).
         motor_care = getattr(getattr(self.backend, "config", None), "motor_care", None) or MotorCareSettings()
         self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
                                           config.backend, worker_priority=WORKER_PRIORITY if
-                                          config.realtime_priority > 0 else 0, area=config.area,
+                                          config.realtime_priority > 0 and not config.control_process else 0, area=config.area,
                                           motor_care=motor_care))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.daemon import db as dbm
-from daisyd.daemon.loop import Conflict, LoopRunner, set_thread_scheduling
+from daisyd.daemon.loop import Conflict, Runner, set_thread_scheduling
 from daisyd.library import PrimitiveLibrary
 from daisyd.motorcare import MotorCareSettings
 from daisyd.workspace import Area
@@ -57,7 +57,7 @@ class LibraryStore:
 class JobContext:
     """What jobs reach the rest of the daemon through."""
 
-    runner: LoopRunner
+    runner: Runner
     db: dbm.Database
     events: dbm.EventLog
     library: LibraryStore

@@ -1,0 +1,491 @@
+"""The control core's process (``python -m daisyd.core ADDRESS REALTIME_PRIORITY``; the key comes on stdin).
+
+Threads, all under ``SCHED_FIFO`` where permitted (a thread of this process that holds the interpreter
+lock and is preempted by another process would hold the loop up): the loop's (``LoopRunner``, at the
+configured priority), the watchdog (the same), and below them the receiver of the attached daemon's
+messages, the executor of its commands and the sender of what the core publishes. The main thread
+accepts connections; one daemon is attached at a time.
+
+The loop's thread only ever appends to the outbox (a deque) and reads the queued cycle (one slot):
+it never waits for the daemon, a socket or a lock the daemon side can hold.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+from multiprocessing.connection import Connection, Listener
+from typing import Any
+
+from daisyd.control import CycleRecord, CycleRequest, Telemetry
+from daisyd.core.wire import (
+    HELD_WATCH_S,
+    ORPHAN_EXIT_S,
+    OUTBOX_MAX,
+    STATS_EVERY_S,
+    HeldReport,
+)
+from daisyd.daemon.loop import API_PRIORITY_BELOW, LoopRunner, set_thread_scheduling
+
+#: The watchdog's check period (s).
+WATCH_S = 0.002
+
+
+class _Events:
+    """The loop's event sink: events go to the daemon (kept for the next one while none is attached)."""
+
+    def __init__(self, core: Core):
+        self.core = core
+
+    def post(self, kind: str, message: str, level: str = "info", **data: Any) -> None:
+        self.core.publish(("event", kind, message, level, data), keep=True)
+
+
+class Core:
+    """The control core: a backend, its loop, and the daemon attached to it."""
+
+    def __init__(self, address: str, authkey: bytes, realtime_priority: int = 0):
+        self.address = address
+        self.realtime_priority = int(realtime_priority)
+        if not address.startswith("\0"):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(address)
+        self.listener = Listener(address, family="AF_UNIX", authkey=authkey)
+        self.runner: LoopRunner | None = None
+        self.settings: dict[str, Any] | None = None
+        self.timeout_s = 0.1
+        self._lock = threading.Lock()
+        self._conn: Connection | None = None
+        self._send_lock = threading.Lock()
+        self._outbox: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=OUTBOX_MAX)
+        #: Events and reports for a daemon that is not attached yet.
+        self._kept: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=200)
+        self._wake = threading.Event()
+        self._commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self._last_feed = time.monotonic()
+        self._detached_at = time.monotonic()
+        #: Set while the robot stands because the daemon is gone or silent; reported once.
+        self.held: HeldReport | None = None
+        self._held_reported = True
+        #: The queued next cycle: (generation, seq, request); the generation drops a stale one.
+        self._slot: tuple[int, int, CycleRequest] | None = None
+        self._generation = 0
+        #: The seq of each cycle request handed over (the queued one and the one playing), by identity.
+        self._seqs: dict[int, tuple[CycleRequest, int]] = {}
+        self._record_id = 0
+        self._exit = threading.Event()
+
+    # -- publishing (any thread; never blocks) --------------------------------------------------------
+    def publish(self, message: tuple[Any, ...], keep: bool = False) -> None:
+        """Send ``message`` to the attached daemon; with none attached, drop it, or with ``keep`` keep it
+        for the next one."""
+        if self._conn is not None:
+            self._outbox.append(message)
+            self._wake.set()
+        elif keep:
+            self._kept.append(message)
+
+    def _sender(self) -> None:
+        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
+        while True:
+            self._wake.wait(0.05)
+            self._wake.clear()
+            while self._outbox:
+                conn = self._conn
+                if conn is None:
+                    self._outbox.clear()
+                    break
+                message = self._outbox.popleft()
+                try:
+                    with self._send_lock:
+                        conn.send(message)
+                except (OSError, ValueError):
+                    self._detach(conn, "the daemon's connection broke")
+                    break
+
+    def _reply(self, conn: Connection, message: tuple[Any, ...]) -> None:
+        # Replies go through the outbox too, so a record reaches the daemon before the reply naming it.
+        if self._conn is conn:
+            self._outbox.append(message)
+            self._wake.set()
+
+    # -- the loop's side ------------------------------------------------------------------------------
+    def _schedule(self, last: CycleRecord | None) -> CycleRequest | None:
+        if self.held is not None:
+            return None
+        slot = self._slot
+        if slot is None or slot[0] != self._generation:
+            return None
+        self._slot = None
+        return slot[2]
+
+    def _seq(self, request: CycleRequest, seq: int) -> None:
+        keep = {id(r) for r in (self.runner.control.playing if self.runner is not None else None,
+                                self._slot[2] if self._slot is not None else None) if r is not None}
+        self._seqs = {k: v for k, v in self._seqs.items() if k in keep}
+        self._seqs[id(request)] = (request, seq)
+
+    def _on_cycle(self, record: CycleRecord) -> None:
+        self._record_id += 1
+        # Kept for the next daemon only when none is attached: a daemon that died mid-cycle lost that cycle.
+        self.publish(("cycle", self._record_id, record))
+
+    def _on_tick(self, telemetry: Telemetry) -> None:
+        held = self.held
+        if held is not None:
+            self._watch(held, telemetry)
+            return
+        assert self.runner is not None
+        playing = self.runner.control.playing
+        # The seq of the cycle playing after this tick (-1: one the daemon did not hand over), or None.
+        seq = None if playing is None else self._seqs.get(id(playing), (None, -1))[1]
+        self.publish(("tick", telemetry, seq))
+
+    def _watch(self, held: HeldReport, telemetry: Telemetry) -> None:
+        now = time.time()
+        if held.held_at is None and (telemetry.primitive == "hold" or not telemetry.enabled):
+            held.held_at = now
+        if now - held.at <= HELD_WATCH_S:
+            held.ticks_watched += 1
+            if telemetry.state.pose_valid:
+                z = float(telemetry.state.pose.z)
+                held.z_min = z if not math.isfinite(held.z_min) else min(held.z_min, z)
+
+    # -- standing on its own --------------------------------------------------------------------------
+    def _stand(self, reason: str) -> None:
+        """The daemon is gone or silent: cut the cycle short and hold the joints (the robot stands)."""
+        runner = self.runner
+        if runner is None:
+            return
+        with self._lock:
+            if self.held is not None:
+                return
+            tel = runner.latest
+            z = float(tel.state.pose.z) if tel is not None and tel.state.pose_valid else float("nan")
+            self.held = HeldReport(reason, time.time(), time.monotonic() - self._last_feed, runner.enabled,
+                                   runner.control.active_name, z)
+            self._held_reported = False
+            dropped = self._slot
+            self._slot = None
+        conn = self._conn
+        if dropped is not None and conn is not None:
+            self._reply(conn, ("dropped", dropped[1]))
+        runner.abort_cycle()
+
+    def _resume(self, conn: Connection) -> None:
+        """A daemon is attached and fed again: report the stand once; cycles are taken again."""
+        with self._lock:
+            held = self.held
+            if held is None:
+                return
+            self.held = None
+        if not self._held_reported:
+            self._held_reported = True
+            self._reply(conn, ("held", held))
+
+    def _watchdog(self) -> None:
+        set_thread_scheduling(self._priority(0))
+        next_stats = time.monotonic()
+        while not self._exit.wait(WATCH_S):
+            now = time.monotonic()
+            conn = self._conn
+            if conn is not None and self.held is None and now - self._last_feed > self.timeout_s:
+                self._stand(f"no message from the daemon for {1e3 * (now - self._last_feed):.0f} ms "
+                            f"(limit {1e3 * self.timeout_s:.0f} ms)")
+            if conn is None and now - self._detached_at > ORPHAN_EXIT_S:
+                print(f"daisyd core: no daemon for {ORPHAN_EXIT_S:g} s: stopping the motors and exiting",
+                      file=sys.stderr, flush=True)
+                self._shutdown()
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            if now >= next_stats and self.runner is not None and conn is not None:
+                next_stats = now + STATS_EVERY_S
+                self.publish(("stats", self._stats()))
+
+    def _stats(self) -> dict[str, Any]:
+        r = self.runner
+        assert r is not None
+        return {"stats": dict(r.stats), "scheduling": r.scheduling, "histogram": r.error_histogram.copy(),
+                "max_error_ms": r.max_error_ms, "stalls": list(r.stalls), "estopped": r.estopped,
+                "consecutive_failures": r.consecutive_failures, "last_error": r.last_error}
+
+    # -- connections ----------------------------------------------------------------------------------
+    def serve(self) -> None:
+        threading.Thread(target=self._sender, name="core-sender", daemon=True).start()
+        threading.Thread(target=self._watchdog, name="core-watchdog", daemon=True).start()
+        threading.Thread(target=self._executor, name="core-commands", daemon=True).start()
+        while not self._exit.is_set():
+            try:
+                conn = self.listener.accept()
+            except (OSError, EOFError):
+                if self._exit.is_set():
+                    return
+                continue
+            except Exception:  # noqa: BLE001 - a bad handshake (wrong key) must not end the core
+                traceback.print_exc()
+                continue
+            if self._conn is not None:
+                threading.Thread(target=self._refuse, args=(conn,), name="core-refuse", daemon=True).start()
+                continue
+            threading.Thread(target=self._receive, args=(conn,), name="core-receiver", daemon=True).start()
+
+    def _refuse(self, conn: Connection) -> None:
+        """A second daemon while one is attached: told why not, after its hello."""
+        reason = "another daemon is attached to this control core"
+        with contextlib.suppress(Exception):
+            if conn.poll(5.0):
+                hello = conn.recv()
+                if hello[0] == "hello" and hello[1] != self.settings:
+                    reason = self._other_settings()
+        with contextlib.suppress(OSError, ValueError):
+            conn.send(("refused", reason))
+        conn.close()
+
+    def _other_settings(self) -> str:
+        return (f"a control core with other settings runs at this data directory (pid {os.getpid()}): stop it or "
+                "use the settings it was started with")
+
+    def _attach(self, conn: Connection, settings: dict[str, Any], config: Any) -> None:
+        if self.runner is None:
+            self._configure(settings, config)
+        elif settings != self.settings:
+            raise RuntimeError(self._other_settings())
+        runner = self.runner
+        assert runner is not None
+        with self._lock:
+            self._outbox.clear()
+            self._conn = conn
+            self._last_feed = time.monotonic()
+            # A new daemon counts its schedulers from 0.
+            self._generation = 0
+            self._slot = None
+        held = self.held
+        info = {"pid": os.getpid(), "rate_hz": runner.rate_hz, "scheduling": runner.scheduling,
+                "enabled": runner.enabled, "estopped": runner.estopped, "backend": self._backend_info(),
+                "stats": self._stats()}
+        with self._send_lock:
+            conn.send(("welcome", info))
+        kept = list(self._kept)
+        self._kept.clear()
+        for message in kept:
+            self._reply(conn, message)
+        if held is not None:
+            self._resume(conn)
+
+    def _configure(self, settings: dict[str, Any], config: Any) -> None:
+        # The daemon's backend factory, so that every backend it knows the core knows.
+        from daisyd.daemon.service import make_backend
+
+        backend = make_backend(config)
+        hub = getattr(backend, "events", None)
+        if hub is not None and hasattr(hub, "subscribe"):
+            hub.subscribe(lambda e: self.publish(("hw_event", e.kind, e.message, e.joint, e.bus), keep=True))
+        rate = config.rate_hz if config.rate_hz > 0 else float(backend.rate_hz)
+        self.timeout_s = float(config.core_timeout_ms) / 1e3
+        runner = LoopRunner(backend, rate, _Events(self), realtime_priority=config.realtime_priority)
+        runner.scheduler = self._schedule
+        runner.add_listeners(tick=self._on_tick, cycle=self._on_cycle)
+        runner.fault_listeners.append(lambda message: self.publish(("fault", message), keep=True))
+        self.runner = runner
+        self.settings = settings
+        runner.start()
+
+    def _backend_info(self) -> dict[str, Any]:
+        assert self.runner is not None
+        b = self.runner.backend
+        hw = getattr(b, "config", None)
+        return {"type": type(b).__name__, "rate_hz": float(b.rate_hz), "teleport": getattr(b, "teleport", None),
+                "hardware_config": hw, "has_events": hasattr(getattr(b, "events", None), "subscribe")}
+
+    def _detach(self, conn: Connection, reason: str) -> None:
+        with self._lock:
+            if self._conn is not conn:
+                return
+            self._conn = None
+            self._detached_at = time.monotonic()
+        with contextlib.suppress(OSError):
+            conn.close()
+        self._stand(reason)
+
+    def _receive(self, conn: Connection) -> None:
+        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
+        try:
+            hello = conn.recv()
+            if hello[0] != "hello":
+                raise RuntimeError(f"expected hello, got {hello[0]!r}")
+            self._attach(conn, hello[1], hello[2])
+        except Exception as e:  # noqa: BLE001 - told to the daemon that asked
+            with contextlib.suppress(OSError, ValueError):
+                conn.send(("refused", f"{type(e).__name__}: {e}"))
+            conn.close()
+            return
+        while True:
+            try:
+                message = conn.recv()
+            except (EOFError, OSError):
+                self._detach(conn, "the daemon's connection closed (its process ended)")
+                return
+            self._last_feed = time.monotonic()
+            kind = message[0]
+            if self.held is not None and self._conn is conn and kind != "bye":
+                self._resume(conn)
+            if kind == "hb":
+                continue
+            if kind == "call" and message[2] == "estop":
+                # Never behind a slow command.
+                self._run(conn, message)
+            elif kind == "bye":
+                self._detach(conn, "the daemon detached")
+                return
+            else:
+                self._commands.put((conn, message))
+
+    def _executor(self) -> None:
+        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
+        while True:
+            conn, message = self._commands.get()
+            self._run(conn, message)
+
+    def _run(self, conn: Connection, message: tuple[Any, ...]) -> None:
+        kind = message[0]
+        if kind == "queue":
+            _, generation, seq, request = message
+            with self._lock:
+                if generation == self._generation and self.held is None:
+                    self._slot = (generation, seq, request)
+                    self._seq(request, seq)
+                else:
+                    self._reply(conn, ("dropped", seq))
+            return
+        if kind == "generation":
+            with self._lock:
+                self._generation = message[1]
+                dropped = self._slot
+                self._slot = None
+            if dropped is not None:
+                self._reply(conn, ("dropped", dropped[1]))
+            return
+        if kind == "fault":
+            assert self.runner is not None
+            self.runner.stop_motors(message[1])
+            return
+        _, call_id, name, args = message
+        try:
+            value = self._command(conn, name, args)
+            ok = True
+        except BaseException as e:  # noqa: BLE001 - handed back to the caller
+            value, ok = e, False
+        runner = self.runner
+        state = {"enabled": runner.enabled, "estopped": runner.estopped} if runner is not None else {}
+        if name == "shutdown":
+            # The last word: straight to the daemon, then the process ends (the main thread's SIGTERM handler).
+            with contextlib.suppress(OSError, ValueError), self._send_lock:
+                conn.send(("reply", call_id, ok, value, state))
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        self._reply(conn, ("reply", call_id, ok, value, state))
+
+    def _command(self, conn: Connection, name: str, args: tuple[Any, ...]) -> Any:
+        runner = self.runner
+        assert runner is not None
+        if name in ("disable", "stop_motors", "estop", "abort_cycle"):
+            self._drop_slot(conn)
+        if name == "enable":
+            return runner.enable()
+        if name == "disable":
+            return runner.disable()
+        if name == "stop_motors":
+            return runner.stop_motors(*args)
+        if name == "estop":
+            return runner.estop(*args)
+        if name == "reset_estop":
+            return runner.reset_estop()
+        if name == "start_cycle":
+            request, seq = args
+            self._seq(request, seq)
+            return runner.start_cycle(request)
+        if name == "abort_cycle":
+            record = runner.abort_cycle()
+            return self._record_id if record is not None else None
+        if name == "hold_here":
+            return runner.control.hold_here()
+        if name == "backend":
+            method, margs, kwargs = args
+            return runner.call_on_loop(lambda: self._backend_call(method, margs, kwargs)).result(timeout=60.0)
+        if name == "shutdown":
+            self._shutdown()
+            return None
+        raise ValueError(f"unknown command {name!r}")
+
+    def _backend_call(self, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+        assert self.runner is not None
+        if method not in ("reset", "operator_place", "set_friction"):
+            raise ValueError(f"the control core does not forward {method!r} to the backend")
+        value = getattr(self.runner.backend, method)(*args, **kwargs)
+        # The joints were put somewhere else under the loop: hold them where they are now.
+        self.runner.control.hold_here()
+        return value
+
+    def _drop_slot(self, conn: Connection) -> None:
+        with self._lock:
+            dropped = self._slot
+            self._slot = None
+        if dropped is not None:
+            self._reply(conn, ("dropped", dropped[1]))
+
+    def _priority(self, offset: int) -> int:
+        base = self.realtime_priority
+        return max(1, base + offset) if base > 0 else 0
+
+    def _shutdown(self) -> None:
+        """Stop the motors and the loop, close the backend; the process then exits."""
+        runner = self.runner
+        if runner is not None:
+            runner.stop()
+            runner.backend.close()
+            self.runner = None
+        self._exit.set()
+
+    def close(self) -> None:
+        self._exit.set()
+        with contextlib.suppress(OSError):
+            self.listener.close()
+        if not self.address.startswith("\0"):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.address)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2:
+        print("usage: python -m daisyd.core ADDRESS REALTIME_PRIORITY (the key on stdin)", file=sys.stderr)
+        return 2
+    authkey = sys.stdin.buffer.read().strip()
+    if not authkey:
+        print("daisyd core: no key on stdin", file=sys.stderr)
+        return 2
+    # The daemon orchestrates a stop (Ctrl-C reaches it, not us); SIGTERM stops the motors and exits.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    core = Core(args[0], authkey, int(args[1]))
+
+    def terminate(sig: int, frame: Any) -> None:
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, terminate)
+    sys.setswitchinterval(0.0005)
+    try:
+        core.serve()
+    except SystemExit:
+        pass
+    finally:
+        core._shutdown()
+        core.close()
+    return 0

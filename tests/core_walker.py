@@ -1,0 +1,44 @@
+"""A stand-in daemon for the control-core tests (not a test module): attaches a CoreClient to the core at
+DATA_DIR (starting it), enables the robot and walks the hand-written tripod gait until SIGTERM. It prints
+one JSON line when walking (``{"core_pid": ...}``) and one per stand the core reports (``{"held": ...}``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from daisyd.control import CycleRequest
+from daisyd.core import CoreClient
+from daisyd.daemon.config import load_config
+from daisyd.gaits import tripod_forward
+
+KEY = b"core-test-key"
+
+
+def main(data_dir: str) -> None:
+    client = CoreClient(load_config(None, data_dir=data_dir, control_process=True, camera_hz=0.0), None, KEY)
+    client.start()
+    client.enable()
+    gait = tripod_forward()
+    client.scheduler = lambda last: CycleRequest("forward", gait, 1.0)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: done.set())
+    while client.control.active_name != "forward":
+        time.sleep(0.01)
+    print(json.dumps({"core_pid": client.core_pid}), flush=True)
+    reported = 0
+    while not done.wait(0.02):
+        for report in client.held_reports[reported:]:
+            print(json.dumps({"held": dataclasses.asdict(report)}), flush=True)
+            reported += 1
+    client.stop()
+    client.close()
+
+
+if __name__ == "__main__":
+    main(str(Path(sys.argv[1])))

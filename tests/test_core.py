@@ -1,0 +1,178 @@
+"""The control core (daisyd.core): a process of its own that owns the simulated robot and its loop.
+
+A stand-in daemon (``tests/core_walker.py``) walks the robot through the core; the tests stop its feed
+(SIGSTOP) or kill it (SIGKILL) and check that the core stood the robot on its own, in time, without
+letting the body down, and says so once a daemon is back."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from core_walker import KEY
+
+from daisyd.control import CycleRecord, CycleRequest
+from daisyd.core import CoreClient
+from daisyd.daemon.config import load_config
+from daisyd.daemon.loop import Conflict
+from daisyd.gaits import tripod_forward
+from daisyd.library import STAND
+from daisyd.primitives import StandStill
+from daisyd.sim.backend import PyBulletBackend
+from daisyd.types import Pose
+
+HERE = Path(__file__).resolve().parent
+
+
+def attach(data_dir: Path, **overrides: Any) -> CoreClient:
+    client = CoreClient(load_config(None, data_dir=str(data_dir), control_process=True, camera_hz=0.0,
+                                    **overrides), None, KEY)
+    client.start()
+    return client
+
+
+def wait_until(predicate: Any, timeout: float = 10.0) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise TimeoutError("condition not met in time")
+
+
+@pytest.fixture
+def core(tmp_path: Path) -> Iterator[CoreClient]:
+    client = attach(tmp_path)
+    yield client
+    client.stop()
+    client.close()
+
+
+def test_commands_cycles_and_the_estop_go_through_the_core(core: CoreClient) -> None:
+    assert core.core_pid != os.getpid() and core.process is not None
+    assert core.rate_hz == 240.0 and isinstance(core.backend, PyBulletBackend)
+    records: list[CycleRecord] = []
+    core.add_listeners(cycle=records.append)
+    with pytest.raises(Conflict):
+        core.start_cycle(CycleRequest("forward", tripod_forward(), 1.0))  # disabled
+    core.enable()
+    assert core.enabled
+    cycles = iter([CycleRequest("forward", tripod_forward(), 1.0, tag="a"),
+                   CycleRequest("forward", tripod_forward(), 1.0, tag="b")])
+    core.scheduler = lambda last: next(cycles, None)
+    wait_until(lambda: len(records) >= 2, timeout=5.0)
+    a, b = records[:2]
+    assert a.complete and b.complete and len(a.samples) == len(b.samples) == 100
+    assert b.end is not None and b.end.pose.x > 0.5  # two cycles of the tripod gait: ~0.8 m
+    # The second cycle was asked for as the first ended and queued: the robot stood a few ticks at most.
+    assert b.start.t - a.end.t < 0.05  # type: ignore[union-attr]
+    wait_until(lambda: core.control.active_name == "hold")
+    assert core.health().healthy
+    assert core.stats["ticks"] > 0 and core.scheduling.startswith(f"core process {core.core_pid}")
+
+    core.estop("test")
+    assert core.estopped and not core.enabled
+    with pytest.raises(Conflict):
+        core.enable()
+    core.reset_estop()
+    assert not core.estopped
+    core.enable()
+    assert core.enabled
+    # A cycle started at once and cut short: its record (samples kept) is the one the listeners got.
+    core.scheduler = None
+    core.start_cycle(CycleRequest("forward", tripod_forward(), 1.0, tag="c"))
+    wait_until(lambda: core.control.active_name == "forward")
+    time.sleep(0.2)
+    cut = core.abort_cycle()
+    assert cut is not None and cut is records[-1] and not cut.complete and 0 < len(cut.samples) < 100
+    # The simulator's reset, made by the core between two ticks.
+    state = core.call_on_loop(lambda: core.backend.reset(Pose(1.0, 2.0, 0.2), settle_s=0.0)).result(timeout=10)  # type: ignore[attr-defined]
+    assert state.pose.x == pytest.approx(1.0, abs=0.02) and state.pose.y == pytest.approx(2.0, abs=0.02)
+    wait_until(lambda: abs(core.latest_state().pose.x - 1.0) < 0.05)  # type: ignore[union-attr]
+    core.disable()
+    assert not core.enabled
+
+
+def test_a_core_with_other_settings_is_not_attached_to(core: CoreClient, tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="other settings"):
+        attach(tmp_path, rate_hz=200.0)
+    assert core.health().healthy
+
+
+def walker(data_dir: Path) -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen([sys.executable, str(HERE / "core_walker.py"), str(data_dir)], stdout=subprocess.PIPE,
+                            text=True, cwd=HERE.parent)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line, "the walker did not start"
+    return proc, int(json.loads(line)["core_pid"])
+
+
+def stop_core(pid: int) -> None:
+    os.kill(pid, signal.SIGTERM)
+    wait_until(lambda: not os.path.exists(f"/proc/{pid}") or "zombie" in Path(f"/proc/{pid}/status").read_text(),
+               timeout=20.0)
+
+
+def test_the_core_stands_when_the_feed_stops_and_says_so_when_it_is_back(tmp_path: Path) -> None:
+    proc, core_pid = walker(tmp_path)
+    try:
+        time.sleep(0.5)
+        stopped = time.time()
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGCONT)
+        assert proc.stdout is not None
+        held = json.loads(proc.stdout.readline())["held"]
+        assert "no message from the daemon" in held["reason"] and held["enabled"]
+        assert held["was_playing"] == "forward"
+        # Stood after the configured 100 ms of silence, the hold's first tick within 50 ms of the decision.
+        assert 0.09 < held["at"] - stopped < 0.3
+        assert held["held_at"] is not None and held["held_at"] - held["at"] < 0.05
+        # Watched from the stand until the feed came back (0.4 s, 96 ticks): the body stayed up.
+        assert held["ticks_watched"] > 50 and held["z_at_stop"] - held["z_min"] < 0.03
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.terminate()
+        proc.wait(30)
+    assert not os.path.exists(f"/proc/{core_pid}") or "zombie" in Path(f"/proc/{core_pid}/status").read_text()
+
+
+def test_the_core_stands_when_the_daemon_is_killed_and_a_new_daemon_takes_over(tmp_path: Path) -> None:
+    proc, core_pid = walker(tmp_path)
+    try:
+        time.sleep(0.7)
+        killed = time.time()
+        proc.kill()
+        proc.wait(10)
+        time.sleep(1.0)
+        client = attach(tmp_path)
+    except BaseException:
+        stop_core(core_pid)
+        raise
+    try:
+        assert client.core_pid == core_pid and client.process is None  # the same core, not a new one
+        report = wait_until(lambda: client.held_reports[:1], timeout=5.0)[0]
+        assert "connection closed" in report.reason and report.was_playing == "forward"
+        assert report.held_at is not None and report.held_at - killed < 0.05
+        assert math.isfinite(report.z_min) and report.z_at_stop - report.z_min < 0.03
+        # The robot stood, enabled, all along; the new daemon walks it on.
+        assert client.enabled and client.latest_state().pose.z > 0.15  # type: ignore[union-attr]
+        x0 = client.latest_state().pose.x  # type: ignore[union-attr]
+        client.scheduler = lambda last: CycleRequest("forward", tripod_forward(), 1.0)
+        wait_until(lambda: client.latest_state().pose.x > x0 + 0.2, timeout=5.0)  # type: ignore[union-attr]
+        client.scheduler = lambda last: CycleRequest(STAND, StandStill(), 1.0)
+    finally:
+        client.stop()
+        client.close()
+    assert not os.path.exists(f"/proc/{core_pid}") or "zombie" in Path(f"/proc/{core_pid}/status").read_text()
