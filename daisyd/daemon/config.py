@@ -4,7 +4,7 @@ Every table and key is optional; unknown keys are an error (a typo must not sile
 default on a robot). Example::
 
     [daemon]
-    backend = "sim"            # or "hardware"
+    backend = "sim"            # or "hardware" (CAN motors), "hebi" (HEBI X-series modules)
     host = "127.0.0.1"         # bind address; anything else exposes the API on the network
     port = 8080
     data_dir = "/var/lib/daisyd"
@@ -33,6 +33,8 @@ default on a robot). Example::
     tracker_dropout_duration_s = 1.0
 
     [hardware]                 # passed as is to daisyd.drivers.hardware.make_hardware_backend
+
+    [hebi]                     # backend = "hebi": daisyd.drivers.hebi.HebiConfig (gains_file beside the file)
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from typing import Any
 from daisyd import defaults
 from daisyd.workspace import Area
 
-BACKENDS = ("sim", "hardware")
+BACKENDS = ("sim", "hardware", "hebi")
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,8 @@ class DaemonConfig:
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
+    #: The ``[hebi]`` table (``daisyd.drivers.hebi.HebiConfig``), a relative ``gains_file`` made absolute.
+    hebi: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -180,9 +184,9 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
             raise ValueError(f"config file {p} does not exist") from None
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"config file {p} is not valid TOML: {e}") from None
-    unknown = sorted(set(data) - {"daemon", "area", "sim", "hardware"})
+    unknown = sorted(set(data) - {"daemon", "area", "sim", "hardware", "hebi"})
     if unknown:
-        raise ValueError(f"unknown table(s) in config: {', '.join(unknown)}; known: area, daemon, hardware, sim")
+        raise ValueError(f"unknown table(s) in config: {', '.join(unknown)}; known: area, daemon, hardware, hebi, sim")
     daemon = dict(data.get("daemon", {}))
     bad = sorted(set(daemon) - set(_DAEMON_KEYS))
     if bad:
@@ -221,5 +225,11 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
     hardware = data.get("hardware", {})
     if not isinstance(hardware, Mapping):
         raise ValueError("[hardware] must be a table")
+    hebi = data.get("hebi", {})
+    if not isinstance(hebi, Mapping):
+        raise ValueError("[hebi] must be a table")
+    hebi = dict(hebi)
+    if isinstance(hebi.get("gains_file"), str) and hebi["gains_file"]:
+        hebi["gains_file"] = str(base / Path(hebi["gains_file"]).expanduser())  # an absolute one stays as it is
     return DaemonConfig(area=_take(Area, data.get("area", {}), "area"), sim=_take(SimConfig, data.get("sim", {}), "sim"),
-                        hardware=dict(hardware), **kwargs)
+                        hardware=dict(hardware), hebi=hebi, **kwargs)

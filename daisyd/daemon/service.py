@@ -62,7 +62,7 @@ def preload_heavy_modules() -> None:
 
 
 def make_backend(config: DaemonConfig) -> Backend:
-    """The robot the daemon owns: the simulated Daisy or the hardware (``[hardware]`` table)."""
+    """The robot the daemon owns: the simulated Daisy, CAN motors (``[hardware]``) or HEBI modules (``[hebi]``)."""
     if config.backend == "sim":
         from daisyd.sim.backend import PyBulletBackend, TrackerConfig
 
@@ -78,6 +78,13 @@ def make_backend(config: DaemonConfig) -> Backend:
         return PyBulletBackend(rate_hz=rate, physics_hz=rate * substeps, friction=s.friction, tracker=tracker,
                                seed=s.seed, paced=False, teleport=s.teleport,
                                tracked_area=None if s.teleport else config.area)
+    if config.backend == "hebi":
+        if not config.hebi:
+            raise ValueError("--backend hebi needs a [hebi] table in the --config file "
+                             "(daisyd/drivers/configs/hebi_*.toml)")
+        from daisyd.drivers.hebi import HebiConfig, make_hebi_backend
+
+        return make_hebi_backend(HebiConfig.from_dict(dict(config.hebi)))
     if not config.hardware:
         raise ValueError("--backend hardware needs a [hardware] table in the --config file "
                          "(examples: daisyd/drivers/configs/)")

@@ -15,6 +15,9 @@ Layers, each in its module (data flows down to up):
 * :mod:`~daisyd.drivers.hardware`: :class:`~daisyd.drivers.hardware.HardwareBackend` and
   :func:`~daisyd.drivers.hardware.make_hardware_backend`;
 * :mod:`~daisyd.drivers.emulator`: the emulated Daisy (PyBullet behind the protocol) with fault injection.
+* :mod:`~daisyd.drivers.hebi`: :class:`~daisyd.drivers.hebi.HebiBackend`, the paper's Daisy on HEBI X-series
+  modules through hebi-py (``daisyd serve --backend hebi``), and :mod:`~daisyd.drivers.hebi_emulator`, the
+  PyBullet Daisy behind hebi-py's ``Group`` interface.
 
 On the robot: bring the SocketCAN interfaces up (``ip link set can0 up type can bitrate 1000000``),
 calibrate ``sign`` / ``offset_rad`` in a copy of ``configs/daisy.toml``, then

@@ -281,16 +281,7 @@ class HardwareConfig:
             seen.add((jm.bus, jm.motor_id))
             joints.append(jm)
 
-        tr = dict(d.get("tracker", {}))
-        _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost"})
-        tracker = TrackerSettings(str(tr.get("kind", "udp")), str(tr.get("host", "127.0.0.1")),
-                                  int(tr.get("port", 19740)),
-                                  _finite("tracker.stale_s", tr.get("stale_s", 0.1), positive=True),
-                                  str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)))
-        if tracker.kind not in ("udp", "openvr", "none"):
-            raise ValueError(f"hardware config: tracker.kind must be udp, openvr or none, got {tracker.kind!r}")
-        if not 0 < tracker.port < 65536:
-            raise ValueError(f"hardware config: tracker.port out of range: {tracker.port}")
+        tracker = parse_tracker(d.get("tracker", {}))
 
         wd = dict(d.get("watchdog", {}))
         _only("watchdog", wd, set(WatchdogSettings.__dataclass_fields__))
@@ -303,23 +294,9 @@ class HardwareConfig:
             raise ValueError(f"hardware config: watchdog.reply_timeout_s ({watchdog.reply_timeout_s}) must be "
                              f"shorter than one tick ({1.0 / rate:.4f} s)")
 
-        lim = dict(d.get("limits", {}))
-        _only("limits", lim, set(LimitSettings.__dataclass_fields__))
-        limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()
-                                  if k != "persist_ticks"}, persist_ticks=int(lim.get("persist_ticks", 3)))
-        if limits.persist_ticks < 1:
-            raise ValueError("hardware config: limits.persist_ticks must be >= 1")
-        if limits.velocity_scale > 1.0:
-            raise ValueError("hardware config: limits.velocity_scale must be <= 1")
+        limits = parse_limits(d.get("limits", {}))
 
-        st = dict(d.get("stop", {}))
-        _only("stop", st, set(StopSettings.__dataclass_fields__))
-        values: dict[str, Any] = {k: (_bool(f"stop.{k}", v) if k == "exit_motor_mode" else _finite(f"stop.{k}", v, nonneg=True))
-                                  for k, v in st.items()}
-        try:
-            stop = StopSettings(**values)
-        except ValueError as e:
-            raise ValueError(f"hardware config: {e}") from None
+        stop = parse_stop(d.get("stop", {}))
         for m in models.values():
             r = m.ranges
             if not (r.kp_min <= stop.kp <= r.kp_max and r.kd_min <= stop.kd <= r.kd_max):
@@ -342,14 +319,59 @@ class HardwareConfig:
                 raise ValueError("hardware config: emulator.reply_length must be 6 or 8")
             if emulator.in_process and any(b.interface != "virtual" for b in buses):
                 raise ValueError("hardware config: emulator.in_process needs every bus on the 'virtual' interface")
-        mc = dict(d.get("motor_care", {}))
-        _only("motor_care", mc, set(MotorCareSettings.__dataclass_fields__))
-        try:
-            motor_care = MotorCareSettings(**{k: _finite(f"motor_care.{k}", v) for k, v in mc.items()})
-        except ValueError as e:
-            raise ValueError(f"hardware config: {e}") from None
+        motor_care = parse_motor_care(d.get("motor_care", {}))
         return HardwareConfig(tuple(buses), tuple(joints), models, protocol, reply_id, rate, tracker, watchdog,
                               limits, emulator, stop, motor_care)
+
+
+def parse_tracker(table: Any) -> TrackerSettings:
+    """``[.tracker]``, checked (shared by the CAN and HEBI configurations)."""
+    tr = dict(table)
+    _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost"})
+    tracker = TrackerSettings(str(tr.get("kind", "udp")), str(tr.get("host", "127.0.0.1")),
+                              int(tr.get("port", 19740)),
+                              _finite("tracker.stale_s", tr.get("stale_s", 0.1), positive=True),
+                              str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)))
+    if tracker.kind not in ("udp", "openvr", "none"):
+        raise ValueError(f"hardware config: tracker.kind must be udp, openvr or none, got {tracker.kind!r}")
+    if not 0 < tracker.port < 65536:
+        raise ValueError(f"hardware config: tracker.port out of range: {tracker.port}")
+    return tracker
+
+
+def parse_limits(table: Any) -> LimitSettings:
+    """``[.limits]``, checked."""
+    lim = dict(table)
+    _only("limits", lim, set(LimitSettings.__dataclass_fields__))
+    limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()
+                              if k != "persist_ticks"}, persist_ticks=int(lim.get("persist_ticks", 3)))
+    if limits.persist_ticks < 1:
+        raise ValueError("hardware config: limits.persist_ticks must be >= 1")
+    if limits.velocity_scale > 1.0:
+        raise ValueError("hardware config: limits.velocity_scale must be <= 1")
+    return limits
+
+
+def parse_stop(table: Any) -> StopSettings:
+    """``[.stop]``, checked (:class:`daisyd.safety.StopSettings`)."""
+    st = dict(table)
+    _only("stop", st, set(StopSettings.__dataclass_fields__))
+    values: dict[str, Any] = {k: (_bool(f"stop.{k}", v) if k == "exit_motor_mode" else _finite(f"stop.{k}", v, nonneg=True))
+                              for k, v in st.items()}
+    try:
+        return StopSettings(**values)
+    except ValueError as e:
+        raise ValueError(f"hardware config: {e}") from None
+
+
+def parse_motor_care(table: Any) -> MotorCareSettings:
+    """``[.motor_care]``, checked."""
+    mc = dict(table)
+    _only("motor_care", mc, set(MotorCareSettings.__dataclass_fields__))
+    try:
+        return MotorCareSettings(**{k: _finite(f"motor_care.{k}", v) for k, v in mc.items()})
+    except ValueError as e:
+        raise ValueError(f"hardware config: {e}") from None
 
 
 def load_config(path: str | Path) -> HardwareConfig:

@@ -100,7 +100,7 @@ class TrainJob(Job):
         from daisyd.learning.rewards import RewardConfig
         from daisyd.learning.train import TrainingConfig, default_sac_config
 
-        hw = self.ctx.backend_kind == "hardware"
+        hw = self.ctx.backend_kind != "sim"  # a real robot, on CAN motors or HEBI modules
         cycles = params.get("cycles_per_iteration")
         if cycles is None:
             cycles = HARDWARE_CYCLES_PER_ITERATION if hw else defaults.CYCLES_PER_ITERATION
