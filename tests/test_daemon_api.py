@@ -332,3 +332,125 @@ def test_other_host_names_and_cross_site_commands_are_refused(client: TestClient
     # response from that page, as the daemon sends no CORS headers).
     assert client.get("/api/health", headers={"Origin": "http://attacker.example"}).status_code == 200
     assert "access-control-allow-origin" not in client.get("/api/health").headers
+
+
+def test_the_spec_declares_every_answer_with_its_body(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    for path, item in spec["paths"].items():
+        for method, op in item.items():
+            responses = op["responses"]
+            ok = next(code for code in responses if code.startswith("2"))
+            if path != "/api/camera.jpg":
+                assert "schema" in responses[ok]["content"]["application/json"], (method, path)
+            assert {"421", "422"} <= set(responses), (method, path)
+            if method == "post":
+                assert {"400", "403", "413"} <= set(responses), (method, path)
+                if path != "/api/estop":
+                    assert {"401", "429"} <= set(responses), (method, path)
+            for code, answer in responses.items():
+                if code.startswith("4") or code == "503":
+                    assert "schema" in answer["content"]["application/json"], (method, path, code)
+    # A goal is a point or waypoints, never both and never neither: the schema says so.
+    goal = spec["paths"]["/api/goals"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    refs = [s["$ref"].rsplit("/", 1)[1] for s in goal["oneOf"]]
+    assert refs == ["PointGoal", "WaypointGoal"]
+    for name in refs:
+        model = spec["components"]["schemas"][name]
+        assert model["additionalProperties"] is False
+    assert set(spec["components"]["schemas"]["PointGoal"]["required"]) == {"x", "y"}
+    assert spec["components"]["schemas"]["WaypointGoal"]["required"] == ["waypoints"]
+
+
+def test_requests_the_schema_refuses_are_refused_by_it(client: TestClient) -> None:
+    client.post("/api/enable")
+    empty = client.post("/api/goals", json={})
+    assert empty.status_code == 422 and empty.json()["detail"][0]["loc"][0] == "body"
+    assert client.post("/api/play", json={"primitive": ""}).status_code == 422
+    repeated = client.get("/api/goals?limit=5&limit=abc")
+    assert repeated.status_code == 422
+    assert repeated.json()["detail"] == [{"loc": ["query", "limit"], "msg": "given more than once",
+                                          "type": "repeated_parameter"}]
+    assert client.get("/api/runs?kind=dance").status_code == 422
+    big = client.post("/api/play", content=b'{"primitive": "' + b"f" * (2 << 20) + b'"}',
+                      headers={"Content-Type": "application/json"})
+    assert big.status_code == 413
+    garbled = client.post("/api/goals", content=b'{"x": 1, "y": ', headers={"Content-Type": "application/json"})
+    assert garbled.status_code == 422
+    assert client.post("/api/sim/reset", json={"yaw": 1e9}).status_code == 422
+
+
+def test_options_and_other_methods_name_the_allowed_ones(client: TestClient) -> None:
+    options = client.options("/api/goals")
+    assert options.status_code == 204 and options.headers["allow"] == "GET, OPTIONS, POST"
+    put = client.put("/api/state")
+    assert put.status_code == 405 and put.headers["allow"] == "GET, OPTIONS"
+    assert client.options("/api/runs/3/resume").headers["allow"] == "OPTIONS, POST"
+    assert client.get("/index.html").status_code == 200  # the dashboard's files are not API routes
+
+
+@pytest.fixture(scope="module")
+def strict_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """A daemon whose reads need the token and that refuses a client after 3 wrong tokens a minute."""
+    d = tmp_path_factory.mktemp("daemon-strict")
+    gait_library(d / "library", fit_cycles=0)
+    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"],
+                                read_requires_token=True, auth_failures_per_minute=3))
+    with TestClient(create_app(daemon)) as c:
+        yield c
+
+
+def test_reads_need_the_token_where_configured(strict_client: TestClient, client: TestClient) -> None:
+    from daisyd.daemon.config import DaemonConfig
+
+    c = strict_client
+    token = c.app.state.daemon.token  # type: ignore[attr-defined]
+    for path in ("/api/status", "/api/state", "/api/runs", "/api/events", "/api/library", "/api/models",
+                 "/api/camera.jpg", "/api/loop", "/api/goals"):
+        assert c.get(path).status_code == 401, path
+    assert c.get("/api/status", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+    assert c.get("/api/health").status_code == 200  # liveness probes need no token
+    assert c.get("/api/camera.jpg", headers={"Authorization": f"Bearer {token}"}).status_code == 404  # view off
+    # Off on loopback unless configured, on beyond it.
+    assert client.get("/api/status", headers={"Authorization": ""}).status_code == 200
+    assert not DaemonConfig().reads_need_token and not DaemonConfig(host="::1").reads_need_token
+    assert DaemonConfig(host="0.0.0.0").reads_need_token and DaemonConfig(host="192.168.1.20").reads_need_token
+    assert not DaemonConfig(host="0.0.0.0", read_requires_token=False).reads_need_token
+
+
+def test_wrong_tokens_are_rate_limited_and_recorded(strict_client: TestClient) -> None:
+    c = strict_client
+    daemon: Daemon = c.app.state.daemon  # type: ignore[attr-defined]
+    right = {"Authorization": f"Bearer {daemon.token}"}
+    for _ in range(3):
+        assert c.post("/api/enable", headers={"Authorization": "Bearer guess"}).status_code == 401
+    blocked = c.post("/api/enable", headers=right)
+    assert blocked.status_code == 429 and int(blocked.headers["retry-after"]) >= 1
+    assert c.get("/api/status", headers=right).status_code == 429
+    assert c.post("/api/estop").status_code == 200  # the e-stop needs no token: never blocked
+    daemon.events.flush()
+    kinds = [e["kind"] for e in daemon.db.list_events(50)]
+    assert kinds.count("auth_failed") == 2 and kinds.count("auth_blocked") == 1
+    blocked_event = next(e for e in daemon.db.list_events(50) if e["kind"] == "auth_blocked")
+    assert blocked_event["data"]["client"] == "testclient" and blocked_event["level"] == "warning"
+
+
+def test_failure_limiter_window_and_tickets() -> None:
+    from daisyd.daemon.auth import FailureLimiter, TicketBook
+
+    now = [0.0]
+    seen: list[str] = []
+    limiter = FailureLimiter(2, 60.0, report=lambda kind, *a, **k: seen.append(kind), clock=lambda: now[0])
+    limiter.failed("a", "x")
+    assert limiter.retry_after("a") is None
+    now[0] = 10.0
+    limiter.failed("a", "x")
+    assert limiter.retry_after("a") == pytest.approx(50.0) and limiter.retry_after("b") is None
+    now[0] = 60.0  # the first failure has left the window
+    assert limiter.retry_after("a") is None
+    assert seen == ["auth_failed", "auth_blocked"]
+    book = TicketBook(ttl_s=30.0, clock=lambda: now[0])
+    ticket = book.issue()
+    assert book.redeem(ticket) and not book.redeem(ticket) and not book.redeem("made-up")
+    late = book.issue()
+    now[0] += 31.0
+    assert not book.redeem(late)

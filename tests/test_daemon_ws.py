@@ -1,5 +1,6 @@
-"""WebSocket telemetry from a real ``daisyd serve``: the token is checked at the handshake, frames come at
-30 Hz or more, and a client that never reads is dropped without slowing the loop or the other clients."""
+"""WebSocket telemetry from a real ``daisyd serve``: the token (a header) or a one-use ticket is checked at
+the handshake, never the token in the address; frames come at 30 Hz or more, and a client that never
+reads is dropped without slowing the loop or the other clients."""
 
 from __future__ import annotations
 
@@ -26,11 +27,15 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
         yield s
 
 
-def ws_url(s: Served, token: str | None) -> str:
-    return f"ws://127.0.0.1:{s.port}/ws" + (f"?token={token}" if token is not None else "")
+def ws_url(s: Served, query: str = "") -> str:
+    return f"ws://127.0.0.1:{s.port}/ws" + query
 
 
-def test_handshake_needs_the_token(served: Served) -> None:
+def bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def test_handshake_needs_the_token_or_a_ticket(served: Served) -> None:
     async def attempt(url: str, headers: dict[str, str] | None = None) -> str:
         try:
             async with websockets.connect(url, additional_headers=headers, open_timeout=5) as ws:
@@ -38,15 +43,25 @@ def test_handshake_needs_the_token(served: Served) -> None:
         except websockets.exceptions.InvalidStatus as e:
             return f"refused {e.response.status_code}"
 
-    assert asyncio.run(attempt(ws_url(served, None))) == "refused 403"
-    assert asyncio.run(attempt(ws_url(served, "wrong"))) == "refused 403"
-    assert asyncio.run(attempt(ws_url(served, served.token))) == "hello"
-    assert asyncio.run(attempt(ws_url(served, None), {"Authorization": f"Bearer {served.token}"})) == "hello"
+    assert asyncio.run(attempt(ws_url(served))) == "refused 403"
+    assert asyncio.run(attempt(ws_url(served), bearer("wrong"))) == "refused 403"
+    # The token in the address is no credential (it would end up in logs and the browser's history).
+    assert asyncio.run(attempt(ws_url(served, f"?token={served.token}"))) == "refused 403"
+    assert asyncio.run(attempt(ws_url(served), bearer(served.token))) == "hello"
+    # A ticket from the REST API opens one connection, once.
+    ticket = served.call("POST", "/api/ws/ticket")
+    assert ticket["expires_in_s"] <= 60 and len(ticket["ticket"]) >= 24
+    assert asyncio.run(attempt(ws_url(served, f"?ticket={ticket['ticket']}"))) == "hello"
+    assert asyncio.run(attempt(ws_url(served, f"?ticket={ticket['ticket']}"))) == "refused 403"
+    assert served.request("POST", "/api/ws/ticket")[0] == 401
+    # Each wrong credential is recorded.
+    assert wait_for(lambda: [e for e in served.call("GET", "/api/events?limit=20") if e["kind"] == "auth_failed"],
+                    timeout=5.0)
 
 
-async def receive_for(url: str, seconds: float) -> list[tuple[float, dict[str, object]]]:
+async def receive_for(url: str, seconds: float, token: str) -> list[tuple[float, dict[str, object]]]:
     frames = []
-    async with websockets.connect(url) as ws:
+    async with websockets.connect(url, additional_headers=bearer(token)) as ws:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=2.0))
@@ -56,7 +71,7 @@ async def receive_for(url: str, seconds: float) -> list[tuple[float, dict[str, o
 
 
 def test_telemetry_rate_and_content(served: Served) -> None:
-    frames = asyncio.run(receive_for(ws_url(served, served.token), 2.0))
+    frames = asyncio.run(receive_for(ws_url(served), 2.0, served.token))
     rate = (len(frames) - 1) / (frames[-1][0] - frames[0][0])
     assert rate >= 29.0, rate
     f = frames[-1][1]
@@ -71,7 +86,7 @@ def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> N
     try:
         async def watch() -> list[tuple[float, dict[str, object]]]:
             frames: list[tuple[float, dict[str, object]]] = []
-            async with websockets.connect(ws_url(served, served.token)) as ws:
+            async with websockets.connect(ws_url(served), additional_headers=bearer(served.token)) as ws:
                 end = time.monotonic() + 40.0
                 while time.monotonic() < end:
                     msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=2.0))
@@ -98,7 +113,7 @@ def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> N
 def test_events_are_streamed(served: Served, tmp_path: Path) -> None:
     async def run() -> list[str]:
         kinds = []
-        async with websockets.connect(ws_url(served, served.token)) as ws:
+        async with websockets.connect(ws_url(served), additional_headers=bearer(served.token)) as ws:
             served.call("POST", "/api/estop")
             served.call("POST", "/api/estop/reset")
             end = time.monotonic() + 5.0

@@ -1,5 +1,7 @@
 """The dashboard in a real headless Chromium (Debian's ``chromium``, driven by Playwright for Python):
-the page loads and streams telemetry, a click on the map sends a goal, and the robot is seen moving."""
+the page loads and streams telemetry, a click on the map sends a goal, and the robot is seen moving. The
+daemon behind it asks for the token on reads too (``read_requires_token``), as one listening on the
+robot's network does."""
 
 from __future__ import annotations
 
@@ -21,7 +23,9 @@ pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is n
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     data = tmp_path_factory.mktemp("dashboard")
     gait_library(data / "library")
-    with Served(data, "--camera-hz", "4") as s:
+    config = data / "daisyd.toml"
+    config.write_text("[daemon]\nread_requires_token = true\n")
+    with Served(data, "--camera-hz", "4", config=config) as s:
         yield s
 
 
@@ -34,7 +38,10 @@ def page(served: Served) -> Iterator[object]:
         page = browser.new_page(viewport={"width": 1280, "height": 1000})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        sockets: list[str] = []
+        page.on("websocket", lambda ws: sockets.append(ws.url))
         page.goto(f"{served.url}/#token={served.token}")
+        page.sockets = sockets  # type: ignore[attr-defined]
         yield page
         browser.close()
         assert not errors, errors
@@ -44,7 +51,7 @@ def pose(page: object) -> tuple[float, float]:
     return float(page.text_content("#pose-x")), float(page.text_content("#pose-y"))  # type: ignore[attr-defined]
 
 
-def test_page_loads_and_streams_telemetry(page: object) -> None:
+def test_page_loads_and_streams_telemetry(page: object, served: Served) -> None:
     p = page
     p.wait_for_selector("#conn.on", timeout=10_000)  # type: ignore[attr-defined]
     p.wait_for_function("Number(document.getElementById('frames').textContent) > 30", timeout=10_000)  # type: ignore[attr-defined]
@@ -54,8 +61,11 @@ def test_page_loads_and_streams_telemetry(page: object) -> None:
     p.wait_for_function("document.querySelectorAll('#models tbody tr').length == 4", timeout=5_000)  # type: ignore[attr-defined]
     # The camera view shows rendered frames of the robot.
     p.wait_for_function("document.getElementById('camera').naturalWidth == 320", timeout=15_000)  # type: ignore[attr-defined]
-    # The token never stays in the address bar.
+    # The token never stays in the address bar, is not kept on disk, and never travels in a WebSocket's URL.
     assert "token" not in p.url  # type: ignore[attr-defined]
+    assert p.evaluate("localStorage.getItem('daisyd-token')") is None  # type: ignore[attr-defined]
+    assert p.evaluate("sessionStorage.getItem('daisyd-token')")  # type: ignore[attr-defined]
+    assert p.sockets and all("ticket=" in u and served.token not in u for u in p.sockets)  # type: ignore[attr-defined]
 
 
 def test_click_on_the_map_sends_a_goal_and_the_robot_walks(page: object, served: Served) -> None:

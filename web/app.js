@@ -14,19 +14,34 @@ const state = {
 };
 
 // -- token --------------------------------------------------------------------------------------
+// The token lives in this tab's sessionStorage (it survives a reload, not the tab, and is never written to
+// disk as localStorage is); the WebSocket gets a one-use ticket for it, so the token never travels in a URL.
 function loadToken() {
+  localStorage.removeItem("daisyd-token");  // where earlier versions of this page kept it
   const m = location.hash.match(/token=([^&]+)/);
   if (m) {
-    localStorage.setItem("daisyd-token", decodeURIComponent(m[1]));
+    sessionStorage.setItem("daisyd-token", decodeURIComponent(m[1]));
     history.replaceState(null, "", location.pathname);
   }
-  state.token = localStorage.getItem("daisyd-token") || "";
+  state.token = sessionStorage.getItem("daisyd-token") || "";
   $("token").value = state.token;
   $("token").addEventListener("change", () => {
     state.token = $("token").value.trim();
-    localStorage.setItem("daisyd-token", state.token);
+    sessionStorage.setItem("daisyd-token", state.token);
+    loadAll();
     connect();
   });
+}
+
+function authHeaders() {
+  return state.token ? { "Authorization": "Bearer " + state.token } : {};
+}
+
+// A read: with the token, for daemons whose reads need it ([daemon] read_requires_token).
+async function get(path) {
+  const res = await fetch(path, { headers: authHeaders() });
+  if (!res.ok) throw new Error(`GET ${path}: ${res.status}`);
+  return res.json();
 }
 
 function say(text, ok = false) {
@@ -36,7 +51,7 @@ function say(text, ok = false) {
 }
 
 async function api(method, path, body) {
-  const headers = { "Authorization": "Bearer " + state.token };
+  const headers = authHeaders();
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const res = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
@@ -250,8 +265,7 @@ function drawCurve() {
 
 async function loadModels() {
   try {
-    const res = await fetch("/api/models");
-    const data = await res.json();
+    const data = await get("/api/models");
     state.modelsVersion = data.library_version;
     $("models-version").textContent = data.library_version ? `library v${data.library_version}` : "";
     const body = $("models").querySelector("tbody");
@@ -265,7 +279,7 @@ async function loadModels() {
     }
     if (!data.models) body.innerHTML = "<tr><td colspan=5>no coarse models yet: fit them</td></tr>";
     $("models-stale").textContent = data.stale || "";
-    const lib = await (await fetch("/api/library")).json();
+    const lib = await get("/api/library");
     const cur = lib.versions.find((v) => v.version === lib.current);
     const sel = $("play-primitive");
     sel.innerHTML = "";
@@ -275,7 +289,7 @@ async function loadModels() {
 
 async function loadRuns() {
   try {
-    const runs = await (await fetch("/api/runs?limit=8")).json();
+    const runs = await get("/api/runs?limit=8");
     const body = $("runs").querySelector("tbody");
     body.innerHTML = "";
     for (const r of runs) {
@@ -310,15 +324,28 @@ function addEvent(ev) {
 
 // -- WebSocket ----------------------------------------------------------------------------------
 let ws = null;
-function connect() {
-  if (ws) { ws.onclose = null; ws.close(); }
+let reconnect = null;
+function disconnected() {
+  $("conn").className = "badge bad"; $("conn").textContent = "disconnected";
+  clearTimeout(reconnect);
+  reconnect = setTimeout(connect, 1000);
+}
+
+async function connect() {
+  if (ws) { ws.onclose = null; ws.close(); ws = null; }
+  clearTimeout(reconnect);
+  // A one-use ticket for this connection (browsers cannot send the Authorization header on a WebSocket).
+  let ticket;
+  try {
+    const res = await fetch("/api/ws/ticket", { method: "POST", headers: authHeaders() });
+    if (res.status === 401) say("the daemon needs its token: paste it into the token box (DATA_DIR/token)");
+    if (!res.ok) { disconnected(); return; }
+    ticket = (await res.json()).ticket;
+  } catch (e) { disconnected(); return; }
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(state.token)}`);
+  ws = new WebSocket(`${proto}://${location.host}/ws?ticket=${encodeURIComponent(ticket)}`);
   ws.onopen = () => { $("conn").className = "badge on"; $("conn").textContent = "connected"; };
-  ws.onclose = () => {
-    $("conn").className = "badge bad"; $("conn").textContent = "disconnected";
-    setTimeout(connect, 1000);
-  };
+  ws.onclose = disconnected;
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
     if (msg.type === "telemetry") showFrame(msg);
@@ -331,6 +358,18 @@ function bind(id, fn) {
   $(id).addEventListener("click", async () => {
     try { const r = await fn(); if (r !== undefined) say(r, true); } catch (e) { /* said already */ }
   });
+}
+
+// What the page reads once (again when the token changes): the area, recent events, models, runs.
+function loadAll() {
+  get("/api/status").then((s) => {
+    state.area = s.area;
+    if (!s.camera) $("camera").alt = "camera view off";
+  }).catch(() => {});
+  get("/api/events?limit=30").then((evs) => { $("events").innerHTML = ""; evs.reverse().forEach(addEvent); })
+    .catch(() => {});
+  loadModels();
+  loadRuns();
 }
 
 function setup() {
@@ -372,20 +411,23 @@ function setup() {
       say(`goal (${x.toFixed(2)}, ${y.toFixed(2)}) sent: run ${r.run_id}`, true);
     } catch (err) { /* said already */ }
   });
-  fetch("/api/status").then((r) => r.json()).then((s) => {
-    state.area = s.area;
-    if (!s.camera) $("camera").alt = "camera view off";
-  });
-  fetch("/api/events?limit=30").then((r) => r.json()).then((evs) => evs.reverse().forEach(addEvent));
-  loadModels();
-  loadRuns();
+  loadAll();
   connect();
-  // The camera view: a fresh JPEG a few times a second, only once the previous one has loaded.
+  // The camera view: a fresh JPEG a few times a second, fetched with the token, once the previous one is shown.
   const cam = $("camera");
-  const nextFrame = () => setTimeout(() => { cam.src = "/api/camera.jpg?t=" + Date.now(); }, 200);
-  cam.onload = nextFrame;
-  cam.onerror = () => setTimeout(nextFrame, 800);
-  nextFrame();
+  const nextFrame = (delay) => setTimeout(async () => {
+    try {
+      const res = await fetch("/api/camera.jpg", { headers: authHeaders(), cache: "no-store" });
+      if (res.status === 404) { cam.alt = "camera view off"; return; }
+      if (!res.ok) { nextFrame(800); return; }
+      const old = cam.src;
+      cam.src = URL.createObjectURL(await res.blob());
+      if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+    } catch (e) { nextFrame(800); }
+  }, delay);
+  cam.onload = () => nextFrame(200);
+  cam.onerror = () => nextFrame(800);
+  nextFrame(0);
   const frame = () => { drawMap(); requestAnimationFrame(frame); };
   requestAnimationFrame(frame);
 }

@@ -77,17 +77,18 @@ def stuck_client(port: int, token: str) -> socket.socket:
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
     s.connect(("127.0.0.1", port))
     key = base64.b64encode(os.urandom(16)).decode()
-    s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    s.sendall((f"GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n"
+               f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+               "Sec-WebSocket-Version: 13\r\n\r\n").encode())
     return s
 
 
-async def _reader(url: str, seconds: float) -> dict[str, float]:
+async def _reader(url: str, seconds: float, token: str) -> dict[str, float]:
     import websockets
 
     arrivals: list[float] = []
     latencies: list[float] = []
-    async with websockets.connect(url, max_size=2**22) as ws:
+    async with websockets.connect(url, max_size=2**22, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5.0))
@@ -164,10 +165,10 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         time.sleep(2.0)  # past the first cycle's start
         before = _http(base + "/api/loop")
         stuck = stuck_client(port, token)
-        url = f"ws://127.0.0.1:{port}/ws?token={token}"
+        url = f"ws://127.0.0.1:{port}/ws"
 
         async def everything() -> tuple[list[dict[str, float]], dict[str, float], float | None]:
-            readers = [asyncio.create_task(_reader(url, seconds)) for _ in range(clients - 1)]
+            readers = [asyncio.create_task(_reader(url, seconds, token)) for _ in range(clients - 1)]
             poll = asyncio.create_task(_poller(base, seconds, poll_hz))
             dropped_before = int(_http(base + "/api/status")["clients"]["dropped_clients"])
             drop = asyncio.create_task(_dropped_at(base, dropped_before, seconds))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -17,14 +18,17 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from daisyd import __version__
+from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.origin import OriginGuard
+from daisyd.daemon.responses import EVERY_ROUTE
+from daisyd.daemon.routing import MethodGuard
 from daisyd.daemon.service import Daemon
 from daisyd.library import LibraryError
 
 
 def create_app(daemon: Daemon) -> FastAPI:
-    from daisyd.daemon.routers import goals, health, library, robot, runs, telemetry, training
+    """The app serving ``daemon``: its lifespan starts the loop and, on the way out, saves."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -38,11 +42,26 @@ def create_app(daemon: Daemon) -> FastAPI:
             await daemon.supervisor.stop()
             await asyncio.to_thread(daemon.shutdown, "server stopped")
 
-    app = FastAPI(title="daisyd", version=__version__, lifespan=lifespan,
-                  description="Hierarchical locomotion daemon for a Daisy-class hexapod. Commands that move the "
-                              "robot or change its library need `Authorization: Bearer TOKEN`; e-stop never does.")
+    app = build_app(daemon.config, lifespan)
     app.state.daemon = daemon
-    app.add_middleware(OriginGuard, allowed_hosts=daemon.config.allowed_hosts)
+    return app
+
+
+def build_app(config: DaemonConfig, lifespan: Any = None) -> FastAPI:
+    """Routes, middleware and error handlers, without a daemon behind them (what :func:`openapi_spec`
+    describes); :func:`create_app` adds the daemon and its lifespan."""
+    from daisyd.daemon.routers import goals, health, library, robot, runs, telemetry, training
+
+    app = FastAPI(title="daisyd", version=__version__, lifespan=lifespan, responses=EVERY_ROUTE,
+                  description="Hierarchical locomotion daemon for a Daisy-class hexapod. Commands that move the "
+                              "robot or change its library need `Authorization: Bearer TOKEN`, and so do reads "
+                              "where `[daemon] read_requires_token` is on (the default when the daemon listens "
+                              "beyond loopback); the e-stop never does. The telemetry WebSocket is `/ws`: the "
+                              "same header, or `?ticket=` from `POST /api/ws/ticket`.")
+    modules = (health, robot, runs, training, goals, library, telemetry)
+    # The last added runs first: the Host and Origin checks, then the methods and bodies no route takes.
+    app.add_middleware(MethodGuard, routes=[r for m in modules for r in m.router.routes])
+    app.add_middleware(OriginGuard, allowed_hosts=config.allowed_hosts)
 
     @app.exception_handler(Conflict)
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
@@ -59,9 +78,14 @@ def create_app(daemon: Daemon) -> FastAPI:
     async def _library(request: Request, exc: LibraryError) -> JSONResponse:
         return JSONResponse(status_code=404, content={"detail": str(exc)})
 
-    for module in (health, robot, runs, training, goals, library, telemetry):
+    for module in modules:
         app.include_router(module.router)
-    static = daemon.config.static_dir
+    static = config.static_dir
     if static.is_dir():
         app.mount("/", StaticFiles(directory=static, html=True), name="dashboard")
     return app
+
+
+def openapi_spec() -> dict[str, Any]:
+    """The API's OpenAPI document (what ``/openapi.json`` serves), built without starting anything."""
+    return build_app(DaemonConfig()).openapi()

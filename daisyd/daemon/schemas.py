@@ -1,23 +1,31 @@
-"""Wire types of the HTTP API (pydantic), apart from the core's dataclasses.
+"""Wire types of the HTTP API's requests (pydantic), apart from the core's dataclasses.
 
-Every number that reaches the robot is finite (NaN and infinity are refused with 422) and bounded.
-Where a field is checked against the daemon's state (the configured area, the library's primitive
-names), the route does it and answers 422 or 409 with a message saying what is wrong.
+The schemas state every rule the server enforces on its own: every number that reaches the robot is
+finite (NaN and infinity are refused with 422) and bounded, unknown fields are refused, a goal is either
+a point or a list of waypoints. What is checked against the daemon's state (the configured area, the
+library's primitive names, what the planner can afford) the route checks, answering 422 or 409 with a
+sentence saying what is wrong. The answers' types are in :mod:`daisyd.daemon.responses`.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import Annotated, Any, Literal
 
 from fastapi import Path
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, FiniteFloat, Tag
 
 #: The largest integer the database stores (SQLite's signed 64 bits): ids and cursors are bounded by it.
 MAX_ID = 2 ** 63 - 1
 #: A run id, event id or library version in a path: a positive integer the database can hold.
 Id = Annotated[int, Path(ge=1, le=MAX_ID, description="an id (1 or more)")]
-Metres = Annotated[FiniteFloat, Field(description="metres, world frame")]
+#: Coordinates (m, world frame): finite, and within a kilometre (the configured area, checked by the route,
+#: is smaller).
+Metres = Annotated[FiniteFloat, Field(ge=-1000.0, le=1000.0, description="metres, world frame")]
 Point = Annotated[list[Metres], Field(min_length=2, max_length=2, description="[x, y] in metres, world frame")]
+#: A reward weight: finite and bounded, so that no product of them overflows.
+Weight = Annotated[FiniteFloat, Field(ge=-1e6, le=1e6)]
+Seed = Annotated[int, Field(ge=0, le=2 ** 32 - 1, description="random seed")]
 
 
 class Strict(BaseModel):
@@ -27,18 +35,15 @@ class Strict(BaseModel):
 class PlayRequest(Strict):
     """Play one primitive of the library for a number of cycles."""
 
-    primitive: str = Field(description="a primitive name of the current library")
+    primitive: str = Field(min_length=1, max_length=100, description="a primitive name of the current library")
     cycles: int = Field(1, ge=1, le=1000)
     period_s: FiniteFloat | None = Field(None, gt=0.2, le=10.0,
                                          description="cycle period (s); default: the library's test period")
 
 
-class GoalRequest(Strict):
-    """A goal (``x``, ``y``) or a list of ``waypoints``; exactly one of the two."""
+class GoalOptions(Strict):
+    """How a goal run walks: what either kind of goal may add."""
 
-    x: Metres | None = None
-    y: Metres | None = None
-    waypoints: list[Point] | None = Field(None, min_length=1, max_length=100)
     tolerance_m: FiniteFloat = Field(0.3, gt=0.0, le=5.0, description="arrival tolerance (m)")
     max_cycles: int = Field(200, ge=1, le=5000, description="give up after this many cycles")
     horizon: int = Field(3, ge=1, le=8, description="planner horizon (primitives); a search the planner cannot afford "
@@ -46,29 +51,42 @@ class GoalRequest(Strict):
     orientation_weight: FiniteFloat = Field(0.0, ge=0.0, le=100.0,
                                             description="the paper's hardware orientation term (0 = off)")
 
-    @model_validator(mode="after")
-    def _one_target(self) -> GoalRequest:
-        has_xy = self.x is not None or self.y is not None
-        if has_xy and self.waypoints is not None:
-            raise ValueError("give either x and y or waypoints, not both")
-        if has_xy and (self.x is None or self.y is None):
-            raise ValueError("a goal needs both x and y")
-        if not has_xy and self.waypoints is None:
-            raise ValueError("give a goal (x and y) or waypoints")
-        return self
+
+class PointGoal(GoalOptions):
+    """Walk to one point."""
+
+    x: Metres
+    y: Metres
 
     def points(self) -> list[tuple[float, float]]:
-        if self.waypoints is not None:
-            return [(float(p[0]), float(p[1])) for p in self.waypoints]
-        assert self.x is not None and self.y is not None
         return [(float(self.x), float(self.y))]
+
+
+class WaypointGoal(GoalOptions):
+    """Walk through waypoints, in order."""
+
+    waypoints: list[Point] = Field(min_length=1, max_length=100)
+
+    def points(self) -> list[tuple[float, float]]:
+        return [(float(p[0]), float(p[1])) for p in self.waypoints]
+
+
+def _goal_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return "waypoints" if "waypoints" in value else "point"
+    return "waypoints" if isinstance(value, WaypointGoal) else "point"
+
+
+#: A goal: ``{"x", "y"}`` or ``{"waypoints": [[x, y], ...]}`` (one of the two, never both), plus options.
+GoalRequest = Annotated[Annotated[PointGoal, Tag("point")] | Annotated[WaypointGoal, Tag("waypoints")],
+                        Discriminator(_goal_kind)]
 
 
 class FitRequest(Strict):
     """Fit the coarse models from cycles of randomly chosen primitives (the paper: 50)."""
 
     cycles: int = Field(50, ge=1, le=1000)
-    seed: int = Field(0, ge=0, le=2 ** 32 - 1)
+    seed: Seed = 0
 
 
 class RewardWeights(Strict):
@@ -76,9 +94,9 @@ class RewardWeights(Strict):
     vertical), ``w2`` (roll, pitch, yaw), ``w3`` (joint speed, one value). Default: the paper's Table I
     preset for the backend (sim or hardware)."""
 
-    w1: list[FiniteFloat] = Field(min_length=3, max_length=3)
-    w2: list[FiniteFloat] = Field(min_length=3, max_length=3)
-    w3: list[FiniteFloat] = Field(min_length=1, max_length=1)
+    w1: list[Weight] = Field(min_length=3, max_length=3)
+    w2: list[Weight] = Field(min_length=3, max_length=3)
+    w3: list[Weight] = Field(min_length=1, max_length=1)
 
 
 class TrainRequest(Strict):
@@ -87,9 +105,9 @@ class TrainRequest(Strict):
     primitive: Literal["forward", "turn"]
     controller: Literal["sinusoid", "nn"] = "sinusoid"
     iterations: int = Field(1, ge=1, le=500)
-    seed: int = Field(0, ge=0, le=2 ** 32 - 1)
+    seed: Seed = 0
     reward_weights: RewardWeights | None = None
-    kl_weight: FiniteFloat | None = Field(None, ge=0.0, description="KL penalty to the previous policy (0 = off)")
+    kl_weight: FiniteFloat | None = Field(None, ge=0.0, le=1e6, description="KL penalty to the previous policy (0 = off)")
     cycles_per_iteration: int | None = Field(None, ge=1, le=100, description="default: the paper's, 10 (1,000 samples) "
                                              "in the simulator and 5 (500) on the hardware")
     updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
@@ -104,4 +122,4 @@ class SimResetRequest(Strict):
 
     x: Metres = 0.0
     y: Metres = 0.0
-    yaw: FiniteFloat = 0.0
+    yaw: FiniteFloat = Field(0.0, ge=-2 * math.pi, le=2 * math.pi, description="heading (rad)")

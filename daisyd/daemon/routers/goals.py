@@ -2,20 +2,30 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, HTTPException, Query
 
-from daisyd.daemon.deps import DaemonDep, TokenDep
+from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
 from daisyd.daemon.jobs import GoalJob
+from daisyd.daemon.responses import (
+    COMMAND,
+    CONFLICT,
+    INVALID,
+    NOT_FOUND,
+    GoalPlan,
+    GoalRecord,
+    GoalStarted,
+    RunSummary,
+)
 from daisyd.daemon.schemas import GoalRequest
 
 router = APIRouter(prefix="/api", tags=["goals"])
 
 
-@router.post("/goals", dependencies=[TokenDep], status_code=201,
-             summary="Walk to a goal, or through waypoints, with the planner (409 while another run is active)")
-def dispatch(daemon: DaemonDep, body: GoalRequest) -> dict[str, Any]:
+@router.post("/goals", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
+             summary="Walk to a goal, or through waypoints, with the planner (422 outside the configured area or "
+                     "past what the planner can afford; 409 while another run is active, with the robot disabled "
+                     "or on coarse models fitted on other primitives)")
+def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
     area = daemon.config.area
     points = body.points()
     outside = [p for p in points if not area.contains(*p)]
@@ -30,25 +40,28 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> dict[str, Any]:
     except ValueError as e:
         raise HTTPException(422, str(e)) from None
     daemon.jobs.start(job)
-    return {**job.summary(), "plan": job.plan()}
+    return GoalStarted.model_validate({**job.summary(), "plan": job.plan()})
 
 
-@router.post("/goals/cancel", dependencies=[TokenDep], summary="Cancel the goal in progress; the robot stands")
-def cancel(daemon: DaemonDep) -> dict[str, Any]:
+@router.post("/goals/cancel", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},
+             summary="Cancel the goal in progress; the robot stands (409 if no goal runs)")
+def cancel(daemon: DaemonDep) -> RunSummary:
     job = daemon.jobs.stop("goal cancelled", kind=GoalJob)
     if job is None:
         raise HTTPException(409, "no goal is in progress")
-    return job.summary()
+    return RunSummary.model_validate(job.summary())
 
 
-@router.get("/goals", summary="Goals dispatched, newest first, with their outcome and path")
-def list_goals(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
-    return daemon.db.list_goals(limit)
+@router.get("/goals", dependencies=[ReadDep], responses=AUTH,
+            summary="Goals dispatched, newest first, with their outcome and path")
+def list_goals(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000)) -> list[GoalRecord]:
+    return [GoalRecord.model_validate(g) for g in daemon.db.list_goals(limit)]
 
 
-@router.get("/plan", summary="The current (or last) goal's plan: waypoints, chosen sequence, predicted poses, path")
-def plan(daemon: DaemonDep) -> dict[str, Any]:
+@router.get("/plan", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+            summary="The current (or last) goal's plan: waypoints, chosen sequence, predicted poses, path")
+def plan(daemon: DaemonDep) -> GoalPlan:
     job = daemon.goal_job()
     if job is None:
         raise HTTPException(404, "no goal since the daemon started")
-    return {"run_id": job.run_id, "active": job is daemon.jobs.active, **job.plan()}
+    return GoalPlan.model_validate({"run_id": job.run_id, "active": job is daemon.jobs.active, **job.plan()})

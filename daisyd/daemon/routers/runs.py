@@ -2,53 +2,68 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, HTTPException, Query
 
 from daisyd.daemon import db as dbm
-from daisyd.daemon.deps import DaemonDep, TokenDep
+from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
 from daisyd.daemon.jobs import FitJob, Job, PlayJob, read_jsonl
 from daisyd.daemon.loop import Conflict
+from daisyd.daemon.responses import (
+    COMMAND,
+    CONFLICT,
+    INVALID,
+    NOT_FOUND,
+    EventOut,
+    JobStatus,
+    Responses,
+    RunKind,
+    RunRecord,
+    RunSummary,
+)
 from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest
 from daisyd.library import STAND
 from daisyd.planner.coarse import planning_period_of
 
 router = APIRouter(prefix="/api", tags=["runs"])
 
-
-@router.get("/runs", summary="Runs, newest first")
-def list_runs(daemon: DaemonDep, kind: str | None = None, limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
-    return daemon.db.list_runs(kind, limit)
+STARTS: Responses = {**AUTH, **COMMAND, **INVALID, **CONFLICT}
 
 
-@router.get("/runs/active", summary="The run in progress (or the last one) with its live progress")
-def active_run(daemon: DaemonDep) -> dict[str, Any]:
+@router.get("/runs", dependencies=[ReadDep], responses=AUTH, summary="Runs, newest first")
+def list_runs(daemon: DaemonDep, kind: RunKind | None = None,
+              limit: int = Query(100, ge=1, le=1000)) -> list[RunRecord]:
+    return [RunRecord.model_validate(r) for r in daemon.db.list_runs(kind, limit)]
+
+
+@router.get("/runs/active", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+            summary="The run in progress (or the last one) with its live progress")
+def active_run(daemon: DaemonDep) -> JobStatus:
     status = daemon.jobs.status()
     if status is None:
         raise HTTPException(404, "no run since the daemon started")
-    return status
+    return JobStatus.model_validate(status)
 
 
-@router.get("/runs/{run_id}", summary="One run")
-def get_run(daemon: DaemonDep, run_id: Id) -> dict[str, Any]:
+@router.get("/runs/{run_id}", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND}, summary="One run")
+def get_run(daemon: DaemonDep, run_id: Id) -> RunRecord:
     run = daemon.db.get_run(run_id)
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
-    return run
+    return RunRecord.model_validate(run)
 
 
-@router.post("/runs/stop", dependencies=[TokenDep], summary="Stop the run in progress (its samples are kept)")
-def stop_run(daemon: DaemonDep) -> dict[str, Any]:
+@router.post("/runs/stop", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},
+             summary="Stop the run in progress (its samples are kept; 409 if none runs)")
+def stop_run(daemon: DaemonDep) -> RunSummary:
     job = daemon.jobs.stop("stopped through the API")
     if job is None:
         raise HTTPException(409, "no run is in progress")
-    return job.summary()
+    return RunSummary.model_validate(job.summary())
 
 
-@router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201,
+@router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201, responses={**STARTS, **NOT_FOUND},
              summary="Resume an interrupted or stopped training or fitting run, keeping every sample it collected")
-def resume_run(daemon: DaemonDep, run_id: Id) -> dict[str, Any]:
+def resume_run(daemon: DaemonDep, run_id: Id) -> RunSummary:
     run = daemon.db.get_run(run_id)
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
@@ -64,20 +79,22 @@ def resume_run(daemon: DaemonDep, run_id: Id) -> dict[str, Any]:
         job = make_train_job(daemon, run["params"], resumed_from=run_id, run_dir=run["run_dir"])
     else:
         raise Conflict(f"{run['kind']} runs do not resume; start a new one")
-    return daemon.jobs.start(job).summary()
+    return RunSummary.model_validate(daemon.jobs.start(job).summary())
 
 
-@router.get("/events", summary="Events, newest first")
-def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000), after_id: int = Query(0, ge=0, le=MAX_ID)) -> list[dict[str, Any]]:
-    return daemon.db.list_events(limit, after_id)
+@router.get("/events", dependencies=[ReadDep], responses=AUTH,
+            summary="Events, newest first (``after_id``: only those after that id)")
+def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000),
+           after_id: int = Query(0, ge=0, le=MAX_ID)) -> list[EventOut]:
+    return [EventOut.model_validate(e) for e in daemon.db.list_events(limit, after_id)]
 
 
-@router.post("/play", dependencies=[TokenDep], status_code=201,
-             summary="Play one primitive of the library for some cycles")
-def play(daemon: DaemonDep, body: PlayRequest) -> dict[str, Any]:
+@router.post("/play", dependencies=[TokenDep], status_code=201, responses=STARTS,
+             summary="Play one primitive of the library for some cycles (422 for a primitive the library lacks)")
+def play(daemon: DaemonDep, body: PlayRequest) -> RunSummary:
     library = daemon.library.current()
     if body.primitive not in library and body.primitive != STAND:
         raise HTTPException(422, f"unknown primitive {body.primitive!r}; the library has {library.names}")
     period = body.period_s if body.period_s is not None else planning_period_of(library)
     job = PlayJob(daemon.jobs.ctx, {"primitive": body.primitive, "cycles": body.cycles, "period_s": period})
-    return daemon.jobs.start(job).summary()
+    return RunSummary.model_validate(daemon.jobs.start(job).summary())

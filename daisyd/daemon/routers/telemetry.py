@@ -1,4 +1,4 @@
-"""The WebSocket telemetry stream (``/ws``) and the camera view."""
+"""The WebSocket telemetry stream (``/ws``), its tickets, and the camera view."""
 
 from __future__ import annotations
 
@@ -9,20 +9,44 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
 from daisyd.daemon.auth import bearer_of, token_matches
-from daisyd.daemon.deps import DaemonDep
+from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
+from daisyd.daemon.responses import COMMAND, WsTicket, problem
+from daisyd.daemon.service import Daemon
 from daisyd.daemon.telemetry import hello_message
 
 router = APIRouter(tags=["telemetry"])
 
 
+def _refusal(daemon: Daemon, websocket: WebSocket) -> str | None:
+    """Why the handshake is refused (None: accepted). The token in ``Authorization: Bearer``, or a ticket
+    from ``POST /api/ws/ticket`` in ``?ticket=`` (browsers cannot set the header); never the token in
+    the address, which would end up in logs and the browser's history."""
+    client = websocket.client.host if websocket.client is not None else "unknown"
+    if daemon.auth.retry_after(client) is not None:
+        return "too many wrong tokens: try again later"
+    presented = bearer_of(websocket.headers.get("authorization"))
+    if presented is not None:
+        if token_matches(daemon.token, presented):
+            return None
+        daemon.auth.failed(client, "/ws")
+        return "wrong bearer token"
+    ticket = websocket.query_params.get("ticket")
+    if ticket is not None:
+        if daemon.tickets.redeem(ticket):
+            return None
+        daemon.auth.failed(client, "/ws ticket")
+        return "unknown, spent or expired ticket"
+    return "bearer token or ticket required"
+
+
 @router.websocket("/ws")
 async def telemetry(websocket: WebSocket) -> None:
-    """Telemetry frames at the configured rate and events as they happen. The token is checked at the
-    handshake (``Authorization: Bearer`` or ``?token=``); a wrong one is refused before the upgrade."""
-    daemon = websocket.app.state.daemon
-    presented = bearer_of(websocket.headers.get("authorization")) or websocket.query_params.get("token")
-    if not token_matches(daemon.token, presented):
-        await websocket.close(code=1008, reason="bearer token required")
+    """Telemetry frames at the configured rate and events as they happen. Authenticated at the handshake
+    (see :func:`_refusal`); a refused one is closed before the upgrade (HTTP 403)."""
+    daemon: Daemon = websocket.app.state.daemon
+    why = _refusal(daemon, websocket)
+    if why is not None:
+        await websocket.close(code=1008, reason=why)
         return
     await websocket.accept()
     await websocket.send_text(hello_message({"rate_hz": daemon.config.telemetry_hz,
@@ -41,10 +65,21 @@ async def telemetry(websocket: WebSocket) -> None:
         await daemon.broadcaster.remove(client)
 
 
-@router.get("/api/camera.jpg", tags=["telemetry"], summary="The latest camera view of the robot (JPEG)",
-            response_class=Response)
+@router.post("/api/ws/ticket", dependencies=[TokenDep], responses={**AUTH, **COMMAND},
+             summary="A one-use ticket for the WebSocket: connect to /ws?ticket=TICKET within expires_in_s")
+def ws_ticket(daemon: DaemonDep) -> WsTicket:
+    return WsTicket(ticket=daemon.tickets.issue(), expires_in_s=daemon.tickets.ttl_s)
+
+
+@router.get("/api/camera.jpg", dependencies=[ReadDep], summary="The latest camera view of the robot (JPEG)",
+            response_class=Response,
+            responses={200: {"content": {"image/jpeg": {}}, "description": "a JPEG frame"}, **AUTH,
+                       404: problem("the camera view is off ([daemon] camera_hz = 0)"),
+                       503: problem("no frame yet (the view is starting): try again in a second")})
 def camera(daemon: DaemonDep) -> Response:
-    frame = daemon.camera.frame if daemon.camera is not None else None
+    if daemon.camera is None:
+        raise HTTPException(404, "the camera view is off")
+    frame = daemon.camera.frame
     if frame is None:
-        raise HTTPException(503, "no camera frame yet" if daemon.camera is not None else "the camera view is off")
+        raise HTTPException(503, "no camera frame yet", headers={"Retry-After": "1"})
     return Response(content=frame, media_type="image/jpeg", headers={"Cache-Control": "no-store"})

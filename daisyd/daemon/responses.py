@@ -1,0 +1,348 @@
+"""Wire types of the HTTP API's answers (pydantic), so that the OpenAPI spec says what every route returns.
+
+Each route names its model (``response_model``) and every status it can answer in ``responses``, each with
+its body: :class:`Problem` (``{"detail": "why"}``) for 401, 403, 404, 409, 421, 429 and 503;
+:class:`InvalidRequest` for 422, whose ``detail`` is either the list of fields that failed validation or,
+where the route checked the request against the daemon's state (the configured area, the library's
+primitive names), the sentence saying what is wrong.
+
+A run's ``params`` and ``progress`` differ by kind of run (training, fitting, goal, playback); they are
+objects whose keys are described on the fields, not fixed models, so that a new progress figure reaches
+the dashboard without a change here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+RunKind = Literal["train", "fit", "goal", "play"]
+#: A route's ``responses``: per status, its body model and description.
+Responses = dict[int | str, dict[str, Any]]
+
+
+class Problem(BaseModel):
+    """Why a request was refused."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    """One field that failed validation (the offending input is not echoed back)."""
+
+    loc: list[str | int] = Field(description="where: 'body', 'query', 'path', then the field's names or indexes")
+    msg: str
+    type: str
+
+
+class InvalidRequest(BaseModel):
+    """422: the fields that failed validation, or the reason a valid request cannot be done here."""
+
+    detail: list[ValidationIssue] | str
+
+
+def problem(description: str) -> dict[str, Any]:
+    """An entry of a route's ``responses``: a status answered with :class:`Problem`."""
+    return {"model": Problem, "description": description}
+
+
+#: 422 as the daemon's handler writes it (``daisyd.daemon.app``), replacing FastAPI's default schema.
+INVALID: Responses = {422: {"model": InvalidRequest, "description": "invalid request"}}
+NOT_FOUND: Responses = {404: problem("no such item")}
+CONFLICT: Responses = {409: problem("conflicts with the robot's state or the run in progress")}
+
+
+# -- health and status -------------------------------------------------------------------------------
+class TaskStatus(BaseModel):
+    name: str
+    running: bool
+    given_up: bool
+    failures: int
+    last_error: str | None
+
+
+class Health(BaseModel):
+    """Answered with 200 when healthy, 503 (same body) when not."""
+
+    healthy: bool
+    reason: str
+    ticks: int
+    enabled: bool
+    estop: bool
+    tasks: list[TaskStatus]
+
+
+class AreaOut(BaseModel):
+    """The configured area goals must lie in (world frame, m)."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+
+class LoopStatus(BaseModel):
+    """The control loop's timing over the pacer's window (the last 2,000 periods), in ms."""
+
+    window: float = Field(description="periods in the window")
+    mean_period_ms: float
+    p50_error_ms: float
+    p99_error_ms: float
+    max_error_ms: float
+    overruns: float | None = Field(None, description="ticks that ran past their period (null before the first)")
+    healthy: bool
+    reason: str
+    ticks: int
+    rate_hz: float
+    scheduling: str
+    last_tick_age_ms: float | None
+
+
+class Stall(BaseModel):
+    """A tick whose period error passed the stall threshold."""
+
+    tick: int
+    time: float = Field(description="UTC epoch s")
+    error_ms: float
+    playing: str | None
+    work_before_ms: float
+    calls_before_ms: float
+
+
+class LoopHistogram(LoopStatus):
+    bin_ms: float
+    counts: list[int] = Field(description="ticks per bin of period error, up to the last bin used")
+    last_bin_is_overflow: bool
+    max_period_error_ms: float
+    stalls: list[Stall]
+
+
+class ClientStats(BaseModel):
+    clients: int
+    frames: int
+    dropped_clients: int
+    connected_total: int
+
+
+class Plan(BaseModel):
+    """A goal run's plan: its waypoints, the primitive sequence chosen and the poses it predicts."""
+
+    state: str = Field(description="running, arrived, gave_up, stuck, diverging, stopped...")
+    waypoints: list[list[float]] = Field(description="[x, y] (m, world frame)")
+    index: int = Field(description="the waypoint walked to")
+    distance_m: float | None
+    cycles: int
+    sequence: list[str] = Field(description="primitive names, first played next")
+    predicted: list[list[float]] = Field(description="[x, y, yaw] (m, rad) now and after each primitive")
+    path: list[list[float]] = Field(description="the last 200 tracked [x, y] (m)")
+    reason: str = Field(description="why a run that did not arrive ended (empty otherwise)")
+
+
+class RunSummary(BaseModel):
+    """A run as the daemon holds it while (or after) it runs."""
+
+    run_id: int
+    kind: RunKind
+    params: dict[str, Any] = Field(description="what it was started with (the request's fields)")
+    progress: dict[str, Any] = Field(description="``state`` always; then per kind: play ``cycles``, ``of``, "
+                                                 "``displacement``; fit ``played``, ``tracked``, ``of``, ``done``, "
+                                                 "``library_version``; goal the fields of a plan; train "
+                                                 "``iteration``, ``samples``, ``curve``, ``waiting_for``, "
+                                                 "``motors``, ``cooling``...")
+    error: str | None
+
+
+class JobStatus(RunSummary):
+    active: bool = Field(description="false once it has ended")
+
+
+class Status(BaseModel):
+    """Everything at a glance."""
+
+    version: str
+    backend: Literal["sim", "hardware"]
+    enabled: bool
+    uptime_s: float
+    camera: bool
+    area: AreaOut
+    loop: LoopStatus
+    estop: bool
+    job: JobStatus | None
+    plan: Plan | None
+    clients: ClientStats
+    library_version: int | None
+
+
+# -- the robot ---------------------------------------------------------------------------------------
+class Pose6(BaseModel):
+    """Body pose, world frame (m, rad)."""
+
+    x: float
+    y: float
+    z: float
+    roll: float
+    pitch: float
+    yaw: float
+
+
+class RobotStateOut(BaseModel):
+    """The latest tick. Joint arrays: 18 values in ``joints`` order."""
+
+    tick: int
+    t: float = Field(description="the backend's time (s)")
+    enabled: bool
+    estop: bool
+    pose: Pose6
+    pose_valid: bool
+    joints: list[str]
+    q: list[float] = Field(description="joint angles (rad)")
+    qd: list[float] = Field(description="joint speeds (rad/s)")
+    command: list[float] = Field(description="commanded joint speeds (rad/s)")
+    primitive: str
+    phase: float
+    faults: list[str]
+
+
+class Enabled(BaseModel):
+    enabled: bool
+
+
+class Estop(BaseModel):
+    estop: bool
+    enabled: bool
+
+
+class PlanarPose(BaseModel):
+    x: float
+    y: float
+    yaw: float
+
+
+class Placed(BaseModel):
+    enabled: bool
+    pose: PlanarPose
+
+
+# -- runs, events, goals -----------------------------------------------------------------------------
+class RunRecord(BaseModel):
+    """A row of the runs table."""
+
+    id: int
+    kind: RunKind
+    status: str = Field(description="running, done, stopped, failed or interrupted")
+    params: dict[str, Any]
+    progress: dict[str, Any] = Field(description="the latest progress saved (see RunSummary.progress)")
+    run_dir: str | None
+    error: str | None
+    resumed_from: int | None
+    created: float = Field(description="UTC epoch s")
+    updated: float
+    ended: float | None
+
+
+class EventOut(BaseModel):
+    id: int
+    t: float = Field(description="UTC epoch s")
+    level: Literal["info", "warning", "error"]
+    kind: str
+    message: str
+    data: dict[str, Any]
+
+
+class GoalStarted(RunSummary):
+    plan: Plan
+
+
+class GoalRecord(BaseModel):
+    """A row of the goals table."""
+
+    id: int
+    run_id: int | None
+    waypoints: list[list[float]]
+    tolerance_m: float
+    status: str
+    reached: bool | None
+    final_distance_m: float | None
+    cycles: int | None
+    path: list[list[float]]
+    created: float
+    ended: float | None
+
+
+class GoalPlan(Plan):
+    run_id: int
+    active: bool
+
+
+# -- the library -------------------------------------------------------------------------------------
+class LibraryVersionInfo(BaseModel):
+    version: int
+    created: str | None
+    primitives: list[str]
+    sections: list[str]
+
+
+class LibraryIndex(BaseModel):
+    current: int | None
+    versions: list[LibraryVersionInfo]
+
+
+class LibraryDocument(BaseModel):
+    """One library version as saved (``library.json``); keys a later format adds come through as they are."""
+
+    model_config = ConfigDict(extra="allow")
+
+    format: int
+    version: int | None = None
+    created: str | None = None
+    primitives: dict[str, dict[str, Any]] = Field(description="per name: kind and parameters")
+    sections: dict[str, Any] = Field(description="timing, coarse_models...")
+    provenance: dict[str, Any]
+
+
+class CoarseModel(BaseModel):
+    """One primitive's pose change over a cycle: mean and std of [dx, dy, dyaw] (m, m, rad)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    mean: list[float]
+    std: list[float] | None = None
+    cycles: int
+    after: dict[str, dict[str, Any]] | None = Field(None, description="the same, per primitive played before")
+
+
+class CoarseModelsOut(BaseModel):
+    """The current library's coarse models (``models`` null when none are fitted)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    library_version: int | None
+    models: dict[str, CoarseModel] | None
+    stale: str | None = Field(description="why goals refuse these models (null when they fit the primitives)")
+    frame: str | None = None
+    period_s: float | None = None
+    info: dict[str, Any] | None = None
+    fitted_on: dict[str, str] | None = Field(None, description="per primitive, the fingerprint fitted on")
+
+
+class WsTicket(BaseModel):
+    """A one-use pass for the WebSocket: ``/ws?ticket=TICKET`` within ``expires_in_s``."""
+
+    ticket: str
+    expires_in_s: float
+
+
+#: What any route can answer before it runs: another host name (``daisyd.daemon.origin``), a query
+#: parameter given twice (``daisyd.daemon.routing``).
+EVERY_ROUTE: Responses = {
+    421: problem("the request named a host this daemon does not answer to ([daemon] allowed_hosts)"),
+    **INVALID,
+}
+#: What any command (POST) can answer besides: a body that cannot be read or is too large, a page of
+#: another origin.
+COMMAND: Responses = {
+    400: problem("the body could not be read (not JSON in the declared encoding)"),
+    403: problem("sent by a page of another origin"),
+    413: problem("the request body is too large"),
+}
