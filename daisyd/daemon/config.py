@@ -16,6 +16,9 @@ default on a robot). Example::
     realtime_priority = 10     # SCHED_FIFO priority of the loop's thread (0 = normal scheduling)
     control_process = false    # the loop in a control-core process of its own (daisyd.core); the daemon at normal priority
     core_timeout_ms = 100      # the core stands the robot when no message came from the daemon for this long
+    allowed_hosts = []         # more names the API answers to (besides localhost, IP addresses, its own name)
+    read_requires_token = true # reads (GET) need the token too; default: true unless host is a loopback address
+    auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
 
     [area]                     # goals and waypoints must lie inside (world frame, m)
     x_min = -10.0
@@ -40,6 +43,7 @@ default on a robot). Example::
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import tomllib
 from collections.abc import Mapping
@@ -87,6 +91,11 @@ class DaemonConfig:
     #: Host names the API answers to besides ``localhost``, IP addresses and this machine's own name
     #: (what a browser sends in ``Host``: a page on another name, as a DNS-rebinding one, is refused).
     allowed_hosts: tuple[str, ...] = ()
+    #: Reads (GET, the camera, telemetry) need the token too. None: only when the API listens beyond
+    #: the loopback interface (:attr:`reads_need_token`).
+    read_requires_token: bool | None = None
+    #: Wrong tokens one client may present within a minute; past it, its attempts are answered 429.
+    auth_failures_per_minute: int = 10
     #: The control loop and the backend in a process of their own (:mod:`daisyd.core`), at real-time
     #: priority; the daemon's own threads then stay at normal priority.
     control_process: bool = False
@@ -115,6 +124,15 @@ class DaemonConfig:
             raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
         if not math.isfinite(self.core_timeout_ms) or not 10.0 <= self.core_timeout_ms <= 10000.0:
             raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
+        if self.auth_failures_per_minute < 1:
+            raise ValueError(f"auth_failures_per_minute must be >= 1, got {self.auth_failures_per_minute}")
+
+    @property
+    def reads_need_token(self) -> bool:
+        """``read_requires_token``, or where unset: whether the API listens beyond the loopback interface."""
+        if self.read_requires_token is not None:
+            return self.read_requires_token
+        return not is_loopback(self.host)
 
     @property
     def loop_rate_hz(self) -> float:
@@ -145,6 +163,16 @@ class DaemonConfig:
         return self.web_dir if self.web_dir is not None else Path(__file__).resolve().parents[2] / "web"
 
 
+def is_loopback(host: str) -> bool:
+    """``127.0.0.1``, ``::1``, ``localhost``: an address only this machine reaches."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
     """Build dataclass ``cls`` from a TOML table, refusing unknown keys and wrong types."""
     if not isinstance(table, Mapping):
@@ -170,7 +198,8 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 
 
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
-                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "control_process", "core_timeout_ms")
+                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
+                "auth_failures_per_minute", "control_process", "core_timeout_ms")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -200,7 +229,11 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
         if not isinstance(daemon["control_process"], bool):
             raise ValueError(f"control_process must be true or false, got {daemon['control_process']!r}")
         kwargs["control_process"] = daemon["control_process"]
-    for key in ("port", "client_queue", "realtime_priority"):
+    if daemon.get("read_requires_token") is not None:
+        if not isinstance(daemon["read_requires_token"], bool):
+            raise ValueError(f"read_requires_token must be true or false, got {daemon['read_requires_token']!r}")
+        kwargs["read_requires_token"] = daemon["read_requires_token"]
+    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
                 raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")

@@ -20,7 +20,7 @@ import numpy as np
 from daisyd import __version__
 from daisyd.backend import Backend
 from daisyd.daemon import db as dbm
-from daisyd.daemon.auth import ensure_token
+from daisyd.daemon.auth import FailureLimiter, TicketBook, ensure_token
 from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
@@ -138,6 +138,9 @@ class Daemon:
         self.token = ensure_token(config.token_path)
         self.db = dbm.Database(config.db_path)
         self.events = dbm.EventLog(self.db)
+        #: Wrong tokens per client, rate-limited and recorded as events; one-use WebSocket tickets.
+        self.auth = FailureLimiter(config.auth_failures_per_minute, 60.0, report=self.events.post)
+        self.tickets = TicketBook()
         self.interrupted_runs = self.db.mark_interrupted()
         self.library_origin = ensure_library(config.library_dir)
         if config.backend == "sim" and self.library_origin != "existing":
