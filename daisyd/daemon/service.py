@@ -150,6 +150,9 @@ class Daemon:
         if config.control_process:
             from daisyd.core import CoreClient
 
+            # Imports that hold the interpreter lock for a quarter of a second come first: once attached,
+            # the daemon's heartbeat must reach the core every core_timeout_ms.
+            preload_heavy_modules()
             # The backend and its loop live in the control core's process; this is its proxy.
             self.runner = CoreClient(config, self.events, self.token.encode())
             self.backend = self.runner.backend
