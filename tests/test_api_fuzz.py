@@ -57,6 +57,7 @@ class Served:
 SERVED = Served()
 schema = schemathesis.openapi.from_dict(openapi_spec(), config=SchemathesisConfig.from_dict({
     "generation": {"max-examples": FUZZ_EXAMPLES},
+    "cache": {"enabled": False},
 }))
 schema.app = SERVED
 

@@ -46,16 +46,27 @@ class MethodGuard:
 
     def allowed_methods(self, scope: Scope) -> tuple[bool, set[str]]:
         """(some route takes this method at this path, the methods of the routes at this path)."""
-        methods: set[str] = set()
+        by_path: dict[str, set[str]] = {}
+        taken: set[str] = set()
         for route in self.routes:
             if isinstance(route, Mount):
                 continue
             match, _ = route.matches(scope)
+            path = getattr(route, "path", "")
             if match == Match.FULL:
-                return True, set()
-            if match == Match.PARTIAL:
-                methods |= set(getattr(route, "methods", None) or ())
-        return False, methods
+                taken.add(path)
+            elif match == Match.PARTIAL:
+                by_path.setdefault(path, set()).update(getattr(route, "methods", None) or ())
+        # A path written out (``/api/runs/stop``) is a resource of its own, not an instance of a template
+        # it also matches (``/api/runs/{run_id}``): only its own methods are allowed there.
+        here = scope.get("path", "")
+        if here in taken:
+            return True, set()
+        if here in by_path:
+            return False, by_path[here]
+        if taken:
+            return True, set()
+        return False, set().union(*by_path.values())
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":

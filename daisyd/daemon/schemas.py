@@ -13,7 +13,21 @@ import math
 from typing import Annotated, Any, Literal
 
 from fastapi import Path
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, FiniteFloat, Tag
+from pydantic import AllowInfNan, BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
+from pydantic import Strict as StrictType
+
+
+def _a_number(value: Any) -> Any:
+    # JSON's true and "3" are not numbers, though pydantic would read them as 1 and 3 (200.0 is an integer).
+    if isinstance(value, bool | str):
+        raise ValueError("must be a number")
+    return value
+
+
+#: A finite number (NaN and infinities refused; an integer is one, true and "1.5" are not).
+FiniteFloat = Annotated[float, StrictType(), AllowInfNan(False)]
+#: An integer as JSON Schema has it (200 or 200.0; not true, not "200").
+Int = Annotated[int, BeforeValidator(_a_number)]
 
 #: The largest integer the database stores (SQLite's signed 64 bits): ids and cursors are bounded by it.
 MAX_ID = 2 ** 63 - 1
@@ -25,10 +39,12 @@ Metres = Annotated[FiniteFloat, Field(ge=-1000.0, le=1000.0, description="metres
 Point = Annotated[list[Metres], Field(min_length=2, max_length=2, description="[x, y] in metres, world frame")]
 #: A reward weight: finite and bounded, so that no product of them overflows.
 Weight = Annotated[FiniteFloat, Field(ge=-1e6, le=1e6)]
-Seed = Annotated[int, Field(ge=0, le=2 ** 32 - 1, description="random seed")]
+Seed = Annotated[Int, Field(ge=0, le=2 ** 32 - 1, description="random seed")]
 
 
 class Strict(BaseModel):
+    """Unknown fields are mistakes."""
+
     model_config = ConfigDict(extra="forbid")
 
 
@@ -36,7 +52,7 @@ class PlayRequest(Strict):
     """Play one primitive of the library for a number of cycles."""
 
     primitive: str = Field(min_length=1, max_length=100, description="a primitive name of the current library")
-    cycles: int = Field(1, ge=1, le=1000)
+    cycles: Int = Field(1, ge=1, le=1000)
     period_s: FiniteFloat | None = Field(None, gt=0.2, le=10.0,
                                          description="cycle period (s); default: the library's test period")
 
@@ -45,8 +61,8 @@ class GoalOptions(Strict):
     """How a goal run walks: what either kind of goal may add."""
 
     tolerance_m: FiniteFloat = Field(0.3, gt=0.0, le=5.0, description="arrival tolerance (m)")
-    max_cycles: int = Field(200, ge=1, le=5000, description="give up after this many cycles")
-    horizon: int = Field(3, ge=1, le=8, description="planner horizon (primitives); a search the planner cannot afford "
+    max_cycles: Int = Field(200, ge=1, le=5000, description="give up after this many cycles")
+    horizon: Int = Field(3, ge=1, le=8, description="planner horizon (primitives); a search the planner cannot afford "
                                                   "over the library's primitives (more than 4**8 sequences) is a 422")
     orientation_weight: FiniteFloat = Field(0.0, ge=0.0, le=100.0,
                                             description="the paper's hardware orientation term (0 = off)")
@@ -85,7 +101,7 @@ GoalRequest = Annotated[Annotated[PointGoal, Tag("point")] | Annotated[WaypointG
 class FitRequest(Strict):
     """Fit the coarse models from cycles of randomly chosen primitives (the paper: 50)."""
 
-    cycles: int = Field(50, ge=1, le=1000)
+    cycles: Int = Field(50, ge=1, le=1000)
     seed: Seed = 0
 
 
@@ -104,14 +120,14 @@ class TrainRequest(Strict):
 
     primitive: Literal["forward", "turn"]
     controller: Literal["sinusoid", "nn"] = "sinusoid"
-    iterations: int = Field(1, ge=1, le=500)
+    iterations: Int = Field(1, ge=1, le=500)
     seed: Seed = 0
     reward_weights: RewardWeights | None = None
     kl_weight: FiniteFloat | None = Field(None, ge=0.0, le=1e6, description="KL penalty to the previous policy (0 = off)")
-    cycles_per_iteration: int | None = Field(None, ge=1, le=100, description="default: the paper's, 10 (1,000 samples) "
+    cycles_per_iteration: Int | None = Field(None, ge=1, le=100, description="default: the paper's, 10 (1,000 samples) "
                                              "in the simulator and 5 (500) on the hardware")
-    updates_per_iteration: int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
-    episode_cycles: int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
+    updates_per_iteration: Int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
+    episode_cycles: Int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
         None, description="gait symmetry of the primitive (default for the sinusoid: mirror for forward, half_turn for "
                     "turn; none for the network)")
