@@ -28,6 +28,7 @@ from typing import Any
 from daisyd import robot
 from daisyd.defaults import HARDWARE_RATE_HZ
 from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
+from daisyd.drivers.tracker import Mount, Tracker, make_tracker
 from daisyd.motorcare import MotorCareSettings
 from daisyd.safety import StopSettings
 
@@ -109,7 +110,9 @@ class TrackerSettings:
     SteamVR, needs the ``vive`` extra) or "none". ``host``/``port``: where the UDP stream is received.
     ``stale_s``: a pose older than this counts as lost. ``serial``: the OpenVR tracker's serial
     (empty = the first generic tracker). ``hold_when_lost``: while tracking is lost, command zero
-    velocity (the paper stands still until tracking comes back).
+    velocity (the paper stands still until tracking comes back). ``mount_xyz`` (m) / ``mount_rpy`` (rad):
+    where the tracker sits on the body (:class:`daisyd.drivers.tracker.Mount`; ``daisyd tracker calibrate``
+    measures it).
     """
 
     kind: str = "udp"
@@ -118,6 +121,16 @@ class TrackerSettings:
     stale_s: float = 0.1
     serial: str = ""
     hold_when_lost: bool = True
+    mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mount_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def mount(self) -> Mount:
+        return Mount(self.mount_xyz, self.mount_rpy)
+
+    def make(self) -> Tracker:
+        """The tracker these settings describe, behind its mount."""
+        return make_tracker(self.kind, self.host, self.port, self.stale_s, self.serial, self.mount)
 
 
 @dataclass(frozen=True)
@@ -327,11 +340,18 @@ class HardwareConfig:
 def parse_tracker(table: Any) -> TrackerSettings:
     """``[.tracker]``, checked (shared by the CAN and HEBI configurations)."""
     tr = dict(table)
-    _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost"})
+    _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost", "mount_xyz", "mount_rpy"})
+    mount = []
+    for key in ("mount_xyz", "mount_rpy"):
+        v = tr.get(key, [0.0, 0.0, 0.0])
+        if not isinstance(v, list | tuple) or len(v) != 3:
+            raise ValueError(f"hardware config: tracker.{key} must be a list of 3 numbers, got {v!r}")
+        mount.append(tuple(_finite(f"tracker.{key}", x) for x in v))
     tracker = TrackerSettings(str(tr.get("kind", "udp")), str(tr.get("host", "127.0.0.1")),
                               int(tr.get("port", 19740)),
                               _finite("tracker.stale_s", tr.get("stale_s", 0.1), positive=True),
-                              str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)))
+                              str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)),
+                              mount[0], mount[1])  # type: ignore[arg-type]
     if tracker.kind not in ("udp", "openvr", "none"):
         raise ValueError(f"hardware config: tracker.kind must be udp, openvr or none, got {tracker.kind!r}")
     if not 0 < tracker.port < 65536:

@@ -63,7 +63,7 @@ from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.drivers.config import HardwareConfig, load_config
 from daisyd.drivers.motors import ArrayReading, MotorArray, MotorError
 from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, check_limits, safe_velocities
-from daisyd.drivers.tracker import Tracker, UdpPoseTracker, make_tracker
+from daisyd.drivers.tracker import Tracker, UdpPoseTracker
 from daisyd.safety import StopSequence, StopStep
 from daisyd.types import Pose, RobotState
 
@@ -81,7 +81,7 @@ class HardwareBackend(Backend):
         self.motors.events = self.events
         try:
             tr = config.tracker
-            self.tracker = tracker or make_tracker(tr.kind, tr.host, tr.port, tr.stale_s, tr.serial)
+            self.tracker = tracker or tr.make()
         except BaseException:
             self.motors.close()
             raise

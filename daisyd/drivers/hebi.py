@@ -70,7 +70,7 @@ from daisyd.drivers.config import (
     parse_tracker,
 )
 from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, check_limits, safe_velocities
-from daisyd.drivers.tracker import Tracker, make_tracker
+from daisyd.drivers.tracker import Tracker
 from daisyd.motorcare import MotorCareSettings
 from daisyd.safety import StopSequence, StopSettings, StopStep
 from daisyd.types import Pose, RobotState
@@ -365,7 +365,7 @@ class HebiBackend(Backend):
                     raise BackendError(f"the HEBI group sent no feedback within {deadline - self._t0_start:.1f} s")
                 time.sleep(0.005)
             tr = config.tracker
-            self.tracker = tracker or make_tracker(tr.kind, tr.host, tr.port, tr.stale_s, tr.serial)
+            self.tracker = tracker or tr.make()
         except BaseException:
             self.group.clear_feedback_handlers()
             raise

@@ -2,7 +2,18 @@
 
 Both answer :meth:`Tracker.latest` with ``(pose, valid)``: the latest body pose in the world frame
 and whether it can be trusted. Tracking is *lost* when the source says the pose is invalid, when it
-is not finite, or when it is *stale* (older than ``stale_s``). Times are ``time.monotonic()``.
+is not finite, or when it is *stale*: no new pose for longer than ``stale_s`` (UDP: no packet; OpenVR:
+the runtime handing back the very same pose, bit for bit, which a tracked device's jitter never does).
+A pose returned is always finite: a non-finite one from a source is taken as tracking lost, with the
+last finite pose kept. Times are ``time.monotonic()``.
+
+*Mounting.* A tracker reports its own pose; the body's is that pose with the tracker's mounting on the
+body undone: ``T_world_body = T_world_tracker @ inv(T_body_tracker)``, where :class:`Mount` is
+``T_body_tracker`` (the tracker's position in the body frame, m, and its orientation, roll / pitch / yaw,
+rad). :class:`MountedTracker` applies it; ``[*.tracker] mount_xyz`` / ``mount_rpy`` configure it, and
+:func:`calibrate_mount` finds it from the tracker's pose while the robot stands at a known pose
+(``daisyd tracker calibrate``: stand the robot level on the floor at the world origin facing +x, or at a
+pose you give it; it averages the tracker's readings and stores the mounting in the configuration).
 
 UDP pose packets (one datagram each, little-endian), built and read by the pure functions
 :func:`encode_pose_packet` / :func:`decode_pose_packet`::
@@ -134,6 +145,8 @@ class UdpPoseTracker(Tracker):
         self.address = self.sock.getsockname()
         self.received = 0
         self.rejected = 0
+        #: Packets whose pose was not finite (taken as tracking lost).
+        self.non_finite = 0
         self._lock = threading.Lock()
         self._last: PosePacket | None = None
         self._last_at = -math.inf
@@ -155,6 +168,11 @@ class UdpPoseTracker(Tracker):
             except ValueError:
                 self.rejected += 1
                 continue
+            if not pkt.pose.is_finite():
+                # The source lost the pose: tracking is lost, and the last finite pose is what is reported.
+                self.non_finite += 1
+                last = self._last.pose if self._last is not None else Pose(0.0, 0.0, 0.0)
+                pkt = PosePacket(pkt.seq, pkt.t, last, False)
             with self._lock:
                 # A sequence number going back means a restarted source or a reordered datagram:
                 # accept a big jump back (restart), drop a small one (reorder).
@@ -196,7 +214,9 @@ class OpenVRTracker(Tracker):
             raise ValueError(f"cannot start OpenVR (is SteamVR running?): {e}") from None
         self.index = self._find(serial)
         self._last = Pose(0.0, 0.0, 0.0)
-        self._last_ok_at = -math.inf
+        self._last_matrix: np.ndarray | None = None
+        #: When the runtime last handed back a pose different from the one before.
+        self._changed_at = -math.inf
 
     def _find(self, serial: str) -> int:
         vr = self.vr_mod
@@ -216,9 +236,12 @@ class OpenVRTracker(Tracker):
         m = np.array([[p.mDeviceToAbsoluteTracking[r][c] for c in range(4)] for r in range(3)])
         pose, ok = pose_from_openvr(m, p.bPoseIsValid, p.eTrackingResult)
         now = time.monotonic()
+        if self._last_matrix is None or not np.array_equal(m, self._last_matrix):
+            self._last_matrix, self._changed_at = m, now
         if ok:
-            self._last, self._last_ok_at = pose, now
-        return self._last, ok and now - self._last_ok_at <= self.stale_s
+            self._last = pose
+        # A pose that has not changed at all for stale_s is one the runtime no longer updates.
+        return self._last, ok and now - self._changed_at <= self.stale_s
 
     def close(self) -> None:
         # Shutting down a runtime that may already be gone raises openvr's own error types.
@@ -226,13 +249,91 @@ class OpenVRTracker(Tracker):
             self.vr_mod.shutdown()
 
 
+@dataclass(frozen=True)
+class Mount:
+    """Where the tracker sits on the body, ``T_body_tracker``: position ``xyz`` in the body frame (m) and
+    orientation ``rpy`` (roll, pitch, yaw of the tracker's axes in the body frame, rad, z-y-x)."""
+
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def identity(self) -> bool:
+        return not any(self.xyz) and not any(self.rpy)
+
+    def matrix(self) -> np.ndarray:
+        return pose_matrix(Pose(*self.xyz, *self.rpy))
+
+
+def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """The rotation matrix (3, 3) of z-y-x Euler angles (rad): ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw),
+                              math.sin(yaw))
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def pose_matrix(pose: Pose) -> np.ndarray:
+    """The homogeneous transform (4, 4) of a pose."""
+    t = np.eye(4)
+    t[:3, :3] = rotation_from_rpy(pose.roll, pose.pitch, pose.yaw)
+    t[:3, 3] = [pose.x, pose.y, pose.z]
+    return t
+
+
+def pose_of_matrix(t: np.ndarray) -> Pose:
+    return pose_from_rotation(t[:3, 3], t[:3, :3])
+
+
+def body_pose(tracker_pose: Pose, mount: Mount) -> Pose:
+    """The body's pose in the world from the tracker's, ``T_world_tracker @ inv(T_body_tracker)``."""
+    if mount.identity:
+        return tracker_pose
+    return pose_of_matrix(pose_matrix(tracker_pose) @ np.linalg.inv(mount.matrix()))
+
+
+def calibrate_mount(tracker_poses: list[Pose], body: Pose) -> Mount:
+    """The mounting that makes the tracker's poses (read while the body stood still at ``body``, world frame)
+    say ``body``: ``T_body_tracker = inv(T_world_body) @ T_world_tracker``, the readings averaged (positions
+    by their mean, orientations by the rotation nearest the mean of their matrices). Raises ValueError for
+    no readings or non-finite ones."""
+    if not tracker_poses or not all(p.is_finite() for p in tracker_poses):
+        raise ValueError("calibration needs finite tracker poses")
+    mats = np.array([pose_matrix(p) for p in tracker_poses])
+    u, _, vt = np.linalg.svd(mats[:, :3, :3].mean(axis=0))
+    mean = np.eye(4)
+    mean[:3, :3] = u @ np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)))]) @ vt
+    mean[:3, 3] = mats[:, :3, 3].mean(axis=0)
+    m = pose_of_matrix(np.linalg.inv(pose_matrix(body)) @ mean)
+    return Mount((m.x, m.y, m.z), (m.roll, m.pitch, m.yaw))
+
+
+class MountedTracker(Tracker):
+    """A tracker whose poses are turned into the body's by its :class:`Mount`; ``raw`` is the tracker itself."""
+
+    def __init__(self, raw: Tracker, mount: Mount):
+        self.raw = raw
+        self.mount = mount
+
+    def latest(self) -> tuple[Pose, bool]:
+        pose, valid = self.raw.latest()
+        return body_pose(pose, self.mount), valid
+
+    def close(self) -> None:
+        self.raw.close()
+
+
 def make_tracker(kind: str, host: str = "127.0.0.1", port: int = 19740, stale_s: float = 0.1,
-                 serial: str = "") -> Tracker:
-    """The tracker the configuration names: "udp", "openvr" or "none"."""
+                 serial: str = "", mount: Mount | None = None) -> Tracker:
+    """The tracker the configuration names: "udp", "openvr" or "none", behind its ``mount`` when one is given."""
+    tracker: Tracker
     if kind == "udp":
-        return UdpPoseTracker(host, port, stale_s)
-    if kind == "openvr":
-        return OpenVRTracker(serial, stale_s)
-    if kind == "none":
+        tracker = UdpPoseTracker(host, port, stale_s)
+    elif kind == "openvr":
+        tracker = OpenVRTracker(serial, stale_s)
+    elif kind == "none":
         return NoTracker()
-    raise ValueError(f"unknown tracker kind {kind!r}")
+    else:
+        raise ValueError(f"unknown tracker kind {kind!r}")
+    return tracker if mount is None or mount.identity else MountedTracker(tracker, mount)
