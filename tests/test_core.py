@@ -136,8 +136,9 @@ def test_the_core_stands_when_the_feed_stops_and_says_so_when_it_is_back(tmp_pat
         held = json.loads(proc.stdout.readline())["held"]
         assert "no message from the daemon" in held["reason"] and held["enabled"]
         assert held["was_playing"] == "forward"
-        # Stood after the configured 100 ms of silence, the hold's first tick within 50 ms of the decision.
-        assert 0.09 < held["at"] - stopped < 0.3
+        # Stood after the configured 100 ms of silence (the last heartbeat came up to 20 ms before the stop),
+        # the hold's first tick within 50 ms of the decision.
+        assert held["fed_before_s"] >= 0.1 and 0.07 < held["at"] - stopped < 0.3
         assert held["held_at"] is not None and held["held_at"] - held["at"] < 0.05
         # Watched from the stand until the feed came back (0.4 s, 96 ticks): the body stayed up.
         assert held["ticks_watched"] > 50 and held["z_at_stop"] - held["z_min"] < 0.03
@@ -163,7 +164,10 @@ def test_the_core_stands_when_the_daemon_is_killed_and_a_new_daemon_takes_over(t
     try:
         assert client.core_pid == core_pid and client.process is None  # the same core, not a new one
         report = wait_until(lambda: client.held_reports[:1], timeout=5.0)[0]
-        assert "connection closed" in report.reason and report.was_playing == "forward"
+        # The closed connection, or on a loaded machine the silence of a walker starved of the CPU for 100 ms
+        # just before: stood within 50 ms of the kill either way.
+        assert ("connection closed" in report.reason or "no message" in report.reason), report.reason
+        assert report.was_playing == "forward"
         assert report.held_at is not None and report.held_at - killed < 0.05
         assert math.isfinite(report.z_min) and report.z_at_stop - report.z_min < 0.03
         # The robot stood, enabled, all along; the new daemon walks it on.

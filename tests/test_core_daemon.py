@@ -87,3 +87,34 @@ def test_the_daemon_s_workers_at_normal_priority_and_the_loop_in_the_core(client
     if os.geteuid() == 0:
         assert "fifo" in loop["scheduling"]
     assert client.get("/api/health").json()["healthy"]
+
+
+def test_the_emulated_hardware_on_the_core_walks_and_its_events_and_estop_reach_the_daemon(tmp_path: Path) -> None:
+    import re
+
+    from test_daemon_support import REPO, Served, free_port, wait_for
+
+    emulated = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
+    gait_library(tmp_path / "library", fit_cycles=0)
+    config = tmp_path / "emulated.toml"
+    text = re.sub(r"(?m)^port = \d+", f"port = {free_port()}", emulated.read_text())
+    config.write_text("[daemon]\nbackend = \"hardware\"\ncamera_hz = 0\ncontrol_process = true\n\n" + text)
+    with Served(tmp_path, config=config) as s:
+        status = s.call("GET", "/api/status")
+        assert status["backend"] == "hardware" and status["loop"]["scheduling"].startswith("core process")
+        core_pid = int(status["loop"]["scheduling"].split()[2].rstrip(":"))
+        s.call("POST", "/api/enable")
+        run = s.call("POST", "/api/play", {"primitive": "forward", "cycles": 2})
+        done = wait_for(lambda: (r := s.call("GET", f"/api/runs/{run['run_id']}"))["status"] == "done" and r,
+                        timeout=20.0)
+        assert done["progress"]["displacement"]["dx_m"] > 0.2
+        s.call("POST", "/api/estop")
+        events = wait_for(lambda: [e for e in s.call("GET", "/api/events?limit=200")
+                                   if e["kind"] == "hardware_estop"] and s.call("GET", "/api/events?limit=200"),
+                          timeout=5.0)
+        kinds = [e["kind"] for e in events]
+        assert "estop" in kinds and "loop_fault" not in kinds
+        assert s.call("GET", "/api/state")["enabled"] is False
+        assert s.call("GET", "/api/health")["healthy"]
+    # The daemon's orderly stop (SIGTERM) stopped the core with it.
+    wait_for(lambda: not Path(f"/proc/{core_pid}").exists(), timeout=10.0)

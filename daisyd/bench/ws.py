@@ -180,6 +180,9 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         after = _http(base + "/api/loop")
         stuck.close()
         status = _http(base + "/api/status")
+        # With the control core: stands it made on its own because the daemon was silent for core_timeout_ms.
+        core_stands = [e["message"] for e in _http(base + "/api/events?limit=1000", token=token)
+                       if e["kind"] == "core_held"]
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -214,6 +217,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         "dropped_clients": status["clients"]["dropped_clients"],
         "rest_requests": int(rest["requests"]), "rest_p50_ms": round(rest["p50_ms"], 2),
         "rest_p99_ms": round(rest["p99_ms"], 2),
+        "core_stands": core_stands,
         "robot_cycles_played": (status.get("job") or {}).get("progress", {}).get("cycles"),
         "robot_displacement": (status.get("job") or {}).get("progress", {}).get("displacement"),
     }

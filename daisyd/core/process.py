@@ -6,8 +6,11 @@ configured priority), the watchdog (the same), and below them the receiver of th
 messages, the executor of its commands and the sender of what the core publishes. The main thread
 accepts connections; one daemon is attached at a time.
 
-The loop's thread only ever appends to the outbox (a deque) and reads the queued cycle (one slot):
-it never waits for the daemon, a socket or a lock the daemon side can hold.
+The loop's thread does the sending itself, after each tick: it pickles what waits in the outbox (a
+deque other threads append to) and writes it to the socket without waiting (what the kernel does not
+take now waits for the next tick), so no other thread of the core needs the interpreter lock per tick;
+it reads the queued cycle (one slot) and checks the daemon's feed. It never waits for the daemon, a
+socket or a lock the daemon side can hold.
 """
 
 from __future__ import annotations
@@ -16,8 +19,12 @@ import collections
 import contextlib
 import math
 import os
+import pickle
 import queue
+import select
 import signal
+import socket
+import struct
 import sys
 import threading
 import time
@@ -35,8 +42,52 @@ from daisyd.core.wire import (
 )
 from daisyd.daemon.loop import API_PRIORITY_BELOW, LoopRunner, set_thread_scheduling
 
-#: The watchdog's check period (s).
-WATCH_S = 0.002
+#: The watchdog thread's period (s): statistics and the exit of a core left alone (the feed is checked
+#: every tick, on the loop's thread).
+WATCH_S = 0.05
+#: Bytes written but not yet taken by the kernel past which ticks are no longer queued (the daemon is
+#: not reading: a stall); past 64 times it, the daemon counts as gone.
+PENDING_MAX = 1 << 20
+
+
+class _Wire:
+    """The sending half of the daemon's connection, used by the loop's thread only: frames as
+    :mod:`multiprocessing.connection` writes them (4-byte big-endian length, then the pickle), sent
+    without waiting."""
+
+    def __init__(self, conn: Connection):
+        self.conn = conn
+        # A socket object of its own over a copy of the descriptor: sends with MSG_DONTWAIT, while the
+        # receiver thread reads the connection in blocking mode.
+        self.sock = socket.socket(fileno=os.dup(conn.fileno()))
+        self.pending = bytearray()
+
+    def put(self, message: tuple[Any, ...]) -> None:
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self.pending += struct.pack("!i", len(data))
+        self.pending += data
+
+    def flush(self) -> None:
+        """Write what the kernel takes now (OSError: the connection is broken)."""
+        if not self.pending:
+            return
+        try:
+            n = self.sock.send(self.pending, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+        del self.pending[:n]
+
+    def drain(self, timeout_s: float) -> None:
+        """Write everything, waiting up to ``timeout_s`` (once the loop has stopped)."""
+        deadline = time.monotonic() + timeout_s
+        while self.pending and time.monotonic() < deadline:
+            self.flush()
+            if self.pending:
+                select.select([], [self.sock], [], 0.05)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.close()
 
 
 class _Events:
@@ -64,11 +115,12 @@ class Core:
         self.timeout_s = 0.1
         self._lock = threading.Lock()
         self._conn: Connection | None = None
-        self._send_lock = threading.Lock()
+        self._wire: _Wire | None = None
+        #: Wires of connections gone, closed by the loop's thread (the only one writing to them).
+        self._retired: list[_Wire] = []
         self._outbox: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=OUTBOX_MAX)
         #: Events and reports for a daemon that is not attached yet.
         self._kept: collections.deque[tuple[Any, ...]] = collections.deque(maxlen=200)
-        self._wake = threading.Event()
         self._commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self._last_feed = time.monotonic()
         self._detached_at = time.monotonic()
@@ -89,33 +141,30 @@ class Core:
         for the next one."""
         if self._conn is not None:
             self._outbox.append(message)
-            self._wake.set()
         elif keep:
             self._kept.append(message)
-
-    def _sender(self) -> None:
-        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
-        while True:
-            self._wake.wait(0.05)
-            self._wake.clear()
-            while self._outbox:
-                conn = self._conn
-                if conn is None:
-                    self._outbox.clear()
-                    break
-                message = self._outbox.popleft()
-                try:
-                    with self._send_lock:
-                        conn.send(message)
-                except (OSError, ValueError):
-                    self._detach(conn, "the daemon's connection broke")
-                    break
 
     def _reply(self, conn: Connection, message: tuple[Any, ...]) -> None:
         # Replies go through the outbox too, so a record reaches the daemon before the reply naming it.
         if self._conn is conn:
             self._outbox.append(message)
-            self._wake.set()
+
+    def _flush(self) -> None:
+        """The loop's thread, after each tick: what waits for the daemon, written without waiting."""
+        for old in self._retired[:]:
+            old.close()
+            self._retired.remove(old)
+        wire = self._wire
+        if wire is None:
+            return
+        while self._outbox:
+            wire.put(self._outbox.popleft())
+        try:
+            if len(wire.pending) > 64 * PENDING_MAX:
+                raise OSError(f"{len(wire.pending)} bytes not read")
+            wire.flush()
+        except OSError as e:
+            self._detach(wire.conn, f"the daemon's connection broke ({e})", on_loop=True)
 
     # -- the loop's side ------------------------------------------------------------------------------
     def _schedule(self, last: CycleRecord | None) -> CycleRequest | None:
@@ -140,14 +189,23 @@ class Core:
 
     def _on_tick(self, telemetry: Telemetry) -> None:
         held = self.held
+        if held is None and self._conn is not None:
+            silent = time.monotonic() - self._last_feed
+            if silent > self.timeout_s:
+                self._stand(f"no message from the daemon for {1e3 * silent:.0f} ms (limit "
+                            f"{1e3 * self.timeout_s:.0f} ms)", on_loop=True)
+                held = self.held
         if held is not None:
             self._watch(held, telemetry)
-            return
-        assert self.runner is not None
-        playing = self.runner.control.playing
-        # The seq of the cycle playing after this tick (-1: one the daemon did not hand over), or None.
-        seq = None if playing is None else self._seqs.get(id(playing), (None, -1))[1]
-        self.publish(("tick", telemetry, seq))
+        else:
+            assert self.runner is not None
+            playing = self.runner.control.playing
+            # The seq of the cycle playing after this tick (-1: one the daemon did not hand over), or None.
+            seq = None if playing is None else self._seqs.get(id(playing), (None, -1))[1]
+            wire = self._wire
+            if wire is not None and len(wire.pending) < PENDING_MAX:
+                self.publish(("tick", telemetry, seq))
+        self._flush()
 
     def _watch(self, held: HeldReport, telemetry: Telemetry) -> None:
         now = time.time()
@@ -160,8 +218,9 @@ class Core:
                 held.z_min = z if not math.isfinite(held.z_min) else min(held.z_min, z)
 
     # -- standing on its own --------------------------------------------------------------------------
-    def _stand(self, reason: str) -> None:
-        """The daemon is gone or silent: cut the cycle short and hold the joints (the robot stands)."""
+    def _stand(self, reason: str, on_loop: bool = False) -> None:
+        """The daemon is gone or silent: cut the cycle short and hold the joints (the robot stands).
+        ``on_loop``: called on the loop's thread, inside a tick."""
         runner = self.runner
         if runner is None:
             return
@@ -178,7 +237,10 @@ class Core:
         conn = self._conn
         if dropped is not None and conn is not None:
             self._reply(conn, ("dropped", dropped[1]))
-        runner.abort_cycle()
+        if on_loop:
+            runner.control.abort()  # the tick holds the runner's lock already
+        else:
+            runner.abort_cycle()
 
     def _resume(self, conn: Connection) -> None:
         """A daemon is attached and fed again: report the stand once; cycles are taken again."""
@@ -197,9 +259,6 @@ class Core:
         while not self._exit.wait(WATCH_S):
             now = time.monotonic()
             conn = self._conn
-            if conn is not None and self.held is None and now - self._last_feed > self.timeout_s:
-                self._stand(f"no message from the daemon for {1e3 * (now - self._last_feed):.0f} ms "
-                            f"(limit {1e3 * self.timeout_s:.0f} ms)")
             if conn is None and now - self._detached_at > ORPHAN_EXIT_S:
                 print(f"daisyd core: no daemon for {ORPHAN_EXIT_S:g} s: stopping the motors and exiting",
                       file=sys.stderr, flush=True)
@@ -219,7 +278,6 @@ class Core:
 
     # -- connections ----------------------------------------------------------------------------------
     def serve(self) -> None:
-        threading.Thread(target=self._sender, name="core-sender", daemon=True).start()
         threading.Thread(target=self._watchdog, name="core-watchdog", daemon=True).start()
         threading.Thread(target=self._executor, name="core-commands", daemon=True).start()
         while not self._exit.is_set():
@@ -260,19 +318,20 @@ class Core:
             raise RuntimeError(self._other_settings())
         runner = self.runner
         assert runner is not None
-        with self._lock:
-            self._outbox.clear()
-            self._conn = conn
-            self._last_feed = time.monotonic()
-            # A new daemon counts its schedulers from 0.
-            self._generation = 0
-            self._slot = None
         held = self.held
         info = {"pid": os.getpid(), "rate_hz": runner.rate_hz, "scheduling": runner.scheduling,
                 "enabled": runner.enabled, "estopped": runner.estopped, "backend": self._backend_info(),
                 "stats": self._stats()}
-        with self._send_lock:
-            conn.send(("welcome", info))
+        # Before the loop's thread writes to it.
+        conn.send(("welcome", info))
+        with self._lock:
+            self._outbox.clear()
+            self._last_feed = time.monotonic()
+            # A new daemon counts its schedulers from 0.
+            self._generation = 0
+            self._slot = None
+            self._wire = _Wire(conn)
+            self._conn = conn
         kept = list(self._kept)
         self._kept.clear()
         for message in kept:
@@ -305,15 +364,18 @@ class Core:
         return {"type": type(b).__name__, "rate_hz": float(b.rate_hz), "teleport": getattr(b, "teleport", None),
                 "hardware_config": hw, "has_events": hasattr(getattr(b, "events", None), "subscribe")}
 
-    def _detach(self, conn: Connection, reason: str) -> None:
+    def _detach(self, conn: Connection, reason: str, on_loop: bool = False) -> None:
         with self._lock:
             if self._conn is not conn:
                 return
             self._conn = None
+            wire, self._wire = self._wire, None
+            if wire is not None:
+                self._retired.append(wire)
             self._detached_at = time.monotonic()
         with contextlib.suppress(OSError):
             conn.close()
-        self._stand(reason)
+        self._stand(reason, on_loop=on_loop)
 
     def _receive(self, conn: Connection) -> None:
         set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
@@ -386,9 +448,15 @@ class Core:
         runner = self.runner
         state = {"enabled": runner.enabled, "estopped": runner.estopped} if runner is not None else {}
         if name == "shutdown":
-            # The last word: straight to the daemon, then the process ends (the main thread's SIGTERM handler).
-            with contextlib.suppress(OSError, ValueError), self._send_lock:
-                conn.send(("reply", call_id, ok, value, state))
+            # The last word (the loop has stopped: this thread writes now), then the process ends (the main
+            # thread's SIGTERM handler).
+            wire = self._wire
+            if wire is not None and wire.conn is conn:
+                with contextlib.suppress(OSError):
+                    while self._outbox:
+                        wire.put(self._outbox.popleft())
+                    wire.put(("reply", call_id, ok, value, state))
+                    wire.drain(5.0)
             os.kill(os.getpid(), signal.SIGTERM)
             return
         self._reply(conn, ("reply", call_id, ok, value, state))
