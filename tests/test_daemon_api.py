@@ -3,6 +3,7 @@ simulated Daisy, the SQLite file, the token file)."""
 
 from __future__ import annotations
 
+import json
 import math
 import stat
 import time
@@ -350,6 +351,9 @@ def test_the_spec_declares_every_answer_with_its_body(client: TestClient) -> Non
             for code, answer in responses.items():
                 if code.startswith("4") or code == "503":
                     assert "schema" in answer["content"]["application/json"], (method, path, code)
+    # Every bound is stated as JSON Schema's minimum / maximum (pydantic writes "ge" / "le" where it cannot).
+    assert '"ge"' not in json.dumps(spec) and '"le"' not in json.dumps(spec)
+    assert spec["components"]["schemas"]["FitRequest"]["properties"]["seed"]["minimum"] == 0
     # A goal is a point or waypoints, never both and never neither: the schema says so.
     goal = spec["paths"]["/api/goals"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     refs = [s["$ref"].rsplit("/", 1)[1] for s in goal["oneOf"]]

@@ -39,7 +39,7 @@ Metres = Annotated[FiniteFloat, Field(ge=-1000.0, le=1000.0, description="metres
 Point = Annotated[list[Metres], Field(min_length=2, max_length=2, description="[x, y] in metres, world frame")]
 #: A reward weight: finite and bounded, so that no product of them overflows.
 Weight = Annotated[FiniteFloat, Field(ge=-1e6, le=1e6)]
-Seed = Annotated[Int, Field(ge=0, le=2 ** 32 - 1, description="random seed")]
+Seed = Annotated[int, Field(ge=0, le=2 ** 32 - 1, description="random seed"), BeforeValidator(_a_number)]
 
 
 class Strict(BaseModel):
@@ -124,8 +124,8 @@ class TrainRequest(Strict):
     seed: Seed = 0
     reward_weights: RewardWeights | None = None
     kl_weight: FiniteFloat | None = Field(None, ge=0.0, le=1e6, description="KL penalty to the previous policy (0 = off)")
-    cycles_per_iteration: Int | None = Field(None, ge=1, le=100, description="default: the paper's, 10 (1,000 samples) "
-                                             "in the simulator and 5 (500) on the hardware")
+    cycles_per_iteration: Annotated[int, Field(ge=1, le=100), BeforeValidator(_a_number)] | None = Field(
+        None, description="default: the paper's, 10 (1,000 samples) in the simulator and 5 (500) on the hardware")
     updates_per_iteration: Int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
     episode_cycles: Int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
