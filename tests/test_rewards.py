@@ -80,6 +80,29 @@ def test_forward_cycle_form_pays_every_sample_the_cycles_net_motion() -> None:
         RewardConfig(forward_form="stride")
 
 
+def test_forward_drift_form_pays_each_samples_speed_and_charges_the_cycles_net_drift() -> None:
+    """The drift form keeps the speed per sample (a surge within the cycle is paid where it
+    happens) and charges sideways motion and the heading rate by the cycle's net, not its sway."""
+    w = PRESETS["daisyd-forward"]
+    c = straight((0.3, 0.0, 0.0), n=100)
+    pose = c.pose.copy()
+    pose[:, 0] += 0.02 * np.sin(2 * np.pi * c.phase)
+    pose[:, 1] = 0.05 * np.sin(2 * np.pi * c.phase)
+    sway = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    drift = forward_reward(sway, w, "drift")
+    vx = np.diff(pose[:, 0]) / np.diff(c.t)
+    assert np.allclose(drift, 5.0 * vx, atol=1e-6)
+    assert drift.std() > 0.1 and np.isclose(drift.mean(), 5.0 * 0.3, atol=0.01)
+    assert forward_reward(sway, w, "sample").mean() < drift.mean() - 0.5
+    # The heading's wiggle is not charged either: only its net rate.
+    pose[:, 5] = 0.05 * np.sin(2 * np.pi * c.phase)
+    wiggle = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    assert abs(forward_reward(wiggle, w, "drift").mean() - drift.mean()) < 0.05
+    # A net sideways step and a net turn are charged at every sample.
+    side = forward_reward(straight((0.3, 0.1, 0.0), n=100, yaw_rate=-0.05), w, "drift")
+    assert np.allclose(side.mean(), 5.0 * 0.3 - 3.0 * 0.1 - 8.0 * 0.05, atol=0.03)
+
+
 def test_forward_is_measured_in_the_heading_of_each_sample() -> None:
     # Facing +y (yaw 90 deg) and moving along world +y is forward.
     c = straight((0.0, 0.3, 0.0), yaw0=math.pi / 2)

@@ -139,3 +139,31 @@ def test_pendulum_smoke_run() -> None:
     assert len(result.curve) == 1 and result.curve[0][0] == 400
     assert np.isfinite(result.final_return) and -2000 < result.final_return <= 0
     assert result.steps_per_s > 0
+
+
+def test_offsets_learn_at_their_own_rate() -> None:
+    """``offset_lr_scale`` 0 holds the sinusoid's constant terms where they started while its
+    amplitudes and phases learn; the default moves them all."""
+    from daisyd.learning.policies import make_actor
+
+    def run(scale: float) -> tuple[np.ndarray, np.ndarray]:
+        torch.manual_seed(0)
+        actor = make_actor("sinusoid", np.random.default_rng(0), -2.0, "mirror", 0.1)
+        inner = actor.mean_net.inner
+        before = (inner.offset.detach().clone(), inner.amplitude.detach().clone())
+        agent = SAC(2, 18, actor, SACConfig(batch_size=32, q_hidden=16, policy_lr=1e-2, offset_lr_scale=scale))
+        buf = ReplayBuffer(2, 18, 256, seed=0)
+        rng = np.random.default_rng(1)
+        obs = rng.normal(size=(256, 2)).astype(np.float32)
+        act = rng.normal(size=(256, 18)).astype(np.float32)
+        buf.add_many(obs, act, act.sum(axis=1), obs, np.ones(256))
+        for _ in range(20):
+            agent.update(buf.sample(32))
+        return ((inner.offset.detach() - before[0]).abs().max().item(),
+                (inner.amplitude.detach() - before[1]).abs().max().item())
+
+    held, free = run(0.0), run(1.0)
+    assert held[0] == 0.0 and held[1] > 0.01
+    assert free[0] > 0.01
+    with pytest.raises(ValueError):
+        SACConfig(offset_lr_scale=-1.0)

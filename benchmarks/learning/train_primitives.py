@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from daisyd.learning.evaluate import evaluate_primitive
-from daisyd.learning.rewards import RewardConfig
+from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
 from daisyd.learning.train import TrainingConfig, default_sac_config
 from daisyd.learning.trainer import train_primitive
 
@@ -60,7 +60,7 @@ def main() -> None:
                     help="reward weight override, as daisyd train --reward (repeatable)")
     ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="cycle",
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
-    ap.add_argument("--forward-form", choices=["sample", "cycle"], default="sample",
+    ap.add_argument("--forward-form", choices=list(FORWARD_FORMS), default="sample",
                     help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")
     ap.add_argument("--tilt-limit-weight", type=float, default=None,
                     help="reward cost per rad of tilt past RewardConfig.tilt_limit_rad, for both primitives "

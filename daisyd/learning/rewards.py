@@ -57,7 +57,7 @@ from daisyd.types import Pose, RobotState, wrap_angle
 #: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
 REWARD_NAMES = ("forward", "turn_right")
 TURN_FORMS = ("error", "rate", "cycle")
-FORWARD_FORMS = ("sample", "cycle")
+FORWARD_FORMS = ("sample", "cycle", "drift")
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,9 @@ class RewardConfig:
     turn_form: str = "cycle"
     #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
-    #: the frame of the cycle's start), as the "cycle" turn form does for the heading.
+    #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" keeps
+    #: the forward speed per sample and charges the cycle's net sideways speed and net heading rate
+    #: (what the drift target measures) instead of each sample's sway and wiggle.
     forward_form: str = "sample"
     #: Optionally each sample is charged, per rad that the body's tilt (from vertical) at its end
     #: exceeds ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and
@@ -257,9 +259,13 @@ def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample") -> np
     """The move-forward reward of each of the cycle's N samples, (N,)."""
     v, dt = _velocities(c)
     theta = _theta(c, dt, 0.0)
-    if form == "cycle":
+    if form in ("cycle", "drift"):
         net, rate = _cycle_means(c, dt)
-        v = np.broadcast_to(net, v.shape)
+        if form == "cycle":
+            v = np.broadcast_to(net, v.shape)
+        else:
+            v = v.copy()
+            v[:, 1] = net[1]
         theta[:, 2] = abs(rate)
     r = (w.w1[0] * v[:, 0] - abs(w.w1[1]) * np.abs(v[:, 1]) - abs(w.w1[2]) * np.abs(v[:, 2])
          - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))

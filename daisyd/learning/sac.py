@@ -62,6 +62,9 @@ class SACConfig:
     kl_weight: float = 0.0
     #: Actor and temperature update every this many critic updates (CleanRL uses 2, SB3 1).
     policy_frequency: int = 1
+    #: The actor's parameters named ``offset`` (the sinusoid's constant terms) learn at this
+    #: multiple of ``policy_lr``; 0 holds them where they started.
+    offset_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma < 1.0:
@@ -75,6 +78,18 @@ class SACConfig:
         for name in ("policy_lr", "q_lr", "alpha_lr", "alpha"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
+        if not (math.isfinite(self.offset_lr_scale) and self.offset_lr_scale >= 0):
+            raise ValueError(f"offset_lr_scale must be finite and >= 0, got {self.offset_lr_scale}")
+
+
+def _actor_groups(actor: nn.Module, c: SACConfig) -> list[dict[str, Any]]:
+    """The actor's optimiser parameter groups: one, or the offsets apart at their own rate."""
+    named = list(actor.named_parameters())
+    offsets = [p for name, p in named if name.rsplit(".", 1)[-1] == "offset"]
+    if c.offset_lr_scale == 1.0 or not offsets:
+        return [{"params": [p for _, p in named]}]
+    rest = [p for name, p in named if name.rsplit(".", 1)[-1] != "offset"]
+    return [{"params": rest}, {"params": offsets, "lr": c.policy_lr * c.offset_lr_scale}]
 
 
 class GaussianActor(nn.Module, ABC):
@@ -273,7 +288,7 @@ class SAC:
         self.qf1, self.qf2 = QNetwork(q_in, act_dim, c.q_hidden), QNetwork(q_in, act_dim, c.q_hidden)
         self.qf1_target, self.qf2_target = copy.deepcopy(self.qf1), copy.deepcopy(self.qf2)
         self.q_optimizer = torch.optim.Adam(list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=c.q_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.policy_lr)
+        self.actor_optimizer = torch.optim.Adam(_actor_groups(self.actor, c), lr=c.policy_lr)
         self.target_entropy = float(c.target_entropy if c.target_entropy is not None else -act_dim)
         self.log_alpha = torch.tensor(math.log(c.alpha), requires_grad=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
