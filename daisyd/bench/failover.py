@@ -1,6 +1,8 @@
 """``daisyd bench failover``: kill -9 of the daemon while the robot walks, then while it trains.
 
-Starts ``daisyd serve --control-process`` on the simulated Daisy (its own data directory), walks the
+Starts ``daisyd serve --control-process`` on the simulated Daisy, or with ``--backend emulated`` on the
+emulated Daisy behind the CAN protocol (``daisyd/drivers/configs/emulated.toml``, the emulator inside the
+core's process; its own data directory either way), walks the
 forward primitive, kills the daemon's process outright (SIGKILL) and starts it again; the control core
 stood the robot on its own and reports it to the new daemon (the ``core_held`` event). Then the same
 during a training run, which is resumed (``POST /api/runs/ID/resume``) once the daemon is back.
@@ -20,6 +22,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -38,11 +41,13 @@ TRAIN = {"primitive": "forward", "iterations": 3, "cycles_per_iteration": 3, "up
 class _Daemon:
     """``daisyd serve --control-process`` on ``data_dir``."""
 
-    def __init__(self, data_dir: Path, port: int, rate_hz: float):
+    def __init__(self, data_dir: Path, port: int, rate_hz: float, config: Path | None):
         self.data_dir = data_dir
         self.base = f"http://127.0.0.1:{port}"
         cmd = [sys.executable, "-m", "daisyd", "serve", "--control-process", "--data-dir", str(data_dir),
                "--port", str(port), "--rate", str(rate_hz), "--camera-hz", "0"]
+        if config is not None:
+            cmd += ["--backend", "hardware", "--config", str(config)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 90.0
         while True:
@@ -117,12 +122,57 @@ def _wait(predicate: Any, timeout: float) -> Any:
     raise TimeoutError("the benchmark's condition was not met in time")
 
 
-def run(rate_hz: float = 200.0, walk_s: float = 3.0) -> dict[str, Any]:
+def _emulated_config(tmp: Path) -> Path:
+    import re
+
+    import daisyd
+
+    source = Path(daisyd.__file__).resolve().parent / "drivers" / "configs" / "emulated.toml"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        udp = int(s.getsockname()[1])
+    config = tmp / "emulated.toml"
+    # A free UDP port for the emulated tracker, so that other emulated robots on the machine do not meet it.
+    config.write_text(re.sub(r"(?m)^port = \d+", f"port = {udp}", source.read_text()))
+    return config
+
+
+def _train(d: _Daemon, tmp: Path, port: int, rate_hz: float, config: Path | None) -> dict[str, Any]:
+    """The training phase: its figures, or what went wrong; the daemon running now under ``daemon``."""
+    try:
+        run_id = int(d.call("POST", "/api/train", TRAIN)["run_id"])
+        try:
+            _wait(lambda: (d.call("GET", "/api/train")["progress"].get("samples") or 0) >= 150, 180.0)
+        except TimeoutError:
+            progress = d.call("GET", "/api/train")["progress"]
+            raise TimeoutError(f"training did not reach 150 samples (state {progress.get('state')}, "
+                               f"{progress.get('samples')} samples)") from None
+        killed = d.kill()
+        run_dir = Path(sqlite3.connect(tmp / "daisyd.sqlite").execute(
+            "SELECT run_dir FROM runs WHERE id = ?", (run_id,)).fetchone()[0])
+        before = _sample_keys(run_dir)
+        d = _Daemon(tmp, port, rate_hz, config)
+        train = _figures(_held(d, killed), killed)
+        resumed = d.call("POST", f"/api/runs/{run_id}/resume")
+        _wait(lambda: len(_sample_keys(run_dir)) >= len(before) + 100, 60.0)
+        after = _sample_keys(run_dir)
+        train.update({"samples_at_kill": len(before), "samples_lost": len(before - after),
+                      "samples_after_resume": len(after), "resumed": len(after) > len(before),
+                      "resumed_run_id": resumed["run_id"]})
+    except (TimeoutError, RuntimeError, OSError) as e:
+        events = [f"{ev['kind']}: {ev['message']}" for ev in d.call("GET", "/api/events?limit=100")
+                  if ev["level"] in ("warning", "error")][:6]
+        return {"error": f"{type(e).__name__}: {e}", "events": events, "daemon": d}
+    return {**train, "daemon": d}
+
+
+def run(rate_hz: float = 200.0, walk_s: float = 3.0, backend: str = "sim") -> dict[str, Any]:
     tmp = Path(tempfile.mkdtemp(prefix="daisyd-bench-failover-"))
     _walking_library(tmp / "library")
     port = _free_port()
-    out: dict[str, Any] = {"rate_hz": rate_hz, "backend": "sim"}
-    d = _Daemon(tmp, port, rate_hz)
+    config = _emulated_config(tmp) if backend == "emulated" else None
+    out: dict[str, Any] = {"rate_hz": rate_hz, "backend": backend}
+    d = _Daemon(tmp, port, rate_hz, config)
     core_pid = None
     try:
         core_pid = int(d.call("GET", "/api/loop")["scheduling"].split()[2].rstrip(":"))
@@ -131,7 +181,7 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0) -> dict[str, Any]:
         play = d.call("POST", "/api/play", {"primitive": "forward", "cycles": 1000})
         time.sleep(walk_s)
         killed = d.kill()
-        d = _Daemon(tmp, port, rate_hz)
+        d = _Daemon(tmp, port, rate_hz, config)
         walk = _figures(_held(d, killed), killed)
         rows = (tmp / "runs" / f"{int(play['run_id']):05d}" / "cycles.jsonl")
         walk["samples_lost"] = 0
@@ -143,21 +193,8 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0) -> dict[str, Any]:
         _wait(lambda: not (d.call("GET", "/api/status").get("job") or {}).get("active"), 15.0)
         out["walk"] = walk
         # -- training --------------------------------------------------------------------------------
-        run_id = int(d.call("POST", "/api/train", TRAIN)["run_id"])
-        _wait(lambda: (d.call("GET", "/api/train")["progress"].get("samples") or 0) >= 150, 60.0)
-        killed = d.kill()
-        run_dir = Path(sqlite3.connect(tmp / "daisyd.sqlite").execute(
-            "SELECT run_dir FROM runs WHERE id = ?", (run_id,)).fetchone()[0])
-        before = _sample_keys(run_dir)
-        d = _Daemon(tmp, port, rate_hz)
-        train = _figures(_held(d, killed), killed)
-        resumed = d.call("POST", f"/api/runs/{run_id}/resume")
-        _wait(lambda: len(_sample_keys(run_dir)) >= len(before) + 100, 60.0)
-        after = _sample_keys(run_dir)
-        train.update({"samples_at_kill": len(before), "samples_lost": len(before - after),
-                      "samples_after_resume": len(after), "resumed": len(after) > len(before),
-                      "resumed_run_id": resumed["run_id"]})
-        out["train"] = train
+        out["train"] = _train(d, tmp, port, rate_hz, config)
+        d = out["train"].pop("daemon")
     finally:
         d.terminate()
         if core_pid is not None:
@@ -168,9 +205,9 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0) -> dict[str, Any]:
             if Path(f"/proc/{core_pid}").exists():
                 os.kill(core_pid, signal.SIGTERM)
         shutil.rmtree(tmp, ignore_errors=True)
-    out["targets"] = {phase: {"stop_within_50ms": (f["stop_latency_ms"] or 1e9) < 50.0,
-                              "body_up": (f["body_height_drop_m"] or 1e9) < 0.02,
-                              "no_sample_lost": f["samples_lost"] == 0, "resumed": f["resumed"]}
+    out["targets"] = {phase: {"stop_within_50ms": (f.get("stop_latency_ms") or 1e9) < 50.0,
+                              "body_up": (f.get("body_height_drop_m") or 1e9) < 0.02,
+                              "no_sample_lost": f.get("samples_lost") == 0, "resumed": bool(f.get("resumed"))}
                       for phase, f in (("walk", out["walk"]), ("train", out["train"]))}
     return out
 
@@ -180,17 +217,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                                              "core's stand")
     parser.add_argument("--rate", type=float, default=200.0, help="control loop rate (Hz, default 200)")
     parser.add_argument("--walk-seconds", type=float, default=3.0, help="walking before the first kill (default 3)")
+    parser.add_argument("--backend", choices=("sim", "emulated"), default="sim",
+                        help="the simulated Daisy (default) or the emulated one behind the CAN protocol")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    f = run(args.rate, args.walk_seconds)
+    f = run(args.rate, args.walk_seconds, args.backend)
     if args.json:
         print(json.dumps(f))
         return 0
     for phase in ("walk", "train"):
         p = f[phase]
+        if "error" in p:
+            print(f"{phase}: {p['error']}")
+            continue
         print(f"{phase}: stood {p['stop_latency_ms']} ms after the kill, body {p['body_height_drop_m']} m lower, "
               f"{p['samples_lost']} samples lost, resumed: {p['resumed']}")
     return 0

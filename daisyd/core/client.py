@@ -34,7 +34,15 @@ import numpy as np
 from daisyd.backend import Backend, BackendError
 from daisyd.control import CycleRecord, CycleRequest, Scheduler, Telemetry
 from daisyd.core.wire import HEARTBEAT_S, HeldReport, address, backend_settings
-from daisyd.daemon.loop import HIST_BINS, STALL_S, STALLS_KEPT, SWITCH_INTERVAL_S, EventSink, LoopHealth
+from daisyd.daemon.loop import (
+    HIST_BINS,
+    STALL_S,
+    STALLS_KEPT,
+    SWITCH_INTERVAL_S,
+    EventSink,
+    LoopHealth,
+    set_thread_scheduling,
+)
 from daisyd.types import RobotState
 
 T = TypeVar("T")
@@ -43,6 +51,8 @@ T = TypeVar("T")
 CALL_TIMEOUT_S = 10.0
 #: How long (s) a freshly started core may take to build its backend and listen.
 START_TIMEOUT_S = 60.0
+#: SCHED_FIFO priority of the client's heartbeat and receiver threads (when the daemon asks for real time).
+FEED_PRIORITY = 1
 
 
 class CoreGone(BackendError):
@@ -278,13 +288,22 @@ class CoreClient:
             self._calls.pop(call_id, None)
 
     def _heartbeat(self) -> None:
+        self._raise_priority()
         while not self._closed and self._gone is None:
             with contextlib.suppress(CoreGone):
                 self._send(("hb",))
             time.sleep(HEARTBEAT_S)
 
     # -- receiving ------------------------------------------------------------------------------------
+    def _raise_priority(self) -> None:
+        # The two threads that keep the core fed run real-time at the lowest priority where the daemon
+        # asks for real time (the API, jobs and workers stay at normal priority): a daemon thread starved
+        # of the CPU for core_timeout_ms by other processes makes the core stand the robot.
+        if self.realtime_priority > 0:
+            set_thread_scheduling(FEED_PRIORITY)
+
     def _receive(self) -> None:
+        self._raise_priority()
         while True:
             try:
                 message = self._conn.recv()

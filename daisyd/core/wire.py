@@ -65,5 +65,10 @@ class HeldReport:
         latency = f", holding {1e3 * (self.held_at - self.at):.1f} ms later" if self.held_at is not None else ""
         body = f"; body at {self.z_at_stop:.3f} m, lowest {self.z_min:.3f} m after (drop {drop:.3f} m)" \
             if drop == drop else ""
-        what = f"cut {self.was_playing} short and held the joints" if self.enabled else "left the robot disabled"
+        if not self.enabled:
+            what = "left the robot disabled"
+        elif self.was_playing in ("hold", "idle"):
+            what = "held the joints (the robot stood already)"
+        else:
+            what = f"cut {self.was_playing} short and held the joints"
         return f"the control core {what}: {self.reason}{latency}{body}"
