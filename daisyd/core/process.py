@@ -1,10 +1,10 @@
 """The control core's process (``python -m daisyd.core ADDRESS REALTIME_PRIORITY``; the key comes on stdin).
 
-Threads, all under ``SCHED_FIFO`` where permitted (a thread of this process that holds the interpreter
-lock and is preempted by another process would hold the loop up): the loop's (``LoopRunner``, at the
-configured priority), the watchdog (the same), and below them the receiver of the attached daemon's
-messages, the executor of its commands and the sender of what the core publishes. The main thread
-accepts connections; one daemon is attached at a time.
+Threads, all under ``SCHED_FIFO`` at the loop's priority where permitted: a thread of this process that
+holds the interpreter lock and is preempted by another process, a real-time one among them, would hold
+the loop up (a lower priority for them invites exactly that). Besides the loop's (``LoopRunner``): the receiver of the attached
+daemon's messages, the executor of its commands, and a watchdog (statistics, the exit of a core left
+alone), each brief and rare. The main thread accepts connections; one daemon is attached at a time.
 
 The loop's thread does the sending itself, after each tick: it pickles what waits in the outbox (a
 deque other threads append to) and writes it to the socket without waiting (what the kernel does not
@@ -40,7 +40,7 @@ from daisyd.core.wire import (
     STATS_EVERY_S,
     HeldReport,
 )
-from daisyd.daemon.loop import API_PRIORITY_BELOW, LoopRunner, set_thread_scheduling
+from daisyd.daemon.loop import LoopRunner, set_thread_scheduling
 
 #: The watchdog thread's period (s): statistics and the exit of a core left alone (the feed is checked
 #: every tick, on the loop's thread).
@@ -254,7 +254,7 @@ class Core:
             self._reply(conn, ("held", held))
 
     def _watchdog(self) -> None:
-        set_thread_scheduling(self._priority(0))
+        set_thread_scheduling(self._priority())
         next_stats = time.monotonic()
         while not self._exit.wait(WATCH_S):
             now = time.monotonic()
@@ -378,7 +378,7 @@ class Core:
         self._stand(reason, on_loop=on_loop)
 
     def _receive(self, conn: Connection) -> None:
-        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
+        set_thread_scheduling(self._priority())
         try:
             hello = conn.recv()
             if hello[0] != "hello":
@@ -411,7 +411,7 @@ class Core:
                 self._commands.put((conn, message))
 
     def _executor(self) -> None:
-        set_thread_scheduling(self._priority(-API_PRIORITY_BELOW))
+        set_thread_scheduling(self._priority())
         while True:
             conn, message = self._commands.get()
             self._run(conn, message)
@@ -509,9 +509,8 @@ class Core:
         if dropped is not None:
             self._reply(conn, ("dropped", dropped[1]))
 
-    def _priority(self, offset: int) -> int:
-        base = self.realtime_priority
-        return max(1, base + offset) if base > 0 else 0
+    def _priority(self) -> int:
+        return max(0, self.realtime_priority)
 
     def _shutdown(self) -> None:
         """Stop the motors and the loop, close the backend; the process then exits."""
