@@ -352,6 +352,7 @@ def test_daisyd_serve_backend_hebi_answers_health(tmp_path: Path, config: Path) 
     with Served(tmp_path, "--backend", "hebi", config=path) as s:
         assert s.request("GET", "/api/health")[0] == 200
         assert s.call("GET", "/api/loop")["rate_hz"] == 200.0
+        assert s.call("GET", "/api/status")["backend"] == "hebi"
         s.call("POST", "/api/enable")
         assert s.call("GET", "/api/state")["enabled"] is True
         s.call("POST", "/api/estop")

@@ -161,7 +161,7 @@ class Status(BaseModel):
     """Everything at a glance."""
 
     version: str
-    backend: Literal["sim", "hardware"]
+    backend: Literal["sim", "hardware", "hebi"]
     enabled: bool
     uptime_s: float
     camera: bool
