@@ -368,13 +368,14 @@ def make_hardware_backend(config: HardwareConfig | str | Path) -> HardwareBacken
 def emulated_backend(cfg: HardwareConfig, wait_for_pose_s: float = 2.0) -> HardwareBackend:
     """A backend over an :class:`~daisyd.drivers.emulator.EmulatedDaisy` started on ``cfg``'s virtual buses in
     this process, its tracker on an ephemeral loopback port that the emulator streams to (so that several can run
-    at once). Returns once the first pose has arrived, or after ``wait_for_pose_s``."""
+    at once). Returns once the first pose and every motor's first reply have arrived, or after
+    ``wait_for_pose_s``."""
     from daisyd.drivers.emulator import EmulatedDaisy
 
     tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
     emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
     backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
     deadline = time.monotonic() + wait_for_pose_s
-    while not backend.read().pose_valid and time.monotonic() < deadline:
+    while not (backend.read().pose_valid and np.isfinite(backend._reading.q).all()) and time.monotonic() < deadline:
         time.sleep(0.01)
     return backend
