@@ -205,7 +205,13 @@ class CoreClient:
         self._last_tick = 0.0
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="daisyd-core-calls")
         self.process: subprocess.Popen[bytes] | None = None
-        self._conn, info = self._attach(authkey)
+        try:
+            self._conn, info = self._attach(authkey)
+        except BaseException:
+            if self.process is not None:  # a core started for this daemon, which could not attach to it
+                self.process.terminate()
+                self.process.wait(30.0)
+            raise
         self.core_pid = int(info["pid"])
         self.rate_hz = float(info["rate_hz"])
         self.scheduling = f"core process {self.core_pid}: {info['scheduling']}"

@@ -1,0 +1,15 @@
+#!/bin/sh
+# The control core's figures, side by side in one session (see README.md): the daemon with its loop on a
+# thread of its own process (in_process) and in the control core's process (core), alternating.
+set -e
+cd "$(dirname "$0")/../.."
+out=benchmarks/core/results
+mkdir -p "$out"
+for round in 1 2; do
+    .venv/bin/python -m daisyd bench ws --seconds 30 --train --json > "$out/ws_train_in_process_$round.json"
+    .venv/bin/python -m daisyd bench ws --seconds 30 --train --json --control-process > "$out/ws_train_core_$round.json"
+done
+.venv/bin/python -m daisyd bench ws --seconds 30 --json > "$out/ws_walk_in_process.json"
+.venv/bin/python -m daisyd bench ws --seconds 30 --json --control-process > "$out/ws_walk_core.json"
+.venv/bin/python -m daisyd bench failover --json > "$out/failover_sim.json"
+.venv/bin/python -m daisyd bench failover --json --backend emulated > "$out/failover_emulated.json"
