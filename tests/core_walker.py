@@ -21,7 +21,8 @@ KEY = b"core-test-key"
 
 
 def main(data_dir: str) -> None:
-    client = CoreClient(load_config(None, data_dir=data_dir, control_process=True, camera_hz=0.0), None, KEY)
+    client = CoreClient(load_config(None, data_dir=data_dir, control_process=True, camera_hz=0.0,
+                                    core_timeout_ms=100.0), None, KEY)
     client.start()
     client.enable()
     gait = tripod_forward()

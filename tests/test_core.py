@@ -34,6 +34,8 @@ HERE = Path(__file__).resolve().parent
 
 
 def attach(data_dir: Path, **overrides: Any) -> CoreClient:
+    # The walker's settings (tests/core_walker.py), so that a test can attach to the core it started.
+    overrides.setdefault("core_timeout_ms", 100.0)
     client = CoreClient(load_config(None, data_dir=str(data_dir), control_process=True, camera_hz=0.0,
                                     **overrides), None, KEY)
     client.start()
@@ -139,6 +141,7 @@ def test_the_core_stands_when_the_feed_stops_and_says_so_when_it_is_back(tmp_pat
         # Stood after the configured 100 ms of silence (the last heartbeat came up to 20 ms before the stop),
         # the hold's first tick within 50 ms of the decision.
         assert held["fed_before_s"] >= 0.1 and 0.07 < held["at"] - stopped < 0.3
+        assert 0.45 < held["silent_s"] < 1.5  # stopped for 0.5 s
         assert held["held_at"] is not None and held["held_at"] - held["at"] < 0.05
         # Watched from the stand until the feed came back (0.4 s, 96 ticks): the body stayed up.
         assert held["ticks_watched"] > 50 and held["z_at_stop"] - held["z_min"] < 0.03
@@ -164,9 +167,9 @@ def test_the_core_stands_when_the_daemon_is_killed_and_a_new_daemon_takes_over(t
     try:
         assert client.core_pid == core_pid and client.process is None  # the same core, not a new one
         report = wait_until(lambda: client.held_reports[:1], timeout=5.0)[0]
-        # The closed connection, or on a loaded machine the silence of a walker starved of the CPU for 100 ms
-        # just before: stood within 50 ms of the kill either way.
-        assert ("connection closed" in report.reason or "no message" in report.reason), report.reason
+        # The connection closed (read) or broken (written), or on a loaded machine the silence of a walker
+        # starved of the CPU for 100 ms just before: stood within 50 ms of the kill either way.
+        assert ("connection" in report.reason or "no message" in report.reason), report.reason
         assert report.was_playing == "forward"
         assert report.held_at is not None and report.held_at - killed < 0.05
         assert math.isfinite(report.z_min) and report.z_at_stop - report.z_min < 0.03

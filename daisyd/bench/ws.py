@@ -181,8 +181,8 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         stuck.close()
         status = _http(base + "/api/status")
         # With the control core: stands it made on its own because the daemon was silent for core_timeout_ms.
-        core_stands = [e["message"] for e in _http(base + "/api/events?limit=1000", token=token)
-                       if e["kind"] == "core_held"]
+        core_stands = [{"message": e["message"], "silent_s": e["data"].get("silent_s")}
+                       for e in _http(base + "/api/events?limit=1000", token=token) if e["kind"] == "core_held"]
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

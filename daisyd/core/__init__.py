@@ -22,7 +22,7 @@ The daemon's side asks the job's scheduler for the next cycle the moment a cycle
 If no cycle is queued when one ends, the core holds the joints (stands).
 
 If the daemon's connection closes (the process died) or no message came for ``[daemon] core_timeout_ms``
-(100 ms), the core cuts the cycle short and holds the joints where they are (the robot stands), refuses
+(500 ms), the core cuts the cycle short and holds the joints where they are (the robot stands), refuses
 cycles until a daemon is attached and fed again, and reports once, to the daemon that attaches next (or
 to the same one when its feed comes back), when and why it stood and how the body's height went
 (``core_held`` event). A restarted daemon attaches to the running core: the robot never stopped being

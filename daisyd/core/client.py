@@ -382,7 +382,7 @@ class CoreClient:
             if self.events is not None:
                 self.events.post("core_held", report.message(), level="warning", reason=report.reason,
                                  at=report.at, held_at=report.held_at, z_at_stop=_finite(report.z_at_stop),
-                                 z_min=_finite(report.z_min))
+                                 z_min=_finite(report.z_min), silent_s=report.silent_s)
 
     def _take_stats(self, s: dict[str, Any]) -> None:
         self.stats = s["stats"]

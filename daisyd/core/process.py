@@ -242,13 +242,16 @@ class Core:
         else:
             runner.abort_cycle()
 
-    def _resume(self, conn: Connection) -> None:
-        """A daemon is attached and fed again: report the stand once; cycles are taken again."""
+    def _resume(self, conn: Connection, fed_again: float | None = None) -> None:
+        """A daemon is attached and fed again: report the stand once; cycles are taken again.
+        ``fed_again``: the time (wall s) of the message that ended the silence of an attached daemon."""
         with self._lock:
             held = self.held
             if held is None:
                 return
             self.held = None
+        if fed_again is not None:
+            held.silent_s = fed_again - (held.at - held.fed_before_s)
         if not self._held_reported:
             self._held_reported = True
             self._reply(conn, ("held", held))
@@ -398,7 +401,7 @@ class Core:
             self._last_feed = time.monotonic()
             kind = message[0]
             if self.held is not None and self._conn is conn and kind != "bye":
-                self._resume(conn)
+                self._resume(conn, fed_again=time.time())
             if kind == "hb":
                 continue
             if kind == "call" and message[2] == "estop":

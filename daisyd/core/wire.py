@@ -45,7 +45,8 @@ class HeldReport:
     """The core stood the robot on its own: why, when, and the body meanwhile.
 
     ``at``: wall time (s) of the decision; ``held_at``: of the first tick holding the joints after it;
-    ``fed_before_s``: how long before ``at`` the last message from the daemon came. ``z_at_stop``: the
+    ``fed_before_s``: how long before ``at`` the last message from the daemon came (``silent_s``: until
+    the next). ``z_at_stop``: the
     body's height (m, tracked) at the decision; ``z_min``: its lowest over the next :data:`HELD_WATCH_S` or until
     the report is sent (NaN where the tracker did not see it). ``was_playing``: the cycle cut short (or ``hold``/``idle``).
     """
@@ -59,6 +60,9 @@ class HeldReport:
     held_at: float | None = None
     z_min: float = float("nan")
     ticks_watched: int = 0
+    #: How long (s) the daemon was silent in all, from its last message before the stand to its first after
+    #: (None while it is gone; a daemon that attaches anew was not silent, it was another).
+    silent_s: float | None = None
 
     def message(self) -> str:
         drop = self.z_at_stop - self.z_min

@@ -15,7 +15,7 @@ default on a robot). Example::
     camera_hz = 5              # camera view frames per second (0 = off)
     realtime_priority = 10     # SCHED_FIFO priority of the loop's thread (0 = normal scheduling)
     control_process = false    # the loop in a control-core process of its own (daisyd.core); the daemon at normal priority
-    core_timeout_ms = 100      # the core stands the robot when no message came from the daemon for this long
+    core_timeout_ms = 500      # the core stands the robot when no message came from the daemon for this long
     allowed_hosts = []         # more names the API answers to (besides localhost, IP addresses, its own name)
     read_requires_token = true # reads (GET) need the token too; default: true unless host is a loopback address
     auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
@@ -100,7 +100,7 @@ class DaemonConfig:
     #: priority; the daemon's own threads then stay at normal priority.
     control_process: bool = False
     #: The control core holds the robot when the daemon is silent this long (ms; a closed connection at once).
-    core_timeout_ms: float = 100.0
+    core_timeout_ms: float = 500.0
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
