@@ -157,10 +157,12 @@ class Heights:
     def sample(self) -> None:
         self.samples.append((self.emu.t, self.emu.true_pose().z))
 
-    def poll(self, read, seconds: float) -> None:  # type: ignore[no-untyped-def]
-        """Read (which exchanges, so emulated time passes) and sample for ``seconds`` of wall time."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+    def poll(self, read, seconds: float, emulated: bool = False) -> None:  # type: ignore[no-untyped-def]
+        """Read (which exchanges, so emulated time passes) and sample for ``seconds`` of wall time, or
+        with ``emulated`` until ``seconds`` of emulated time have passed (a loaded machine runs the
+        emulator slower than the wall clock; at most ten times ``seconds`` of wall time)."""
+        end, until = time.monotonic() + (10 * seconds if emulated else seconds), self.emu.t + seconds
+        while time.monotonic() < end and not (emulated and self.emu.t >= until):
             read()
             self.sample()
             time.sleep(0.005)
@@ -219,8 +221,9 @@ def test_estop_holds_the_robot_up() -> None:
         with pytest.raises(BackendInactive):
             backend.write(np.ones(robot.N_JOINTS))
         heights = Heights(emu)
-        heights.poll(backend.read, 3.0)
-        assert emu.t > 2.5  # the keeper commanded the stop every tick: time passed
+        t_stop = emu.t
+        heights.poll(backend.read, 3.0, emulated=True)
+        assert emu.t - t_stop >= 3.0  # the keeper commanded the stop every tick: time passed
         assert backend.stop_phase == "held"
         assert set(emu.motor_modes().values()) == {"motor"}
         assert all(m.command.kp == pytest.approx(backend.config.stop.kp, abs=0.2) for m in emu.motors)
