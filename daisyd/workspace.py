@@ -13,10 +13,13 @@ otherwise, until the body is within ``tolerance_m``; then it turns to the start 
 area, it walks only as far as it must: as soon as the robot, facing the start point, has
 ``room_m`` ahead inside the area's margin it turns to face it and the episode begins there (an
 episode that ended at one edge begins again turned towards the other). It is a
-control-loop scheduler like the goal runner: cycles tagged :data:`RESET_TAG`, None once done. It
-gives up (``needs_operator``, with the reason) when the body fell or tilts past ``max_tilt_rad``,
-when it has not arrived within ``max_cycles``, or when tracking stays lost for ``max_blind_cycles``:
-then a person must help, and the caller pauses for them.
+control-loop scheduler like the goal runner: cycles tagged :data:`RESET_TAG`, None once done. A
+body lying level below a fall's height (on its belly: a policy that folded its legs) is stood up
+first, with a cycle to the stand pose, at most ``max_stand_ups`` times in a row: an episode never
+begins lying down. It gives up (``needs_operator``, with the reason) when the body tilts past
+``max_tilt_rad``, when it stays down after those stand-ups, when it has not arrived within
+``max_cycles``, or when tracking stays lost for ``max_blind_cycles``: then a person must help, and
+the caller pauses for them.
 """
 
 from __future__ import annotations
@@ -25,9 +28,10 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from daisyd import defaults, gaits
+from daisyd import defaults, gaits, robot
 from daisyd.control import CycleRecord, CycleRequest
-from daisyd.primitives import MirroredPrimitive, Primitive, StandStill
+from daisyd.learning.storage import FALL_HEIGHT_FRACTION
+from daisyd.primitives import MirroredPrimitive, Primitive, StandStill, ToPose
 from daisyd.types import Pose, RobotState, wrap_angle
 
 #: Tag of the cycles that walk the robot back between episodes.
@@ -36,6 +40,8 @@ RESET_TAG = "reset"
 RESET_STRIDE_M = 0.16
 RESET_TURN_RAD = 0.4
 RESET_PERIOD_S = 1.0
+#: How long the reset's stand-up takes (s): from lying on the belly to the stand pose.
+STAND_UP_PERIOD_S = 2.0
 #: Room (m) ahead that lets an episode begin where the robot is, facing the area's centre: 5 cycles
 #: of the reset walk's forward or about 4 of a learned one.
 ROOM_M = 1.5
@@ -98,7 +104,7 @@ class Homing:
                  tolerance_m: float = 0.3, heading_tolerance_rad: float = 0.5, turn_within_rad: float = 0.4,
                  max_cycles: int = 60, max_blind_cycles: int = 5, max_tilt_rad: float = 0.5,
                  period_s: float = RESET_PERIOD_S, area: Area | None = None, margin_m: float = 0.5,
-                 room_m: float = ROOM_M):
+                 room_m: float = ROOM_M, min_height_m: float | None = None, max_stand_ups: int = 2):
         self.home = (float(home[0]), float(home[1]), float(home[2]))
         if not all(math.isfinite(v) for v in self.home):
             raise ValueError(f"home pose must be finite, got {home}")
@@ -118,7 +124,12 @@ class Homing:
         self.max_blind_cycles = max_blind_cycles
         self.max_tilt_rad = max_tilt_rad
         self.period_s = period_s
+        #: Below this body height (m) the robot is down (a fall's height, as the run's samples count it).
+        self.min_height_m = FALL_HEIGHT_FRACTION * robot.stand_height() if min_height_m is None else float(min_height_m)
+        self.max_stand_ups = max_stand_ups
+        self.stand_ups = 0
         self.gaits = reset_gaits()
+        self.gaits["stand_up"] = ToPose(robot.STAND_POSE)
         self.cycles = 0
         self.blind = 0
         self.done = False
@@ -126,7 +137,8 @@ class Homing:
         self.needs_operator = ""
 
     def _request(self, name: str) -> CycleRequest:
-        return CycleRequest(f"reset_{name}", self.gaits[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=RESET_TAG)
+        period = STAND_UP_PERIOD_S if name == "stand_up" else self.period_s
+        return CycleRequest(f"reset_{name}", self.gaits[name], period, defaults.SAMPLES_PER_CYCLE, tag=RESET_TAG)
 
     def _give_up(self, reason: str) -> None:
         self.done = True
@@ -148,6 +160,14 @@ class Homing:
         if pose.tilt > self.max_tilt_rad:
             self._give_up(f"the body tilts {pose.tilt:.2f} rad: it may have fallen")
             return None
+        if pose.z < self.min_height_m:
+            # Down on its belly, level: stand up before anything else (an episode never begins lying down).
+            if self.stand_ups >= self.max_stand_ups:
+                self._give_up(f"the body is down at {pose.z:.2f} m and did not stand up in {self.stand_ups} tries")
+                return None
+            self.stand_ups += 1
+            return "stand_up"
+        self.stand_ups = 0
         dx, dy = self.home[0] - pose.x, self.home[1] - pose.y
         distance = math.hypot(dx, dy)
         bearing = math.atan2(dy, dx)

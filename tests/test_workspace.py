@@ -15,9 +15,10 @@ import torch
 from test_training import TINY
 
 from daisyd import robot
-from daisyd.control import ControlLoop, CycleRecord, Sample
+from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Sample
 from daisyd.learning.storage import blob_to_state
 from daisyd.learning.train import TrainingSession, run_lockstep
+from daisyd.primitives import ToPose
 from daisyd.sim.backend import PyBulletBackend, TeleportRefused
 from daisyd.types import Pose, RobotState
 from daisyd.workspace import RESET_TAG, Area, Homing
@@ -150,3 +151,35 @@ def test_room_ahead_and_the_turn_that_starts_an_episode_where_the_robot_is() -> 
     # Inside the margin: walk in first.
     walker = Homing((0.0, 0.0, 0.0), area=area, margin_m=0.5)
     assert walker.decide(standing(1.8, 0.0, yaw=math.pi)) == "forward"
+
+
+def test_homing_stands_a_robot_lying_on_its_belly_up_before_it_walks_and_asks_when_it_stays_down() -> None:
+    """A robot lying level on its belly (a policy that folded its legs) is not home: the reset stands it up
+    first, then walks it back; one that stays down after the stand-ups asks the operator."""
+    sim = PyBulletBackend()
+    try:
+        sim.reset(Pose(0.3, 0.2, robot.stand_height()))
+        loop = ControlLoop(sim)
+        sim.enable()
+        down = robot.STAND_POSE.copy()
+        down[1::3] += 0.9  # every knee lifted: the body lands on its belly, level
+        loop.play(CycleRequest("lie_down", ToPose(down), 2.0, 100))
+        assert sim.true_pose().z < 0.45 * robot.stand_height() and sim.true_pose().tilt < 0.1
+        homing = Homing((0.0, 0.0, 0.0), read_state=sim.read)
+        request = homing(None)
+        names = []
+        while request is not None:
+            names.append(request.name)
+            request = homing(loop.play(request))
+        assert names[0] == "reset_stand_up" and names.count("reset_stand_up") == 1, names
+        assert not homing.needs_operator, homing.needs_operator
+        end = sim.true_pose()
+        assert end.z > 0.9 * robot.stand_height() and math.hypot(end.x, end.y) < 0.35
+    finally:
+        sim.close()
+    lying = standing(0.5, 0.0)
+    lying = RobotState(lying.t, lying.q, lying.qd, Pose(0.5, 0.0, 0.05), True)
+    homing = Homing((0.0, 0.0, 0.0), max_stand_ups=2)
+    assert [homing.decide(lying) for _ in range(2)] == ["stand_up", "stand_up"]
+    assert homing.decide(lying) is None and homing.done
+    assert homing.needs_operator.startswith("the body is down at 0.05 m"), homing.needs_operator
