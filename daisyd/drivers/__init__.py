@@ -12,6 +12,8 @@ Layers, each in its module (data flows down to up):
 * :mod:`~daisyd.drivers.tracker`: the Vive tracker (OpenVR) and a UDP pose stream;
 * :mod:`~daisyd.drivers.safety`: watchdog, e-stop latch, limit checks, the event hub (the stop sequence
   itself is :class:`daisyd.safety.StopSequence`, shared with the simulator);
+* :mod:`~daisyd.drivers.actuated`: :class:`~daisyd.drivers.actuated.ActuatedBackend`, what the CAN and HEBI
+  backends share (state, e-stop latch, trips, the stop's keeper thread, the host's watchdog hold, close);
 * :mod:`~daisyd.drivers.hardware`: :class:`~daisyd.drivers.hardware.HardwareBackend` and
   :func:`~daisyd.drivers.hardware.make_hardware_backend`;
 * :mod:`~daisyd.drivers.emulator`: the emulated Daisy (PyBullet behind the protocol) with fault injection.

@@ -57,9 +57,10 @@ def _only(name: str, table: dict[str, Any], allowed: set[str]) -> None:
         raise ValueError(f"hardware config: unknown key(s) in {name}: {sorted(extra)}")
 
 
-@dataclass(frozen=True)
-class MotorModel:
-    """A motor model: its MIT scaling ranges and the damping gain of its velocity loop (N m s/rad).
+@dataclass(frozen=True, kw_only=True)
+class ActuatorPhysics:
+    """What the emulators model of an actuator (the CAN motors' :class:`MotorModel` and the HEBI modules'
+    :class:`daisyd.drivers.hebi.HebiModel`).
 
     ``backdrive_friction_nm`` (Coulomb, N m) and ``backdrive_damping_nms`` (viscous, N m s / rad): what
     resists the joint when the motor gives no torque (out of motor mode, timed out, unpowered). The host
@@ -71,13 +72,20 @@ class MotorModel:
     ambient. The host does not use them either; it reads what the motors report.
     """
 
-    name: str
-    ranges: MotorRanges
-    velocity_kd: float
     backdrive_friction_nm: float = 0.0
     backdrive_damping_nms: float = 0.0
     heating_c_per_nm2_s: float = 0.0
     cooling_time_constant_s: float = 120.0
+
+
+@dataclass(frozen=True)
+class MotorModel(ActuatorPhysics):
+    """A motor model: its MIT scaling ranges and the damping gain of its velocity loop (N m s/rad), and
+    what the emulator models of it (:class:`ActuatorPhysics`, keywords)."""
+
+    name: str
+    ranges: MotorRanges
+    velocity_kd: float
 
 
 @dataclass(frozen=True)
@@ -170,19 +178,26 @@ class LimitSettings:
 
 
 @dataclass(frozen=True)
-class EmulatorSettings:
-    """An emulated Daisy that :func:`daisyd.drivers.hardware.make_hardware_backend` starts in the same
-    process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies (the 8-byte one carries
-    the temperature). ``ambient_c``: the room, where the motors' temperatures start and cool to (deg C)."""
+class EmulatedWorld:
+    """What both emulators (CAN and HEBI) simulate: physics rate and seed, the tracker stream (Hz) and its
+    noise (m, rad), and ``ambient_c``, the room, where the actuators' temperatures start and cool to (deg C)."""
 
-    in_process: bool = False
     seed: int = 0
-    reply_length: int = 8
     physics_hz: float = 400.0
     tracker_rate_hz: float = 100.0
     tracker_noise_m: float = 0.0
     tracker_noise_rad: float = 0.0
     ambient_c: float = 25.0
+
+
+@dataclass(frozen=True)
+class EmulatorSettings(EmulatedWorld):
+    """An emulated Daisy that :func:`daisyd.drivers.hardware.make_hardware_backend` starts in the same
+    process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies (the 8-byte one carries
+    the temperature)."""
+
+    in_process: bool = False
+    reply_length: int = 8
 
 
 @dataclass(frozen=True)
@@ -236,12 +251,15 @@ class HardwareConfig:
             if not ranges.kd_min <= kd <= ranges.kd_max:
                 raise ValueError(f"hardware config: models.{name}.velocity_kd {kd} is outside [kd_min, kd_max]")
             models[name] = MotorModel(
-                name, ranges, kd,
-                _finite(f"models.{name}.backdrive_friction_nm", m.get("backdrive_friction_nm", 0.0), nonneg=True),
-                _finite(f"models.{name}.backdrive_damping_nms", m.get("backdrive_damping_nms", 0.0), nonneg=True),
-                _finite(f"models.{name}.heating_c_per_nm2_s", m.get("heating_c_per_nm2_s", 0.0), nonneg=True),
-                _finite(f"models.{name}.cooling_time_constant_s", m.get("cooling_time_constant_s", 120.0),
-                        positive=True))
+                name=name, ranges=ranges, velocity_kd=kd,
+                backdrive_friction_nm=_finite(f"models.{name}.backdrive_friction_nm",
+                                              m.get("backdrive_friction_nm", 0.0), nonneg=True),
+                backdrive_damping_nms=_finite(f"models.{name}.backdrive_damping_nms",
+                                              m.get("backdrive_damping_nms", 0.0), nonneg=True),
+                heating_c_per_nm2_s=_finite(f"models.{name}.heating_c_per_nm2_s", m.get("heating_c_per_nm2_s", 0.0),
+                                            nonneg=True),
+                cooling_time_constant_s=_finite(f"models.{name}.cooling_time_constant_s",
+                                                m.get("cooling_time_constant_s", 120.0), positive=True))
         if not models:
             raise ValueError("hardware config: at least one [hardware.models.NAME] table is needed")
 
@@ -394,16 +412,21 @@ def parse_motor_care(table: Any) -> MotorCareSettings:
         raise ValueError(f"hardware config: {e}") from None
 
 
-def load_config(path: str | Path) -> HardwareConfig:
-    """Read a TOML file holding a ``[hardware]`` table. Raises ValueError / FileNotFoundError."""
+def read_toml(path: str | Path, what: str) -> tuple[Path, dict[str, Any]]:
+    """A TOML file's path and contents; ``what`` ("hardware config") names it in the errors. Raises
+    FileNotFoundError / ValueError."""
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"hardware config {p} does not exist")
+        raise FileNotFoundError(f"{what} {p} does not exist")
     try:
-        data = tomllib.loads(p.read_text())
+        return p, tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"hardware config {p}: {e}") from None
-    return HardwareConfig.from_dict(data)
+        raise ValueError(f"{what} {p}: {e}") from None
+
+
+def load_config(path: str | Path) -> HardwareConfig:
+    """Read a TOML file holding a ``[hardware]`` table. Raises ValueError / FileNotFoundError."""
+    return HardwareConfig.from_dict(read_toml(path, "hardware config")[1])
 
 
 def with_channels(config: HardwareConfig, suffix: str) -> HardwareConfig:

@@ -47,7 +47,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,10 +54,13 @@ from typing import Any
 import numpy as np
 
 from daisyd import robot
-from daisyd.backend import Backend, BackendError, BackendInactive, check_command
+from daisyd.backend import BackendError
 from daisyd.defaults import HARDWARE_RATE_HZ
+from daisyd.drivers.actuated import ActuatedBackend
 from daisyd.drivers.config import (
     CONFIG_DIR,
+    ActuatorPhysics,
+    EmulatedWorld,
     LimitSettings,
     TrackerSettings,
     _bool,
@@ -68,12 +70,13 @@ from daisyd.drivers.config import (
     parse_motor_care,
     parse_stop,
     parse_tracker,
+    read_toml,
 )
-from daisyd.drivers.safety import CommandWatchdog, EStopLatch, EventHub, check_limits, safe_velocities
+from daisyd.drivers.safety import EventHub, check_limits
 from daisyd.drivers.tracker import Tracker
 from daisyd.motorcare import MotorCareSettings
-from daisyd.safety import StopSequence, StopSettings, StopStep
-from daisyd.types import Pose, RobotState
+from daisyd.safety import StopSettings
+from daisyd.types import RobotState
 
 GROUP_KINDS = ("lookup", "imitation", "emulated")
 COMMAND_MODES = ("velocity", "position_velocity")
@@ -95,18 +98,14 @@ def import_hebi() -> Any:
 
 
 @dataclass(frozen=True)
-class HebiModel:
+class HebiModel(ActuatorPhysics):
     """An X-series actuator model: top speed (rad/s) and peak torque (N m) at the output; the emulator's
-    back-drive friction (Coulomb N m, viscous N m s / rad) and first-order thermal model (see
-    :class:`daisyd.drivers.config.MotorModel`)."""
+    back-drive friction (Coulomb N m, viscous N m s / rad) and first-order thermal model
+    (:class:`daisyd.drivers.config.ActuatorPhysics`, keywords)."""
 
     name: str
     max_speed: float
     max_torque: float
-    backdrive_friction_nm: float = 0.0
-    backdrive_damping_nms: float = 0.0
-    heating_c_per_nm2_s: float = 0.0
-    cooling_time_constant_s: float = 120.0
 
 
 @dataclass(frozen=True)
@@ -121,16 +120,11 @@ class HebiJoint:
 
 
 @dataclass(frozen=True)
-class HebiEmulatorSettings:
+class HebiEmulatorSettings(EmulatedWorld):
     """The emulated group (``group = "emulated"``): physics rate, seed, the tracker stream and its noise, the
-    room temperature, and the modules' gains until a command sets them (strategy 4 units)."""
+    room temperature (:class:`daisyd.drivers.config.EmulatedWorld`), and the modules' gains until a command
+    sets them (strategy 4 units)."""
 
-    seed: int = 0
-    physics_hz: float = 400.0
-    tracker_rate_hz: float = 100.0
-    tracker_noise_m: float = 0.0
-    tracker_noise_rad: float = 0.0
-    ambient_c: float = 25.0
     position_kp: float = 200.0
     position_kd: float = 3.0
     velocity_kp: float = 5.0
@@ -213,7 +207,7 @@ class HebiConfig:
             for k in ("max_speed", "max_torque", "cooling_time_constant_s"):
                 if k in v and v[k] <= 0:
                     raise ValueError(f"{where}: models.{name}.{k} must be > 0")
-            models[name] = HebiModel(name, **v)
+            models[name] = HebiModel(name=name, **v)
         if not models:
             raise ValueError(f"{where}: at least one [hebi.models.NAME] table is needed")
 
@@ -269,13 +263,7 @@ class HebiConfig:
 
 def load_hebi_config(path: str | Path) -> HebiConfig:
     """Read a TOML file holding a ``[hebi]`` table (a relative ``gains_file`` is beside the file)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"hebi config {p} does not exist")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"hebi config {p}: {e}") from None
+    p, data = read_toml(path, "hebi config")
     if "hebi" not in data:
         raise ValueError(f"hebi config {p} has no [hebi] table")
     return HebiConfig.from_dict(data, base_dir=p.resolve().parent)
@@ -330,9 +318,15 @@ def _nan18() -> np.ndarray:
     return np.full(robot.N_JOINTS, np.nan)
 
 
-class HebiBackend(Backend):
+class HebiBackend(ActuatedBackend):
     """Daisy on HEBI modules. ``group``: a hebi-py ``Group`` (or one with its interface: an imitation or
-    emulated group), else found from ``config``; ``owned``: closed with the backend."""
+    emulated group), else found from ``config``; ``owned``: closed with the backend. The state, stops,
+    watchdog and close are :class:`~daisyd.drivers.actuated.ActuatedBackend`'s."""
+
+    NAME = "HEBI"
+    UNITS = "modules"
+    MOTORS_OFF = "the modules were told nothing more: zero torque"
+    config: HebiConfig
 
     def __init__(self, config: HebiConfig, group: Any = None, tracker: Tracker | None = None,
                  events: EventHub | None = None, owned: tuple[object, ...] = ()):
@@ -347,7 +341,6 @@ class HebiBackend(Backend):
         self._sign = np.array([j.sign for j in config.joints])
         self._offset = np.array([j.offset_rad for j in config.joints])
         self._max_speed = np.minimum(config.per_joint("max_speed"), robot.MAX_SPEED)
-        self._lock = threading.RLock()
         self._fb_lock = threading.Lock()
         self._t0_start = time.monotonic()
         self._reading = HebiReading(-math.inf, _nan18(), _nan18(), _nan18(), _nan18(), {}, False, 0)
@@ -369,29 +362,15 @@ class HebiBackend(Backend):
         except BaseException:
             self.group.clear_feedback_handlers()
             raise
-        self.watchdog = CommandWatchdog(config.command_timeout_s)
-        self.estop_latch = EStopLatch()
-        self._active = False
-        self._tripped = False
+        self._init_safety(config.command_timeout_s)
         self._powered = False  # the modules act on our commands (between enable and a stop's end)
-        self._watchdog_firing = False
-        self._watchdog_hold: np.ndarray | None = None
-        self._lost_hold: np.ndarray | None = None
-        self._tracking = False
-        self._stop: StopSequence | None = None
         self._q_ref: np.ndarray | None = None
-        self._violations: dict[tuple[str, str], int] = {}
         self._send_failures = 0
         self._sent_at = -math.inf
-        self._closed = False
-        self._t0 = time.monotonic()
-        self.last_sent = np.zeros(robot.N_JOINTS)
         #: Group commands sent so far.
         self.sent = 0
         self._faulted: dict[str, str] = {}
-        self._stop_keeper = threading.Event()
-        self._keeper = threading.Thread(target=self._keep, name="daisyd-hebi-keeper", daemon=True)
-        self._keeper.start()
+        self._start_keeper("daisyd-hebi-keeper")
 
     # -- feedback (the group's thread) ---------------------------------------------------------------
     def _on_feedback(self, fbk: Any) -> None:
@@ -444,20 +423,10 @@ class HebiBackend(Backend):
         return r
 
     def _limits(self, r: HebiReading) -> None:
-        lim = self.config.limits
-        valid = np.isfinite(r.q) & np.array([j not in r.faulted for j in robot.JOINT_NAMES])
-        counts: dict[tuple[str, str], int] = {}
-        for v in check_limits(np.nan_to_num(r.q), np.nan_to_num(r.qd), np.nan_to_num(r.tau), lim.position_margin_rad,
-                              lim.overspeed_factor, lim.overtorque_factor, valid):
-            key = (v.kind, v.joint)
-            counts[key] = n = self._violations.get(key, 0) + 1
-            if v.kind == "limit" and n == 1:
-                self.events.publish(v.kind, f"{v.joint}: measured {v.value:.3f}, limit {v.limit:.3f}", joint=v.joint)
-            elif v.kind != "limit" and n == lim.persist_ticks:
-                self.events.publish(v.kind, f"{v.joint}: measured {v.value:.3f}, limit {v.limit:.3f} for {n} ticks",
-                                    joint=v.joint)
-                self._trip(f"{v.kind} on {v.joint}")
-        self._violations = counts
+        self._count_limits(np.nan_to_num(r.q), np.nan_to_num(r.qd), np.nan_to_num(r.tau), self._fresh(r))
+
+    def _fresh(self, r: HebiReading) -> np.ndarray:
+        return np.isfinite(r.q) & np.array([j not in r.faulted for j in robot.JOINT_NAMES])
 
     # -- commands ------------------------------------------------------------------------------------
     def _send(self, position: np.ndarray | None, velocity: np.ndarray | None, kp: float | None = None,
@@ -489,39 +458,58 @@ class HebiBackend(Backend):
         if self._gains is not None and not self.group.send_command_with_acknowledgement(self._gains):
             raise BackendError(f"the HEBI modules did not acknowledge the gains of {self.config.gains_file}")
 
-    def _hold(self, q: np.ndarray, kp: float, kd: float) -> None:
+    def _send_hold(self, q: np.ndarray, kp: float, kd: float) -> None:
         # A joint never read (NaN) gets no position: its velocity is set to zero instead.
         known = np.isfinite(q)
         self._send(np.where(known, q, np.nan), np.zeros(robot.N_JOINTS), kp, kd)
 
-    # -- state ---------------------------------------------------------------------------------------
-    @property
-    def enabled(self) -> bool:
-        return self._active and not self._tripped
+    # -- the shared logic's hooks -------------------------------------------------------------------
+    def _feedback(self, now: float) -> HebiReading:
+        return self._check(now)
 
-    @property
-    def tripped(self) -> bool:
-        return self._tripped
+    def _last_exchange_t(self) -> float:
+        return self._sent_at
 
-    @property
-    def stop_phase(self) -> str:
-        with self._lock:
-            return "" if self._stop is None else self._stop.phase
+    def _in_motor_mode(self) -> bool:
+        return self._powered
 
-    def _pose(self) -> tuple[Pose, bool]:
-        pose, valid = self.tracker.latest()
-        if valid != self._tracking:
-            self._tracking = valid
-            if valid:
-                self.events.publish("tracking_restored", "tracking is back")
-            else:
-                self.events.publish("tracking_lost", "the tracker pose is invalid or stale")
-        return pose, valid
+    def _measured_q(self) -> np.ndarray:
+        return self._latest().q
+
+    def _exit_motor_mode(self) -> None:
+        self._powered = False
+        self._send(None, None)
+
+    def _clamp(self, safe: np.ndarray) -> np.ndarray:
+        return np.clip(safe, -self._max_speed, self._max_speed)
+
+    def _commands_resumed(self, r: HebiReading) -> None:
+        self._q_ref = r.q.copy()
+
+    def _tracking_resumed(self, r: HebiReading) -> None:
+        self._q_ref = r.q.copy()
+        self._send_gains()
+
+    def _command(self, safe: np.ndarray, r: HebiReading) -> None:
+        if self.config.command_mode == "position_velocity":
+            ref = self._q_ref if self._q_ref is not None else r.q
+            lead = self.config.position_lead_rad
+            self._q_ref = np.clip(ref + safe * self.dt, r.q - lead, r.q + lead)
+            self._send(self._q_ref, safe)
+        else:
+            self._send(None, safe)
+
+    def _power_off_at_close(self) -> None:
+        if self._powered:
+            self._send(None, None)
+            self._powered = False
+
+    def _release(self) -> None:
+        self.group.clear_feedback_handlers()
 
     def read(self) -> RobotState:
         with self._lock:
-            if self._closed:
-                raise BackendError("the HEBI backend is closed")
+            self._refuse_if_closed()
             r = self._check(time.monotonic())
             pose, valid = self._pose()
             faults = tuple(j for j in robot.JOINT_NAMES if j in r.faulted)
@@ -530,56 +518,15 @@ class HebiBackend(Backend):
             return RobotState(t=t, q=np.nan_to_num(r.q), qd=np.nan_to_num(r.qd), pose=pose, pose_valid=valid,
                               tau=np.nan_to_num(r.tau), faults=faults, temperature=r.temperature.copy())
 
-    # -- trips and stops -----------------------------------------------------------------------------
-    def _trip(self, reason: str) -> None:
-        if self._active and not self._tripped:
-            self._tripped = True
-            self.events.publish("tripped", f"robot stopped: {reason}")
-            self._begin_stop(reason)
-
-    def _begin_stop(self, reason: str) -> None:
-        if self._stop is not None or not self._powered:
-            return
-        st = self.config.stop
-        self._stop = StopSequence(st, self._latest().q, time.monotonic())
-        self._watchdog_hold = None
-        self.events.publish("stop", f"{reason}: joints held (kp {st.kp:g} N m/rad, kd {st.kd:g} N m s/rad)")
-        self._send_stop(self._stop.step())
-
-    def _send_stop(self, step: StopStep) -> None:
-        if step.off:
-            self._stop = None
-            self._powered = False
-            self._send(None, None)
-            self.events.publish("motors_off", "the modules were told nothing more: zero torque")
-        else:
-            self._hold(step.q, step.kp, step.kd)
-
-    def estop(self, reason: str = "e-stop") -> None:
-        """Latch the e-stop: every joint held at once, then the stop goes on; ``reset_estop()`` then ``enable()``."""
-        with self._lock:
-            if self.estop_latch.trip(reason):
-                self.events.publish("estop", f"e-stop latched: {reason}")
-            self._trip(reason)
-
-    def reset_estop(self) -> None:
-        with self._lock:
-            if self.estop_latch.tripped:
-                self.estop_latch.reset()
-                self.events.publish("estop_reset", "e-stop latch reset")
-
     # -- lifecycle -----------------------------------------------------------------------------------
     def enable(self) -> None:
         with self._lock:
-            if self._closed:
-                raise BackendError("the HEBI backend is closed")
-            if self.estop_latch.tripped:
-                raise BackendError(f"the e-stop is latched ({self.estop_latch.reason}): reset it first")
+            self._refuse_if_closed()
+            self._refuse_if_latched()
             if self.enabled:
                 return
             r = self._check(time.monotonic())
-            if self.estop_latch.tripped:
-                raise BackendError(f"the e-stop is latched ({self.estop_latch.reason}): reset it first")
+            self._refuse_if_latched()
             why = None
             if r.faulted:
                 why = "modules faulted: " + ", ".join(f"{j} ({w})" for j, w in r.faulted.items())
@@ -603,122 +550,13 @@ class HebiBackend(Backend):
             # Enabling ends a stop under way: the modules go over to the commands.
             self._stop = None
             self._powered = True
-            self._hold(r.q, self.config.stop.kp, self.config.stop.kd)
+            self._send_hold(r.q, self.config.stop.kp, self.config.stop.kd)
             self._send_gains()  # the hold set the stop's position gains: back to the file's
             self._q_ref = r.q.copy()
-            self.watchdog.clear()
-            self._active, self._tripped, self._watchdog_firing = True, False, False
-            self._watchdog_hold = self._lost_hold = None
+            self._enabled_now()
+            self._lost_hold = None
             self._violations = {}
             self.events.publish("enabled", "modules enabled")
-
-    def disable(self) -> None:
-        """Inactive at once (``write`` refused); the robot is stopped as the module docstring says."""
-        with self._lock:
-            was = self._active
-            self._active, self._tripped = False, False
-            self.watchdog.clear()
-            self._watchdog_hold = None
-            if self._closed:
-                return
-            try:
-                self._begin_stop("disable")
-            finally:
-                if was:
-                    self.events.publish("disabled", "modules disabled: the robot is being stopped")
-
-    def write(self, qd_des: np.ndarray) -> None:
-        cmd = check_command(qd_des)
-        with self._lock:
-            if not self._active:
-                raise BackendInactive("the HEBI backend is not enabled")
-            now = time.monotonic()
-            r = self._check(now)
-            if self._tripped:
-                raise BackendInactive("the HEBI backend tripped on a fault: the robot is stopped; "
-                                      "disable() or enable() again")
-            self.watchdog.feed(now)
-            if self._watchdog_firing:
-                self._watchdog_firing, self._watchdog_hold = False, None
-                self._q_ref = r.q.copy()
-                self.events.publish("watchdog_cleared", "fresh commands again")
-            blocked = np.array([j in r.faulted for j in robot.JOINT_NAMES])
-            safe = safe_velocities(cmd, r.q, self.config.limits.velocity_scale, blocked)
-            safe = np.clip(safe, -self._max_speed, self._max_speed)
-            if self.config.tracker.hold_when_lost and self.config.tracker.kind != "none" and not self._pose()[1]:
-                if self._lost_hold is None:
-                    self._lost_hold = r.q.copy()
-                st = self.config.stop
-                self._hold(self._lost_hold, st.kp, st.kd)
-                return
-            if self._lost_hold is not None:
-                self._lost_hold = None
-                self._q_ref = r.q.copy()
-                self._send_gains()
-            if self.config.command_mode == "position_velocity":
-                ref = self._q_ref if self._q_ref is not None else r.q
-                lead = self.config.position_lead_rad
-                self._q_ref = np.clip(ref + safe * self.dt, r.q - lead, r.q + lead)
-                self._send(self._q_ref, safe)
-            else:
-                self._send(None, safe)
-
-    # -- keeper thread: stops and the host's watchdog ------------------------------------------------
-    def _keep(self) -> None:
-        period = self.dt
-        while not self._stop_keeper.wait(period / 2):
-            with self._lock:
-                now = time.monotonic()
-                if self._closed or now - self._sent_at < period:
-                    continue
-                r = self._check(now)
-                if self._stop is not None:
-                    before = self._stop.phase
-                    fresh = np.isfinite(r.q) & np.array([j not in r.faulted for j in robot.JOINT_NAMES])
-                    step = self._stop.update(now, r.q, r.qd, fresh)
-                    if step.phase == "stand_down" and before != "stand_down":
-                        self.events.publish("stand_down", "the robot rests: the hold gives way at "
-                                                          f"{self.config.stop.stand_down_speed_rad_s:g} rad/s")
-                    self._send_stop(step)
-                elif self._active and not self._tripped and self.watchdog.expired(now):
-                    if not self._watchdog_firing:
-                        self._watchdog_firing = True
-                        self._watchdog_hold = r.q.copy()
-                        self.events.publish("watchdog", f"no command for {self.watchdog.timeout_s * 1e3:.0f} ms: "
-                                                        "joints held")
-                    st = self.config.stop
-                    assert self._watchdog_hold is not None
-                    self._hold(self._watchdog_hold, st.kp, st.kd)
-
-    def close(self) -> None:
-        """Stop the robot and wait for the stop to end with the modules told nothing (at most the stop's
-        longest), even where ``stop.exit_motor_mode`` is false."""
-        if self._closed:
-            return
-        with self._lock:
-            if self._active:
-                self.disable()
-            if self._stop is not None:
-                self._stop.release()
-        deadline = time.monotonic() + self.config.stop.longest_s + 1.0
-        while self._stop is not None and self._keeper.is_alive() and time.monotonic() < deadline:
-            time.sleep(self.dt)
-        self._stop_keeper.set()
-        self._keeper.join(timeout=1.0)
-        with self._lock:
-            if self._powered:
-                self._send(None, None)
-                self._powered = False
-            self._stop = None
-            self._closed = True
-            try:
-                self.group.clear_feedback_handlers()
-                self.tracker.close()
-            finally:
-                for thing in self._owned:
-                    close = getattr(thing, "close", None)
-                    if close is not None:
-                        close()
 
 
 def stand_imitation(group: Any, config: HebiConfig) -> None:
