@@ -198,3 +198,40 @@ def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(
         assert c.post("/api/train/continue").status_code == 200
         wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples, timeout=30.0)
         assert c.post("/api/train/stop").status_code == 200
+
+
+def test_a_trip_while_training_waits_for_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
+    """A motor that stops answering mid-run trips the robot: the training run does not end, it waits for
+    the operator with every sample kept, and their continue enables the motors and the run goes on."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+    from daisyd.drivers.emulator import parse_fault
+
+    config = hot_shoulders_config(tmp_path, pause_above_c=200.0, resume_below_c=150.0)
+    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
+                                allowed_hosts=["testserver"]))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        assert c.post("/api/enable").status_code == 200
+        run = c.post("/api/train", json={"primitive": "forward", "iterations": 2, "updates_per_iteration": 10})
+        assert run.status_code == 201
+        run_id = run.json()["run_id"]
+        wait_for(lambda: c.get("/api/train").json()["progress"].get("samples", 0) > 0, timeout=30.0)
+        emulator = daemon.backend._owned[0]  # type: ignore[attr-defined]  # the in-process emulated Daisy
+        emulator.inject(parse_fault("dead:front_left_elbow+1.5"))  # for 1.5 emulated seconds from now
+        asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                         .startswith("operator") else None, timeout=30.0)
+        assert "stopped itself" in asked["waiting_for"], asked["waiting_for"]
+        assert c.get(f"/api/runs/{run_id}").json()["status"] == "running"
+        assert c.get("/api/state").json()["enabled"] is False  # nothing moves it until the operator says so
+        kinds = [e["kind"] for e in c.get("/api/events?limit=200").json()]
+        assert "loop_fault" in kinds and "train_fault" in kinds and "train_waiting" in kinds
+        samples, asked_at = asked["samples"], emulator.t
+        wait_for(lambda: emulator.t > asked_at + 2.0, timeout=30.0)  # the motor answers again
+        assert c.post("/api/train/continue").status_code == 200
+        wait_for(lambda: c.get("/api/state").json()["enabled"], timeout=10.0)
+        wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples, timeout=60.0)
+        assert c.post("/api/train/stop").status_code == 200

@@ -542,6 +542,13 @@ class TrainingSession:
             self.episode = max(self.episode, self.store.max_episode() + 1)
 
     # -- collecting ------------------------------------------------------------------------------------
+    def end_episode(self, reason: str) -> None:
+        """End the episode now (a driver's reason, e.g. a fault that stopped the robot): the next cycle
+        starts a new one, after the driver's reset."""
+        with self._lock:
+            self.episode_over = True
+            self.episode_end_reason = reason
+
     def attach(self, loop: ControlLoop) -> None:
         """Listen to ``loop``'s ticks and cycles (needed for every sample to be stored as it comes)."""
         loop.tick_listeners.append(self.on_tick)

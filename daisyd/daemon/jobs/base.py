@@ -116,6 +116,11 @@ class Job(ABC):
     def work(self) -> None:
         """The job's slow half; returns when the job is over (done, or ``stop_event`` set)."""
 
+    def on_fault(self, message: str) -> bool:
+        """A loop fault stopped the motors (called on the loop's thread: quick). True if the job takes it
+        over (and goes on, after whatever it does about it); False, the default, ends the job."""
+        return False
+
     def progress(self) -> dict[str, Any]:
         """JSON progress for the API, the telemetry and the runs table (any thread)."""
         return {"state": self.state, "cycles": self.cycles_done}
@@ -157,7 +162,15 @@ class JobManager:
         self._lock = threading.Lock()
         self.active: Job | None = None
         self.last: Job | None = None
-        ctx.runner.fault_listeners.append(lambda message: self.stop_async(f"loop fault: {message}"))
+        ctx.runner.fault_listeners.append(self._on_fault)
+
+    def _on_fault(self, message: str) -> None:
+        """A loop fault (the motors are stopped already; on the loop's thread): the active job ends,
+        unless it takes the fault over itself (:meth:`Job.on_fault`)."""
+        job = self.active
+        if job is not None and not job.finished and job.on_fault(message):
+            return
+        self.stop_async(f"loop fault: {message}")
 
     def start(self, job: Job) -> Job:
         runner = self.ctx.runner

@@ -80,6 +80,8 @@ class TrainJob(Job):
         self._continue = threading.Event()
         #: Times this run asked the operator to put the robot back.
         self.operator_calls = 0
+        #: A loop fault that stopped the motors during the run, until the operator has seen to it.
+        self._fault: str | None = None
         self.motor_care = MotorCare(ctx.motor_care)
         #: Rests to cool the motors: how many, and how long in all (s).
         self.cooling_pauses = 0
@@ -223,6 +225,8 @@ class TrainJob(Job):
         try:
             while not self.stop_event.is_set():
                 self._drain(session)
+                if self._fault is not None and not self._recover_from_fault(session):
+                    break  # stopped while waiting for the operator
                 if self._busy.is_set():
                     if session.finished:
                         break
@@ -278,6 +282,36 @@ class TrainJob(Job):
                 homing.needs_operator, f"put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing {home[2]:.2f} rad"):
             return False
         self.waiting_for = ""
+        return True
+
+    def on_fault(self, message: str) -> bool:
+        """Where nothing teleports the robot (the hardware, or a simulator that behaves as one), a trip
+        (a motor's fault or limit, a bus error) pauses the run for the operator instead of ending it:
+        a lab's unattended run waits, its samples kept, until someone has looked at the robot."""
+        session = self.session
+        if session is None or session.config.teleport or self.stop_event.is_set():
+            return False
+        self._fault = message
+        self._busy.set()
+        return True
+
+    def _recover_from_fault(self, session: Any) -> bool:
+        """After a loop fault: keep the samples of the cycle it cut short, end the episode, wait for the
+        operator, and enable the motors again on their continue (an e-stop latched meanwhile, or a
+        robot that will not enable, ends the run as a fault would). False if stopped meanwhile."""
+        reason, self._fault = self._fault, None
+        deadline = time.monotonic() + 2.0
+        while session.busy and time.monotonic() < deadline:
+            self._drain(session, timeout=0.05)
+        session.end_episode("fault")
+        self.ctx.events.post("train_fault", f"training run {self.run_id} paused by a fault: {reason}",
+                             level="error", run_id=self.run_id, reason=reason)
+        if not self._wait_for_operator(
+                f"the robot stopped itself ({reason})",
+                "check the robot and its motors, stand it in the area; continuing enables the motors again"):
+            return False
+        self.ctx.runner.enable()
+        self._busy.set()
         return True
 
     def _wait_for_operator(self, reason: str, what: str) -> bool:
