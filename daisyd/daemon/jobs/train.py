@@ -267,7 +267,8 @@ class TrainJob(Job):
         self.waiting_for = "reset: the reset gait walks the robot back to the start"
         self._homing = homing
         try:
-            while not homing.done and not self.stop_event.is_set():
+            # A fault stops the walk too: the operator is asked about it (_recover_from_fault).
+            while not homing.done and not self.stop_event.is_set() and self._fault is None:
                 self._store_reset_cycles(session, timeout=0.05)
         finally:
             self._homing = None
@@ -278,6 +279,8 @@ class TrainJob(Job):
         self._store_reset_cycles(session, timeout=0.0)
         if self.stop_event.is_set():
             return False
+        if self._fault is not None:
+            return True  # the episode starts after the operator has seen to the fault
         if homing.needs_operator and not self._wait_for_operator(
                 homing.needs_operator, f"put the robot back at ({home[0]:.2f}, {home[1]:.2f}) facing {home[2]:.2f} rad"):
             return False
