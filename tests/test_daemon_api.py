@@ -458,3 +458,35 @@ def test_failure_limiter_window_and_tickets() -> None:
     late = book.issue()
     now[0] += 31.0
     assert not book.redeem(late)
+
+
+def test_a_separate_estop_page_may_send_the_estop_and_nothing_else(tmp_path: Path) -> None:
+    """``[daemon] estop_origins``: a wall panel served from another origin may post /api/estop, and
+    only that; other origins stay refused; a malformed origin in the configuration is an error."""
+    from fastapi import FastAPI
+
+    from daisyd.daemon.origin import OriginGuard
+
+    app = FastAPI()
+
+    @app.post("/api/estop")
+    def estop() -> dict[str, bool]:
+        return {"estop": True}
+
+    @app.post("/api/enable")
+    def enable() -> dict[str, bool]:
+        return {"enabled": True}
+
+    app.add_middleware(OriginGuard, allowed_hosts=("testserver",), estop_origins=("https://panel.lab:8443/",))
+    panel = {"Origin": "https://panel.lab:8443"}
+    with TestClient(app) as c:
+        assert c.post("/api/estop", headers=panel).status_code == 200
+        assert c.post("/api/enable", headers=panel).status_code == 403  # the panel may stop, not start
+        assert c.post("/api/estop", headers={"Origin": "https://panel.lab"}).status_code == 403  # another origin
+        assert c.post("/api/estop", headers={"Origin": "http://attacker.example"}).status_code == 403
+    config = tmp_path / "daisyd.toml"
+    config.write_text('[daemon]\nestop_origins = ["https://Panel.lab:8443/"]\n')
+    assert load_config(config).estop_origins == ("https://panel.lab:8443",)
+    config.write_text('[daemon]\nestop_origins = ["panel.lab"]\n')
+    with pytest.raises(ValueError, match="estop_origins"):
+        load_config(config)

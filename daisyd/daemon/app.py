@@ -61,7 +61,7 @@ def build_app(config: DaemonConfig, lifespan: Any = None) -> FastAPI:
     modules = (health, robot, runs, training, goals, library, telemetry)
     # The last added runs first: the Host and Origin checks, then the methods and bodies no route takes.
     app.add_middleware(MethodGuard, routes=[r for m in modules for r in m.router.routes])
-    app.add_middleware(OriginGuard, allowed_hosts=config.allowed_hosts)
+    app.add_middleware(OriginGuard, allowed_hosts=config.allowed_hosts, estop_origins=config.estop_origins)
 
     @app.exception_handler(Conflict)
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:

@@ -17,6 +17,7 @@ default on a robot). Example::
     control_process = false    # the loop in a control-core process of its own (daisyd.core); the daemon at normal priority
     core_timeout_ms = 500      # the core stands the robot when no message came from the daemon for this long
     allowed_hosts = []         # more names the API answers to (besides localhost, IP addresses, its own name)
+    estop_origins = []         # origins of separate e-stop pages, e.g. "https://panel.lab:8443": POST /api/estop only
     read_requires_token = true # reads (GET) need the token too; default: true unless host is a loopback address
     auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
 
@@ -50,6 +51,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from daisyd import defaults
 from daisyd.workspace import Area
@@ -91,6 +93,7 @@ class DaemonConfig:
     #: Host names the API answers to besides ``localhost``, IP addresses and this machine's own name
     #: (what a browser sends in ``Host``: a page on another name, as a DNS-rebinding one, is refused).
     allowed_hosts: tuple[str, ...] = ()
+    estop_origins: tuple[str, ...] = ()
     #: Reads (GET, the camera, telemetry) need the token too. None: only when the API listens beyond
     #: the loopback interface (:attr:`reads_need_token`).
     read_requires_token: bool | None = None
@@ -199,7 +202,7 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
                 "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
-                "auth_failures_per_minute", "control_process", "core_timeout_ms")
+                "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -255,6 +258,12 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
         if isinstance(hosts, str) or not all(isinstance(h, str) and h for h in hosts):
             raise ValueError(f"allowed_hosts must be a list of host names, got {hosts!r}")
         kwargs["allowed_hosts"] = tuple(h.lower() for h in hosts)
+    if "estop_origins" in daemon:
+        origins = daemon["estop_origins"]
+        if isinstance(origins, str) or not all(isinstance(o, str) and urlsplit(o).scheme in ("http", "https")
+                                               and urlsplit(o).netloc for o in origins):
+            raise ValueError(f"estop_origins must be a list of origins such as \"https://panel.lab:8443\", got {origins!r}")
+        kwargs["estop_origins"] = tuple(o.lower().rstrip("/") for o in origins)
     hardware = data.get("hardware", {})
     if not isinstance(hardware, Mapping):
         raise ValueError("[hardware] must be a table")

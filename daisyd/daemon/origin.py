@@ -10,7 +10,9 @@ able to drive it. Two checks, before any route (HTTP and WebSocket alike):
 * ``Origin``: a browser names the page that sends a request; a command (any method but GET, HEAD
   and OPTIONS) or a WebSocket from a page of another origin than the daemon's own is answered 403,
   so no other site can post to ``/api/estop``, the one command that needs no token. Clients that
-  are not browsers send no ``Origin`` and are not affected.
+  are not browsers send no ``Origin`` and are not affected. A separate e-stop page (a lab's wall
+  panel served from elsewhere) is allowed by naming its origin in ``[daemon] estop_origins``: pages
+  of those origins may send ``POST /api/estop`` and nothing else.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+#: The one command a page of an ``estop_origins`` origin may send.
+ESTOP = ("POST", "/api/estop")
 
 
 def host_name(host: str) -> str:
@@ -50,8 +54,9 @@ def is_ip(name: str) -> bool:
 class OriginGuard:
     """ASGI middleware: the ``Host`` and ``Origin`` checks of the module docstring."""
 
-    def __init__(self, app: ASGIApp, allowed_hosts: tuple[str, ...] = ()):
+    def __init__(self, app: ASGIApp, allowed_hosts: tuple[str, ...] = (), estop_origins: tuple[str, ...] = ()):
         self.app = app
+        self.estop_origins = {o.lower().rstrip("/") for o in estop_origins}
         own = socket.gethostname().lower()
         self.allowed = {"localhost", own, f"{own}.local", *(h.lower() for h in allowed_hosts)}
 
@@ -71,10 +76,16 @@ class OriginGuard:
             return
         origin = headers.get("origin")
         command = scope["type"] == "websocket" or scope.get("method", "GET").upper() not in SAFE_METHODS
-        if origin is not None and command and not self._same_origin(origin, host):
+        if origin is not None and command and not self._same_origin(origin, host) and not self._estop_from(
+                origin, scope):
             await self._refuse(scope, receive, send, 403, f"a page from {origin!r} may not send commands to this robot")
             return
         await self.app(scope, receive, send)
+
+    def _estop_from(self, origin: str, scope: Scope) -> bool:
+        """An e-stop from a page of one of the ``estop_origins``."""
+        request = (scope.get("method", "").upper(), scope.get("path", "")) if scope["type"] == "http" else None
+        return request == ESTOP and origin.lower().rstrip("/") in self.estop_origins
 
     def _same_origin(self, origin: str, host: str) -> bool:
         if origin == "null":
