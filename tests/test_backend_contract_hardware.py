@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend_contract import BackendContract
+from backend_contract import GOAL, BackendContract, assert_walks_like_the_simulator, assert_walks_to_a_goal
 from daisyd import robot
 from daisyd.drivers.config import CONFIG_DIR, load_config, with_channels
 from daisyd.drivers.hardware import HardwareBackend, emulated_backend, make_hardware_backend
@@ -44,32 +43,7 @@ class TestHardwareBackend(BackendContract):
 
 def test_walks_like_the_simulated_backend() -> None:
     """The reference tripod over the protocol covers about the distance it covers in the simulator."""
-    from daisyd.control import ControlLoop, CycleRequest
-    from daisyd.gaits import tripod_forward
-    from daisyd.sim.backend import PyBulletBackend
-
-    def walk(backend) -> float:  # type: ignore[no-untyped-def]
-        backend.enable()
-        loop = ControlLoop(backend)
-        start = backend.read().pose
-        for _ in range(2):
-            loop.play(CycleRequest("forward", tripod_forward(), 1.0))
-        end = backend.read().pose
-        return float(np.hypot(end.x - start.x, end.y - start.y))
-
-    hw = _backend(rate_hz=200.0)
-    try:
-        d_hw = walk(hw)
-        assert hw.read().pose_valid and hw.read().faults == ()
-    finally:
-        hw.close()
-    sim = PyBulletBackend(rate_hz=200.0, physics_hz=400.0)
-    try:
-        d_sim = walk(sim)
-    finally:
-        sim.close()
-    assert d_sim > 0.5
-    assert d_hw == pytest.approx(d_sim, rel=0.15)
+    assert_walks_like_the_simulator(_backend(rate_hz=200.0))
 
 
 def test_walks_to_a_goal_with_the_planner_like_the_simulated_backend() -> None:
@@ -78,33 +52,14 @@ def test_walks_to_a_goal_with_the_planner_like_the_simulated_backend() -> None:
     learning); the coarse models are fitted in the simulator."""
     from test_coarse import gait_library
 
-    from daisyd.control import ControlLoop
     from daisyd.planner.coarse import fit_in_sim
-    from daisyd.planner.goals import GoalRunner
     from daisyd.planner.runner import run_goal_episode
 
     library = gait_library()
     models = fit_in_sim(library, cycles=8)
-    goal = [(1.5, 1.0)]
-    sim = run_goal_episode(library, models, goal, max_cycles=12, tolerance_m=0.4)
-    assert sim.reached
+    assert run_goal_episode(library, models, GOAL, max_cycles=12, tolerance_m=0.4).reached
     backend = _backend(rate_hz=200.0)
-    emu = backend._owned[0]
-    try:
-        runner = GoalRunner(library, models, goal, max_cycles=20, tolerance_m=0.4, read_state=backend.read)
-        loop = ControlLoop(backend, scheduler=runner)
-        backend.enable()
-        while not runner.done:
-            loop.tick()
-        status = runner.status()
-        true = emu.true_pose()
-        assert backend.read().faults == ()
-    finally:
-        backend.close()
-    # Cycle counts differ a little (200 Hz here, 240 in the simulator; replies lag a tick; on a loaded
-    # machine a stale pose makes the runner stand and wait): where it ends up is what must agree.
-    assert status.reached and status.cycles <= 20
-    assert math.hypot(true.x - goal[0][0], true.y - goal[0][1]) < 0.5
+    assert_walks_to_a_goal(backend, backend._owned[0].true_pose, library, models)
 
 
 def test_factory_starts_the_in_process_emulator() -> None:

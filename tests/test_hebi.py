@@ -16,7 +16,7 @@ hebi = pytest.importorskip("hebi", reason="the HEBI backend needs hebi-py (pip i
 
 from test_daemon_support import Served, free_port, wait_for  # noqa: E402
 
-from backend_contract import BackendContract  # noqa: E402
+from backend_contract import BackendContract, assert_walks_like_the_simulator, assert_walks_to_a_goal  # noqa: E402
 from daisyd import robot  # noqa: E402
 from daisyd.backend import BackendError, BackendInactive  # noqa: E402
 from daisyd.drivers.config import CONFIG_DIR  # noqa: E402
@@ -212,32 +212,7 @@ def test_the_host_watchdog_holds_the_joints(emulated: HebiBackend) -> None:
 
 def test_walks_like_the_simulated_backend() -> None:
     """The reference tripod over the HEBI interface covers about the distance it covers in the simulator."""
-    from daisyd.control import ControlLoop, CycleRequest
-    from daisyd.gaits import tripod_forward
-    from daisyd.sim.backend import PyBulletBackend
-
-    def walk(backend) -> float:  # type: ignore[no-untyped-def]
-        backend.enable()
-        loop = ControlLoop(backend)
-        start = backend.read().pose
-        for _ in range(2):
-            loop.play(CycleRequest("forward", tripod_forward(), 1.0))
-        end = backend.read().pose
-        return float(np.hypot(end.x - start.x, end.y - start.y))
-
-    hw = emulated_hebi_backend(replace(_config(), rate_hz=200.0))
-    try:
-        d_hw = walk(hw)
-        assert hw.read().pose_valid and hw.read().faults == ()
-    finally:
-        hw.close()
-    sim = PyBulletBackend(rate_hz=200.0, physics_hz=400.0)
-    try:
-        d_sim = walk(sim)
-    finally:
-        sim.close()
-    assert d_sim > 0.5
-    assert d_hw == pytest.approx(d_sim, rel=0.15)
+    assert_walks_like_the_simulator(emulated_hebi_backend(replace(_config(), rate_hz=200.0)))
 
 
 def test_walks_to_a_goal_with_the_planner() -> None:
@@ -245,27 +220,12 @@ def test_walks_to_a_goal_with_the_planner() -> None:
     (the hand-written reference gaits as primitives, coarse models fitted in the simulator)."""
     from test_coarse import gait_library
 
-    from daisyd.control import ControlLoop
     from daisyd.planner.coarse import fit_in_sim
-    from daisyd.planner.goals import GoalRunner
 
     library = gait_library()
     models = fit_in_sim(library, cycles=8)
-    goal = [(1.5, 1.0)]
     backend = emulated_hebi_backend(replace(_config(), rate_hz=200.0))
-    try:
-        runner = GoalRunner(library, models, goal, max_cycles=20, tolerance_m=0.4, read_state=backend.read)
-        loop = ControlLoop(backend, scheduler=runner)
-        backend.enable()
-        while not runner.done:
-            loop.tick()
-        status = runner.status()
-        true = _group(backend).true_pose()
-        assert backend.read().faults == ()
-    finally:
-        backend.close()
-    assert status.reached and status.cycles <= 20
-    assert np.hypot(true.x - goal[0][0], true.y - goal[0][1]) < 0.5
+    assert_walks_to_a_goal(backend, _group(backend).true_pose, library, models)
 
 
 # -- the command path against hebi-py's imitation group ----------------------------------------------
