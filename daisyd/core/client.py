@@ -36,7 +36,6 @@ from daisyd.control import CycleRecord, CycleRequest, Scheduler, Telemetry
 from daisyd.core.wire import HEARTBEAT_S, HeldReport, address, backend_settings
 from daisyd.daemon.loop import (
     HIST_BINS,
-    STALL_S,
     STALLS_KEPT,
     SWITCH_INTERVAL_S,
     EventSink,
@@ -545,17 +544,9 @@ class CoreClient:
         return self._gone is None and not self._closed and not self._stopped.is_set()
 
     def health(self) -> LoopHealth:
-        age = time.perf_counter() - self._last_tick if self._last_tick else math.inf
-        ticks = self.control.ticks
-        if self._gone is not None:
-            return LoopHealth(False, self._gone, ticks, age)
-        if not self.running:
-            return LoopHealth(False, "the loop is stopped", ticks, age)
-        if age > max(STALL_S, 20.0 / self.rate_hz):
-            return LoopHealth(False, f"no tick from the control core for {age:.3f} s", ticks, age)
-        if self.consecutive_failures:
-            return LoopHealth(False, f"ticks failing: {self.last_error}", ticks, age)
-        return LoopHealth(True, "ok", ticks, age)
+        down = self._gone if self._gone is not None else "" if self.running else "the loop is stopped"
+        return LoopHealth.judge(self.control.ticks, self._last_tick, self.rate_hz, down,
+                                self.consecutive_failures, self.last_error, silent="no tick from the control core")
 
     def latest_state(self) -> RobotState | None:
         tel = self.latest

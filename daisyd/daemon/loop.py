@@ -101,6 +101,21 @@ class LoopHealth:
     ticks: int
     last_tick_age_s: float
 
+    @classmethod
+    def judge(cls, ticks: int, last_tick: float, rate_hz: float, down: str, failures: int, last_error: str | None,
+              silent: str = "no tick") -> LoopHealth:
+        """Health from the loop's last tick (``time.perf_counter`` then, 0 before the first): ``down``,
+        why it is not running ("" if it is); stalled when ``silent`` for longer than STALL_S or 20
+        periods; unhealthy while ticks fail (``failures`` in a row, the last ``last_error``)."""
+        age = time.perf_counter() - last_tick if last_tick else math.inf
+        if down:
+            return cls(False, down, ticks, age)
+        if age > max(STALL_S, 20.0 / rate_hz):
+            return cls(False, f"{silent} for {age:.3f} s", ticks, age)
+        if failures:
+            return cls(False, f"ticks failing: {last_error}", ticks, age)
+        return cls(True, "ok", ticks, age)
+
 
 class LoopRunner:
     """Ticks ``backend`` through a :class:`ControlLoop` at ``rate_hz`` on a dedicated thread.
@@ -266,15 +281,9 @@ class LoopRunner:
         return self._thread is not None and self._thread.is_alive() and not self._stop.is_set()
 
     def health(self) -> LoopHealth:
-        age = time.perf_counter() - self._last_tick if self._last_tick else math.inf
-        ticks = self.control.ticks
-        if not self.running:
-            return LoopHealth(False, "the loop thread is not running", ticks, age)
-        if age > max(STALL_S, 20.0 / self.rate_hz):
-            return LoopHealth(False, f"no tick for {age:.3f} s", ticks, age)
-        if self.consecutive_failures:
-            return LoopHealth(False, f"ticks failing: {self.last_error}", ticks, age)
-        return LoopHealth(True, "ok", ticks, age)
+        return LoopHealth.judge(self.control.ticks, self._last_tick, self.rate_hz,
+                                "" if self.running else "the loop thread is not running",
+                                self.consecutive_failures, self.last_error)
 
     # -- the thread ----------------------------------------------------------------------------------
     def _schedule(self, last: CycleRecord | None) -> CycleRequest | None:
