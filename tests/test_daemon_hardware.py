@@ -4,11 +4,14 @@ the hardware's own events reach the daemon's events table."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import sqlite3
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from test_daemon_support import REPO, Served, free_port, gait_library, wait_for
@@ -16,6 +19,23 @@ from test_daemon_support import REPO, Served, free_port, gait_library, wait_for
 EMULATED = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
 
 pytestmark = pytest.mark.skipif(not EMULATED.exists(), reason="the emulated hardware configuration is missing")
+
+
+@contextlib.contextmanager
+def in_process_daemon(config: Path, data_dir: Path) -> Iterator[tuple[Any, Any]]:
+    """The daemon on the emulated Daisy of ``config`` in this process (its backend reachable, for fault
+    injection), and a test client with its token: (daemon, client)."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+
+    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(data_dir), camera_hz=0.0,
+                                allowed_hosts=["testserver"]))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        yield daemon, c
 
 
 def test_hardware_backend_walks_and_reports_its_events(tmp_path: Path) -> None:
@@ -43,19 +63,12 @@ def test_hardware_backend_walks_and_reports_its_events(tmp_path: Path) -> None:
 
 
 def test_a_dead_motor_stops_the_run_and_reaches_state_and_events(tmp_path: Path) -> None:
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
     from daisyd.drivers.emulator import parse_fault
 
     gait_library(tmp_path / "library", fit_cycles=0)
     config = tmp_path / "emulated.toml"
     config.write_text(re.sub(r"(?m)^port = \d+", f"port = {free_port()}", EMULATED.read_text()))
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"]))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
         run = c.post("/api/play", json={"primitive": "forward", "cycles": 20}).json()
         wait_for(lambda: c.get("/api/state").json()["primitive"] == "forward", timeout=5.0)
@@ -104,18 +117,10 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
     hardware rewards), its shoulder motors made to heat and cool in seconds rather than minutes: a
     shoulder past the limit rests the run, the robot standing, and the run goes on by itself once every
     motor cooled, with every sample kept and each motor's work and peak temperature in its record."""
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
     from daisyd.learning.rewards import PRESETS
 
     config = hot_shoulders_config(tmp_path)
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
-                                allowed_hosts=["testserver"]))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
         r = c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10})
         assert r.status_code == 201, r.text
@@ -176,17 +181,9 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
 def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
     """A motor the stand keeps warmer than resume_below_c: after max_rest_s the run asks the operator
     instead of waiting for ever, and goes on once they continue."""
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
 
     config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=1.0)
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
-                                allowed_hosts=["testserver"]))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
         assert c.post("/api/train", json={"primitive": "forward", "iterations": 1,
                                           "updates_per_iteration": 10}).status_code == 201
@@ -203,18 +200,10 @@ def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(
 def test_a_trip_while_training_waits_for_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
     """A motor that stops answering mid-run trips the robot: the training run does not end, it waits for
     the operator with every sample kept, and their continue enables the motors and the run goes on."""
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
     from daisyd.drivers.emulator import parse_fault
 
     config = hot_shoulders_config(tmp_path, pause_above_c=200.0, resume_below_c=150.0)
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(tmp_path), camera_hz=0.0,
-                                allowed_hosts=["testserver"]))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
         run = c.post("/api/train", json={"primitive": "forward", "iterations": 2, "updates_per_iteration": 10})
         assert run.status_code == 201
