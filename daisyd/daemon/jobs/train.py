@@ -246,10 +246,7 @@ class TrainJob(Job):
                     self.ctx.db.update_progress(self.run_id, self.progress())
                     last_progress = time.monotonic()
             session.stop()
-            # The cycle cut short by a stop reaches us after the stop: keep its samples too.
-            deadline = time.monotonic() + 2.0
-            while session.busy and time.monotonic() < deadline:
-                self._drain(session, timeout=0.05)
+            self._drain_cut_cycle(session)
         finally:
             runner.remove_listeners(tick=self._on_tick, cycle=self._on_cycle)
             self._drain(session, timeout=0.0)
@@ -303,9 +300,7 @@ class TrainJob(Job):
         operator, and enable the motors again on their continue (an e-stop latched meanwhile, or a
         robot that will not enable, ends the run as a fault would). False if stopped meanwhile."""
         reason, self._fault = self._fault, None
-        deadline = time.monotonic() + 2.0
-        while session.busy and time.monotonic() < deadline:
-            self._drain(session, timeout=0.05)
+        self._drain_cut_cycle(session)
         session.end_episode("fault")
         self.ctx.events.post("train_fault", f"training run {self.run_id} paused by a fault: {reason}",
                              level="error", run_id=self.run_id, reason=reason)
@@ -437,6 +432,13 @@ class TrainJob(Job):
 
         runner.call_on_loop(teleport).result(timeout=30.0)
         self.stop_event.wait(EPISODE_SETTLE_S)
+
+    def _drain_cut_cycle(self, session: Any, timeout: float = 2.0) -> None:
+        """The cycle cut short by a stop or a fault reaches us after it: keep its samples too (waits up
+        to ``timeout`` s for it)."""
+        deadline = time.monotonic() + timeout
+        while session.busy and time.monotonic() < deadline:
+            self._drain(session, timeout=0.05)
 
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
         try:
