@@ -111,6 +111,9 @@ class Telemetry:
     #: The learning sample this tick took (None on the others), and the tag of the cycle it belongs to.
     sample: Sample | None = None
     cycle_tag: str = ""
+    #: The joint angles (rad, (18,)) the command law steered towards this tick: the primitive's target
+    #: plus its exploration offset, or the angles held; None while disabled (nothing was commanded).
+    target: np.ndarray | None = None
 
 
 Scheduler = Callable[[CycleRecord | None], CycleRequest | None]
@@ -220,12 +223,13 @@ class ControlLoop:
                         cycle.offset = action - target
                     sample = Sample(k, phase, state, action.copy(), target.copy())
                     cycle.record.samples.append(sample)
-                command = safety.command_law(target + cycle.offset, state.q, state.qd, cycle.qd_ff_table[i],
-                                             self.gains)
+                steer = target + cycle.offset
+                command = safety.command_law(steer, state.q, state.qd, cycle.qd_ff_table[i], self.gains)
             else:
                 if self._hold is None:
                     self._hold = state.q.copy()
-                command = safety.command_law(self._hold, state.q, state.qd, None, self.gains)
+                steer = self._hold
+                command = safety.command_law(steer, state.q, state.qd, None, self.gains)
             enabled = self.backend.enabled
             if enabled:
                 self.backend.write(command)
@@ -233,7 +237,7 @@ class ControlLoop:
                 command = np.zeros(robot.N_JOINTS)
                 self._hold = None
             telemetry = Telemetry(self.ticks, state, command, self.active_name, phase, enabled, sample,
-                                  cycle.request.tag if cycle is not None else "")
+                                  cycle.request.tag if cycle is not None else "", steer if enabled else None)
             self.ticks += 1
             if cycle is not None:
                 cycle.tick += 1

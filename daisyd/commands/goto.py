@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from daisyd import defaults
 from daisyd.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
@@ -46,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--coarse-context", action="store_true",
                         help="predict each cycle from the deltas after the previous primitive (needs models "
                              "fitted by this daisyd)")
+    parser.add_argument("--record", metavar="FILE.mcap",
+                        help="record the run (state every tick, cycles, plans, outcome) into an MCAP file "
+                             "(needs the record extra)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
 
@@ -54,12 +58,24 @@ def _main(args: argparse.Namespace) -> int:
     waypoints = parse_waypoints(args.waypoints) if args.waypoints is not None else []
     waypoints.append((args.x, args.y))
     library, _ = load_library(args.library, args.controller)
-    models = coarse_models_for(library, seed=args.seed, friction=args.friction, log=log_stderr)
-    result = run_goal_episode(library, models, waypoints, friction=args.friction,
-                              tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
-                              max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
-                              tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
-                              progress_weight=args.progress_weight, context=args.coarse_context)
+    recorder = None
+    if args.record is not None:
+        from daisyd.recording import Recorder
+
+        recorder = Recorder()
+        recorder.open_file(args.record, {"kind": "goal", "command": "daisyd " + " ".join(sys.argv[1:]),
+                                         "waypoints": json.dumps(waypoints)})
+    try:
+        models = coarse_models_for(library, seed=args.seed, friction=args.friction, log=log_stderr)
+        result = run_goal_episode(library, models, waypoints, friction=args.friction,
+                                  tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
+                                  max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
+                                  tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
+                                  progress_weight=args.progress_weight, context=args.coarse_context,
+                                  recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

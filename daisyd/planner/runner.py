@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from daisyd.planner.goals import (
     GoalStatus,
 )
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
+
+if TYPE_CHECKING:
+    from daisyd.recording import Recorder
 
 CONTROLLERS = ("sinusoid", "nn")
 #: Where each controller's shipped library lives when no ``--library`` is given.
@@ -124,8 +127,12 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      tolerance_m: float = DEFAULT_TOLERANCE_M, orientation_weight: float = 0.0,
                      progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False,
                      diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
-                     on_cycle: Callable[[GoalStatus], None] | None = None) -> EpisodeResult:
+                     on_cycle: Callable[[GoalStatus], None] | None = None,
+                     recorder: Recorder | None = None) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
+
+    With ``recorder`` (:class:`daisyd.recording.Recorder`) every tick, cycle and decision goes to its
+    outputs, and the outcome at the end.
 
     Raises :class:`daisyd.planner.coarse.StaleModelsError` when ``models`` were not fitted on
     ``library``'s primitives as they are now, before anything is simulated."""
@@ -140,7 +147,19 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
                             max_cycles=max_cycles, diverge_cycles=diverge_cycles, diverge_margin_m=diverge_margin_m,
                             read_state=backend.read)
-        loop = ControlLoop(backend, scheduler=runner)
+        scheduler: Callable[[Any], Any] = runner
+        if recorder is not None:
+            def scheduler(last: Any) -> Any:
+                # One decision per cycle played: the one that chose it, as it starts.
+                request = runner(last)
+                if request is not None:
+                    recorder.plan(runner.status(), request.name)
+                return request
+
+        loop = ControlLoop(backend, scheduler=scheduler)
+        if recorder is not None:
+            loop.tick_listeners.append(recorder.on_tick)
+            loop.cycle_listeners.append(recorder.on_cycle)
         start = backend.true_pose()
         path = [(start.x, start.y)]
         names: list[str] = []
@@ -169,6 +188,11 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
             loop.tick()
         backend.disable()
         status = runner.status()
+        if recorder is not None:
+            recorder.outcome(status)
+            recorder.event(f"goal_{status.state}", f"goal {status.state.replace('_', ' ')} after {status.cycles} "
+                           "cycles" + (f": {status.reason}" if status.reason else ""),
+                           "info" if status.reached else "warning")
     finally:
         backend.close()
     wps = [(float(x), float(y)) for x, y in waypoints]

@@ -1,0 +1,493 @@
+"""Recordings in the tools robotics people use: MCAP files and the Foxglove live view.
+
+A :class:`Recorder` takes what the control loop and the jobs produce (every tick's
+:class:`~daisyd.control.Telemetry`, every finished :class:`~daisyd.control.CycleRecord`, the planner's
+decisions, events, the learning curve) and writes it to any number of *outputs*: MCAP files (one per run)
+and a Foxglove context that a WebSocket server serves live. The loop's listeners only put a reference on a
+queue; the messages are built and written on the recorder's own thread, so recording never adds more than
+a queue put to a control tick.
+
+Topics (JSON with a JSON schema unless a Foxglove well-known schema fits; joint arrays (18,) in
+``daisyd.robot.JOINT_NAMES`` order, world = the tracker's frame):
+
+==========================  ======================  ============================================================
+topic                       schema                  what, when
+==========================  ======================  ============================================================
+``/daisyd/state``           ``daisyd.State``        every tick: q (rad), qd (rad/s), command (rad/s), target
+                                                    (rad), pose (m, rad) and its validity, faults, primitive,
+                                                    phase, enabled, the learning sample taken (or null)
+``/daisyd/pose``            ``foxglove.PoseInFrame`` every tick the tracker saw the body (frame ``world``)
+``/daisyd/cycle``           ``daisyd.Cycle``        every finished cycle: name, tag, start and end poses, samples
+``/daisyd/plan``            ``daisyd.Plan``         every cycle of a goal run, as it starts: the decision that
+                                                    chose it (waypoints, sequence, predicted poses, distance)
+``/daisyd/plan_scene``      ``foxglove.SceneUpdate`` the same decision for the 3D panel: waypoints, the predicted
+                                                    path, the tracked path so far
+``/daisyd/events``          ``foxglove.Log``        the daemon's events (and a command's own)
+``/daisyd/learning_curve``  ``daisyd.LearningCurve`` every training iteration: return, speeds, test figures
+``/daisyd/outcome``         ``daisyd.Outcome``      once, at the end of a goal run: reached, state, reason
+==========================  ======================  ============================================================
+
+Log times are the backend's clock (its ``RobotState.t``) anchored at the wall clock of the recording's
+first tick, so a lockstep simulation faster than real time still plays back at its own pace and
+everything in a file is stamped on one clock. Needs the ``record`` extra (``mcap``, ``foxglove-sdk``).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import math
+import queue
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from daisyd import robot
+from daisyd.control import CycleRecord, Telemetry
+from daisyd.types import Pose
+
+STATE = "/daisyd/state"
+POSE = "/daisyd/pose"
+CYCLE = "/daisyd/cycle"
+PLAN = "/daisyd/plan"
+PLAN_SCENE = "/daisyd/plan_scene"
+EVENTS = "/daisyd/events"
+LEARNING_CURVE = "/daisyd/learning_curve"
+OUTCOME = "/daisyd/outcome"
+TOPICS = (STATE, POSE, CYCLE, PLAN, PLAN_SCENE, EVENTS, LEARNING_CURVE, OUTCOME)
+#: The file name of a run's recording in its run directory.
+RECORDING_NAME = "recording.mcap"
+#: The frame the poses are in (the tracker's).
+WORLD_FRAME = "world"
+
+_EXTRA_HELP = "install the record extra: pip install 'daisyd[record]' (mcap, foxglove-sdk)"
+
+
+class RecordingUnavailable(ValueError):
+    """The ``record`` extra is not installed."""
+
+
+def require() -> Any:
+    """The foxglove SDK module, or :class:`RecordingUnavailable` saying how to install it."""
+    try:
+        import foxglove
+        import mcap  # noqa: F401 - the reader, for replay and tests
+    except ImportError as e:
+        raise RecordingUnavailable(f"recording needs the foxglove-sdk and mcap packages ({e}): {_EXTRA_HELP}") from None
+    return foxglove
+
+
+def available() -> bool:
+    try:
+        require()
+    except RecordingUnavailable:
+        return False
+    return True
+
+
+# -- schemas (JSON schema, draft 2020-12) ------------------------------------------------------------
+_NUM = {"type": "number"}
+_NUM_OR_NULL = {"type": ["number", "null"]}
+_JOINTS = {"type": "array", "items": _NUM, "minItems": robot.N_JOINTS, "maxItems": robot.N_JOINTS}
+_POSE = {"type": "object", "description": "world frame: m and rad (roll, pitch, yaw: intrinsic z-y-x)",
+         "properties": {k: _NUM_OR_NULL for k in ("x", "y", "z", "roll", "pitch", "yaw")}}
+_POSE6 = {"type": ["array", "null"], "items": _NUM_OR_NULL, "description": "x, y, z (m), roll, pitch, yaw (rad)"}
+_XYYAW = {"type": "array", "items": {"type": "array", "items": _NUM}, "description": "(x m, y m, yaw rad) rows"}
+_XY = {"type": "array", "items": {"type": "array", "items": _NUM}, "description": "(x, y) rows, m"}
+SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    STATE: ("daisyd.State", {
+        "type": "object", "title": "daisyd.State",
+        "description": "One control tick. Joint arrays in daisyd.robot.JOINT_NAMES order.",
+        "properties": {
+            "tick": {"type": "integer"}, "t": {**_NUM, "description": "backend clock, s"},
+            "q": {**_JOINTS, "description": "rad"}, "qd": {**_JOINTS, "description": "rad/s"},
+            "command": {**_JOINTS, "description": "joint velocity commands, rad/s"},
+            "target": {"type": ["array", "null"], "items": _NUM, "description": "angles steered to, rad"},
+            "tau": {"type": ["array", "null"], "items": _NUM, "description": "N m"},
+            "temperature": {"type": ["array", "null"], "items": {"type": ["number", "null"]},
+                            "description": "deg C"},
+            "pose": _POSE, "pose_valid": {"type": "boolean"},
+            "faults": {"type": "array", "items": {"type": "string"}},
+            "primitive": {"type": "string"}, "phase": _NUM, "enabled": {"type": "boolean"},
+            "cycle_tag": {"type": "string"},
+            "sample": {"type": ["integer", "null"], "description": "index of the learning sample taken"},
+        }}),
+    CYCLE: ("daisyd.Cycle", {
+        "type": "object", "title": "daisyd.Cycle",
+        "properties": {"name": {"type": "string"}, "tag": {"type": "string"}, "period_s": _NUM,
+                       "complete": {"type": "boolean"}, "tracked": {"type": "boolean"},
+                       "samples": {"type": "integer"}, "start": _POSE6, "end": _POSE6,
+                       "start_t": _NUM, "end_t": {"type": ["number", "null"]}}}),
+    PLAN: ("daisyd.Plan", {
+        "type": "object", "title": "daisyd.Plan",
+        "properties": {"state": {"type": "string"}, "waypoints": _XY, "index": {"type": "integer"},
+                       "distance_m": {"type": ["number", "null"]}, "cycles": {"type": "integer"},
+                       "sequence": {"type": "array", "items": {"type": "string"}},
+                       "predicted": _XYYAW, "path": _XY, "reason": {"type": "string"},
+                       "playing": {"type": "string", "description": "the primitive of the cycle it chose"}}}),
+    LEARNING_CURVE: ("daisyd.LearningCurve", {
+        "type": "object", "title": "daisyd.LearningCurve",
+        "description": "One training iteration (the run's learning_curve.csv row)",
+        "additionalProperties": True,
+        "properties": {"iteration": {"type": "integer"}, "samples": {"type": "integer"}, "return": _NUM,
+                       "eval": {"type": ["object", "null"]}}}),
+    OUTCOME: ("daisyd.Outcome", {
+        "type": "object", "title": "daisyd.Outcome",
+        "properties": {"reached": {"type": "boolean"}, "state": {"type": "string"}, "reason": {"type": "string"},
+                       "cycles": {"type": "integer"}, "distance_m": {"type": ["number", "null"]},
+                       "waypoints": _XY}}),
+}
+
+
+# -- messages (pure) ---------------------------------------------------------------------------------
+def _f(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _floats(a: np.ndarray | None, digits: int = 6) -> list[float | None] | None:
+    if a is None:
+        return None
+    return [round(float(v), digits) if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
+
+
+def state_message(tel: Telemetry) -> dict[str, Any]:
+    """``/daisyd/state`` for one tick."""
+    s = tel.state
+    p = s.pose
+    return {"tick": tel.tick, "t": s.t, "q": _floats(s.q), "qd": _floats(s.qd), "command": _floats(tel.command),
+            "target": _floats(tel.target), "tau": _floats(s.tau), "temperature": _floats(s.temperature, 2),
+            "pose": {"x": _f(p.x), "y": _f(p.y), "z": _f(p.z), "roll": _f(p.roll), "pitch": _f(p.pitch),
+                     "yaw": _f(p.yaw)},
+            "pose_valid": bool(s.pose_valid), "faults": list(s.faults), "primitive": tel.primitive,
+            "phase": tel.phase, "enabled": bool(tel.enabled), "cycle_tag": tel.cycle_tag,
+            "sample": tel.sample.index if tel.sample is not None else None}
+
+
+def cycle_message(record: CycleRecord) -> dict[str, Any]:
+    """``/daisyd/cycle`` for one finished cycle."""
+    end = record.end
+    return {"name": record.name, "tag": record.tag, "period_s": record.period_s, "complete": record.complete,
+            "tracked": record.tracked, "samples": len(record.samples),
+            "start": _floats(record.start.pose.as_array()),
+            "end": _floats(end.pose.as_array()) if end is not None else None,
+            "start_t": record.start.t, "end_t": end.t if end is not None else None}
+
+
+def plan_message(status: Any, playing: str = "") -> dict[str, Any]:
+    """``/daisyd/plan`` from a :class:`daisyd.planner.goals.GoalStatus` (the decision that chose ``playing``)."""
+    return {"state": status.state, "waypoints": [list(w) for w in status.waypoints], "index": status.index,
+            "distance_m": status.distance_m if math.isfinite(status.distance_m) else None,
+            "cycles": status.cycles, "sequence": list(status.plan), "predicted": [list(p) for p in status.predicted],
+            "path": [list(p) for p in status.path], "reason": status.reason, "playing": playing}
+
+
+def outcome_message(status: Any) -> dict[str, Any]:
+    """``/daisyd/outcome`` from a goal run's final :class:`daisyd.planner.goals.GoalStatus`."""
+    return {"reached": bool(status.reached), "state": status.state, "reason": status.reason,
+            "cycles": status.cycles, "distance_m": status.distance_m if math.isfinite(status.distance_m) else None,
+            "waypoints": [list(w) for w in status.waypoints]}
+
+
+def quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of the intrinsic z-y-x rotation (yaw, then pitch, then roll)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
+class _Foxglove:
+    """Builders of the well-known messages (the SDK's classes, encoded by the SDK)."""
+
+    def __init__(self) -> None:
+        from foxglove import messages as m
+
+        self.m = m
+
+    def timestamp(self, ns: int) -> Any:
+        return self.m.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+    def pose(self, x: float, y: float, z: float, rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Any:
+        qx, qy, qz, qw = quaternion(*rpy)
+        return self.m.Pose(position=self.m.Vector3(x=x, y=y, z=z), orientation=self.m.Quaternion(x=qx, y=qy, z=qz, w=qw))
+
+    def pose_in_frame(self, p: Pose, ns: int) -> Any:
+        return self.m.PoseInFrame(timestamp=self.timestamp(ns), frame_id=WORLD_FRAME,
+                                  pose=self.pose(p.x, p.y, p.z, (p.roll, p.pitch, p.yaw)))
+
+    def log(self, level: str, message: str, name: str, ns: int) -> Any:
+        lv = {"warning": self.m.LogLevel.Warning, "error": self.m.LogLevel.Error}.get(level, self.m.LogLevel.Info)
+        return self.m.Log(timestamp=self.timestamp(ns), level=lv, message=message, name=name)
+
+    def plan_scene(self, plan: Mapping[str, Any], ns: int) -> Any:
+        m = self.m
+        stamp = self.timestamp(ns)
+
+        def line(points: list[list[float]], rgba: tuple[float, float, float, float], z: float) -> Any:
+            return m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, thickness=0.02,
+                                   points=[m.Point3(x=float(p[0]), y=float(p[1]), z=z) for p in points],
+                                   color=m.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]))
+
+        size = m.Vector3(x=0.15, y=0.15, z=0.15)
+        spheres = [m.SpherePrimitive(pose=self.pose(float(x), float(y), 0.0), size=size,
+                                     color=m.Color(r=0.1, g=0.7, b=0.2, a=0.8 if i >= plan["index"] else 0.3))
+                   for i, (x, y) in enumerate(plan["waypoints"])]
+        lines = []
+        if len(plan["predicted"]) >= 2:
+            lines.append(line(plan["predicted"], (1.0, 0.5, 0.0, 1.0), 0.05))
+        if len(plan["path"]) >= 2:
+            lines.append(line(plan["path"], (0.2, 0.4, 1.0, 1.0), 0.02))
+        return m.SceneUpdate(entities=[m.SceneEntity(timestamp=stamp, frame_id=WORLD_FRAME, id="goal",
+                                                     frame_locked=False, spheres=spheres, lines=lines)])
+
+
+class Output:
+    """One destination of the recorder's topics: a Foxglove context with an MCAP file on it, or one that a
+    live server serves. Used on the recorder's thread only.
+
+    A file's channels are made on a topic's first message (every topic in a file has messages); a live
+    one's all at once, so that a client sees them advertised, and nothing is encoded for a topic no
+    client subscribed to."""
+
+    def __init__(self, context: Any, live: bool, writer: Any = None, path: Path | None = None):
+        self.context = context
+        self.live = live
+        self.writer = writer
+        self.path = path
+        self.messages = 0
+        self._channels: dict[str, Any] = {}
+        if live:
+            for topic in TOPICS:
+                self.channel(topic)
+
+    def channel(self, topic: str) -> Any:
+        ch = self._channels.get(topic)
+        if ch is None:
+            import foxglove
+            from foxglove import channels as fc
+
+            if topic in SCHEMAS:
+                name, schema = SCHEMAS[topic]
+                ch = foxglove.Channel(topic, message_encoding="json", context=self.context,
+                                      schema=foxglove.Schema(name=name, encoding="jsonschema",
+                                                             data=json.dumps(schema).encode()))
+            else:
+                kind = {POSE: fc.PoseInFrameChannel, PLAN_SCENE: fc.SceneUpdateChannel, EVENTS: fc.LogChannel}[topic]
+                ch = kind(topic, context=self.context)
+            self._channels[topic] = ch
+        return ch
+
+    def wants(self, topic: str) -> bool:
+        return not self.live or self.channel(topic).has_sinks()
+
+    def log(self, topic: str, message: Any, ns: int) -> None:
+        self.channel(topic).log(message, log_time=ns)
+        self.messages += 1
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+class Recorder:
+    """Records the loop, the jobs and the events into its outputs, on a thread of its own (see the module
+    docstring). Every method may be called from any thread and returns at once, but :meth:`open_file`,
+    :meth:`close_file` and :meth:`close`, which wait for the recorder's thread to have done it.
+
+    ``on_tick`` and ``on_cycle`` are the control loop's listeners. ``max_queue`` bounds the backlog
+    (items, about 4 minutes of a 200 Hz loop): past it, items are dropped and counted (``dropped``),
+    never waited for."""
+
+    def __init__(self, max_queue: int = 50_000):
+        require()
+        self._fox = _Foxglove()
+        self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
+        self._outputs: list[Output] = []
+        self.dropped = 0
+        self.written = 0
+        self.last_error: str | None = None
+        self._anchor: tuple[int, float] | None = None  # (wall ns, backend t) of the first tick
+        self._shift_ns = 0
+        self._last_tick_ns = 0
+        self._now_ns = 0
+        self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
+        self._thread.start()
+
+    # -- sources (any thread, never blocking) ---------------------------------------------------------
+    def _put(self, item: tuple[Any, ...]) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def on_tick(self, telemetry: Telemetry) -> None:
+        self._put(("tick", telemetry))
+
+    def on_cycle(self, record: CycleRecord) -> None:
+        self._put(("cycle", record))
+
+    def plan(self, status: Any, playing: str = "") -> None:
+        """A goal run's decision (a :class:`daisyd.planner.goals.GoalStatus`) that chose the cycle of
+        ``playing`` about to start."""
+        self._put(("plan", plan_message(status, playing)))
+
+    def outcome(self, status: Any) -> None:
+        self._put(("outcome", outcome_message(status)))
+
+    def event(self, kind: str, message: str, level: str = "info") -> None:
+        self._put(("event", kind, message, level))
+
+    def curve(self, row: Mapping[str, Any]) -> None:
+        """One training iteration's row of the learning curve (plain JSON values)."""
+        self._put(("curve", dict(row)))
+
+    # -- outputs (wait for the recorder's thread) ----------------------------------------------------
+    def _call(self, *item: Any, timeout: float = 30.0) -> Any:
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        # Commands wait for room: they are rare and must not be lost.
+        self._queue.put((*item, future), timeout=timeout)
+        return future.result(timeout)
+
+    def open_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
+        """Start recording into a new MCAP file at ``path`` (replaced if it exists)."""
+        return Path(self._call("open", Path(path), dict(metadata or {})))
+
+    def close_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> int:
+        """Finish the file at ``path`` (after everything queued before); returns its message count."""
+        return int(self._call("close", Path(path), dict(metadata or {})))
+
+    def add_live(self, context: Any) -> None:
+        """Also publish into ``context`` (a Foxglove context a WebSocket server serves)."""
+        self._call("live", context)
+
+    @property
+    def recording(self) -> bool:
+        return any(not o.live for o in self._outputs)
+
+    def close(self) -> None:
+        """Write what is queued, finish every file and stop the thread."""
+        if self._thread.is_alive():
+            self._call("stop")
+            self._thread.join(5.0)
+
+    # -- the recorder's thread -----------------------------------------------------------------------
+    def _stamp(self, t: float) -> int:
+        """The log time (ns) of a tick at backend time ``t``: on one increasing clock even where the
+        backend's clock starts again (a simulator's reset)."""
+        if self._anchor is None:
+            self._anchor = (time.time_ns(), t)
+        wall, t0 = self._anchor
+        ns = wall + int(round((t - t0) * 1e9)) + self._shift_ns
+        if ns <= self._last_tick_ns:
+            self._shift_ns += self._last_tick_ns - ns + 1_000_000
+            ns = self._last_tick_ns + 1_000_000
+        self._last_tick_ns = ns
+        self._now_ns = ns
+        return ns
+
+    def _now(self) -> int:
+        if not self._now_ns:
+            self._now_ns = time.time_ns()
+        return self._now_ns
+
+    def _emit(self, topic: str, build: Any, ns: int, json_message: bool = True) -> None:
+        targets = [o for o in self._outputs if o.wants(topic)]
+        if not targets:
+            return
+        message = build()
+        if json_message:
+            message = json.dumps(message, allow_nan=False, default=_jsonable).encode()
+        for o in targets:
+            o.log(topic, message, ns)
+        self.written += 1
+
+    def _handle(self, item: tuple[Any, ...]) -> bool:
+        kind = item[0]
+        fox = self._fox
+        if kind == "tick":
+            tel: Telemetry = item[1]
+            ns = self._stamp(tel.state.t)
+            self._emit(STATE, lambda: state_message(tel), ns)
+            if tel.state.pose_valid and tel.state.pose.is_finite():
+                self._emit(POSE, lambda: fox.pose_in_frame(tel.state.pose, ns), ns, json_message=False)
+        elif kind == "cycle":
+            record: CycleRecord = item[1]
+            self._emit(CYCLE, lambda: cycle_message(record), self._now())
+        elif kind == "plan":
+            plan = item[1]
+            ns = self._now()
+            self._emit(PLAN, lambda: plan, ns)
+            self._emit(PLAN_SCENE, lambda: fox.plan_scene(plan, ns), ns, json_message=False)
+        elif kind == "outcome":
+            self._emit(OUTCOME, lambda: item[1], self._now())
+        elif kind == "event":
+            _, name, message, level = item
+            ns = self._now()
+            self._emit(EVENTS, lambda: fox.log(level, message, name, ns), ns, json_message=False)
+        elif kind == "curve":
+            self._emit(LEARNING_CURVE, lambda: item[1], self._now())
+        else:
+            future: concurrent.futures.Future[Any] = item[-1]
+            try:
+                future.set_result(self._command(item))
+            except Exception as e:  # noqa: BLE001 - handed to the caller
+                future.set_exception(e)
+            return kind != "stop"
+        return True
+
+    def _command(self, item: tuple[Any, ...]) -> Any:
+        import foxglove
+
+        kind = item[0]
+        if kind == "open":
+            path, metadata = item[1], item[2]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            context = foxglove.Context()
+            writer = foxglove.open_mcap(path, allow_overwrite=True, context=context)
+            if metadata:
+                writer.write_metadata("daisyd", metadata)
+            self._outputs.append(Output(context, live=False, writer=writer, path=path))
+            return path
+        if kind == "close":
+            path, metadata = item[1], item[2]
+            for o in list(self._outputs):
+                if o.path == path:
+                    if metadata and o.writer is not None:
+                        o.writer.write_metadata("daisyd_end", metadata)
+                    o.close()
+                    self._outputs.remove(o)
+                    return o.messages
+            raise ValueError(f"no recording open at {path}")
+        if kind == "live":
+            self._outputs.append(Output(item[1], live=True))
+            return None
+        if kind == "stop":
+            for o in self._outputs:
+                o.close()
+            self._outputs.clear()
+            return None
+        raise ValueError(f"unknown recorder command {kind!r}")
+
+    def _run(self) -> None:
+        running = True
+        while running:
+            item = self._queue.get()
+            try:
+                running = self._handle(item)
+            except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
+                self.dropped += 1
+                self.last_error = f"{type(e).__name__}: {e}"
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON")

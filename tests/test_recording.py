@@ -1,0 +1,137 @@
+"""MCAP recordings of runs (daisyd.recording) and their summary (daisyd replay), read back with the mcap reader."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mcap")
+pytest.importorskip("foxglove")
+
+from mcap.reader import make_reader  # noqa: E402
+
+from daisyd import recording  # noqa: E402
+from daisyd.robot import N_JOINTS  # noqa: E402
+
+RATE_HZ = 240.0
+
+
+def read_all(path: Path) -> dict[str, list[tuple[int, bytes, str]]]:
+    """Messages per topic, in file order: (log time ns, data, schema name)."""
+    out: dict[str, list[tuple[int, bytes, str]]] = {}
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((message.log_time, message.data,
+                                                      schema.name if schema is not None else ""))
+    return out
+
+
+def daisyd(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "daisyd", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def goal_recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp("rec") / "goal.mcap"
+    out = daisyd("goto", "1", "0.3", "--max-cycles", "6", "--tracking-dropout", "0.3", "--seed", "3",
+                 "--record", str(path), "--json")
+    assert out.returncode == 0, out.stderr
+    return path, json.loads(out.stdout)
+
+
+def test_goal_run_recording_has_every_topic_one_state_per_tick_and_one_plan_per_cycle(goal_recording):
+    path, result = goal_recording
+    topics = read_all(path)
+    # Every topic a goal run produces has messages (a training run adds the learning curve).
+    expected = set(recording.TOPICS) - {recording.LEARNING_CURVE}
+    assert expected <= set(topics), sorted(topics)
+    assert all(topics[t] for t in topics)
+    for name, messages in topics.items():
+        times = [t for t, _, _ in messages]
+        assert times == sorted(times), f"{name}: log times go back"
+    # The state topic: one message per loop tick, no tick missing, on the backend's clock.
+    states = [json.loads(d) for _, d, _ in topics[recording.STATE]]
+    ticks = np.array([s["tick"] for s in states])
+    assert ticks[0] == 0 and np.all(np.diff(ticks) == 1), "a tick is missing from /daisyd/state"
+    stamps = np.array([t for t, _, _ in topics[recording.STATE]])
+    assert np.all(np.diff(stamps) > 0)
+    assert np.max(np.diff(stamps)) <= 2 * 1e9 / RATE_HZ + 1e3, "a gap of more than 2 ticks"
+    assert np.allclose(np.diff(stamps) / 1e9, np.diff([s["t"] for s in states]), atol=1e-6)
+    s = states[len(states) // 2]
+    assert len(s["q"]) == len(s["qd"]) == len(s["command"]) == len(s["target"]) == N_JOINTS
+    assert s["enabled"] and s["primitive"] in {"forward", "turn_left", "turn_right", "stand"}
+    # The tracker dropped out at times: the state says so, and /daisyd/pose has only the tracked ticks.
+    valid = sum(st["pose_valid"] for st in states)
+    assert len(topics[recording.POSE]) == valid
+    # One plan per cycle played, each naming the primitive of its cycle, in order.
+    cycles = [json.loads(d) for _, d, _ in topics[recording.CYCLE]]
+    plans = [json.loads(d) for _, d, _ in topics[recording.PLAN]]
+    assert len(cycles) == result["cycles"] == len(plans) == len(topics[recording.PLAN_SCENE])
+    assert [p["playing"] for p in plans] == [c["name"] for c in cycles]
+    assert all(c["samples"] > 0 and c["complete"] for c in cycles)
+    # Well-known schemas where they fit, so Foxglove's 3D panel draws the pose and the plan.
+    assert topics[recording.POSE][0][2] == "foxglove.PoseInFrame"
+    assert topics[recording.PLAN_SCENE][0][2] == "foxglove.SceneUpdate"
+    assert topics[recording.EVENTS][0][2] == "foxglove.Log"
+    outcome = json.loads(topics[recording.OUTCOME][-1][1])
+    assert outcome["reached"] == result["reached"] and outcome["state"] == result["state"]
+
+
+def test_replay_summarises_a_recording(goal_recording):
+    path, result = goal_recording
+    out = daisyd("replay", str(path), "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    topics = read_all(path)
+    assert summary["topics"].keys() == topics.keys()
+    assert all(summary["topics"][t]["messages"] == len(m) for t, m in topics.items())
+    assert summary["cycles"] == result["cycles"]
+    assert summary["outcome"]["state"] == result["state"]
+    assert summary["metadata"]["kind"] == "goal"
+    ticks = len(topics[recording.STATE])
+    assert summary["duration_s"] == pytest.approx((ticks - 1) / RATE_HZ, abs=0.01)
+    text = daisyd("replay", str(path))
+    assert text.returncode == 0 and "goal:" in text.stdout and recording.STATE in text.stdout
+
+
+def test_replay_refuses_what_is_not_a_recording(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    out = daisyd("replay", str(bad))
+    assert out.returncode == 2 and "not a readable MCAP recording" in out.stderr
+    assert daisyd("replay", str(tmp_path / "missing.mcap")).returncode == 2
+
+
+def test_recorder_keeps_one_increasing_clock_when_the_backend_clock_starts_again(tmp_path, sim):
+    """A simulator reset (training episodes) starts the backend's clock again: the file's log times do not."""
+    from daisyd.control import ControlLoop
+
+    rec = recording.Recorder()
+    path = rec.open_file(tmp_path / "r.mcap", {"kind": "test"})
+    loop = ControlLoop(sim)
+    loop.tick_listeners.append(rec.on_tick)
+    sim.enable()
+    for _ in range(20):
+        loop.tick()
+    sim.reset()
+    for _ in range(20):
+        loop.tick()
+    rec.curve({"iteration": 1, "samples": 300, "return": 0.5, "eval": None})
+    assert rec.close_file(path) == 40 + 40 + 1
+    rec.close()
+    topics = read_all(path)
+    stamps = [t for t, _, _ in topics[recording.STATE]]
+    assert len(stamps) == 40 and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert json.loads(topics[recording.LEARNING_CURVE][0][1])["iteration"] == 1
+
+
+def test_quaternion_is_the_intrinsic_zyx_rotation():
+    qx, qy, qz, qw = recording.quaternion(0.0, 0.0, np.pi / 2)
+    assert np.allclose([qx, qy, qz, qw], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
+    q = np.array(recording.quaternion(0.3, -0.2, 1.1))
+    assert np.isclose(np.linalg.norm(q), 1.0)
