@@ -1,10 +1,12 @@
 """``daisyd goto X Y``: walk the simulated Daisy from the origin to (X, Y) with MPC over the library's primitives.
 
-``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path"}``. The run stops
+``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions"}``
+(``collisions``: contacts begun between the robot and the ``--obstacle`` solids). The run stops
 at arrival, at the cycle cap ("gave_up"), when no sequence makes progress ("stuck") or when the robot
 walks away while the plans predict progress ("diverging": the coarse models are wrong); any of these
 exits 0. A library whose coarse models were not fitted on its primitives as they are now is refused
-(exit 2: run ``daisyd fit``)."""
+(exit 2: run ``daisyd fit``), and so is a goal inside a keep-out zone inflated by the body's clearance
+(exit 2)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,15 @@ import sys
 
 from daisyd import defaults
 from daisyd.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
+from daisyd.obstacles import (
+    DEFAULT_MARGIN_M,
+    Circle,
+    KeepOut,
+    Polygon,
+    body_radius,
+    parse_circle,
+    parse_polygon,
+)
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
@@ -50,13 +61,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run (state every tick, cycles, plans, outcome) into an MCAP file "
                              "(needs the record extra)")
+    parser.add_argument("--obstacle", type=_circle, action="append", default=[], metavar="X,Y,R",
+                        help="a round keep-out zone (m, world frame), built as a solid in the simulator; "
+                             "repeatable (a negative first number: --obstacle=-1,2,0.3)")
+    parser.add_argument("--obstacle-poly", type=_polygon, action="append", default=[], metavar="X1,Y1,X2,Y2,...",
+                        help="a polygonal keep-out zone (at least 3 vertices, in order, simple); repeatable")
+    parser.add_argument("--obstacle-margin", type=non_negative_float, default=DEFAULT_MARGIN_M, metavar="METRES",
+                        help="clearance the planner keeps beyond the body radius "
+                             f"({body_radius():.2f} m; default margin {DEFAULT_MARGIN_M})")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
+
+
+def _circle(text: str) -> Circle:
+    try:
+        return parse_circle(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _polygon(text: str) -> Polygon:
+    try:
+        return parse_polygon(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _main(args: argparse.Namespace) -> int:
     waypoints = parse_waypoints(args.waypoints) if args.waypoints is not None else []
     waypoints.append((args.x, args.y))
+    obstacles = [*args.obstacle, *args.obstacle_poly]
+    if obstacles:  # a goal inside a zone is refused before anything is loaded
+        keep = KeepOut(obstacles, args.obstacle_margin)
+        for i, point in enumerate(waypoints):
+            keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
     library, _ = load_library(args.library, args.controller)
     recorder = None
     if args.record is not None:
@@ -72,7 +110,7 @@ def _main(args: argparse.Namespace) -> int:
                                   max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
                                   tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
                                   progress_weight=args.progress_weight, context=args.coarse_context,
-                                  recorder=recorder)
+                                  recorder=recorder, obstacles=obstacles, obstacle_margin_m=args.obstacle_margin)
     finally:
         if recorder is not None:
             recorder.close()
@@ -82,7 +120,8 @@ def _main(args: argparse.Namespace) -> int:
     else:
         verdict = "reached" if result.reached else "did not reach"
         print(f"{verdict} ({args.x:g}, {args.y:g}) after {result.cycles} cycles; "
-              f"final distance {result.final_distance_m:.3f} m")
+              f"final distance {result.final_distance_m:.3f} m"
+              + (f"; {result.collisions} collision(s) with obstacles" if obstacles else ""))
         if not result.reached:
             print(f"stopped: {result.state.replace('_', ' ')}: {result.reason}")
     # A run that does not arrive (cap, stuck, diverging) is a result, not an error: exit 0 all the same.

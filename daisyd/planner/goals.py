@@ -54,6 +54,7 @@ import numpy as np
 from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import STAND, PrimitiveLibrary
+from daisyd.obstacles import KeepOut
 from daisyd.planner.coarse import CoarseModels, planning_period_of
 from daisyd.planner.mpc import (
     DEFAULT_PROGRESS_WEIGHT,
@@ -172,6 +173,12 @@ class GoalRunner:
     0.3 m the shipped turns drift over 6 cycles, and below the 2 m a 0.36 m/cycle forward walks the
     wrong way in 6 cycles. In the shipped libraries' paper goal runs (tracker noise 0.03 m) the smaller
     of the two growths stayed below 0.1 m over every window of 6 moving cycles.
+
+    ``obstacles``: keep-out zones the plans keep the body clear of (see
+    :class:`daisyd.planner.mpc.CoarsePlanner`). A waypoint within the clearance of a zone, or one that no
+    path from the waypoint before it reaches, is refused (ValueError) when the runner is made; the
+    distances the stuck and divergence stops compare are then the path lengths around the zones, and a
+    tracked pose from which no path keeps clear ends the run as "stuck".
     """
 
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
@@ -182,7 +189,7 @@ class GoalRunner:
                  diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                  read_state: Callable[[], RobotState] | None = None, plan_ahead: bool = True,
                  planning_thread: bool = False, replan_m: float = DEFAULT_REPLAN_M,
-                 replan_rad: float = DEFAULT_REPLAN_RAD):
+                 replan_rad: float = DEFAULT_REPLAN_RAD, obstacles: KeepOut | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
         pts = np.asarray(waypoints, dtype=float)
@@ -200,9 +207,15 @@ class GoalRunner:
         if missing:
             raise ValueError(f"coarse models name primitives the library lacks: {missing}")
         check_search_size(len(models.names), horizon)
+        #: Keep-out zones the plans stay clear of (None: none).
+        self.obstacles = obstacles if obstacles else None
+        if self.obstacles is not None:
+            for i, point in enumerate(pts):
+                self.obstacles.check_goal(point, None if i == 0 else pts[i - 1])
         self.library = library
         self.models = models
-        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context, switch_cost_m)
+        self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context, switch_cost_m,
+                                     self.obstacles)
         #: Horizon of the second search when the first finds no progress (0: none longer is affordable).
         deep = min(2 * horizon, max_affordable_horizon(len(models.names)))
         self.deep_horizon = deep if deep > horizon else 0
@@ -237,6 +250,9 @@ class GoalRunner:
         self._cycles = 0
         self._state = "running"
         self._distance = math.inf
+        #: The cost-to-go (m) from the tracked pose to the current waypoint: the distance, or the path
+        #: length around the keep-out zones.
+        self._to_go = math.inf
         self._plan: Plan | None = None
         self._path: list[tuple[float, float]] = []
         self.plans: list[Plan] = []
@@ -284,6 +300,13 @@ class GoalRunner:
             if self._index >= len(self.waypoints):
                 self._state = "arrived"
                 return None
+            self._to_go = float(self.planner.to_go(xy, np.asarray(self.waypoints[self._index]))[0])
+            if not math.isfinite(self._to_go):
+                self._state = "stuck"
+                self._reason = (f"no path from ({pose.x:.2f}, {pose.y:.2f}) to waypoint {self._index + 1} keeps the "
+                                f"body {self.planner.obstacles.clearance_m if self.planner.obstacles else 0:.2f} m "
+                                "clear of the keep-out zones")
+                return None
             reason = self._divergence()
             if reason:
                 self._state, self._reason = "diverging", reason
@@ -318,9 +341,9 @@ class GoalRunner:
         self.plans.append(plan)
         if plan.first != STAND:
             goal = np.asarray(self.waypoints[self._index])
-            ahead = np.hypot(*(plan.predicted[:, :2] - goal).T)
+            ahead = self.planner.to_go(plan.predicted[:, :2], goal)
             d0 = decision.start_distance_m
-            self._moving.append((self._distance, d0 - float(ahead[1]), d0 - float(ahead[-1])))
+            self._moving.append((self._to_go, d0 - float(ahead[1]), d0 - float(ahead[-1])))
         if self.plan_ahead:
             self._plan_next(self._tracked_start, plan.first, decision.prev)
         return self._request(plan.first)
@@ -329,13 +352,13 @@ class GoalRunner:
     def _decide(self, start: np.ndarray, index: int, prev: str | None) -> _Decision:
         """Search from ``start`` towards waypoint ``index`` (any thread: reads only what never changes)."""
         goal = np.asarray(self.waypoints[index])
-        distance = float(np.hypot(*(goal - start[:2])))
+        distance = float(self.planner.to_go(start[:2], goal)[0])
         plan = self.planner.plan(start, goal, prev)
         if plan.first == STAND and plan.cost > distance - _NO_PROGRESS_M and self.deep_horizon:
             if self._deep is None:
                 self._deep = CoarsePlanner(self.models, self.deep_horizon, self.planner.orientation_weight,
                                            self.planner.progress_weight, self.planner.context,
-                                           self.planner.switch_cost_m)
+                                           self.planner.switch_cost_m, self.obstacles)
             plan = self._deep.plan(start, goal, prev)
         return _Decision(plan, start, index, prev, distance)
 
@@ -408,14 +431,14 @@ class GoalRunner:
             return ""
         window = self._moving[-n:]
         then = window[0][0]
-        grown = self._distance - then
+        grown = self._to_go - then
         predicted = sum(first for _, first, _ in window)  # progress, m: > 0 means the plans expected to get closer
         if not (grown > self.diverge_margin_m and grown + predicted > self.diverge_margin_m
                 and all(whole > _NO_PROGRESS_M for _, _, whole in window)):
             return ""
         expected = (f"predicted {predicted:.1f} m of progress" if predicted >= 0
                     else f"predicted it would grow by only {-predicted:.1f} m")
-        return (f"distance to waypoint {self._index + 1} grew from {then:.1f} m to {self._distance:.1f} m over the "
+        return (f"distance to waypoint {self._index + 1} grew from {then:.1f} m to {self._to_go:.1f} m over the "
                 f"last {n} moving cycles while the plans {expected}: the coarse models do not match the robot; "
                 "refit them (daisyd fit)")
 

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from daisyd import defaults
+from daisyd.library import STAND
+from daisyd.obstacles import KeepOut
 from daisyd.planner.coarse import CoarseModels, compose
 from daisyd.types import wrap_angle
 
@@ -109,27 +111,51 @@ def rollout_all(models: CoarseModels, start: np.ndarray, horizon: int, goal: np.
     level k holds the K**k poses after k primitives, so the work is K**H * K / (K - 1) compositions
     instead of H * K**H. Also returns, per sequence (K**H,), the sum of the distances (m) to ``goal``
     of its poses after 1..H primitives (zeros without a goal). ``prev``/``context`` as :func:`rollout`."""
+    to_go = None if goal is None else (lambda xy: np.hypot(xy[:, 0] - goal[0], xy[:, 1] - goal[1]))
+    end, summed, _ = rollout_tree(models, start, horizon, to_go, prev, context)
+    return end, summed
+
+
+#: Points (N, 2) -> (N,): a cost-to-go (m) to the goal, or whether segments (N, 2), (N, 2) keep clear.
+ToGoFn = Callable[[np.ndarray], np.ndarray]
+ClearFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def rollout_tree(models: CoarseModels, start: np.ndarray, horizon: int, to_go: ToGoFn | None = None,
+                 prev: int | None = None, context: bool = False,
+                 clear: ClearFn | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`rollout_all` with any cost-to-go: end poses (K**H, 3), the sum of ``to_go`` over each
+    sequence's poses after 1..H primitives (K**H,) (zeros without it), and whether every step of the
+    sequence, the straight segment from one predicted pose to the next, is ``clear`` (K**H,) bool (all
+    True without it). A step is checked once for all the sequences that share it."""
     k = len(models.names)
     level = np.asarray(start, dtype=float).reshape(1, 3)
     summed = np.zeros(1)
+    ok = np.ones(1, dtype=bool)
     last = None if prev is None else np.array([prev])
     for _ in range(horizon):
         # Child i * K + a is parent i followed by primitive a: the first primitive varies slowest.
         actions = np.tile(np.arange(k), len(level))
         parents = None if last is None else np.repeat(last, k)
-        level = compose(np.repeat(level, k, axis=0), _step_deltas(models, parents, actions, context))
+        before = np.repeat(level, k, axis=0)
+        level = compose(before, _step_deltas(models, parents, actions, context))
         last = actions
         summed = np.repeat(summed, k)
-        if goal is not None:
-            summed = summed + np.hypot(level[:, 0] - goal[0], level[:, 1] - goal[1])
-    return level, summed
+        ok = np.repeat(ok, k)
+        if clear is not None:
+            ok = ok & clear(before[:, :2], level[:, :2])
+        if to_go is not None:
+            summed = summed + to_go(level[:, :2])
+    return level, summed, ok
 
 
-def goal_cost(end_poses: np.ndarray, goal: np.ndarray, orientation_weight: float = 0.0) -> np.ndarray:
-    """Cost of reaching ``end_poses`` (B, 3): distance (m) to ``goal`` (2,), plus ``orientation_weight``
-    (m per rad) times the angle between the heading and the bearing of the goal (the hardware cost)."""
+def goal_cost(end_poses: np.ndarray, goal: np.ndarray, orientation_weight: float = 0.0,
+              to_go: np.ndarray | None = None) -> np.ndarray:
+    """Cost of reaching ``end_poses`` (B, 3): distance (m) to ``goal`` (2,) (or ``to_go`` (B,), a
+    cost-to-go such as the path length around keep-out zones), plus ``orientation_weight`` (m per rad)
+    times the angle between the heading and the bearing of the goal (the hardware cost)."""
     to_goal = goal[None, :] - end_poses[:, :2]
-    cost = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    cost = np.hypot(to_goal[:, 0], to_goal[:, 1]) if to_go is None else np.asarray(to_go, dtype=float)
     if orientation_weight:
         bearing = np.arctan2(to_goal[:, 1], to_goal[:, 0])
         cost = cost + orientation_weight * np.abs(wrap_angle(bearing - end_poses[:, 2]))
@@ -182,11 +208,19 @@ class CoarsePlanner:
     primitive (``CoarseModels.after_mean``), starting from the primitive just played (``plan``'s
     ``prev``), for primitives whose cycles depend on what came before; off, the paper's one delta per
     primitive.
+
+    ``obstacles``: keep-out zones (:class:`daisyd.obstacles.KeepOut`). A sequence any of whose
+    steps (the straight segment between consecutive predicted poses) brings the body centre within the
+    clearance of a zone costs infinity, and the distances in the cost are the path length to the goal
+    around the zones (:meth:`~daisyd.obstacles.KeepOut.cost_to_go`) instead of the straight one,
+    so that a goal behind an obstacle draws the robot round it rather than against its face. From a
+    start already within the clearance of a zone (tracker noise) plans may move away from that zone,
+    never closer. When every sequence is refused the plan is to stand still (cost infinity).
     """
 
     def __init__(self, models: CoarseModels, horizon: int = defaults.PLANNER_HORIZON,
                  orientation_weight: float = 0.0, progress_weight: float = DEFAULT_PROGRESS_WEIGHT,
-                 context: bool = False, switch_cost_m: float = 0.0):
+                 context: bool = False, switch_cost_m: float = 0.0, obstacles: KeepOut | None = None):
         for label, w in (("orientation", orientation_weight), ("progress", progress_weight),
                          ("switch", switch_cost_m)):
             if not math.isfinite(w) or w < 0:
@@ -201,22 +235,42 @@ class CoarsePlanner:
         if context and models.after_mean is None:
             raise ValueError("context planning needs coarse models fitted with their after-primitive tables")
         self.context = context
+        self.obstacles = obstacles if obstacles else None
         self.search = ExhaustiveSearch(len(models.names), horizon)
 
+    def to_go(self, points: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The distance (m) the cost measures from ``points`` (N, 2) to ``goal``: straight, or around the
+        keep-out zones when there are any (inf where no path keeps clear of them), (N,)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        if self.obstacles is None:
+            return np.asarray(np.hypot(pts[:, 0] - goal[0], pts[:, 1] - goal[1]))
+        return self.obstacles.cost_to_go(pts, goal)
+
     def score_fn(self, start: np.ndarray, goal: np.ndarray, prev: int | None = None) -> ScoreFn:
+        keep = self.obstacles
+        clear: ClearFn | None = None
+        allowed = np.zeros(0)
+        if keep is not None:
+            allowed = keep.allowed_clearance(start)
+            clear = lambda a, b: keep.segments_clear(a, b, allowed)  # noqa: E731
+
+        def to_go(xy: np.ndarray) -> np.ndarray:
+            return self.to_go(xy, goal)
+
         def score(sequences: np.ndarray) -> np.ndarray:
             if sequences is self.search.sequences:  # the full enumeration: roll out as a prefix tree
-                end, summed = rollout_all(self.models, start, self.horizon, goal, prev, self.context)
+                end, summed, ok = rollout_tree(self.models, start, self.horizon, to_go, prev, self.context, clear)
             else:
                 poses = rollout(self.models, start, sequences, prev, self.context)
                 end = poses[:, -1]
-                summed = np.hypot(poses[:, 1:, 0] - goal[0], poses[:, 1:, 1] - goal[1]).sum(axis=1)
-            cost = goal_cost(end, goal, self.orientation_weight)
+                summed = np.sum([to_go(poses[:, k, :2]) for k in range(1, poses.shape[1])], axis=0)
+                ok = np.ones(len(sequences), dtype=bool) if keep is None else keep.path_clear(poses, allowed)
+            cost = goal_cost(end, goal, self.orientation_weight, None if keep is None else to_go(end[:, :2]))
             if self.progress_weight:
                 cost = cost + self.progress_weight * summed / self.horizon
             if self.switch_cost_m and prev is not None and self._turn_sign[prev]:
                 cost = cost + self.switch_cost_m * (self._turn_sign[sequences[:, 0]] == -self._turn_sign[prev])
-            return cost
+            return np.where(ok, cost, np.inf)
         return score
 
     def plan(self, start: np.ndarray, goal: np.ndarray, prev: str | None = None) -> Plan:
@@ -228,5 +282,7 @@ class CoarsePlanner:
             raise ValueError("planner start pose and goal must be finite")
         last = self.models.names.index(prev) if prev in self.models.names else None
         seq, cost = self.search.optimize(self.score_fn(start, goal, last))
+        if not math.isfinite(cost) and STAND in self.models.names:
+            seq = np.full(self.horizon, self.models.names.index(STAND))  # nothing keeps clear: stand still
         predicted = rollout(self.models, start, seq[None, :], last, self.context)[0]
         return Plan(tuple(self.models.names[i] for i in seq), predicted, cost)

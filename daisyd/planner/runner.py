@@ -20,6 +20,7 @@ import numpy as np
 
 from daisyd import defaults
 from daisyd.library import SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, PrimitiveLibrary
+from daisyd.obstacles import DEFAULT_MARGIN_M, KeepOut, Zone
 from daisyd.planner.coarse import SECTION, CoarseModels, check_fitted_on, fit_in_sim
 from daisyd.planner.goals import (
     DEFAULT_DIVERGE_CYCLES,
@@ -88,6 +89,7 @@ class EpisodeResult:
     ``final_distance_m``: true distance from the body to the last waypoint at the end.
     ``path``: true (x, y) at the start and after every cycle. ``samples``: learning samples the
     episode's cycles would have produced (100 per cycle), for comparison with PETS.
+    ``collisions``: contacts begun between the robot and the obstacles' solids.
     """
 
     reached: bool
@@ -102,11 +104,13 @@ class EpisodeResult:
     fine_path: list[tuple[float, float]] = field(default_factory=list)
     state: str = ""
     reason: str = ""
+    #: Contacts begun between the robot and the obstacles' solids (``PyBulletBackend.collisions``).
+    collisions: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "state": self.state, "reason": self.reason,
                 "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
-                "path": [[round(x, 4), round(y, 4)] for x, y in self.path]}
+                "path": [[round(x, 4), round(y, 4)] for x, y in self.path], "collisions": self.collisions}
 
 
 def tracker_config(noise_m: float, dropout: float) -> Any:
@@ -128,8 +132,13 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      progress_weight: float = DEFAULT_PROGRESS_WEIGHT, context: bool = False,
                      diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                      on_cycle: Callable[[GoalStatus], None] | None = None,
-                     recorder: Recorder | None = None) -> EpisodeResult:
+                     recorder: Recorder | None = None, obstacles: Sequence[Zone] = (),
+                     obstacle_margin_m: float = DEFAULT_MARGIN_M) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
+
+    ``obstacles``: keep-out zones, built as solids in the simulator and kept clear of by the planner
+    with the body radius plus ``obstacle_margin_m``; a waypoint inside one (inflated), or one no path
+    keeps clear to, is a ValueError, raised before anything is simulated.
 
     With ``recorder`` (:class:`daisyd.recording.Recorder`) every tick, cycle and decision goes to its
     outputs, and the outcome at the end.
@@ -141,12 +150,16 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
 
     check_fitted_on(library, models)
     tracker = tracker_config(tracking_noise_m, tracking_dropout)
-    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed)
+    keep = KeepOut(obstacles, obstacle_margin_m) if obstacles else None
+    if keep is not None:
+        for i, point in enumerate(waypoints):
+            keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
+    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles))
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
                             max_cycles=max_cycles, diverge_cycles=diverge_cycles, diverge_margin_m=diverge_margin_m,
-                            read_state=backend.read)
+                            read_state=backend.read, obstacles=keep)
         scheduler: Callable[[Any], Any] = runner
         if recorder is not None:
             def scheduler(last: Any) -> Any:
@@ -188,6 +201,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
             loop.tick()
         backend.disable()
         status = runner.status()
+        collisions = backend.collisions
         if recorder is not None:
             recorder.outcome(status)
             recorder.event(f"goal_{status.state}", f"goal {status.state.replace('_', ' ')} after {status.cycles} "
@@ -203,7 +217,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(fx - gx, fy - gy)),
                          cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
                          primitives=names, tracked_path=list(status.path), fine_path=fine, state=status.state,
-                         reason=status.reason)
+                         reason=status.reason, collisions=collisions)
 
 
 def log_stderr(message: str) -> None:

@@ -29,6 +29,7 @@ import numpy as np
 
 from daisyd import robot, safety
 from daisyd.backend import Backend, BackendError, BackendInactive, check_command
+from daisyd.obstacles import Circle, Polygon, Zone
 from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
 from daisyd.types import Pose, RobotState
@@ -60,6 +61,9 @@ class TrackerConfig:
 
 #: The simulator's default stop: the hardware's hold, kept (no stand-down, no exit from motor mode).
 SIM_STOP = safety.StopSettings(exit_motor_mode=False)
+#: Height (m) of the obstacles' solids: above the body, so that no leg steps over one.
+OBSTACLE_HEIGHT_M = 0.6
+_OBSTACLE_RGBA = [0.8, 0.3, 0.2, 1.0]
 #: The longest a robot let go of (motors out of motor mode) is played out after a stop, waiting for it to rest (s).
 LIMP_SETTLE_S = 3.0
 
@@ -113,12 +117,17 @@ class PyBulletBackend(Backend):
     runs ahead of it; when False the simulation runs in lockstep, as fast as the CPU allows.
     ``stop``: how ``disable`` and ``estop`` stop the robot (default :data:`SIM_STOP`; the robot's own is
     ``daisyd.drivers.config.load_config(...).stop``). Thread-safe: one call at a time.
+    ``obstacles``: keep-out zones built as static solids :data:`OBSTACLE_HEIGHT_M` tall (a cylinder per
+    circle, a prism per triangle of a polygon), so that walking into one is a contact, not a number:
+    :attr:`collisions` counts the contacts begun (ticks where PyBullet reports a contact point between a
+    link of the robot and an obstacle after none the tick before), :attr:`contact_ticks` the ticks in
+    contact. More are added with :meth:`add_obstacle`.
     """
 
     def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
                  tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
                  solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None,
-                 teleport: bool = True, tracked_area: Area | None = None):
+                 teleport: bool = True, tracked_area: Area | None = None, obstacles: tuple[Zone, ...] = ()):
         substeps = physics_hz / rate_hz
         if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
@@ -153,8 +162,61 @@ class PyBulletBackend(Backend):
         #: Times a person put the robot down (:meth:`operator_place`).
         self.operator_placements = 0
         self._placed = False
+        #: Obstacle zones and the PyBullet bodies that make each one.
+        self.obstacles: list[tuple[Zone, list[int]]] = []
+        self.collisions = 0
+        self.contact_ticks = 0
+        self._touching = False
         self._build(friction)
+        for zone in obstacles:
+            self.add_obstacle(zone)
         self.reset()
+
+    # -- obstacles ---------------------------------------------------------------------------------
+    def add_obstacle(self, zone: Zone) -> None:
+        """Build ``zone`` as a static solid standing on the floor."""
+        c = self.client
+        bodies: list[int] = []
+        h = OBSTACLE_HEIGHT_M
+        with self._lock:
+            if isinstance(zone, Circle):
+                shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=zone.radius, height=h, physicsClientId=c)
+                seen = p.createVisualShape(p.GEOM_CYLINDER, radius=zone.radius, length=h, rgbaColor=_OBSTACLE_RGBA,
+                                           physicsClientId=c)
+                bodies.append(p.createMultiBody(0, shape, seen, [zone.x, zone.y, h / 2], physicsClientId=c))
+            elif isinstance(zone, Polygon):
+                for tri in zone.triangles():
+                    corners = [zone.vertices[i] for i in tri]
+                    verts = [[x, y, z] for x, y in corners for z in (0.0, h)]
+                    shape = p.createCollisionShape(p.GEOM_MESH, vertices=verts, physicsClientId=c)
+                    bodies.append(p.createMultiBody(0, shape, -1, [0, 0, 0], physicsClientId=c))
+            else:
+                raise TypeError(f"not an obstacle zone: {zone!r}")
+            for b in bodies:
+                p.changeDynamics(b, -1, lateralFriction=0.5, physicsClientId=c)
+            self.obstacles.append((zone, bodies))
+
+    def clear_obstacles(self) -> None:
+        """Take every obstacle out of the world."""
+        with self._lock:
+            for _, bodies in self.obstacles:
+                for b in bodies:
+                    p.removeBody(b, physicsClientId=self.client)
+            self.obstacles.clear()
+            self._touching = False
+
+    def obstacle_contacts(self) -> int:
+        """Contact points (PyBullet's, after the last step) between the robot and the obstacles."""
+        return sum(len(p.getContactPoints(bodyA=self.body, bodyB=b, physicsClientId=self.client))
+                   for _, bodies in self.obstacles for b in bodies)
+
+    def _count_contacts(self) -> None:
+        touching = bool(self.obstacles) and self.obstacle_contacts() > 0
+        if touching:
+            self.contact_ticks += 1
+            if not self._touching:
+                self.collisions += 1
+        self._touching = touching
 
     # -- world -------------------------------------------------------------------------------------
     def _build(self, friction: float) -> None:
@@ -311,6 +373,7 @@ class PyBulletBackend(Backend):
         return Pose(pos[0], pos[1], pos[2], roll, pitch, yaw)
 
     def _observe(self) -> None:
+        self._count_contacts()
         true = self.true_pose()
         self._pose, self._pose_valid = self.tracker.observe(true, self._t, self.dt)
         if self.tracked_area is not None and not self.tracked_area.contains(true.x, true.y):
