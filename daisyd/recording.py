@@ -192,6 +192,15 @@ def outcome_message(status: Any) -> dict[str, Any]:
             "waypoints": [list(w) for w in status.waypoints]}
 
 
+def curve_row(progress: Any) -> dict[str, Any]:
+    """``/daisyd/learning_curve`` from a training :class:`daisyd.learning.train.Progress` after an update:
+    the iteration, the samples so far, the mean per-sample reward, the train speed (m/s, or rad per cycle
+    clockwise for a turn) and the test evaluation (when the run has an evaluator)."""
+    return {"iteration": int(progress.iteration), "iterations": int(progress.iterations),
+            "samples": int(progress.samples), "return": _f(float(progress.ret)), "speed": _f(float(progress.speed)),
+            "eval": progress.eval}
+
+
 def quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the intrinsic z-y-x rotation (yaw, then pitch, then roll)."""
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)

@@ -35,6 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     parser.add_argument("--control-process", action=argparse.BooleanOptionalAction, default=None,
                         help="run the control loop and the backend in a control-core process of their own "
                              "([daemon] control_process; default off)")
+    parser.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
+                        help="serve the live topics to Foxglove over WebSocket on PORT (needs the record extra; "
+                             "the same token rules as /ws)")
+    parser.add_argument("--record-runs", action=argparse.BooleanOptionalAction, default=None,
+                        help="write every run's MCAP recording into its run directory ([daemon] record_runs; "
+                             "default on where the record extra is installed)")
     parser.set_defaults(func=_main)
 
 
@@ -72,7 +78,8 @@ def _main(args: argparse.Namespace) -> int:
 
     config = load_config(args.config, backend=args.backend, data_dir=args.data_dir, host=args.host, port=args.port,
                          rate_hz=args.rate, telemetry_hz=args.telemetry_hz, camera_hz=args.camera_hz,
-                         control_process=args.control_process)
+                         control_process=args.control_process, foxglove_port=args.foxglove_port,
+                         record_runs=args.record_runs)
     listener = bind_socket(config.host, config.port)
     if config.realtime_priority > 0 and not config.control_process:
         # Before any thread starts, so that they all inherit it (see daisyd.daemon.loop). With the control

@@ -20,6 +20,8 @@ default on a robot). Example::
     estop_origins = []         # origins of separate e-stop pages, e.g. "https://panel.lab:8443": POST /api/estop only
     read_requires_token = true # reads (GET) need the token too; default: true unless host is a loopback address
     auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
+    record_runs = true         # every run's MCAP recording in its run directory (GET /api/runs/{id}/recording)
+    foxglove_port = 0          # a Foxglove WebSocket server on this port, the same token rules as /ws (0 = off)
 
     [area]                     # goals and waypoints must lie inside (world frame, m)
     x_min = -10.0
@@ -104,6 +106,10 @@ class DaemonConfig:
     control_process: bool = False
     #: The control core holds the robot when the daemon is silent this long (ms; a closed connection at once).
     core_timeout_ms: float = 500.0
+    #: Every run's MCAP recording (``runs/NNNNN/recording.mcap``; the ``record`` extra, see daisyd.recording).
+    record_runs: bool = True
+    #: The port of the Foxglove WebSocket server beside the API (on ``host``; 0 = none).
+    foxglove_port: int = 0
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
@@ -129,6 +135,9 @@ class DaemonConfig:
             raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
         if self.auth_failures_per_minute < 1:
             raise ValueError(f"auth_failures_per_minute must be >= 1, got {self.auth_failures_per_minute}")
+        if not 0 <= self.foxglove_port < 65536 or (self.foxglove_port and self.foxglove_port == self.port):
+            raise ValueError(f"foxglove_port must be in 1..65535 and not the API's port (0 = off), "
+                             f"got {self.foxglove_port}")
 
     @property
     def reads_need_token(self) -> bool:
@@ -202,7 +211,8 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
                 "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
-                "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins")
+                "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins", "record_runs",
+                "foxglove_port")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -232,11 +242,15 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
         if not isinstance(daemon["control_process"], bool):
             raise ValueError(f"control_process must be true or false, got {daemon['control_process']!r}")
         kwargs["control_process"] = daemon["control_process"]
+    if daemon.get("record_runs") is not None:
+        if not isinstance(daemon["record_runs"], bool):
+            raise ValueError(f"record_runs must be true or false, got {daemon['record_runs']!r}")
+        kwargs["record_runs"] = daemon["record_runs"]
     if daemon.get("read_requires_token") is not None:
         if not isinstance(daemon["read_requires_token"], bool):
             raise ValueError(f"read_requires_token must be true or false, got {daemon['read_requires_token']!r}")
         kwargs["read_requires_token"] = daemon["read_requires_token"]
-    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute"):
+    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute", "foxglove_port"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
                 raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")

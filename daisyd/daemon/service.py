@@ -168,10 +168,12 @@ class Daemon:
                                      realtime_priority=config.realtime_priority)
         # The hardware's [hardware.motor_care] limits (the simulator reports no temperatures: the defaults).
         motor_care = getattr(getattr(self.backend, "config", None), "motor_care", None) or MotorCareSettings()
+        self.recorder, self.foxglove, self.recording_note = self._recording(config)
         self.jobs = JobManager(JobContext(self.runner, self.db, self.events, self.library, config.runs_dir,
                                           config.backend, worker_priority=WORKER_PRIORITY if
                                           config.realtime_priority > 0 and not config.control_process else 0, area=config.area,
-                                          motor_care=motor_care))
+                                          motor_care=motor_care,
+                                          recorder=self.recorder if config.record_runs else None))
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.
@@ -180,6 +182,35 @@ class Daemon:
         self._shut = False
         self._aio: asyncio.AbstractEventLoop | None = None
 
+    def _recording(self, config: DaemonConfig) -> tuple[Any, Any, str]:
+        """The recorder (runs' MCAP files, the Foxglove live view) and the Foxglove server, or None where
+        neither is asked for. Without the record extra a Foxglove port is an error; run recordings,
+        on by default, are then off, and the daemon says so (an event at start)."""
+        if not config.record_runs and not config.foxglove_port:
+            return None, None, ""
+        from daisyd import recording
+
+        if not recording.available():
+            if config.foxglove_port:
+                recording.require()  # raises, saying how to install the extra
+            return None, None, "run recordings off: the record extra (mcap, foxglove-sdk) is not installed"
+        recorder = recording.Recorder()
+        live = None
+        if config.foxglove_port:
+            from daisyd.daemon.foxglove_live import FoxgloveLive
+            from daisyd.daemon.routers.telemetry import handshake_refusal
+
+            try:
+                live = FoxgloveLive(config.host, config.foxglove_port,
+                                    lambda client, authorization, ticket: handshake_refusal(
+                                        self, client, authorization, ticket, "foxglove"))
+            except ValueError:
+                recorder.close()
+                raise
+            recorder.add_live(live.context)
+        self.events.listeners.append(lambda e: recorder.event(e.kind, e.message, e.level))
+        return recorder, live, ""
+
     def _hardware_event(self, event: Any) -> None:
         self.events.post(f"hardware_{event.kind}", event.message, level="warning", joint=event.joint, bus=event.bus)
 
@@ -187,6 +218,14 @@ class Daemon:
     def start(self) -> None:
         preload_heavy_modules()
         self.runner.start()
+        if self.recorder is not None:
+            self.runner.add_listeners(tick=self.recorder.on_tick, cycle=self.recorder.on_cycle)
+        if self.recording_note:
+            self.events.post("recording_off", self.recording_note, level="warning")
+        if self.foxglove is not None:
+            self.events.post("foxglove_started", f"Foxglove WebSocket server on {self.config.host}:"
+                             f"{self.foxglove.port} (ws://HOST:{self.foxglove.port}/?ticket=TICKET from "
+                             "POST /api/ws/ticket)", port=self.foxglove.port)
         if self.config.camera_hz > 0:
             self.camera = CameraView()
         self.events.post("started", f"daisyd {__version__} started: {self.config.backend} backend at "
@@ -221,9 +260,13 @@ class Daemon:
         self.runner.stop()
         if self.camera is not None:
             self.camera.close()
+        if self.foxglove is not None:
+            self.foxglove.close()
         self.backend.close()
         self.events.post("stopped", f"daisyd stopped ({reason})")
         self.events.flush()
+        if self.recorder is not None:
+            self.recorder.close()
         self.events.close()
         self.db.close()
 

@@ -20,6 +20,7 @@ from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, Runner, set_thread_scheduling
 from daisyd.library import PrimitiveLibrary
 from daisyd.motorcare import MotorCareSettings
+from daisyd.recording import RECORDING_NAME
 from daisyd.workspace import Area
 
 #: How often (s) a worker writes its job's progress to the database.
@@ -69,6 +70,8 @@ class JobContext:
     area: Area | None = None
     #: When a training run rests the motors (the hardware configuration's ``[hardware.motor_care]``).
     motor_care: MotorCareSettings = dataclasses.field(default_factory=MotorCareSettings)
+    #: Records every run into ``RUN_DIR/recording.mcap`` (:class:`daisyd.recording.Recorder`; None: off).
+    recorder: Any = None
 
 
 class Job(ABC):
@@ -142,6 +145,10 @@ class Job(ABC):
         d.mkdir(parents=True, exist_ok=True)
         return d
 
+    def recording_path(self) -> Path:
+        """The run's MCAP recording (written while ``JobContext.recorder`` is set)."""
+        return self.run_dir() / RECORDING_NAME
+
     def summary(self) -> dict[str, Any]:
         return {"run_id": self.run_id, "kind": self.kind, "params": self.params, "progress": self.progress(),
                 "error": self.error}
@@ -183,6 +190,10 @@ class JobManager:
             if not runner.enabled:
                 raise Conflict("the robot is disabled: enable it first")
             job.run_id = self.ctx.db.create_run(job.kind, job.params, resumed_from=job.resumed_from)
+            if self.ctx.recorder is not None:
+                self.ctx.recorder.open_file(job.recording_path(), {
+                    "kind": job.kind, "run_id": str(job.run_id), "params": json.dumps(job.params),
+                    "backend": self.ctx.backend_kind, "resumed_from": str(job.resumed_from or "")})
             self.active = job
             job._thread = threading.Thread(target=self._work, args=(job,), name=f"daisyd-{job.kind}", daemon=True)
             job._thread.start()
@@ -212,6 +223,12 @@ class JobManager:
         level = "error" if status == dbm.FAILED else "info"
         self.ctx.events.post("run_ended", f"{job.kind} run {job.run_id} {status}" + (f": {job.error}" if job.error
                              else ""), level=level, run_id=job.run_id, job_kind=job.kind, status=status)
+        if self.ctx.recorder is not None:
+            self.ctx.events.flush(1.0)  # the run's last events into its recording
+            try:
+                self.ctx.recorder.close_file(job.recording_path(), {"status": status, "error": job.error or ""})
+            except Exception:  # noqa: BLE001 - a recording that cannot be finished does not fail the run
+                traceback.print_exc()
         with self._lock:
             if self.active is job:
                 self.active = None

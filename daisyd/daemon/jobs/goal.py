@@ -47,7 +47,11 @@ class GoalJob(Job):
         return record.tag == self.goal_tag
 
     def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
-        return self.runner(last if last is not None and self.owns(last) else None)
+        request = self.runner(last if last is not None and self.owns(last) else None)
+        if request is not None and self.ctx.recorder is not None:
+            # One decision per cycle played, into the run's recording (the recorder's thread builds it).
+            self.ctx.recorder.plan(self.runner.status(), request.name)
+        return request
 
     def work(self) -> None:
         self.goal_id = self.ctx.db.create_goal(self.run_id, [list(w) for w in self.waypoints],
@@ -64,6 +68,8 @@ class GoalJob(Job):
             self.runner.close()
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         s = self.runner.status()
+        if self.ctx.recorder is not None:
+            self.ctx.recorder.outcome(s)
         status = dbm.DONE if s.done else self.final_status
         distance = s.distance_m if math.isfinite(s.distance_m) else None
         self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,

@@ -19,6 +19,7 @@ from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext
 from daisyd.daemon.loop import Conflict
 from daisyd.motorcare import MotorCare
 from daisyd.primitives import ToPose
+from daisyd.recording import curve_row
 from daisyd.workspace import RESET_TAG, Homing
 
 #: (what the simulator's own reset settles for when it settles inside the call).
@@ -186,6 +187,8 @@ class TrainJob(Job):
                        "speed": round(float(p.speed), 4) if math.isfinite(p.speed) else None}
         if p.event == "update" and math.isfinite(ret):
             self.curve.append([int(p.samples), round(ret, 5)])
+            if self.ctx.recorder is not None:
+                self.ctx.recorder.curve(curve_row(p))
 
     # -- worker thread -------------------------------------------------------------------------------
     def work(self) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import FileResponse
 
 from daisyd.daemon import db as dbm
 from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
@@ -19,10 +20,15 @@ from daisyd.daemon.responses import (
     RunKind,
     RunRecord,
     RunSummary,
+    problem,
 )
 from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest
 from daisyd.library import STAND
 from daisyd.planner.coarse import planning_period_of
+from daisyd.recording import RECORDING_NAME
+
+#: The media type of MCAP files (as Foxglove registers it).
+MCAP_MEDIA_TYPE = "application/x-mcap"
 
 router = APIRouter(prefix="/api", tags=["runs"])
 
@@ -50,6 +56,25 @@ def get_run(daemon: DaemonDep, run_id: Id) -> RunRecord:
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
     return RunRecord.model_validate(run)
+
+
+@router.get("/runs/{run_id}/recording", dependencies=[ReadDep], response_class=FileResponse,
+            summary="The run's MCAP recording (state every tick, cycles, plans, events, learning curve; "
+                    "see daisyd.recording): open it in Foxglove, or daisyd replay",
+            responses={200: {"content": {MCAP_MEDIA_TYPE: {}}, "description": "the MCAP file"}, **AUTH,
+                       404: problem("no such run, or it has no recording (recordings off, or the run is in "
+                                    "progress: its file is finished when it ends)")})
+def run_recording(daemon: DaemonDep, run_id: Id) -> FileResponse:
+    run = daemon.db.get_run(run_id)
+    if run is None:
+        raise HTTPException(404, f"no run {run_id}")
+    job = daemon.jobs.active
+    path = daemon.config.runs_dir / f"{run_id:05d}" / RECORDING_NAME
+    if job is not None and job.run_id == run_id and not job.finished:
+        raise HTTPException(404, f"run {run_id} is in progress: its recording is finished when it ends")
+    if not path.is_file():
+        raise HTTPException(404, f"run {run_id} has no recording")
+    return FileResponse(path, media_type=MCAP_MEDIA_TYPE, filename=f"daisyd-run-{run_id:05d}.mcap")
 
 
 @router.post("/runs/stop", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},

@@ -17,26 +17,31 @@ from daisyd.daemon.telemetry import hello_message
 router = APIRouter(tags=["telemetry"])
 
 
-def _refusal(daemon: Daemon, websocket: WebSocket) -> str | None:
-    """Why the handshake is refused (None: accepted). The token in ``Authorization: Bearer``, or a ticket
-    from ``POST /api/ws/ticket`` in ``?ticket=`` (browsers cannot set the header); never the token in
-    the address, which would end up in logs and the browser's history."""
-    client = websocket.client.host if websocket.client is not None else "unknown"
+def handshake_refusal(daemon: Daemon, client: str, authorization: str | None, ticket: str | None,
+                      where: str = "/ws") -> str | None:
+    """Why a WebSocket handshake (``/ws``, the Foxglove server's) is refused (None: accepted). The token in
+    ``Authorization: Bearer``, or a ticket from ``POST /api/ws/ticket`` in ``?ticket=`` (browsers cannot set
+    the header); never the token in the address, which would end up in logs and the browser's history."""
     if daemon.auth.retry_after(client) is not None:
         return "too many wrong tokens: try again later"
-    presented = bearer_of(websocket.headers.get("authorization"))
+    presented = bearer_of(authorization)
     if presented is not None:
         if token_matches(daemon.token, presented):
             return None
-        daemon.auth.failed(client, "/ws")
+        daemon.auth.failed(client, where)
         return "wrong bearer token"
-    ticket = websocket.query_params.get("ticket")
     if ticket is not None:
         if daemon.tickets.redeem(ticket):
             return None
-        daemon.auth.failed(client, "/ws ticket")
+        daemon.auth.failed(client, f"{where} ticket")
         return "unknown, spent or expired ticket"
     return "bearer token or ticket required"
+
+
+def _refusal(daemon: Daemon, websocket: WebSocket) -> str | None:
+    client = websocket.client.host if websocket.client is not None else "unknown"
+    return handshake_refusal(daemon, client, websocket.headers.get("authorization"),
+                             websocket.query_params.get("ticket"))
 
 
 @router.websocket("/ws")
