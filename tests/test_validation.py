@@ -15,7 +15,13 @@ import torch
 from daisyd.control import CycleRecord, Sample
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.sac import SAC, Batch, ReplayBuffer, SACConfig, StateIndependentActor
-from daisyd.learning.train import TrainingConfig, TrainingSession, n_step_returns, run_lockstep
+from daisyd.learning.train import (
+    TrainingConfig,
+    TrainingSession,
+    n_step_returns,
+    run_lockstep,
+    tilt_multiplier,
+)
 from daisyd.learning.trainer import train_primitive
 from daisyd.learning.validation import select_iteration, validation_figures, validation_score
 from daisyd.library import PrimitiveLibrary
@@ -285,3 +291,46 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     # 3 candidates x (warm-up + 1), 2 training cycles, then the iteration's warm-up + 1.
     assert counts == {"validate": 3 * 2 + 2, "train": 2} and again.samples == (3 * 2 + 2 + 2) * 20
     again.close()
+
+
+def test_the_tilt_multiplier_rises_while_validations_tilt_past_the_target_and_falls_back_to_zero() -> None:
+    v = [{"max_tilt_rad": t} for t in (0.20, 0.20, None, 0.05, 0.05, 0.05)]
+    v[2] = {"score": None, "note": "tracking lost during validation"}
+    lams = [tilt_multiplier(v[:i], 0.13, 500.0) for i in range(len(v) + 1)]
+    assert lams[:4] == pytest.approx([0.0, 35.0, 70.0, 70.0])  # a validation without a tilt changes nothing
+    assert lams[4] == pytest.approx(30.0) and lams[5] == 0.0 and lams[6] == 0.0  # never below 0
+    assert tilt_multiplier([None, {"max_tilt_rad": 0.3}], 0.13, 0.0) == 0.0
+
+
+def test_replay_buffer_charges_costs_at_the_weight_of_the_moment() -> None:
+    buf = ReplayBuffer(1, 1, capacity=8, seed=0)
+    buf.add_many(np.zeros((4, 1)), np.zeros((4, 1)), np.ones(4), np.zeros((4, 1)), np.zeros(4),
+                 costs=np.array([0.0, 0.1, 0.2, 0.3]))
+    with pytest.raises(ValueError):
+        buf.add_many(np.zeros((1, 1)), np.zeros((1, 1)), np.ones(1), np.zeros((1, 1)), np.zeros(1),
+                     costs=np.array([np.nan]))
+    assert np.allclose(np.unique(buf.sample(64).rewards.numpy()), 1.0)
+    buf.cost_weight = 10.0
+    assert np.allclose(np.unique(buf.sample(64).rewards.numpy()), [-2.0, -1.0, 0.0, 1.0])
+
+
+def test_a_tilt_constrained_run_charges_the_tilt_it_measured_and_records_the_multiplier(tmp_path: Path) -> None:
+    """On the simulator: the costs in the buffer are the stored samples' tilt past the limit, and the
+    multiplier each iteration used is the one its validations so far give."""
+    config = replace(TINY, tilt_constraint_rad=0.001, tilt_multiplier_rate=1000.0,
+                     rewards=replace(TINY.rewards, tilt_limit_rad=0.0))
+    with pytest.raises(ValueError):
+        replace(TINY, tilt_constraint_rad=0.1, validation_cycles=0)
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    rows = session.store.iterations()
+    assert [r["tilt_multiplier"] for r in rows] == pytest.approx(
+        [tilt_multiplier([r.get("validation") for r in rows[:i]], 0.001, 1000.0) for i in range(len(rows))], abs=1e-3)
+    assert rows[0]["tilt_multiplier"] == 0.0 and rows[-1]["tilt_multiplier"] > 0  # a standing body tilts a little
+    tr = session.store.transitions(purpose="train", states=True)
+    assert tr.next_state is not None
+    tilt = np.arccos(np.cos(tr.next_state[:, 4]) * np.cos(tr.next_state[:, 5]))
+    ok = np.isfinite(tr.rewards["forward"])
+    assert len(session.buffer) == ok.sum()
+    assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer)]), np.sort(tilt[ok]), atol=1e-6)
+    session.close()

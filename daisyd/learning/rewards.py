@@ -289,11 +289,15 @@ def turn_reward(c: CycleStates, w: RewardWeights, turn_per_cycle_rad: float, for
     return np.where(c.valid[:-1] & c.valid[1:], r, np.nan)
 
 
+def tilt_excess_of(roll: np.ndarray, pitch: np.ndarray, limit_rad: float) -> np.ndarray:
+    """How far (rad) the tilt from vertical of bodies at ``roll``, ``pitch`` exceeds ``limit_rad``."""
+    tilt = np.arccos(np.clip(np.cos(roll) * np.cos(pitch), -1.0, 1.0))
+    return np.maximum(tilt - limit_rad, 0.0)
+
+
 def tilt_excess(c: CycleStates, limit_rad: float) -> np.ndarray:
     """How far (rad) the body's tilt from vertical at each sample's end exceeds ``limit_rad``, (N,)."""
-    end = c.pose[1:]
-    tilt = np.arccos(np.clip(np.cos(end[:, 3]) * np.cos(end[:, 4]), -1.0, 1.0))
-    return np.maximum(tilt - limit_rad, 0.0)
+    return tilt_excess_of(c.pose[1:, 3], c.pose[1:, 4], limit_rad)
 
 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:

@@ -230,6 +230,10 @@ class ReplayBuffer:
         self.rewards = np.zeros(self.capacity, np.float32)
         self.dones = np.zeros(self.capacity, np.float32)
         self.steps = np.ones(self.capacity, np.float32)
+        #: Per-transition costs (default 0) charged at ``cost_weight`` each in the rewards sampled:
+        #: a constraint's multiplier that changes while the transitions stay.
+        self.costs = np.zeros(self.capacity, np.float32)
+        self.cost_weight = 0.0
         self.size = 0
         self._next = 0
         self.rng = np.random.default_rng(seed)
@@ -242,13 +246,15 @@ class ReplayBuffer:
 
     def add_many(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
                  dones: np.ndarray, steps: np.ndarray | None = None, critic_obs: np.ndarray | None = None,
-                 next_critic_obs: np.ndarray | None = None) -> None:
+                 next_critic_obs: np.ndarray | None = None, costs: np.ndarray | None = None) -> None:
         """Append N transitions (arrays with a leading axis N; ``steps`` (N,) >= 1 for n-step
-        transitions, default 1; the critics' observations exactly when the buffer keeps them).
-        Non-finite rewards are refused."""
+        transitions, default 1; the critics' observations exactly when the buffer keeps them;
+        ``costs`` (N,), default 0). Non-finite rewards or costs are refused."""
         n = len(rewards)
         if not np.all(np.isfinite(rewards)):
             raise ValueError("rewards must be finite (drop transitions without a reward before adding)")
+        if costs is not None and not np.all(np.isfinite(costs)):
+            raise ValueError("costs must be finite")
         if steps is not None and not np.all(np.asarray(steps) >= 1):
             raise ValueError("steps must be >= 1")
         if (critic_obs is None or next_critic_obs is None) != (self.critic_obs is None):
@@ -259,6 +265,7 @@ class ReplayBuffer:
         if self.critic_obs is not None and self.next_critic_obs is not None:
             self.critic_obs[idx], self.next_critic_obs[idx] = critic_obs, next_critic_obs
         self.steps[idx] = 1.0 if steps is None else steps
+        self.costs[idx] = 0.0 if costs is None else costs
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
@@ -266,8 +273,10 @@ class ReplayBuffer:
         idx = self.rng.integers(0, self.size, batch_size)
         critic = (None, None) if self.critic_obs is None or self.next_critic_obs is None else \
             (torch.from_numpy(self.critic_obs[idx]), torch.from_numpy(self.next_critic_obs[idx]))
+        rewards = self.rewards[idx] - np.float32(self.cost_weight) * self.costs[idx] if self.cost_weight \
+            else self.rewards[idx]
         return Batch(torch.from_numpy(self.obs[idx]), torch.from_numpy(self.actions[idx]),
-                     torch.from_numpy(self.rewards[idx]), torch.from_numpy(self.next_obs[idx]),
+                     torch.from_numpy(rewards), torch.from_numpy(self.next_obs[idx]),
                      torch.from_numpy(self.dones[idx]), torch.from_numpy(self.steps[idx]), *critic)
 
 

@@ -43,7 +43,7 @@ import subprocess
 import threading
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -65,7 +65,7 @@ from daisyd.learning.policies import (
     make_actor,
     phase_features,
 )
-from daisyd.learning.rewards import RewardConfig
+from daisyd.learning.rewards import RewardConfig, tilt_excess_of
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
 from daisyd.learning.storage import SampleStore, TransitionArrays
 from daisyd.learning.validation import select_iteration, validation_figures, validation_score
@@ -209,6 +209,15 @@ class TrainingConfig:
     #: the samples), and SAC starts from the best. 1: start from the seed's own draw. ``None`` takes
     #: the primitive's own (:data:`INIT_CANDIDATES`).
     init_candidates: int | None = None
+    #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
+    #: vertical), or None. With one, every sample is also charged ``lambda`` per rad that its tilt
+    #: exceeds ``rewards.tilt_limit_rad``, and ``lambda`` (from 0) follows the validations: after
+    #: each, ``lambda <- max(0, lambda + tilt_multiplier_rate (tilt - tilt_constraint_rad))`` (a
+    #: Lagrange multiplier, as in constrained RL). The target's tilt is a peak, which the paper's
+    #: linear roll and pitch terms cannot hold for every seed: fixed, a weight that stops one seed's
+    #: fast gait from tilting holds another's back (benchmarks/learning/README.md).
+    tilt_constraint_rad: float | None = None
+    tilt_multiplier_rate: float = 500.0
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -236,6 +245,13 @@ class TrainingConfig:
         for name in ("area_margin_m", "max_tilt_rad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.tilt_constraint_rad is not None and not (math.isfinite(self.tilt_constraint_rad)
+                                                         and self.tilt_constraint_rad > 0):
+            raise ValueError(f"tilt_constraint_rad must be > 0 rad, got {self.tilt_constraint_rad}")
+        if self.tilt_constraint_rad is not None and not self.validation_cycles:
+            raise ValueError("tilt_constraint_rad follows the validations: it needs validation cycles")
+        if not (math.isfinite(self.tilt_multiplier_rate) and self.tilt_multiplier_rate >= 0):
+            raise ValueError(f"tilt_multiplier_rate must be >= 0, got {self.tilt_multiplier_rate}")
         if self.critic_state and self.n_step != 1:
             raise ValueError("critic_state learns from one-step targets: n_step must be 1")
         if self.n_step < 1:
@@ -304,6 +320,8 @@ class TrainingConfig:
         d.setdefault("symmetric_noise", False)
         d.setdefault("validation_cycles", 0)  # nor validation cycles
         d.setdefault("n_step", 1)
+        d.setdefault("tilt_constraint_rad", None)  # stored before the constraint existed
+        d.setdefault("tilt_multiplier_rate", 500.0)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("critic_state", False)
@@ -396,6 +414,17 @@ def n_step_returns(rewards: np.ndarray, next_phase: np.ndarray, cycle: np.ndarra
     return total, reach, steps
 
 
+def tilt_multiplier(validations: Sequence[Mapping[str, Any] | None], target_rad: float, rate: float) -> float:
+    """The tilt constraint's Lagrange multiplier after ``validations`` (in order; None or without
+    a tilt: skipped): from 0, ``max(0, lambda + rate (max_tilt_rad - target_rad))`` after each."""
+    lam = 0.0
+    for v in validations:
+        tilt = None if v is None else v.get("max_tilt_rad")
+        if tilt is not None and math.isfinite(float(tilt)):
+            lam = max(0.0, lam + rate * (float(tilt) - target_rad))
+    return lam
+
+
 def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
     """Initial policy draw ``k`` of ``config``'s run: 0 is the seed's own, the others are the
     candidates validated before learning starts (``init_candidates``)."""
@@ -465,7 +494,7 @@ class TrainingSession:
             other = SampleStore(Path(prior) / "samples.sqlite")
             try:
                 self.prior_samples += self._add_to_buffer(other.transitions(relabel=config.rewards, purpose="train",
-                                                                            states=config.critic_state))
+                                                                            states=self._needs_states))
             finally:
                 other.close()
         self._loaded_upto = 0
@@ -782,6 +811,7 @@ class TrainingSession:
             torch.manual_seed(c.seed * 100_003 + self.iteration)
             self.buffer.rng = np.random.default_rng([c.seed, self.iteration, 7])
             info: dict[str, float] = {}
+            self.buffer.cost_weight = self.tilt_multiplier()
             if len(self.buffer) >= self.sac.config.batch_size:
                 for _ in range(c.updates_per_iteration):
                     info = self.sac.update(self.buffer.sample(self.sac.config.batch_size))
@@ -794,6 +824,8 @@ class TrainingSession:
                 "alpha": round(self.sac.alpha, 5), "std_mean_rad": round(float(actor_std(self.actor).mean()), 5),
                 "q_loss": round(info.get("q_loss", float("nan")), 5), "update_s": round(update_s, 2),
             }
+            if c.tilt_constraint_rad is not None:
+                row["tilt_multiplier"] = round(self.buffer.cost_weight, 3)
             self.store.set_meta(f"primitive:{self.iteration}",
                                 {"kind": self._primitive.kind, "config": self._primitive.to_config()})
             if c.rollback_fraction is not None:
@@ -847,14 +879,34 @@ class TrainingSession:
                 assert tr.prev_state is not None and tr.state is not None and tr.next_state is not None
                 critic = (critic_features(tr.phase[ok], tr.state[ok], tr.prev_state[ok]),
                           critic_features(tr.next_phase[ok], tr.next_state[ok], tr.state[ok]))
+            costs = None
+            if self.config.tilt_constraint_rad is not None:
+                assert tr.next_state is not None
+                excess = np.where(ok, tilt_excess_of(tr.next_state[:, 4], tr.next_state[:, 5],
+                                                     self.config.rewards.tilt_limit_rad), np.nan)
+                costs = n_step_returns(excess, tr.next_phase, tr.cycle, self.config.n_step,
+                                       self.sac.config.gamma)[0][ok]
             self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), reward[ok],
-                                 phase_features(next_phase[ok]), tr.done[ok], steps[ok], *critic)
+                                 phase_features(next_phase[ok]), tr.done[ok], steps[ok], *critic, costs=costs)
         return int(ok.sum())
+
+    @property
+    def _needs_states(self) -> bool:
+        return self.config.critic_state or self.config.tilt_constraint_rad is not None
+
+    def tilt_multiplier(self) -> float:
+        """The tilt constraint's multiplier for the next update, from the validations so far (0
+        without a constraint)."""
+        c = self.config
+        if c.tilt_constraint_rad is None:
+            return 0.0
+        return tilt_multiplier([r.get("validation") for r in self.store.iterations()], c.tilt_constraint_rad,
+                               c.tilt_multiplier_rate)
 
     def _load_new_transitions(self) -> None:
         # Validation cycles are stored, not learned from: they are how the run is judged, and the
         # mean's noise-free samples are not the policy's (with them the same seeds learned slower).
-        tr = self.store.transitions(after_cycle=self._loaded_upto, purpose="train", states=self.config.critic_state)
+        tr = self.store.transitions(after_cycle=self._loaded_upto, purpose="train", states=self._needs_states)
         self._add_to_buffer(tr)
         if len(tr):
             self._loaded_upto = int(tr.cycle.max())
