@@ -231,9 +231,12 @@ _MOVES = [(di, dj) for di in range(-2, 3) for dj in range(-2, 3)
 class KeepOut:
     """Zones and the clearance (m) the body centre keeps from them; what the planner checks and scores.
 
-    ``clearance`` defaults to :func:`body_radius` plus ``margin_m`` (:data:`DEFAULT_MARGIN_M`)."""
+    ``clearance`` defaults to :func:`body_radius` plus ``margin_m`` (:data:`DEFAULT_MARGIN_M`).
+    ``detour``: False scores the straight distance to the goal, the zones only refusing plans (the
+    baseline ``benchmarks/obstacles/goals.py --straight`` measures: it stops at the first obstacle's face)."""
 
-    def __init__(self, zones: Sequence[Zone], margin_m: float = DEFAULT_MARGIN_M, clearance_m: float | None = None):
+    def __init__(self, zones: Sequence[Zone], margin_m: float = DEFAULT_MARGIN_M, clearance_m: float | None = None,
+                 detour: bool = True):
         if not math.isfinite(margin_m) or margin_m < 0:
             raise ValueError(f"the obstacle margin must be finite and >= 0 m, got {margin_m}")
         self.zones: tuple[Zone, ...] = tuple(zones)
@@ -241,6 +244,7 @@ class KeepOut:
         self.clearance_m = body_radius() + self.margin_m if clearance_m is None else float(clearance_m)
         if not math.isfinite(self.clearance_m) or self.clearance_m < 0:
             raise ValueError(f"the clearance must be finite and >= 0 m, got {self.clearance_m}")
+        self.detour = detour
         self._fields: dict[tuple[float, float], _Field] = {}
         self._lock = threading.Lock()
 
@@ -266,27 +270,33 @@ class KeepOut:
         d = self.distances(np.asarray(point, dtype=float).reshape(1, 2))[0]
         return [int(i) for i in np.flatnonzero(d < self.clearance_m)]
 
-    def allowed_clearance(self, start: np.ndarray) -> np.ndarray:
-        """Per zone (Z,), the clearance a plan from ``start`` (x, y, ...) must keep: :attr:`clearance_m`,
-        or less where the start is already closer than that (a coarse model's error, a zone added beside
-        the robot): the start's distance less :data:`RECOVER_SLACK_M`, so that a body a little inside may
-        still walk along the zone's edge (the cost-to-go grows inwards, so plans lead out)."""
+    def allowed_clearance(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per zone (Z,), the clearance a plan from ``start`` (x, y, ...) must keep along its steps and at
+        the poses they end at: :attr:`clearance_m` for both, or, where the start is already closer than
+        that (a coarse model's error, a zone added beside the robot), the start's distance at the poses
+        (no plan ends a step deeper than it starts, so standing cannot creep in) and the start's distance
+        less :data:`RECOVER_SLACK_M` along the steps (so that a body a little inside may still walk along
+        the zone's edge; the cost-to-go grows inwards, so plans lead out)."""
         d = self.distances(np.asarray(start[:2], dtype=float).reshape(1, 2))[0]
-        return np.minimum(self.clearance_m, d - RECOVER_SLACK_M)
+        return np.minimum(self.clearance_m, d - RECOVER_SLACK_M), np.minimum(self.clearance_m, d - 1e-9)
 
-    def segments_clear(self, a: np.ndarray, b: np.ndarray, clearance: np.ndarray) -> np.ndarray:
-        """Whether each segment ``a`` -> ``b`` (N, 2 each) keeps ``clearance`` (Z,) from every zone, (N,)."""
+    def segments_clear(self, a: np.ndarray, b: np.ndarray,
+                       clearance: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Whether each step ``a`` -> ``b`` (N, 2 each) keeps ``clearance`` (Z,) from every zone along
+        it and the second (Z,) at ``b`` (default: :attr:`clearance_m` for both; see
+        :meth:`allowed_clearance`), (N,)."""
         if not self.zones:
             return np.ones(len(a), dtype=bool)
-        return np.asarray(np.all(self.segment_distances(a, b) >= clearance[None, :], axis=1))
+        along, at = clearance if clearance is not None else (np.full(len(self.zones), self.clearance_m),) * 2
+        return np.asarray(np.all(self.segment_distances(a, b) >= along[None, :], axis=1)
+                          & np.all(self.distances(b) >= at[None, :], axis=1))
 
-    def path_clear(self, poses: np.ndarray, clearance: np.ndarray | None = None) -> np.ndarray:
-        """Whether each path of poses (B, T, >= 2) keeps the clearance along every segment, (B,)."""
+    def path_clear(self, poses: np.ndarray, clearance: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Whether each path of poses (B, T, >= 2) keeps the clearance along every step, (B,)."""
         poses = np.asarray(poses, dtype=float)
-        c = np.full(len(self.zones), self.clearance_m) if clearance is None else clearance
         ok = np.ones(len(poses), dtype=bool)
         for k in range(poses.shape[1] - 1):
-            ok &= self.segments_clear(poses[:, k, :2], poses[:, k + 1, :2], c)
+            ok &= self.segments_clear(poses[:, k, :2], poses[:, k + 1, :2], clearance)
         return ok
 
     # -- cost-to-go -------------------------------------------------------------------------------------
@@ -308,7 +318,7 @@ class KeepOut:
         clearance (Euclidean without zones), (N,); inf where none exists."""
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         g = (float(goal[0]), float(goal[1]))
-        if not self.zones:
+        if not self.zones or not self.detour:
             return np.asarray(np.hypot(pts[:, 0] - g[0], pts[:, 1] - g[1]))
         return self._field(g, pts).at(pts)
 

@@ -1,7 +1,7 @@
 """The paper's five goals with two obstacles on the straight line from the start, in the simulator.
 
     .venv/bin/python benchmarks/obstacles/goals.py [--seeds 0 1 2] [--radius 0.3] [--tracking-noise 0.03]
-        [--margin M] [--max-cycles 200] [--workers 2] [--json]
+        [--margin M] [--max-cycles 200] [--workers 2] [--straight] [--json]
 
 For each goal of the paper's simulation experiment ((5, 0), (5, 5), (0, 5), (-5, 5), (-5, 0) from the
 origin), two round obstacles of ``--radius`` stand with their centres on the straight line from the start
@@ -9,7 +9,8 @@ to the goal, at a third and two thirds of the way. The shipped library (``daisyd
 there with the planner keeping the body clear of them (``daisyd goto --obstacle``'s path); per goal and
 seed: reached (within the runner's 0.3 m), cycles, collisions (contacts begun between the robot and the
 obstacles' solids, PyBullet's contact points) and the closest the body centre came to an obstacle's edge.
-Prints a Markdown table (or JSON) with the totals.
+Prints a Markdown table (or JSON) with the totals. ``--straight``: the baseline, the same hard clearance
+with the straight distance to the goal as the cost (``KeepOut(detour=False)``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def obstacles_for(goal: tuple[float, float], radius: float) -> list[tuple[float,
 
 
 def run_one(goal: tuple[float, float], seed: int, radius: float, noise: float, margin: float | None,
-            max_cycles: int) -> dict[str, Any]:
+            max_cycles: int, detour: bool) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
@@ -43,7 +44,8 @@ def run_one(goal: tuple[float, float], seed: int, radius: float, noise: float, m
     models = coarse_models_for(library)
     zones = [Circle(*c) for c in obstacles_for(goal, radius)]
     result = run_goal_episode(library, models, [goal], tracking_noise_m=noise, max_cycles=max_cycles, seed=seed,
-                              obstacles=zones, obstacle_margin_m=DEFAULT_MARGIN_M if margin is None else margin)
+                              obstacles=zones, obstacle_margin_m=DEFAULT_MARGIN_M if margin is None else margin,
+                              obstacle_detour=detour)
     fine = np.asarray(result.fine_path)
     edge = min(float(np.min(np.hypot(fine[:, 0] - z.x, fine[:, 1] - z.y))) - z.radius for z in zones)
     return {"goal": list(goal), "seed": seed, "reached": result.reached, "state": result.state,
@@ -59,11 +61,13 @@ def main() -> None:
     ap.add_argument("--margin", type=float, default=None, help="planner margin beyond the body radius (m)")
     ap.add_argument("--max-cycles", type=int, default=200)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--straight", action="store_true", help="score the straight distance (the baseline)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     jobs = [(g, s) for g in GOALS for s in args.seeds]
     with concurrent.futures.ProcessPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(run_one, g, s, args.radius, args.tracking_noise, args.margin, args.max_cycles)
+        futures = [pool.submit(run_one, g, s, args.radius, args.tracking_noise, args.margin, args.max_cycles,
+                               not args.straight)
                    for g, s in jobs]
         rows = [f.result() for f in futures]
     total = {"runs": len(rows), "reached": sum(r["reached"] for r in rows),

@@ -177,8 +177,9 @@ class GoalRunner:
     ``obstacles``: keep-out zones the plans keep the body clear of (see
     :class:`daisyd.planner.mpc.CoarsePlanner`). A waypoint within the clearance of a zone, or one that no
     path from the waypoint before it reaches, is refused (ValueError) when the runner is made; the
-    distances the stuck and divergence stops compare are then the path lengths around the zones, and a
-    tracked pose from which no path keeps clear ends the run as "stuck".
+    distances the stuck and divergence stops compare are then the path lengths around the zones; a
+    tracked pose from which no path keeps clear, or a decision whose every sequence (standing included:
+    a fitted stand drifts) would take the body closer to a zone than it may go, ends the run as "stuck".
     """
 
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
@@ -328,6 +329,14 @@ class GoalRunner:
         """Play ``decision``'s first primitive (and plan the next boundary ahead), or stop as stuck
         (with the lock held, after the boundary's checks)."""
         plan = decision.plan
+        if not math.isfinite(plan.cost) and self.obstacles is not None:
+            # Every sequence, standing included (a fitted stand drifts), would take the body closer to a
+            # zone than it may go: hold here rather than creep in.
+            self._state = "stuck"
+            self._reason = (f"every sequence of {self.planner.horizon} primitives from ({decision.start[0]:.2f}, "
+                            f"{decision.start[1]:.2f}) takes the body within {self.obstacles.clearance_m:.2f} m of "
+                            "a keep-out zone")
+            return None
         stuck = plan.first == STAND and plan.cost > decision.start_distance_m - _NO_PROGRESS_M
         self._stuck = self._stuck + 1 if stuck else 0
         if self._stuck > self.stuck_cycles:

@@ -249,7 +249,7 @@ class CoarsePlanner:
     def score_fn(self, start: np.ndarray, goal: np.ndarray, prev: int | None = None) -> ScoreFn:
         keep = self.obstacles
         clear: ClearFn | None = None
-        allowed = np.zeros(0)
+        allowed: tuple[np.ndarray, np.ndarray] | None = None
         if keep is not None:
             allowed = keep.allowed_clearance(start)
             clear = lambda a, b: keep.segments_clear(a, b, allowed)  # noqa: E731

@@ -133,11 +133,12 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                      on_cycle: Callable[[GoalStatus], None] | None = None,
                      recorder: Recorder | None = None, obstacles: Sequence[Zone] = (),
-                     obstacle_margin_m: float = DEFAULT_MARGIN_M) -> EpisodeResult:
+                     obstacle_margin_m: float = DEFAULT_MARGIN_M, obstacle_detour: bool = True) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
 
     ``obstacles``: keep-out zones, built as solids in the simulator and kept clear of by the planner
-    with the body radius plus ``obstacle_margin_m``; a waypoint inside one (inflated), or one no path
+    with the body radius plus ``obstacle_margin_m`` (``obstacle_detour``: see
+    :class:`daisyd.obstacles.KeepOut`); a waypoint inside one (inflated), or one no path
     keeps clear to, is a ValueError, raised before anything is simulated.
 
     With ``recorder`` (:class:`daisyd.recording.Recorder`) every tick, cycle and decision goes to its
@@ -150,7 +151,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
 
     check_fitted_on(library, models)
     tracker = tracker_config(tracking_noise_m, tracking_dropout)
-    keep = KeepOut(obstacles, obstacle_margin_m) if obstacles else None
+    keep = KeepOut(obstacles, obstacle_margin_m, detour=obstacle_detour) if obstacles else None
     if keep is not None:
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
