@@ -7,16 +7,18 @@ and a Foxglove context that a WebSocket server serves live. The loop's listeners
 queue; the messages are built and written on the recorder's own thread, so recording never adds more than
 a queue put to a control tick.
 
-Topics (JSON with a JSON schema unless a Foxglove well-known schema fits; joint arrays (18,) in
+Topics (JSON with a JSON schema unless a Foxglove well-known schema fits, and the state, written every
+tick, packed in the ROS 1 encoding (:data:`STATE_DEFINITION`), which Foxglove decodes as well; joint arrays (18,) in
 ``daisyd.robot.JOINT_NAMES`` order, world = the tracker's frame):
 
 ==========================  ======================  ============================================================
 topic                       schema                  what, when
 ==========================  ======================  ============================================================
-``/daisyd/state``           ``daisyd.State``        every tick: q (rad), qd (rad/s), command (rad/s), target
+``/daisyd/state``           ``daisyd/State`` (ros1) every tick: q (rad), qd (rad/s), command (rad/s), target
                                                     (rad), pose (m, rad) and its validity, faults, primitive,
                                                     phase, enabled, the learning sample taken (or null)
-``/daisyd/pose``            ``foxglove.PoseInFrame`` every tick the tracker saw the body (frame ``world``)
+``/daisyd/pose``            ``foxglove.PoseInFrame`` at :data:`POSE_HZ` while the tracker sees the body (frame
+                                                    ``world``), for the 3D panel
 ``/daisyd/cycle``           ``daisyd.Cycle``        every finished cycle: name, tag, start and end poses, samples
 ``/daisyd/plan``            ``daisyd.Plan``         every cycle of a goal run, as it starts: the decision that
                                                     chose it (waypoints, sequence, predicted poses, distance)
@@ -38,6 +40,7 @@ import concurrent.futures
 import json
 import math
 import queue
+import struct
 import threading
 import time
 from collections.abc import Mapping
@@ -59,6 +62,11 @@ EVENTS = "/daisyd/events"
 LEARNING_CURVE = "/daisyd/learning_curve"
 OUTCOME = "/daisyd/outcome"
 TOPICS = (STATE, POSE, CYCLE, PLAN, PLAN_SCENE, EVENTS, LEARNING_CURVE, OUTCOME)
+#: ``/daisyd/pose`` messages per second of the backend's clock (the 3D panel's; the state has every tick's).
+POSE_HZ = 50.0
+POSE_PERIOD_NS = int(1e9 / POSE_HZ)
+#: How often (s) the recorder's thread writes what was queued.
+BATCH_S = 0.05
 #: The file name of a run's recording in its run directory.
 RECORDING_NAME = "recording.mcap"
 #: The frame the poses are in (the tracker's).
@@ -99,23 +107,6 @@ _POSE6 = {"type": ["array", "null"], "items": _NUM_OR_NULL, "description": "x, y
 _XYYAW = {"type": "array", "items": {"type": "array", "items": _NUM}, "description": "(x m, y m, yaw rad) rows"}
 _XY = {"type": "array", "items": {"type": "array", "items": _NUM}, "description": "(x, y) rows, m"}
 SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
-    STATE: ("daisyd.State", {
-        "type": "object", "title": "daisyd.State",
-        "description": "One control tick. Joint arrays in daisyd.robot.JOINT_NAMES order.",
-        "properties": {
-            "tick": {"type": "integer"}, "t": {**_NUM, "description": "backend clock, s"},
-            "q": {**_JOINTS, "description": "rad"}, "qd": {**_JOINTS, "description": "rad/s"},
-            "command": {**_JOINTS, "description": "joint velocity commands, rad/s"},
-            "target": {"type": ["array", "null"], "items": _NUM, "description": "angles steered to, rad"},
-            "tau": {"type": ["array", "null"], "items": _NUM, "description": "N m"},
-            "temperature": {"type": ["array", "null"], "items": {"type": ["number", "null"]},
-                            "description": "deg C"},
-            "pose": _POSE, "pose_valid": {"type": "boolean"},
-            "faults": {"type": "array", "items": {"type": "string"}},
-            "primitive": {"type": "string"}, "phase": _NUM, "enabled": {"type": "boolean"},
-            "cycle_tag": {"type": "string"},
-            "sample": {"type": ["integer", "null"], "description": "index of the learning sample taken"},
-        }}),
     CYCLE: ("daisyd.Cycle", {
         "type": "object", "title": "daisyd.Cycle",
         "properties": {"name": {"type": "string"}, "tag": {"type": "string"}, "period_s": _NUM,
@@ -143,6 +134,104 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
+#: ``/daisyd/state`` is written at the loop rate, so it is packed (ROS 1 message encoding, which Foxglove
+#: decodes from this definition) rather than JSON: a JSON state took ~20 times as long to make, and on a
+#: simulator stepped faster than real time it halved the steps per second (``daisyd bench sim --record``).
+STATE_SCHEMA_NAME = "daisyd/State"
+STATE_DEFINITION = f"""# One control tick. Joint arrays in daisyd.robot.JOINT_NAMES order; world = the tracker's frame.
+uint32 tick
+float64 t
+float64[{robot.N_JOINTS}] q
+float64[{robot.N_JOINTS}] qd
+float64[{robot.N_JOINTS}] command
+float64[{robot.N_JOINTS}] target
+float64 x
+float64 y
+float64 z
+float64 roll
+float64 pitch
+float64 yaw
+bool pose_valid
+bool enabled
+float64 phase
+int32 sample
+string primitive
+string cycle_tag
+string[] faults
+float64[] tau
+float64[] temperature
+"""
+#: Units: t s (backend clock), q and target rad, qd and command rad/s, x y z m, roll pitch yaw rad
+#: (intrinsic z-y-x), tau N m, temperature deg C; target NaN while disabled; sample -1 on ticks that took
+#: no learning sample; tau and temperature empty where the backend does not measure them.
+_HEAD = struct.Struct("<Id")
+_POSE_ETC = struct.Struct("<6d??di")
+_U32 = struct.Struct("<I")
+_NAN18 = np.full(robot.N_JOINTS, np.nan)
+
+
+def _ros_string(text: str) -> bytes:
+    b = text.encode()
+    return _U32.pack(len(b)) + b
+
+
+def _ros_floats(a: np.ndarray | None) -> bytes:
+    if a is None:
+        return _U32.pack(0)
+    a = np.asarray(a, dtype="<f8").ravel()
+    return _U32.pack(a.size) + a.tobytes()
+
+
+def encode_state(tel: Telemetry) -> bytes:
+    """``/daisyd/state`` for one tick, in the ROS 1 encoding of :data:`STATE_DEFINITION`."""
+    s = tel.state
+    p = s.pose
+    joints = np.concatenate((s.q, s.qd, tel.command, tel.target if tel.target is not None else _NAN18))
+    return b"".join((
+        _HEAD.pack(tel.tick & 0xFFFFFFFF, s.t), joints.astype("<f8", copy=False).tobytes(),
+        _POSE_ETC.pack(p.x, p.y, p.z, p.roll, p.pitch, p.yaw, bool(s.pose_valid), bool(tel.enabled), tel.phase,
+                       tel.sample.index if tel.sample is not None else -1),
+        _ros_string(tel.primitive), _ros_string(tel.cycle_tag), _U32.pack(len(s.faults)),
+        *(_ros_string(f) for f in s.faults), _ros_floats(s.tau), _ros_floats(s.temperature)))
+
+
+def decode_state(data: bytes) -> dict[str, Any]:
+    """The fields of an :func:`encode_state` message (arrays as numpy arrays)."""
+    n = robot.N_JOINTS
+    tick, t = _HEAD.unpack_from(data, 0)
+    off = _HEAD.size
+    joints = np.frombuffer(data, dtype="<f8", count=4 * n, offset=off).reshape(4, n)
+    off += 4 * n * 8
+    x, y, z, roll, pitch, yaw, pose_valid, enabled, phase, sample = _POSE_ETC.unpack_from(data, off)
+    off += _POSE_ETC.size
+
+    def string() -> str:
+        nonlocal off
+        (length,) = _U32.unpack_from(data, off)
+        text = data[off + 4:off + 4 + length].decode()
+        off += 4 + length
+        return text
+
+    def floats() -> np.ndarray:
+        nonlocal off
+        (count,) = _U32.unpack_from(data, off)
+        a = np.frombuffer(data, dtype="<f8", count=count, offset=off + 4)
+        off += 4 + 8 * count
+        return a
+
+    primitive, cycle_tag = string(), string()
+    (n_faults,) = _U32.unpack_from(data, off)
+    off += 4
+    faults = [string() for _ in range(n_faults)]
+    tau, temperature = floats(), floats()
+    if off != len(data):
+        raise ValueError(f"a state message of {len(data)} bytes holds {off}")
+    return {"tick": tick, "t": t, "q": joints[0], "qd": joints[1], "command": joints[2], "target": joints[3],
+            "pose": {"x": x, "y": y, "z": z, "roll": roll, "pitch": pitch, "yaw": yaw}, "pose_valid": pose_valid,
+            "enabled": enabled, "phase": phase, "sample": None if sample < 0 else sample, "primitive": primitive,
+            "cycle_tag": cycle_tag, "faults": faults, "tau": tau, "temperature": temperature}
+
+
 # -- messages (pure) ---------------------------------------------------------------------------------
 def _f(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
@@ -152,19 +241,6 @@ def _floats(a: np.ndarray | None, digits: int = 6) -> list[float | None] | None:
     if a is None:
         return None
     return [round(float(v), digits) if math.isfinite(v) else None for v in np.asarray(a, dtype=float)]
-
-
-def state_message(tel: Telemetry) -> dict[str, Any]:
-    """``/daisyd/state`` for one tick."""
-    s = tel.state
-    p = s.pose
-    return {"tick": tel.tick, "t": s.t, "q": _floats(s.q), "qd": _floats(s.qd), "command": _floats(tel.command),
-            "target": _floats(tel.target), "tau": _floats(s.tau), "temperature": _floats(s.temperature, 2),
-            "pose": {"x": _f(p.x), "y": _f(p.y), "z": _f(p.z), "roll": _f(p.roll), "pitch": _f(p.pitch),
-                     "yaw": _f(p.yaw)},
-            "pose_valid": bool(s.pose_valid), "faults": list(s.faults), "primitive": tel.primitive,
-            "phase": tel.phase, "enabled": bool(tel.enabled), "cycle_tag": tel.cycle_tag,
-            "sample": tel.sample.index if tel.sample is not None else None}
 
 
 def cycle_message(record: CycleRecord) -> dict[str, Any]:
@@ -280,7 +356,11 @@ class Output:
             import foxglove
             from foxglove import channels as fc
 
-            if topic in SCHEMAS:
+            if topic == STATE:
+                ch = foxglove.Channel(topic, message_encoding="ros1", context=self.context,
+                                      schema=foxglove.Schema(name=STATE_SCHEMA_NAME, encoding="ros1msg",
+                                                             data=STATE_DEFINITION.encode()))
+            elif topic in SCHEMAS:
                 name, schema = SCHEMAS[topic]
                 ch = foxglove.Channel(topic, message_encoding="json", context=self.context,
                                       schema=foxglove.Schema(name=name, encoding="jsonschema",
@@ -316,7 +396,8 @@ class Recorder:
     def __init__(self, max_queue: int = 50_000):
         require()
         self._fox = _Foxglove()
-        self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
+        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.max_queue = max_queue
         self._outputs: list[Output] = []
         self.dropped = 0
         self.written = 0
@@ -325,15 +406,16 @@ class Recorder:
         self._shift_ns = 0
         self._last_tick_ns = 0
         self._now_ns = 0
+        self._next_pose_ns = 0
         self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
         self._thread.start()
 
     # -- sources (any thread, never blocking) ---------------------------------------------------------
     def _put(self, item: tuple[Any, ...]) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        if self._queue.qsize() >= self.max_queue:
             self.dropped += 1
+            return
+        self._queue.put(item)
 
     def on_tick(self, telemetry: Telemetry) -> None:
         self._put(("tick", telemetry))
@@ -359,8 +441,8 @@ class Recorder:
     # -- outputs (wait for the recorder's thread) ----------------------------------------------------
     def _call(self, *item: Any, timeout: float = 30.0) -> Any:
         future: concurrent.futures.Future[Any] = concurrent.futures.Future()
-        # Commands wait for room: they are rare and must not be lost.
-        self._queue.put((*item, future), timeout=timeout)
+        # Commands are never dropped: they are rare and must not be lost.
+        self._queue.put((*item, future))
         return future.result(timeout)
 
     def open_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
@@ -422,8 +504,15 @@ class Recorder:
         if kind == "tick":
             tel: Telemetry = item[1]
             ns = self._stamp(tel.state.t)
-            self._emit(STATE, lambda: state_message(tel), ns)
-            if tel.state.pose_valid and tel.state.pose.is_finite():
+            targets = [o for o in self._outputs if o.wants(STATE)]
+            if targets:
+                data = encode_state(tel)
+                for o in targets:
+                    o.log(STATE, data, ns)
+                self.written += 1
+            # The 3D panel's pose at POSE_HZ (the state carries it every tick).
+            if ns >= self._next_pose_ns and tel.state.pose_valid and tel.state.pose.is_finite():
+                self._next_pose_ns = ns + POSE_PERIOD_NS
                 self._emit(POSE, lambda: fox.pose_in_frame(tel.state.pose, ns), ns, json_message=False)
         elif kind == "cycle":
             record: CycleRecord = item[1]
@@ -484,14 +573,22 @@ class Recorder:
         raise ValueError(f"unknown recorder command {kind!r}")
 
     def _run(self) -> None:
+        # In batches, BATCH_S apart: a thread woken for every tick would take the interpreter lock from the
+        # loop's thread hundreds of times a second (a simulator stepped in lockstep lost a quarter of its
+        # steps per second to that), where one drain per batch takes it a few dozen times.
         running = True
         while running:
-            item = self._queue.get()
-            try:
-                running = self._handle(item)
-            except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
-                self.dropped += 1
-                self.last_error = f"{type(e).__name__}: {e}"
+            time.sleep(BATCH_S)
+            while running:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                try:
+                    running = self._handle(item)
+                except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
+                    self.dropped += 1
+                    self.last_error = f"{type(e).__name__}: {e}"
 
 
 def _jsonable(value: Any) -> Any:

@@ -55,7 +55,7 @@ def test_goal_run_recording_has_every_topic_one_state_per_tick_and_one_plan_per_
         times = [t for t, _, _ in messages]
         assert times == sorted(times), f"{name}: log times go back"
     # The state topic: one message per loop tick, no tick missing, on the backend's clock.
-    states = [json.loads(d) for _, d, _ in topics[recording.STATE]]
+    states = [recording.decode_state(d) for _, d, _ in topics[recording.STATE]]
     ticks = np.array([s["tick"] for s in states])
     assert ticks[0] == 0 and np.all(np.diff(ticks) == 1), "a tick is missing from /daisyd/state"
     stamps = np.array([t for t, _, _ in topics[recording.STATE]])
@@ -65,9 +65,13 @@ def test_goal_run_recording_has_every_topic_one_state_per_tick_and_one_plan_per_
     s = states[len(states) // 2]
     assert len(s["q"]) == len(s["qd"]) == len(s["command"]) == len(s["target"]) == N_JOINTS
     assert s["enabled"] and s["primitive"] in {"forward", "turn_left", "turn_right", "stand"}
-    # The tracker dropped out at times: the state says so, and /daisyd/pose has only the tracked ticks.
-    valid = sum(st["pose_valid"] for st in states)
-    assert len(topics[recording.POSE]) == valid
+    # The tracker dropped out at times: the state says so, and /daisyd/pose (at POSE_HZ) only has tracked ticks.
+    valid = [st["pose_valid"] for st in states]
+    assert 0 < sum(valid) < len(valid)
+    tracked_s = sum(valid) / RATE_HZ
+    assert abs(len(topics[recording.POSE]) - tracked_s * recording.POSE_HZ) <= 10
+    tracked_stamps = {t for (t, _, _), v in zip(topics[recording.STATE], valid, strict=True) if v}
+    assert {t for t, _, _ in topics[recording.POSE]} <= tracked_stamps
     # One plan per cycle played, each naming the primitive of its cycle, in order.
     cycles = [json.loads(d) for _, d, _ in topics[recording.CYCLE]]
     plans = [json.loads(d) for _, d, _ in topics[recording.PLAN]]
@@ -75,6 +79,7 @@ def test_goal_run_recording_has_every_topic_one_state_per_tick_and_one_plan_per_
     assert [p["playing"] for p in plans] == [c["name"] for c in cycles]
     assert all(c["samples"] > 0 and c["complete"] for c in cycles)
     # Well-known schemas where they fit, so Foxglove's 3D panel draws the pose and the plan.
+    assert topics[recording.STATE][0][2] == recording.STATE_SCHEMA_NAME
     assert topics[recording.POSE][0][2] == "foxglove.PoseInFrame"
     assert topics[recording.PLAN_SCENE][0][2] == "foxglove.SceneUpdate"
     assert topics[recording.EVENTS][0][2] == "foxglove.Log"
@@ -122,12 +127,41 @@ def test_recorder_keeps_one_increasing_clock_when_the_backend_clock_starts_again
     for _ in range(20):
         loop.tick()
     rec.curve({"iteration": 1, "samples": 300, "return": 0.5, "eval": None})
-    assert rec.close_file(path) == 40 + 40 + 1
+    written = rec.close_file(path)
     rec.close()
     topics = read_all(path)
+    # 40 states, the poses at POSE_HZ over the 80 ticks (~0.33 s on the recording's clock), one curve row.
+    assert 6 <= len(topics[recording.POSE]) <= 10
+    assert written == 40 + len(topics[recording.POSE]) + 1
     stamps = [t for t, _, _ in topics[recording.STATE]]
     assert len(stamps) == 40 and all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
     assert json.loads(topics[recording.LEARNING_CURVE][0][1])["iteration"] == 1
+
+
+def test_state_message_round_trips_and_has_the_declared_layout():
+    from daisyd.control import Sample, Telemetry
+    from daisyd.types import Pose, RobotState
+
+    rng = np.random.default_rng(0)
+    q, qd, cmd, target = (rng.normal(size=N_JOINTS) for _ in range(4))
+    state = RobotState(12.5, q, qd, Pose(1.0, -2.0, 0.2, 0.01, -0.02, 3.0), False, tau=rng.normal(size=N_JOINTS),
+                       faults=("left_front_base", "right_back_elbow"))
+    sample = Sample(7, 0.25, state, target, target)
+    data = recording.encode_state(Telemetry(42, state, cmd, "forward", 0.25, True, sample, "train-3", target))
+    # ROS 1 layout: tick, t, four float64[18], six pose float64, two bools, phase, int32, then the variable part.
+    assert len(data) == 4 + 8 + 4 * 18 * 8 + 6 * 8 + 2 + 8 + 4 + (4 + 7) + (4 + 7) + 4 + (4 + 15) + (4 + 16) \
+        + (4 + 18 * 8) + 4
+    m = recording.decode_state(data)
+    assert m["tick"] == 42 and m["t"] == 12.5 and m["sample"] == 7 and m["primitive"] == "forward"
+    assert m["cycle_tag"] == "train-3" and m["faults"] == ["left_front_base", "right_back_elbow"]
+    assert np.array_equal(m["q"], q) and np.array_equal(m["command"], cmd) and np.array_equal(m["target"], target)
+    assert np.array_equal(m["tau"], state.tau) and m["temperature"].size == 0
+    assert m["pose"]["yaw"] == 3.0 and m["pose_valid"] is False and m["enabled"] is True
+    disabled = recording.decode_state(recording.encode_state(Telemetry(1, state, cmd, "idle", 0.0, False)))
+    assert np.all(np.isnan(disabled["target"])) and disabled["sample"] is None
+    assert "float64[18] q" in recording.STATE_DEFINITION
+    with pytest.raises(ValueError):
+        recording.decode_state(data + b"\0")
 
 
 def test_quaternion_is_the_intrinsic_zyx_rotation():

@@ -69,7 +69,7 @@ def test_a_goal_run_is_recorded_and_served(daemon_client):
         stamps = [t for t, _ in messages]
         assert stamps == sorted(stamps), f"{topic}: log times go back"
     # Every tick of the daemon's loop while the run lasted: consecutive ticks, no gap of more than 2 periods.
-    states = [json.loads(d) for _, d in topics[recording.STATE]]
+    states = [recording.decode_state(d) for _, d in topics[recording.STATE]]
     ticks = np.array([s["tick"] for s in states])
     assert np.all(np.diff(ticks) == 1)
     gaps = np.diff([t for t, _ in topics[recording.STATE]]) / 1e9
@@ -97,7 +97,7 @@ async def _foxglove_state(port: int, query: str = "", **connect: object) -> tupl
             if isinstance(data, bytes) and data[0] == MESSAGE_DATA:
                 sub_id, _log_time = struct.unpack_from("<IQ", data, 1)
                 assert sub_id == 7
-                return json.loads(data[13:]), channel
+                return recording.decode_state(data[13:]), channel
 
 
 def test_foxglove_client_receives_state_with_a_ticket_or_the_token(daemon_client):
@@ -106,7 +106,7 @@ def test_foxglove_client_receives_state_with_a_ticket_or_the_token(daemon_client
     assert daemon.foxglove is not None and daemon.foxglove.port == port
     ticket = client.post("/api/ws/ticket").json()["ticket"]
     state, channel = asyncio.run(_foxglove_state(port, f"?ticket={ticket}"))
-    assert channel["schemaName"] == "daisyd.State" and channel["encoding"] == "json"
+    assert channel["schemaName"] == recording.STATE_SCHEMA_NAME and channel["encoding"] == "ros1"
     assert len(state["q"]) == 18 and state["tick"] > 0
     state2, _ = asyncio.run(_foxglove_state(port, additional_headers={"Authorization": f"Bearer {daemon.token}"}))
     assert state2["tick"] > state["tick"]

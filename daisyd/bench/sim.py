@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import numpy as np
 
@@ -16,13 +17,24 @@ from daisyd.gaits import tripod_forward
 from daisyd.safety import command_law
 
 
-def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0) -> dict[str, float]:
+def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0,
+        record: str | None = None) -> dict[str, Any]:
     """Step the simulated robot for ``seconds`` of simulated time, reading the state and commanding all
     18 joints through the command law every step while it walks the tripod gait (so that contacts
-    change as they do in use). Returns steps per wall-clock second and the real-time factor."""
+    change as they do in use). Returns steps per wall-clock second and the real-time factor.
+
+    ``record``: an MCAP file each step's state goes to as the control loop's listener sends it
+    (:class:`daisyd.recording.Recorder`), its writing included in the time."""
     from daisyd.sim.backend import PyBulletBackend
 
     backend = PyBulletBackend(rate_hz=rate_hz, physics_hz=rate_hz)
+    recorder = None
+    if record is not None:
+        from daisyd.control import Telemetry
+        from daisyd.recording import Recorder
+
+        recorder = Recorder()
+        recorder.open_file(record, {"kind": "bench sim"})
     try:
         backend.enable()
         ticks_per_cycle = int(round(period_s * rate_hz))
@@ -33,25 +45,36 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0) ->
         for i in range(steps):
             state = backend.read()
             k = i % ticks_per_cycle
-            backend.write(command_law(q_table[k], state.q, state.qd, qd_ff[k]))
+            command = command_law(q_table[k], state.q, state.qd, qd_ff[k])
+            backend.write(command)
+            if recorder is not None:
+                recorder.on_tick(Telemetry(i, state, command, "tripod", k / ticks_per_cycle, True, target=q_table[k]))
+        messages = recorder.close_file(record) if recorder is not None and record is not None else 0
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     finally:
         backend.close()
+        if recorder is not None:
+            recorder.close()
     sps = steps / wall
     # Per second of this process's own CPU time too: on a shared machine that one moves less with the load.
-    return {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2),
-            "cpu_steps_per_s": round(steps / cpu, 1)}
+    figures: dict[str, Any] = {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2),
+                               "cpu_steps_per_s": round(steps / cpu, 1)}
+    if record is not None:
+        figures.update({"recorded_messages": messages, "recording": record})
+    return figures
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("sim", help="simulated Daisy steps per second at 240 Hz")
     parser.add_argument("--seconds", type=float, default=20.0, help="simulated seconds to run (default 20)")
+    parser.add_argument("--record", metavar="FILE.mcap", default=None,
+                        help="record every step's state into an MCAP file meanwhile (the record extra)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
-    figures = run(args.seconds)
+    figures = run(args.seconds, record=args.record)
     if args.json:
         print(json.dumps(figures))
     else:

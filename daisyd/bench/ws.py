@@ -131,7 +131,7 @@ async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
 
 def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
         camera_hz: float = 5.0, realtime_priority: int = 10, train: bool = False,
-        control_process: bool = False) -> dict[str, Any]:
+        control_process: bool = False, record_runs: bool = False) -> dict[str, Any]:
     if clients < 2:
         raise ValueError("need at least 2 clients (one of them never reads)")
     if not np.isfinite(seconds) or seconds <= 0:
@@ -143,7 +143,8 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     cmd = [sys.executable, "-m", "daisyd", "serve", "--data-dir", str(tmp), "--port", str(port),
            "--rate", str(rate_hz), "--camera-hz", str(camera_hz), "--config", str(tmp / "daisyd.toml")]
     (tmp / "daisyd.toml").write_text(f"[daemon]\nrealtime_priority = {int(realtime_priority)}\n"
-                                     f"control_process = {'true' if control_process else 'false'}\n")
+                                     f"control_process = {'true' if control_process else 'false'}\n"
+                                     f"record_runs = {'true' if record_runs else 'false'}\n")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60.0
@@ -201,6 +202,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     return {
         "rate_hz": rate_hz, "seconds": seconds, "clients": clients, "library": library_note,
         "workload": "training run" if train else "forward primitive", "control_process": control_process,
+        "record_runs": record_runs,
         "loop_ticks": int(hist.sum()),
         "loop_p50_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 50), 3),
         "loop_p99_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 99), 3),
@@ -236,13 +238,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                         help="run a training run (cycles on the loop, SAC updates off it) instead of walking")
     parser.add_argument("--control-process", action="store_true",
                         help="the daemon with its loop in the control core's process ([daemon] control_process)")
+    parser.add_argument("--record-runs", action="store_true",
+                        help="the daemon records the run into its MCAP file ([daemon] record_runs; off here so "
+                             "that figures compare with those before recordings)")
     parser.add_argument("--json", action="store_true", help="print only the JSON figures")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz, args.realtime_priority,
-                  args.train, args.control_process)
+                  args.train, args.control_process, args.record_runs)
     if args.json:
         print(json.dumps(figures))
         return 0
