@@ -127,6 +127,21 @@ def test_training_panel_starts_and_stops_a_run(page: object, served: Served) -> 
     served.call("POST", "/api/runs/stop")
 
 
+def test_runs_table_links_each_finished_run_to_its_recording(page: object, served: Served) -> None:
+    pytest.importorskip("foxglove")
+    p = page
+    runs = served.call("GET", "/api/runs")
+    done = next(r for r in runs if r["status"] != "running")
+    link = f"#runs a.recording[href='/api/runs/{done['id']}/recording']"
+    p.wait_for_selector(link, timeout=10_000)  # type: ignore[attr-defined]
+    # Reads need the token here: the page fetches the file with it and saves it.
+    with p.expect_download(timeout=10_000) as download:  # type: ignore[attr-defined]
+        p.click(link)  # type: ignore[attr-defined]
+    path = download.value.path()
+    assert download.value.suggested_filename == f"daisyd-run-{done['id']:05d}.mcap"
+    assert Path(path).read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
 def test_dashboard_files_are_served(served: Served, tmp_path: Path) -> None:
     import urllib.request
 

@@ -287,6 +287,25 @@ async function loadModels() {
   } catch (e) { /* the next frame tries again */ }
 }
 
+// A run's MCAP recording (open it in Foxglove): fetched with the token, since reads may need it, then saved.
+async function downloadRecording(id) {
+  const res = await fetch(`/api/runs/${id}/recording`, { headers: authHeaders() });
+  if (!res.ok) {
+    let detail = res.statusText;
+    try { detail = (await res.json()).detail; } catch (e) { /* no body */ }
+    say(`recording of run ${id}: ${res.status} ${detail}`);
+    return;
+  }
+  const url = URL.createObjectURL(await res.blob());
+  const a = document.createElement("a");
+  a.href = url;
+  a.download = `daisyd-run-${String(id).padStart(5, "0")}.mcap`;
+  document.body.appendChild(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
+}
+
 async function loadRuns() {
   try {
     const runs = await get("/api/runs?limit=8");
@@ -295,6 +314,15 @@ async function loadRuns() {
     for (const r of runs) {
       const tr = document.createElement("tr");
       tr.innerHTML = `<td>${r.id}</td><td>${r.kind}</td><td class="run-status">${r.status}</td><td></td>`;
+      if (r.status !== "running") {
+        const rec = document.createElement("a");
+        rec.textContent = "MCAP";
+        rec.className = "recording";
+        rec.href = `/api/runs/${r.id}/recording`;
+        rec.title = "this run's recording, for Foxglove (daisyd replay summarises it)";
+        rec.addEventListener("click", (ev) => { ev.preventDefault(); downloadRecording(r.id); });
+        tr.lastChild.appendChild(rec);
+      }
       if ((r.status === "interrupted" || r.status === "stopped") && (r.kind === "train" || r.kind === "fit")) {
         const b = document.createElement("button");
         b.textContent = "Resume";
