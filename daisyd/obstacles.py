@@ -307,7 +307,7 @@ class KeepOut:
         hit = self.blocked((gx, gy))
         if hit:
             zone = self.zones[hit[0]]
-            raise ValueError(f"goal ({gx:g}, {gy:g}) is inside keep-out zone {hit[0] + 1} ({_describe(zone)}) "
+            raise ValueError(f"goal ({gx:g}, {gy:g}) is inside a keep-out zone ({_describe(zone)}) "
                              f"inflated by the body's clearance of {self.clearance_m:.2f} m")
         if start is not None and not math.isfinite(float(self.cost_to_go(np.asarray([start[:2]]), (gx, gy))[0])):
             raise ValueError(f"goal ({gx:g}, {gy:g}) cannot be reached from ({start[0]:g}, {start[1]:g}) without "

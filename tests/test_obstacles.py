@@ -216,7 +216,7 @@ def test_a_decision_whose_every_sequence_is_refused_stands_and_ends_the_run() ->
 
 def test_a_goal_inside_a_zone_is_refused() -> None:
     keep = KeepOut([Circle(3.0, 0.0, 0.5)])
-    with pytest.raises(ValueError, match="inside keep-out zone 1"):
+    with pytest.raises(ValueError, match="inside a keep-out zone"):
         GoalRunner(gait_library(), like_shipped_models(), [(3.0, 1.0)], obstacles=keep)  # within the clearance
     enclosed = KeepOut([Polygon(((2.0, -3.0), (3.0, -3.0), (3.0, 3.0), (2.0, 3.0))),
                         Polygon(((-3.0, 2.0), (2.5, 2.0), (2.5, 3.0), (-3.0, 3.0)))], clearance_m=0.0)
@@ -236,7 +236,7 @@ def test_goto_refuses_a_goal_inside_an_obstacle_and_malformed_obstacles() -> Non
                               timeout=60)
 
     out = goto("3", "0", "--obstacle", "3,0.5,0.4")
-    assert out.returncode == 2 and "inside keep-out zone 1" in out.stderr and out.stdout == ""
+    assert out.returncode == 2 and "inside a keep-out zone" in out.stderr and out.stdout == ""
     out = goto("3", "0", "--obstacle", "1,2", "--obstacle-poly", "0,0,1,1,2,2")
     assert out.returncode == 2 and "x,y,r" in out.stderr
 

@@ -137,6 +137,9 @@ class Plan(BaseModel):
     predicted: list[list[float]] = Field(description="[x, y, yaw] (m, rad) now and after each primitive")
     path: list[list[float]] = Field(description="the last 200 tracked [x, y] (m)")
     reason: str = Field(description="why a run that did not arrive ended (empty otherwise)")
+    obstacles: list[dict[str, Any]] = Field(default_factory=list,
+                                            description="the keep-out zones the run plans around "
+                                                        "(as GET /api/obstacles lists them)")
 
 
 class RunSummary(BaseModel):
@@ -346,3 +349,28 @@ COMMAND: Responses = {
     403: problem("sent by a page of another origin"),
     413: problem("the request body is too large"),
 }
+
+
+# -- obstacles ---------------------------------------------------------------------------------------
+class ObstacleOut(BaseModel):
+    """A keep-out zone (m, world frame): a circle (``x``, ``y``, ``radius``) or a polygon (``vertices``)."""
+
+    id: int
+    kind: Literal["circle", "polygon"]
+    x: float | None = None
+    y: float | None = None
+    radius: float | None = None
+    vertices: list[list[float]] | None = None
+
+
+class ObstacleList(BaseModel):
+    """The keep-out zones goals plan around, and the clearance the body keeps from them."""
+
+    obstacles: list[ObstacleOut]
+    body_radius_m: float = Field(description="the standing robot's footprint radius")
+    margin_m: float = Field(description="added to the body radius")
+    clearance_m: float = Field(description="the least distance from the body centre to a zone a plan allows")
+
+
+class ObstaclesCleared(BaseModel):
+    removed: int

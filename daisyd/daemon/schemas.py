@@ -139,3 +139,24 @@ class SimResetRequest(Strict):
     x: Metres = 0.0
     y: Metres = 0.0
     yaw: FiniteFloat = Field(0.0, ge=-2 * math.pi, le=2 * math.pi, description="heading (rad)")
+
+
+class CircleObstacle(Strict):
+    """A round keep-out zone: centre and radius (m, world frame)."""
+
+    kind: Literal["circle"]
+    x: Metres
+    y: Metres
+    radius: FiniteFloat = Field(gt=0.0, le=100.0, description="m")
+
+
+class PolygonObstacle(Strict):
+    """A polygonal keep-out zone: its vertices in order (either way round), simple (no edge crosses
+    another; checked by the route, 422)."""
+
+    kind: Literal["polygon"]
+    vertices: list[Point] = Field(min_length=3, max_length=64)
+
+
+#: A keep-out zone to add: ``{"kind": "circle", ...}`` or ``{"kind": "polygon", ...}``.
+ObstacleRequest = Annotated[CircleObstacle | PolygonObstacle, Field(discriminator="kind")]

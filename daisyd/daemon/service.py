@@ -25,6 +25,7 @@ from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
 from daisyd.daemon.loop import LoopRunner, Runner
+from daisyd.daemon.obstacles import ObstacleStore
 from daisyd.daemon.supervisor import TaskSupervisor
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
 from daisyd.library import SHIPPED_LIBRARY, STAND, LibraryError, PrimitiveLibrary, list_versions
@@ -174,6 +175,8 @@ class Daemon:
                                           config.realtime_priority > 0 and not config.control_process else 0, area=config.area,
                                           motor_care=motor_care,
                                           recorder=self.recorder if config.record_runs else None))
+        #: Keep-out zones goals plan around (built as solids on the in-process simulator).
+        self.obstacles = ObstacleStore(self.backend)
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.

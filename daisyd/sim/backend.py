@@ -196,6 +196,17 @@ class PyBulletBackend(Backend):
                 p.changeDynamics(b, -1, lateralFriction=0.5, physicsClientId=c)
             self.obstacles.append((zone, bodies))
 
+    def remove_obstacle(self, zone: Zone) -> bool:
+        """Take the (first) obstacle built for ``zone`` out of the world; False if there is none."""
+        with self._lock:
+            for i, (built, bodies) in enumerate(self.obstacles):
+                if built == zone:
+                    for b in bodies:
+                        p.removeBody(b, physicsClientId=self.client)
+                    del self.obstacles[i]
+                    return True
+            return False
+
     def clear_obstacles(self) -> None:
         """Take every obstacle out of the world."""
         with self._lock:

@@ -25,6 +25,8 @@ class GoalJob(Job):
     kind = "goal"
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], read_state: Callable[[], RobotState | None]):
+        from daisyd.daemon.obstacles import zones_from_json
+        from daisyd.obstacles import DEFAULT_MARGIN_M, KeepOut
         from daisyd.planner.coarse import CoarseModels
         from daisyd.planner.goals import GOAL_TAG, GoalRunner
 
@@ -36,11 +38,18 @@ class GoalJob(Job):
             raise Conflict(f"{e} (POST /api/fit)") from None
         self.goal_tag = GOAL_TAG
         self.waypoints = [(float(x), float(y)) for x, y in params["waypoints"]]
+        zones = zones_from_json(params.get("obstacles", []))
+        self.obstacles = params.get("obstacles", [])
+        keep = KeepOut(zones, float(params.get("obstacle_margin_m", DEFAULT_MARGIN_M))) if zones else None
+        state = read_state()
+        if keep is not None and state is not None and state.pose_valid and state.pose.is_finite():
+            # The first waypoint must be reachable from where the robot stands (the runner checks the rest).
+            keep.check_goal(self.waypoints[0], (state.pose.x, state.pose.y))
         self.runner = GoalRunner(library, models, self.waypoints, horizon=int(params["horizon"]),
                                  tolerance_m=float(params["tolerance_m"]),
                                  orientation_weight=float(params["orientation_weight"]),
                                  max_cycles=int(params["max_cycles"]), read_state=read_state,  # type: ignore[arg-type]
-                                 planning_thread=True)
+                                 planning_thread=True, obstacles=keep)
         self.goal_id: int | None = None
 
     def owns(self, record: CycleRecord) -> bool:
@@ -86,7 +95,8 @@ class GoalJob(Job):
         return {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
                 "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
                 "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
-                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason}
+                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason,
+                "obstacles": self.obstacles}
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, **self.plan()}

@@ -22,8 +22,9 @@ router = APIRouter(prefix="/api", tags=["goals"])
 
 
 @router.post("/goals", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
-             summary="Walk to a goal, or through waypoints, with the planner (422 outside the configured area or "
-                     "past what the planner can afford; 409 while another run is active, with the robot disabled "
+             summary="Walk to a goal, or through waypoints, with the planner, around the keep-out zones of "
+                     "/api/obstacles (422 outside the configured area, inside a keep-out zone inflated by the body's "
+                     "clearance or past what the planner can afford; 409 while another run is active, with the robot disabled "
                      "or on coarse models fitted on other primitives)")
 def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
     area = daemon.config.area
@@ -34,7 +35,8 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
                                  f", y [{area.y_min}, {area.y_max}] m")
     params = {"waypoints": [list(p) for p in points], "tolerance_m": body.tolerance_m,
               "max_cycles": body.max_cycles, "horizon": body.horizon,
-              "orientation_weight": body.orientation_weight}
+              "orientation_weight": body.orientation_weight, "obstacles": daemon.obstacles.to_json(),
+              "obstacle_margin_m": daemon.obstacles.margin_m}
     try:
         job = GoalJob(daemon.jobs.ctx, params, read_state=daemon.latest_state)
     except ValueError as e:
