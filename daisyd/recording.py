@@ -547,7 +547,11 @@ class Recorder:
             path, metadata = item[1], item[2]
             path.parent.mkdir(parents=True, exist_ok=True)
             context = foxglove.Context()
-            writer = foxglove.open_mcap(path, allow_overwrite=True, context=context)
+            from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+            # LZ4: 8-9 us of CPU per tick recorded here against 11 with zstd, for larger files.
+            writer = foxglove.open_mcap(path, allow_overwrite=True, context=context,
+                                        writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4))
             if metadata:
                 writer.write_metadata("daisyd", metadata)
             self._outputs.append(Output(context, live=False, writer=writer, path=path))
