@@ -87,6 +87,31 @@ def test_click_on_the_map_sends_a_goal_and_the_robot_walks(page: object, served:
     assert p.text_content("#plan-seq") != "-" or "arrived" in p.text_content("#goal-status")  # type: ignore[attr-defined]
 
 
+def test_a_click_in_obstacle_mode_adds_a_keep_out_zone_that_the_map_draws(page: object, served: Served) -> None:
+    p = page
+    served.request("POST", "/api/goals/cancel", token=served.token)  # zones stay as they are while a goal runs
+    p.select_option("#map-mode", "obstacle")  # type: ignore[attr-defined]
+    p.fill("#obstacle-radius", "0.5")  # type: ignore[attr-defined]
+    # (-5, 5) m is at pixel (150, 150) of the 600 px map over [-10, 10] m.
+    p.click("#map", position={"x": 150, "y": 150})  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('obstacle-count').textContent === '1'", timeout=5_000)  # type: ignore[attr-defined]
+    assert "obstacle 1 added" in p.text_content("#message")  # type: ignore[attr-defined]
+    zones = served.call("GET", "/api/obstacles")["obstacles"]
+    assert len(zones) == 1 and zones[0]["kind"] == "circle" and zones[0]["radius"] == 0.5
+    assert zones[0]["x"] == pytest.approx(-5.0, abs=0.05) and zones[0]["y"] == pytest.approx(5.0, abs=0.05)
+    assert served.call("GET", "/api/goals")[0]["waypoints"] != [[zones[0]["x"], zones[0]["y"]]]  # no goal sent
+    # The map paints the zone (its centre) and leaves the floor beside it (2 m off) unpainted.
+    def colour(px: int, py: int) -> list[int]:
+        return p.evaluate(f"Array.from(document.getElementById('map').getContext('2d')"  # type: ignore[attr-defined]
+                          f".getImageData({px}, {py}, 1, 1).data)")
+    assert colour(150, 150)[:3] == [0xc9, 0x48, 0x2b]
+    assert colour(210, 150)[3] == 0 or colour(210, 150)[:3] != [0xc9, 0x48, 0x2b]
+    p.select_option("#map-mode", "goal")  # type: ignore[attr-defined]
+    p.click("#obstacles-clear")  # type: ignore[attr-defined]
+    p.wait_for_function("document.getElementById('obstacle-count').textContent === '0'", timeout=5_000)  # type: ignore[attr-defined]
+    assert served.call("GET", "/api/obstacles")["obstacles"] == []
+
+
 def test_estop_button_stops_the_robot(page: object, served: Served) -> None:
     p = page
     p.click("#estop")  # type: ignore[attr-defined]

@@ -11,6 +11,8 @@ const state = {
   curve: [],          // [samples, return] of the training run shown
   modelsVersion: null,
   motorsKey: "",      // what the motors table shows (redrawn only when it changes)
+  obstacles: [],      // keep-out zones, as GET /api/obstacles lists them
+  clearance: 0,       // the least distance (m) from the body centre to a zone a plan allows
 };
 
 // -- token --------------------------------------------------------------------------------------
@@ -106,6 +108,20 @@ function drawMap() {
     state.trail.forEach(([x, y], i) => { const [px, py] = t.toPx(x, y); i ? g.lineTo(px, py) : g.moveTo(px, py); });
     g.stroke();
   }
+  // Keep-out zones: the solid, and (dashed) how near the body centre may come.
+  state.obstacles.forEach((o) => {
+    g.fillStyle = "#c9482b"; g.strokeStyle = "#c9482b"; g.lineWidth = 1.5;
+    if (o.kind === "circle") {
+      const [px, py] = t.toPx(o.x, o.y);
+      g.beginPath(); g.arc(px, py, o.radius * t.s, 0, 2 * Math.PI); g.fill();
+      g.setLineDash([4, 4]); g.beginPath(); g.arc(px, py, (o.radius + state.clearance) * t.s, 0, 2 * Math.PI);
+      g.stroke(); g.setLineDash([]);
+    } else {
+      g.beginPath();
+      o.vertices.forEach(([x, y], i) => { const [px, py] = t.toPx(x, y); i ? g.lineTo(px, py) : g.moveTo(px, py); });
+      g.closePath(); g.fill();
+    }
+  });
   const plan = state.last && state.last.plan;
   if (plan) {
     // Waypoints, the current one filled.
@@ -377,7 +393,10 @@ async function connect() {
   ws.onmessage = (m) => {
     const msg = JSON.parse(m.data);
     if (msg.type === "telemetry") showFrame(msg);
-    else if (msg.type === "event") addEvent(msg);
+    else if (msg.type === "event") {
+      addEvent(msg);
+      if (String(msg.kind || "").startsWith("obstacle")) loadObstacles();  // added or removed by any client
+    }
   };
 }
 
@@ -398,6 +417,15 @@ function loadAll() {
     .catch(() => {});
   loadModels();
   loadRuns();
+  loadObstacles();
+}
+
+async function loadObstacles() {
+  try {
+    const r = await get("/api/obstacles");
+    state.obstacles = r.obstacles; state.clearance = r.clearance_m;
+    $("obstacle-count").textContent = String(r.obstacles.length);
+  } catch (e) { /* said already */ }
 }
 
 function setup() {
@@ -410,6 +438,9 @@ function setup() {
   });
   bind("estop-reset", async () => { await api("POST", "/api/estop/reset"); return "e-stop reset; enable to move"; });
   bind("goal-cancel", async () => { await api("POST", "/api/goals/cancel"); return "goal cancelled"; });
+  bind("obstacles-clear", async () => {
+    const r = await api("DELETE", "/api/obstacles"); await loadObstacles(); return `${r.removed} obstacle(s) removed`;
+  });
   bind("run-stop", async () => { await api("POST", "/api/train/stop"); return "run stopped"; });
   bind("train-continue", async () => { await api("POST", "/api/train/continue"); return "training continues"; });
   bind("train-start", async () => {
@@ -434,6 +465,16 @@ function setup() {
     const c = $("map");
     const px = (e.clientX - rect.left) * c.width / rect.width, py = (e.clientY - rect.top) * c.height / rect.height;
     const [x, y] = mapTransform().toWorld(px, py);
+    if ($("map-mode").value === "obstacle") {
+      try {
+        const o = await api("POST", "/api/obstacles", { kind: "circle", x: Math.round(x * 100) / 100,
+                                                        y: Math.round(y * 100) / 100,
+                                                        radius: parseFloat($("obstacle-radius").value) });
+        say(`obstacle ${o.id} added at (${o.x.toFixed(2)}, ${o.y.toFixed(2)}), radius ${o.radius} m`, true);
+        await loadObstacles();
+      } catch (err) { /* said already */ }
+      return;
+    }
     try {
       const r = await api("POST", "/api/goals", { x: Math.round(x * 100) / 100, y: Math.round(y * 100) / 100 });
       say(`goal (${x.toFixed(2)}, ${y.toFixed(2)}) sent: run ${r.run_id}`, true);
