@@ -31,6 +31,7 @@ def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
 def test_obstacles_are_added_listed_and_removed_with_the_token(client: TestClient) -> None:
     daemon: Daemon = client.app.state.daemon  # type: ignore[attr-defined]
     listed = client.get("/api/obstacles").json()
+    assert listed["margin_m"] == 0.15  # [daemon] obstacle_margin_m's default
     assert listed["obstacles"] == [] and listed["body_radius_m"] == pytest.approx(body_radius(), abs=1e-3)
     assert listed["clearance_m"] == pytest.approx(listed["body_radius_m"] + listed["margin_m"], abs=1e-3)
     circle = {"kind": "circle", "x": 3.0, "y": 0.0, "radius": 0.4}

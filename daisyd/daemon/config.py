@@ -22,6 +22,7 @@ default on a robot). Example::
     auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
     record_runs = true         # every run's MCAP recording in its run directory (GET /api/runs/{id}/recording)
     foxglove_port = 0          # a Foxglove WebSocket server on this port, the same token rules as /ws (0 = off)
+    obstacle_margin_m = 0.15   # clearance goals keep from keep-out zones beyond the body radius (0.74 m)
 
     [area]                     # goals and waypoints must lie inside (world frame, m)
     x_min = -10.0
@@ -56,6 +57,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from daisyd import defaults
+from daisyd.obstacles import DEFAULT_MARGIN_M
 from daisyd.workspace import Area
 
 BACKENDS = ("sim", "hardware", "hebi")
@@ -110,6 +112,8 @@ class DaemonConfig:
     record_runs: bool = True
     #: The port of the Foxglove WebSocket server beside the API (on ``host``; 0 = none).
     foxglove_port: int = 0
+    #: What the planner keeps from the keep-out zones (``/api/obstacles``) beyond the body radius (m).
+    obstacle_margin_m: float = DEFAULT_MARGIN_M
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
@@ -131,6 +135,8 @@ class DaemonConfig:
             raise ValueError(f"camera_hz must be in [0, 30], got {self.camera_hz}")
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
+        if not math.isfinite(self.obstacle_margin_m) or not 0.0 <= self.obstacle_margin_m <= 5.0:
+            raise ValueError(f"obstacle_margin_m must be in [0, 5] m, got {self.obstacle_margin_m}")
         if not math.isfinite(self.core_timeout_ms) or not 10.0 <= self.core_timeout_ms <= 10000.0:
             raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
         if self.auth_failures_per_minute < 1:
@@ -212,7 +218,7 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
                 "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
                 "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins", "record_runs",
-                "foxglove_port")
+                "foxglove_port", "obstacle_margin_m")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -255,7 +261,7 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
                 raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")
             kwargs[key] = daemon[key]
-    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms"):
+    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms", "obstacle_margin_m"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int | float):
                 raise ValueError(f"{key} must be a number, got {daemon[key]!r}")

@@ -176,7 +176,7 @@ class Daemon:
                                           motor_care=motor_care,
                                           recorder=self.recorder if config.record_runs else None))
         #: Keep-out zones goals plan around (built as solids on the in-process simulator).
-        self.obstacles = ObstacleStore(self.backend)
+        self.obstacles = ObstacleStore(self.backend, config.obstacle_margin_m)
         self.broadcaster = Broadcaster(config.client_queue)
         self.camera: CameraView | None = None
         #: The asyncio side's background tasks (telemetry, camera), supervised once the server runs.
