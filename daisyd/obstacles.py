@@ -13,7 +13,9 @@ obstacle has its minimum at the obstacle's face: a planner that scores it pushes
 stays there. :meth:`KeepOut.cost_to_go` is instead the length of the shortest path to the goal that keeps
 the clearance, computed once per goal on a grid (Dijkstra-like relaxation over 16 neighbours, so that
 paths in open space are within 3 % of straight) and read at any point as the best neighbouring cell's
-value plus the straight distance to it. Without zones it is the Euclidean distance exactly.
+value plus the straight distance to it. Without zones it is the Euclidean distance exactly. A metre walked
+within :data:`BAND_M` of the clearance's edge costs up to twice as much, so that the paths it leads along pass
+the zones with room to spare instead of grazing the clearance, where a cycle's model error takes the body in.
 """
 
 from __future__ import annotations

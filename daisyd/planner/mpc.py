@@ -10,6 +10,8 @@ out from the current planar pose by composing the mean body-frame deltas, and sc
 to the goal at the end of the horizon (the paper's simulation cost), plus, optionally, the angle
 between the heading and the direction to the goal there (its hardware setting, where position
 sensing drifts). The first primitive of the best sequence is played, then the planner runs again.
+With keep-out zones (:class:`daisyd.obstacles.KeepOut`) a sequence whose steps bring the body within
+their clearance is refused, and the distances are path lengths around the zones.
 """
 
 from __future__ import annotations
