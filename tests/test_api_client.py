@@ -18,17 +18,27 @@ from pathlib import Path
 
 from test_daemon_support import Served, gait_library
 
+from daisyd import recording
+
 PACKAGE = "daisyd_generated_client"
+#: The files the daemon answers (a camera frame, a run's recording), read as bytes by the generated client:
+#: openapi-python-client types only application/octet-stream as a file unless told the others are alike.
+CONFIG = """content_type_overrides:
+  image/jpeg: application/octet-stream
+  application/x-mcap: application/octet-stream
+"""
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def generate(spec: dict, out: Path) -> None:
     """Run openapi-python-client on ``spec``; the package lands in ``out / PACKAGE``."""
     (out / "spec.json").write_text(json.dumps(spec))
+    (out / "config.yaml").write_text(CONFIG)
     bin_dir = Path(sys.executable).parent
     tool = shutil.which("openapi-python-client", path=str(bin_dir)) or shutil.which("openapi-python-client")
     assert tool, "openapi-python-client is in the dev extra"
     subprocess.run([tool, "generate", "--path", str(out / "spec.json"), "--output-path", str(out / PACKAGE),
-                    "--meta", "none"], check=True, capture_output=True, text=True, timeout=120,
+                    "--meta", "none", "--config", str(out / "config.yaml")], check=True, capture_output=True, text=True, timeout=120,
                    env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}"})
 
 
@@ -44,8 +54,10 @@ def test_a_client_generated_from_the_spec_walks_the_robot_to_a_goal(tmp_path: Pa
             goals = importlib.import_module(f"{PACKAGE}.api.goals.dispatch_api_goals_post")
             enable = importlib.import_module(f"{PACKAGE}.api.robot.enable_api_enable_post")
             get_run = importlib.import_module(f"{PACKAGE}.api.runs.get_run_api_runs_run_id_get")
+            get_recording = importlib.import_module(f"{PACKAGE}.api.runs.run_recording_api_runs_run_id_recording_get")
             state = importlib.import_module(f"{PACKAGE}.api.robot.state_api_state_get")
             models = importlib.import_module(f"{PACKAGE}.models")
+            types = importlib.import_module(f"{PACKAGE}.types")
 
             client = client_mod.AuthenticatedClient(base_url=s.url, token=s.token, raise_on_unexpected_status=True)
             anonymous = client_mod.Client(base_url=s.url)
@@ -67,6 +79,13 @@ def test_a_client_generated_from_the_spec_walks_the_robot_to_a_goal(tmp_path: Pa
             now = state.sync(client=client)
             assert isinstance(now, models.RobotStateOut) and now.pose_valid, now
             assert ((now.pose.x - 1.0) ** 2 + now.pose.y**2) ** 0.5 < 0.5, now.pose
+            if recording.available():  # runs are recorded where the record extra is installed (the dev extra)
+                # The binary answer the spec declares comes back as a file: the run's MCAP recording.
+                recorded = get_recording.sync(client=client, run_id=started.run_id)
+                assert isinstance(recorded, types.File), recorded
+                assert recorded.payload.read().startswith(MCAP_MAGIC)
+                missing = get_recording.sync(client=client, run_id=started.run_id + 1000)
+                assert isinstance(missing, models.Problem), missing
         finally:
             sys.path.remove(str(tmp_path))
             for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:

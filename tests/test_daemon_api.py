@@ -335,14 +335,24 @@ def test_other_host_names_and_cross_site_commands_are_refused(client: TestClient
     assert "access-control-allow-origin" not in client.get("/api/health").headers
 
 
+#: The routes whose success is a file, not JSON, with its media type.
+BINARY_ROUTES = {"/api/camera.jpg": "image/jpeg", "/api/runs/{run_id}/recording": "application/x-mcap"}
+
+
 def test_the_spec_declares_every_answer_with_its_body(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
+    assert set(BINARY_ROUTES) <= set(spec["paths"])
     for path, item in spec["paths"].items():
         for method, op in item.items():
             responses = op["responses"]
             ok = next(code for code in responses if code.startswith("2"))
-            if path != "/api/camera.jpg":
-                assert "schema" in responses[ok]["content"]["application/json"], (method, path)
+            if path in BINARY_ROUTES:
+                # A file: its media type alone, as bytes (a generated client reads them as a file).
+                binary = {"schema": {"type": "string", "format": "binary"}}
+                assert responses[ok]["content"] == {BINARY_ROUTES[path]: binary}, (method, path)
+            else:
+                assert list(responses[ok]["content"]) == ["application/json"], (method, path)
+                assert responses[ok]["content"]["application/json"].get("schema"), (method, path)
             assert {"421", "422"} <= set(responses), (method, path)
             if method == "post":
                 assert {"400", "403", "413"} <= set(responses), (method, path)

@@ -47,6 +47,12 @@ def problem(description: str) -> dict[str, Any]:
     return {"model": Problem, "description": description}
 
 
+def binary(media_type: str, description: str) -> dict[str, Any]:
+    """An entry of a route's ``responses``: a 200 whose body is a file of ``media_type`` (a JPEG, an MCAP
+    recording), declared as OpenAPI's binary string so that clients generated from the spec read bytes."""
+    return {"content": {media_type: {"schema": {"type": "string", "format": "binary"}}}, "description": description}
+
+
 #: 422 as the daemon's handler writes it (``daisyd.daemon.app``), replacing FastAPI's default schema.
 INVALID: Responses = {422: {"model": InvalidRequest, "description": "invalid request"}}
 NOT_FOUND: Responses = {404: problem("no such item")}

@@ -20,6 +20,7 @@ from daisyd.daemon.responses import (
     RunKind,
     RunRecord,
     RunSummary,
+    binary,
     problem,
 )
 from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest
@@ -61,7 +62,7 @@ def get_run(daemon: DaemonDep, run_id: Id) -> RunRecord:
 @router.get("/runs/{run_id}/recording", dependencies=[ReadDep], response_class=FileResponse,
             summary="The run's MCAP recording (state every tick, cycles, plans, events, learning curve; "
                     "see daisyd.recording): open it in Foxglove, or daisyd replay",
-            responses={200: {"content": {MCAP_MEDIA_TYPE: {}}, "description": "the MCAP file"}, **AUTH,
+            responses={200: binary(MCAP_MEDIA_TYPE, "the MCAP file"), **AUTH,
                        404: problem("no such run, or it has no recording (recordings off, or the run is in "
                                     "progress: its file is finished when it ends)")})
 def run_recording(daemon: DaemonDep, run_id: Id) -> FileResponse:

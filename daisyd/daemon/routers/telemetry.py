@@ -10,7 +10,7 @@ from fastapi.responses import Response
 
 from daisyd.daemon.auth import bearer_of, token_matches
 from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
-from daisyd.daemon.responses import COMMAND, WsTicket, problem
+from daisyd.daemon.responses import COMMAND, WsTicket, binary, problem
 from daisyd.daemon.service import Daemon
 from daisyd.daemon.telemetry import hello_message
 
@@ -78,7 +78,7 @@ def ws_ticket(daemon: DaemonDep) -> WsTicket:
 
 @router.get("/api/camera.jpg", dependencies=[ReadDep], summary="The latest camera view of the robot (JPEG)",
             response_class=Response,
-            responses={200: {"content": {"image/jpeg": {}}, "description": "a JPEG frame"}, **AUTH,
+            responses={200: binary("image/jpeg", "a JPEG frame"), **AUTH,
                        404: problem("the camera view is off ([daemon] camera_hz = 0)"),
                        503: problem("no frame yet (the view is starting): try again in a second")})
 def camera(daemon: DaemonDep) -> Response:
