@@ -31,7 +31,8 @@ topic                       schema                  what, when
 
 Log times are the backend's clock (its ``RobotState.t``) anchored at the wall clock of the recording's
 first tick, so a lockstep simulation faster than real time still plays back at its own pace and
-everything in a file is stamped on one clock. Needs the ``record`` extra (``mcap``, ``foxglove-sdk``).
+everything in a file is stamped on one clock: the other topics at the latest tick's time (what comes before
+the first tick, such as the first plan, at the first tick's). Needs the ``record`` extra (``mcap``, ``foxglove-sdk``).
 """
 
 from __future__ import annotations
@@ -384,6 +385,10 @@ class Output:
             self.writer = None
 
 
+#: The recorder's commands (the other items are messages).
+_COMMANDS = ("open", "close", "live", "stop")
+
+
 class Recorder:
     """Records the loop, the jobs and the events into its outputs, on a thread of its own (see the module
     docstring). Every method may be called from any thread and returns at once, but :meth:`open_file`,
@@ -407,6 +412,8 @@ class Recorder:
         self._last_tick_ns = 0
         self._now_ns = 0
         self._next_pose_ns = 0
+        # Messages handled before the first tick: they wait for it, to be stamped at its time.
+        self._early: list[tuple[Any, ...]] = []
         self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
         self._thread.start()
 
@@ -483,9 +490,25 @@ class Recorder:
         return ns
 
     def _now(self) -> int:
+        """The log time of a message that is not a tick's: the latest tick's (the decision made during a
+        tick, before its telemetry, is stamped at the tick before it, or at the first tick's time for the
+        first), or the wall clock where no tick ever came."""
         if not self._now_ns:
             self._now_ns = time.time_ns()
         return self._now_ns
+
+    def _flush_early(self) -> None:
+        early, self._early = self._early, []
+        for item in early:
+            self._handle_safely(item)
+
+    def _handle_safely(self, item: tuple[Any, ...]) -> bool:
+        try:
+            return self._handle(item)
+        except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
+            self.dropped += 1
+            self.last_error = f"{type(e).__name__}: {e}"
+            return True
 
     def _emit(self, topic: str, build: Any, ns: int, json_message: bool = True) -> None:
         targets = [o for o in self._outputs if o.wants(topic)]
@@ -501,9 +524,16 @@ class Recorder:
     def _handle(self, item: tuple[Any, ...]) -> bool:
         kind = item[0]
         fox = self._fox
+        if kind not in ("tick", *_COMMANDS) and not self._now_ns:
+            # Before the first tick: its time is unknown until it is handled, and the wall clock of this
+            # thread's batch would put the message up to BATCH_S before the file's clock starts.
+            self._early.append(item)
+            return True
         if kind == "tick":
             tel: Telemetry = item[1]
             ns = self._stamp(tel.state.t)
+            if self._early:
+                self._flush_early()
             targets = [o for o in self._outputs if o.wants(STATE)]
             if targets:
                 data = encode_state(tel)
@@ -531,6 +561,10 @@ class Recorder:
         elif kind == "curve":
             self._emit(LEARNING_CURVE, lambda: item[1], self._now())
         else:
+            if self._early:
+                # A file opened, closed or stopped with no tick yet: what waited goes out on the wall clock.
+                self._now()
+                self._flush_early()
             future: concurrent.futures.Future[Any] = item[-1]
             try:
                 future.set_result(self._command(item))
@@ -588,11 +622,7 @@ class Recorder:
                     item = self._queue.get_nowait()
                 except queue.Empty:
                     break
-                try:
-                    running = self._handle(item)
-                except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
-                    self.dropped += 1
-                    self.last_error = f"{type(e).__name__}: {e}"
+                running = self._handle_safely(item)
 
 
 def _jsonable(value: Any) -> Any:

@@ -104,6 +104,33 @@ def test_replay_summarises_a_recording(goal_recording):
     assert text.returncode == 0 and "goal:" in text.stdout and recording.STATE in text.stdout
 
 
+def test_what_comes_before_the_first_tick_is_stamped_at_its_time(tmp_path, sim):
+    """The first plan is queued during the first tick, before its telemetry; handled in an earlier batch
+    of the recorder's thread than that tick, it still goes on the file's clock, not that batch's wall time."""
+    import time
+
+    from daisyd.control import ControlLoop
+
+    rec = recording.Recorder()
+    path = rec.open_file(tmp_path / "r.mcap", {"kind": "test"})
+    rec.event("plan_ready", "the first decision")
+    time.sleep(3 * recording.BATCH_S)  # handled alone, a batch or more before the first tick
+    loop = ControlLoop(sim)
+    loop.tick_listeners.append(rec.on_tick)
+    sim.enable()
+    for _ in range(10):
+        loop.tick()
+    rec.event("done", "after the last tick")
+    rec.close_file(path)
+    rec.close()
+    topics = read_all(path)
+    states = [t for t, _, _ in topics[recording.STATE]]
+    assert [t for t, _, _ in topics[recording.EVENTS]] == [states[0], states[-1]]
+    with path.open("rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert (stats.message_start_time, stats.message_end_time) == (states[0], states[-1])
+
+
 def test_replay_refuses_what_is_not_a_recording(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file at all")
