@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -196,3 +197,141 @@ def test_quaternion_is_the_intrinsic_zyx_rotation():
     assert np.allclose([qx, qy, qz, qw], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
     q = np.array(recording.quaternion(0.3, -0.2, 1.1))
     assert np.isclose(np.linalg.norm(q), 1.0)
+
+
+# -- playing a recording back into the dashboard (daisyd.playback, daisyd replay --serve) ------------------
+def test_playback_makes_the_dashboards_messages_at_the_recorded_times(goal_recording, sim):
+    from daisyd import playback
+    from daisyd.control import ControlLoop
+    from daisyd.daemon.telemetry import telemetry_frame
+
+    path, result = goal_recording
+    items = list(playback.messages(path, rate_hz=20.0))
+    offsets = [o for o, _ in items]
+    assert offsets == sorted(offsets) and offsets[0] == 0.0
+    frames = [(o, m) for o, m in items if m["type"] == "telemetry"]
+    states = [recording.decode_state(d) for _, d, _ in read_all(path)[recording.STATE]]
+    duration = (len(states) - 1) / RATE_HZ
+    # Every 50 ms of the recording's clock, the tick of that moment (12 ticks of 240 Hz apart), then the end.
+    periodic = [(o, m) for o, m in frames if m["replay"]["position_s"] < duration - 1e-9]
+    assert len(periodic) == int(duration * 20 + 1e-9) and len(frames) >= len(periodic) + 1
+    for k, (o, m) in enumerate(periodic):
+        assert o == pytest.approx(k / 20) and m["tick"] == 12 * k
+        assert m["pose"]["x"] == round(float(states[12 * k]["pose"]["x"]), 4)
+    last = frames[-1][1]
+    assert last["tick"] == states[-1]["tick"] and last["replay"]["position_s"] == pytest.approx(duration, abs=1e-3)
+    # The plan is there from the first frame (the decision made at the first tick), the outcome at the end.
+    assert all(m["plan"] is not None for _, m in frames)
+    assert frames[0][1]["plan"]["state"] == "running" and last["plan"]["state"] == result["state"]
+    events = [m for _, m in items if m["type"] == "event"]
+    assert [e["kind"] for e in events] == [f"goal_{result['state']}"] and events[0]["level"] == "info"
+    # The daemon's frame format: a live frame's keys, each of the same kind.
+    loop = ControlLoop(sim)
+    live = telemetry_frame(loop.tick(), {"loop": {}, "estop": False, "job": None, "plan": None, "clients": {},
+                                         "library_version": None})
+    assert set(live) <= set(last) and all(type(last[k]) is type(v) for k, v in live.items() if v is not None)
+
+
+def test_replay_serve_streams_a_recording_to_the_dashboard(goal_recording):
+    import asyncio
+    import urllib.error
+    import urllib.request
+
+    import websockets
+    from test_daemon_support import REPO, free_port, wait_for
+
+    from daisyd import playback
+
+    path, result = goal_recording
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-m", "daisyd", "replay", str(path), "--serve", "--port", str(port),
+                             "--speed", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+
+    def request(method: str, where: str, host: str | None = None) -> tuple[int, bytes]:
+        req = urllib.request.Request(url + where, method=method, headers={"Host": host} if host else {})
+        try:
+            with urllib.request.urlopen(req, timeout=5) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+        except OSError:
+            return 0, b""
+
+    try:
+        wait_for(lambda: request("GET", "/api/status")[0] == 200, timeout=60)
+        status = json.loads(request("GET", "/api/status")[1])
+        assert status["backend"] == "replay" and status["area"]["x_max"] > 1.0 + 0.5
+        code, page = request("GET", "/")
+        assert code == 200 and b"app.js" in page  # the dashboard itself
+        code, body = request("POST", "/api/enable")
+        assert code == 409 and "replay" in json.loads(body)["detail"]
+        assert request("GET", "/api/status", host="attacker.example")[0] == 421
+        assert request("POST", "/api/ws/ticket")[0] == 200
+
+        # What the file holds, every message in order: what playback.messages makes of it.
+        expected = [m for _, m in playback.messages(path)]
+
+        async def follow() -> list[dict]:
+            async with websockets.connect(f"ws://127.0.0.1:{port}/ws", open_timeout=10) as ws:
+                hello = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                assert hello["type"] == "hello" and hello["backend"] == "replay"
+                return [json.loads(await asyncio.wait_for(ws.recv(), 30)) for _ in expected]
+
+        got = asyncio.run(follow())
+        assert [(m["type"], m.get("tick"), m.get("kind")) for m in got] == [
+            (m["type"], m.get("tick"), m.get("kind")) for m in expected]
+        assert got[-1]["plan"]["state"] == result["state"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian's chromium is not installed")
+def test_the_dashboard_shows_a_replayed_recording(goal_recording):
+    from playwright.sync_api import sync_playwright
+    from test_daemon_support import REPO, free_port, wait_for
+    from test_dashboard import FLAGS
+
+    from daisyd.commands.replay import summarise
+
+    path, result = goal_recording
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "daisyd", "replay", str(path), "--serve", "--port", str(port),
+                             "--speed", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=FLAGS)
+            page = browser.new_page(viewport={"width": 1280, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            wait_for(lambda: _reachable(f"http://127.0.0.1:{port}/api/status"), timeout=60)
+            page.goto(f"http://127.0.0.1:{port}/")
+            page.wait_for_function("document.getElementById('conn').textContent.startsWith('replay of goal.mcap')",
+                                   timeout=15_000)
+            page.wait_for_function(f"document.getElementById('goal-status').textContent.startsWith("
+                                   f"'{result['state']}')", timeout=30_000)
+            end = result["path"][-1]
+            assert float(page.text_content("#pose-x")) == pytest.approx(end[0], abs=0.1)
+            assert float(page.text_content("#pose-y")) == pytest.approx(end[1], abs=0.1)
+            duration = summarise(path)["duration_s"]
+            assert page.text_content("#conn").endswith(f"{duration:.1f} / {duration:.1f} s")
+            # The page asks for commands as ever; the replay refuses them and the page says why.
+            page.click("#enable")
+            page.wait_for_function("document.getElementById('message').textContent.includes('replay')",
+                                   timeout=5_000)
+            browser.close()
+            assert not errors, errors
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _reachable(url: str) -> bool:
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=2) as r:
+            return r.status == 200
+    except OSError:
+        return False

@@ -194,6 +194,10 @@ function showFrame(f) {
   $("loop-err").textContent = `${fmt(l.p50_error_ms, 3)} / ${fmt(l.p99_error_ms, 3)} / ${fmt(l.max_error_ms, 3)} ms`;
   $("loop-overruns").textContent = fmt(l.overruns, 0);
   $("loop-sched").textContent = l.scheduling || "-";
+  if (f.replay) {  // daisyd replay FILE.mcap --serve: a recording, not a robot
+    $("conn").className = "badge off";
+    $("conn").textContent = `replay of ${f.replay.file}: ${fmt(f.replay.position_s, 1)} / ${fmt(f.replay.duration_s, 1)} s`;
+  }
   const cl = f.clients || {};
   $("loop-clients").textContent = `${cl.clients} (${cl.dropped_clients})`;
   const plan = f.plan;

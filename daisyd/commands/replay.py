@@ -3,7 +3,11 @@ run's metadata, a goal run's outcome), read with the ``mcap`` reader.
 
 ``--json`` prints ``{"path", "duration_s", "start_ns", "end_ns", "messages", "topics": {TOPIC: {"schema",
 "encoding", "messages"}}, "metadata": {...}, "outcome": {...} | null, "cycles", "learning_curve": [...]}``.
-A file that is not MCAP (or is cut short) exits 2."""
+A file that is not MCAP (or is cut short) exits 2.
+
+``--serve`` plays the recording back into the dashboard instead: ``web/`` at http://HOST:PORT/ (``--host``
+127.0.0.1, ``--port`` 8081), its WebSocket fed from the file at the recorded speed (``--speed`` times it,
+``--loop`` to start again at the end; see daisyd.daemon.replay_server)."""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from daisyd.playback import DEFAULT_RATE_HZ
 from daisyd.recording import CYCLE, LEARNING_CURVE, OUTCOME, require
 
 
@@ -19,6 +24,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("replay", help="summarise an MCAP recording of a run", description=__doc__)
     parser.add_argument("path", metavar="FILE.mcap", help="a recording (daisyd goto/train --record, or a run's)")
     parser.add_argument("--json", action="store_true", help="print only the summary as JSON")
+    parser.add_argument("--serve", action="store_true",
+                        help="play the recording back into the dashboard (http://HOST:PORT/) instead")
+    parser.add_argument("--host", default="127.0.0.1", help="--serve: the address to listen on (127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8081, help="--serve: the port (8081)")
+    parser.add_argument("--speed", type=float, default=1.0, help="--serve: times the recorded speed (1)")
+    parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ,
+                        help=f"--serve: telemetry frames per second of the recording ({DEFAULT_RATE_HZ:g})")
+    parser.add_argument("--loop", action="store_true", help="--serve: play it again from the start at the end")
     parser.set_defaults(func=_main)
 
 
@@ -71,6 +84,16 @@ def summarise(path: str | Path) -> dict[str, Any]:
 
 def _main(args: argparse.Namespace) -> int:
     s = summarise(args.path)
+    if args.serve:
+        from daisyd.daemon.replay_server import serve
+
+        if not (args.speed > 0 and args.rate > 0):
+            raise ValueError("--speed and --rate must be > 0")
+
+        print(f"replaying {s['path']} ({s['duration_s']:.3f} s) at {args.speed:g}x: http://{args.host}:{args.port}/",
+              flush=True)
+        serve(Path(args.path), args.host, args.port, speed=args.speed, rate_hz=args.rate, loop=args.loop)
+        return 0
     if args.json:
         print(json.dumps(s))
         return 0
