@@ -2,8 +2,8 @@
 
 A :class:`Recorder` takes what the control loop and the jobs produce (every tick's
 :class:`~daisyd.control.Telemetry`, every finished :class:`~daisyd.control.CycleRecord`, the planner's
-decisions, events, the learning curve) and writes it to any number of *outputs*: MCAP files (one per run)
-and a Foxglove context that a WebSocket server serves live. The loop's listeners only put a reference on a
+decisions, events, the learning curve) and writes it to any number of *outputs*: MCAP files (one per run),
+a session's rotating files (:class:`Session`) and a Foxglove context that a WebSocket server serves live. The loop's listeners only put a reference on a
 queue; the messages are built and written on the recorder's own thread, so recording never adds more than
 a queue put to a control tick.
 
@@ -72,6 +72,8 @@ BATCH_S = 0.05
 RECORDING_NAME = "recording.mcap"
 #: The frame the poses are in (the tracker's).
 WORLD_FRAME = "world"
+#: The names of a session's rotating files (``open_session``): UTC start time, then a sequence number.
+SESSION_GLOB = "session-*.mcap"
 
 _EXTRA_HELP = "install the record extra: pip install 'daisyd[record]' (mcap, foxglove-sdk)"
 
@@ -346,6 +348,8 @@ class Output:
         self.writer = writer
         self.path = path
         self.messages = 0
+        #: The log time of the file's first message (ns; 0 before it).
+        self.first_ns = 0
         self._channels: dict[str, Any] = {}
         if live:
             for topic in TOPICS:
@@ -378,6 +382,8 @@ class Output:
     def log(self, topic: str, message: Any, ns: int) -> None:
         self.channel(topic).log(message, log_time=ns)
         self.messages += 1
+        if not self.first_ns:
+            self.first_ns = ns
 
     def close(self) -> None:
         if self.writer is not None:
@@ -386,7 +392,54 @@ class Output:
 
 
 #: The recorder's commands (the other items are messages).
-_COMMANDS = ("open", "close", "live", "stop")
+_COMMANDS = ("open", "close", "live", "session", "stop")
+
+
+class Session:
+    """A recording of everything, in files of ``directory`` that rotate: the current one is finished and a
+    new one started once it holds ``max_bytes`` on disk or ``max_s`` of the recording's clock, and only the
+    newest ``keep`` of the directory's session files (this session's and earlier ones') are kept."""
+
+    def __init__(self, directory: Path, max_bytes: int, max_s: float, keep: int, metadata: Mapping[str, str]):
+        if max_bytes < 1 or not max_s > 0 or keep < 1:
+            raise ValueError(f"a session needs max_bytes >= 1, max_s > 0 and keep >= 1, got {max_bytes}, {max_s}, "
+                             f"{keep}")
+        self.directory = directory
+        self.max_bytes = max_bytes
+        self.max_ns = int(max_s * 1e9)
+        self.keep = keep
+        self.metadata = dict(metadata)
+        self.output: Output | None = None
+        self.files = 0
+        self.removed = 0
+
+    def next_path(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        self.files += 1
+        return self.directory / f"session-{stamp}-{self.files:04d}.mcap"
+
+    def due(self, now_ns: int) -> bool:
+        """Whether the current file is full (by its size on disk, or the span of its log times)."""
+        o = self.output
+        if o is None or not o.messages:
+            return False
+        if o.first_ns and now_ns - o.first_ns >= self.max_ns:
+            return True
+        try:
+            return o.path is not None and o.path.stat().st_size >= self.max_bytes
+        except OSError:
+            return False
+
+    def prune(self) -> None:
+        """Remove the oldest session files beyond ``keep`` (never the open one)."""
+        current = self.output.path if self.output is not None else None
+        files = sorted(p for p in self.directory.glob(SESSION_GLOB) if p != current)
+        for old in files[:max(0, len(files) - (self.keep - (current is not None)))]:
+            try:
+                old.unlink()
+                self.removed += 1
+            except OSError:
+                pass
 
 
 class Recorder:
@@ -414,6 +467,7 @@ class Recorder:
         self._next_pose_ns = 0
         # Messages handled before the first tick: they wait for it, to be stamped at its time.
         self._early: list[tuple[Any, ...]] = []
+        self._session: Session | None = None
         self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
         self._thread.start()
 
@@ -459,6 +513,18 @@ class Recorder:
     def close_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> int:
         """Finish the file at ``path`` (after everything queued before); returns its message count."""
         return int(self._call("close", Path(path), dict(metadata or {})))
+
+    def open_session(self, directory: str | Path, max_bytes: int, max_s: float, keep: int,
+                     metadata: Mapping[str, str] | None = None) -> Path:
+        """Record everything into rotating files in ``directory`` (see :class:`Session`) until :meth:`close`;
+        returns the first file's path."""
+        return Path(self._call("session", Session(Path(directory), max_bytes, max_s, keep, dict(metadata or {}))))
+
+    @property
+    def session_files(self) -> list[Path]:
+        """The session's files on disk, oldest first (the last one is being written)."""
+        s = self._session
+        return sorted(s.directory.glob(SESSION_GLOB)) if s is not None else []
 
     def add_live(self, context: Any) -> None:
         """Also publish into ``context`` (a Foxglove context a WebSocket server serves)."""
@@ -573,27 +639,49 @@ class Recorder:
             return kind != "stop"
         return True
 
-    def _command(self, item: tuple[Any, ...]) -> Any:
+    def _open(self, path: Path, metadata: Mapping[str, str]) -> Output:
         import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
+        path.parent.mkdir(parents=True, exist_ok=True)
+        context = foxglove.Context()
+        # LZ4: 8-9 us of CPU per tick recorded here against 11 with zstd, for larger files.
+        writer = foxglove.open_mcap(path, allow_overwrite=True, context=context,
+                                    writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4))
+        if metadata:
+            writer.write_metadata("daisyd", dict(metadata))
+        return Output(context, live=False, writer=writer, path=path)
+
+    def _rotate(self) -> Path:
+        """Finish the session's file (if one is open), start the next one, and remove the oldest."""
+        s = self._session
+        assert s is not None
+        if s.output is not None:
+            s.output.close()
+            self._outputs.remove(s.output)
+        path = s.next_path()
+        s.output = self._open(path, {**s.metadata, "session_file": str(s.files)})
+        self._outputs.append(s.output)
+        s.prune()
+        return path
+
+    def _command(self, item: tuple[Any, ...]) -> Any:
         kind = item[0]
         if kind == "open":
             path, metadata = item[1], item[2]
-            path.parent.mkdir(parents=True, exist_ok=True)
-            context = foxglove.Context()
-            from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-            # LZ4: 8-9 us of CPU per tick recorded here against 11 with zstd, for larger files.
-            writer = foxglove.open_mcap(path, allow_overwrite=True, context=context,
-                                        writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4))
-            if metadata:
-                writer.write_metadata("daisyd", metadata)
-            self._outputs.append(Output(context, live=False, writer=writer, path=path))
+            self._outputs.append(self._open(path, metadata))
             return path
+        if kind == "session":
+            session: Session = item[1]
+            if self._session is not None:
+                raise ValueError(f"a session is recorded already, into {self._session.directory}")
+            session.directory.mkdir(parents=True, exist_ok=True)
+            self._session = session
+            return self._rotate()
         if kind == "close":
             path, metadata = item[1], item[2]
             for o in list(self._outputs):
-                if o.path == path:
+                if o.path == path and (self._session is None or o is not self._session.output):
                     if metadata and o.writer is not None:
                         o.writer.write_metadata("daisyd_end", metadata)
                     o.close()
@@ -607,6 +695,8 @@ class Recorder:
             for o in self._outputs:
                 o.close()
             self._outputs.clear()
+            if self._session is not None:
+                self._session.output = None
             return None
         raise ValueError(f"unknown recorder command {kind!r}")
 
@@ -623,6 +713,12 @@ class Recorder:
                 except queue.Empty:
                     break
                 running = self._handle_safely(item)
+            # Between two items, so a file ends after a whole tick's messages and the next begins with a tick.
+            if running and self._session is not None and self._session.due(self._last_tick_ns):
+                try:
+                    self._rotate()
+                except Exception as e:  # noqa: BLE001 - recording carries on into the outputs it has
+                    self.last_error = f"{type(e).__name__}: {e}"
 
 
 def _jsonable(value: Any) -> Any:

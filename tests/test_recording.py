@@ -335,3 +335,47 @@ def _reachable(url: str) -> bool:
             return r.status == 200
     except OSError:
         return False
+
+
+# -- a session's rotating files (Recorder.open_session) -----------------------------------------------------
+@pytest.mark.parametrize("limit", ["time", "size"])
+def test_a_session_rotates_its_files_and_keeps_the_newest(tmp_path, sim, limit):
+    """Files end when full (by the span of their log times, or their size on disk), each starting with the
+    tick after the last one's, and no more than ``keep`` stay on disk, earlier sessions' counted."""
+    import time
+
+    from daisyd.control import ControlLoop
+
+    (tmp_path / "session-20000101-000000-0001.mcap").write_bytes(b"an earlier session's")
+    max_s, max_bytes = (0.25, 10**9) if limit == "time" else (1e6, 1)
+    rec = recording.Recorder()
+    first = rec.open_session(tmp_path, max_bytes, max_s, keep=3, metadata={"kind": "session"})
+    assert first.parent == tmp_path and first.name.startswith("session-")
+    loop = ControlLoop(sim)
+    loop.tick_listeners.append(rec.on_tick)
+    sim.enable()
+    for _ in range(12):
+        for _ in range(30):  # 1/8 s of the recording's clock
+            loop.tick()
+        time.sleep(2 * recording.BATCH_S)  # a batch ends here: where a file may be rotated
+    rec.event("end", "the last message")
+    rec.close()
+    files = sorted(tmp_path.glob(recording.SESSION_GLOB))
+    assert len(files) == 3 and int(files[-1].stem.rsplit("-", 1)[1]) > 3  # rotated, the oldest removed
+    ticks = []
+    for f in files:
+        topics = read_all(f)
+        states = topics.get(recording.STATE, [])
+        assert states or f == files[-1]  # the newest may hold only what came after the last tick
+        if f != files[-1]:
+            # Finished because full: it spans max_s, or it held max_bytes.
+            span_s = (states[-1][0] - states[0][0]) / 1e9
+            assert span_s >= max_s if limit == "time" else f.stat().st_size >= max_bytes
+        if states:
+            ticks.append([recording.decode_state(d)["tick"] for _, d, _ in states])
+            assert ticks[-1] == list(range(ticks[-1][0], ticks[-1][-1] + 1))
+    assert len(ticks) >= 2 and all(b[0] == a[-1] + 1 for a, b in zip(ticks, ticks[1:], strict=False)), \
+        "a tick lost at a rotation"
+    assert ticks[-1][-1] == 12 * 30 - 1 and recording.EVENTS in read_all(files[-1])
+    with pytest.raises(ValueError):
+        recording.Session(tmp_path, 0, 1.0, 1, {})

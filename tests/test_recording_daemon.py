@@ -1,5 +1,6 @@
 """The daemon's recordings: every run's MCAP file (GET /api/runs/{id}/recording) and the Foxglove WebSocket
-server (--foxglove-port) with the token rules of /ws, on one in-process daemon on the simulated Daisy."""
+server (--foxglove-port) with the token rules of /ws, on one in-process daemon on the simulated Daisy; the
+session's rotating files ([daemon] record_session) on another."""
 
 from __future__ import annotations
 
@@ -131,3 +132,43 @@ def test_foxglove_server_refuses_what_ws_refuses(daemon_client, connect):
         asyncio.run(attempt())
     assert refused.value.response.status_code == 403
 
+
+
+def test_the_daemons_session_is_recorded_in_rotating_files(tmp_path):
+    """[daemon] record_session: every tick, the goal's plans and outcome and the events, runs recorded or not,
+    in files of at most session_max_s, the newest session_keep kept."""
+    gait_library(tmp_path / "library")
+    config_file = tmp_path / "daisyd.toml"
+    config_file.write_text("[daemon]\nrecord_runs = false\nrecord_session = true\nsession_max_s = 1\n"
+                           "session_keep = 2\n")
+    config = load_config(config_file, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"])
+    assert (config.record_session, config.session_max_s, config.session_keep) == (True, 1.0, 2)
+    daemon = Daemon(config)
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        assert c.post("/api/enable").status_code == 200
+        run_id = c.post("/api/goals", json={"x": 1.0, "y": 0.0, "max_cycles": 3}).json()["run_id"]
+        wait_for(lambda: c.get(f"/api/runs/{run_id}").json()["status"] == "done", timeout=60.0)
+        assert c.get(f"/api/runs/{run_id}/recording").status_code == 404  # record_runs = false
+        events = [e["kind"] for e in c.get("/api/events?limit=100").json()]
+        assert "session_recording" in events
+    files = sorted(config.session_dir.glob(recording.SESSION_GLOB))
+    assert len(files) == 2 and int(files[-1].stem.rsplit("-", 1)[1]) > 2  # at least 3 s of ticks: rotated
+    topics: dict[str, list[bytes]] = {}
+    ticks = []
+    for f in files:
+        with f.open("rb") as fh:
+            reader = make_reader(fh)
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                topics.setdefault(channel.topic, []).append(message.data)
+                if channel.topic == recording.STATE:
+                    ticks.append(recording.decode_state(message.data)["tick"])
+    assert ticks == list(range(ticks[0], ticks[-1] + 1)), "a tick missing across the session's files"
+    # The goal's end reached the session's newest files, with no run recording to carry it.
+    outcome = json.loads(topics[recording.OUTCOME][-1])
+    assert outcome["state"] in {"arrived", "cap"} and topics[recording.EVENTS]
+    with pytest.raises(ValueError, match="session_keep"):
+        load_config(None, data_dir=str(tmp_path), session_keep=0)
+    with pytest.raises(ValueError, match="record_session"):
+        config_file.write_text('[daemon]\nrecord_session = "yes"\n')
+        load_config(config_file, data_dir=str(tmp_path))

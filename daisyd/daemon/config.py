@@ -21,6 +21,10 @@ default on a robot). Example::
     read_requires_token = true # reads (GET) need the token too; default: true unless host is a loopback address
     auth_failures_per_minute = 10  # wrong tokens a client may send per minute before it is refused (429)
     record_runs = true         # every run's MCAP recording in its run directory (GET /api/runs/{id}/recording)
+    record_session = false     # the whole session in rotating MCAP files, DATA_DIR/session/session-*.mcap
+    session_max_mb = 256       # a session file is finished and the next one begun at this size on disk (MB) ...
+    session_max_s = 3600       # ... or once it spans this long
+    session_keep = 8           # the newest session files kept (the oldest removed), this session's and earlier ones'
     foxglove_port = 0          # a Foxglove WebSocket server on this port, the same token rules as /ws (0 = off)
     obstacle_margin_m = 0.15   # clearance goals keep from keep-out zones beyond the body radius (0.74 m)
 
@@ -110,6 +114,12 @@ class DaemonConfig:
     core_timeout_ms: float = 500.0
     #: Every run's MCAP recording (``runs/NNNNN/recording.mcap``; the ``record`` extra, see daisyd.recording).
     record_runs: bool = True
+    #: The whole session (every tick, cycle, plan and event, runs or not) in rotating MCAP files in
+    #: :attr:`session_dir`, bounded by ``session_max_mb`` and ``session_max_s`` each and ``session_keep`` in all.
+    record_session: bool = False
+    session_max_mb: float = 256.0
+    session_max_s: float = 3600.0
+    session_keep: int = 8
     #: The port of the Foxglove WebSocket server beside the API (on ``host``; 0 = none).
     foxglove_port: int = 0
     #: What the planner keeps from the keep-out zones (``/api/obstacles``) beyond the body radius (m).
@@ -141,6 +151,12 @@ class DaemonConfig:
             raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
         if self.auth_failures_per_minute < 1:
             raise ValueError(f"auth_failures_per_minute must be >= 1, got {self.auth_failures_per_minute}")
+        if not math.isfinite(self.session_max_mb) or not 0.01 <= self.session_max_mb <= 1e6:
+            raise ValueError(f"session_max_mb must be in [0.01, 1e6] MB, got {self.session_max_mb}")
+        if not math.isfinite(self.session_max_s) or not 1.0 <= self.session_max_s <= 7 * 86400.0:
+            raise ValueError(f"session_max_s must be in [1, 604800] s, got {self.session_max_s}")
+        if not 1 <= self.session_keep <= 10000:
+            raise ValueError(f"session_keep must be in 1..10000, got {self.session_keep}")
         if not 0 <= self.foxglove_port < 65536 or (self.foxglove_port and self.foxglove_port == self.port):
             raise ValueError(f"foxglove_port must be in 1..65535 and not the API's port (0 = off), "
                              f"got {self.foxglove_port}")
@@ -174,6 +190,11 @@ class DaemonConfig:
     @property
     def runs_dir(self) -> Path:
         return self.data_dir / "runs"
+
+    @property
+    def session_dir(self) -> Path:
+        """Where the session's rotating recordings go (``record_session``)."""
+        return self.data_dir / "session"
 
     @property
     def static_dir(self) -> Path:
@@ -218,7 +239,8 @@ def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
 _DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
                 "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
                 "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins", "record_runs",
-                "foxglove_port", "obstacle_margin_m")
+                "foxglove_port", "obstacle_margin_m", "record_session", "session_max_mb", "session_max_s",
+                "session_keep")
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
@@ -248,20 +270,23 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
         if not isinstance(daemon["control_process"], bool):
             raise ValueError(f"control_process must be true or false, got {daemon['control_process']!r}")
         kwargs["control_process"] = daemon["control_process"]
-    if daemon.get("record_runs") is not None:
-        if not isinstance(daemon["record_runs"], bool):
-            raise ValueError(f"record_runs must be true or false, got {daemon['record_runs']!r}")
-        kwargs["record_runs"] = daemon["record_runs"]
+    for key in ("record_runs", "record_session"):
+        if daemon.get(key) is not None:
+            if not isinstance(daemon[key], bool):
+                raise ValueError(f"{key} must be true or false, got {daemon[key]!r}")
+            kwargs[key] = daemon[key]
     if daemon.get("read_requires_token") is not None:
         if not isinstance(daemon["read_requires_token"], bool):
             raise ValueError(f"read_requires_token must be true or false, got {daemon['read_requires_token']!r}")
         kwargs["read_requires_token"] = daemon["read_requires_token"]
-    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute", "foxglove_port"):
+    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute", "foxglove_port",
+                "session_keep"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
                 raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")
             kwargs[key] = daemon[key]
-    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms", "obstacle_margin_m"):
+    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms", "obstacle_margin_m", "session_max_mb",
+                "session_max_s"):
         if key in daemon:
             if isinstance(daemon[key], bool) or not isinstance(daemon[key], int | float):
                 raise ValueError(f"{key} must be a number, got {daemon[key]!r}")

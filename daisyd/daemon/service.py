@@ -174,7 +174,7 @@ class Daemon:
                                           config.backend, worker_priority=WORKER_PRIORITY if
                                           config.realtime_priority > 0 and not config.control_process else 0, area=config.area,
                                           motor_care=motor_care,
-                                          recorder=self.recorder if config.record_runs else None))
+                                          recorder=self.recorder, record_runs=config.record_runs))
         #: Keep-out zones goals plan around (built as solids on the in-process simulator).
         self.obstacles = ObstacleStore(self.backend, config.obstacle_margin_m)
         self.broadcaster = Broadcaster(config.client_queue)
@@ -186,18 +186,22 @@ class Daemon:
         self._aio: asyncio.AbstractEventLoop | None = None
 
     def _recording(self, config: DaemonConfig) -> tuple[Any, Any, str]:
-        """The recorder (runs' MCAP files, the Foxglove live view) and the Foxglove server, or None where
-        neither is asked for. Without the record extra a Foxglove port is an error; run recordings,
-        on by default, are then off, and the daemon says so (an event at start)."""
-        if not config.record_runs and not config.foxglove_port:
+        """The recorder (runs' MCAP files, the session's, the Foxglove live view) and the Foxglove server,
+        or None where none is asked for. Without the record extra a Foxglove port or a session recording
+        is an error; run recordings, on by default, are then off, and the daemon says so (an event at start)."""
+        if not config.record_runs and not config.foxglove_port and not config.record_session:
             return None, None, ""
         from daisyd import recording
 
         if not recording.available():
-            if config.foxglove_port:
+            if config.foxglove_port or config.record_session:
                 recording.require()  # raises, saying how to install the extra
             return None, None, "run recordings off: the record extra (mcap, foxglove-sdk) is not installed"
         recorder = recording.Recorder()
+        if config.record_session:
+            recorder.open_session(config.session_dir, int(config.session_max_mb * 1e6), config.session_max_s,
+                                  config.session_keep, {"kind": "session", "backend": config.backend,
+                                                        "version": __version__})
         live = None
         if config.foxglove_port:
             from daisyd.daemon.foxglove_live import FoxgloveLive
@@ -225,6 +229,11 @@ class Daemon:
             self.runner.add_listeners(tick=self.recorder.on_tick, cycle=self.recorder.on_cycle)
         if self.recording_note:
             self.events.post("recording_off", self.recording_note, level="warning")
+        if self.config.record_session and self.recorder is not None:
+            c = self.config
+            self.events.post("session_recording", f"the session is recorded into {c.session_dir} (files of "
+                             f"{c.session_max_mb:g} MB or {c.session_max_s:g} s at most, the newest "
+                             f"{c.session_keep} kept)", directory=str(c.session_dir))
         if self.foxglove is not None:
             self.events.post("foxglove_started", f"Foxglove WebSocket server on {self.config.host}:"
                              f"{self.foxglove.port} (ws://HOST:{self.foxglove.port}/?ticket=TICKET from "

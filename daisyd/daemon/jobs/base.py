@@ -70,8 +70,11 @@ class JobContext:
     area: Area | None = None
     #: When a training run rests the motors (the hardware configuration's ``[hardware.motor_care]``).
     motor_care: MotorCareSettings = dataclasses.field(default_factory=MotorCareSettings)
-    #: Records every run into ``RUN_DIR/recording.mcap`` (:class:`daisyd.recording.Recorder`; None: off).
+    #: The daemon's recorder (:class:`daisyd.recording.Recorder`; None: no recording of any kind): jobs
+    #: give it their plans, outcomes and learning curves, for the session's files and the live view.
     recorder: Any = None
+    #: Every run also into ``RUN_DIR/recording.mcap`` (with a recorder).
+    record_runs: bool = True
 
 
 class Job(ABC):
@@ -146,7 +149,7 @@ class Job(ABC):
         return d
 
     def recording_path(self) -> Path:
-        """The run's MCAP recording (written while ``JobContext.recorder`` is set)."""
+        """The run's MCAP recording (written while ``JobContext.recorder`` and ``record_runs`` are set)."""
         return self.run_dir() / RECORDING_NAME
 
     def summary(self) -> dict[str, Any]:
@@ -190,7 +193,7 @@ class JobManager:
             if not runner.enabled:
                 raise Conflict("the robot is disabled: enable it first")
             job.run_id = self.ctx.db.create_run(job.kind, job.params, resumed_from=job.resumed_from)
-            if self.ctx.recorder is not None:
+            if self.ctx.recorder is not None and self.ctx.record_runs:
                 self.ctx.recorder.open_file(job.recording_path(), {
                     "kind": job.kind, "run_id": str(job.run_id), "params": json.dumps(job.params),
                     "backend": self.ctx.backend_kind, "resumed_from": str(job.resumed_from or "")})
@@ -223,7 +226,7 @@ class JobManager:
         level = "error" if status == dbm.FAILED else "info"
         self.ctx.events.post("run_ended", f"{job.kind} run {job.run_id} {status}" + (f": {job.error}" if job.error
                              else ""), level=level, run_id=job.run_id, job_kind=job.kind, status=status)
-        if self.ctx.recorder is not None:
+        if self.ctx.recorder is not None and self.ctx.record_runs:
             self.ctx.events.flush(1.0)  # the run's last events into its recording
             try:
                 self.ctx.recorder.close_file(job.recording_path(), {"status": status, "error": job.error or ""})
