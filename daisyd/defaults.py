@@ -11,6 +11,9 @@ CYCLES_PER_ITERATION = 10
 TRAIN_PERIOD_S = 1.0
 #: Cycle period when the primitives are played for evaluation, coarse models and planning (s).
 TEST_PERIOD_S = 1.0
+#: Cycles measured when a primitive is evaluated (after a warm-up cycle); the targets' figures
+#: (speed, drift, turn per cycle, tilt) are those of this many cycles.
+TEST_CYCLES = 10
 #: Control ticks per second of the simulated robot (one PyBullet step per tick).
 SIM_RATE_HZ = 240.0
 #: Control ticks per second on the hardware.

@@ -23,7 +23,12 @@ from daisyd.learning.train import (
     tilt_multiplier,
 )
 from daisyd.learning.trainer import train_primitive
-from daisyd.learning.validation import select_iteration, validation_figures, validation_score
+from daisyd.learning.validation import (
+    expected_drift_ratio,
+    select_iteration,
+    validation_figures,
+    validation_score,
+)
 from daisyd.library import PrimitiveLibrary
 from daisyd.robot import STAND_POSE
 from daisyd.types import Pose, RobotState
@@ -74,6 +79,12 @@ def test_validation_score_ranks_by_the_targets() -> None:
     assert validation_score("forward", _eval(0.3, tilt=0.25)) < validation_score("forward", _eval(0.3, tilt=0.14))
     assert validation_score("forward", _eval(0.3, tilt=0.14)) == validation_score("forward", _eval(0.3, tilt=0.05))
     assert validation_score("forward", _eval(0.5, falls=1)) == -math.inf
+    # A gait that turns drifts more over the test's ten cycles than its two validation cycles show:
+    # 0.04 rad per cycle adds 4 x 0.04 to the 0.05 seen, past the limit, and costs steeply.
+    assert expected_drift_ratio(_eval(0.3, drift=0.05, turn=0.04)) == pytest.approx(0.21)
+    assert expected_drift_ratio(replace(_eval(0.3, drift=0.05, turn=0.04), cycles=10)) == pytest.approx(0.05)
+    assert validation_score("forward", _eval(0.34, drift=0.05, turn=0.04)) < validation_score("forward", _eval(0.29))
+    assert validation_score("forward", _eval(0.0, drift=math.inf)) == 0.0
     # Turn right: the clockwise turn (negative heading change) less what the body moves.
     assert validation_score("turn", _eval(0.0, turn=-0.6, disp=0.01)) > validation_score("turn", _eval(0.0, turn=-0.6,
                                                                                                       disp=0.1))

@@ -60,7 +60,7 @@ def main() -> None:
                     help="reward weight override, as daisyd train --reward (repeatable)")
     ap.add_argument("--turn-form", choices=["error", "rate", "cycle"], default="cycle",
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
-    ap.add_argument("--forward-form", choices=list(FORWARD_FORMS), default="sample",
+    ap.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=RewardConfig.forward_form,
                     help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")
     ap.add_argument("--tilt-limit-weight", type=float, default=None,
                     help="reward cost per rad of tilt past RewardConfig.tilt_limit_rad, for both primitives "

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("primitive", choices=["forward", "turn"], help="forward, or turn (turn right)")
     p.add_argument("--library", default=str(DEFAULT_LIBRARY), help="library directory (default: the shipped one)")
     p.add_argument("--version", type=int, default=None, help="library version (default: the current one)")
-    p.add_argument("--cycles", type=int, default=10, help="measured cycles (default 10)")
+    p.add_argument("--cycles", type=int, default=defaults.TEST_CYCLES,
+                   help=f"measured cycles (default {defaults.TEST_CYCLES})")
     p.add_argument("--period", type=float, default=None,
                    help="cycle period, s (default: the library's test period, else "
                         f"{defaults.TEST_PERIOD_S})")

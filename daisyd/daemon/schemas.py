@@ -126,7 +126,9 @@ class TrainRequest(Strict):
     kl_weight: FiniteFloat | None = Field(None, ge=0.0, le=1e6, description="KL penalty to the previous policy (0 = off)")
     cycles_per_iteration: Annotated[int, Field(ge=1, le=100), BeforeValidator(_a_number)] | None = Field(
         None, description="default: the paper's, 10 (1,000 samples) in the simulator and 5 (500) on the hardware")
-    updates_per_iteration: Int = Field(1000, ge=0, le=20000, description="SAC gradient steps per iteration")
+    updates_per_iteration: Annotated[int, Field(ge=0, le=20000), BeforeValidator(_a_number)] | None = Field(
+        None, description="SAC gradient steps per iteration (default: the primitive's per sample collected, 3 for "
+                          "forward and 1 for turn)")
     episode_cycles: Int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
         None, description="gait symmetry of the primitive (default for the sinusoid: mirror for forward, half_turn for "

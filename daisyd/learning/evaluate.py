@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from daisyd.control import ControlLoop, CycleRequest, Telemetry
-from daisyd.defaults import SAMPLES_PER_CYCLE, SIM_RATE_HZ, TEST_PERIOD_S
+from daisyd.defaults import SAMPLES_PER_CYCLE, SIM_RATE_HZ, TEST_CYCLES, TEST_PERIOD_S
 from daisyd.learning.storage import has_fallen
 from daisyd.primitives import Primitive
 from daisyd.types import Pose, body_frame_delta, wrap_angle
@@ -43,7 +43,7 @@ class EvalResult:
         return {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in asdict(self).items()}
 
 
-def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cycles: int = 10,
+def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cycles: int = TEST_CYCLES,
                        warmup_cycles: int = 1, name: str = "eval", seed: int = 0,
                        friction: float = 0.85) -> EvalResult:
     """Play ``primitive`` on a fresh simulated Daisy at ``period_s`` and measure it (see module docstring)."""

@@ -120,10 +120,12 @@ class RewardConfig:
     turn_form: str = "cycle"
     #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
-    #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" keeps
-    #: the forward speed per sample and charges the cycle's net sideways speed and net heading rate
-    #: (what the drift target measures) instead of each sample's sway and wiggle.
-    forward_form: str = "sample"
+    #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" (the
+    #: default) keeps the forward speed per sample and charges the cycle's net sideways speed and
+    #: net heading rate (what the drift target measures) instead of each sample's sway and wiggle.
+    #: Per sample, the heading's wiggle cost 1.0-1.6 a sample where the speed earned 0.1-1.3, and
+    #: slow seeds stayed slow: the sway of a faster gait cost more than its speed paid.
+    forward_form: str = "drift"
     #: Optionally each sample is charged, per rad that the body's tilt (from vertical) at its end
     #: exceeds ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and
     #: ``turn_tilt_limit_weight`` in the turn's: the paper's roll and pitch terms are linear, so a
@@ -151,7 +153,7 @@ class RewardConfig:
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "cycle", forward_form: str = "sample",
+                     turn_form: str = "cycle", forward_form: str = "drift",
                      tilt_limit_weight: float | None = None,
                      turn_tilt_limit_weight: float | None = None) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``

@@ -105,6 +105,14 @@ INIT_AMPLITUDE_RAD = {"forward": 0.02, "turn": 0.3}
 #: nearer the goal (1,500 samples); forward's small draws hardly move at all, so there is nothing
 #: to choose between.
 INIT_CANDIDATES = {"forward": 1, "turn": 5}
+#: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
+#: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
+#: (benchmarks/learning/README.md); the samples are what the robot pays for, the steps only computer
+#: time. The turn's runs are measured with one.
+UPDATES_PER_SAMPLE = {"forward": 3, "turn": 1}
+#: The largest validated tilt (rad) each primitive is held to (:attr:`TrainingConfig.tilt_constraint_rad`;
+#: 0: none): under the target's 0.15 by what two validation cycles miss of ten test cycles.
+TILT_CONSTRAINT_RAD = {"forward": 0.13, "turn": 0.0}
 
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
@@ -140,8 +148,9 @@ class TrainingConfig:
     test_period_s: float = defaults.TEST_PERIOD_S
     #: Cycles per episode (the simulator puts the robot back at the origin between episodes).
     episode_cycles: int = 5
-    #: SAC gradient steps after each iteration (1,000 = one per sample collected).
-    updates_per_iteration: int = 1000
+    #: SAC gradient steps after each iteration (1,000 = one per sample of the paper's iteration);
+    #: ``None`` takes the primitive's own number per sample collected (:data:`UPDATES_PER_SAMPLE`).
+    updates_per_iteration: int | None = None
     #: Initial exploration spread, log of rad.
     init_log_std: float = math.log(0.1)
     #: The sinusoid starts with amplitudes uniform in [0, this] rad (random phases, offsets near
@@ -210,7 +219,7 @@ class TrainingConfig:
     #: the primitive's own (:data:`INIT_CANDIDATES`).
     init_candidates: int | None = None
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
-    #: vertical), or None. With one, every sample is also charged ``lambda`` per rad that its tilt
+    #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With one, every sample is also charged ``lambda`` per rad that its tilt
     #: exceeds ``rewards.tilt_limit_rad``, and ``lambda`` (from 0) follows the validations: after
     #: each, ``lambda <- max(0, lambda + tilt_multiplier_rate (tilt - tilt_constraint_rad))`` (a
     #: Lagrange multiplier, as in constrained RL). The target's tilt is a peak, which the paper's
@@ -227,8 +236,14 @@ class TrainingConfig:
         for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles", "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.updates_per_iteration < 0:
+        if self.updates_per_iteration is None:
+            object.__setattr__(self, "updates_per_iteration", UPDATES_PER_SAMPLE[self.primitive]
+                               * self.cycles_per_iteration * self.samples_per_cycle)
+        if self.updates < 0:
             raise ValueError("updates_per_iteration must be >= 0")
+        if self.tilt_constraint_rad is None:
+            object.__setattr__(self, "tilt_constraint_rad",
+                               TILT_CONSTRAINT_RAD[self.primitive] if self.validation_cycles else 0.0)
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.init_candidates is None:
@@ -245,10 +260,9 @@ class TrainingConfig:
         for name in ("area_margin_m", "max_tilt_rad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.tilt_constraint_rad is not None and not (math.isfinite(self.tilt_constraint_rad)
-                                                         and self.tilt_constraint_rad > 0):
-            raise ValueError(f"tilt_constraint_rad must be > 0 rad, got {self.tilt_constraint_rad}")
-        if self.tilt_constraint_rad is not None and not self.validation_cycles:
+        if not (math.isfinite(self.tilt_constraint) and self.tilt_constraint >= 0):
+            raise ValueError(f"tilt_constraint_rad must be >= 0 rad, got {self.tilt_constraint_rad}")
+        if self.tilt_constraint and not self.validation_cycles:
             raise ValueError("tilt_constraint_rad follows the validations: it needs validation cycles")
         if not (math.isfinite(self.tilt_multiplier_rate) and self.tilt_multiplier_rate >= 0):
             raise ValueError(f"tilt_multiplier_rate must be >= 0, got {self.tilt_multiplier_rate}")
@@ -278,6 +292,18 @@ class TrainingConfig:
             object.__setattr__(self, "symmetric_noise", SYMMETRIC_NOISE[self.primitive] and self.symmetry != "none")
         if self.symmetric_noise and self.samples_per_cycle % 2:
             raise ValueError("symmetric exploration noise needs an even number of samples per cycle")
+
+    @property
+    def updates(self) -> int:
+        """SAC gradient steps per iteration (:attr:`updates_per_iteration` as resolved)."""
+        assert self.updates_per_iteration is not None  # set by __post_init__
+        return self.updates_per_iteration
+
+    @property
+    def tilt_constraint(self) -> float:
+        """The validated tilt the run is held to (rad; 0: none), :attr:`tilt_constraint_rad` as resolved."""
+        assert self.tilt_constraint_rad is not None  # set by __post_init__
+        return self.tilt_constraint_rad
 
     @property
     def candidates(self) -> int:
@@ -320,7 +346,7 @@ class TrainingConfig:
         d.setdefault("symmetric_noise", False)
         d.setdefault("validation_cycles", 0)  # nor validation cycles
         d.setdefault("n_step", 1)
-        d.setdefault("tilt_constraint_rad", None)  # stored before the constraint existed
+        d.setdefault("tilt_constraint_rad", 0.0)  # stored before the constraint existed: none
         d.setdefault("tilt_multiplier_rate", 500.0)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
@@ -813,7 +839,7 @@ class TrainingSession:
             info: dict[str, float] = {}
             self.buffer.cost_weight = self.tilt_multiplier()
             if len(self.buffer) >= self.sac.config.batch_size:
-                for _ in range(c.updates_per_iteration):
+                for _ in range(c.updates):
                     info = self.sac.update(self.buffer.sample(self.sac.config.batch_size))
             update_s = time.perf_counter() - t0
             stats = self._iteration_stats(self.iteration)
@@ -824,7 +850,7 @@ class TrainingSession:
                 "alpha": round(self.sac.alpha, 5), "std_mean_rad": round(float(actor_std(self.actor).mean()), 5),
                 "q_loss": round(info.get("q_loss", float("nan")), 5), "update_s": round(update_s, 2),
             }
-            if c.tilt_constraint_rad is not None:
+            if c.tilt_constraint:
                 row["tilt_multiplier"] = round(self.buffer.cost_weight, 3)
             self.store.set_meta(f"primitive:{self.iteration}",
                                 {"kind": self._primitive.kind, "config": self._primitive.to_config()})
@@ -880,7 +906,7 @@ class TrainingSession:
                 critic = (critic_features(tr.phase[ok], tr.state[ok], tr.prev_state[ok]),
                           critic_features(tr.next_phase[ok], tr.next_state[ok], tr.state[ok]))
             costs = None
-            if self.config.tilt_constraint_rad is not None:
+            if self.config.tilt_constraint:
                 assert tr.next_state is not None
                 excess = np.where(ok, tilt_excess_of(tr.next_state[:, 4], tr.next_state[:, 5],
                                                      self.config.rewards.tilt_limit_rad), np.nan)
@@ -892,15 +918,15 @@ class TrainingSession:
 
     @property
     def _needs_states(self) -> bool:
-        return self.config.critic_state or self.config.tilt_constraint_rad is not None
+        return self.config.critic_state or bool(self.config.tilt_constraint)
 
     def tilt_multiplier(self) -> float:
         """The tilt constraint's multiplier for the next update, from the validations so far (0
         without a constraint)."""
         c = self.config
-        if c.tilt_constraint_rad is None:
+        if not c.tilt_constraint:
             return 0.0
-        return tilt_multiplier([r.get("validation") for r in self.store.iterations()], c.tilt_constraint_rad,
+        return tilt_multiplier([r.get("validation") for r in self.store.iterations()], c.tilt_constraint,
                                c.tilt_multiplier_rate)
 
     def _load_new_transitions(self) -> None:

@@ -8,8 +8,9 @@ stored and counted like any others (they are part of the run's budget); the figu
 simulator's ground truth or from the test evaluation (:mod:`daisyd.learning.evaluate`), which is
 kept for reporting.
 
-The score ranks iterations by the primitive's targets: forward, the net forward speed less the net
-sideways speed and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
+The score ranks iterations by the primitive's targets: forward, the net forward speed less the
+sideways speed that the test's cycles would see (:func:`expected_drift_ratio`), steeply past
+:data:`DRIFT_LIMIT`, and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
 what the body moves per cycle (steeply past a limit) and the tilt past the limit. A fall scores minus
 infinity.
 """
@@ -22,6 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from daisyd.control import CycleRecord
+from daisyd.defaults import TEST_CYCLES
 from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment
 from daisyd.learning.storage import has_fallen
 
@@ -35,6 +37,26 @@ TILT_COST_PER_RAD = 10.0
 TURN_DISPLACEMENT_COST_PER_M = 5.0
 TURN_DISPLACEMENT_LIMIT_M = 0.04
 TURN_DISPLACEMENT_EXCESS_COST_PER_M = 20.0
+#: Forward: the drift ratio a gait may reach over the test's cycles before its score pays steeply
+#: (the target's 10 %, with room for what two validation cycles miss), and the score paid per unit
+#: of drift ratio past it.
+DRIFT_LIMIT = 0.08
+DRIFT_EXCESS_COST = 2.0
+
+
+def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
+    """The sideways drift ratio that ``cycles`` cycles would show, from the figures of fewer.
+
+    A gait that turns h rad per cycle while it walks d m per cycle walks an arc: after n cycles it is
+    about d h n^2 / 2 to the side of its first heading, a ratio of h n / 2 to the n d it walked, so
+    the drift of the ten test cycles is about 5 h, of which two validation cycles see only h (a
+    validation that turned 0.04 rad per cycle showed 0.10 where the test's ten cycles showed 0.17).
+    The figures' own drift plus the turn's share over the cycles they did not see.
+    """
+    if not math.isfinite(e.lateral_drift_ratio):
+        return math.inf
+    unseen = max(cycles - e.cycles, 0) / 2.0
+    return float(e.lateral_drift_ratio + unseen * abs(e.heading_change_rad_per_cycle))
 
 
 def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
@@ -62,8 +84,11 @@ def validation_score(primitive: str, e: EvalResult) -> float:
         return -math.inf
     tilt_cost = TILT_COST_PER_RAD * max(0.0, e.max_tilt_rad - TILT_LIMIT_RAD)
     if primitive == "forward":
-        lateral = e.lateral_drift_ratio * abs(e.speed_m_s) if math.isfinite(e.lateral_drift_ratio) else 0.0
-        return float(e.speed_m_s - lateral - tilt_cost)
+        drift = expected_drift_ratio(e)
+        if not math.isfinite(drift):
+            return float(e.speed_m_s - tilt_cost)  # no forward motion to compare the sideways with
+        return float(e.speed_m_s - drift * abs(e.speed_m_s) - DRIFT_EXCESS_COST * max(0.0, drift - DRIFT_LIMIT)
+                     - tilt_cost)
     if primitive == "turn":
         excess = max(0.0, e.displacement_m_per_cycle - TURN_DISPLACEMENT_LIMIT_M)
         return float(-e.heading_change_rad_per_cycle - TURN_DISPLACEMENT_COST_PER_M * e.displacement_m_per_cycle

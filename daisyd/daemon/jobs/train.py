@@ -133,7 +133,7 @@ class TrainJob(Job):
                               iterations=int(params["iterations"]), seed=int(params["seed"]), rewards=rewards,
                               sac=sac, prior_runs=prior,
                               cycles_per_iteration=int(cycles),
-                              updates_per_iteration=int(params.get("updates_per_iteration", 1000)),
+                              updates_per_iteration=params.get("updates_per_iteration"),
                               episode_cycles=int(params.get("episode_cycles", 5)), symmetry=params.get("symmetry"))
 
     def owns(self, record: CycleRecord) -> bool:
