@@ -43,6 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="drive it in this process with the hardware backend (virtual buses only)")
     parser.add_argument("--tracker-port", type=int, default=None,
                         help="UDP port the pose stream goes to (default: the configuration's tracker port)")
+    parser.add_argument("--kinematic", action="store_true",
+                        help="no physics: each joint follows its velocity command exactly (for protocol benchmarks)")
     parser.add_argument("--json", action="store_true", help="print only JSON figures")
     parser.set_defaults(func=_main)
 
@@ -76,7 +78,8 @@ def _main(args: argparse.Namespace) -> int:
         stop["now"] = True
 
     signal.signal(signal.SIGTERM, _stop)
-    emu = EmulatedDaisy(cfg, faults=tuple(args.fault), tracker_port=port)
+    emu = EmulatedDaisy(cfg, faults=tuple(args.fault), tracker_port=port, physics=not args.kinematic)
+    cpu0 = time.process_time()
     buses = ", ".join(f"{b.name}={b.interface}:{b.channel}" for b in cfg.buses)
     if not args.json:
         print(f"daisyd emulate: {len(emu.motors)} motors on {buses}; poses to "
@@ -90,7 +93,8 @@ def _main(args: argparse.Namespace) -> int:
     finally:
         figures = {"frames_received": emu.frames_received, "replies_sent": emu.replies_sent,
                    "replies_dropped": emu.replies_dropped, "ticks": emu.steps, "emulated_s": round(emu.t, 3),
-                   "distance_m": round(math.hypot(emu.true_pose().x, emu.true_pose().y), 3)}
+                   "distance_m": round(math.hypot(emu.true_pose().x, emu.true_pose().y), 3),
+                   "cpu_s": round(time.process_time() - cpu0, 3)}
         emu.close()
     print(json.dumps(figures) if args.json else f"daisyd emulate: {figures}")
     return 0

@@ -90,12 +90,30 @@ class MotorModel(ActuatorPhysics):
 
 @dataclass(frozen=True)
 class BusConfig:
-    """One CAN bus as python-can opens it: ``can.Bus(interface=..., channel=..., bitrate=...)``."""
+    """One CAN bus as python-can opens it: ``can.Bus(**bus.can_kwargs())``.
+
+    ``port``: the UDP port of a ``udp_multicast`` bus (0: python-can's default, 43113). Give each bus
+    of a configuration its own: a socket bound to a port receives every group joined on that port
+    in its network namespace, so buses sharing one would each carry the others' frames too.
+    """
 
     name: str
     interface: str
     channel: str
     bitrate: int = 1_000_000
+    port: int = 0
+
+    def can_kwargs(self) -> dict[str, object]:
+        """The keyword arguments of ``can.Bus`` for this bus."""
+        kwargs: dict[str, object] = {"interface": self.interface, "channel": self.channel}
+        if self.interface == "virtual":
+            kwargs["receive_own_messages"] = False
+        elif self.interface == "udp_multicast":
+            if self.port:
+                kwargs["port"] = self.port
+        else:
+            kwargs["bitrate"] = self.bitrate
+        return kwargs
 
 
 @dataclass(frozen=True)
@@ -265,12 +283,14 @@ class HardwareConfig:
 
         buses: list[BusConfig] = []
         for i, b in enumerate(d.get("buses", [])):
-            _only(f"buses[{i}]", b, {"name", "interface", "channel", "bitrate"})
+            _only(f"buses[{i}]", b, {"name", "interface", "channel", "bitrate", "port"})
             try:
                 bus = BusConfig(str(b["name"]), str(b["interface"]), str(b["channel"]),
-                                int(b.get("bitrate", 1_000_000)))
+                                int(b.get("bitrate", 1_000_000)), int(b.get("port", 0)))
             except KeyError as e:
                 raise ValueError(f"hardware config: buses[{i}] needs {e.args[0]!r}") from None
+            if not 0 <= bus.port < 65536:
+                raise ValueError(f"hardware config: buses[{i}].port must be in 0..65535, got {bus.port}")
             if any(o.name == bus.name for o in buses):
                 raise ValueError(f"hardware config: bus name {bus.name!r} is used twice")
             buses.append(bus)

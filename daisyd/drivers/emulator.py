@@ -54,6 +54,7 @@ import contextlib
 import heapq
 import itertools
 import math
+import select
 import socket
 import threading
 import time
@@ -111,6 +112,14 @@ class Fault:
 
     def hits(self, joint: str) -> bool:
         return not self.target or self.target == joint
+
+
+def _fileno(bus: can.BusABC) -> int | None:
+    try:
+        fd = bus.fileno()
+    except NotImplementedError:
+        return None
+    return fd if fd >= 0 else None
 
 
 def parse_fault(text: str) -> Fault:
@@ -323,10 +332,10 @@ class EmulatedDaisy:
             if buses and b.name in buses:
                 self._buses[b.name] = buses[b.name]
             else:
-                kwargs: dict[str, object] = {"interface": b.interface, "channel": b.channel}
-                if b.interface == "virtual":
-                    kwargs["receive_own_messages"] = False
-                self._buses[b.name] = can.Bus(**kwargs)  # type: ignore[arg-type]
+                # A motor hears the frames sent to its own id: the host's commands, not the others' replies.
+                ids = [{"can_id": m.joint.motor_id, "can_mask": 0x7FF, "extended": False}
+                       for m in self.motors if m.bus == b.name]
+                self._buses[b.name] = can.Bus(**b.can_kwargs(), can_filters=ids)  # type: ignore[arg-type]
                 self._owned.append(b.name)
         self._sock: socket.socket | None = None
         self._pose_to: tuple[str, int] | None = None
@@ -338,8 +347,15 @@ class EmulatedDaisy:
         self._pose_packet: bytes | None = None
         self._pose_sent_at = -math.inf
         self._observe()
+        # Buses with a file descriptor (udp_multicast, socketcan) are served by one thread that waits on all
+        # of them (no hand-over of the interpreter's lock between bus threads for each frame); the others
+        # (virtual) by a thread each.
+        polled = [n for n, h in self._buses.items() if _fileno(h) is not None]
         self._threads = [threading.Thread(target=self._serve, args=(name,), name=f"emu-{name}", daemon=True)
-                         for name in self._buses]
+                         for name in self._buses if name not in polled]
+        if polled:
+            self._threads.append(threading.Thread(target=self._serve_polled, args=(polled,), name="emu-buses",
+                                                  daemon=True))
         self._threads.append(threading.Thread(target=self._housekeeping, name="emu-housekeeping", daemon=True))
         for th in self._threads:
             th.start()
@@ -505,6 +521,30 @@ class EmulatedDaisy:
             if msg is not None:
                 self._on_frame(bus, msg)
 
+    def _serve_polled(self, names: list[str]) -> None:
+        by_fd: dict[int, str] = {}
+        for n in names:
+            fd = _fileno(self._buses[n])
+            if fd is not None:
+                by_fd[fd] = n
+        fds = list(by_fd)
+        while self._running:
+            try:
+                ready, _, _ = select.select(fds, [], [], 0.05)
+            except (OSError, ValueError):
+                if not self._running:
+                    return
+                continue
+            for fd in ready:
+                name = by_fd[fd]
+                try:
+                    # Without waiting: a frame the filters drop ends the call, and select sees what is left.
+                    msg = self._buses[name].recv(timeout=0.0)
+                except (can.CanError, OSError, ValueError):
+                    continue
+                if msg is not None:
+                    self._on_frame(name, msg)
+
     def _housekeeping(self) -> None:
         pose_period = 1.0 / self.settings.tracker_rate_hz
         timeout = self.config.watchdog.motor_timeout_s
@@ -524,7 +564,7 @@ class EmulatedDaisy:
                         self._bus_off_sent.add(k)
                         for name in self._buses if not f.target else [f.target]:
                             err = can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
-                                              is_extended_id=False, data=bytes(8))
+                                              is_extended_id=True, data=bytes(8))
                             with contextlib.suppress(can.CanError, KeyError):
                                 self._buses[name].send(err)
                 if now - self._pose_sent_at >= pose_period:

@@ -1,10 +1,25 @@
 """The motor array: 18 motors on 1-8 CAN buses, one batched exchange per control tick.
 
 An exchange sends one command frame to every motor on every bus, then waits until each motor has
-replied or the reply deadline (``watchdog.reply_timeout_s``) has passed. Buses run in parallel on
-the wire; here the frames of all buses go out first and the replies are collected bus by bus
-against one shared deadline. A reply that arrives after its deadline is counted *late* when the next
-exchange finds it; one that never comes is *missing*; both count as a *missed* reply, and a motor
+replied or the reply deadline (``watchdog.reply_timeout_s``) has passed. The buses are served side by
+side, as they run in parallel on the wire: each bus past the first has a thread of its own that sends
+its frames and collects its replies against the exchange's one deadline, while the calling thread
+serves the first; so a bus that is slow to take frames (a full transmit queue) or whose motors do not
+answer costs the others nothing, and the exchange ends at the deadline whatever one bus does. Each
+send waits at most until the deadline. A bus whose thread has still not reported a while after the
+deadline (an interface that ignores send timeouts) is left out of the exchanges until it does: its
+motors miss their replies and are faulted as below. The bookkeeping (counters, faults, events) is
+done by the calling thread once every bus has reported.
+
+Each bus delivers only what its motors send back: the protocol's reply ids are set as python-can
+``can_filters`` (in the kernel on SocketCAN, in python-can on other interfaces), with the SocketCAN
+bus-off error class (error frames bypass the kernel's filters; on the other interfaces the filter
+lets the emulator's through). A frame that passes the filters and is still no reply of this bus's
+motors (a reply id shared with another device, a motor id not configured on this bus) is counted in
+``stats.foreign``.
+
+A reply that arrives after its deadline is counted
+*late* when the next exchange finds it; one that never comes is *missing*; both count as a *missed* reply, and a motor
 with ``watchdog.max_missed_replies`` consecutive misses is *faulted* (it latches until the next
 :meth:`MotorArray.enable`). MIT replies carry no sequence number, so a reply delayed past the start
 of the next exchange is taken for that exchange's own: lateness is seen for replies that come after
@@ -20,12 +35,14 @@ so far is disabled again and :class:`MotorError` names the motors that did not a
 
 Frames come from a :class:`~daisyd.drivers.protocol.MotorProtocol`, so the array does not know MIT
 mode's bytes. Values are joint-side: ``q = sign * p + offset`` (see :mod:`daisyd.drivers.config`).
-Every bus is any python-can interface (``socketcan`` on the robot, ``virtual`` in tests).
+Every bus is any python-can interface (``socketcan`` on the robot, ``virtual`` in tests,
+``udp_multicast`` to an emulator in another process).
 """
 
 from __future__ import annotations
 
 import contextlib
+import queue
 import threading
 import time
 from collections import deque
@@ -36,7 +53,7 @@ import numpy as np
 
 from daisyd import robot
 from daisyd.drivers.config import HardwareConfig
-from daisyd.drivers.protocol import Frame, MotorFeedback, MotorProtocol, MotorSpec, make_protocol
+from daisyd.drivers.protocol import Frame, MotorFeedback, MotorProtocol, MotorSpec, ReplyFilter, make_protocol
 from daisyd.drivers.safety import EventHub
 
 #: SocketCAN error-class bits (linux/can/error.h) as python-can reports them in an error frame's id.
@@ -48,6 +65,11 @@ MISSED_EVENT_INTERVAL_S = 1.0
 ENABLE_TRIES = 2
 #: Consecutive failed sends after which a bus counts as off.
 SEND_FAILURES_TO_BUS_OFF = 3
+#: What a bus lets through besides its motors' replies: error frames. SocketCAN delivers them whatever
+#: the filters say; the interfaces that filter in python-can (virtual, udp_multicast) filter them as
+#: frames whose id is their error class, so those are sent with 29-bit ids (python-can's default, and the
+#: emulator's) and every class (below 0x200) passes as one; the protocols' own frames all have 11-bit ids.
+ERROR_FILTERS = (ReplyFilter(0, 0x1FFFFE00, extended=True),)
 
 
 class MotorError(RuntimeError):
@@ -89,7 +111,7 @@ class SentExchange:
 
 @dataclass
 class ArrayStats:
-    """Counters since the array was opened, per joint where it says so."""
+    """Counters since the array was opened, per joint or per bus where it says so."""
 
     exchanges: int = 0
     replies: int = 0
@@ -97,6 +119,8 @@ class ArrayStats:
     late: np.ndarray = field(default_factory=lambda: np.zeros(robot.N_JOINTS, int))
     bus_errors: dict[str, int] = field(default_factory=dict)
     bus_off: dict[str, int] = field(default_factory=dict)
+    #: Per bus: frames that passed its filters and were no reply of its motors.
+    foreign: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -111,12 +135,127 @@ class _Motor:
     faulted: bool = False
 
 
+@dataclass
+class _Round:
+    """What serving one bus for one exchange (number ``n``) brought back, in the order it came."""
+
+    n: int
+    waiting: set[int]
+    replies: list[MotorFeedback] = field(default_factory=list)
+    late: list[int] = field(default_factory=list)
+    error_classes: list[int] = field(default_factory=list)
+    send_errors: list[str] = field(default_factory=list)
+    foreign: int = 0
+    bus_off: str = ""
+    failure: BaseException | None = None
+
+
+class _BusServer:
+    """Sends one exchange's frames on one bus and collects its motors' replies until each has answered
+    or the deadline has passed: on the caller's thread (:meth:`serve`) or on a thread of its own
+    (:meth:`submit`, the :class:`_Round` then put on ``results``). Touches nothing of the array's:
+    the array reads the round afterwards."""
+
+    def __init__(self, name: str, protocol: MotorProtocol, specs: dict[int, MotorSpec],
+                 results: queue.SimpleQueue[tuple[str, _Round]] | None = None):
+        self.name = name
+        self.protocol = protocol
+        self.specs = specs
+        self.send_failures = 0
+        #: A round was submitted and has not been collected yet.
+        self.busy = False
+        self._results = results
+        self._jobs: queue.SimpleQueue[tuple[can.BusABC, int, list[Frame], set[int], float, float] | None] = (
+            queue.SimpleQueue())
+        self._thread: threading.Thread | None = None
+        if results is not None:
+            self._thread = threading.Thread(target=self._run, name=f"daisyd-can-{name}", daemon=True)
+            self._thread.start()
+
+    def submit(self, handle: can.BusABC, n: int, frames: list[Frame], asked: set[int], deadline: float,
+               send_timeout_s: float) -> None:
+        self.busy = True
+        self._jobs.put((handle, n, frames, asked, deadline, send_timeout_s))
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._jobs.put(None)
+            self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        assert self._results is not None
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            handle, n, frames, asked, deadline, send_timeout_s = job
+            try:
+                r = self.serve(handle, n, frames, asked, deadline, send_timeout_s)
+            except BaseException as e:  # handed to the array's thread, which raises it
+                r = _Round(n, set(asked), failure=e)
+            self._results.put((self.name, r))
+
+    def serve(self, handle: can.BusABC, n: int, frames: list[Frame], asked: set[int], deadline: float,
+              send_timeout_s: float) -> _Round:
+        r = _Round(n, set(asked))
+        timeout = send_timeout_s
+        for f in frames:
+            try:
+                handle.send(can.Message(arbitration_id=f.arbitration_id, data=None if f.remote else f.data,
+                                        is_extended_id=f.extended, is_remote_frame=f.remote,
+                                        dlc=8 if f.remote else len(f.data)), timeout=timeout)
+                self.send_failures = 0
+            except can.CanError as e:
+                r.send_errors.append(str(e))
+                self.send_failures += 1
+                if self.send_failures >= SEND_FAILURES_TO_BUS_OFF:
+                    r.bus_off = f"{SEND_FAILURES_TO_BUS_OFF} sends in a row failed"
+                    return r
+                if time.monotonic() >= deadline:
+                    timeout = 0.0  # past the deadline the others are tried without waiting
+        while r.waiting and not r.bus_off:
+            remaining = deadline - time.monotonic()
+            msg = handle.recv(timeout=max(remaining, 0.0))
+            if msg is None:
+                if remaining <= 0:
+                    break
+                continue
+            self.take(msg, r)
+        return r
+
+    def drain(self, handle: can.BusABC, r: _Round) -> None:
+        """Take what has arrived since the last exchange, without waiting. On an interface that filters in
+        python-can (virtual, udp_multicast) a receive without waiting gives up at the first frame the
+        filters drop; what lies behind it is taken by the exchange's own collection."""
+        while True:
+            msg = handle.recv(timeout=0.0)
+            if msg is None:
+                return
+            self.take(msg, r)
+
+    def take(self, msg: can.Message, r: _Round) -> None:
+        if msg.is_error_frame:
+            r.error_classes.append(msg.arbitration_id)
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                r.bus_off = "the interface reported bus-off"
+            return
+        fb = self.protocol.parse(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame),
+                                 self.specs)
+        if fb is None:
+            r.foreign += 1
+        elif fb.motor_id in r.waiting:
+            r.waiting.discard(fb.motor_id)
+            r.replies.append(fb)
+        else:
+            r.late.append(fb.motor_id)
+
+
 class MotorArray:
     """The 18 motors of the configuration. Thread-safe: one exchange at a time.
 
     ``events`` receives ``reply_missed`` (first miss of a streak), ``motor_fault``, ``bus_error``
     and ``bus_off`` events. ``buses`` lets a caller hand in already-open python-can buses by name
-    (otherwise each is opened from the configuration).
+    (otherwise each is opened from the configuration); the array sets its filters on them too.
     """
 
     def __init__(self, config: HardwareConfig, events: EventHub | None = None,
@@ -137,7 +276,14 @@ class MotorArray:
             n: {m.spec.motor_id: m.spec for m in ms} for n, ms in self._by_bus.items()}
         self._index: dict[str, dict[int, _Motor]] = {
             n: {m.spec.motor_id: m for m in ms} for n, ms in self._by_bus.items()}
-        self._send_failures = dict.fromkeys(self.bus_names, 0)
+        #: Per bus, what its filters let through (python-can ``can_filters``).
+        self.filters: dict[str, list[dict[str, int | bool]]] = {
+            n: [f.as_python_can() for f in self.protocol.reply_filters([m.spec for m in ms]) + list(ERROR_FILTERS)]
+            for n, ms in self._by_bus.items()}
+        self._results: queue.SimpleQueue[tuple[str, _Round]] = queue.SimpleQueue()
+        # The first bus is served by the thread that calls the exchange, each other one by a thread of its own.
+        self._servers = {n: _BusServer(n, self.protocol, self._specs[n], None if k == 0 else self._results)
+                         for k, n in enumerate(self.bus_names)}
         self.off_buses: set[str] = set()
         #: The last exchanges sent, newest last (for audits and tests of the safety timing).
         self.sent_log: deque[SentExchange] = deque(maxlen=256)
@@ -147,6 +293,7 @@ class MotorArray:
         for n in self.bus_names:
             self.stats.bus_errors[n] = 0
             self.stats.bus_off[n] = 0
+            self.stats.foreign[n] = 0
         self._q = np.full(robot.N_JOINTS, np.nan)
         self._qd = np.full(robot.N_JOINTS, np.nan)
         self._tau = np.full(robot.N_JOINTS, np.nan)
@@ -159,6 +306,7 @@ class MotorArray:
             for b in config.buses:
                 if b.name in given:
                     self._buses[b.name] = given[b.name]
+                    self._buses[b.name].set_filters(self.filters[b.name])  # type: ignore[arg-type]
                 else:
                     self._buses[b.name] = self._open(b.name)
                     self._owned.add(b.name)
@@ -169,13 +317,8 @@ class MotorArray:
     # -- buses --------------------------------------------------------------------------------------
     def _open(self, name: str) -> can.BusABC:
         b = self.config.bus(name)
-        kwargs: dict[str, object] = {"interface": b.interface, "channel": b.channel}
-        if b.interface == "virtual":
-            kwargs["receive_own_messages"] = False
-        elif b.interface != "udp_multicast":
-            kwargs["bitrate"] = b.bitrate
         try:
-            return can.Bus(**kwargs)  # type: ignore[arg-type]
+            return can.Bus(**b.can_kwargs(), can_filters=self.filters[name])  # type: ignore[arg-type]
         except (can.CanError, OSError, ValueError, ImportError) as e:
             raise MotorError(f"cannot open CAN bus {name!r} ({b.interface} {b.channel}): {e}") from e
 
@@ -185,26 +328,6 @@ class MotorArray:
         with contextlib.suppress(can.CanError, OSError):
             self._buses[name].shutdown()
         self._buses[name] = self._open(name)
-
-    def _send(self, bus: str, frames: list[Frame]) -> int:
-        """Send frames on a bus; returns how many went out. Failures count towards bus-off."""
-        handle = self._buses[bus]
-        sent = 0
-        for f in frames:
-            try:
-                handle.send(can.Message(arbitration_id=f.arbitration_id, data=None if f.remote else f.data,
-                                        is_extended_id=f.extended, is_remote_frame=f.remote,
-                                        dlc=8 if f.remote else len(f.data)))
-                sent += 1
-                self._send_failures[bus] = 0
-            except can.CanError as e:
-                self.stats.bus_errors[bus] += 1
-                self._send_failures[bus] += 1
-                self._bus_error(bus, f"send failed: {e}")
-                if self._send_failures[bus] >= SEND_FAILURES_TO_BUS_OFF:
-                    self._bus_off(bus, f"{SEND_FAILURES_TO_BUS_OFF} sends in a row failed")
-                    break
-        return sent
 
     def _bus_error(self, bus: str, what: str) -> None:
         """A ``bus_error`` event, at most one a second per bus (a noisy bus sends error frames by the
@@ -231,25 +354,30 @@ class MotorArray:
                             joint=m.joint, bus=m.bus)
         return True
 
-    def _handle(self, bus: str, msg: can.Message, pending: set[int] | None, new_faults: list[str]) -> None:
-        """One received frame: an error frame, a reply to this exchange, or a late one."""
-        if msg.is_error_frame:
+    def _apply(self, bus: str, r: _Round, new_faults: list[str], current: bool = True) -> None:
+        """Count and act on what one bus brought back. Replies of an earlier exchange (``current``
+        False: the drain, or a round collected after its exchange ended) count as late."""
+        self.stats.foreign[bus] += r.foreign
+        if r.failure is not None:
             self.stats.bus_errors[bus] += 1
-            if msg.arbitration_id & CAN_ERR_BUSOFF:
-                new_faults += self._bus_off(bus, "the interface reported bus-off")
+            self._bus_error(bus, f"failed: {r.failure}")
+        for code in r.error_classes:
+            self.stats.bus_errors[bus] += 1
+            if not code & CAN_ERR_BUSOFF:
+                self._bus_error(bus, f"error frame, class 0x{code:x}")
+        for what in r.send_errors:
+            self.stats.bus_errors[bus] += 1
+            self._bus_error(bus, f"send failed: {what}")
+        for mid in r.late:
+            self.stats.late[self._index[bus][mid].index] += 1
+        for fb in r.replies:
+            m = self._index[bus][fb.motor_id]
+            if current:
+                self._accept(m, fb, new_faults)
             else:
-                self._bus_error(bus, f"error frame, class 0x{msg.arbitration_id:x}")
-            return
-        fb = self.protocol.parse(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame),
-                                 self._specs[bus])
-        if fb is None:
-            return
-        m = self._index[bus][fb.motor_id]
-        if pending is None or fb.motor_id not in pending:
-            self.stats.late[m.index] += 1
-            return
-        pending.discard(fb.motor_id)
-        self._accept(m, fb, new_faults)
+                self.stats.late[m.index] += 1
+        if r.bus_off:
+            new_faults += self._bus_off(bus, r.bus_off)
 
     def _accept(self, m: _Motor, fb: MotorFeedback, new_faults: list[str]) -> None:
         i = m.index
@@ -264,48 +392,57 @@ class MotorArray:
 
     def _drain(self, new_faults: list[str]) -> None:
         for name, handle in self._buses.items():
-            while True:
-                msg = handle.recv(timeout=0.0)
-                if msg is None:
-                    break
-                self._handle(name, msg, None, new_faults)
+            server = self._servers[name]
+            if not server.busy:
+                r = _Round(-1, set())
+                server.drain(handle, r)
+                self._apply(name, r, new_faults)
 
     # -- exchanges ----------------------------------------------------------------------------------
     def _exchange(self, frames_of: dict[int, list[Frame]], timeout_s: float, sent_qd: np.ndarray,
                   kind: str) -> ArrayReading:
         new_faults: list[str] = []
+        self._collect_stale(new_faults)
         self._drain(new_faults)
         if new_faults and kind == "command":
             # Something failed since the last exchange (bus-off, an error report): this one stops instead.
             frames_of = {m.index: self.protocol.velocity_frames(m.spec, 0.0) for m in self.motors}
             sent_qd, kind = np.zeros(robot.N_JOINTS), "stop"
-        self.sent_log.append(SentExchange(self.stats.exchanges, time.monotonic(), kind, sent_qd))
-        pending: dict[str, set[int]] = {}
+        n = self.stats.exchanges
+        self.sent_log.append(SentExchange(n, time.monotonic(), kind, sent_qd))
+        asked: dict[str, set[int]] = {}
+        jobs: dict[str, list[Frame]] = {}
         for bus, motors in self._by_bus.items():
-            if bus in self.off_buses:
-                pending[bus] = set()
-                continue
+            asked[bus] = {m.spec.motor_id for m in motors if m.index in frames_of}
+            if bus in self.off_buses or self._servers[bus].busy:
+                continue  # an off bus, or one still stuck in an earlier exchange: its motors miss this one
             frames = [f for m in motors for f in frames_of.get(m.index, [])]
-            self._send(bus, frames)
-            pending[bus] = {m.spec.motor_id for m in motors if m.index in frames_of}
+            if frames:  # (while enabling, one motor at a time: the other buses have nothing to do)
+                jobs[bus] = frames
         deadline = time.monotonic() + timeout_s
-        fresh_before = {bus: set(p) for bus, p in pending.items()}
-        for bus, waiting in pending.items():
-            handle = self._buses[bus]
-            while waiting and bus not in self.off_buses:
-                remaining = deadline - time.monotonic()
-                msg = handle.recv(timeout=max(remaining, 0.0))
-                if msg is None:
-                    if remaining <= 0:
-                        break
-                    continue
-                self._handle(bus, msg, waiting, new_faults)
+        rounds: dict[str, _Round] = {}
+        inline: list[str] = []
+        for bus, frames in jobs.items():
+            server = self._servers[bus]
+            if server._thread is None:
+                inline.append(bus)
+            else:
+                server.submit(self._buses[bus], n, frames, asked[bus], deadline, timeout_s)
+        for bus in inline:
+            rounds[bus] = self._servers[bus].serve(self._buses[bus], n, jobs[bus], asked[bus], deadline, timeout_s)
+        self._collect(n, set(jobs) - set(inline), rounds, deadline + timeout_s, new_faults)
+        failure: BaseException | None = None
+        for bus in self.bus_names:  # in configuration order, whatever order the buses finished in
+            if bus in rounds:
+                failure = failure or rounds[bus].failure
+                self._apply(bus, rounds[bus], new_faults)
         fresh = np.zeros(robot.N_JOINTS, bool)
         streaks: list[_Motor] = []
-        for bus, asked in fresh_before.items():
-            for mid in asked - pending[bus]:
+        for bus, wanted in asked.items():
+            waiting = rounds[bus].waiting if bus in rounds else wanted
+            for mid in wanted - waiting:
                 fresh[self._index[bus][mid].index] = True
-            for mid in pending[bus]:
+            for mid in waiting:
                 m = self._index[bus][mid]
                 self.stats.missed[m.index] += 1
                 m.consecutive_missed += 1
@@ -317,8 +454,35 @@ class MotorArray:
         if streaks:
             self._report_missed(streaks, timeout_s)
         self.stats.exchanges += 1
+        if failure is not None:
+            raise failure
         return ArrayReading(time.monotonic(), self._q.copy(), self._qd.copy(), self._tau.copy(), fresh,
                             self._temp.copy(), self.faulted, tuple(new_faults), sent_qd)
+
+    def _collect(self, n: int, expected: set[str], rounds: dict[str, _Round], give_up_at: float,
+                 new_faults: list[str]) -> None:
+        """Wait for the buses' threads to report exchange ``n``, until ``give_up_at`` at most; a bus that
+        has not reported by then stays busy and misses this exchange."""
+        while expected - set(rounds):
+            try:
+                bus, r = self._results.get(timeout=max(give_up_at - time.monotonic(), 0.0))
+            except queue.Empty:
+                return
+            self._servers[bus].busy = False
+            if r.n == n:
+                rounds[bus] = r
+            else:
+                self._apply(bus, r, new_faults, current=False)
+
+    def _collect_stale(self, new_faults: list[str]) -> None:
+        """Rounds of earlier exchanges that came in after their exchange gave up on them."""
+        while any(s.busy for s in self._servers.values()):
+            try:
+                bus, r = self._results.get_nowait()
+            except queue.Empty:
+                return
+            self._servers[bus].busy = False
+            self._apply(bus, r, new_faults, current=False)
 
     def _report_missed(self, streaks: list[_Motor], timeout_s: float) -> None:
         """One ``reply_missed`` event per exchange, at most one per second (the counters have it all)."""
@@ -389,7 +553,7 @@ class MotorArray:
         with self._lock:
             for bus in sorted(self.off_buses):
                 self._reopen(bus)
-                self._send_failures[bus] = 0
+                self._servers[bus].send_failures = 0
             self.off_buses.clear()
             for m in self.motors:
                 m.faulted, m.consecutive_missed = False, 0
@@ -439,3 +603,5 @@ class MotorArray:
                     self._buses[name].shutdown()
             self._owned.clear()
             self._buses.clear()
+            for server in self._servers.values():
+                server.close()

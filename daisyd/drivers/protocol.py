@@ -177,6 +177,25 @@ class Frame:
 
 
 @dataclass(frozen=True)
+class ReplyFilter:
+    """An acceptance filter: a received frame passes when ``id & can_mask == can_id & can_mask`` and its
+    id kind (11- or 29-bit) is ``extended``'s (None: either). The motor array sets them on each bus
+    (python-can's ``can_filters``; in the kernel on SocketCAN), so that a bus delivers the replies of its
+    own motors and nothing else."""
+
+    can_id: int
+    can_mask: int = 0x7FF
+    extended: bool | None = False
+
+    def as_python_can(self) -> dict[str, int | bool]:
+        """The filter as an entry of python-can's ``can_filters``."""
+        d: dict[str, int | bool] = {"can_id": self.can_id, "can_mask": self.can_mask}
+        if self.extended is not None:
+            d["extended"] = self.extended
+        return d
+
+
+@dataclass(frozen=True)
 class MotorSpec:
     """What a protocol needs to know about one motor: its bus id, scaling ranges, and the damping
     gain (N m s / rad) its velocity loop runs with."""
@@ -222,6 +241,11 @@ class MotorProtocol(ABC):
     def parse(self, frame: Frame, motors: dict[int, MotorSpec]) -> MotorFeedback | None:
         """Decode a received frame into feedback for one of ``motors`` (by id); None if not ours."""
 
+    @abstractmethod
+    def reply_filters(self, motors: list[MotorSpec]) -> list[ReplyFilter]:
+        """The filters that let through the replies of ``motors`` (one bus's) and as little else as the
+        ids allow; :meth:`parse` still decides which motor a frame is from."""
+
 
 class MitProtocol(MotorProtocol):
     """MIT mode. Velocity control is ``kp = 0, kd = velocity_kd, v = velocity, t = 0``; a hold is
@@ -263,6 +287,10 @@ class MitProtocol(MotorProtocol):
             return None
         spec = motors.get(frame.data[0])
         return None if spec is None else decode_reply(frame.data, spec.ranges)
+
+    def reply_filters(self, motors: list[MotorSpec]) -> list[ReplyFilter]:
+        # Every motor answers on the host id (its own id is in the first data byte, which no filter sees).
+        return [ReplyFilter(self.reply_id)]
 
 
 # -- ODrive CANSimple --------------------------------------------------------------------------------
@@ -329,6 +357,10 @@ class CanSimpleProtocol(MotorProtocol):
             return None
         pos, vel = struct.unpack("<ff", frame.data)
         return MotorFeedback(node, pos * TURN, vel * TURN, math.nan)
+
+    def reply_filters(self, motors: list[MotorSpec]) -> list[ReplyFilter]:
+        # The encoder estimates of each node: one id per motor.
+        return [ReplyFilter(self._id(m, CANSIMPLE_GET_ENCODER_ESTIMATES)) for m in motors]
 
 
 PROTOCOLS: dict[str, type[MotorProtocol]] = {"mit": MitProtocol, "cansimple": CanSimpleProtocol}
