@@ -6,7 +6,8 @@ A stalled transmit (a SocketCAN bus whose queue is full because its frames lose 
 acknowledges them) cannot be had on a virtual bus, so :class:`HeldBus` is python-can's virtual bus with
 its transmit held until the test lets it go: a send then waits, as SocketCAN's does, for at most its
 timeout and fails with python-can's error. The tests judge by the order things happened in (which bus
-answered before which send gave up), never by how long they took.
+answered before which send gave up), never by how long they took. The array serves the buses with a
+thread each (``bus_threads=True``), as it does on every interface but python-can's virtual one.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def _rig(cfg: HardwareConfig, held: str, log: Log, honours_timeout: bool = True,
     emu_buses = {b.name: ReplyingBus(b.channel, b.name, log, after) for b in cfg.buses}
     emu = EmulatedDaisy(cfg, physics=False, tracker_port=None, buses=emu_buses)  # type: ignore[arg-type]
     bus = HeldBus(cfg.bus(held).channel, held, log, honours_timeout)
-    arr = MotorArray(cfg, buses={held: bus})
+    arr = MotorArray(cfg, buses={held: bus}, bus_threads=True)
     return emu, emu_buses, bus, arr
 
 

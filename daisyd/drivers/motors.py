@@ -9,12 +9,13 @@ answer costs the others nothing, and the exchange ends at the deadline whatever 
 send waits at most until the deadline. A bus whose thread has still not reported a while after the
 deadline (an interface that ignores send timeouts) is left out of the exchanges until it does: its
 motors miss their replies and are faulted as below. The bookkeeping (counters, faults, events) is
-done by the calling thread once every bus has reported.
+done by the calling thread once every bus has reported. On python-can ``virtual`` buses alone (an
+emulator in this process) the calling thread serves every bus, all frames out before it waits for any
+reply (``MotorArray(bus_threads=...)``).
 
 Each bus delivers only what its motors send back: the protocol's reply ids are set as python-can
-``can_filters`` (in the kernel on SocketCAN, in python-can on other interfaces), with the SocketCAN
-bus-off error class (error frames bypass the kernel's filters; on the other interfaces the filter
-lets the emulator's through). A frame that passes the filters and is still no reply of this bus's
+``can_filters`` (in the kernel on SocketCAN, in python-can on other interfaces), and error frames
+(SocketCAN delivers them whatever the filters say; see :data:`ERROR_FILTERS` for the others). A frame that passes the filters and is still no reply of this bus's
 motors (a reply id shared with another device, a motor id not configured on this bus) is counted in
 ``stats.foreign``.
 
@@ -197,6 +198,14 @@ class _BusServer:
 
     def serve(self, handle: can.BusABC, n: int, frames: list[Frame], asked: set[int], deadline: float,
               send_timeout_s: float) -> _Round:
+        r = self.send(handle, n, frames, asked, deadline, send_timeout_s)
+        self.collect(handle, r, deadline)
+        return r
+
+    def send(self, handle: can.BusABC, n: int, frames: list[Frame], asked: set[int], deadline: float,
+             send_timeout_s: float) -> _Round:
+        """Send the frames (each waiting at most ``send_timeout_s``, none past the deadline); the round
+        to collect the replies into."""
         r = _Round(n, set(asked))
         timeout = send_timeout_s
         for f in frames:
@@ -213,6 +222,10 @@ class _BusServer:
                     return r
                 if time.monotonic() >= deadline:
                     timeout = 0.0  # past the deadline the others are tried without waiting
+        return r
+
+    def collect(self, handle: can.BusABC, r: _Round, deadline: float) -> None:
+        """Take the replies until every motor asked has answered, the bus went off or the deadline passed."""
         while r.waiting and not r.bus_off:
             remaining = deadline - time.monotonic()
             msg = handle.recv(timeout=max(remaining, 0.0))
@@ -221,7 +234,6 @@ class _BusServer:
                     break
                 continue
             self.take(msg, r)
-        return r
 
     def drain(self, handle: can.BusABC, r: _Round) -> None:
         """Take what has arrived since the last exchange, without waiting. On an interface that filters in
@@ -256,10 +268,17 @@ class MotorArray:
     ``events`` receives ``reply_missed`` (first miss of a streak), ``motor_fault``, ``bus_error``
     and ``bus_off`` events. ``buses`` lets a caller hand in already-open python-can buses by name
     (otherwise each is opened from the configuration); the array sets its filters on them too.
+
+    ``bus_threads``: serve each bus past the first on a thread of its own (True), or every bus from the
+    calling thread, all frames sent before any reply is waited for (False). By default a thread each
+    unless every bus is python-can's ``virtual`` one: that bus takes a frame into memory and never
+    blocks, and its other end (an emulator) runs in this same interpreter, so threads there would only
+    add hand-overs of the interpreter's lock to every exchange (0.3-0.5 ms here).
     """
 
     def __init__(self, config: HardwareConfig, events: EventHub | None = None,
-                 protocol: MotorProtocol | None = None, buses: dict[str, can.BusABC] | None = None):
+                 protocol: MotorProtocol | None = None, buses: dict[str, can.BusABC] | None = None,
+                 bus_threads: bool | None = None):
         self.config = config
         self.events = events or EventHub()
         self.protocol = protocol or make_protocol(config.protocol, config.reply_id)
@@ -281,8 +300,12 @@ class MotorArray:
             n: [f.as_python_can() for f in self.protocol.reply_filters([m.spec for m in ms]) + list(ERROR_FILTERS)]
             for n, ms in self._by_bus.items()}
         self._results: queue.SimpleQueue[tuple[str, _Round]] = queue.SimpleQueue()
-        # The first bus is served by the thread that calls the exchange, each other one by a thread of its own.
-        self._servers = {n: _BusServer(n, self.protocol, self._specs[n], None if k == 0 else self._results)
+        if bus_threads is None:
+            bus_threads = any(b.interface != "virtual" for b in config.buses)
+        #: Whether the buses past the first have a thread each (see the class's docstring).
+        self.bus_threads = bus_threads
+        self._servers = {n: _BusServer(n, self.protocol, self._specs[n],
+                                       self._results if bus_threads and k > 0 else None)
                          for k, n in enumerate(self.bus_names)}
         self.off_buses: set[str] = set()
         #: The last exchanges sent, newest last (for audits and tests of the safety timing).
@@ -428,8 +451,11 @@ class MotorArray:
                 inline.append(bus)
             else:
                 server.submit(self._buses[bus], n, frames, asked[bus], deadline, timeout_s)
+        # The buses served here: every frame out on all of them before waiting for any reply.
         for bus in inline:
-            rounds[bus] = self._servers[bus].serve(self._buses[bus], n, jobs[bus], asked[bus], deadline, timeout_s)
+            rounds[bus] = self._servers[bus].send(self._buses[bus], n, jobs[bus], asked[bus], deadline, timeout_s)
+        for bus in inline:
+            self._servers[bus].collect(self._buses[bus], rounds[bus], deadline)
         self._collect(n, set(jobs) - set(inline), rounds, deadline + timeout_s, new_faults)
         failure: BaseException | None = None
         for bus in self.bus_names:  # in configuration order, whatever order the buses finished in
