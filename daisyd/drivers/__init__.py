@@ -29,8 +29,9 @@ Without a robot: ``daisyd serve --backend hardware --config daisyd/drivers/confi
 emulator starts in the same process on ``virtual`` buses); ``daisyd emulate --drive`` walks the
 reference gait over the protocol and prints figures; ``daisyd emulate --config
 configs/emulated-multicast.toml`` serves the emulator to another process (inside a network namespace
-with a multicast route on lo). ``daisyd bench can`` and ``daisyd bench loop`` measure the exchange
-rate and the loop's period error.
+with a multicast route on lo; give each bus a ``port`` of its own). ``daisyd bench can`` (the emulator in
+another process) and ``daisyd bench loop`` measure the exchange rate and the loop's period error
+(``benchmarks/can/README.md``).
 
 Stops: an e-stop, a trip, ``disable()`` and ``close()`` hold every joint, stand the robot down and only then
 take the motors out of motor mode (out of it these backdrivable motors give no torque: the robot
