@@ -87,6 +87,7 @@ async def _reader(url: str, seconds: float, token: str) -> dict[str, float]:
     import websockets
 
     arrivals: list[float] = []
+    made: list[float] = []
     latencies: list[float] = []
     async with websockets.connect(url, max_size=2**22, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
         end = time.monotonic() + seconds
@@ -95,13 +96,17 @@ async def _reader(url: str, seconds: float, token: str) -> dict[str, float]:
             if msg.get("type") != "telemetry":
                 continue
             arrivals.append(time.monotonic())
-            latencies.append((time.time() - float(msg["ts"])) * 1e3)
+            made.append(float(msg["ts"]))
+            latencies.append((time.time() - made[-1]) * 1e3)
     t = np.asarray(arrivals)
     gaps = np.diff(t) * 1e3 if t.size > 1 else np.zeros(1)
+    # The same gaps by the server's clock (when the daemon made each frame): the daemon's own silence, apart
+    # from this client's (a reader starved of the CPU on a loaded machine sees gaps the daemon did not make).
+    made_gaps = np.diff(np.asarray(made)) * 1e3 if len(made) > 1 else np.zeros(1)
     lat = np.asarray(latencies)
     return {"frames": float(t.size), "rate_hz": float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 else 0.0,
             "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
-            "max_gap_ms": float(gaps.max())}
+            "max_gap_ms": float(gaps.max()), "max_server_gap_ms": float(made_gaps.max())}
 
 
 async def _poller(base: str, seconds: float, hz: float) -> dict[str, float]:
@@ -145,7 +150,9 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     (tmp / "daisyd.toml").write_text(f"[daemon]\nrealtime_priority = {int(realtime_priority)}\n"
                                      f"control_process = {'true' if control_process else 'false'}\n"
                                      f"record_runs = {'true' if record_runs else 'false'}\n")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # A session of its own, as under systemd: on a kernel with autogroup scheduling the daemon then has
+    # its own share of the CPU instead of splitting one with this benchmark's readers.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 60.0
         while True:
@@ -166,6 +173,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         else:
             _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
         time.sleep(2.0)  # past the first cycle's start
+        measured_from = time.time()
         before = _http(base + "/api/loop")
         stuck = stuck_client(port, token)
         url = f"ws://127.0.0.1:{port}/ws"
@@ -182,8 +190,12 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         stuck.close()
         status = _http(base + "/api/status")
         # With the control core: stands it made on its own because the daemon was silent for core_timeout_ms.
+        events = _http(base + "/api/events?limit=1000", token=token)
         core_stands = [{"message": e["message"], "silent_s": e["data"].get("silent_s")}
-                       for e in _http(base + "/api/events?limit=1000", token=token) if e["kind"] == "core_held"]
+                       for e in events if e["kind"] == "core_held"]
+        # With the control core: each silence of the daemon's feed over 100 ms (ms), as the core saw it.
+        feed_late = [float(e["data"]["silent_ms"]) for e in events
+                     if e["kind"] == "core_feed_late" and float(e["t"]) >= measured_from]
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -215,11 +227,14 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         "readers_max_latency_p99_ms": round(max(r["latency_p99_ms"] for r in readers), 2),
         "readers_median_latency_p50_ms": round(float(np.median([r["latency_p50_ms"] for r in readers])), 2),
         "readers_max_gap_ms": round(max(r["max_gap_ms"] for r in readers), 1),
+        "readers_max_server_gap_ms": round(max(r["max_server_gap_ms"] for r in readers), 1),
         "stuck_client_dropped_after_s": round(dropped_after, 2) if dropped_after is not None else None,
         "dropped_clients": status["clients"]["dropped_clients"],
         "rest_requests": int(rest["requests"]), "rest_p50_ms": round(rest["p50_ms"], 2),
         "rest_p99_ms": round(rest["p99_ms"], 2),
         "core_stands": core_stands,
+        "core_feed_late_ms": sorted(feed_late, reverse=True)[:10],
+        "core_feed_max_silence_ms": max(feed_late, default=None) if control_process else None,
         "robot_cycles_played": (status.get("job") or {}).get("progress", {}).get("cycles"),
         "robot_displacement": (status.get("job") or {}).get("progress", {}).get("displacement"),
     }
@@ -258,7 +273,8 @@ def _main(args: argparse.Namespace) -> int:
           f"max {f['loop_max_period_error_ms']} ms, {f['loop_ticks_over_1ms']} ticks over 1 ms "
           f"(target p99 < 1 ms: {'met' if f['loop_p99_period_error_ms'] < 1.0 else 'NOT met'})")
     print(f"  readers: min rate {f['readers_min_rate_hz']} Hz, latency p50 {f['readers_median_latency_p50_ms']} ms, "
-          f"worst p99 {f['readers_max_latency_p99_ms']} ms, longest gap {f['readers_max_gap_ms']} ms")
+          f"worst p99 {f['readers_max_latency_p99_ms']} ms, longest gap {f['readers_max_gap_ms']} ms "
+          f"({f['readers_max_server_gap_ms']} ms between the frames' server timestamps)")
     print(f"  stuck client dropped after {f['stuck_client_dropped_after_s']} s (dropped clients: "
           f"{f['dropped_clients']})")
     print(f"  REST: {f['rest_requests']} requests, p50 {f['rest_p50_ms']} ms, p99 {f['rest_p99_ms']} ms")

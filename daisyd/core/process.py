@@ -34,6 +34,7 @@ from typing import Any
 
 from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.core.wire import (
+    FEED_LATE_S,
     HELD_WATCH_S,
     ORPHAN_EXIT_S,
     OUTBOX_MAX,
@@ -398,8 +399,13 @@ class Core:
             except (EOFError, OSError):
                 self._detach(conn, "the daemon's connection closed (its process ended)")
                 return
-            self._last_feed = time.monotonic()
+            now = time.monotonic()
+            silent, self._last_feed = now - self._last_feed, now
             kind = message[0]
+            if silent > FEED_LATE_S and self.held is None and self._conn is conn:
+                self.publish(("event", "core_feed_late", f"no message from the daemon for {1e3 * silent:.0f} ms "
+                              f"(the core stands it at {1e3 * self.timeout_s:.0f} ms)", "warning",
+                              {"silent_ms": round(1e3 * silent, 1)}))
             if self.held is not None and self._conn is conn and kind != "bye":
                 self._resume(conn, fed_again=time.time())
             if kind == "hb":

@@ -17,6 +17,9 @@ ORPHAN_EXIT_S = 600.0
 HELD_WATCH_S = 2.0
 #: Messages kept for a daemon that is attached but not reading (a stall); the oldest go first.
 OUTBOX_MAX = 5000
+#: A silence of the daemon (s, between two of its messages) longer than this is reported (event
+#: ``core_feed_late``), whether or not it reached ``core_timeout_ms``.
+FEED_LATE_S = 0.1
 #: The core's statistics are sent this often (s).
 STATS_EVERY_S = 0.25
 #: Longest AF_UNIX path; a longer data directory gets an abstract socket named after its path.
