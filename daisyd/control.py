@@ -119,6 +119,22 @@ class Telemetry:
 Scheduler = Callable[[CycleRecord | None], CycleRequest | None]
 
 
+@dataclass(frozen=True)
+class AheadScheduler:
+    """A scheduler whose next cycle does not depend on the record of the cycle playing (playback).
+
+    A loop that cannot ask between two ticks (the control core's client, in another process) asks it
+    for cycle k+1 as soon as cycle k has started, handing it the record of cycle k-1, so that k+1 is
+    queued before k ends and no boundary waits for the asking. Records still reach ``fn`` once each, in
+    order, one cycle later than a plain scheduler gets them. The in-process loop asks it as any other.
+    """
+
+    fn: Scheduler
+
+    def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
+        return self.fn(last)
+
+
 class _ActiveCycle:
     def __init__(self, request: CycleRequest, state: RobotState, rate_hz: float):
         self.request = request

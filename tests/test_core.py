@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 from core_walker import KEY
 
-from daisyd.control import CycleRecord, CycleRequest
+from daisyd.control import AheadScheduler, CycleRecord, CycleRequest
 from daisyd.core import CoreClient
 from daisyd.daemon.config import load_config
 from daisyd.daemon.loop import Conflict
@@ -103,6 +103,73 @@ def test_commands_cycles_and_the_estop_go_through_the_core(core: CoreClient) -> 
     wait_until(lambda: abs(core.latest_state().pose.x - 1.0) < 0.05)  # type: ignore[union-attr]
     core.disable()
     assert not core.enabled
+
+
+def test_an_ahead_scheduler_is_asked_while_the_cycle_before_plays_and_no_boundary_waits(tmp_path: Path) -> None:
+    # A feed timeout this test's process keeps on a loaded machine: a stand is not what it is about.
+    core = attach(tmp_path, core_timeout_ms=2000.0)
+    try:
+        _ahead(core)
+    finally:
+        core.stop()
+        core.close()
+
+
+def _ahead(core: CoreClient) -> None:
+    records: list[CycleRecord] = []
+    core.add_listeners(cycle=records.append)
+    core.enable()
+    #: (records the daemon had when the scheduler was asked, the tag of the record it was handed)
+    asked: list[tuple[int, str | None]] = []
+    tags = iter("abcd")
+
+    def schedule(last: CycleRecord | None) -> CycleRequest | None:
+        asked.append((len(records), last.tag if last is not None else None))
+        tag = next(tags, None)
+        return CycleRequest("forward", tripod_forward(), 0.5, tag=tag) if tag is not None else None
+
+    core.scheduler = AheadScheduler(schedule)
+    wait_until(lambda: len(records) >= 2)
+    # b was asked for once a played (no record yet), c once b played, with a's record.
+    assert asked[:3] == [(0, None), (0, None), (1, "a")]
+    a, b = records[:2]
+    assert a.complete and b.complete, [r.message() for r in core.held_reports]
+    # b was waiting in the core when a ended: it began on the next tick (1/240 s on), no tick held between.
+    assert b.start.t - a.end.t < 1.5 / core.rate_hz  # type: ignore[union-attr]
+
+    # A cycle queued ahead that the core drops (the one playing cut short) is offered again, not lost.
+    wait_until(lambda: core.control.active_name == "forward" and core.latest is not None
+               and core.latest.cycle_tag == "c" and core._queued is not None)
+    cut = core.abort_cycle()
+    assert cut is not None and cut.tag == "c" and not cut.complete
+    wait_until(lambda: any(r.tag == "d" and r.complete for r in records))
+    assert [r.tag for r in records] == ["a", "b", "c", "d"]
+    assert [r.complete for r in records] == [True, True, False, True]
+    core.scheduler = None
+
+
+class _Events:
+    def __init__(self) -> None:
+        self.posted: list[tuple[str, dict[str, Any]]] = []
+
+    def post(self, kind: str, message: str, level: str = "info", **data: Any) -> None:
+        self.posted.append((kind, data))
+
+
+def test_a_silence_of_the_daemon_below_the_timeout_is_reported_without_a_stand(tmp_path: Path) -> None:
+    events = _Events()
+    client = CoreClient(load_config(None, data_dir=str(tmp_path), control_process=True, camera_hz=0.0,
+                                    core_timeout_ms=5000.0), events, KEY)
+    client.start()
+    try:
+        with client._send_lock:  # nothing (no heartbeat) reaches the core meanwhile
+            time.sleep(0.3)
+        late = wait_until(lambda: [d for k, d in events.posted if k == "core_feed_late"])
+        assert late[0]["silent_ms"] > 200.0
+        assert not client.held_reports and not any(k == "core_held" for k, _ in events.posted)
+    finally:
+        client.stop()
+        client.close()
 
 
 def test_a_core_with_other_settings_is_not_attached_to(core: CoreClient, tmp_path: Path) -> None:

@@ -7,7 +7,10 @@ core's loop produced them (a cycle's record before its last tick's telemetry, as
 
 The scheduler (a job's) is asked on the receiver thread: when a cycle's record arrives (the core's loop
 then stands until the answer, queued in its one slot, is there: within a tick when the daemon keeps up),
-and at each tick while the robot stands, as the in-process loop asks. ``call_on_loop(fn)`` runs ``fn``
+and at each tick while the robot stands, as the in-process loop asks. An
+:class:`~daisyd.control.AheadScheduler` (playback) is asked as soon as the cycle queued before starts
+playing, so the next one waits in the core's slot before the boundary and no boundary waits on the
+daemon. ``call_on_loop(fn)`` runs ``fn``
 here, one call at a time; the backend it reaches (:class:`CoreBackend`) forwards each call to the core,
 which makes it between two ticks.
 """
@@ -32,7 +35,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from daisyd.backend import Backend, BackendError
-from daisyd.control import CycleRecord, CycleRequest, Scheduler, Telemetry
+from daisyd.control import AheadScheduler, CycleRecord, CycleRequest, Scheduler, Telemetry
 from daisyd.core.wire import HEARTBEAT_S, HeldReport, address, backend_settings
 from daisyd.daemon.loop import (
     HIST_BINS,
@@ -190,6 +193,9 @@ class CoreClient:
         self._pump_lock = threading.Lock()
         self._seq = itertools.count(1)
         self._queued: int | None = None
+        #: The AheadScheduler's request queued (its generation, itself), and one the core dropped, to offer again.
+        self._queued_request: tuple[int, CycleRequest] | None = None
+        self._retry: tuple[int, CycleRequest] | None = None
         self._core_active = False
         self._pending_last: CycleRecord | None = None
         self._records: collections.OrderedDict[int, CycleRecord] = collections.OrderedDict()
@@ -331,9 +337,12 @@ class CoreClient:
             self._core_active = seq is not None
             if seq is not None and seq == self._queued:
                 self._queued = None
+                self._queued_request = None
             for listener in list(self.tick_listeners):
                 listener(tel)
-            if not self._core_active:
+            if not self._core_active or self._queued is None:
+                # Standing: the scheduler is asked each tick, as on the in-process loop. Playing the cycle
+                # last queued: an AheadScheduler is asked for the next one now.
                 self._pump()
         elif kind == "cycle":
             _, record_id, record = message
@@ -357,8 +366,14 @@ class CoreClient:
                 else:
                     future.set_exception(value)
         elif kind == "dropped":
-            if message[1] == self._queued:
-                self._queued = None
+            with self._pump_lock:
+                if message[1] == self._queued:
+                    self._queued = None
+                    # An AheadScheduler's cycle queued ahead and dropped by the core (a stand, a stop) was
+                    # handed out all the same: it is offered again at the next ask, under the same scheduler.
+                    if self._queued_request is not None and self._queued_request[0] == self._generation:
+                        self._retry = self._queued_request
+                    self._queued_request = None
         elif kind == "stats":
             self._take_stats(message[1])
         elif kind == "event":
@@ -395,19 +410,26 @@ class CoreClient:
         self.scheduling = f"core process {getattr(self, 'core_pid', '?')}: {s['scheduling']}"
 
     def _pump(self) -> None:
-        """Ask the scheduler for the next cycle and queue it in the core (receiver thread)."""
+        """Ask the scheduler for the next cycle and queue it in the core (receiver thread): between cycles,
+        or, for an :class:`~daisyd.control.AheadScheduler`, while the cycle queued before it plays."""
         with self._pump_lock:
-            if self._queued is not None or self._core_active or not self._enabled or self._gone is not None:
-                return
-            last, self._pending_last = self._pending_last, None
             scheduler = self._scheduler
-            if scheduler is None:
+            if self._queued is not None or not self._enabled or self._gone is not None or scheduler is None:
                 return
-            request = scheduler(last)
+            if self._core_active and not isinstance(scheduler, AheadScheduler):
+                return
+            retry, self._retry = self._retry, None
+            if retry is not None and retry[0] == self._generation:
+                request: CycleRequest | None = retry[1]
+            else:
+                last, self._pending_last = self._pending_last, None
+                request = scheduler(last)
             if request is None:
                 return
             seq = next(self._seq)
             self._queued = seq
+            if isinstance(scheduler, AheadScheduler):
+                self._queued_request = (self._generation, request)
             with contextlib.suppress(CoreGone):
                 self._send(("queue", self._generation, seq, request))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import queue
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from daisyd.control import CycleRecord, CycleRequest
+from daisyd.control import AheadScheduler, CycleRecord, CycleRequest, Scheduler
 from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, Runner, set_thread_scheduling
 from daisyd.library import PrimitiveLibrary
@@ -81,6 +82,9 @@ class Job(ABC):
     """One run of the daemon (see the module docstring). Subclasses set ``kind``."""
 
     kind: ClassVar[str] = ""
+    #: True for a job whose next cycle does not depend on the record of the cycle playing: the control
+    #: core's client then queues it while that cycle plays (:class:`daisyd.control.AheadScheduler`).
+    ahead: ClassVar[bool] = False
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None):
         self.ctx = ctx
@@ -105,6 +109,11 @@ class Job(ABC):
         if self.stop_event.is_set():
             return None
         return self.next_cycle(last)
+
+    @functools.cached_property
+    def scheduler(self) -> Scheduler:
+        """What the loop is handed: :meth:`schedule`, marked to be asked ahead where :attr:`ahead`."""
+        return AheadScheduler(self.schedule) if self.ahead else self.schedule
 
     def owns(self, record: CycleRecord) -> bool:
         return record.tag == self.tag
@@ -200,7 +209,7 @@ class JobManager:
             self.active = job
             job._thread = threading.Thread(target=self._work, args=(job,), name=f"daisyd-{job.kind}", daemon=True)
             job._thread.start()
-            runner.scheduler = job.schedule
+            runner.scheduler = job.scheduler
         self.ctx.events.post("run_started", f"{job.kind} run {job.run_id} started", run_id=job.run_id,
                              job_kind=job.kind, params=job.params)
         return job
@@ -218,7 +227,7 @@ class JobManager:
             status = dbm.FAILED
             traceback.print_exc()
         finally:
-            if self.ctx.runner.scheduler == job.schedule:
+            if self.ctx.runner.scheduler == job.scheduler:
                 self.ctx.runner.scheduler = None
         job.state = status
         self.ctx.db.update_progress(job.run_id, job.progress())
@@ -247,7 +256,7 @@ class JobManager:
             return None
         job.final_status = status
         job.stop_event.set()
-        if self.ctx.runner.scheduler == job.schedule:
+        if self.ctx.runner.scheduler == job.scheduler:
             self.ctx.runner.scheduler = None
         record = self.ctx.runner.abort_cycle()
         if record is not None and job.owns(record):
@@ -263,7 +272,7 @@ class JobManager:
             return
         job.final_status = status
         job.stop_event.set()
-        if self.ctx.runner.scheduler == job.schedule:
+        if self.ctx.runner.scheduler == job.scheduler:
             self.ctx.runner.scheduler = None
         self.ctx.events.post("run_stopping", f"{job.kind} run {job.run_id}: {reason}", run_id=job.run_id)
 

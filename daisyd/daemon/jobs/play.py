@@ -16,6 +16,7 @@ class PlayJob(Job):
     """Play one named primitive for ``cycles`` cycles of ``period_s`` seconds (manual driving)."""
 
     kind = "play"
+    ahead = True  # the same primitive every cycle, whatever the last one did
 
     def __init__(self, ctx: JobContext, params: dict[str, Any]):
         super().__init__(ctx, params)
