@@ -109,6 +109,33 @@ def test_watchdog_is_withheld_while_the_loop_is_unhealthy(tmp_path: Path) -> Non
             dog.stop()
 
 
+def test_the_watchdog_is_withheld_while_the_api_s_event_loop_is_hung(library: Path, tmp_path: Path) -> None:
+    import threading
+
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.service import Daemon
+
+    data = data_dir_with(library, tmp_path)
+    daemon = Daemon(load_config(None, data_dir=str(data), camera_hz=0.0, allowed_hosts=["testserver"]))
+    with TestClient(create_app(daemon)) as client:
+        wait_for(lambda: daemon.watchdog_health()[0], timeout=10.0)
+        release = threading.Event()
+        # A handler that blocks the event loop (a sync call made on the loop's thread), until released.
+        assert client.portal is not None
+        hung = threading.Thread(target=client.portal.call, args=(release.wait,))
+        hung.start()
+        try:
+            ok, reason = wait_for(lambda: None if (h := daemon.watchdog_health())[0] else h, timeout=10.0)
+            assert not ok and "event loop has not run" in reason
+            assert daemon.runner.health().healthy  # the loop itself is fine: only the API is hung
+        finally:
+            release.set()
+            hung.join()
+        wait_for(lambda: daemon.watchdog_health()[0], timeout=10.0)
+
+
 def run_cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "daisyd", *args], capture_output=True, text=True, timeout=timeout,
                           cwd=REPO)

@@ -49,6 +49,14 @@ def test_unit_is_notify_with_watchdog_restart_user_and_hardening() -> None:
     assert int(s["LimitRTPRIO"]) >= 10
 
 
+def test_a_crash_of_the_daemon_leaves_the_control_core_standing_the_robot() -> None:
+    s = unit()["Service"]
+    # Only the main process (the daemon) is signalled or killed: the core it started, in the same control
+    # group, is not killed with it; the daemon's own SIGTERM handling stops the core on an orderly stop.
+    assert s["KillMode"] == "process"
+    assert s["NotifyAccess"] == "main"  # the watchdog's pings come from the daemon, which judges both
+
+
 def test_exec_start_is_a_valid_daisyd_command_line() -> None:
     argv = shlex.split(unit()["Service"]["ExecStart"])
     assert argv[0] == INSTALLED

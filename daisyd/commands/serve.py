@@ -128,11 +128,7 @@ def _main(args: argparse.Namespace) -> int:
     interval = watchdog_interval_s()
     watchdog = None
     if interval is not None:
-        def healthy() -> tuple[bool, str]:
-            h = daemon.runner.health()
-            return h.healthy, h.reason
-
-        watchdog = Watchdog(notifier, interval, healthy)
+        watchdog = Watchdog(notifier, interval, daemon.watchdog_health)
         watchdog.start()
     try:
         server.run(sockets=[listener])

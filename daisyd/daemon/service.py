@@ -35,6 +35,10 @@ from daisyd.types import RobotState
 
 #: SCHED_FIFO priority of the job workers when the daemon runs real-time: the lowest, below the API's.
 WORKER_PRIORITY = 1
+#: The API's event loop notes that it runs this often (s) ...
+API_BEAT_S = 0.25
+#: ... and counts as hung, for systemd's watchdog, when it has not for this long (s).
+API_STALE_S = 1.0
 #: The library a first start copies into the data directory.
 DEFAULT_LIBRARY = SHIPPED_LIBRARY
 
@@ -184,6 +188,8 @@ class Daemon:
         self.started_at = time.time()
         self._shut = False
         self._aio: asyncio.AbstractEventLoop | None = None
+        #: When the API's event loop last ran its beat (time.monotonic; None before it started).
+        self._api_beat: float | None = None
 
     def _recording(self, config: DaemonConfig) -> tuple[Any, Any, str]:
         """The recorder (runs' MCAP files, the session's, the Foxglove live view) and the Foxglove server,
@@ -332,9 +338,27 @@ class Daemon:
                 delay = 0.0
             await asyncio.sleep(max(0.0, delay))
 
+    async def api_beat_task(self) -> None:
+        while True:
+            self._api_beat = time.monotonic()
+            await asyncio.sleep(API_BEAT_S)
+
+    def watchdog_health(self) -> tuple[bool, str]:
+        """What systemd's watchdog is told (``WATCHDOG=1`` only while True): the control loop ticks (with
+        the control core: its ticks reach the daemon, so the core and the daemon's feed of it are alive),
+        and the API's event loop runs. (healthy, reason)."""
+        h = self.runner.health()
+        if not h.healthy:
+            return False, h.reason
+        beat = self._api_beat
+        if beat is not None and time.monotonic() - beat > API_STALE_S:
+            return False, f"the API's event loop has not run for {time.monotonic() - beat:.1f} s"
+        return True, "ok"
+
     def start_background_tasks(self) -> None:
-        """Start the telemetry broadcast (and the camera view, if on) under the supervisor (on the
-        server's event loop)."""
+        """Start the telemetry broadcast (and the camera view, if on) and the API's beat under the
+        supervisor (on the server's event loop)."""
+        self.supervisor.start("api_beat", self.api_beat_task)
         self.supervisor.start("telemetry", self.telemetry_task)
         if self.camera is not None:
             self.supervisor.start("camera", self.camera_task)
