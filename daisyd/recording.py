@@ -52,7 +52,7 @@ import numpy as np
 
 from daisyd import robot
 from daisyd.control import CycleRecord, Telemetry
-from daisyd.types import Pose
+from daisyd.types import Pose, RobotState
 
 STATE = "/daisyd/state"
 POSE = "/daisyd/pose"
@@ -68,6 +68,8 @@ POSE_HZ = 50.0
 POSE_PERIOD_NS = int(1e9 / POSE_HZ)
 #: How often (s) the recorder's thread writes what was queued.
 BATCH_S = 0.05
+#: Items the recorder's thread handles between two hand-overs of the interpreter lock.
+YIELD_EVERY = 32
 #: The file name of a run's recording in its run directory.
 RECORDING_NAME = "recording.mcap"
 #: The frame the poses are in (the tracker's).
@@ -170,7 +172,9 @@ float64[] temperature
 _HEAD = struct.Struct("<Id")
 _POSE_ETC = struct.Struct("<6d??di")
 _U32 = struct.Struct("<I")
-_NAN18 = np.full(robot.N_JOINTS, np.nan)
+_F8 = np.dtype("<f8")
+_EMPTY = _U32.pack(0)
+_NAN18_BYTES = np.full(robot.N_JOINTS, np.nan, dtype=_F8).tobytes()
 
 
 def _ros_string(text: str) -> bytes:
@@ -180,22 +184,52 @@ def _ros_string(text: str) -> bytes:
 
 def _ros_floats(a: np.ndarray | None) -> bytes:
     if a is None:
-        return _U32.pack(0)
-    a = np.asarray(a, dtype="<f8").ravel()
+        return _EMPTY
+    if a.dtype != _F8 or a.ndim != 1:
+        a = np.asarray(a, dtype=_F8).ravel()
     return _U32.pack(a.size) + a.tobytes()
 
 
-def encode_state(tel: Telemetry) -> bytes:
-    """``/daisyd/state`` for one tick, in the ROS 1 encoding of :data:`STATE_DEFINITION`."""
-    s = tel.state
+def _f8(a: np.ndarray) -> bytes:
+    return a.tobytes() if a.dtype == _F8 else np.asarray(a, dtype=_F8).tobytes()
+
+
+def _strings(primitive: str, cycle_tag: str, faults: tuple[str, ...]) -> bytes:
+    return b"".join((_ros_string(primitive), _ros_string(cycle_tag), _U32.pack(len(faults)),
+                     *(_ros_string(f) for f in faults)))
+
+
+Suffixes = dict[tuple[str, str, tuple[str, ...]], bytes]
+
+
+def encode_state(tel: Telemetry, suffixes: Suffixes | None = None) -> bytes:
+    """``/daisyd/state`` for one tick, in the ROS 1 encoding of :data:`STATE_DEFINITION`. ``suffixes``: a
+    cache of the strings (primitive, cycle tag, faults), which repeat from tick to tick, kept by the caller
+    (the recorder: a microsecond a tick, which on a simulator stepped faster than real time counts)."""
+    return encode_step(tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
+                       tel.sample.index if tel.sample is not None else -1, tel.cycle_tag, suffixes)
+
+
+def encode_step(tick: int, s: RobotState, command: np.ndarray, target: np.ndarray | None, primitive: str,
+                phase: float, enabled: bool, sample: int = -1, cycle_tag: str = "",
+                suffixes: Suffixes | None = None) -> bytes:
+    """:func:`encode_state` from the fields of a :class:`~daisyd.control.Telemetry` (``sample``: its
+    index, -1 for none), for a loop that has none (``daisyd bench sim``)."""
     p = s.pose
-    joints = np.concatenate((s.q, s.qd, tel.command, tel.target if tel.target is not None else _NAN18))
+    if suffixes is not None:
+        key = (primitive, cycle_tag, s.faults)
+        strings = suffixes.get(key)
+        if strings is None:
+            if len(suffixes) > 256:
+                suffixes.clear()
+            strings = suffixes[key] = _strings(primitive, cycle_tag, s.faults)
+    else:
+        strings = _strings(primitive, cycle_tag, s.faults)
     return b"".join((
-        _HEAD.pack(tel.tick & 0xFFFFFFFF, s.t), joints.astype("<f8", copy=False).tobytes(),
-        _POSE_ETC.pack(p.x, p.y, p.z, p.roll, p.pitch, p.yaw, bool(s.pose_valid), bool(tel.enabled), tel.phase,
-                       tel.sample.index if tel.sample is not None else -1),
-        _ros_string(tel.primitive), _ros_string(tel.cycle_tag), _U32.pack(len(s.faults)),
-        *(_ros_string(f) for f in s.faults), _ros_floats(s.tau), _ros_floats(s.temperature)))
+        _HEAD.pack(tick & 0xFFFFFFFF, s.t), _f8(s.q), _f8(s.qd), _f8(command),
+        _f8(target) if target is not None else _NAN18_BYTES,
+        _POSE_ETC.pack(p.x, p.y, p.z, p.roll, p.pitch, p.yaw, bool(s.pose_valid), bool(enabled), phase, sample),
+        strings, _ros_floats(s.tau), _ros_floats(s.temperature)))
 
 
 def decode_state(data: bytes) -> dict[str, Any]:
@@ -468,6 +502,10 @@ class Recorder:
         # Messages handled before the first tick: they wait for it, to be stamped at its time.
         self._early: list[tuple[Any, ...]] = []
         self._session: Session | None = None
+        self._suffixes: Suffixes = {}
+        #: Per output that wants the state: it and its channel's log (None: to be made again, when the
+        #: outputs or a live one's subscribers may have changed).
+        self._state_logs: list[tuple[Output, Any]] | None = None
         self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
         self._thread.start()
 
@@ -480,6 +518,12 @@ class Recorder:
 
     def on_tick(self, telemetry: Telemetry) -> None:
         self._put(("tick", telemetry))
+
+    def on_step(self, tick: int, state: RobotState, command: np.ndarray, target: np.ndarray | None = None,
+                primitive: str = "", phase: float = 0.0, enabled: bool = True) -> None:
+        """:meth:`on_tick` for a loop without a :class:`~daisyd.control.Telemetry` (``daisyd bench sim``:
+        building one costs more than recording it)."""
+        self._put(("step", tick, state, command, target, primitive, phase, enabled))
 
     def on_cycle(self, record: CycleRecord) -> None:
         self._put(("cycle", record))
@@ -587,30 +631,48 @@ class Recorder:
             o.log(topic, message, ns)
         self.written += 1
 
+    def _tick(self, tick: int, state: RobotState, command: np.ndarray, target: np.ndarray | None, primitive: str,
+              phase: float, enabled: bool, sample: int = -1, cycle_tag: str = "") -> None:
+        # The path every tick takes, kept short: on a simulator stepped faster than real time it is most of
+        # what recording costs (benchmarks/recording).
+        ns = self._stamp(state.t)
+        if self._early:
+            self._flush_early()
+        logs = self._state_logs
+        if logs is None:
+            logs = self._state_logs = [(o, o.channel(STATE).base.log) for o in self._outputs if o.wants(STATE)]
+        if logs:
+            data = encode_step(tick, state, command, target, primitive, phase, enabled, sample, cycle_tag,
+                               self._suffixes)
+            for o, log in logs:
+                log(data, ns)
+                o.messages += 1
+                if not o.first_ns:
+                    o.first_ns = ns
+            self.written += 1
+        # The 3D panel's pose at POSE_HZ (the state carries it every tick).
+        if ns >= self._next_pose_ns and state.pose_valid and _finite(state.pose):
+            self._next_pose_ns = ns + POSE_PERIOD_NS
+            fox = self._fox
+            self._emit(POSE, lambda: fox.pose_in_frame(state.pose, ns), ns, json_message=False)
+
     def _handle(self, item: tuple[Any, ...]) -> bool:
         kind = item[0]
         fox = self._fox
-        if kind not in ("tick", *_COMMANDS) and not self._now_ns:
+        if kind == "tick":
+            tel: Telemetry = item[1]
+            self._tick(tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
+                       tel.sample.index if tel.sample is not None else -1, tel.cycle_tag)
+            return True
+        if kind == "step":
+            self._tick(*item[1:])
+            return True
+        if kind not in _COMMANDS and not self._now_ns:
             # Before the first tick: its time is unknown until it is handled, and the wall clock of this
             # thread's batch would put the message up to BATCH_S before the file's clock starts.
             self._early.append(item)
             return True
-        if kind == "tick":
-            tel: Telemetry = item[1]
-            ns = self._stamp(tel.state.t)
-            if self._early:
-                self._flush_early()
-            targets = [o for o in self._outputs if o.wants(STATE)]
-            if targets:
-                data = encode_state(tel)
-                for o in targets:
-                    o.log(STATE, data, ns)
-                self.written += 1
-            # The 3D panel's pose at POSE_HZ (the state carries it every tick).
-            if ns >= self._next_pose_ns and tel.state.pose_valid and tel.state.pose.is_finite():
-                self._next_pose_ns = ns + POSE_PERIOD_NS
-                self._emit(POSE, lambda: fox.pose_in_frame(tel.state.pose, ns), ns, json_message=False)
-        elif kind == "cycle":
+        if kind == "cycle":
             record: CycleRecord = item[1]
             self._emit(CYCLE, lambda: cycle_message(record), self._now())
         elif kind == "plan":
@@ -632,6 +694,7 @@ class Recorder:
                 self._now()
                 self._flush_early()
             future: concurrent.futures.Future[Any] = item[-1]
+            self._state_logs = None
             try:
                 future.set_result(self._command(item))
             except Exception as e:  # noqa: BLE001 - handed to the caller
@@ -641,13 +704,14 @@ class Recorder:
 
     def _open(self, path: Path, metadata: Mapping[str, str]) -> Output:
         import foxglove
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+        from foxglove.mcap import MCAPWriteOptions
 
         path.parent.mkdir(parents=True, exist_ok=True)
         context = foxglove.Context()
-        # LZ4: 8-9 us of CPU per tick recorded here against 11 with zstd, for larger files.
+        # Chunks not compressed: the state, nine tenths of the bytes, is float64s that LZ4 shrinks by 8 % and
+        # zstd by 24 %, for 3 and 4 us more CPU per tick than writing it as it is (1.5 us; benchmarks/recording).
         writer = foxglove.open_mcap(path, allow_overwrite=True, context=context,
-                                    writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4))
+                                    writer_options=MCAPWriteOptions(compression=None))
         if metadata:
             writer.write_metadata("daisyd", dict(metadata))
         return Output(context, live=False, writer=writer, path=path)
@@ -707,18 +771,40 @@ class Recorder:
         running = True
         while running:
             time.sleep(BATCH_S)
+            self._state_logs = None  # a live output's subscribers come and go
+            handled = 0
+            get = self._queue.get_nowait
             while running:
                 try:
-                    item = self._queue.get_nowait()
+                    item = get()
                 except queue.Empty:
                     break
-                running = self._handle_safely(item)
+                if item[0] == "step" and not self._early:
+                    try:  # the path of every tick of a loop without Telemetry, with the fewest calls
+                        self._tick(*item[1:])
+                    except Exception as e:  # noqa: BLE001 - as in _handle_safely
+                        self.dropped += 1
+                        self.last_error = f"{type(e).__name__}: {e}"
+                else:
+                    running = self._handle_safely(item)
+                handled += 1
+                if handled % YIELD_EVERY == 0:
+                    # Hand the interpreter lock back now and then: a loop thread that let it go (a C call)
+                    # would otherwise wait for the interpreter's switch interval (5 ms) to get it back.
+                    time.sleep(0)
             # Between two items, so a file ends after a whole tick's messages and the next begins with a tick.
             if running and self._session is not None and self._session.due(self._last_tick_ns):
+                self._state_logs = None
                 try:
                     self._rotate()
                 except Exception as e:  # noqa: BLE001 - recording carries on into the outputs it has
                     self.last_error = f"{type(e).__name__}: {e}"
+
+
+def _finite(p: Pose) -> bool:
+    """``p.is_finite()`` without numpy (per tick, on the recorder's thread)."""
+    return (math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(p.z) and math.isfinite(p.roll)
+            and math.isfinite(p.pitch) and math.isfinite(p.yaw))
 
 
 def _jsonable(value: Any) -> Any:

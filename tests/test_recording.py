@@ -190,6 +190,20 @@ def test_state_message_round_trips_and_has_the_declared_layout():
     assert "float64[18] q" in recording.STATE_DEFINITION
     with pytest.raises(ValueError):
         recording.decode_state(data + b"\0")
+    # The recorder's path: the strings cached from tick to tick, the fields without a Telemetry, float32
+    # arrays converted: the same bytes.
+    cache: dict = {}
+    state32 = RobotState(12.5, q.astype(np.float32), qd, state.pose, False, tau=state.tau.astype(np.float32),
+                         faults=state.faults, temperature=np.full(N_JOINTS, 41.0))
+    for st in (state, state32, state):
+        tel = Telemetry(42, st, cmd, "forward", 0.25, True, sample, "train-3", target)
+        once = recording.encode_state(tel)
+        assert recording.encode_state(tel, cache) == once == recording.encode_step(
+            42, st, cmd, target, "forward", 0.25, True, 7, "train-3", cache)
+    assert np.array_equal(recording.decode_state(once)["tau"], state.tau)
+    assert np.array_equal(recording.decode_state(recording.encode_state(
+        Telemetry(42, state32, cmd, "forward", 0.25, True, sample, "train-3", target), cache))["temperature"],
+        np.full(N_JOINTS, 41.0))
 
 
 def test_quaternion_is_the_intrinsic_zyx_rotation():

@@ -23,14 +23,14 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0,
     18 joints through the command law every step while it walks the tripod gait (so that contacts
     change as they do in use). Returns steps per wall-clock second and the real-time factor.
 
-    ``record``: an MCAP file each step's state goes to as the control loop's listener sends it
-    (:class:`daisyd.recording.Recorder`), its writing included in the time."""
+    ``record``: an MCAP file each step's state goes to (:meth:`daisyd.recording.Recorder.on_step`, what the
+    control loop's listener sends, without the loop's Telemetry object, which this loop has no other use
+    for), its writing included in the time: the file is finished before the clock stops."""
     from daisyd.sim.backend import PyBulletBackend
 
     backend = PyBulletBackend(rate_hz=rate_hz, physics_hz=rate_hz)
     recorder = None
     if record is not None:
-        from daisyd.control import Telemetry
         from daisyd.recording import Recorder
 
         recorder = Recorder()
@@ -48,7 +48,7 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0,
             command = command_law(q_table[k], state.q, state.qd, qd_ff[k])
             backend.write(command)
             if recorder is not None:
-                recorder.on_tick(Telemetry(i, state, command, "tripod", k / ticks_per_cycle, True, target=q_table[k]))
+                recorder.on_step(i, state, command, q_table[k], "tripod", k / ticks_per_cycle)
         messages = recorder.close_file(record) if recorder is not None and record is not None else 0
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     finally:
