@@ -13,11 +13,18 @@ thread each (``bus_threads=True``), as it does on every interface but python-can
 from __future__ import annotations
 
 import itertools
+import json
+import os
+import shutil
+import subprocess
+import sys
 import threading
 from dataclasses import replace
+from pathlib import Path
 
 import can
 import numpy as np
+import pytest
 from can.interfaces.virtual import VirtualBus
 
 from daisyd import robot
@@ -27,6 +34,7 @@ from daisyd.drivers.motors import MotorArray
 from daisyd.drivers.protocol import CANSIMPLE_GET_ENCODER_ESTIMATES, MotorFeedback, encode_reply
 
 _ids = itertools.count()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(**watchdog: float) -> HardwareConfig:
@@ -268,3 +276,22 @@ def test_the_multicast_buses_each_have_a_port_of_their_own() -> None:
     assert len({b.port for b in cfg.buses}) == len(cfg.buses) and all(b.port for b in cfg.buses)
     assert cfg.buses[1].can_kwargs() == {"interface": "udp_multicast", "channel": cfg.buses[1].channel,
                                          "port": cfg.buses[1].port}
+
+
+def test_bench_can_runs_the_emulator_in_another_process() -> None:
+    """``daisyd bench can`` over udp_multicast in a private network namespace: its figures, the host's own."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("needs unshare(1) and ip(8) to make a private network namespace")
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"the kernel refuses a private network namespace: {probe.stderr.strip()}")
+    r = subprocess.run([sys.executable, "-m", "daisyd", "bench", "can", "--json", "--seconds", "0.5",
+                        "--realtime-priority", "0"], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)
+    assert figures["emulator"] == "process" and figures["interface"] == "udp_multicast" and figures["buses"] == 3
+    assert figures["exchanges"] > 0 and figures["motor_exchanges_per_s"] == pytest.approx(
+        18 * figures["exchanges_per_s"], rel=1e-3)
+    assert figures["foreign_frames"] == 0  # each bus hears its own motors only (a port of its own)
+    assert figures["cpu_ms_per_exchange"] > 0 and figures["emulator_cpu_ms_per_exchange"] > 0

@@ -112,7 +112,8 @@ def run_process(seconds: float = 3.0, config_path: str | None = None, realtime_p
         if shutil.which(tool) is None:
             raise RuntimeError(f"--emulator process needs {tool}(8) for a private network namespace "
                                "(or run --emulator thread)")
-    inner = [sys.executable, "-m", "daisyd", "bench", "can", "--json", "--emulator", "process",
+    # (this module and the emulator's command as modules: without the whole command line's imports)
+    inner = [sys.executable, "-m", "daisyd.bench.can", "--json", "--emulator", "process",
              "--seconds", str(seconds), "--config", str(config), "--realtime-priority", str(realtime_priority)]
     script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec " + shlex.join(inner)
     r = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True,
@@ -134,7 +135,7 @@ def _inside(seconds: float, config: Path, realtime_priority: int) -> dict[str, A
         raise ValueError("--emulator process needs buses that reach another process (udp_multicast)")
     # Inherited by the emulator's process and by the array's bus threads.
     scheduling = realtime_scheduling(realtime_priority)
-    emu = subprocess.Popen([sys.executable, "-m", "daisyd", "emulate", "--config", str(config), "--kinematic",
+    emu = subprocess.Popen([sys.executable, "-m", "daisyd.commands.emulate", "--config", str(config), "--kinematic",
                             "--json", "--seconds", str(seconds + 30)], stdout=subprocess.PIPE, text=True)
     arr = None
     try:
@@ -189,3 +190,10 @@ def _main(args: argparse.Namespace) -> int:
               f"p99 {figures['p99_exchange_ms']:.2f} ms, {figures['cpu_ms_per_exchange']:.2f} ms host CPU each, "
               f"{figures['missed_replies']} missed)")
     return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="daisyd bench")
+    register(_parser.add_subparsers())
+    _args = _parser.parse_args(["can", *sys.argv[1:]])
+    sys.exit(_args.func(_args))

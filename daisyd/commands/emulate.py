@@ -162,3 +162,10 @@ def _drive(args: argparse.Namespace, cfg: HardwareConfig) -> int:
             print(f"{k}: {v}")
     sys.stdout.flush()
     return 0
+
+
+if __name__ == "__main__":  # python -m daisyd.commands.emulate: the command without the whole CLI's imports
+    _parser = argparse.ArgumentParser(prog="daisyd")
+    register(_parser.add_subparsers())
+    _args = _parser.parse_args(["emulate", *sys.argv[1:]])
+    sys.exit(_args.func(_args))
