@@ -8,7 +8,8 @@ serves the first; so a bus that is slow to take frames (a full transmit queue) o
 answer costs the others nothing, and the exchange ends at the deadline whatever one bus does. Each
 send waits at most until the deadline. A bus whose thread has still not reported a while after the
 deadline (an interface that ignores send timeouts) is left out of the exchanges until it does: its
-motors miss their replies and are faulted as below. The bookkeeping (counters, faults, events) is
+motors miss their replies and are faulted as below (the first bus, served by the calling thread, relies on
+its interface keeping to the send timeout, as SocketCAN's and udp_multicast's do). The bookkeeping (counters, faults, events) is
 done by the calling thread once every bus has reported. On python-can ``virtual`` buses alone (an
 emulator in this process) the calling thread serves every bus, all frames out before it waits for any
 reply (``MotorArray(bus_threads=...)``).
