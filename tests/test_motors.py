@@ -130,12 +130,18 @@ def test_nan_and_wrong_shape_never_reach_the_bus(rig) -> None:
     assert emu.frames_received == before
 
 
-def test_command_refused_before_enable(rig) -> None:
-    _, _, arr = rig
-    with pytest.raises(MotorError, match="not enabled"):
-        arr.command(np.zeros(robot.N_JOINTS))
-    reading = arr.query()  # reading is always allowed
-    assert reading.fresh.all()
+def test_command_refused_before_enable() -> None:
+    # A reply deadline that a loaded machine meets: what is tested is the refusal, not the timing.
+    cfg = config(reply_timeout_s=0.2)
+    with EmulatedDaisy(cfg, physics=False, tracker_port=None):
+        arr = MotorArray(cfg)
+        try:
+            with pytest.raises(MotorError, match="not enabled"):
+                arr.command(np.zeros(robot.N_JOINTS))
+            reading = arr.query()  # reading is always allowed
+            assert reading.fresh.all()
+        finally:
+            arr.close()
 
 
 def test_enable_sequencing_stops_at_a_dead_motor_and_backs_out() -> None:
