@@ -21,7 +21,7 @@ import torch
 from daisyd import robot
 from daisyd.control import ControlLoop
 from daisyd.learning.sac import SACConfig
-from daisyd.learning.train import TrainingConfig, TrainingSession, colored_noise, run_lockstep
+from daisyd.learning.train import Progress, TrainingConfig, TrainingSession, colored_noise, run_lockstep
 from daisyd.library import PrimitiveLibrary
 from daisyd.primitives import MirroredPrimitive, SinusoidPrimitive, StandStill
 
@@ -47,7 +47,7 @@ def test_session_protocol_export_and_turn_from_forward_data(tmp_path: Path) -> N
     assert fwd.finished and fwd.iteration == 2
     assert fwd.samples == 2 * 2 * 20
     assert (tmp_path / "fwd" / "checkpoint.pt").exists()
-    assert (tmp_path / "fwd" / "learning_curve.png").stat().st_size > 0
+    assert (tmp_path / "fwd" / "learning_curve.png").stat().st_size > 0  # drawn once the run finished
     curve = (tmp_path / "fwd" / "learning_curve.csv").read_text().splitlines()
     assert len(curve) == 3 and curve[0].startswith("iteration,samples")
     tr = fwd.store.transitions()
@@ -237,3 +237,20 @@ def test_colored_noise_keeps_the_policy_marginal_and_correlates_along_the_cycle(
     assert lag1(red) == pytest.approx(np.exp(-1 / 10.0), abs=0.03)
     with pytest.raises(ValueError, match="noise_correlation_samples"):
         TrainingConfig(noise_correlation_samples=-1.0)
+
+
+def test_a_running_session_writes_its_table_and_draws_its_curve_only_at_the_end_or_when_closed(tmp_path: Path) -> None:
+    """Drawing the PNG holds the interpreter lock for a few hundred milliseconds: not while a run goes on."""
+    from dataclasses import replace
+
+    def stop_after_the_first_update(p: Progress) -> None:
+        if p.event == "update":
+            session.stop()
+
+    session = TrainingSession(tmp_path / "run", replace(TINY, iterations=3), on_progress=stop_after_the_first_update)
+    png, table = tmp_path / "run" / "learning_curve.png", tmp_path / "run" / "learning_curve.csv"
+    run_lockstep(session)
+    assert session.iteration == 1 and not session.finished
+    assert table.exists() and not png.exists()
+    session.close()
+    assert png.stat().st_size > 0  # stopped before its end: drawn as far as it got

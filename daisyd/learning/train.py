@@ -536,6 +536,8 @@ class TrainingSession:
         self._counter = self.store.max_cycle()
         self._primitive = actor_primitive(self.actor)
         self._started = time.perf_counter()
+        #: Iterations in the last learning_curve.png drawn (-1: none yet).
+        self._drawn_rows = -1
         # The iteration whose primitive is being validated (None: none), and its cycles so far.
         self._validating: int | None = None
         self._validation_records: list[CycleRecord] = []
@@ -983,8 +985,12 @@ class TrainingSession:
         self.wall_s = float(state.get("wall_s", 0.0))
         self._restored_after = state.get("restored_after")
 
-    def write_curve(self) -> None:
-        """``learning_curve.csv`` and ``learning_curve.png`` in the run directory, from the iterations so far."""
+    def write_curve(self, draw: bool | None = None) -> None:
+        """``learning_curve.csv`` in the run directory, from the iterations so far, and with ``draw``
+        (default: once the run has finished) ``learning_curve.png``. Drawing takes matplotlib a few
+        hundred milliseconds under the interpreter lock, which in the daemon is time taken from the
+        threads that feed the robot (a 244 ms silence of the daemon, benchmarks/core/README.md), so a
+        running session writes the table and draws when it finishes or closes."""
         rows = self.store.iterations()
         if not rows:
             return
@@ -997,7 +1003,9 @@ class TrainingSession:
         for r in rows:
             w.writerow([r.get(k) for k in keys] + [(r.get("eval") or {}).get(k) for k in ev_keys])
         atomic_write_text(self.run_dir / "learning_curve.csv", out.getvalue())
-        plot_curve(rows, self.run_dir / "learning_curve.png", self.config.primitive)
+        if self.finished if draw is None else draw:
+            plot_curve(rows, self.run_dir / "learning_curve.png", self.config.primitive)
+            self._drawn_rows = len(rows)
 
     def selected_iteration(self) -> tuple[int, str]:
         """The iteration whose primitive the run keeps (1-based), and why."""
@@ -1066,6 +1074,8 @@ class TrainingSession:
         return new.save(root)
 
     def close(self) -> None:
+        if self._lock_fd >= 0 and self._drawn_rows != len(self.store.iterations()):
+            self.write_curve(draw=True)  # a run stopped before its end is drawn as far as it got
         self.store.close()
         if self._lock_fd >= 0:
             os.close(self._lock_fd)
