@@ -36,7 +36,9 @@ def test_a_dead_telemetry_task_turns_health_to_503_until_it_runs_again(tmp_path:
         down = wait_for(lambda: r if (r := client.get("/api/health")).status_code == 503 else None, timeout=5.0)
         body = down.json()
         assert not body["healthy"] and "telemetry" in body["reason"] and "telemetry broke" in body["reason"]
-        assert body["tasks"][0]["name"] == "telemetry" and body["tasks"][0]["failures"] >= 1
+        tasks = {t["name"]: t for t in body["tasks"]}  # the telemetry task among the daemon's others (api_beat)
+        assert tasks["telemetry"]["failures"] >= 1 and all(t["failures"] == 0 for n, t in tasks.items()
+                                                            if n != "telemetry")
         broken["on"] = False
         wait_for(lambda: client.get("/api/health").status_code == 200 or None, timeout=5.0)
         daemon.events.flush()
