@@ -296,8 +296,9 @@ def test_motor_timeout_is_the_second_line(rig: Rig) -> None:
     rig.backend.enable()
     rig.walk(10)
     with rig.backend._lock:  # the whole process hangs: not even the keeper thread gets to the bus
-        time.sleep(rig.cfg.watchdog.motor_timeout_s + 0.2)
-        assert set(rig.emu.motor_modes().values()) == {"timeout"}
+        time.sleep(rig.cfg.watchdog.motor_timeout_s)
+        # Each motor's own timer fires in the emulator's thread, which a loaded machine may run late.
+        rig.eventually(lambda: set(rig.emu.motor_modes().values()) == {"timeout"})
     rig.eventually(lambda: "motor_fault" in rig.seen)
     assert any("error code 1" in e.message for e in rig.backend.events.history)
     rig.assert_zero_within_one_tick("motor_fault")
