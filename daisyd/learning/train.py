@@ -219,8 +219,9 @@ class TrainingConfig:
     #: the primitive's own (:data:`INIT_CANDIDATES`).
     init_candidates: int | None = None
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
-    #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With one, every sample is also charged ``lambda`` per rad that its tilt
-    #: exceeds ``rewards.tilt_limit_rad``, and ``lambda`` (from 0) follows the validations: after
+    #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With
+    #: one, every sample is also charged ``lambda`` per rad that its tilt exceeds
+    #: ``rewards.tilt_limit_rad``, and ``lambda`` (from 0) follows the validations: after
     #: each, ``lambda <- max(0, lambda + tilt_multiplier_rate (tilt - tilt_constraint_rad))`` (a
     #: Lagrange multiplier, as in constrained RL). The target's tilt is a peak, which the paper's
     #: linear roll and pitch terms cannot hold for every seed: fixed, a weight that stops one seed's
