@@ -3,7 +3,6 @@ gaits (tests only), and a real ``daisyd serve`` subprocess."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -15,6 +14,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+from daisyd.bench._http import json_request
 from daisyd.gaits import tripod_forward, tripod_turn_right
 from daisyd.library import FORWARD, STAND, TURN_LEFT, TURN_RIGHT, PrimitiveLibrary
 from daisyd.primitives import StandStill
@@ -74,19 +74,7 @@ class Served:
 
     def request(self, method: str, path: str, body: Any = None, token: str | None = None,
                 raw: bytes | None = None) -> tuple[int, Any]:
-        data = raw if raw is not None else (json.dumps(body).encode() if body is not None else None)
-        req = urllib.request.Request(self.url + path, data=data, method=method)
-        if data is not None:
-            req.add_header("Content-Type", "application/json")
-        if token:
-            req.add_header("Authorization", f"Bearer {token}")
-        try:
-            with urllib.request.urlopen(req, timeout=10) as r:
-                text = r.read()
-                return r.status, json.loads(text) if text else None
-        except urllib.error.HTTPError as e:
-            text = e.read()
-            return e.code, json.loads(text) if text else None
+        return json_request(self.url + path, method, body, token, raw)
 
     def call(self, method: str, path: str, body: Any = None) -> Any:
         """A request with the token that must succeed; returns the JSON body."""

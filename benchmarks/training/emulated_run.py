@@ -53,6 +53,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
+from daisyd.bench._http import json_request  # noqa: E402
 from daisyd.learning.storage import FALL_HEIGHT_FRACTION, blob_to_state  # noqa: E402
 from daisyd.robot import stand_height  # noqa: E402
 
@@ -94,22 +95,7 @@ class Daemon:
         raise TimeoutError("daisyd serve did not become healthy")
 
     def request(self, method: str, path: str, body: Any = None) -> tuple[int, Any]:
-        data = json.dumps(body).encode() if body is not None else None
-        req = urllib.request.Request(self.base + path, data=data, method=method)
-        if data is not None:
-            req.add_header("Content-Type", "application/json")
-        if self.token:
-            req.add_header("Authorization", f"Bearer {self.token}")
-        try:
-            with urllib.request.urlopen(req, timeout=30) as r:
-                text = r.read()
-                return r.status, json.loads(text) if text else None
-        except urllib.error.HTTPError as e:
-            text = e.read()
-            try:
-                return e.code, json.loads(text) if text else None
-            except ValueError:
-                return e.code, text.decode(errors="replace")
+        return json_request(self.base + path, method, body, self.token, timeout=30, text_errors=True)
 
     def call(self, method: str, path: str, body: Any = None) -> Any:
         status, data = self.request(method, path, body)

@@ -22,11 +22,14 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
+import urllib.error
+from email.message import Message
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from daisyd.bench._http import json_request
 
 
 def _free_port() -> int:
@@ -36,14 +39,11 @@ def _free_port() -> int:
 
 
 def _http(url: str, method: str = "GET", body: Any = None, token: str = "") -> Any:
-    data = json.dumps(body).encode() if body is not None else None
-    req = urllib.request.Request(url, data=data, method=method)
-    if data is not None:
-        req.add_header("Content-Type", "application/json")
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return json.loads(r.read())
+    """The JSON body of a request that must succeed (an error status raises urllib's HTTPError)."""
+    status, data = json_request(url, method, body, token)
+    if status >= 400:
+        raise urllib.error.HTTPError(url, status, f"{method} {url} -> {status} {data}", Message(), None)
+    return data
 
 
 def _walking_library(directory: Path) -> str:

@@ -14,4 +14,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="run a benchmark and print its figures")
     inner = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
     for info in sorted(pkgutil.iter_modules(daisyd.bench.__path__), key=lambda m: m.name):
-        importlib.import_module(f"daisyd.bench.{info.name}").register(inner)
+        if not info.name.startswith("_"):  # helpers the benchmarks share, not benchmarks
+            importlib.import_module(f"daisyd.bench.{info.name}").register(inner)
