@@ -1,7 +1,11 @@
 """``daisyd goto X Y``: walk the simulated Daisy from the origin to (X, Y) with MPC over the library's primitives.
 
-``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions"}``
-(``collisions``: contacts begun between the robot and the ``--obstacle`` solids). The run stops
+``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions",
+"adapted"}`` (``collisions``: contacts begun between the robot and the ``--obstacle`` solids; ``adapted``:
+per primitive the cycles that updated its coarse model, the fitted and adapted mean delta, the drift,
+the spread; null with ``--no-adapt``). The coarse models adapt to the floor walked on (every tracked
+cycle updates its primitive's model: ``daisyd.planner.adapt``); the floor can have zones of their own
+friction (``--friction-zone``) and a slope (``--slope-deg``). The run stops
 at arrival, at the cycle cap ("gave_up"), when no sequence makes progress ("stuck") or when the robot
 walks away while the plans predict progress ("diverging": the coarse models are wrong); any of these
 exits 0. A library whose coarse models were not fitted on its primitives as they are now is refused
@@ -25,9 +29,11 @@ from daisyd.obstacles import (
     parse_circle,
     parse_polygon,
 )
+from daisyd.planner.adapt import AdaptConfig
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
+from daisyd.sim.floor import MAX_SLOPE_DEG, Floor, FrictionZone, parse_friction_zone
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,8 +75,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--obstacle-margin", type=non_negative_float, default=DEFAULT_MARGIN_M, metavar="METRES",
                         help="clearance the planner keeps beyond the body radius "
                              f"({body_radius():.2f} m; default margin {DEFAULT_MARGIN_M})")
+    parser.add_argument("--friction-zone", type=_friction_zone, action="append", default=[],
+                        metavar="X0,Y0,X1,Y1,MU",
+                        help="a rectangle of the floor (m, world frame) with foot friction MU; repeatable, the last "
+                             "given holds where zones overlap (--friction-zone=-9,-9,-2,9,0.3 for a negative x0)")
+    parser.add_argument("--slope-deg", type=finite_float, default=0.0, metavar="DEG",
+                        help=f"the floor's slope, rising towards +x (negative: falling; at most {MAX_SLOPE_DEG:g})")
+    parser.add_argument("--no-adapt", action="store_true",
+                        help="keep the coarse models as fitted (default: every cycle walked updates its model)")
+    parser.add_argument("--forgetting", type=_forgetting, default=AdaptConfig().forgetting, metavar="LAMBDA",
+                        help="weight a cycle keeps per cycle after it in the adapted models (0 < LAMBDA <= 1; "
+                             f"default {AdaptConfig().forgetting}: a window of about "
+                             f"{AdaptConfig().window_cycles:g} cycles)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
+
+
+def _friction_zone(text: str) -> FrictionZone:
+    try:
+        return parse_friction_zone(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _forgetting(text: str) -> float:
+    value = finite_float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
+    return value
 
 
 def _circle(text: str) -> Circle:
@@ -95,6 +127,7 @@ def _main(args: argparse.Namespace) -> int:
         keep = KeepOut(obstacles, args.obstacle_margin)
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
+    floor = Floor.of(args.friction_zone, args.slope_deg)
     library, _ = load_library(args.library, args.controller)
     recorder = None
     if args.record is not None:
@@ -110,7 +143,8 @@ def _main(args: argparse.Namespace) -> int:
                                   max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
                                   tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
                                   progress_weight=args.progress_weight, context=args.coarse_context,
-                                  recorder=recorder, obstacles=obstacles, obstacle_margin_m=args.obstacle_margin)
+                                  recorder=recorder, obstacles=obstacles, obstacle_margin_m=args.obstacle_margin,
+                                  floor=floor, adapt=None if args.no_adapt else AdaptConfig(args.forgetting))
     finally:
         if recorder is not None:
             recorder.close()

@@ -55,6 +55,7 @@ from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import STAND, PrimitiveLibrary
 from daisyd.obstacles import KeepOut
+from daisyd.planner.adapt import AdaptConfig, ModelAdapter
 from daisyd.planner.coarse import CoarseModels, planning_period_of
 from daisyd.planner.mpc import (
     DEFAULT_PROGRESS_WEIGHT,
@@ -66,7 +67,7 @@ from daisyd.planner.mpc import (
     rollout,
 )
 from daisyd.primitives import StandStill
-from daisyd.types import RobotState, wrap_angle
+from daisyd.types import RobotState, body_frame_delta, wrap_angle
 
 #: Tag on the cycles the runner asks for.
 GOAL_TAG = "goal"
@@ -180,6 +181,13 @@ class GoalRunner:
     distances the stuck and divergence stops compare are then the path lengths around the zones; a
     tracked pose from which no path keeps clear, or a decision whose every sequence (standing included:
     a fitted stand drifts) would take the body closer to a zone than it may go, ends the run as "stuck".
+
+    ``adapt``: follow the floor walked on (:class:`daisyd.planner.adapt.ModelAdapter`; an
+    :class:`~daisyd.planner.adapt.AdaptConfig` makes one over ``models``): every tracked whole cycle the
+    runner played updates its primitive's model, and the plans from then on, the one planned ahead
+    included, use the adapted models (:attr:`models`). None: the models stay as given.
+    :attr:`prediction_errors_m` holds, for every tracked whole cycle, how far (m) it ended from where
+    the model in force when it began predicted, adapted or not.
     """
 
     def __init__(self, library: PrimitiveLibrary, models: CoarseModels,
@@ -190,7 +198,8 @@ class GoalRunner:
                  diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                  read_state: Callable[[], RobotState] | None = None, plan_ahead: bool = True,
                  planning_thread: bool = False, replan_m: float = DEFAULT_REPLAN_M,
-                 replan_rad: float = DEFAULT_REPLAN_RAD, obstacles: KeepOut | None = None):
+                 replan_rad: float = DEFAULT_REPLAN_RAD, obstacles: KeepOut | None = None,
+                 adapt: AdaptConfig | ModelAdapter | None = None):
         if not waypoints:
             raise ValueError("give at least one waypoint")
         pts = np.asarray(waypoints, dtype=float)
@@ -215,6 +224,16 @@ class GoalRunner:
                 self.obstacles.check_goal(point, None if i == 0 else pts[i - 1])
         self.library = library
         self.models = models
+        if isinstance(adapt, AdaptConfig):
+            adapt = ModelAdapter(models, adapt)
+        if adapt is not None and adapt.names != models.names:
+            raise ValueError(f"the adapter's models are of {adapt.names}, not {models.names}")
+        #: The estimator the cycles walked update (None: the models stay as given).
+        self.adapter = adapt
+        if adapt is not None:
+            self.models = models = adapt.models()
+        #: Per tracked whole cycle played: distance (m) between where it ended and where the model predicted.
+        self.prediction_errors_m: list[float] = []
         self.planner = CoarsePlanner(models, horizon, orientation_weight, progress_weight, context, switch_cost_m,
                                      self.obstacles)
         #: Horizon of the second search when the first finds no progress (0: none longer is affordable).
@@ -268,6 +287,7 @@ class GoalRunner:
                 return None
             if last is not None and last.tag == GOAL_TAG:
                 self._cycles += 1
+                self._learn(last)
             elif last is None and self._pending_from_tracked and self._pending is not None:
                 # Asked again while the search from the tracked pose runs: its checks are done.
                 if not self._pending.done():
@@ -357,12 +377,34 @@ class GoalRunner:
             self._plan_next(self._tracked_start, plan.first, decision.prev)
         return self._request(plan.first)
 
+    def _learn(self, record: CycleRecord) -> None:
+        """Score the model of ``record``'s primitive against the cycle and, when adapting, update it
+        and the planners over it (with the lock held)."""
+        if not (record.complete and record.tracked) or record.name not in self.models.names:
+            return
+        if self.adapter is None:
+            seen = body_frame_delta(record.start_pose, record.end_pose)
+            error = seen - self.models.delta(record.name)
+            if np.all(np.isfinite(error)):
+                self.prediction_errors_m.append(float(math.hypot(error[0], error[1])))
+            return
+        innovation = self.adapter.update_record(record)
+        if innovation is None:
+            return
+        self.prediction_errors_m.append(innovation.position_error_m)
+        self.models = self.adapter.models()
+        # A search in progress on the planning thread keeps the planner it started with.
+        self.planner = self.planner.with_models(self.models)
+        if self._deep is not None:
+            self._deep = self._deep.with_models(self.models)
+
     # -- planning ------------------------------------------------------------------------------------
     def _decide(self, start: np.ndarray, index: int, prev: str | None) -> _Decision:
         """Search from ``start`` towards waypoint ``index`` (any thread: reads only what never changes)."""
         goal = np.asarray(self.waypoints[index])
-        distance = float(self.planner.to_go(start[:2], goal)[0])
-        plan = self.planner.plan(start, goal, prev)
+        planner = self.planner  # one set of models for the whole search, even if a cycle adapts them meanwhile
+        distance = float(planner.to_go(start[:2], goal)[0])
+        plan = planner.plan(start, goal, prev)
         if plan.first == STAND and plan.cost > distance - _NO_PROGRESS_M and self.deep_horizon:
             if self._deep is None:
                 self._deep = CoarsePlanner(self.models, self.deep_horizon, self.planner.orientation_weight,
@@ -461,6 +503,12 @@ class GoalRunner:
                 predicted=tuple(tuple(float(v) for v in p) for p in plan.predicted) if plan else (),  # type: ignore[misc]
                 path=tuple(self._path), reason=self._reason,
             )
+
+    def adaptation(self) -> dict[str, object] | None:
+        """The adapted models' drift from the fitted ones (:meth:`ModelAdapter.summary`), None when not
+        adapting."""
+        with self._lock:
+            return self.adapter.summary() if self.adapter is not None else None
 
     @property
     def done(self) -> bool:

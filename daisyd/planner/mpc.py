@@ -16,6 +16,7 @@ their clearance is refused, and the distances are path lengths around the zones.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections.abc import Callable
@@ -239,6 +240,18 @@ class CoarsePlanner:
         self.context = context
         self.obstacles = obstacles if obstacles else None
         self.search = ExhaustiveSearch(len(models.names), horizon)
+
+    def with_models(self, models: CoarseModels) -> CoarsePlanner:
+        """The same planner over other models of the same primitives (adapted ones), sharing the search."""
+        if models.names != self.models.names:
+            raise ValueError(f"models of {models.names} cannot replace models of {self.models.names}")
+        if self.context and models.after_mean is None:
+            raise ValueError("context planning needs coarse models fitted with their after-primitive tables")
+        out = copy.copy(self)
+        out.models = models
+        yaw = models.mean[:, 2]
+        out._turn_sign = np.where(np.abs(yaw) > TURN_RAD, np.sign(yaw), 0.0)
+        return out
 
     def to_go(self, points: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The distance (m) the cost measures from ``points`` (N, 2) to ``goal``: straight, or around the

@@ -21,6 +21,7 @@ import numpy as np
 from daisyd import defaults
 from daisyd.library import SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, PrimitiveLibrary
 from daisyd.obstacles import DEFAULT_MARGIN_M, KeepOut, Zone
+from daisyd.planner.adapt import AdaptConfig
 from daisyd.planner.coarse import SECTION, CoarseModels, check_fitted_on, fit_in_sim
 from daisyd.planner.goals import (
     DEFAULT_DIVERGE_CYCLES,
@@ -30,6 +31,7 @@ from daisyd.planner.goals import (
     GoalStatus,
 )
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
+from daisyd.sim.floor import Floor
 
 if TYPE_CHECKING:
     from daisyd.recording import Recorder
@@ -90,6 +92,9 @@ class EpisodeResult:
     ``path``: true (x, y) at the start and after every cycle. ``samples``: learning samples the
     episode's cycles would have produced (100 per cycle), for comparison with PETS.
     ``collisions``: contacts begun between the robot and the obstacles' solids.
+    ``adapted``: the adapted models' drift (:meth:`daisyd.planner.adapt.ModelAdapter.summary`), None
+    when the models stayed as fitted. ``prediction_errors_m``: per tracked whole cycle, how far (m) it
+    ended from where the model in force predicted.
     """
 
     reached: bool
@@ -106,11 +111,16 @@ class EpisodeResult:
     reason: str = ""
     #: Contacts begun between the robot and the obstacles' solids (``PyBulletBackend.collisions``).
     collisions: int = 0
+    adapted: dict[str, Any] | None = None
+    prediction_errors_m: list[float] = field(default_factory=list)
+    #: The adapted models at the end (None when not adapting), to save as a library version.
+    adapted_models: CoarseModels | None = None
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "state": self.state, "reason": self.reason,
                 "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
-                "path": [[round(x, 4), round(y, 4)] for x, y in self.path], "collisions": self.collisions}
+                "path": [[round(x, 4), round(y, 4)] for x, y in self.path], "collisions": self.collisions,
+                "adapted": self.adapted}
 
 
 def tracker_config(noise_m: float, dropout: float) -> Any:
@@ -133,8 +143,13 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      diverge_cycles: int = DEFAULT_DIVERGE_CYCLES, diverge_margin_m: float = DEFAULT_DIVERGE_MARGIN_M,
                      on_cycle: Callable[[GoalStatus], None] | None = None,
                      recorder: Recorder | None = None, obstacles: Sequence[Zone] = (),
-                     obstacle_margin_m: float = DEFAULT_MARGIN_M, obstacle_detour: bool = True) -> EpisodeResult:
+                     obstacle_margin_m: float = DEFAULT_MARGIN_M, obstacle_detour: bool = True,
+                     floor: Floor | None = None, adapt: AdaptConfig | None = None) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
+
+    ``floor``: friction zones and a slope (:class:`daisyd.sim.floor.Floor`; ``friction`` holds outside
+    the zones). ``adapt``: update the coarse models from every cycle walked
+    (:class:`daisyd.planner.adapt.AdaptConfig`); None keeps them as given.
 
     ``obstacles``: keep-out zones, built as solids in the simulator and kept clear of by the planner
     with the body radius plus ``obstacle_margin_m`` (``obstacle_detour``: see
@@ -155,12 +170,12 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     if keep is not None:
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
-    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles))
+    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles), floor=floor)
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
                             max_cycles=max_cycles, diverge_cycles=diverge_cycles, diverge_margin_m=diverge_margin_m,
-                            read_state=backend.read, obstacles=keep)
+                            read_state=backend.read, obstacles=keep, adapt=adapt)
         scheduler: Callable[[Any], Any] = runner
         if recorder is not None:
             def scheduler(last: Any) -> Any:
@@ -218,7 +233,9 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     return EpisodeResult(reached=status.reached, final_distance_m=float(math.hypot(fx - gx, fy - gy)),
                          cycles=status.cycles, path=path, waypoints=wps, waypoint_distances_m=wp_d,
                          primitives=names, tracked_path=list(status.path), fine_path=fine, state=status.state,
-                         reason=status.reason, collisions=collisions)
+                         reason=status.reason, collisions=collisions, adapted=runner.adaptation(),
+                         prediction_errors_m=list(runner.prediction_errors_m),
+                         adapted_models=runner.models if runner.adapter is not None else None)
 
 
 def log_stderr(message: str) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 from daisyd import robot, safety
 from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.obstacles import Circle, Polygon, Zone
+from daisyd.sim.floor import Floor
 from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
 from daisyd.types import Pose, RobotState
@@ -122,12 +123,16 @@ class PyBulletBackend(Backend):
     :attr:`collisions` counts the contacts begun (ticks where PyBullet reports a contact point between a
     link of the robot and an obstacle after none the tick before), :attr:`contact_ticks` the ticks in
     contact. More are added with :meth:`add_obstacle`.
+    ``floor``: zones of their own friction and a slope (:class:`daisyd.sim.floor.Floor`): every tick each
+    foot gets the friction of the zone its tip stands over (``friction`` outside every zone), and
+    gravity leans by the slope.
     """
 
     def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
                  tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
                  solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None,
-                 teleport: bool = True, tracked_area: Area | None = None, obstacles: tuple[Zone, ...] = ()):
+                 teleport: bool = True, tracked_area: Area | None = None, obstacles: tuple[Zone, ...] = (),
+                 floor: Floor | None = None):
         substeps = physics_hz / rate_hz
         if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
@@ -167,6 +172,9 @@ class PyBulletBackend(Backend):
         self.collisions = 0
         self.contact_ticks = 0
         self._touching = False
+        self.floor = floor or Floor()
+        #: The friction coefficient each foot has now (robot.LEGS order).
+        self.foot_friction: list[float] = []
         self._build(friction)
         for zone in obstacles:
             self.add_obstacle(zone)
@@ -233,7 +241,7 @@ class PyBulletBackend(Backend):
     def _build(self, friction: float) -> None:
         c = self.client
         p.resetSimulation(physicsClientId=c)
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setGravity(*self.floor.gravity(), physicsClientId=c)
         p.setTimeStep(1.0 / self.physics_hz, physicsClientId=c)
         p.setPhysicsEngineParameter(numSolverIterations=self.solver_iterations, physicsClientId=c)
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
@@ -257,6 +265,25 @@ class PyBulletBackend(Backend):
         self.friction = friction
         for link in self.foot_links:
             p.changeDynamics(self.body, link, lateralFriction=friction, physicsClientId=self.client)
+        self.foot_friction = [friction] * len(self.foot_links)
+        self._floor_friction()
+
+    def foot_positions(self) -> np.ndarray:
+        """World positions (6, 3) of the feet's tips (m), in robot.LEGS order."""
+        c = self.client
+        states = p.getLinkStates(self.body, self.foot_links, physicsClientId=c)
+        tip = [robot.LOWER_LINK_LENGTH, 0.0, 0.0]
+        return np.array([p.multiplyTransforms(s[4], s[5], tip, [0, 0, 0, 1], physicsClientId=c)[0] for s in states])
+
+    def _floor_friction(self) -> None:
+        """Give each foot the friction of the floor under its tip (only the feet whose zone changed)."""
+        if not self.floor.zones:
+            return
+        for i, (x, y, _) in enumerate(self.foot_positions()):
+            mu = self.floor.friction_at(float(x), float(y), self.friction)
+            if mu != self.foot_friction[i]:
+                p.changeDynamics(self.body, self.foot_links[i], lateralFriction=mu, physicsClientId=self.client)
+                self.foot_friction[i] = mu
 
     def reset(self, pose: Pose | None = None, q: np.ndarray | None = None, settle_s: float = 0.5) -> RobotState:
         """Put the robot at ``pose`` (x, y, yaw used; default origin) with joints ``q`` (default stand),
@@ -408,6 +435,7 @@ class PyBulletBackend(Backend):
             if not self._enabled:
                 raise BackendInactive("the simulated robot is not enabled")
             self._apply(check_command(qd_des))
+            self._floor_friction()
             for _ in range(self.substeps):
                 p.stepSimulation(physicsClientId=self.client)
             self._t += self.dt
