@@ -330,7 +330,7 @@ def test_goto_prints_only_the_result_json(fitted_library: Path) -> None:
     out = _goto("-1", "1.5", "--library", str(fitted_library), "--tracking-noise", "0.02", "--seed", "1", "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert set(result) == {"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions"}
+    assert set(result) == {"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions", "adapted"}
     assert result["collisions"] == 0  # no obstacles: nothing to touch
     assert result["reached"] is True and result["state"] == "arrived" and result["reason"] == ""
     assert result["final_distance_m"] < 0.5

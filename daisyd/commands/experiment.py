@@ -1,6 +1,8 @@
 """``daisyd experiment paper``: the paper's simulation goal experiments for the hierarchy and PETS.
 ``daisyd experiment pipeline``: the whole method from scratch per seed (train forward, train turn,
-fit the coarse models, walk the goal tasks), seeds side by side on local processes or on Ray."""
+fit the coarse models, walk the goal tasks), seeds side by side on local processes or on Ray.
+``daisyd experiment adaptation``: the goal tasks on floors of lower friction and a slope, with and without
+online coarse-model adaptation."""
 
 from __future__ import annotations
 
@@ -62,6 +64,54 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_main)
     _register_pipeline(inner)
+    _register_adaptation(inner)
+
+
+def _register_adaptation(inner: argparse._SubParsersAction) -> None:
+    from daisyd.planner.adaptation_experiment import FLOORS
+
+    p = inner.add_parser("adaptation", help="goal tasks on floors of lower friction and a slope, with and without "
+                                            "online coarse-model adaptation",
+                         description="Each paper goal task on each floor (friction 0.3 beyond x = 2 m, or beyond the "
+                                     "4 m x 4 m square around the start; a 1 deg slope rising towards +x), per seed, "
+                                     "with the coarse models adapting to every cycle walked and as fitted. Writes "
+                                     "OUT/results.json, OUT/results.md and OUT/paths.png.")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", default=[0, 1, 2], help="seeds (default 0 1 2)")
+    p.add_argument("--out", required=True, help="directory for results.json, results.md and paths.png")
+    p.add_argument("--library", help="library with coarse models (default: the shipped sinusoid library)")
+    p.add_argument("--tasks", type=_names, help="comma-separated subset of the paper's goal tasks (default: all 7)")
+    p.add_argument("--floors", type=_names, help=f"comma-separated subset of {', '.join(FLOORS)} (default: all)")
+    p.add_argument("--tracking-noise", type=non_negative_float, default=0.03, metavar="METRES",
+                   help="tracker noise std, m (and rad for heading); default 0.03")
+    p.add_argument("--max-cycles", type=positive_int, default=200, help="cycle cap per run (default 200)")
+    p.add_argument("--workers", type=positive_int, default=1, help="local processes (default 1)")
+    p.add_argument("--json", action="store_true", help="print the summary and every run (without paths) as JSON")
+    p.set_defaults(func=_adaptation)
+
+
+def _adaptation(args: argparse.Namespace) -> int:
+    from daisyd.planner.adaptation_experiment import FLOORS, AdaptationConfig, Run, run_adaptation
+    from daisyd.planner.experiment import TASKS
+
+    cfg = AdaptationConfig(seeds=tuple(args.seeds), tasks=args.tasks or tuple(TASKS),
+                           floors=args.floors or tuple(FLOORS), tracking_noise_m=args.tracking_noise,
+                           max_cycles=args.max_cycles)
+    library_dir = load_library(args.library, "sinusoid" if args.library is None else None)[1]
+    command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+    def progress(run: Run) -> None:
+        print(f"{run.floor} {run.task} seed {run.seed} {run.method}: {'reached' if run.success else run.state} "
+              f"{run.final_distance_m:.2f} m, {run.cycles} cycles", file=sys.stderr)
+
+    results = run_adaptation(cfg, Path(args.out), library_dir, workers=args.workers, command=command,
+                             progress=progress)
+    if args.json:
+        runs = [{k: v for k, v in r.items() if k != "path"} for r in results["runs"]]
+        print(json.dumps({"summary": results["summary"], "runs": runs, "config": results["config"],
+                          "wall_s": results["wall_s"]}))
+    else:
+        print((Path(args.out) / "results.md").read_text())
+    return 0
 
 
 def _register_pipeline(inner: argparse._SubParsersAction) -> None:
