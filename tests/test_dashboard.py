@@ -85,6 +85,10 @@ def test_click_on_the_map_sends_a_goal_and_the_robot_walks(page: object, served:
     x1, y1 = pose(p)
     assert x1 - x0 > 0.5 and abs(y1 - y0) < 0.5
     assert p.text_content("#plan-seq") != "-" or "arrived" in p.text_content("#goal-status")  # type: ignore[attr-defined]
+    # The coarse models adapt while it walks: the table shows forward's drift from its fitted model.
+    p.wait_for_function("/\\(\\d+\\)$/.test(document.getElementById('drift-forward').textContent)",  # type: ignore[attr-defined]
+                        timeout=10_000)
+    assert "cycles adapted" in p.text_content("#adapted-info")  # type: ignore[attr-defined]
 
 
 def test_a_click_in_obstacle_mode_adds_a_keep_out_zone_that_the_map_draws(page: object, served: Served) -> None:

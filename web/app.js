@@ -209,8 +209,19 @@ function showFrame(f) {
   gs.className = plan && plan.state === "diverging" ? "bad" : "";
   $("goal-reason").textContent = plan && plan.reason ? plan.reason : "";
   $("plan-seq").textContent = plan && plan.sequence.length ? plan.sequence.join(" → ") : "-";
+  showDrift(plan && plan.adapted);
   showJob(f.job);
   if (f.library_version !== state.modelsVersion) loadModels();
+}
+
+// How far the goal run's adapted coarse models have moved from the fitted ones (daisyd.planner.adapt).
+function showDrift(adapted) {
+  const models = (adapted && adapted.models) || {};
+  for (const [name, m] of Object.entries(models)) {
+    const cell = $(`drift-${name}`);
+    if (cell) cell.textContent = `${fmt(m.drift[0], 3)} ${fmt(m.drift[1], 3)} ${fmt(m.drift[2], 3)} (${m.cycles})`;
+  }
+  $("adapted-info").textContent = adapted ? `${adapted.updates} cycles adapted` : "";
 }
 
 function showJob(job) {
@@ -294,10 +305,10 @@ async function loadModels() {
     for (const [name, m] of Object.entries(models)) {
       const tr = document.createElement("tr");
       tr.innerHTML = `<td>${name}</td><td>${fmt(m.mean[0], 3)}</td><td>${fmt(m.mean[1], 3)}</td>` +
-        `<td>${fmt(m.mean[2], 3)}</td><td>${m.cycles}</td>`;
+        `<td>${fmt(m.mean[2], 3)}</td><td>${m.cycles}</td><td id="drift-${name}">-</td>`;
       body.appendChild(tr);
     }
-    if (!data.models) body.innerHTML = "<tr><td colspan=5>no coarse models yet: fit them</td></tr>";
+    if (!data.models) body.innerHTML = "<tr><td colspan=6>no coarse models yet: fit them</td></tr>";
     $("models-stale").textContent = data.stale || "";
     const lib = await get("/api/library");
     const cur = lib.versions.find((v) => v.version === lib.current);
@@ -458,6 +469,10 @@ function setup() {
   bind("fit-start", async () => {
     const r = await api("POST", "/api/fit", { cycles: parseInt($("fit-cycles").value, 10) });
     return `fit run ${r.run_id} started`;
+  });
+  bind("adapted-save", async () => {
+    const r = await api("POST", "/api/models/adapted");
+    return `adapted models saved as library v${r.library_version}`;
   });
   bind("play-start", async () => {
     const r = await api("POST", "/api/play", { primitive: $("play-primitive").value,

@@ -146,6 +146,10 @@ class Plan(BaseModel):
     obstacles: list[dict[str, Any]] = Field(default_factory=list,
                                             description="the keep-out zones the run plans around "
                                                         "(as GET /api/obstacles lists them)")
+    adapted: dict[str, Any] | None = Field(
+        None, description="the coarse models adapted by the cycles walked: updates, and per primitive the cycles, "
+                          "fitted and adapted mean, drift, spread and standard error ([dx m, dy m, dyaw rad]); null "
+                          "when the run does not adapt")
 
 
 class RunSummary(BaseModel):
@@ -333,6 +337,24 @@ class CoarseModelsOut(BaseModel):
     period_s: float | None = None
     info: dict[str, Any] | None = None
     fitted_on: dict[str, str] | None = Field(None, description="per primitive, the fingerprint fitted on")
+
+
+class AdaptedModelsOut(BaseModel):
+    """The last goal run's adapted coarse models."""
+
+    run_id: int
+    active: bool
+    library_version: int | None = Field(description="the library version the run walked with")
+    adapted: dict[str, Any] | None = Field(description="as the plan's ``adapted``; null when the run does not adapt")
+
+
+class AdaptedModelsSaved(BaseModel):
+    """Adapted coarse models saved as a new library version."""
+
+    run_id: int
+    library_version: int = Field(description="the new version")
+    from_version: int | None = Field(description="the version the run walked with, left as it was")
+    adapted: dict[str, Any]
 
 
 class WsTicket(BaseModel):

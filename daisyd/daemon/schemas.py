@@ -66,6 +66,9 @@ class GoalOptions(Strict):
                                                   "over the library's primitives (more than 4**8 sequences) is a 422")
     orientation_weight: FiniteFloat = Field(0.0, ge=0.0, le=100.0,
                                             description="the paper's hardware orientation term (0 = off)")
+    adapt: Annotated[bool, StrictType()] = Field(
+        True, description="update each primitive's coarse model from every cycle walked (daisyd.planner.adapt); "
+                          "false: the models stay as fitted")
 
 
 class PointGoal(GoalOptions):

@@ -20,18 +20,24 @@ class GoalJob(Job):
     Refused (:class:`Conflict`, HTTP 409) when the library has no coarse models or its models were not
     fitted on its primitives as they are now (a primitive trained after the fit). The run ends ``done``
     whatever the runner's final state (arrived, gave_up, stuck, diverging); the state and its reason
-    are in the run's progress and in a ``goal_<state>`` event (a warning for anything but arrival)."""
+    are in the run's progress and in a ``goal_<state>`` event (a warning for anything but arrival).
+
+    With ``params["adapt"]`` (the default) every cycle walked updates its primitive's coarse model
+    (:mod:`daisyd.planner.adapt`); the plan shows the drift, and :meth:`save_adapted` saves the adapted
+    models as a new library version."""
 
     kind = "goal"
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], read_state: Callable[[], RobotState | None]):
         from daisyd.daemon.obstacles import zones_from_json
         from daisyd.obstacles import DEFAULT_MARGIN_M, KeepOut
+        from daisyd.planner.adapt import AdaptConfig
         from daisyd.planner.coarse import CoarseModels
         from daisyd.planner.goals import GOAL_TAG, GoalRunner
 
         super().__init__(ctx, params)
         library = ctx.library.current()
+        self.library = library
         try:
             models = CoarseModels.from_library(library)
         except ValueError as e:
@@ -49,7 +55,8 @@ class GoalJob(Job):
                                  tolerance_m=float(params["tolerance_m"]),
                                  orientation_weight=float(params["orientation_weight"]),
                                  max_cycles=int(params["max_cycles"]), read_state=read_state,  # type: ignore[arg-type]
-                                 planning_thread=True, obstacles=keep)
+                                 planning_thread=True, obstacles=keep,
+                                 adapt=AdaptConfig() if params.get("adapt", True) else None)
         self.goal_id: int | None = None
 
     def owns(self, record: CycleRecord) -> bool:
@@ -96,7 +103,32 @@ class GoalJob(Job):
                 "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
                 "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
                 "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason,
-                "obstacles": self.obstacles}
+                "obstacles": self.obstacles, "adapted": self.runner.adaptation()}
+
+    def save_adapted(self) -> tuple[int, dict[str, Any]]:
+        """Save the adapted models as a new version of the library this run walked with: (the version,
+        the drift saved). Raises :class:`Conflict` when the run does not adapt, has seen no cycle yet, or
+        the library has had another version saved since the run began (its primitives may differ)."""
+        from daisyd.library import PrimitiveLibrary
+        from daisyd.planner.coarse import SECTION
+
+        adapter = self.runner.adapter
+        if adapter is None:
+            raise Conflict(f"goal run {self.run_id} does not adapt its coarse models (started with adapt: false)")
+        summary = self.runner.adaptation() or {}
+        if not summary.get("updates"):
+            raise Conflict(f"goal run {self.run_id} has not walked a tracked cycle yet: nothing is adapted")
+        current = self.ctx.library.current()
+        if current.version != self.library.version:
+            raise Conflict(f"library version {current.version} was saved after goal run {self.run_id} began on "
+                           f"version {self.library.version}: its adapted models are not saved over it")
+        models = self.runner.models
+        library = PrimitiveLibrary.from_json(self.library.to_json())
+        library.sections[SECTION] = models.to_section()
+        library.provenance = {**library.provenance,
+                              "coarse_models": {"adapted_from_version": self.library.version, "run_id": self.run_id,
+                                                "cycles": summary["updates"]}}
+        return self.ctx.library.save(library), summary
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, **self.plan()}

@@ -35,7 +35,8 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
                                  f", y [{area.y_min}, {area.y_max}] m")
     params = {"waypoints": [list(p) for p in points], "tolerance_m": body.tolerance_m,
               "max_cycles": body.max_cycles, "horizon": body.horizon,
-              "orientation_weight": body.orientation_weight, "obstacles": daemon.obstacles.to_json(),
+              "orientation_weight": body.orientation_weight, "adapt": body.adapt,
+              "obstacles": daemon.obstacles.to_json(),
               "obstacle_margin_m": daemon.obstacles.margin_m}
     try:
         job = GoalJob(daemon.jobs.ctx, params, read_state=daemon.latest_state)

@@ -14,6 +14,8 @@ from daisyd.daemon.responses import (
     CONFLICT,
     INVALID,
     NOT_FOUND,
+    AdaptedModelsOut,
+    AdaptedModelsSaved,
     CoarseModelsOut,
     LibraryDocument,
     LibraryIndex,
@@ -60,6 +62,34 @@ def models(daemon: DaemonDep) -> CoarseModelsOut:
     except ValueError as e:
         stale = str(e)
     return CoarseModelsOut.model_validate({"library_version": library.version, **section, "stale": stale})
+
+
+@router.get("/models/adapted", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+            summary="The current (or last) goal run's coarse models as adapted by the cycles it walked: per "
+                    "primitive the drift from the fitted model")
+def adapted_models(daemon: DaemonDep) -> AdaptedModelsOut:
+    job = daemon.goal_job()
+    if job is None:
+        raise HTTPException(404, "no goal since the daemon started")
+    return AdaptedModelsOut.model_validate({"run_id": job.run_id, "active": job is daemon.jobs.active,
+                                            "library_version": job.library.version, "adapted": job.plan()["adapted"]})
+
+
+@router.post("/models/adapted", dependencies=[TokenDep], status_code=201,
+             responses={**AUTH, **COMMAND, **NOT_FOUND, **CONFLICT},
+             summary="Save the current (or last) goal run's adapted coarse models as a new library version (nothing "
+                     "overwritten; 409 when the run does not adapt, has adapted nothing yet, or another version was "
+                     "saved since it began)")
+def save_adapted_models(daemon: DaemonDep) -> AdaptedModelsSaved:
+    job = daemon.goal_job()
+    if job is None:
+        raise HTTPException(404, "no goal since the daemon started")
+    version, adapted = job.save_adapted()
+    daemon.jobs.ctx.events.post("models_adapted_saved", f"adapted coarse models of goal run {job.run_id} saved as "
+                                f"library version {version} ({adapted['updates']} cycles)", run_id=job.run_id,
+                                library_version=version)
+    return AdaptedModelsSaved.model_validate({"run_id": job.run_id, "library_version": version,
+                                              "from_version": job.library.version, "adapted": adapted})
 
 
 @router.post("/fit", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
