@@ -179,3 +179,18 @@ def test_goto_adapts_by_default_and_no_adapt_keeps_the_models() -> None:
     assert adapted["adapted"]["updates"] >= 4 and forward["cycles"] >= 4
     # On friction 0.3 the shipped forward walks about half of its fitted 0.23 m per cycle.
     assert forward["drift"][0] < -0.05 and forward["mean"][0] < forward["fitted"][0]
+
+
+def test_experiment_adaptation_writes_its_table_for_every_seed_and_method(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out = subprocess.run([sys.executable, "-m", "daisyd", "experiment", "adaptation", "--seeds", "0", "1",
+                          "--tasks", "goal_0_5", "--floors", "slippery_beyond_x2", "--max-cycles", "2",
+                          "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=120, check=True)
+    result = json.loads(out.stdout)
+    runs = result["runs"]
+    assert sorted((r["seed"], r["method"]) for r in runs) == [(0, "adapt"), (0, "fixed"), (1, "adapt"), (1, "fixed")]
+    assert all(r["cycles"] == 2 and not r["success"] and r["state"] == "gave_up" for r in runs)
+    assert all((r["adapted"] is None) == (r["method"] == "fixed") for r in runs)
+    assert result["summary"]["adapt"]["runs"] == 2 and len(result["summary"]["fixed"]["failures"]) == 2
+    table = (tmp_path / "results.md").read_text()
+    assert "daisyd experiment adaptation --seeds 0 1" in table and table.count("| slippery_beyond_x2 | goal_0_5 |") == 2
+    assert (tmp_path / "paths.png").stat().st_size > 0 and json.loads((tmp_path / "results.json").read_text())["runs"]
