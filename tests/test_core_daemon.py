@@ -1,6 +1,7 @@
 """The daemon's API tests again, with the control loop in the control core's process
-(``[daemon] control_process = true``): the same test functions, collected here with fixtures that
-start the daemon that way."""
+(``[daemon] control_process = true``, the default): the same test functions as test_daemon_api's, which
+run them with the loop on a thread of the test's own process, collected here with fixtures that start
+the daemon on the core."""
 
 from __future__ import annotations
 
@@ -87,6 +88,21 @@ def test_the_daemon_s_workers_at_normal_priority_and_the_loop_in_the_core(client
     if os.geteuid() == 0:
         assert "fifo" in loop["scheduling"]
     assert client.get("/api/health").json()["healthy"]
+
+
+def test_keep_out_zones_are_built_as_solids_in_the_core_s_simulator(client: TestClient) -> None:
+    from daisyd.obstacles import Circle
+
+    daemon: Daemon = client.app.state.daemon  # type: ignore[attr-defined]
+    circle = {"kind": "circle", "x": 3.0, "y": 0.0, "radius": 0.4}
+    square = {"kind": "polygon", "vertices": [[-3.0, -3.0], [-2.0, -3.0], [-2.0, -2.0], [-3.0, -2.0]]}
+    assert client.post("/api/obstacles", json=circle).status_code == 201
+    assert client.post("/api/obstacles", json=square).status_code == 201
+    # The core's simulator holds the circle's solid: taking it out there finds it, once.
+    assert daemon.backend.remove_obstacle(Circle(3.0, 0.0, 0.4))  # type: ignore[attr-defined]
+    assert not daemon.backend.remove_obstacle(Circle(3.0, 0.0, 0.4))  # type: ignore[attr-defined]
+    assert client.delete("/api/obstacles").json() == {"removed": 2}
+    assert client.get("/api/obstacles").json()["obstacles"] == []
 
 
 def test_the_emulated_hardware_on_the_core_walks_and_its_events_and_estop_reach_the_daemon(tmp_path: Path) -> None:

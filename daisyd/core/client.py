@@ -138,7 +138,18 @@ def _register_as_simulator() -> None:
 
 
 class SimCoreBackend(CoreBackend):
-    """:class:`CoreBackend` for a simulated robot (counts as a ``PyBulletBackend`` for ``isinstance``)."""
+    """:class:`CoreBackend` for a simulated robot (counts as a ``PyBulletBackend`` for ``isinstance``):
+    the keep-out zones' solids (:class:`daisyd.daemon.obstacles.ObstacleStore`) are built in the core's
+    simulator, between two ticks."""
+
+    def add_obstacle(self, zone: Any) -> None:
+        self._client._call("backend", ("add_obstacle", (zone,), {}))
+
+    def remove_obstacle(self, zone: Any) -> bool:
+        return bool(self._client._call("backend", ("remove_obstacle", (zone,), {})))
+
+    def clear_obstacles(self) -> None:
+        self._client._call("backend", ("clear_obstacles", (), {}))
 
 
 class _Control:

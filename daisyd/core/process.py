@@ -49,6 +49,9 @@ WATCH_S = 0.05
 #: Bytes written but not yet taken by the kernel past which ticks are no longer queued (the daemon is
 #: not reading: a stall); past 64 times it, the daemon counts as gone.
 PENDING_MAX = 1 << 20
+#: The simulator's keep-out solids (:class:`daisyd.daemon.obstacles.ObstacleStore`), built by the core
+#: between two ticks.
+_OBSTACLE_CALLS = ("add_obstacle", "remove_obstacle", "clear_obstacles")
 
 
 class _Wire:
@@ -504,6 +507,9 @@ class Core:
 
     def _backend_call(self, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         assert self.runner is not None
+        if method in _OBSTACLE_CALLS:
+            # Solids built beside the robot: the joints stay where they are.
+            return getattr(self.runner.backend, method)(*args, **kwargs)
         if method not in ("reset", "operator_place", "set_friction"):
             raise ValueError(f"the control core does not forward {method!r} to the backend")
         value = getattr(self.runner.backend, method)(*args, **kwargs)
