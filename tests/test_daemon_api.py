@@ -29,7 +29,9 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def client(data_dir: Path) -> Iterator[TestClient]:
-    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0, allowed_hosts=["testserver"])
+    # The loop on a thread of this process; test_core_daemon runs these tests again on the control core.
+    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0, allowed_hosts=["testserver"],
+                         control_process=False)
     daemon = Daemon(config)
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
@@ -264,7 +266,8 @@ def wrong_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
     for entry in models["forward"]["after"].values():
         entry["mean"] = [-v for v in entry["mean"]]
     lib.save(d / "library")
-    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"]))
+    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"],
+                                control_process=False))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         yield c
@@ -408,7 +411,7 @@ def strict_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClie
     d = tmp_path_factory.mktemp("daemon-strict")
     gait_library(d / "library", fit_cycles=0)
     daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"],
-                                read_requires_token=True, auth_failures_per_minute=3))
+                                read_requires_token=True, auth_failures_per_minute=3, control_process=False))
     with TestClient(create_app(daemon)) as c:
         yield c
 

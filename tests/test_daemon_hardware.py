@@ -32,7 +32,7 @@ def in_process_daemon(config: Path, data_dir: Path) -> Iterator[tuple[Any, Any]]
     from daisyd.daemon.service import Daemon
 
     daemon = Daemon(load_config(config, backend="hardware", data_dir=str(data_dir), camera_hz=0.0,
-                                allowed_hosts=["testserver"]))
+                                allowed_hosts=["testserver"], control_process=False))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         yield daemon, c
@@ -43,7 +43,8 @@ def test_hardware_backend_walks_and_reports_its_events(tmp_path: Path) -> None:
     config = tmp_path / "emulated.toml"
     # A free UDP port for the emulated tracker, so that parallel runs do not meet.
     text = re.sub(r"(?m)^port = \d+", f"port = {free_port()}", EMULATED.read_text())
-    config.write_text("[daemon]\nbackend = \"hardware\"\ncamera_hz = 0\n\n" + text)
+    # The loop on a thread of the daemon's process (test_core_daemon walks the same robot on the control core).
+    config.write_text("[daemon]\nbackend = \"hardware\"\ncamera_hz = 0\ncontrol_process = false\n\n" + text)
     with Served(tmp_path, config=config) as s:
         status = s.call("GET", "/api/status")
         assert status["backend"] == "hardware" and status["loop"]["rate_hz"] == 200.0

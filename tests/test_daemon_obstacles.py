@@ -21,7 +21,8 @@ from daisyd.obstacles import Circle, KeepOut, body_radius
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     d: Path = tmp_path_factory.mktemp("daemon-obstacles")
     gait_library(d / "library")
-    config = load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"])
+    # In process: the tests look at the solids in the daemon's own simulator.
+    config = load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"], control_process=False)
     daemon = Daemon(config)
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"

@@ -99,7 +99,9 @@ def test_sigkill_mid_training_then_resume_keeps_every_sample(tmp_path: Path) -> 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
     gait_library(tmp_path / "library", fit_cycles=0)
-    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"]))
+    # In process; test_core_daemon runs the fit test again on the control core.
+    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"],
+                                control_process=False))
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         yield c

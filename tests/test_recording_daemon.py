@@ -140,9 +140,9 @@ def test_the_daemons_session_is_recorded_in_rotating_files(tmp_path):
     gait_library(tmp_path / "library")
     config_file = tmp_path / "daisyd.toml"
     config_file.write_text("[daemon]\nrecord_runs = false\nrecord_session = true\nsession_max_s = 1\n"
-                           "session_keep = 2\n")
+                           "session_keep = 3\n")
     config = load_config(config_file, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"])
-    assert (config.record_session, config.session_max_s, config.session_keep) == (True, 1.0, 2)
+    assert (config.record_session, config.session_max_s, config.session_keep) == (True, 1.0, 3)
     daemon = Daemon(config)
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
@@ -153,7 +153,9 @@ def test_the_daemons_session_is_recorded_in_rotating_files(tmp_path):
         events = [e["kind"] for e in c.get("/api/events?limit=100").json()]
         assert "session_recording" in events
     files = sorted(config.session_dir.glob(recording.SESSION_GLOB))
-    assert len(files) == 2 and int(files[-1].stem.rsplit("-", 1)[1]) > 2  # at least 3 s of ticks: rotated
+    # At least 4 s of ticks: rotated, the oldest removed. Three kept: the daemon's stop (with the control
+    # core, its orderly stop too) can fill a file of its own after the one holding the goal's end.
+    assert len(files) == 3 and int(files[-1].stem.rsplit("-", 1)[1]) > 3
     topics: dict[str, list[bytes]] = {}
     ticks = []
     for f in files:

@@ -6,10 +6,10 @@ cd "$(dirname "$0")/../.."
 out=benchmarks/core/results
 mkdir -p "$out"
 for round in 1 2; do
-    .venv/bin/python -m daisyd bench ws --seconds 30 --train --json > "$out/ws_train_in_process_$round.json"
+    .venv/bin/python -m daisyd bench ws --seconds 30 --train --json --no-control-process > "$out/ws_train_in_process_$round.json"
     .venv/bin/python -m daisyd bench ws --seconds 30 --train --json --control-process > "$out/ws_train_core_$round.json"
 done
-.venv/bin/python -m daisyd bench ws --seconds 30 --json > "$out/ws_walk_in_process.json"
+.venv/bin/python -m daisyd bench ws --seconds 30 --json --no-control-process > "$out/ws_walk_in_process.json"
 .venv/bin/python -m daisyd bench ws --seconds 30 --json --control-process > "$out/ws_walk_core.json"
 .venv/bin/python -m daisyd bench failover --json > "$out/failover_sim.json"
 .venv/bin/python -m daisyd bench failover --json --backend emulated > "$out/failover_emulated.json"

@@ -136,7 +136,7 @@ async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
 
 def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
         camera_hz: float = 5.0, realtime_priority: int = 10, train: bool = False,
-        control_process: bool = False, record_runs: bool = False) -> dict[str, Any]:
+        control_process: bool = True, record_runs: bool = False) -> dict[str, Any]:
     if clients < 2:
         raise ValueError("need at least 2 clients (one of them never reads)")
     if not np.isfinite(seconds) or seconds <= 0:
@@ -251,8 +251,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                         help="the daemon's realtime_priority (default 10; 0 = normal scheduling)")
     parser.add_argument("--train", action="store_true",
                         help="run a training run (cycles on the loop, SAC updates off it) instead of walking")
-    parser.add_argument("--control-process", action="store_true",
-                        help="the daemon with its loop in the control core's process ([daemon] control_process)")
+    parser.add_argument("--control-process", action=argparse.BooleanOptionalAction, default=True,
+                        help="the daemon with its loop in the control core's process ([daemon] control_process, "
+                             "the default); --no-control-process: on a thread of the daemon's own process")
     parser.add_argument("--record-runs", action="store_true",
                         help="the daemon records the run into its MCAP file ([daemon] record_runs; off here so "
                              "that figures compare with those before recordings)")

@@ -1,4 +1,7 @@
-"""``daisyd serve``: the daemon. One process owns the robot's control loop and serves the API and dashboard.
+"""``daisyd serve``: the daemon, beside the control core it starts; serves the API and dashboard.
+
+The control core (:mod:`daisyd.core`) owns the robot and its loop in a process of its own
+(``--no-control-process``: the loop on a thread of this one).
 
 SIGTERM or SIGINT: the motors are stopped at once (inside the signal handler, before anything else),
 then the server closes its connections, the active run is saved as ``interrupted`` (resumable), and the
@@ -34,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     parser.add_argument("--camera-hz", type=float, default=None, help="camera view frames per second (0 = off)")
     parser.add_argument("--control-process", action=argparse.BooleanOptionalAction, default=None,
                         help="run the control loop and the backend in a control-core process of their own "
-                             "([daemon] control_process; default off)")
+                             "([daemon] control_process; default on); --no-control-process: on a thread of "
+                             "the daemon's own process")
     parser.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
                         help="serve the live topics to Foxglove over WebSocket on PORT (needs the record extra; "
                              "the same token rules as /ws)")

@@ -1,4 +1,4 @@
-"""The control core: the robot's control loop in a process of its own (``[daemon] control_process``).
+"""The control core: the robot's control loop in a process of its own (``[daemon] control_process``, the default).
 
 The core process (:mod:`daisyd.core.process`, ``python -m daisyd.core``) owns the backend (the simulator,
 or the hardware with its bus, tracker and safety layer) and runs :class:`daisyd.control.ControlLoop` at

@@ -14,7 +14,7 @@ default on a robot). Example::
     client_queue = 32          # frames queued per WebSocket client before it is dropped
     camera_hz = 5              # camera view frames per second (0 = off)
     realtime_priority = 10     # SCHED_FIFO priority of the loop's thread (0 = normal scheduling)
-    control_process = false    # the loop in a control-core process of its own (daisyd.core); the daemon at normal priority
+    control_process = true     # the loop and the backend in a control-core process (daisyd.core); false: a thread of the daemon's
     core_timeout_ms = 500      # the core stands the robot when no message came from the daemon for this long
     allowed_hosts = []         # more names the API answers to (besides localhost, IP addresses, its own name)
     estop_origins = []         # origins of separate e-stop pages, e.g. "https://panel.lab:8443": POST /api/estop only
@@ -108,8 +108,9 @@ class DaemonConfig:
     #: Wrong tokens one client may present within a minute; past it, its attempts are answered 429.
     auth_failures_per_minute: int = 10
     #: The control loop and the backend in a process of their own (:mod:`daisyd.core`), at real-time
-    #: priority; the daemon's own threads then stay at normal priority.
-    control_process: bool = False
+    #: priority; the daemon's own threads then stay at normal priority. False: the loop on a thread of the
+    #: daemon's own process (one process to debug or profile, the backend's objects within reach of tests).
+    control_process: bool = True
     #: The control core holds the robot when the daemon is silent this long (ms; a closed connection at once).
     core_timeout_ms: float = 500.0
     #: Every run's MCAP recording (``runs/NNNNN/recording.mcap``; the ``record`` extra, see daisyd.recording).
