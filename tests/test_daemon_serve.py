@@ -166,3 +166,35 @@ def test_config_defaults_bind_loopback(tmp_path: Path) -> None:
     f.write_text("[area]\nx_min = 1.0\nx_max = 0.0\n")
     with pytest.raises(ValueError, match="area is empty"):
         load_config(f)
+
+
+def test_every_value_is_checked_for_its_type_and_range_wherever_it_comes_from(tmp_path: Path) -> None:
+    from daisyd.daemon.config import DaemonConfig, SimConfig
+
+    f = tmp_path / "c.toml"
+    for text, message in (('[daemon]\nport = "8080"\n', "[daemon] port: input should be a valid integer"),
+                          ("[daemon]\ncontrol_process = 1\n", "[daemon] control_process: input should be a valid boolean"),
+                          ("[daemon]\nrate_hz = nan\n", "[daemon] rate_hz: input should be a finite number"),
+                          ("[daemon]\ntelemetry_hz = 0\n", "[daemon] telemetry_hz: input should be greater than or equal to 1"),
+                          ("[daemon]\nfoxglove_port = 8080\n", "foxglove_port must not be the API's port"),
+                          ('[daemon]\nallowed_hosts = "robot"\n', "allowed_hosts must be a list of host names"),
+                          ("[daemon]\ndata_dir = 3\n", "[daemon] data_dir must be a path"),
+                          ('[sim]\nfriction = "high"\n', "[sim] friction: input should be a valid number"),
+                          ("[sim]\nfrction = 0.5\n", "unknown key(s) in [sim]: frction"),
+                          ('[area]\nx_min = "a"\n', "[area] x_min: input should be a valid number"),
+                          ("hardware = 3\n", "[hardware] must be a table")):
+        f.write_text(text)
+        with pytest.raises(ValueError) as raised:
+            load_config(f)
+        assert message in str(raised.value), (text, str(raised.value))
+    with pytest.raises(ValueError, match="port"):
+        load_config(None, port=0)  # a command-line override, checked the same way
+    with pytest.raises(ValueError, match="realtime_priority"):
+        DaemonConfig(realtime_priority=100)  # and a configuration built in code
+    with pytest.raises(ValueError, match="seed"):
+        SimConfig(seed=True)  # type: ignore[arg-type]
+    f.write_text('[daemon]\nallowed_hosts = ["Robot.Lab"]\nestop_origins = ["HTTPS://Panel.lab:8443/"]\n'
+                 "[sim]\nfriction = 1\n[area]\ny_min = -2\n")
+    c = load_config(f, data_dir=str(tmp_path))
+    assert c.allowed_hosts == ("robot.lab",) and c.estop_origins == ("https://panel.lab:8443",)
+    assert isinstance(c.sim.friction, float) and c.area.y_min == -2.0 and c.control_process

@@ -1,7 +1,10 @@
 """The daemon's configuration: a TOML file (``--config FILE``) plus command-line overrides.
 
 Every table and key is optional; unknown keys are an error (a typo must not silently fall back to a
-default on a robot). Example::
+default on a robot), and so is a value of the wrong type or out of its range. :class:`DaemonConfig` and
+:class:`SimConfig` are pydantic dataclasses (strict: no strings taken for numbers, no numbers for
+booleans; finite floats only): the checks are written once, as their fields' constraints, and hold for
+a file, a command-line override and a configuration built in code alike. Example::
 
     [daemon]
     backend = "sim"            # or "hardware" (CAN motors), "hebi" (HEBI X-series modules)
@@ -52,22 +55,30 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
-import math
 import tomllib
+import typing
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
+
+import pydantic
+from pydantic import ConfigDict, Field, TypeAdapter, field_validator, model_validator
+from pydantic.dataclasses import dataclass
 
 from daisyd import defaults
 from daisyd.obstacles import DEFAULT_MARGIN_M
 from daisyd.workspace import Area
 
 BACKENDS = ("sim", "hardware", "hebi")
+#: Strict types (an int is taken for a float, nothing else is converted), finite floats, no unknown fields.
+_STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
+#: The tables of a configuration file besides [daemon]'s own keys.
+_TABLES = ("area", "sim", "hardware", "hebi")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_STRICT)
 class SimConfig:
     """The simulated robot: foot friction, seed and the simulated tracker's imperfections."""
 
@@ -83,84 +94,84 @@ class SimConfig:
     teleport: bool = True
 
 
-@dataclass(frozen=True)
-class DaemonConfig:
-    """Everything ``daisyd serve`` needs. Paths are absolute once loaded."""
+Port = Annotated[int, Field(ge=1, le=65535)]
 
-    backend: str = "sim"
+
+@dataclass(frozen=True, config=_STRICT)
+class DaemonConfig:
+    """Everything ``daisyd serve`` needs. Paths are absolute once loaded. Invalid values raise
+    ``ValueError`` (pydantic's ValidationError, :func:`load_config` words it per key)."""
+
+    backend: Literal["sim", "hardware", "hebi"] = "sim"
     host: str = "127.0.0.1"
-    port: int = 8080
+    port: Port = 8080
     data_dir: Path = Path("./data")
     token_file: Path | None = None
-    rate_hz: float = 0.0
-    telemetry_hz: float = 30.0
-    client_queue: int = 32
-    camera_hz: float = 5.0
-    realtime_priority: int = 10
+    #: Control ticks per second; 0 = the backend's default (:attr:`loop_rate_hz`).
+    rate_hz: Annotated[float, Field(ge=0.0)] = 0.0
+    telemetry_hz: Annotated[float, Field(ge=1.0, le=240.0)] = 30.0
+    client_queue: Annotated[int, Field(ge=1)] = 32
+    camera_hz: Annotated[float, Field(ge=0.0, le=30.0)] = 5.0
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
     web_dir: Path | None = None
     #: Host names the API answers to besides ``localhost``, IP addresses and this machine's own name
     #: (what a browser sends in ``Host``: a page on another name, as a DNS-rebinding one, is refused).
+    #: Lower-cased.
     allowed_hosts: tuple[str, ...] = ()
+    #: Origins (``https://panel.lab:8443``) of separate e-stop pages; lower-cased, no trailing slash.
     estop_origins: tuple[str, ...] = ()
     #: Reads (GET, the camera, telemetry) need the token too. None: only when the API listens beyond
     #: the loopback interface (:attr:`reads_need_token`).
     read_requires_token: bool | None = None
     #: Wrong tokens one client may present within a minute; past it, its attempts are answered 429.
-    auth_failures_per_minute: int = 10
+    auth_failures_per_minute: Annotated[int, Field(ge=1)] = 10
     #: The control loop and the backend in a process of their own (:mod:`daisyd.core`), at real-time
     #: priority; the daemon's own threads then stay at normal priority. False: the loop on a thread of the
     #: daemon's own process (one process to debug or profile, the backend's objects within reach of tests).
     control_process: bool = True
     #: The control core holds the robot when the daemon is silent this long (ms; a closed connection at once).
-    core_timeout_ms: float = 500.0
+    core_timeout_ms: Annotated[float, Field(ge=10.0, le=10000.0)] = 500.0
     #: Every run's MCAP recording (``runs/NNNNN/recording.mcap``; the ``record`` extra, see daisyd.recording).
     record_runs: bool = True
     #: The whole session (every tick, cycle, plan and event, runs or not) in rotating MCAP files in
-    #: :attr:`session_dir`, bounded by ``session_max_mb`` and ``session_max_s`` each and ``session_keep`` in all.
+    #: :attr:`session_dir`, bounded by ``session_max_mb`` (MB) and ``session_max_s`` each and ``session_keep`` in all.
     record_session: bool = False
-    session_max_mb: float = 256.0
-    session_max_s: float = 3600.0
-    session_keep: int = 8
-    #: The port of the Foxglove WebSocket server beside the API (on ``host``; 0 = none).
-    foxglove_port: int = 0
+    session_max_mb: Annotated[float, Field(ge=0.01, le=1e6)] = 256.0
+    session_max_s: Annotated[float, Field(ge=1.0, le=7 * 86400.0)] = 3600.0
+    session_keep: Annotated[int, Field(ge=1, le=10000)] = 8
+    #: The port of the Foxglove WebSocket server beside the API (on ``host``; 0 = none; not ``port``).
+    foxglove_port: Annotated[int, Field(ge=0, le=65535)] = 0
     #: What the planner keeps from the keep-out zones (``/api/obstacles``) beyond the body radius (m).
-    obstacle_margin_m: float = DEFAULT_MARGIN_M
+    obstacle_margin_m: Annotated[float, Field(ge=0.0, le=5.0)] = DEFAULT_MARGIN_M
     area: Area = field(default_factory=Area)
     sim: SimConfig = field(default_factory=SimConfig)
     hardware: Mapping[str, Any] = field(default_factory=dict)
     #: The ``[hebi]`` table (``daisyd.drivers.hebi.HebiConfig``), a relative ``gains_file`` made absolute.
     hebi: Mapping[str, Any] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if not 0 < self.port < 65536:
-            raise ValueError(f"port must be in 1..65535, got {self.port}")
-        if not math.isfinite(self.rate_hz) or self.rate_hz < 0:
-            raise ValueError(f"rate_hz must be >= 0 (0 = the backend's default), got {self.rate_hz}")
-        if not math.isfinite(self.telemetry_hz) or not 1.0 <= self.telemetry_hz <= 240.0:
-            raise ValueError(f"telemetry_hz must be in [1, 240], got {self.telemetry_hz}")
-        if self.client_queue < 1:
-            raise ValueError(f"client_queue must be >= 1, got {self.client_queue}")
-        if not math.isfinite(self.camera_hz) or not 0.0 <= self.camera_hz <= 30.0:
-            raise ValueError(f"camera_hz must be in [0, 30], got {self.camera_hz}")
-        if not 0 <= self.realtime_priority <= 99:
-            raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
-        if not math.isfinite(self.obstacle_margin_m) or not 0.0 <= self.obstacle_margin_m <= 5.0:
-            raise ValueError(f"obstacle_margin_m must be in [0, 5] m, got {self.obstacle_margin_m}")
-        if not math.isfinite(self.core_timeout_ms) or not 10.0 <= self.core_timeout_ms <= 10000.0:
-            raise ValueError(f"core_timeout_ms must be in [10, 10000], got {self.core_timeout_ms}")
-        if self.auth_failures_per_minute < 1:
-            raise ValueError(f"auth_failures_per_minute must be >= 1, got {self.auth_failures_per_minute}")
-        if not math.isfinite(self.session_max_mb) or not 0.01 <= self.session_max_mb <= 1e6:
-            raise ValueError(f"session_max_mb must be in [0.01, 1e6] MB, got {self.session_max_mb}")
-        if not math.isfinite(self.session_max_s) or not 1.0 <= self.session_max_s <= 7 * 86400.0:
-            raise ValueError(f"session_max_s must be in [1, 604800] s, got {self.session_max_s}")
-        if not 1 <= self.session_keep <= 10000:
-            raise ValueError(f"session_keep must be in 1..10000, got {self.session_keep}")
-        if not 0 <= self.foxglove_port < 65536 or (self.foxglove_port and self.foxglove_port == self.port):
-            raise ValueError(f"foxglove_port must be in 1..65535 and not the API's port (0 = off), "
-                             f"got {self.foxglove_port}")
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _host_names(cls, hosts: Any) -> tuple[str, ...]:
+        if isinstance(hosts, str) or not isinstance(hosts, list | tuple) or \
+                not all(isinstance(h, str) and h for h in hosts):
+            raise ValueError(f"allowed_hosts must be a list of host names, got {hosts!r}")
+        return tuple(h.lower() for h in hosts)
+
+    @field_validator("estop_origins", mode="before")
+    @classmethod
+    def _origins(cls, origins: Any) -> tuple[str, ...]:
+        if isinstance(origins, str) or not isinstance(origins, list | tuple) or \
+                not all(isinstance(o, str) and urlsplit(o).scheme in ("http", "https") and urlsplit(o).netloc
+                        for o in origins):
+            raise ValueError(f"estop_origins must be a list of origins such as \"https://panel.lab:8443\", "
+                             f"got {origins!r}")
+        return tuple(o.lower().rstrip("/") for o in origins)
+
+    @model_validator(mode="after")
+    def _ports_apart(self) -> DaemonConfig:
+        if self.foxglove_port and self.foxglove_port == self.port:
+            raise ValueError(f"foxglove_port must not be the API's port ({self.port})")
+        return self
 
     @property
     def reads_need_token(self) -> bool:
@@ -213,39 +224,62 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def _take(cls: type, table: Mapping[str, Any], where: str) -> Any:
-    """Build dataclass ``cls`` from a TOML table, refusing unknown keys and wrong types."""
-    if not isinstance(table, Mapping):
-        raise ValueError(f"[{where}] must be a table")
-    known = {f.name: f for f in dataclasses.fields(cls)}
+def _worded(error: pydantic.ValidationError, where: str, key: str = "") -> ValueError:
+    """pydantic's errors as one message naming each key (``key`` where pydantic's has none, a single
+    value's): ``[daemon] port: input should be less than or equal to 65535, got 70000``."""
+    parts = []
+    for e in error.errors():
+        name = ".".join(str(p) for p in e["loc"]) or key
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "value_error":
+            parts.append(f"{name}: {msg}" if name and not msg.startswith(name) else msg)
+        else:
+            parts.append(f"{name}: {msg[:1].lower()}{msg[1:]}, got {e.get('input')!r}")
+    return ValueError(f"[{where}] " + "; ".join(parts))
+
+
+def _known(table: Mapping[str, Any], known: list[str], where: str) -> None:
     unknown = sorted(set(table) - set(known))
     if unknown:
         raise ValueError(f"unknown key(s) in [{where}]: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    out: dict[str, Any] = {}
+
+
+def _build(cls: Any, kwargs: Mapping[str, Any], where: str) -> Any:
+    """``cls(**kwargs)``, pydantic's errors worded per key."""
+    try:
+        return cls(**kwargs)
+    except pydantic.ValidationError as e:
+        raise _worded(e, where) from None
+
+
+def _area(table: Mapping[str, Any]) -> Area:
+    """``[area]``: each value checked as its field's type (a finite number), then :class:`Area` (not empty)."""
+    hints = typing.get_type_hints(Area)
+    _known(table, list(hints), "area")
+    values = {}
     for key, value in table.items():
-        default = known[key].default
-        if isinstance(default, bool) or isinstance(value, bool):
-            if not isinstance(value, bool) or not isinstance(default, bool):
-                raise ValueError(f"[{where}] {key} has the wrong type: {value!r}")
-        elif isinstance(default, float) and isinstance(value, int | float):
-            value = float(value)
-        elif isinstance(default, int) and not isinstance(value, int):
-            raise ValueError(f"[{where}] {key} must be an integer, got {value!r}")
-        elif isinstance(default, str) and not isinstance(value, str):
-            raise ValueError(f"[{where}] {key} must be a string, got {value!r}")
-        out[key] = value
-    return cls(**out)
+        try:
+            values[key] = TypeAdapter(hints[key], config=_STRICT).validate_python(value)
+        except pydantic.ValidationError as e:
+            raise _worded(e, "area", key) from None
+    return Area(**values)
 
 
-_DAEMON_KEYS = ("backend", "host", "port", "data_dir", "token_file", "rate_hz", "telemetry_hz", "client_queue",
-                "camera_hz", "web_dir", "realtime_priority", "allowed_hosts", "read_requires_token",
-                "auth_failures_per_minute", "control_process", "core_timeout_ms", "estop_origins", "record_runs",
-                "foxglove_port", "obstacle_margin_m", "record_session", "session_max_mb", "session_max_s",
-                "session_keep")
+def _sim(table: Mapping[str, Any]) -> SimConfig:
+    _known(table, [f.name for f in dataclasses.fields(SimConfig)], "sim")
+    return typing.cast(SimConfig, _build(SimConfig, table, "sim"))
+
+
+def _table(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    table = data.get(name, {})
+    if not isinstance(table, Mapping):
+        raise ValueError(f"[{name}] must be a table")
+    return table
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfig:
-    """Read ``path`` (TOML; optional) and apply ``overrides`` (None values are ignored)."""
+    """Read ``path`` (TOML; optional) and apply ``overrides`` (None values are ignored). Raises ValueError
+    naming the table and key of whatever is wrong."""
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -255,69 +289,27 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
             raise ValueError(f"config file {p} does not exist") from None
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"config file {p} is not valid TOML: {e}") from None
-    unknown = sorted(set(data) - {"daemon", "area", "sim", "hardware", "hebi"})
+    unknown = sorted(set(data) - {"daemon", *_TABLES})
     if unknown:
         raise ValueError(f"unknown table(s) in config: {', '.join(unknown)}; known: area, daemon, hardware, hebi, sim")
-    daemon = dict(data.get("daemon", {}))
-    bad = sorted(set(daemon) - set(_DAEMON_KEYS))
-    if bad:
-        raise ValueError(f"unknown key(s) in [daemon]: {', '.join(bad)}; known: {', '.join(sorted(_DAEMON_KEYS))}")
+    daemon = dict(_table(data, "daemon"))
+    _known(daemon, [f.name for f in dataclasses.fields(DaemonConfig) if f.name not in _TABLES], "daemon")
     daemon.update({k: v for k, v in overrides.items() if v is not None})
-    kwargs: dict[str, Any] = {}
-    for key in ("backend", "host"):
-        if key in daemon:
-            kwargs[key] = str(daemon[key])
-    if daemon.get("control_process") is not None:
-        if not isinstance(daemon["control_process"], bool):
-            raise ValueError(f"control_process must be true or false, got {daemon['control_process']!r}")
-        kwargs["control_process"] = daemon["control_process"]
-    for key in ("record_runs", "record_session"):
-        if daemon.get(key) is not None:
-            if not isinstance(daemon[key], bool):
-                raise ValueError(f"{key} must be true or false, got {daemon[key]!r}")
-            kwargs[key] = daemon[key]
-    if daemon.get("read_requires_token") is not None:
-        if not isinstance(daemon["read_requires_token"], bool):
-            raise ValueError(f"read_requires_token must be true or false, got {daemon['read_requires_token']!r}")
-        kwargs["read_requires_token"] = daemon["read_requires_token"]
-    for key in ("port", "client_queue", "realtime_priority", "auth_failures_per_minute", "foxglove_port",
-                "session_keep"):
-        if key in daemon:
-            if isinstance(daemon[key], bool) or not isinstance(daemon[key], int):
-                raise ValueError(f"{key} must be an integer, got {daemon[key]!r}")
-            kwargs[key] = daemon[key]
-    for key in ("rate_hz", "telemetry_hz", "camera_hz", "core_timeout_ms", "obstacle_margin_m", "session_max_mb",
-                "session_max_s"):
-        if key in daemon:
-            if isinstance(daemon[key], bool) or not isinstance(daemon[key], int | float):
-                raise ValueError(f"{key} must be a number, got {daemon[key]!r}")
-            kwargs[key] = float(daemon[key])
+    # Paths: relative ones in the file are taken from the file's directory, those given on the command
+    # line from the working directory.
     base = Path(path).resolve().parent if path is not None else Path.cwd()
     for key in ("data_dir", "token_file", "web_dir"):
-        value = daemon.get(key)
-        if value not in (None, ""):
-            p = Path(str(value)).expanduser()
-            kwargs[key] = (p if p.is_absolute() else (Path.cwd() if key in overrides else base) / p).resolve()
-    kwargs.setdefault("data_dir", (Path.cwd() / "data").resolve())
-    if "allowed_hosts" in daemon:
-        hosts = daemon["allowed_hosts"]
-        if isinstance(hosts, str) or not all(isinstance(h, str) and h for h in hosts):
-            raise ValueError(f"allowed_hosts must be a list of host names, got {hosts!r}")
-        kwargs["allowed_hosts"] = tuple(h.lower() for h in hosts)
-    if "estop_origins" in daemon:
-        origins = daemon["estop_origins"]
-        if isinstance(origins, str) or not all(isinstance(o, str) and urlsplit(o).scheme in ("http", "https")
-                                               and urlsplit(o).netloc for o in origins):
-            raise ValueError(f"estop_origins must be a list of origins such as \"https://panel.lab:8443\", got {origins!r}")
-        kwargs["estop_origins"] = tuple(o.lower().rstrip("/") for o in origins)
-    hardware = data.get("hardware", {})
-    if not isinstance(hardware, Mapping):
-        raise ValueError("[hardware] must be a table")
-    hebi = data.get("hebi", {})
-    if not isinstance(hebi, Mapping):
-        raise ValueError("[hebi] must be a table")
-    hebi = dict(hebi)
+        value = daemon.pop(key, None)
+        if value in (None, ""):
+            continue
+        if not isinstance(value, str | Path):
+            raise ValueError(f"[daemon] {key} must be a path, got {value!r}")
+        p = Path(value).expanduser()
+        daemon[key] = (p if p.is_absolute() else (Path.cwd() if key in overrides else base) / p).resolve()
+    daemon.setdefault("data_dir", (Path.cwd() / "data").resolve())
+    hebi = dict(_table(data, "hebi"))
     if isinstance(hebi.get("gains_file"), str) and hebi["gains_file"]:
         hebi["gains_file"] = str(base / Path(hebi["gains_file"]).expanduser())  # an absolute one stays as it is
-    return DaemonConfig(area=_take(Area, data.get("area", {}), "area"), sim=_take(SimConfig, data.get("sim", {}), "sim"),
-                        hardware=dict(hardware), hebi=hebi, **kwargs)
+    return _build(DaemonConfig, {**daemon, "area": _area(_table(data, "area")),
+                                 "sim": _sim(_table(data, "sim")),
+                                 "hardware": dict(_table(data, "hardware")), "hebi": hebi}, "daemon")
