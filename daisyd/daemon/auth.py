@@ -153,3 +153,25 @@ class TicketBook:
         with self._lock:
             expires = self._tickets.pop(ticket, None)
         return expires is not None and self.clock() < expires
+
+
+def handshake_refusal(token: str, limiter: FailureLimiter, tickets: TicketBook, client: str,
+                      authorization: str | None, ticket: str | None, where: str = "/ws") -> str | None:
+    """Why a WebSocket handshake (``/ws``, the Foxglove server's) is refused (None: accepted). The token in
+    ``Authorization: Bearer``, or a ticket from ``POST /api/ws/ticket`` in ``?ticket=`` (browsers cannot set
+    the header); never the token in the address, which would end up in logs and the browser's history.
+    Wrong tokens and tickets count towards ``client``'s failures in ``limiter``."""
+    if limiter.retry_after(client) is not None:
+        return "too many wrong tokens: try again later"
+    presented = bearer_of(authorization)
+    if presented is not None:
+        if token_matches(token, presented):
+            return None
+        limiter.failed(client, where)
+        return "wrong bearer token"
+    if ticket is not None:
+        if tickets.redeem(ticket):
+            return None
+        limiter.failed(client, f"{where} ticket")
+        return "unknown, spent or expired ticket"
+    return "bearer token or ticket required"

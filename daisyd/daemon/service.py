@@ -20,7 +20,7 @@ import numpy as np
 from daisyd import __version__
 from daisyd.backend import Backend
 from daisyd.daemon import db as dbm
-from daisyd.daemon.auth import FailureLimiter, TicketBook, ensure_token
+from daisyd.daemon.auth import FailureLimiter, TicketBook, ensure_token, handshake_refusal
 from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
@@ -211,12 +211,12 @@ class Daemon:
         live = None
         if config.foxglove_port:
             from daisyd.daemon.foxglove_live import FoxgloveLive
-            from daisyd.daemon.routers.telemetry import handshake_refusal
 
             try:
                 live = FoxgloveLive(config.host, config.foxglove_port,
                                     lambda client, authorization, ticket: handshake_refusal(
-                                        self, client, authorization, ticket, "foxglove"))
+                                        self.token, self.auth, self.tickets, client, authorization, ticket,
+                                        "foxglove"))
             except ValueError:
                 recorder.close()
                 raise

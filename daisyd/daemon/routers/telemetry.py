@@ -8,7 +8,7 @@ import contextlib
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
-from daisyd.daemon.auth import bearer_of, token_matches
+from daisyd.daemon.auth import handshake_refusal
 from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
 from daisyd.daemon.responses import COMMAND, WsTicket, binary, problem
 from daisyd.daemon.service import Daemon
@@ -17,31 +17,10 @@ from daisyd.daemon.telemetry import hello_message
 router = APIRouter(tags=["telemetry"])
 
 
-def handshake_refusal(daemon: Daemon, client: str, authorization: str | None, ticket: str | None,
-                      where: str = "/ws") -> str | None:
-    """Why a WebSocket handshake (``/ws``, the Foxglove server's) is refused (None: accepted). The token in
-    ``Authorization: Bearer``, or a ticket from ``POST /api/ws/ticket`` in ``?ticket=`` (browsers cannot set
-    the header); never the token in the address, which would end up in logs and the browser's history."""
-    if daemon.auth.retry_after(client) is not None:
-        return "too many wrong tokens: try again later"
-    presented = bearer_of(authorization)
-    if presented is not None:
-        if token_matches(daemon.token, presented):
-            return None
-        daemon.auth.failed(client, where)
-        return "wrong bearer token"
-    if ticket is not None:
-        if daemon.tickets.redeem(ticket):
-            return None
-        daemon.auth.failed(client, f"{where} ticket")
-        return "unknown, spent or expired ticket"
-    return "bearer token or ticket required"
-
-
 def _refusal(daemon: Daemon, websocket: WebSocket) -> str | None:
     client = websocket.client.host if websocket.client is not None else "unknown"
-    return handshake_refusal(daemon, client, websocket.headers.get("authorization"),
-                             websocket.query_params.get("ticket"))
+    return handshake_refusal(daemon.token, daemon.auth, daemon.tickets, client,
+                             websocket.headers.get("authorization"), websocket.query_params.get("ticket"))
 
 
 @router.websocket("/ws")
