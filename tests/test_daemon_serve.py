@@ -177,7 +177,7 @@ def test_every_value_is_checked_for_its_type_and_range_wherever_it_comes_from(tm
                           ("[daemon]\nrate_hz = nan\n", "[daemon] rate_hz: input should be a finite number"),
                           ("[daemon]\ntelemetry_hz = 0\n", "[daemon] telemetry_hz: input should be greater than or equal to 1"),
                           ("[daemon]\nfoxglove_port = 8080\n", "foxglove_port must not be the API's port"),
-                          ('[daemon]\nallowed_hosts = "robot"\n', "allowed_hosts must be a list of host names"),
+                          ('[daemon]\nallowed_hosts = "robot"\n', "[daemon] allowed_hosts: must be a list of host names"),
                           ("[daemon]\ndata_dir = 3\n", "[daemon] data_dir must be a path"),
                           ('[sim]\nfriction = "high"\n', "[sim] friction: input should be a valid number"),
                           ("[sim]\nfrction = 0.5\n", "unknown key(s) in [sim]: frction"),

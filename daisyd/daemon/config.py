@@ -63,22 +63,20 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
-import pydantic
-from pydantic import ConfigDict, Field, TypeAdapter, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic.dataclasses import dataclass
 
 from daisyd import defaults
 from daisyd.obstacles import DEFAULT_MARGIN_M
+from daisyd.tables import STRICT, construct, refuse_unknown, validated
 from daisyd.workspace import Area
 
 BACKENDS = ("sim", "hardware", "hebi")
-#: Strict types (an int is taken for a float, nothing else is converted), finite floats, no unknown fields.
-_STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 #: The tables of a configuration file besides [daemon]'s own keys.
 _TABLES = ("area", "sim", "hardware", "hebi")
 
 
-@dataclass(frozen=True, config=_STRICT)
+@dataclass(frozen=True, config=STRICT)
 class SimConfig:
     """The simulated robot: foot friction, seed and the simulated tracker's imperfections."""
 
@@ -97,10 +95,10 @@ class SimConfig:
 Port = Annotated[int, Field(ge=1, le=65535)]
 
 
-@dataclass(frozen=True, config=_STRICT)
+@dataclass(frozen=True, config=STRICT)
 class DaemonConfig:
     """Everything ``daisyd serve`` needs. Paths are absolute once loaded. Invalid values raise
-    ``ValueError`` (pydantic's ValidationError, :func:`load_config` words it per key)."""
+    ``ValueError`` (pydantic's ValidationError; :func:`load_config` words it per key)."""
 
     backend: Literal["sim", "hardware", "hebi"] = "sim"
     host: str = "127.0.0.1"
@@ -154,7 +152,7 @@ class DaemonConfig:
     def _host_names(cls, hosts: Any) -> tuple[str, ...]:
         if isinstance(hosts, str) or not isinstance(hosts, list | tuple) or \
                 not all(isinstance(h, str) and h for h in hosts):
-            raise ValueError(f"allowed_hosts must be a list of host names, got {hosts!r}")
+            raise ValueError(f"must be a list of host names, got {hosts!r}")
         return tuple(h.lower() for h in hosts)
 
     @field_validator("estop_origins", mode="before")
@@ -163,8 +161,7 @@ class DaemonConfig:
         if isinstance(origins, str) or not isinstance(origins, list | tuple) or \
                 not all(isinstance(o, str) and urlsplit(o).scheme in ("http", "https") and urlsplit(o).netloc
                         for o in origins):
-            raise ValueError(f"estop_origins must be a list of origins such as \"https://panel.lab:8443\", "
-                             f"got {origins!r}")
+            raise ValueError(f"must be a list of origins such as \"https://panel.lab:8443\", got {origins!r}")
         return tuple(o.lower().rstrip("/") for o in origins)
 
     @model_validator(mode="after")
@@ -224,50 +221,20 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def _worded(error: pydantic.ValidationError, where: str, key: str = "") -> ValueError:
-    """pydantic's errors as one message naming each key (``key`` where pydantic's has none, a single
-    value's): ``[daemon] port: input should be less than or equal to 65535, got 70000``."""
-    parts = []
-    for e in error.errors():
-        name = ".".join(str(p) for p in e["loc"]) or key
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "value_error":
-            parts.append(f"{name}: {msg}" if name and not msg.startswith(name) else msg)
-        else:
-            parts.append(f"{name}: {msg[:1].lower()}{msg[1:]}, got {e.get('input')!r}")
-    return ValueError(f"[{where}] " + "; ".join(parts))
-
-
-def _known(table: Mapping[str, Any], known: list[str], where: str) -> None:
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ValueError(f"unknown key(s) in [{where}]: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-
-
-def _build(cls: Any, kwargs: Mapping[str, Any], where: str) -> Any:
-    """``cls(**kwargs)``, pydantic's errors worded per key."""
-    try:
-        return cls(**kwargs)
-    except pydantic.ValidationError as e:
-        raise _worded(e, where) from None
+def _daemon_key(key: str) -> str:
+    return f"[daemon] {key}".strip()
 
 
 def _area(table: Mapping[str, Any]) -> Area:
     """``[area]``: each value checked as its field's type (a finite number), then :class:`Area` (not empty)."""
     hints = typing.get_type_hints(Area)
-    _known(table, list(hints), "area")
-    values = {}
-    for key, value in table.items():
-        try:
-            values[key] = TypeAdapter(hints[key], config=_STRICT).validate_python(value)
-        except pydantic.ValidationError as e:
-            raise _worded(e, "area", key) from None
-    return Area(**values)
+    refuse_unknown(table, hints, "unknown key(s) in [area]")
+    return Area(**{key: validated(hints[key], value, f"[area] {key}") for key, value in table.items()})
 
 
 def _sim(table: Mapping[str, Any]) -> SimConfig:
-    _known(table, [f.name for f in dataclasses.fields(SimConfig)], "sim")
-    return typing.cast(SimConfig, _build(SimConfig, table, "sim"))
+    refuse_unknown(table, [f.name for f in dataclasses.fields(SimConfig)], "unknown key(s) in [sim]")
+    return construct(SimConfig, table, lambda key: f"[sim] {key}".strip())
 
 
 def _table(data: Mapping[str, Any], name: str) -> Mapping[str, Any]:
@@ -293,7 +260,8 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
     if unknown:
         raise ValueError(f"unknown table(s) in config: {', '.join(unknown)}; known: area, daemon, hardware, hebi, sim")
     daemon = dict(_table(data, "daemon"))
-    _known(daemon, [f.name for f in dataclasses.fields(DaemonConfig) if f.name not in _TABLES], "daemon")
+    refuse_unknown(daemon, [f.name for f in dataclasses.fields(DaemonConfig) if f.name not in _TABLES],
+                   "unknown key(s) in [daemon]")
     daemon.update({k: v for k, v in overrides.items() if v is not None})
     # Paths: relative ones in the file are taken from the file's directory, those given on the command
     # line from the working directory.
@@ -310,6 +278,5 @@ def load_config(path: str | Path | None = None, **overrides: Any) -> DaemonConfi
     hebi = dict(_table(data, "hebi"))
     if isinstance(hebi.get("gains_file"), str) and hebi["gains_file"]:
         hebi["gains_file"] = str(base / Path(hebi["gains_file"]).expanduser())  # an absolute one stays as it is
-    return _build(DaemonConfig, {**daemon, "area": _area(_table(data, "area")),
-                                 "sim": _sim(_table(data, "sim")),
-                                 "hardware": dict(_table(data, "hardware")), "hebi": hebi}, "daemon")
+    return construct(DaemonConfig, {**daemon, "area": _area(_table(data, "area")), "sim": _sim(_table(data, "sim")),
+                                    "hardware": dict(_table(data, "hardware")), "hebi": hebi}, _daemon_key)
