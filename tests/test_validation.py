@@ -36,7 +36,7 @@ from daisyd.types import Pose, RobotState
 torch.set_num_threads(1)
 
 TINY = TrainingConfig(iterations=3, cycles_per_iteration=2, samples_per_cycle=20, train_period_s=0.5,
-                      episode_cycles=2, updates_per_iteration=20, validation_cycles=1, validation_warmup_cycles=1,
+                      episode_cycles=2, updates_per_iteration=20, validation_cycles=1, validation_warmup_cycles=1, init_candidates=1,
                       sac=SACConfig(q_hidden=16, batch_size=16, kl_weight=1.0))
 
 

@@ -123,8 +123,9 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=non_negative_int, nargs="+", required=True, help="seeds to run, e.g. 0 1 2 3 4")
     p.add_argument("--controller", choices=["sinusoid", "nn"], default="sinusoid")
     p.add_argument("--out", required=True, help="directory for the seeds' libraries and runs, results.json, results.md")
-    p.add_argument("--forward-iterations", type=positive_int, default=15,
-                   help="forward iterations of 1,000 training and 300 validation samples (default 15: 19,500 samples)")
+    p.add_argument("--forward-iterations", type=positive_int, default=14,
+                   help="forward iterations of 1,000 training and 300 validation samples (default 14: 19,700 samples "
+                        "with its 5 validated initial draws)")
     p.add_argument("--turn-iterations", type=positive_int, default=10,
                    help="turn iterations (default 10: 14,500 samples with its 5 validated initial draws)")
     p.add_argument("--cycles-per-iteration", type=positive_int, default=None,

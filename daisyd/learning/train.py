@@ -94,17 +94,18 @@ PRIMITIVE_SYMMETRY = {"forward": "mirror", "turn": "half_turn"}
 SYMMETRIC_NOISE = {"forward": True, "turn": True}
 
 
-#: The sinusoid's initial amplitudes (rad) per primitive. Forward starts small, so that no seed
-#: starts from a gait that already walks some way: from 0.1 rad some seeds first learned to walk
-#: backwards, which the reward then only refined. The turn starts large: from 0.02 rad its runs
-#: hardly turned in 14,000 samples (0.02-0.13 rad per cycle), from 0.3 seed 0 turned 0.41
-#: (benchmarks/learning/README.md).
-INIT_AMPLITUDE_RAD = {"forward": 0.02, "turn": 0.3}
-#: Initial policies drawn and validated per primitive: random turn sinusoids of 0.3 rad turn
-#: anything from the wrong way to a quarter of a radian per cycle, and the best of five starts
-#: nearer the goal (1,500 samples); forward's small draws hardly move at all, so there is nothing
-#: to choose between.
-INIT_CANDIDATES = {"forward": 1, "turn": 5}
+#: The sinusoid's initial amplitudes (rad) per primitive, and the initial policies drawn and
+#: validated before learning starts (the best one is the start; the draws' samples are counted in
+#: the run's budget). Random sinusoids of 0.2-0.3 rad walk or turn anything from the wrong way to a
+#: tenth of a metre or a quarter of a radian per cycle; the best of five starts nearer the goal.
+#: Forward started from one draw of 0.02 rad before, a gait that hardly moves, and its runs climbed
+#: slowly: seeds 0 and 7 validated under 0.05 m/s for five iterations and kept 0.20 and 0.25 m/s in
+#: 15; from the best of five 0.2 rad draws they kept 0.51 and 0.31 in 14. From a single draw of 0.1
+#: rad some seeds learned to walk backwards, which the reward then refined: the choice between
+#: draws is what keeps a larger start from that. The turn's runs from 0.02 rad hardly turned in
+#: 14,000 samples (0.02-0.13 rad per cycle). (benchmarks/learning/README.md)
+INIT_AMPLITUDE_RAD = {"forward": 0.2, "turn": 0.3}
+INIT_CANDIDATES = {"forward": 5, "turn": 5}
 #: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
 #: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
 #: (benchmarks/learning/README.md); the samples are what the robot pays for, the steps only computer

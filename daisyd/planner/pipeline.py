@@ -113,9 +113,9 @@ class PipelineConfig:
     seeds: tuple[int, ...]
     controller: str = "sinusoid"
     #: An iteration is 1,000 training samples and 300 validation samples (a warm-up and two cycles
-    #: of the mean): 15 forward iterations are 19,500 samples (the target's budget: 20,000); the turn
-    #: also validates 5 initial draws (1,500 samples), so 10 turn iterations are 14,500 (15,000).
-    forward_iterations: int = 15
+    #: of the mean); each primitive first validates 5 initial draws (1,500 samples), so 14 forward
+    #: iterations are 19,700 samples (the target's budget: 20,000) and 10 turn iterations 14,500 (15,000).
+    forward_iterations: int = 14
     turn_iterations: int = 10
     coarse_cycles: int = 50
     tasks: tuple[str, ...] = tuple(TASKS)
