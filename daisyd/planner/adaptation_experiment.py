@@ -45,6 +45,15 @@ FLOORS: dict[str, Floor] = {
                                     FrictionZone(-_FAR, -_FAR, _FAR, -2.0, 0.3)], 1.0),
 }
 METHODS = ("adapt", "fixed")
+#: The plot's path resolution (s): every fifth of the episode's 0.1 s points.
+PATH_EVERY_S = 0.5
+
+
+def thin_path(fine: Sequence[Sequence[float]]) -> list[tuple[float, float]]:
+    """The 0.1 s path (N, 2) at :data:`PATH_EVERY_S`, rounded to the centimetre, its last point kept."""
+    step = int(round(PATH_EVERY_S / 0.1))
+    keep = list(fine[::step]) + ([fine[-1]] if len(fine) and (len(fine) - 1) % step else [])
+    return [(round(float(x), 2), round(float(y), 2)) for x, y in keep]
 
 
 @dataclass(frozen=True)
@@ -87,7 +96,7 @@ class Run:
     wall_s: float
     #: The adapted models' drift at the end (``ModelAdapter.summary``); None for ``fixed``.
     adapted: dict[str, Any] | None = None
-    #: True (x, y) every 0.1 s.
+    #: True (x, y) every :data:`PATH_EVERY_S`, for the plot.
     path: list[tuple[float, float]] = field(default_factory=list)
 
 
@@ -104,7 +113,7 @@ def _one(library_dir: str, cfg: AdaptationConfig, floor: str, task: str, seed: i
                success_of(result.final_distance_m, result.waypoint_distances_m, cfg.success_m), result.state,
                result.final_distance_m, result.waypoint_distances_m, result.cycles,
                float(np.mean(errors)) if errors else float("nan"), time.monotonic() - started, result.adapted,
-               [(round(x, 3), round(y, 3)) for x, y in result.fine_path])
+               thin_path(result.fine_path))
 
 
 def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, workers: int = 1, command: str = "",
