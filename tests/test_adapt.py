@@ -194,3 +194,25 @@ def test_experiment_adaptation_writes_its_table_for_every_seed_and_method(tmp_pa
     table = (tmp_path / "results.md").read_text()
     assert "daisyd experiment adaptation --seeds 0 1" in table and table.count("| slippery_beyond_x2 | goal_0_5 |") == 2
     assert (tmp_path / "paths.png").stat().st_size > 0 and json.loads((tmp_path / "results.json").read_text())["runs"]
+
+
+def test_goto_saves_the_adapted_models_as_a_new_version_without_overwriting(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, list_versions
+
+    library = tmp_path / "lib"
+    shutil.copytree(SHIPPED_LIBRARY, library)
+    walked = PrimitiveLibrary.load(library).version
+    before = {v: (library / "versions" / f"{v:04d}" / "library.json").read_bytes() for v in list_versions(library)}
+    result = _goto("2", "0", "--library", str(library), "--friction-zone=-50,-50,50,50,0.3", "--max-cycles", "3",
+                   "--save-adapted")
+    assert list_versions(library) == [*before, walked + 1]
+    assert all((library / "versions" / f"{v:04d}" / "library.json").read_bytes() == b for v, b in before.items())
+    saved = PrimitiveLibrary.load(library)
+    models = CoarseModels.from_library(saved)  # fitted on the same primitives: accepted for planning
+    forward = result["adapted"]["models"]["forward"]
+    np.testing.assert_allclose(models.delta("forward"), forward["mean"], atol=1e-4)
+    assert saved.provenance["coarse_models"]["adapted_from_version"] == walked
+    with pytest.raises(subprocess.CalledProcessError):
+        _goto("2", "0", "--save-adapted")  # not into the shipped library

@@ -3,7 +3,8 @@
 ``--json`` prints ``{"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions",
 "adapted"}`` (``collisions``: contacts begun between the robot and the ``--obstacle`` solids; ``adapted``:
 per primitive the cycles that updated its coarse model, the fitted and adapted mean delta, the drift,
-the spread; null with ``--no-adapt``). The coarse models adapt to the floor walked on (every tracked
+the spread; null with ``--no-adapt``; ``--save-adapted`` saves the adapted models as a new version of ``--library``,
+nothing overwritten). The coarse models adapt to the floor walked on (every tracked
 cycle updates its primitive's model: ``daisyd.planner.adapt``); the floor can have zones of their own
 friction (``--friction-zone``) and a slope (``--slope-deg``). The run stops
 at arrival, at the cycle cap ("gave_up"), when no sequence makes progress ("stuck") or when the robot
@@ -87,6 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="weight a cycle keeps per cycle after it in the adapted models (0 < LAMBDA <= 1; "
                              f"default {AdaptConfig().forgetting}: a window of about "
                              f"{AdaptConfig().window_cycles:g} cycles)")
+    parser.add_argument("--save-adapted", action="store_true",
+                        help="save the adapted coarse models as a new version of --library (the one walked with is "
+                             "kept as it was)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
 
@@ -128,6 +132,9 @@ def _main(args: argparse.Namespace) -> int:
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
     floor = Floor.of(args.friction_zone, args.slope_deg)
+    if args.save_adapted and (args.no_adapt or args.library is None):
+        raise ValueError("--save-adapted needs --library (a library of your own, not the shipped one) and adaptation "
+                         "(not --no-adapt)")
     library, _ = load_library(args.library, args.controller)
     recorder = None
     if args.record is not None:
@@ -149,6 +156,14 @@ def _main(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close()
     summary = result.summary()
+    if args.save_adapted and result.adapted_models is not None:
+        from daisyd.planner.coarse import save_models
+
+        library.provenance = {**library.provenance, "coarse_models": {
+            "adapted_from_version": library.version, "command": "daisyd " + " ".join(sys.argv[1:]),
+            "cycles": int(result.adapted.get("updates", 0)) if result.adapted else 0}}
+        version = save_models(library, result.adapted_models, args.library)
+        log_stderr(f"adapted coarse models saved as version {version} of {args.library}")
     if args.json:
         print(json.dumps(summary))
     else:
