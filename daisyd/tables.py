@@ -30,6 +30,8 @@ def worded(error: pydantic.ValidationError, name: Callable[[str], str]) -> Value
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "value_error":
             parts.append(f"{name(key)}: {msg}")
+        elif e["type"] == "missing":
+            parts.append(f"{name(key)}: needed")
         else:
             parts.append(f"{name(key)}: {msg[:1].lower()}{msg[1:]}, got {e.get('input')!r}")
     return ValueError("; ".join(parts))

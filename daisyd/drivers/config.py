@@ -6,6 +6,12 @@ It is a ``[hardware]`` TOML table (see ``daisyd/drivers/configs/daisy.toml`` for
 takes the table as a dict. Every value is checked on load, so a bad file fails with a message that
 names the key, before anything is opened or moved.
 
+The setting tables ([hardware.tracker], [.watchdog], [.limits], [.emulator], each bus and joint) are
+pydantic dataclasses (:mod:`daisyd.tables`: strict types, finite floats, each field's range written
+once with it); what spans tables (joints on configured buses and models, ids unique per bus, the stop's
+gains within every model's ranges, the reply timeout within a tick) is checked in
+:meth:`HardwareConfig.from_dict`.
+
 Joint -> motor mapping: the motor's position is ``p``, the joint's ``q = sign * p + offset_rad``;
 velocities and torques take the sign alone.
 
@@ -19,11 +25,15 @@ hold's ``kp`` / ``kd``, ``rest_speed_rad_s``, ``rest_s``, ``max_s``, ``stand_dow
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import pydantic
+from pydantic import Field, field_validator
 
 from daisyd import robot
 from daisyd.defaults import HARDWARE_RATE_HZ
@@ -31,6 +41,7 @@ from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
 from daisyd.drivers.tracker import Mount, Tracker, make_tracker
 from daisyd.motorcare import MotorCareSettings
 from daisyd.safety import StopSettings
+from daisyd.tables import STRICT, construct, refuse_unknown
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -52,9 +63,30 @@ def _bool(name: str, v: Any) -> bool:
 
 
 def _only(name: str, table: dict[str, Any], allowed: set[str]) -> None:
-    extra = set(table) - allowed
-    if extra:
-        raise ValueError(f"hardware config: unknown key(s) in {name}: {sorted(extra)}")
+    refuse_unknown(table, allowed, f"hardware config: unknown key(s) in {name}")
+
+
+def _table(value: Any, name: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ValueError(f"hardware config: {name} must be a table, got {value!r}")
+    return value
+
+
+def _settings(cls: Any, table: Any, name: str, fixed: dict[str, Any] | None = None,
+              renamed: dict[str, str] | None = None) -> Any:
+    """``cls`` from the TOML table ``name``: unknown keys refused, errors saying ``name.key``. ``fixed``:
+    fields the caller sets, not the file; ``renamed``: field -> the file's key where they differ."""
+    table = _table(table, name)
+    fixed, renamed = fixed or {}, renamed or {}
+    keys = {renamed.get(f.name, f.name): f.name for f in dataclasses.fields(cls) if f.name not in fixed}
+    _only(name, table, set(keys))
+    back = {v: k for k, v in keys.items()}
+    return construct(cls, {**{keys[k]: v for k, v in table.items()}, **fixed},
+                     lambda key: f"hardware config: {name}.{back.get(key, key)}".rstrip("."))
+
+
+Positive = Annotated[float, Field(gt=0.0)]
+NonNegative = Annotated[float, Field(ge=0.0)]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,7 +120,7 @@ class MotorModel(ActuatorPhysics):
     velocity_kd: float
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class BusConfig:
     """One CAN bus as python-can opens it: ``can.Bus(**bus.can_kwargs())``.
 
@@ -100,8 +132,8 @@ class BusConfig:
     name: str
     interface: str
     channel: str
-    bitrate: int = 1_000_000
-    port: int = 0
+    bitrate: Annotated[int, Field(gt=0)] = 1_000_000
+    port: Annotated[int, Field(ge=0, le=65535)] = 0
 
     def can_kwargs(self) -> dict[str, object]:
         """The keyword arguments of ``can.Bus`` for this bus."""
@@ -116,7 +148,7 @@ class BusConfig:
         return kwargs
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class JointMotor:
     """The motor of one joint: bus name, CAN id, model name, sign and offset (rad) to joint angles."""
 
@@ -128,7 +160,7 @@ class JointMotor:
     offset_rad: float = 0.0
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class TrackerSettings:
     """The body-pose tracker.
 
@@ -141,14 +173,20 @@ class TrackerSettings:
     measures it).
     """
 
-    kind: str = "udp"
+    kind: Literal["udp", "openvr", "none"] = "udp"
     host: str = "127.0.0.1"
-    port: int = 19740
-    stale_s: float = 0.1
+    port: Annotated[int, Field(ge=1, le=65535)] = 19740
+    stale_s: Positive = 0.1
     serial: str = ""
     hold_when_lost: bool = True
     mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
     mount_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @field_validator("mount_xyz", "mount_rpy", mode="before")
+    @classmethod
+    def _triple(cls, v: Any) -> Any:
+        # TOML has arrays, not tuples; what is in them is checked as the field's type.
+        return tuple(v) if isinstance(v, list) else v
 
     @property
     def mount(self) -> Mount:
@@ -159,7 +197,7 @@ class TrackerSettings:
         return make_tracker(self.kind, self.host, self.port, self.stale_s, self.serial, self.mount)
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class WatchdogSettings:
     """Timings (s).
 
@@ -170,14 +208,14 @@ class WatchdogSettings:
     ``enable_timeout_s``: how long each motor has to answer while enabling.
     """
 
-    command_timeout_s: float = 0.05
-    motor_timeout_s: float = 0.1
-    reply_timeout_s: float = 0.003
-    max_missed_replies: int = 3
-    enable_timeout_s: float = 0.05
+    command_timeout_s: Positive = 0.05
+    motor_timeout_s: Positive = 0.1
+    reply_timeout_s: Positive = 0.003
+    max_missed_replies: Annotated[int, Field(ge=1)] = 3
+    enable_timeout_s: Positive = 0.05
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class LimitSettings:
     """Limits beyond the robot description's.
 
@@ -188,34 +226,34 @@ class LimitSettings:
     tick is not enough: a foot striking the ground back-drives a joint for a moment.
     """
 
-    velocity_scale: float = 1.0
-    position_margin_rad: float = 0.1
-    overspeed_factor: float = 2.0
-    overtorque_factor: float = 1.2
-    persist_ticks: int = 3
+    velocity_scale: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
+    position_margin_rad: Positive = 0.1
+    overspeed_factor: Positive = 2.0
+    overtorque_factor: Positive = 1.2
+    persist_ticks: Annotated[int, Field(ge=1)] = 3
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class EmulatedWorld:
     """What both emulators (CAN and HEBI) simulate: physics rate and seed, the tracker stream (Hz) and its
     noise (m, rad), and ``ambient_c``, the room, where the actuators' temperatures start and cool to (deg C)."""
 
     seed: int = 0
-    physics_hz: float = 400.0
-    tracker_rate_hz: float = 100.0
-    tracker_noise_m: float = 0.0
-    tracker_noise_rad: float = 0.0
+    physics_hz: Positive = 400.0
+    tracker_rate_hz: Positive = 100.0
+    tracker_noise_m: NonNegative = 0.0
+    tracker_noise_rad: NonNegative = 0.0
     ambient_c: float = 25.0
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class EmulatorSettings(EmulatedWorld):
     """An emulated Daisy that :func:`daisyd.drivers.hardware.make_hardware_backend` starts in the same
     process (only with ``virtual`` buses). ``reply_length``: 6 or 8 byte replies (the 8-byte one carries
     the temperature)."""
 
     in_process: bool = False
-    reply_length: int = 8
+    reply_length: Literal[6, 8] = 8
 
 
 @dataclass(frozen=True)
@@ -283,14 +321,7 @@ class HardwareConfig:
 
         buses: list[BusConfig] = []
         for i, b in enumerate(d.get("buses", [])):
-            _only(f"buses[{i}]", b, {"name", "interface", "channel", "bitrate", "port"})
-            try:
-                bus = BusConfig(str(b["name"]), str(b["interface"]), str(b["channel"]),
-                                int(b.get("bitrate", 1_000_000)), int(b.get("port", 0)))
-            except KeyError as e:
-                raise ValueError(f"hardware config: buses[{i}] needs {e.args[0]!r}") from None
-            if not 0 <= bus.port < 65536:
-                raise ValueError(f"hardware config: buses[{i}].port must be in 0..65535, got {bus.port}")
+            bus = _settings(BusConfig, b, f"buses[{i}]")
             if any(o.name == bus.name for o in buses):
                 raise ValueError(f"hardware config: bus name {bus.name!r} is used twice")
             buses.append(bus)
@@ -306,14 +337,7 @@ class HardwareConfig:
         joints: list[JointMotor] = []
         seen: set[tuple[str, int]] = set()
         for name in robot.JOINT_NAMES:
-            j = table[name]
-            _only(f"joints.{name}", j, {"bus", "id", "model", "sign", "offset_rad"})
-            try:
-                jm = JointMotor(name, str(j["bus"]), int(j["id"]), str(j["model"]),
-                                _finite(f"joints.{name}.sign", j.get("sign", 1.0)),
-                                _finite(f"joints.{name}.offset_rad", j.get("offset_rad", 0.0)))
-            except KeyError as e:
-                raise ValueError(f"hardware config: joints.{name} needs {e.args[0]!r}") from None
+            jm = _settings(JointMotor, table[name], f"joints.{name}", fixed={"joint": name}, renamed={"motor_id": "id"})
             if jm.bus not in {b.name for b in buses}:
                 raise ValueError(f"hardware config: joints.{name}.bus {jm.bus!r} is not a configured bus")
             if jm.model not in models:
@@ -334,13 +358,7 @@ class HardwareConfig:
 
         tracker = parse_tracker(d.get("tracker", {}))
 
-        wd = dict(d.get("watchdog", {}))
-        _only("watchdog", wd, set(WatchdogSettings.__dataclass_fields__))
-        watchdog = WatchdogSettings(
-            **{k: _finite(f"watchdog.{k}", v, positive=True) for k, v in wd.items() if k != "max_missed_replies"},
-            max_missed_replies=int(wd.get("max_missed_replies", 3)))
-        if watchdog.max_missed_replies < 1:
-            raise ValueError("hardware config: watchdog.max_missed_replies must be >= 1")
+        watchdog = _settings(WatchdogSettings, d.get("watchdog", {}), "watchdog")
         if watchdog.reply_timeout_s >= 1.0 / rate:
             raise ValueError(f"hardware config: watchdog.reply_timeout_s ({watchdog.reply_timeout_s}) must be "
                              f"shorter than one tick ({1.0 / rate:.4f} s)")
@@ -356,18 +374,7 @@ class HardwareConfig:
 
         emulator = None
         if "emulator" in d:
-            em = dict(d["emulator"])
-            _only("emulator", em, set(EmulatorSettings.__dataclass_fields__))
-            emulator = EmulatorSettings(
-                in_process=bool(em.get("in_process", False)), seed=int(em.get("seed", 0)),
-                reply_length=int(em.get("reply_length", 8)),
-                physics_hz=_finite("emulator.physics_hz", em.get("physics_hz", 400.0), positive=True),
-                tracker_rate_hz=_finite("emulator.tracker_rate_hz", em.get("tracker_rate_hz", 100.0), positive=True),
-                tracker_noise_m=_finite("emulator.tracker_noise_m", em.get("tracker_noise_m", 0.0), nonneg=True),
-                tracker_noise_rad=_finite("emulator.tracker_noise_rad", em.get("tracker_noise_rad", 0.0), nonneg=True),
-                ambient_c=_finite("emulator.ambient_c", em.get("ambient_c", 25.0)))
-            if emulator.reply_length not in (6, 8):
-                raise ValueError("hardware config: emulator.reply_length must be 6 or 8")
+            emulator = _settings(EmulatorSettings, d["emulator"], "emulator")
             if emulator.in_process and any(b.interface != "virtual" for b in buses):
                 raise ValueError("hardware config: emulator.in_process needs every bus on the 'virtual' interface")
         motor_care = parse_motor_care(d.get("motor_care", {}))
@@ -377,36 +384,13 @@ class HardwareConfig:
 
 def parse_tracker(table: Any) -> TrackerSettings:
     """``[.tracker]``, checked (shared by the CAN and HEBI configurations)."""
-    tr = dict(table)
-    _only("tracker", tr, {"kind", "host", "port", "stale_s", "serial", "hold_when_lost", "mount_xyz", "mount_rpy"})
-    mount = []
-    for key in ("mount_xyz", "mount_rpy"):
-        v = tr.get(key, [0.0, 0.0, 0.0])
-        if not isinstance(v, list | tuple) or len(v) != 3:
-            raise ValueError(f"hardware config: tracker.{key} must be a list of 3 numbers, got {v!r}")
-        mount.append(tuple(_finite(f"tracker.{key}", x) for x in v))
-    tracker = TrackerSettings(str(tr.get("kind", "udp")), str(tr.get("host", "127.0.0.1")),
-                              int(tr.get("port", 19740)),
-                              _finite("tracker.stale_s", tr.get("stale_s", 0.1), positive=True),
-                              str(tr.get("serial", "")), bool(tr.get("hold_when_lost", True)),
-                              mount[0], mount[1])  # type: ignore[arg-type]
-    if tracker.kind not in ("udp", "openvr", "none"):
-        raise ValueError(f"hardware config: tracker.kind must be udp, openvr or none, got {tracker.kind!r}")
-    if not 0 < tracker.port < 65536:
-        raise ValueError(f"hardware config: tracker.port out of range: {tracker.port}")
+    tracker: TrackerSettings = _settings(TrackerSettings, table, "tracker")
     return tracker
 
 
 def parse_limits(table: Any) -> LimitSettings:
     """``[.limits]``, checked."""
-    lim = dict(table)
-    _only("limits", lim, set(LimitSettings.__dataclass_fields__))
-    limits = LimitSettings(**{k: _finite(f"limits.{k}", v, positive=True) for k, v in lim.items()
-                              if k != "persist_ticks"}, persist_ticks=int(lim.get("persist_ticks", 3)))
-    if limits.persist_ticks < 1:
-        raise ValueError("hardware config: limits.persist_ticks must be >= 1")
-    if limits.velocity_scale > 1.0:
-        raise ValueError("hardware config: limits.velocity_scale must be <= 1")
+    limits: LimitSettings = _settings(LimitSettings, table, "limits")
     return limits
 
 

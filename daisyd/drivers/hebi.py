@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pydantic
 
 from daisyd import robot
 from daisyd.backend import BackendError
@@ -66,6 +67,7 @@ from daisyd.drivers.config import (
     _bool,
     _finite,
     _only,
+    _settings,
     parse_limits,
     parse_motor_care,
     parse_stop,
@@ -76,6 +78,7 @@ from daisyd.drivers.safety import EventHub, check_limits
 from daisyd.drivers.tracker import Tracker
 from daisyd.motorcare import MotorCareSettings
 from daisyd.safety import StopSettings
+from daisyd.tables import STRICT
 from daisyd.types import RobotState
 
 GROUP_KINDS = ("lookup", "imitation", "emulated")
@@ -119,7 +122,7 @@ class HebiJoint:
     offset_rad: float = 0.0
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class HebiEmulatorSettings(EmulatedWorld):
     """The emulated group (``group = "emulated"``): physics rate, seed, the tracker stream and its noise, the
     room temperature (:class:`daisyd.drivers.config.EmulatedWorld`), and the modules' gains until a command
@@ -245,13 +248,7 @@ class HebiConfig:
             if not gains_file.is_file():
                 raise ValueError(f"{where}: gains_file {gains_file} does not exist")
 
-        em = dict(d.get("emulator", {}))
-        _only("emulator", em, set(HebiEmulatorSettings.__dataclass_fields__))
-        values: dict[str, Any] = {k: (int(v) if k == "seed" else _finite(f"emulator.{k}", v)) for k, v in em.items()}
-        emulator = HebiEmulatorSettings(**values)
-        for k in ("physics_hz", "tracker_rate_hz"):
-            if getattr(emulator, k) <= 0:
-                raise ValueError(f"{where}: emulator.{k} must be > 0")
+        emulator = _settings(HebiEmulatorSettings, d.get("emulator", {}), "emulator")
         stop = parse_stop(d.get("stop", {}))
         return HebiConfig(family, tuple(joints), models, group, rate, feedback_hz, times["command_lifetime_s"],
                           times["command_timeout_s"], times["feedback_timeout_s"], times["lookup_timeout_s"],
