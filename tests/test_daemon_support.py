@@ -98,7 +98,12 @@ class Served:
             self.proc.wait()
 
     def __enter__(self) -> Served:
-        return self.wait_ready()
+        try:
+            return self.wait_ready()
+        except BaseException:
+            # A daemon that never became healthy (a slow start on a loaded machine) is not left running.
+            self.__exit__()
+            raise
 
     def __exit__(self, *exc: object) -> None:
         self.terminate()
