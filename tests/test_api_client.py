@@ -70,7 +70,7 @@ def test_a_client_generated_from_the_spec_walks_the_robot_to_a_goal(tmp_path: Pa
             deadline = time.monotonic() + 120
             while True:
                 run = get_run.sync(client=client, run_id=started.run_id)
-                assert isinstance(run, models.RunRecord), run
+                assert isinstance(run, models.GoalRun), run  # the union of runs, told apart by kind
                 if run.status != "running" or time.monotonic() > deadline:
                     break
                 time.sleep(0.5)

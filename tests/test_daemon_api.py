@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import jsonschema
 import pytest
 from fastapi.testclient import TestClient
 from test_daemon_support import gait_library, wait_for
@@ -376,6 +377,106 @@ def test_the_spec_declares_every_answer_with_its_body(client: TestClient) -> Non
         assert model["additionalProperties"] is False
     assert set(spec["components"]["schemas"]["PointGoal"]["required"]) == {"x", "y"}
     assert spec["components"]["schemas"]["WaypointGoal"]["required"] == ["waypoints"]
+
+
+#: The reads of runs and their progress: each answers a typed body (the run's kind telling its params and
+#: progress apart), and each status it can answer besides 200.
+RUN_READS = {"/api/runs": {"401", "429"}, "/api/runs/active": {"401", "404", "429"},
+             "/api/runs/{run_id}": {"401", "404", "429"}, "/api/train": {"401", "404", "429"},
+             "/api/goals": {"401", "429"}}
+
+
+def conforms(spec: dict, path: str, code: str, body: object, method: str = "get") -> None:
+    """``body`` is valid against the schema the spec declares for ``method path`` answering ``code``."""
+    schema = spec["paths"][path][method]["responses"][code]["content"]["application/json"]["schema"]
+    jsonschema.Draft202012Validator({**schema, "components": spec["components"]}).validate(body)
+
+
+def test_run_reads_declare_typed_answers_and_real_answers_conform(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    for path, codes in RUN_READS.items():
+        responses = spec["paths"][path]["get"]["responses"]
+        assert codes | {"200", "421", "422"} == set(responses), path
+        for code in codes - {"200"}:
+            assert responses[code]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/Problem"}
+    # Per kind of run, its params and progress are objects whose keys are declared with their types.
+    for kind in ("Train", "Fit", "Goal", "Play"):
+        for model in (f"{kind}Run", f"{kind}RunSummary", f"{kind}RunStatus"):
+            properties = schemas[model]["properties"]
+            assert properties["kind"]["const"] == kind.lower(), model
+            for part in ("params", "progress"):
+                declared = schemas[properties[part]["$ref"].rsplit("/", 1)[1]]
+                assert declared["properties"] and declared["additionalProperties"] is True, (model, part)
+    assert schemas["TrainProgress"]["properties"]["curve"]["anyOf"][0]["items"]["prefixItems"]
+    assert spec["paths"]["/api/runs/active"]["get"]["responses"]["200"]["content"]["application/json"][
+        "schema"]["discriminator"]["propertyName"] == "kind"
+
+    # A run of each kind, read while it runs and after it ended: every answer is what the spec says.
+    client.post("/api/enable")
+    seen: set[str] = set()
+
+    def live(started: object) -> int:
+        run_id = started.json()["run_id"]  # type: ignore[attr-defined]
+        active = client.get("/api/runs/active")
+        assert active.status_code == 200 and active.json()["run_id"] == run_id
+        conforms(spec, "/api/runs/active", "200", active.json())
+        seen.add(active.json()["kind"])
+        return int(run_id)
+
+    play = client.post("/api/play", json={"primitive": "forward", "cycles": 1})
+    assert play.status_code == 201, play.text
+    conforms(spec, "/api/play", "201", play.json(), "post")
+    run_ids = [live(play)]
+    assert wait_for(lambda: client.get(f"/api/runs/{run_ids[0]}").json()["status"] == "done", timeout=15.0)
+
+    goal = client.post("/api/goals", json={"x": 0.5, "y": 0.0, "max_cycles": 2})
+    assert goal.status_code == 201, goal.text
+    conforms(spec, "/api/goals", "201", goal.json(), "post")
+    run_ids.append(live(goal))
+    cancelled = client.post("/api/goals/cancel")
+    if cancelled.status_code == 200:  # else it ended by itself (arrived or gave up) first
+        conforms(spec, "/api/goals/cancel", "200", cancelled.json(), "post")
+
+    fit = client.post("/api/fit", json={"cycles": 50})
+    assert fit.status_code == 201, fit.text
+    conforms(spec, "/api/fit", "201", fit.json(), "post")
+    run_ids.append(live(fit))
+    wait_for(lambda: client.get("/api/runs/active").json()["progress"]["played"] >= 1, timeout=15.0)
+    conforms(spec, "/api/runs/active", "200", client.get("/api/runs/active").json())
+    stopped = client.post("/api/runs/stop")  # before it saves a library version the other tests would see
+    assert stopped.status_code == 200 and stopped.json()["kind"] == "fit"
+    conforms(spec, "/api/runs/stop", "200", stopped.json(), "post")
+
+    train = client.post("/api/train", json={"primitive": "forward", "iterations": 1, "cycles_per_iteration": 1,
+                                            "updates_per_iteration": 0, "episode_cycles": 1})
+    assert train.status_code == 201, train.text
+    conforms(spec, "/api/train", "201", train.json(), "post")
+    run_ids.append(live(train))
+    progress = wait_for(lambda: p if "event" in (p := client.get("/api/train").json()["progress"]) else None,
+                        timeout=60.0)
+    assert progress["samples"] > 0 and isinstance(progress["motors"]["joints"], list)
+    conforms(spec, "/api/train", "200", client.get("/api/train").json())
+    stopped = client.post("/api/train/stop")
+    assert stopped.status_code == 200
+    conforms(spec, "/api/train/stop", "200", stopped.json(), "post")
+    assert seen == {"play", "goal", "fit", "train"}
+
+    after = client.get("/api/train").json()
+    assert after["active"] is False
+    conforms(spec, "/api/train", "200", after)
+    conforms(spec, "/api/runs/active", "200", client.get("/api/runs/active").json())
+    runs = client.get("/api/runs").json()
+    assert {r["id"] for r in runs} >= set(run_ids)
+    conforms(spec, "/api/runs", "200", runs)
+    for run_id in run_ids:
+        conforms(spec, "/api/runs/{run_id}", "200", client.get(f"/api/runs/{run_id}").json())
+    conforms(spec, "/api/goals", "200", client.get("/api/goals").json())
+    missing = client.get("/api/runs/999999")
+    assert missing.status_code == 404
+    conforms(spec, "/api/runs/{run_id}", "404", missing.json())
+    # A run's answer holds the keys it wrote, no more: none invented as null.
+    assert None not in client.get(f"/api/runs/{run_ids[0]}").json()["progress"].values()
 
 
 def test_requests_the_schema_refuses_are_refused_by_it(client: TestClient) -> None:

@@ -6,16 +6,26 @@ its body: :class:`Problem` (``{"detail": "why"}``) for 401, 403, 404, 409, 421, 
 where the route checked the request against the daemon's state (the configured area, the library's
 primitive names), the sentence saying what is wrong.
 
-A run's ``params`` and ``progress`` differ by kind of run (training, fitting, goal, playback); they are
-objects whose keys are described on the fields, not fixed models, so that a new progress figure reaches
-the dashboard without a change here.
+A run's ``params`` and ``progress`` differ by kind of run (training, fitting, goal, playback): each kind
+has its own models, and a run's answer is the union of the four told apart by ``kind``. Their keys are
+optional, as a row saved before the run's first progress holds ``{}`` and one saved by an earlier version
+lacks the keys added since; keys not listed here come through as they are (``additionalProperties``), so
+that a new progress figure reaches the dashboard before it is described here. They answer exactly the keys
+the run wrote: a missing key is left out, not written as null.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    TypeAdapter,
+    model_serializer,
+)
 
 RunKind = Literal["train", "fit", "goal", "play"]
 #: A route's ``responses``: per status, its body model and description.
@@ -152,22 +162,203 @@ class Plan(BaseModel):
                           "when the run does not adapt")
 
 
-class RunSummary(BaseModel):
-    """A run as the daemon holds it while (or after) it runs."""
+class AsWritten(BaseModel):
+    """An object of a run as the daemon wrote it: every key optional, the keys it lacks left out of the
+    answer (not written as null), keys not declared kept."""
 
+    model_config = ConfigDict(extra="allow")
+
+    # No return annotation: pydantic then keeps each model's own schema for its answers (an annotation
+    # would replace it in the spec).
+    @model_serializer(mode="wrap")
+    def _as_written(self, handler: SerializerFunctionWrapHandler):
+        data = handler(self)
+        given = self.model_fields_set | set(self.model_extra or {})
+        return {k: v for k, v in data.items() if k in given}
+
+
+# -- what each kind of run was started with ----------------------------------------------------------
+class TrainParams(AsWritten):
+    """A training run's request (``POST /api/train``), with ``cycles_per_iteration`` filled in."""
+
+    primitive: Literal["forward", "turn"] | None = None
+    controller: Literal["sinusoid", "nn"] | None = None
+    iterations: int | None = None
+    seed: int | None = None
+    reward_weights: dict[str, list[float]] | None = Field(None, description="w1, w2, w3 (null: the preset)")
+    kl_weight: float | None = None
+    cycles_per_iteration: int | None = None
+    updates_per_iteration: int | None = None
+    episode_cycles: int | None = None
+    symmetry: Literal["none", "mirror", "half_turn"] | None = None
+
+
+class FitParams(AsWritten):
+    cycles: int | None = None
+    seed: int | None = None
+
+
+class GoalParams(AsWritten):
+    """A goal run's request, with the keep-out zones it plans around."""
+
+    waypoints: list[list[float]] | None = Field(None, description="[x, y] (m, world frame)")
+    tolerance_m: float | None = None
+    max_cycles: int | None = None
+    horizon: int | None = None
+    orientation_weight: float | None = None
+    adapt: bool | None = None
+    obstacles: list[dict[str, Any]] | None = Field(None, description="as GET /api/obstacles lists them")
+    obstacle_margin_m: float | None = None
+
+
+class PlayParams(AsWritten):
+    primitive: str | None = None
+    cycles: int | None = None
+    period_s: float | None = Field(None, description="cycle period (s)")
+
+
+# -- each kind of run's progress ---------------------------------------------------------------------
+class MotorCareOut(BaseModel):
+    """Per motor (lists in ``joints`` order) over a training run: the latest and peak temperature (deg C,
+    null where not reported), the work (J) and the heating integral (N^2 m^2 s)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pause_above_c: float
+    resume_below_c: float
+    joints: list[str]
+    temperature_c: list[float | None]
+    peak_c: list[float | None]
+    work_j: list[float]
+    heat_nm2s: list[float]
+    seconds: float
+
+
+class Cooling(BaseModel):
+    """The rests a training run took to cool its motors: how many, and how long in all (s)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    pauses: int
+    seconds: float
+
+
+class TrainProgress(AsWritten):
+    """A training run's progress; ``event`` and the figures after it from the first cycle on."""
+
+    state: str | None = Field(None, description="starting, running, then done, stopped or failed")
+    primitive: str | None = None
+    event: Literal["cycle", "update", "validation"] | None = Field(None, description="what the figures are after")
+    samples: int | None = None
+    iteration: int | None = None
+    iterations: int | None = None
+    cycles_in_iteration: int | None = None
+    last_return: float | None = Field(None, description="mean per-sample reward of the iteration so far")
+    speed: float | None = Field(None, description="forward speed (m/s) or clockwise turn (rad/cycle)")
+    curve: list[tuple[int, float]] | None = Field(None, description="[samples, return] after each update "
+                                                                    "(the last 500)")
+    library_version: int | None = Field(None, description="the version the trained primitive was saved as")
+    waiting_for: str | None = Field(None, description="what the run waits for (empty while it runs): the reset "
+                                                      "walk, the operator (POST /api/train/continue), cooling")
+    operator_calls: int | None = None
+    motors: MotorCareOut | None = None
+    cooling: Cooling | None = None
+
+
+class FitProgress(AsWritten):
+    state: str | None = None
+    played: int | None = Field(None, description="cycles played")
+    tracked: int | None = Field(None, description="cycles played with the pose tracked")
+    of: int | None = Field(None, description="cycles asked for")
+    done: bool | None = None
+    library_version: int | None = Field(None, description="the version the models were saved as (once done)")
+
+
+class GoalProgress(AsWritten):
+    """A goal run's progress: the fields of its plan (see :class:`Plan`)."""
+
+    state: str | None = Field(None, description="running, arrived, gave_up, stuck, diverging, stopped...")
+    waypoints: list[list[float]] | None = None
+    index: int | None = None
+    distance_m: float | None = None
+    cycles: int | None = None
+    sequence: list[str] | None = None
+    predicted: list[list[float]] | None = None
+    path: list[list[float]] | None = None
+    reason: str | None = None
+    obstacles: list[dict[str, Any]] | None = None
+    adapted: dict[str, Any] | None = None
+
+
+class Displacement(BaseModel):
+    """Body-frame pose change from the first cycle's start to the last cycle's end (m, m, rad)."""
+
+    dx_m: float
+    dy_m: float
+    dyaw_rad: float
+
+
+class PlayProgress(AsWritten):
+    state: str | None = None
+    cycles: int | None = Field(None, description="cycles played")
+    of: int | None = Field(None, description="cycles asked for")
+    primitive: str | None = None
+    displacement: Displacement | None = Field(None, description="from the first tracked cycle on")
+
+
+# -- runs as the daemon holds them -------------------------------------------------------------------
+class RunSummaryBase(BaseModel):
     run_id: int
-    kind: RunKind
-    params: dict[str, Any] = Field(description="what it was started with (the request's fields)")
-    progress: dict[str, Any] = Field(description="``state`` always; then per kind: play ``cycles``, ``of``, "
-                                                 "``displacement``; fit ``played``, ``tracked``, ``of``, ``done``, "
-                                                 "``library_version``; goal the fields of a plan; train "
-                                                 "``iteration``, ``samples``, ``curve``, ``waiting_for``, "
-                                                 "``motors``, ``cooling``...")
     error: str | None
 
 
-class JobStatus(RunSummary):
+class TrainRunSummary(RunSummaryBase):
+    kind: Literal["train"]
+    params: TrainParams
+    progress: TrainProgress
+
+
+class FitRunSummary(RunSummaryBase):
+    kind: Literal["fit"]
+    params: FitParams
+    progress: FitProgress
+
+
+class GoalRunSummary(RunSummaryBase):
+    kind: Literal["goal"]
+    params: GoalParams
+    progress: GoalProgress
+
+
+class PlayRunSummary(RunSummaryBase):
+    kind: Literal["play"]
+    params: PlayParams
+    progress: PlayProgress
+
+
+#: A run as the daemon holds it while (or after) it runs, of any kind.
+RunSummary = Annotated[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary,
+                       Field(discriminator="kind")]
+
+
+class TrainRunStatus(TrainRunSummary):
     active: bool = Field(description="false once it has ended")
+
+
+class FitRunStatus(FitRunSummary):
+    active: bool = Field(description="false once it has ended")
+
+
+class GoalRunStatus(GoalRunSummary):
+    active: bool = Field(description="false once it has ended")
+
+
+class PlayRunStatus(PlayRunSummary):
+    active: bool = Field(description="false once it has ended")
+
+
+#: The run in progress, or the last one, of any kind.
+JobStatus = Annotated[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus, Field(discriminator="kind")]
 
 
 class Status(BaseModel):
@@ -238,20 +429,49 @@ class Placed(BaseModel):
 
 
 # -- runs, events, goals -----------------------------------------------------------------------------
-class RunRecord(BaseModel):
-    """A row of the runs table."""
+class RunRow(BaseModel):
+    """A row of the runs table, less what differs by kind."""
 
     id: int
-    kind: RunKind
     status: str = Field(description="running, done, stopped, failed or interrupted")
-    params: dict[str, Any]
-    progress: dict[str, Any] = Field(description="the latest progress saved (see RunSummary.progress)")
     run_dir: str | None
     error: str | None
     resumed_from: int | None
     created: float = Field(description="UTC epoch s")
     updated: float
     ended: float | None
+
+
+class TrainRun(RunRow):
+    kind: Literal["train"]
+    params: TrainParams
+    progress: TrainProgress = Field(description="the latest progress saved")
+
+
+class FitRun(RunRow):
+    kind: Literal["fit"]
+    params: FitParams
+    progress: FitProgress = Field(description="the latest progress saved")
+
+
+class GoalRun(RunRow):
+    kind: Literal["goal"]
+    params: GoalParams
+    progress: GoalProgress = Field(description="the latest progress saved")
+
+
+class PlayRun(RunRow):
+    kind: Literal["play"]
+    params: PlayParams
+    progress: PlayProgress = Field(description="the latest progress saved")
+
+
+#: A row of the runs table, of any kind.
+RunRecord = Annotated[TrainRun | FitRun | GoalRun | PlayRun, Field(discriminator="kind")]
+
+RUN_RECORD: TypeAdapter[TrainRun | FitRun | GoalRun | PlayRun] = TypeAdapter(RunRecord)
+RUN_SUMMARY: TypeAdapter[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary] = TypeAdapter(RunSummary)
+JOB_STATUS: TypeAdapter[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus] = TypeAdapter(JobStatus)
 
 
 class EventOut(BaseModel):
@@ -263,7 +483,7 @@ class EventOut(BaseModel):
     data: dict[str, Any]
 
 
-class GoalStarted(RunSummary):
+class GoalStarted(GoalRunSummary):
     plan: Plan
 
 

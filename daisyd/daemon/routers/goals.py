@@ -13,8 +13,8 @@ from daisyd.daemon.responses import (
     NOT_FOUND,
     GoalPlan,
     GoalRecord,
+    GoalRunSummary,
     GoalStarted,
-    RunSummary,
 )
 from daisyd.daemon.schemas import GoalRequest
 
@@ -48,11 +48,11 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
 
 @router.post("/goals/cancel", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},
              summary="Cancel the goal in progress; the robot stands (409 if no goal runs)")
-def cancel(daemon: DaemonDep) -> RunSummary:
+def cancel(daemon: DaemonDep) -> GoalRunSummary:
     job = daemon.jobs.stop("goal cancelled", kind=GoalJob)
     if job is None:
         raise HTTPException(409, "no goal is in progress")
-    return RunSummary.model_validate(job.summary())
+    return GoalRunSummary.model_validate(job.summary())
 
 
 @router.get("/goals", dependencies=[ReadDep], responses=AUTH,

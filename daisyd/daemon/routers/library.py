@@ -17,9 +17,9 @@ from daisyd.daemon.responses import (
     AdaptedModelsOut,
     AdaptedModelsSaved,
     CoarseModelsOut,
+    FitRunSummary,
     LibraryDocument,
     LibraryIndex,
-    RunSummary,
 )
 from daisyd.daemon.schemas import FitRequest, Id
 from daisyd.library import current_version, list_versions
@@ -95,7 +95,7 @@ def save_adapted_models(daemon: DaemonDep) -> AdaptedModelsSaved:
 @router.post("/fit", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
              summary="Fit the coarse models on this robot, then save them as a new library version (409 while "
                      "another run is active, with the robot disabled or no primitive that moves)")
-def fit(daemon: DaemonDep, body: FitRequest | None = None) -> RunSummary:
+def fit(daemon: DaemonDep, body: FitRequest | None = None) -> FitRunSummary:
     body = body or FitRequest.model_validate({})
     library = daemon.library.current()
     if not [n for n, p in library.primitives.items() if p.kind != "stand"]:
@@ -104,4 +104,4 @@ def fit(daemon: DaemonDep, body: FitRequest | None = None) -> RunSummary:
         job = FitJob(daemon.jobs.ctx, {"cycles": body.cycles, "seed": body.seed})
     except (ValueError, KeyError) as e:
         raise HTTPException(422, str(e)) from None
-    return RunSummary.model_validate(daemon.jobs.start(job).summary())
+    return FitRunSummary.model_validate(daemon.jobs.start(job).summary())

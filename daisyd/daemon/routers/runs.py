@@ -13,9 +13,13 @@ from daisyd.daemon.responses import (
     COMMAND,
     CONFLICT,
     INVALID,
+    JOB_STATUS,
     NOT_FOUND,
+    RUN_RECORD,
+    RUN_SUMMARY,
     EventOut,
     JobStatus,
+    PlayRunSummary,
     Responses,
     RunKind,
     RunRecord,
@@ -39,7 +43,7 @@ STARTS: Responses = {**AUTH, **COMMAND, **INVALID, **CONFLICT}
 @router.get("/runs", dependencies=[ReadDep], responses=AUTH, summary="Runs, newest first")
 def list_runs(daemon: DaemonDep, kind: RunKind | None = None,
               limit: int = Query(100, ge=1, le=1000)) -> list[RunRecord]:
-    return [RunRecord.model_validate(r) for r in daemon.db.list_runs(kind, limit)]
+    return [RUN_RECORD.validate_python(r) for r in daemon.db.list_runs(kind, limit)]
 
 
 @router.get("/runs/active", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
@@ -48,7 +52,7 @@ def active_run(daemon: DaemonDep) -> JobStatus:
     status = daemon.jobs.status()
     if status is None:
         raise HTTPException(404, "no run since the daemon started")
-    return JobStatus.model_validate(status)
+    return JOB_STATUS.validate_python(status)
 
 
 @router.get("/runs/{run_id}", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND}, summary="One run")
@@ -56,7 +60,7 @@ def get_run(daemon: DaemonDep, run_id: Id) -> RunRecord:
     run = daemon.db.get_run(run_id)
     if run is None:
         raise HTTPException(404, f"no run {run_id}")
-    return RunRecord.model_validate(run)
+    return RUN_RECORD.validate_python(run)
 
 
 @router.get("/runs/{run_id}/recording", dependencies=[ReadDep], response_class=FileResponse,
@@ -84,7 +88,7 @@ def stop_run(daemon: DaemonDep) -> RunSummary:
     job = daemon.jobs.stop("stopped through the API")
     if job is None:
         raise HTTPException(409, "no run is in progress")
-    return RunSummary.model_validate(job.summary())
+    return RUN_SUMMARY.validate_python(job.summary())
 
 
 @router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201, responses={**STARTS, **NOT_FOUND},
@@ -105,7 +109,7 @@ def resume_run(daemon: DaemonDep, run_id: Id) -> RunSummary:
         job = make_train_job(daemon, run["params"], resumed_from=run_id, run_dir=run["run_dir"])
     else:
         raise Conflict(f"{run['kind']} runs do not resume; start a new one")
-    return RunSummary.model_validate(daemon.jobs.start(job).summary())
+    return RUN_SUMMARY.validate_python(daemon.jobs.start(job).summary())
 
 
 @router.get("/events", dependencies=[ReadDep], responses=AUTH,
@@ -117,10 +121,10 @@ def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000),
 
 @router.post("/play", dependencies=[TokenDep], status_code=201, responses=STARTS,
              summary="Play one primitive of the library for some cycles (422 for a primitive the library lacks)")
-def play(daemon: DaemonDep, body: PlayRequest) -> RunSummary:
+def play(daemon: DaemonDep, body: PlayRequest) -> PlayRunSummary:
     library = daemon.library.current()
     if body.primitive not in library and body.primitive != STAND:
         raise HTTPException(422, f"unknown primitive {body.primitive!r}; the library has {library.names}")
     period = body.period_s if body.period_s is not None else planning_period_of(library)
     job = PlayJob(daemon.jobs.ctx, {"primitive": body.primitive, "cycles": body.cycles, "period_s": period})
-    return RunSummary.model_validate(daemon.jobs.start(job).summary())
+    return PlayRunSummary.model_validate(daemon.jobs.start(job).summary())

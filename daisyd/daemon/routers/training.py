@@ -8,7 +8,15 @@ from fastapi import APIRouter, HTTPException
 
 from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
 from daisyd.daemon.jobs import Job, TrainJob
-from daisyd.daemon.responses import COMMAND, CONFLICT, INVALID, NOT_FOUND, JobStatus, Responses, RunSummary
+from daisyd.daemon.responses import (
+    COMMAND,
+    CONFLICT,
+    INVALID,
+    NOT_FOUND,
+    Responses,
+    TrainRunStatus,
+    TrainRunSummary,
+)
 from daisyd.daemon.schemas import TrainRequest
 from daisyd.daemon.service import Daemon
 
@@ -28,14 +36,14 @@ def make_train_job(daemon: Daemon, params: dict[str, Any], resumed_from: int | N
 
 @router.post("/train", dependencies=[TokenDep], status_code=201, responses={**COMMANDS, **INVALID},
              summary="Start a training run (409 while another run is active or with the robot disabled)")
-def train(daemon: DaemonDep, body: TrainRequest) -> RunSummary:
+def train(daemon: DaemonDep, body: TrainRequest) -> TrainRunSummary:
     job = make_train_job(daemon, body.model_dump())
-    return RunSummary.model_validate(daemon.jobs.start(job).summary())
+    return TrainRunSummary.model_validate(daemon.jobs.start(job).summary())
 
 
 @router.get("/train", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
             summary="The training run in progress (or the last one): progress and learning curve")
-def training(daemon: DaemonDep) -> JobStatus:
+def training(daemon: DaemonDep) -> TrainRunStatus:
     job = daemon.jobs.active or daemon.jobs.last
     if not isinstance(job, TrainJob):
         runs = daemon.db.list_runs("train", limit=1)
@@ -43,26 +51,26 @@ def training(daemon: DaemonDep) -> JobStatus:
             raise HTTPException(404, "no training run yet")
         # From an earlier start of the daemon: as saved, in the same shape as a run of this one.
         r = runs[0]
-        return JobStatus(run_id=r["id"], kind="train", params=r["params"], progress=r["progress"], error=r["error"],
-                         active=False)
-    return JobStatus.model_validate({**job.summary(), "active": job is daemon.jobs.active})
+        return TrainRunStatus.model_validate({"run_id": r["id"], "kind": "train", "params": r["params"],
+                                               "progress": r["progress"], "error": r["error"], "active": False})
+    return TrainRunStatus.model_validate({**job.summary(), "active": job is daemon.jobs.active})
 
 
 @router.post("/train/continue", dependencies=[TokenDep], responses=COMMANDS,
              summary="The operator put the robot back at the start: the waiting training run goes on (409 if none "
                      "waits)")
-def continue_training(daemon: DaemonDep) -> RunSummary:
+def continue_training(daemon: DaemonDep) -> TrainRunSummary:
     job = daemon.jobs.active
     if not isinstance(job, TrainJob):
         raise HTTPException(409, "no training run is in progress")
     job.continue_after_operator()
-    return RunSummary.model_validate(job.summary())
+    return TrainRunSummary.model_validate(job.summary())
 
 
 @router.post("/train/stop", dependencies=[TokenDep], responses=COMMANDS,
              summary="Stop the training run in progress (every sample collected is kept; it can be resumed)")
-def stop_training(daemon: DaemonDep) -> RunSummary:
+def stop_training(daemon: DaemonDep) -> TrainRunSummary:
     job = daemon.jobs.stop("training stopped through the API", kind=TrainJob)
     if job is None:
         raise HTTPException(409, "no training run is in progress")
-    return RunSummary.model_validate(job.summary())
+    return TrainRunSummary.model_validate(job.summary())
