@@ -114,6 +114,7 @@ def test_validation_errors_are_4xx_with_a_message(client: TestClient) -> None:
                                               {"w1": [-1, 5], "w2": [0.1, 0.1, 0.1], "w3": [0.01]}})
     assert weights.status_code == 422 and "w1" in str(weights.json()["detail"])
     assert client.post("/api/train", json={"primitive": "backflip"}).status_code == 422
+    assert client.post("/api/train", json={"primitive": "forward", "init_candidates": 0}).status_code == 422
     bad_sym = client.post("/api/train", json={"primitive": "forward", "symmetry": "diagonal"})
     assert bad_sym.status_code == 422 and "symmetry" in str(bad_sym.json()["detail"])
     inf = client.post("/api/play", content=b'{"primitive": "forward", "period_s": Infinity}',

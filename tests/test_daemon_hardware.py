@@ -123,7 +123,9 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
     config = hot_shoulders_config(tmp_path)
     with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
-        r = c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10})
+        # One initial draw: the test is about the rest, not the choice between draws.
+        r = c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
+                                       "init_candidates": 1})
         assert r.status_code == 201, r.text
         run_id = r.json()["run_id"]
         assert r.json()["params"]["cycles_per_iteration"] == 5  # the paper's 500 samples per iteration
@@ -186,8 +188,8 @@ def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(
     config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=1.0)
     with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
-        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1,
-                                          "updates_per_iteration": 10}).status_code == 201
+        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
+                                          "init_candidates": 1}).status_code == 201
         asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
                          .startswith("operator") else None, timeout=60.0)
         assert re.search(r"motor \w+ still at \d+ deg C after 1 s of rest", asked["waiting_for"]), asked["waiting_for"]

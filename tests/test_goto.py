@@ -199,7 +199,11 @@ def test_planning_ahead_on_its_thread_decides_as_in_lockstep_and_never_on_the_ca
     # The same decisions; the caller held the joints only while a search from the tracked pose ran
     # (nothing planned ahead yet, or a waypoint reached sooner than predicted).
     assert [a for a in answers if a != "hold"] == expected
-    assert 0 < answers.count("hold") < len(waypoints) + 10
+    # Each wait is a run of 1 ms holds, as long as the search took (longer on a busy machine): the
+    # waits are counted, not the ticks (each cycle ends only once the search made ahead is done, so
+    # the waits do not depend on the machine's speed: 7 here, for 3 waypoints).
+    waits = sum(1 for i, a in enumerate(answers) if a == "hold" and (i == 0 or answers[i - 1] != "hold"))
+    assert 0 < waits < len(waypoints) + 10, waits
     assert threads and all(name.startswith("daisyd-plan") for name in threads)
 
 

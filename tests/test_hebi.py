@@ -178,9 +178,10 @@ def test_an_overheated_module_trips_and_the_mstop_latches(emulated: HebiBackend)
     emulated.enable()
     emulated.write(np.zeros(18))
     _group(emulated).heat("middle_left_shoulder", 105.0)
-    emulated.write(np.zeros(18))
-    with pytest.raises(BackendInactive):
-        emulated.write(np.zeros(18))
+    with pytest.raises(BackendInactive):  # at the write after the hot module's feedback arrived
+        for _ in range(100):
+            emulated.write(np.zeros(18))
+            time.sleep(0.01)
     assert "middle_left_shoulder" in emulated.read().faults
     with pytest.raises(BackendError, match="faulted"):
         emulated.enable()

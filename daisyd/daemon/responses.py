@@ -190,6 +190,7 @@ class TrainParams(AsWritten):
     cycles_per_iteration: int | None = None
     updates_per_iteration: int | None = None
     episode_cycles: int | None = None
+    init_candidates: int | None = None
     symmetry: Literal["none", "mirror", "half_turn"] | None = None
 
 

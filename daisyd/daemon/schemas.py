@@ -133,6 +133,9 @@ class TrainRequest(Strict):
         None, description="SAC gradient steps per iteration (default: the primitive's per sample collected, 3 for "
                           "forward and 1 for turn)")
     episode_cycles: Int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
+    init_candidates: Annotated[int, Field(ge=1, le=20), BeforeValidator(_a_number)] | None = Field(
+        None, description="initial policies drawn and validated before learning, the best kept (default: the "
+                          "primitive's, 5; each costs a warm-up and the validation cycles)")
     symmetry: Literal["none", "mirror", "half_turn"] | None = Field(
         None, description="gait symmetry of the primitive (default for the sinusoid: mirror for forward, half_turn for "
                     "turn; none for the network)")

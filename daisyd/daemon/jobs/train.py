@@ -134,6 +134,7 @@ class TrainJob(Job):
                               sac=sac, prior_runs=prior,
                               cycles_per_iteration=int(cycles),
                               updates_per_iteration=params.get("updates_per_iteration"),
+                              init_candidates=params.get("init_candidates"),
                               episode_cycles=int(params.get("episode_cycles", 5)), symmetry=params.get("symmetry"))
 
     def owns(self, record: CycleRecord) -> bool:
