@@ -8,24 +8,15 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import gait_library, wait_for
-
-from daisyd.daemon.app import create_app
-from daisyd.daemon.config import load_config
-from daisyd.daemon.service import Daemon
+from test_daemon_support import gait_library, in_process_daemon, wait_for
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     d = tmp_path_factory.mktemp("daemon-adapt")
     gait_library(d / "library")
-    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"],
-                                control_process=False))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(d) as (_, c):
         yield c
-        daemon.jobs.stop("test over")
-        daemon.runner.disable()
 
 
 def _walk(c: TestClient, **options: object) -> dict:  # type: ignore[type-arg]

@@ -13,7 +13,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import gait_library, wait_for
+from test_daemon_support import gait_library, in_process_daemon, wait_for
 
 from daisyd.daemon.app import create_app
 from daisyd.daemon.auth import ensure_token
@@ -31,11 +31,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def client(data_dir: Path) -> Iterator[TestClient]:
     # The loop on a thread of this process; test_core_daemon runs these tests again on the control core.
-    config = load_config(None, data_dir=str(data_dir), camera_hz=0.0, allowed_hosts=["testserver"],
-                         control_process=False)
-    daemon = Daemon(config)
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(data_dir) as (_, c):
         yield c
 
 
@@ -268,13 +264,8 @@ def wrong_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
     for entry in models["forward"]["after"].values():
         entry["mean"] = [-v for v in entry["mean"]]
     lib.save(d / "library")
-    daemon = Daemon(load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"],
-                                control_process=False))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(d) as (_, c):
         yield c
-        daemon.jobs.stop("test over")
-        daemon.runner.disable()
 
 
 def test_goal_on_wrong_models_ends_diverging_with_the_reason(wrong_client: TestClient) -> None:

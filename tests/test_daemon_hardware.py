@@ -9,33 +9,22 @@ import json
 import re
 import sqlite3
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from test_daemon_support import REPO, Served, free_port, gait_library, wait_for
+from test_daemon_support import in_process_daemon as support_daemon
 
 EMULATED = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
 
 pytestmark = pytest.mark.skipif(not EMULATED.exists(), reason="the emulated hardware configuration is missing")
 
 
-@contextlib.contextmanager
-def in_process_daemon(config: Path, data_dir: Path) -> Iterator[tuple[Any, Any]]:
+def in_process_daemon(config: Path, data_dir: Path) -> contextlib.AbstractContextManager[tuple[Any, Any]]:
     """The daemon on the emulated Daisy of ``config`` in this process (its backend reachable, for fault
     injection), and a test client with its token: (daemon, client)."""
-    from fastapi.testclient import TestClient
-
-    from daisyd.daemon.app import create_app
-    from daisyd.daemon.config import load_config
-    from daisyd.daemon.service import Daemon
-
-    daemon = Daemon(load_config(config, backend="hardware", data_dir=str(data_dir), camera_hz=0.0,
-                                allowed_hosts=["testserver"], control_process=False))
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
-        yield daemon, c
+    return support_daemon(data_dir, config, backend="hardware")
 
 
 def test_hardware_backend_walks_and_reports_its_events(tmp_path: Path) -> None:

@@ -9,10 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import gait_library, wait_for
+from test_daemon_support import gait_library, in_process_daemon, wait_for
 
-from daisyd.daemon.app import create_app
-from daisyd.daemon.config import load_config
 from daisyd.daemon.service import Daemon
 from daisyd.obstacles import Circle, KeepOut, body_radius
 
@@ -22,10 +20,7 @@ def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     d: Path = tmp_path_factory.mktemp("daemon-obstacles")
     gait_library(d / "library")
     # In process: the tests look at the solids in the daemon's own simulator.
-    config = load_config(None, data_dir=str(d), camera_hz=0.0, allowed_hosts=["testserver"], control_process=False)
-    daemon = Daemon(config)
-    with TestClient(create_app(daemon)) as c:
-        c.headers["Authorization"] = f"Bearer {daemon.token}"
+    with in_process_daemon(d) as (_, c):
         yield c
 
 

@@ -3,6 +3,7 @@ gaits (tests only), and a real ``daisyd serve`` subprocess."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -11,6 +12,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,28 @@ def gait_library(directory: Path, fit_cycles: int = 8) -> Path:
     else:
         lib.save(directory)
     return directory
+
+
+@contextlib.contextmanager
+def in_process_daemon(data_dir: Path, config: Path | None = None, **overrides: Any) -> Iterator[tuple[Any, Any]]:
+    """A daemon with its loop on a thread of this process (its backend reachable: the simulator by
+    default, or the configuration file ``config``) over ``data_dir``, and a test client with its token:
+    (daemon, client). ``overrides`` are configuration settings. Its jobs are stopped and the motors
+    disabled at the end."""
+    from fastapi.testclient import TestClient
+
+    from daisyd.daemon.app import create_app
+    from daisyd.daemon.config import load_config
+    from daisyd.daemon.service import Daemon
+
+    settings: dict[str, Any] = {"camera_hz": 0.0, "allowed_hosts": ["testserver"], "control_process": False,
+                                **overrides}
+    daemon = Daemon(load_config(config, data_dir=str(data_dir), **settings))
+    with TestClient(create_app(daemon)) as c:
+        c.headers["Authorization"] = f"Bearer {daemon.token}"
+        yield daemon, c
+        daemon.jobs.stop("test over")
+        daemon.runner.disable()
 
 
 def free_port() -> int:
