@@ -127,7 +127,7 @@ MULTICAST_CLIENT = textwrap.dedent("""
     from daisyd.gaits import tripod_forward
 
     cfg = load_config(sys.argv[1])
-    cfg = replace(cfg, watchdog=replace(cfg.watchdog, enable_timeout_s=0.2))
+    cfg = replace(cfg, watchdog=replace(cfg.watchdog, enable_timeout_s=1.0))
     backend = make_hardware_backend(cfg)
     deadline = time.monotonic() + 10
     while not backend.read().pose_valid and time.monotonic() < deadline:
