@@ -139,7 +139,7 @@ def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, worke
                     progress(runs[-1])
     order = {job: i for i, job in enumerate(jobs)}
     runs.sort(key=lambda r: order[(r.floor, r.task, r.seed, r.method)])
-    results = {"config": asdict(cfg), "command": command, "library": str(library_dir),
+    results = {"config": asdict(cfg), "command": command, "library": _recorded_path(library_dir),
                "library_version": library.version, "floors": {n: FLOORS[n].describe() for n in cfg.floors},
                "summary": summarise(runs), "runs": [asdict(r) for r in runs],
                "wall_s": round(time.monotonic() - started, 1)}
@@ -147,6 +147,14 @@ def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, worke
     (out / "results.md").write_text(markdown(results))
     plot_paths(runs, cfg, out / "paths.png")
     return results
+
+
+def _recorded_path(path: Path) -> str:
+    """``path`` as results record it: relative to the repository when inside it (the shipped library),
+    so that committed results name no directory of the machine that made them."""
+    repo = Path(__file__).resolve().parents[2]
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(repo)) if resolved.is_relative_to(repo) else str(path)
 
 
 def summarise(runs: Sequence[Run]) -> dict[str, dict[str, Any]]:
