@@ -24,8 +24,9 @@ import time
 from dataclasses import replace
 from types import FrameType
 
+from daisyd.cliargs import parsed_by
 from daisyd.drivers.config import CONFIG_DIR, HardwareConfig, load_config, with_channels
-from daisyd.drivers.emulator import Fault, parse_fault
+from daisyd.drivers.emulator import parse_fault
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", default=None,
                         help="hardware configuration (TOML with a [hardware] table; default: emulated.toml with "
                              "--drive, emulated-multicast.toml without)")
-    parser.add_argument("--fault", action="append", default=[], metavar="SPEC", type=_fault,
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC", type=parsed_by(parse_fault),
                         help="inject a fault: KIND[:TARGET][=VALUE][@AT_S][+DURATION_S]; kinds: drop, late, dead, "
                              "bus_off, tracking_loss, noise, pose_noise (repeatable)")
     parser.add_argument("--seconds", type=float, default=math.inf,
@@ -49,11 +50,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_main)
 
 
-def _fault(text: str) -> Fault:
-    try:
-        return parse_fault(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _main(args: argparse.Namespace) -> int:

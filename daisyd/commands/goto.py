@@ -20,12 +20,17 @@ import json
 import sys
 
 from daisyd import defaults
-from daisyd.cliargs import finite_float, non_negative_float, positive_float, positive_int, probability
+from daisyd.cliargs import (
+    finite_float,
+    non_negative_float,
+    parsed_by,
+    positive_float,
+    positive_int,
+    probability,
+)
 from daisyd.obstacles import (
     DEFAULT_MARGIN_M,
-    Circle,
     KeepOut,
-    Polygon,
     body_radius,
     parse_circle,
     parse_polygon,
@@ -34,7 +39,7 @@ from daisyd.planner.adapt import AdaptConfig
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
 from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
-from daisyd.sim.floor import MAX_SLOPE_DEG, Floor, FrictionZone, parse_friction_zone
+from daisyd.sim.floor import MAX_SLOPE_DEG, Floor, parse_friction_zone
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,15 +73,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run (state every tick, cycles, plans, outcome) into an MCAP file "
                              "(needs the record extra)")
-    parser.add_argument("--obstacle", type=_circle, action="append", default=[], metavar="X,Y,R",
+    parser.add_argument("--obstacle", type=parsed_by(parse_circle), action="append", default=[], metavar="X,Y,R",
                         help="a round keep-out zone (m, world frame), built as a solid in the simulator; "
                              "repeatable (a negative first number: --obstacle=-1,2,0.3)")
-    parser.add_argument("--obstacle-poly", type=_polygon, action="append", default=[], metavar="X1,Y1,X2,Y2,...",
+    parser.add_argument("--obstacle-poly", type=parsed_by(parse_polygon), action="append", default=[], metavar="X1,Y1,X2,Y2,...",
                         help="a polygonal keep-out zone (at least 3 vertices, in order, simple); repeatable")
     parser.add_argument("--obstacle-margin", type=non_negative_float, default=DEFAULT_MARGIN_M, metavar="METRES",
                         help="clearance the planner keeps beyond the body radius "
                              f"({body_radius():.2f} m; default margin {DEFAULT_MARGIN_M})")
-    parser.add_argument("--friction-zone", type=_friction_zone, action="append", default=[],
+    parser.add_argument("--friction-zone", type=parsed_by(parse_friction_zone), action="append", default=[],
                         metavar="X0,Y0,X1,Y1,MU",
                         help="a rectangle of the floor (m, world frame) with foot friction MU; repeatable, the last "
                              "given holds where zones overlap (--friction-zone=-9,-9,-2,9,0.3 for a negative x0)")
@@ -95,32 +100,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_main)
 
 
-def _friction_zone(text: str) -> FrictionZone:
-    try:
-        return parse_friction_zone(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
 def _forgetting(text: str) -> float:
     value = finite_float(text)
     if not 0 < value <= 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
     return value
-
-
-def _circle(text: str) -> Circle:
-    try:
-        return parse_circle(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _polygon(text: str) -> Polygon:
-    try:
-        return parse_polygon(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _main(args: argparse.Namespace) -> int:
