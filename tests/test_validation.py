@@ -15,12 +15,14 @@ import torch
 from daisyd.control import CycleRecord, Sample
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.sac import SAC, Batch, ReplayBuffer, SACConfig, StateIndependentActor
+from daisyd.learning.storage import STATE_LEN, TransitionArrays
 from daisyd.learning.train import (
+    Constraint,
     TrainingConfig,
     TrainingSession,
+    cycle_net_speed,
     n_step_returns,
     run_lockstep,
-    tilt_multiplier,
 )
 from daisyd.learning.trainer import train_primitive
 from daisyd.learning.validation import (
@@ -307,10 +309,11 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
 def test_the_tilt_multiplier_rises_while_validations_tilt_past_the_target_and_falls_back_to_zero() -> None:
     v = [{"max_tilt_rad": t} for t in (0.20, 0.20, None, 0.05, 0.05, 0.05)]
     v[2] = {"score": None, "note": "tracking lost during validation"}
-    lams = [tilt_multiplier(v[:i], 0.13, 500.0) for i in range(len(v) + 1)]
+    tilt = Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", 0.13, 500.0)
+    lams = [tilt.multiplier(v[:i]) for i in range(len(v) + 1)]
     assert lams[:4] == pytest.approx([0.0, 35.0, 70.0, 70.0])  # a validation without a tilt changes nothing
     assert lams[4] == pytest.approx(30.0) and lams[5] == 0.0 and lams[6] == 0.0  # never below 0
-    assert tilt_multiplier([None, {"max_tilt_rad": 0.3}], 0.13, 0.0) == 0.0
+    assert replace(tilt, rate=0.0).multiplier([None, {"max_tilt_rad": 0.3}]) == 0.0
 
 
 def test_replay_buffer_charges_costs_at_the_weight_of_the_moment() -> None:
@@ -323,6 +326,47 @@ def test_replay_buffer_charges_costs_at_the_weight_of_the_moment() -> None:
     assert np.allclose(np.unique(buf.sample(64).rewards.numpy()), 1.0)
     buf.cost_weight = 10.0
     assert np.allclose(np.unique(buf.sample(64).rewards.numpy()), [-2.0, -1.0, 0.0, 1.0])
+    two = ReplayBuffer(1, 1, capacity=8, seed=0, n_costs=2)  # one column per constraint, each at its weight
+    two.add_many(np.zeros((2, 1)), np.zeros((2, 1)), np.ones(2), np.zeros((2, 1)), np.zeros(2),
+                 costs=np.array([[0.1, 0.0], [0.0, 0.5]]))
+    two.cost_weight = np.array([10.0, 4.0])
+    assert np.allclose(np.unique(two.sample(64).rewards.numpy()), [-1.0, 0.0])
+    with pytest.raises(ValueError):
+        ReplayBuffer(1, 1, n_costs=0)
+
+
+def _transitions(cycles: list[tuple[int, list[tuple[float, float, float, bool]]]]) -> TransitionArrays:
+    """Transitions of the given cycles, each (id, states (t, x, y, tracked) from its start to its
+    end), one transition per step, listed in shuffled order."""
+    rows = []
+    for cycle, states in cycles:
+        n = len(states) - 1
+        for k in range(n):
+            prev, now, nxt = (states[max(k - 1, 0)] if k else states[0]), states[k], states[k + 1]
+            rows.append((cycle, k / n, (k + 1) / n, prev, now, nxt))
+    rows = [rows[i] for i in np.random.default_rng(0).permutation(len(rows))]
+
+    def block(i: int) -> np.ndarray:
+        a = np.zeros((len(rows), STATE_LEN))
+        for j, r in enumerate(rows):
+            t, x, y, tracked = r[i]
+            a[j, :3], a[j, 7] = (t, x, y), float(tracked)
+        return a
+
+    n = len(rows)
+    return TransitionArrays(np.array([r[1] for r in rows]), np.array([r[2] for r in rows]), np.zeros((n, 18)),
+                            np.zeros(n), {}, np.array([r[0] for r in rows]), block(3), block(4), block(5))
+
+
+def test_cycle_net_speed_is_the_straight_line_from_the_cycles_start_to_its_end_not_its_sway() -> None:
+    sway = [(0.0, 0.0, 0.0, True), (0.5, 0.3, 0.2, True), (1.0, 0.0, 0.1, True)]  # 0.1 m in 1 s, swaying 0.36
+    lost = [(1.0, 0.0, 0.1, True), (1.5, 0.5, 0.1, True), (2.0, 0.9, 0.1, False)]  # its end not tracked
+    moved = [(2.0, 0.0, 0.0, True), (2.5, 0.1, 0.0, True), (3.0, 0.3, 0.4, True)]  # 0.5 m in 1 s
+    tr = _transitions([(4, sway), (5, lost), (9, moved)])
+    speed = cycle_net_speed(tr)
+    assert np.allclose(speed[tr.cycle == 4], 0.1) and np.allclose(speed[tr.cycle == 9], 0.5)
+    assert np.isnan(speed[tr.cycle == 5]).all()
+    assert len(cycle_net_speed(_transitions([]))) == 0
 
 
 def test_a_tilt_constrained_run_charges_the_tilt_it_measured_and_records_the_multiplier(tmp_path: Path) -> None:
@@ -336,12 +380,41 @@ def test_a_tilt_constrained_run_charges_the_tilt_it_measured_and_records_the_mul
     run_lockstep(session)
     rows = session.store.iterations()
     assert [r["tilt_multiplier"] for r in rows] == pytest.approx(
-        [tilt_multiplier([r.get("validation") for r in rows[:i]], 0.001, 1000.0) for i in range(len(rows))], abs=1e-3)
+        [config.constraints[0].multiplier([r.get("validation") for r in rows[:i]]) for i in range(len(rows))],
+        abs=1e-3)
     assert rows[0]["tilt_multiplier"] == 0.0 and rows[-1]["tilt_multiplier"] > 0  # a standing body tilts a little
     tr = session.store.transitions(purpose="train", states=True)
     assert tr.next_state is not None
     tilt = np.arccos(np.cos(tr.next_state[:, 4]) * np.cos(tr.next_state[:, 5]))
     ok = np.isfinite(tr.rewards["forward"])
     assert len(session.buffer) == ok.sum()
-    assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer)]), np.sort(tilt[ok]), atol=1e-6)
+    assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer), 0]), np.sort(tilt[ok]), atol=1e-6)
+    session.close()
+
+
+def test_a_displacement_constrained_turn_charges_each_sample_its_cycles_net_speed(tmp_path: Path) -> None:
+    """On the simulator: with the tilt's and the displacement's constraints, the buffer's second
+    column is each stored sample's cycle's net planar speed, and the learning curve records both
+    multipliers, each the one its validations so far give."""
+    config = replace(TINY, primitive="turn", tilt_constraint_rad=0.13, displacement_constraint_m=0.001,
+                     displacement_multiplier_rate=1000.0)
+    with pytest.raises(ValueError, match="forward is meant to travel"):
+        replace(TINY, displacement_constraint_m=0.04)
+    with pytest.raises(ValueError, match="needs validation cycles"):
+        replace(config, validation_cycles=0, tilt_constraint_rad=0.0)
+    assert [c.name for c in config.constraints] == ["tilt", "displacement"]
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    rows = session.store.iterations()
+    for i, row in enumerate(rows):
+        validations = [r.get("validation") for r in rows[:i]]
+        assert row["tilt_multiplier"] == pytest.approx(config.constraints[0].multiplier(validations), abs=1e-3)
+        assert row["displacement_multiplier"] == pytest.approx(config.constraints[1].multiplier(validations),
+                                                               abs=1e-3)
+    assert rows[0]["displacement_multiplier"] == 0.0 and rows[-1]["displacement_multiplier"] > 0
+    tr = session.store.transitions(purpose="train", states=True)
+    ok = np.isfinite(tr.rewards["turn_right"])
+    want = np.nan_to_num(cycle_net_speed(tr), nan=0.0)[ok]
+    assert want.max() > 0
+    assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer), 1]), np.sort(want), atol=1e-5)
     session.close()

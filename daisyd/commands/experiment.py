@@ -138,6 +138,9 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--max-cycles", type=positive_int, default=120, help="cycle cap per goal task (default 120)")
     p.add_argument("--tracking-noise", type=non_negative_float, default=0.03, metavar="METRES",
                    help="tracker noise std while fitting and walking to goals, m (and rad); default 0.03")
+    p.add_argument("--no-adapt", action="store_true",
+                   help="walk the goal tasks on the coarse models as fitted (default: adapting them to every "
+                        "cycle walked, as daisyd goto and the daemon do)")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="local processes, one seed each (default: the number of cores)")
     p.add_argument("--ray", metavar="ADDRESS",
@@ -160,7 +163,7 @@ def _pipeline(args: argparse.Namespace) -> int:
                          coarse_cycles=args.coarse_cycles, tasks=args.tasks or tuple(TASKS),
                          max_cycles=args.max_cycles, tracking_noise_m=args.tracking_noise,
                          eval_cycles=args.eval_cycles, cycles_per_iteration=args.cycles_per_iteration,
-                         command=command)
+                         adapt=not args.no_adapt, command=command)
     results = run_pipeline(cfg, Path(args.out), workers=args.workers, ray_address=args.ray)
     if args.json:
         print(json.dumps({"seeds": results["seeds"], "summary": results["summary"], "config": results["config"],

@@ -219,7 +219,7 @@ class ReplayBuffer:
     """A fixed-capacity ring buffer of transitions in numpy, sampled uniformly."""
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000, seed: int = 0,
-                 critic_obs_dim: int | None = None):
+                 critic_obs_dim: int | None = None, n_costs: int = 1):
         self.capacity = int(capacity)
         self.obs = np.zeros((self.capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
@@ -230,10 +230,13 @@ class ReplayBuffer:
         self.rewards = np.zeros(self.capacity, np.float32)
         self.dones = np.zeros(self.capacity, np.float32)
         self.steps = np.ones(self.capacity, np.float32)
-        #: Per-transition costs (default 0) charged at ``cost_weight`` each in the rewards sampled:
-        #: a constraint's multiplier that changes while the transitions stay.
-        self.costs = np.zeros(self.capacity, np.float32)
-        self.cost_weight = 0.0
+        #: Per-transition costs, one column per constraint (default 0), charged at ``cost_weight``
+        #: (a number, or one per column) in the rewards sampled: constraints' multipliers that
+        #: change while the transitions stay.
+        if n_costs < 1:
+            raise ValueError(f"n_costs must be >= 1, got {n_costs}")
+        self.costs = np.zeros((self.capacity, n_costs), np.float32)
+        self.cost_weight: float | np.ndarray = 0.0
         self.size = 0
         self._next = 0
         self.rng = np.random.default_rng(seed)
@@ -249,7 +252,7 @@ class ReplayBuffer:
                  next_critic_obs: np.ndarray | None = None, costs: np.ndarray | None = None) -> None:
         """Append N transitions (arrays with a leading axis N; ``steps`` (N,) >= 1 for n-step
         transitions, default 1; the critics' observations exactly when the buffer keeps them;
-        ``costs`` (N,), default 0). Non-finite rewards or costs are refused."""
+        ``costs`` (N,) or (N, n_costs), default 0). Non-finite rewards or costs are refused."""
         n = len(rewards)
         if not np.all(np.isfinite(rewards)):
             raise ValueError("rewards must be finite (drop transitions without a reward before adding)")
@@ -265,7 +268,7 @@ class ReplayBuffer:
         if self.critic_obs is not None and self.next_critic_obs is not None:
             self.critic_obs[idx], self.next_critic_obs[idx] = critic_obs, next_critic_obs
         self.steps[idx] = 1.0 if steps is None else steps
-        self.costs[idx] = 0.0 if costs is None else costs
+        self.costs[idx] = 0.0 if costs is None else np.asarray(costs).reshape(n, -1)
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
@@ -273,8 +276,8 @@ class ReplayBuffer:
         idx = self.rng.integers(0, self.size, batch_size)
         critic = (None, None) if self.critic_obs is None or self.next_critic_obs is None else \
             (torch.from_numpy(self.critic_obs[idx]), torch.from_numpy(self.next_critic_obs[idx]))
-        rewards = self.rewards[idx] - np.float32(self.cost_weight) * self.costs[idx] if self.cost_weight \
-            else self.rewards[idx]
+        weight = np.broadcast_to(np.asarray(self.cost_weight, np.float32), self.costs.shape[1:])
+        rewards = self.rewards[idx] - self.costs[idx] @ weight if weight.any() else self.rewards[idx]
         return Batch(torch.from_numpy(self.obs[idx]), torch.from_numpy(self.actions[idx]),
                      torch.from_numpy(rewards), torch.from_numpy(self.next_obs[idx]),
                      torch.from_numpy(self.dones[idx]), torch.from_numpy(self.steps[idx]), *critic)

@@ -113,7 +113,15 @@ INIT_CANDIDATES = {"forward": 5, "turn": 5}
 UPDATES_PER_SAMPLE = {"forward": 3, "turn": 1}
 #: The largest validated tilt (rad) each primitive is held to (:attr:`TrainingConfig.tilt_constraint_rad`;
 #: 0: none): under the target's 0.15 by what two validation cycles miss of ten test cycles.
-TILT_CONSTRAINT_RAD = {"forward": 0.13, "turn": 0.0}
+TILT_CONSTRAINT_RAD = {"forward": 0.13, "turn": 0.13}
+#: How far each primitive's tilt multiplier moves per rad of validated tilt past its constraint
+#: (:attr:`TrainingConfig.tilt_multiplier_rate`). The turn's rewards are ~20 times forward's (its
+#: heading weight is 20), so its multipliers must be too to weigh the same.
+TILT_MULTIPLIER_RATE = {"forward": 500.0, "turn": 2000.0}
+#: The largest validated net displacement of the body per cycle (m) each primitive is held to
+#: (:attr:`TrainingConfig.displacement_constraint_m`; 0: none): the turn is wanted on the spot,
+#: under the target's 0.05 m per cycle.
+DISPLACEMENT_CONSTRAINT_M = {"forward": 0.0, "turn": 0.04}
 
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
@@ -228,7 +236,19 @@ class TrainingConfig:
     #: linear roll and pitch terms cannot hold for every seed: fixed, a weight that stops one seed's
     #: fast gait from tilting holds another's back (benchmarks/learning/README.md).
     tilt_constraint_rad: float | None = None
-    tilt_multiplier_rate: float = 500.0
+    #: ``None`` takes the primitive's own (:data:`TILT_MULTIPLIER_RATE`).
+    tilt_multiplier_rate: float | None = None
+    #: A constraint on the body's net displacement per cycle that the validation cycles measure
+    #: (m; 0: none; ``None`` takes the primitive's own, :data:`DISPLACEMENT_CONSTRAINT_M`), for a
+    #: primitive that should not travel (the turn). With one, every sample is also charged
+    #: ``mu`` per m/s of its cycle's net planar speed (the straight line from the cycle's start to
+    #: its end, over its duration: what the target measures, not each sample's sway), and ``mu``
+    #: follows the validations as the tilt's multiplier does, at ``displacement_multiplier_rate``
+    #: per m of displacement past the constraint. The turn's reward charges each sample's speed
+    #: at a fixed weight, and runs whose turn grew moved the body 0.07-0.10 m per cycle while doing
+    #: it (benchmarks/learning/README.md).
+    displacement_constraint_m: float | None = None
+    displacement_multiplier_rate: float = 2000.0
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -246,6 +266,11 @@ class TrainingConfig:
         if self.tilt_constraint_rad is None:
             object.__setattr__(self, "tilt_constraint_rad",
                                TILT_CONSTRAINT_RAD[self.primitive] if self.validation_cycles else 0.0)
+        if self.tilt_multiplier_rate is None:
+            object.__setattr__(self, "tilt_multiplier_rate", TILT_MULTIPLIER_RATE[self.primitive])
+        if self.displacement_constraint_m is None:
+            object.__setattr__(self, "displacement_constraint_m",
+                               DISPLACEMENT_CONSTRAINT_M[self.primitive] if self.validation_cycles else 0.0)
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.init_candidates is None:
@@ -262,12 +287,15 @@ class TrainingConfig:
         for name in ("area_margin_m", "max_tilt_rad"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not (math.isfinite(self.tilt_constraint) and self.tilt_constraint >= 0):
-            raise ValueError(f"tilt_constraint_rad must be >= 0 rad, got {self.tilt_constraint_rad}")
-        if self.tilt_constraint and not self.validation_cycles:
-            raise ValueError("tilt_constraint_rad follows the validations: it needs validation cycles")
-        if not (math.isfinite(self.tilt_multiplier_rate) and self.tilt_multiplier_rate >= 0):
-            raise ValueError(f"tilt_multiplier_rate must be >= 0, got {self.tilt_multiplier_rate}")
+        for constraint in self.constraints:
+            if not (math.isfinite(constraint.target) and constraint.target >= 0):
+                raise ValueError(f"{constraint.option} must be >= 0, got {constraint.target}")
+            if not (math.isfinite(constraint.rate) and constraint.rate >= 0):
+                raise ValueError(f"the {constraint.name} multiplier's rate must be >= 0, got {constraint.rate}")
+            if constraint.target and not self.validation_cycles:
+                raise ValueError(f"{constraint.option} follows the validations: it needs validation cycles")
+        if self.displacement_constraint and self.primitive == "forward":
+            raise ValueError("displacement_constraint_m holds a primitive on the spot: forward is meant to travel")
         if self.critic_state and self.n_step != 1:
             raise ValueError("critic_state learns from one-step targets: n_step must be 1")
         if self.n_step < 1:
@@ -306,6 +334,22 @@ class TrainingConfig:
         """The validated tilt the run is held to (rad; 0: none), :attr:`tilt_constraint_rad` as resolved."""
         assert self.tilt_constraint_rad is not None  # set by __post_init__
         return self.tilt_constraint_rad
+
+    @property
+    def displacement_constraint(self) -> float:
+        """The validated displacement per cycle the run is held to (m; 0: none), as resolved."""
+        assert self.displacement_constraint_m is not None  # set by __post_init__
+        return self.displacement_constraint_m
+
+    @property
+    def constraints(self) -> tuple[Constraint, ...]:
+        """Every constraint the run has (target not 0), in the order of the replay buffer's cost columns."""
+        assert self.tilt_multiplier_rate is not None  # set by __post_init__
+        every = (Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", self.tilt_constraint,
+                            self.tilt_multiplier_rate),
+                 Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
+                            self.displacement_constraint, self.displacement_multiplier_rate))
+        return tuple(c for c in every if c.target != 0)
 
     @property
     def candidates(self) -> int:
@@ -350,6 +394,7 @@ class TrainingConfig:
         d.setdefault("n_step", 1)
         d.setdefault("tilt_constraint_rad", 0.0)  # stored before the constraint existed: none
         d.setdefault("tilt_multiplier_rate", 500.0)
+        d.setdefault("displacement_constraint_m", 0.0)  # stored before it existed: none
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("critic_state", False)
@@ -442,15 +487,48 @@ def n_step_returns(rewards: np.ndarray, next_phase: np.ndarray, cycle: np.ndarra
     return total, reach, steps
 
 
-def tilt_multiplier(validations: Sequence[Mapping[str, Any] | None], target_rad: float, rate: float) -> float:
-    """The tilt constraint's Lagrange multiplier after ``validations`` (in order; None or without
-    a tilt: skipped): from 0, ``max(0, lambda + rate (max_tilt_rad - target_rad))`` after each."""
-    lam = 0.0
-    for v in validations:
-        tilt = None if v is None else v.get("max_tilt_rad")
-        if tilt is not None and math.isfinite(float(tilt)):
-            lam = max(0.0, lam + rate * (float(tilt) - target_rad))
-    return lam
+@dataclass(frozen=True)
+class Constraint:
+    """A constraint on a figure the validation cycles measure, held by a Lagrange multiplier."""
+
+    #: Its name in the learning curve (``<name>_multiplier``).
+    name: str
+    #: The :class:`TrainingConfig` field that sets it.
+    option: str
+    #: The validation figure it holds (an :class:`~daisyd.learning.evaluate.EvalResult` field).
+    figure: str
+    target: float
+    #: How far the multiplier moves per unit of the figure past the target, per validation.
+    rate: float
+
+    def multiplier(self, validations: Sequence[Mapping[str, Any] | None]) -> float:
+        """The multiplier after ``validations`` (in order; None or without the figure: skipped):
+        from 0, ``max(0, lambda + rate (figure - target))`` after each."""
+        lam = 0.0
+        for v in validations:
+            value = None if v is None else v.get(self.figure)
+            if value is not None and math.isfinite(float(value)):
+                lam = max(0.0, lam + self.rate * (float(value) - self.target))
+        return lam
+
+
+def cycle_net_speed(tr: TransitionArrays) -> np.ndarray:
+    """Each transition's cycle's net planar speed (m/s, (N,)): the straight line from the cycle's
+    start to the end of its last transition among ``tr``, over the time between; NaN where either
+    end was not tracked. ``tr`` carries states and whole cycles."""
+    assert tr.prev_state is not None and tr.next_state is not None
+    out = np.full(len(tr), np.nan)
+    if not len(tr):
+        return out
+    order = np.lexsort((tr.phase, tr.cycle))
+    first = np.r_[0, np.flatnonzero(np.diff(tr.cycle[order])) + 1]
+    last = np.r_[first[1:], len(tr)] - 1
+    start, end = tr.prev_state[order[first]], tr.next_state[order[last]]
+    seconds = end[:, 0] - start[:, 0]
+    speed = np.hypot(end[:, 1] - start[:, 1], end[:, 2] - start[:, 2]) / np.where(seconds > 0, seconds, np.nan)
+    speed[(start[:, 7] < 0.5) | (end[:, 7] < 0.5)] = np.nan
+    out[order] = np.repeat(speed, last - first + 1)
+    return out
 
 
 def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
@@ -516,7 +594,7 @@ class TrainingSession:
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed,
-                                   critic_obs_dim=critic_dim)
+                                   critic_obs_dim=critic_dim, n_costs=max(1, len(config.constraints)))
         self.prior_samples = 0
         for prior in config.prior_runs:
             other = SampleStore(Path(prior) / "samples.sqlite")
@@ -841,7 +919,8 @@ class TrainingSession:
             torch.manual_seed(c.seed * 100_003 + self.iteration)
             self.buffer.rng = np.random.default_rng([c.seed, self.iteration, 7])
             info: dict[str, float] = {}
-            self.buffer.cost_weight = self.tilt_multiplier()
+            multipliers = self.multipliers()
+            self.buffer.cost_weight = np.array(list(multipliers.values()) or [0.0])
             if len(self.buffer) >= self.sac.config.batch_size:
                 for _ in range(c.updates):
                     info = self.sac.update(self.buffer.sample(self.sac.config.batch_size))
@@ -854,8 +933,7 @@ class TrainingSession:
                 "alpha": round(self.sac.alpha, 5), "std_mean_rad": round(float(actor_std(self.actor).mean()), 5),
                 "q_loss": round(info.get("q_loss", float("nan")), 5), "update_s": round(update_s, 2),
             }
-            if c.tilt_constraint:
-                row["tilt_multiplier"] = round(self.buffer.cost_weight, 3)
+            row.update({f"{name}_multiplier": round(lam, 3) for name, lam in multipliers.items()})
             self.store.set_meta(f"primitive:{self.iteration}",
                                 {"kind": self._primitive.kind, "config": self._primitive.to_config()})
             if c.rollback_fraction is not None:
@@ -909,29 +987,33 @@ class TrainingSession:
                 assert tr.prev_state is not None and tr.state is not None and tr.next_state is not None
                 critic = (critic_features(tr.phase[ok], tr.state[ok], tr.prev_state[ok]),
                           critic_features(tr.next_phase[ok], tr.next_state[ok], tr.state[ok]))
-            costs = None
-            if self.config.tilt_constraint:
-                assert tr.next_state is not None
-                excess = np.where(ok, tilt_excess_of(tr.next_state[:, 4], tr.next_state[:, 5],
-                                                     self.config.rewards.tilt_limit_rad), np.nan)
-                costs = n_step_returns(excess, tr.next_phase, tr.cycle, self.config.n_step,
-                                       self.sac.config.gamma)[0][ok]
+            columns = [n_step_returns(np.where(ok, self._cost(constraint, tr), np.nan), tr.next_phase, tr.cycle,
+                                      self.config.n_step, self.sac.config.gamma)[0][ok]
+                       for constraint in self.config.constraints]
+            costs = np.stack(columns, axis=1) if columns else None
             self.buffer.add_many(phase_features(tr.phase[ok]), tr.action[ok].astype(np.float32), reward[ok],
                                  phase_features(next_phase[ok]), tr.done[ok], steps[ok], *critic, costs=costs)
         return int(ok.sum())
 
+    def _cost(self, constraint: Constraint, tr: TransitionArrays) -> np.ndarray:
+        """What each of ``tr``'s transitions is charged per unit of ``constraint``'s multiplier:
+        its tilt past ``rewards.tilt_limit_rad`` at its end (rad), or its cycle's net planar speed
+        (m/s; 0 where the cycle's ends were not tracked)."""
+        assert tr.next_state is not None
+        if constraint.name == "tilt":
+            return tilt_excess_of(tr.next_state[:, 4], tr.next_state[:, 5], self.config.rewards.tilt_limit_rad)
+        if constraint.name == "displacement":
+            return np.nan_to_num(cycle_net_speed(tr), nan=0.0)
+        raise ValueError(f"unknown constraint {constraint.name!r}")
+
     @property
     def _needs_states(self) -> bool:
-        return self.config.critic_state or bool(self.config.tilt_constraint)
+        return self.config.critic_state or bool(self.config.constraints)
 
-    def tilt_multiplier(self) -> float:
-        """The tilt constraint's multiplier for the next update, from the validations so far (0
-        without a constraint)."""
-        c = self.config
-        if not c.tilt_constraint:
-            return 0.0
-        return tilt_multiplier([r.get("validation") for r in self.store.iterations()], c.tilt_constraint,
-                               c.tilt_multiplier_rate)
+    def multipliers(self) -> dict[str, float]:
+        """Each constraint's multiplier for the next update, from the validations so far."""
+        validations = [r.get("validation") for r in self.store.iterations()]
+        return {c.name: c.multiplier(validations) for c in self.config.constraints}
 
     def _load_new_transitions(self) -> None:
         # Validation cycles are stored, not learned from: they are how the run is judged, and the

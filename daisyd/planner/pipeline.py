@@ -13,7 +13,9 @@ Per seed ``S`` everything lives in ``OUT/seed<S>/``, which is that seed's primit
 4. ``goals``: :func:`daisyd.planner.runner.run_goal_episode` on each of
    :data:`daisyd.planner.experiment.TASKS`, scored as ``daisyd experiment paper`` scores them
    (:func:`~daisyd.planner.experiment.success_of`: true final distance <= 0.5 m, and for the square
-   every corner passed that close).
+   every corner passed that close), with the coarse models adapting to every cycle walked
+   (:class:`daisyd.planner.adapt.AdaptConfig`'s defaults) as ``daisyd goto`` and the daemon do,
+   unless the configuration says ``adapt=False`` (the models as fitted, as the paper does).
 
 Durability: a training run resumes from its run directory (:class:`TrainingSession`); each finished
 stage (and each goal task) is written to ``state.json`` atomically with a key of everything it depends
@@ -46,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
+from daisyd.planner.adapt import AdaptConfig
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim, save_models
 from daisyd.planner.experiment import TASKS, ExperimentConfig, success_of
 from daisyd.planner.mpc import DEFAULT_SWITCH_COST_M
@@ -107,7 +110,8 @@ class PipelineConfig:
     randomly chosen primitives the coarse models are fitted from. ``max_cycles``: cap per goal task.
     ``tracking_noise_m``: tracker position noise std, m (and rad for heading), while fitting and
     walking to goals. ``eval_cycles``: test cycles per evaluation (after each iteration and of the
-    primitive kept). ``command``: recorded in the library's provenance only.
+    primitive kept). ``adapt``: the goal tasks adapt the coarse models online, as ``daisyd goto``
+    and the daemon do by default. ``command``: recorded in the library's provenance only.
     """
 
     seeds: tuple[int, ...]
@@ -123,6 +127,7 @@ class PipelineConfig:
     tracking_noise_m: float = 0.03
     eval_cycles: int = 10
     cycles_per_iteration: int | None = None
+    adapt: bool = True
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -291,7 +296,8 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
         goal_key = _key("goal", fit_key, fit["version"], library.sections[SECTION], TASKS[task],
                         cfg.tracking_noise_m, cfg.max_cycles, seed, PAPER.success_m, PAPER.tolerance_m,
                         PAPER.horizon, PAPER.orientation_weight, PAPER.progress_weight, PAPER.coarse_context,
-                        DEFAULT_SWITCH_COST_M, "switch cost: reversing a turn")
+                        DEFAULT_SWITCH_COST_M, "switch cost: reversing a turn",
+                        asdict(AdaptConfig()) if cfg.adapt else None)
         goal = state.get(f"goal:{task}", goal_key)
         if goal is None:
             log(f"seed {seed}: goal task {task}")
@@ -299,7 +305,8 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
             r = run_goal_episode(library, models, TASKS[task], tracking_noise_m=cfg.tracking_noise_m,
                                  max_cycles=cfg.max_cycles, seed=seed, horizon=PAPER.horizon,
                                  tolerance_m=PAPER.tolerance_m, orientation_weight=PAPER.orientation_weight,
-                                 progress_weight=PAPER.progress_weight, context=PAPER.coarse_context)
+                                 progress_weight=PAPER.progress_weight, context=PAPER.coarse_context,
+                                 adapt=AdaptConfig() if cfg.adapt else None)
             goal = {"goal": task,
                     "reached": success_of(r.final_distance_m, r.waypoint_distances_m, PAPER.success_m),
                     "final_distance_m": round(r.final_distance_m, 4),
@@ -416,7 +423,8 @@ def markdown_table(results: Mapping[str, Any]) -> str:
         f"Controller {cfg['controller']}; per seed: forward {cfg['forward_iterations']} iterations, turn "
         f"{cfg['turn_iterations']} iterations on the forward run's data, coarse models from {cfg['coarse_cycles']} "
         f"cycles, then {n_tasks} goal tasks ({', '.join(cfg['tasks'])}) with tracker noise {cfg['tracking_noise_m']} "
-        f"m / rad, at most {cfg['max_cycles']} cycles each; success = true final distance <= {PAPER.success_m} m "
+        f"m / rad, at most {cfg['max_cycles']} cycles each, the coarse models "
+        f"{'adapting to every cycle walked' if cfg.get('adapt') else 'as fitted'}; success = true final distance <= {PAPER.success_m} m "
         f"(square: every corner too). Figures at the {results['test_period_s']} s test cycle.", "",
         head, "|" + "---|" * 12,
     ]
