@@ -80,6 +80,8 @@ def test_pipeline_json_table_and_files(local_run: tuple[Path, dict[str, Any], fl
         parts = row["samples_by_part"]
         assert parts["coarse_models"] == 400 and parts["forward"] >= 100 and parts["turn"] >= 100
         assert row["samples"] == sum(parts.values()) and row["wall_s"] > 0
+        # CPU time: this seed's process alone (its wall time on a core of its own), every stage counted.
+        assert 0 < row["cpu_s"] and row["figures"]["cpu_s"] == row["cpu_s"]
         assert row["ran"] == ["forward", "turn", "fit", "goal:goal_5_0", "goal:square"]
         lib = out / f"seed{row['seed']}"
         assert (lib / "state.json").exists()
@@ -103,7 +105,7 @@ def test_pipeline_json_table_and_files(local_run: tuple[Path, dict[str, Any], fl
     saved = json.loads((out / "results.json").read_text())
     assert saved["seeds"] == result["seeds"] and saved["summary"] == result["summary"]
     table = (out / "results.md").read_text()
-    assert "| seed | samples |" in table and "\n| 0 | " in table and "\n| 1 | " in table and "| worst |" in table
+    assert "| seed | samples | wall (s) | CPU (s) |" in table and "coarse models adapting" in table and "\n| 0 | " in table and "\n| 1 | " in table and "| worst |" in table
 
 
 def test_ray_tasks_give_the_same_figures(local_run: tuple[Path, dict[str, Any], float], ray_local: Any,

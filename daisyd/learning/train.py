@@ -589,6 +589,9 @@ class TrainingSession:
         self.sac = SAC(OBS_DIM, ACT_DIM, self.actor, config.sac, critic_obs_dim=critic_dim)
         self.iteration = 0
         self.wall_s = 0.0
+        #: CPU seconds this run's processes spent (every thread: the simulator stepped in lockstep,
+        #: the updates), over the run's whole life as ``wall_s``: its wall time on a core of its own.
+        self.cpu_s = 0.0
         #: The iteration after whose validation the policy was last sent back (see rollback_fraction).
         self._restored_after: int | None = None
         self._load_checkpoint()
@@ -615,7 +618,7 @@ class TrainingSession:
         self._active: _Active | None = None
         self._counter = self.store.max_cycle()
         self._primitive = actor_primitive(self.actor)
-        self._started = time.perf_counter()
+        self._started, self._cpu_started = time.perf_counter(), time.process_time()
         #: Iterations in the last learning_curve.png drawn (-1: none yet).
         self._drawn_rows = -1
         # The iteration whose primitive is being validated (None: none), and its cycles so far.
@@ -942,9 +945,11 @@ class TrainingSession:
             if self.evaluator is not None:
                 row["eval"] = self.evaluator(self._primitive)
             now = time.perf_counter()
+            cpu_now = time.process_time()
             self.wall_s += now - self._started
-            self._started = now
-            row["wall_s"] = round(self.wall_s, 1)
+            self.cpu_s += cpu_now - self._cpu_started
+            self._started, self._cpu_started = now, cpu_now
+            row["wall_s"], row["cpu_s"] = round(self.wall_s, 1), round(self.cpu_s, 1)
             self.store.add_iteration(self.iteration, row)
             self._save_checkpoint()
             self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
@@ -1051,6 +1056,7 @@ class TrainingSession:
     def _save_checkpoint(self) -> None:
         buf = io.BytesIO()
         torch.save({"iteration": self.iteration, "sac": self.sac.state_dict(), "wall_s": self.wall_s,
+                    "cpu_s": self.cpu_s,
                     "restored_after": self._restored_after}, buf)
         tmp = self.checkpoint_path.with_suffix(".pt.tmp")
         with open(tmp, "wb") as f:
@@ -1067,6 +1073,7 @@ class TrainingSession:
         self.sac.load_state_dict(state["sac"])
         self.iteration = int(state["iteration"])
         self.wall_s = float(state.get("wall_s", 0.0))
+        self.cpu_s = float(state.get("cpu_s", math.nan))  # not counted before it was kept: unknown
         self._restored_after = state.get("restored_after")
 
     def write_curve(self, draw: bool | None = None) -> None:

@@ -347,8 +347,10 @@ def summarise(episodes: Sequence[Episode], cfg: ExperimentConfig) -> dict[str, d
             table.setdefault(method, {})[task] = {
                 "successes": int(sum(e.success for e in eps)), "runs": len(eps),
                 "final_distance_mean_m": round(float(d.mean()), 3), "final_distance_std_m": round(float(d.std()), 3),
-                "cycles_mean": round(float(np.mean([e.cycles for e in eps])), 1) if eps[0].cycles is not None else None,
-                "steps_mean": round(float(np.mean([e.steps for e in eps])), 1) if eps[0].steps is not None else None,
+                "cycles_mean": round(float(np.mean([e.cycles for e in eps if e.cycles is not None])), 1)
+                if eps[0].cycles is not None else None,
+                "steps_mean": round(float(np.mean([e.steps for e in eps if e.steps is not None])), 1)
+                if eps[0].steps is not None else None,
                 "robot_time_mean_s": round(float(np.mean([e.robot_time_s for e in eps])), 1),
                 "falls": int(sum(e.fell for e in eps)),
                 "diverging": int(sum(e.state == "diverging" for e in eps)),

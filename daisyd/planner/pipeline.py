@@ -97,7 +97,7 @@ FIGURES = {
     "forward_speed_m_s": True, "forward_lateral_drift_ratio": False, "forward_max_tilt_rad": False,
     "forward_falls": False, "turn_rate_rad_per_cycle": True, "turn_displacement_m_per_cycle": False,
     "goals_reached": True, "goals_missed": False, "goal_final_distance_max_m": False, "goal_cycles": False,
-    "samples": False, "wall_s": False,
+    "samples": False, "wall_s": False, "cpu_s": False,
 }
 
 
@@ -251,7 +251,8 @@ def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, see
     session_wall = float(r.curve[-1].get("wall_s", 0.0)) if r.curve else 0.0
     result = {"eval": r.final_eval, "samples": r.samples, "prior_samples": r.prior_samples,
               "version": r.version, "iteration": r.exported_iteration, "selected_by": r.selected_by,
-              "run_dir": str(r.run_dir), "wall_s": round(max(r.wall_s, session_wall), 1)}
+              "run_dir": str(r.run_dir), "wall_s": round(max(r.wall_s, session_wall), 1),
+              "cpu_s": r.curve[-1].get("cpu_s") if r.curve else None}
     state.put(primitive, key, result)
     ran.append(primitive)
     return result
@@ -280,11 +281,12 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
     fit = state.get("fit", fit_key)
     if fit is None or fit["version"] not in list_versions(lib):
         log(f"seed {seed}: fitting coarse models from {cfg.coarse_cycles} cycles")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         models = fit_in_sim(trained, cycles=cfg.coarse_cycles, seed=seed, tracking_noise_m=cfg.tracking_noise_m)
         version = save_models(trained, models, str(lib))
         fit = {"version": version, "samples": int(models.info.get("samples", 0)),
                "cycles": int(models.counts.sum()), "wall_s": round(time.perf_counter() - t0, 1),
+               "cpu_s": round(time.process_time() - c0, 1),
                "means": {n: models.mean[i].round(4).tolist() for i, n in enumerate(models.names)}}
         state.put("fit", fit_key, fit)
         ran.append("fit")
@@ -301,7 +303,7 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
         goal = state.get(f"goal:{task}", goal_key)
         if goal is None:
             log(f"seed {seed}: goal task {task}")
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             r = run_goal_episode(library, models, TASKS[task], tracking_noise_m=cfg.tracking_noise_m,
                                  max_cycles=cfg.max_cycles, seed=seed, horizon=PAPER.horizon,
                                  tolerance_m=PAPER.tolerance_m, orientation_weight=PAPER.orientation_weight,
@@ -312,16 +314,21 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
                     "final_distance_m": round(r.final_distance_m, 4),
                     "waypoint_distances_m": [round(d, 4) for d in r.waypoint_distances_m],
                     "cycles": r.cycles, "state": r.state, "reason": r.reason,
-                    "wall_s": round(time.perf_counter() - t0, 1)}
+                    "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
             state.put(f"goal:{task}", goal_key, goal)
             ran.append(f"goal:{task}")
         goals.append(goal)
 
     samples = {"forward": forward["samples"], "turn": turn["samples"], "coarse_models": fit["samples"]}
     wall = forward["wall_s"] + turn["wall_s"] + fit["wall_s"] + sum(g["wall_s"] for g in goals)
+    # None where a stage was done before its CPU time was counted.
+    stage_cpu: list[float | None] = [stage.get("cpu_s") for stage in (forward, turn, fit, *goals)]
+    known = [float(c) for c in stage_cpu if c is not None]
+    cpu = round(math.fsum(known), 1) if len(known) == len(stage_cpu) else None
     row: dict[str, Any] = {
         "seed": seed, "controller": cfg.controller, "forward": forward["eval"], "turn": turn["eval"],
         "goals": goals, "samples": sum(samples.values()), "samples_by_part": samples, "wall_s": round(wall, 1),
+        "cpu_s": cpu,
         "library": str(lib), "library_version": fit["version"],
         "kept_iterations": {"forward": forward["iteration"], "turn": turn["iteration"]},
         "selected_by": {"forward": forward["selected_by"], "turn": turn["selected_by"]},
@@ -351,6 +358,7 @@ def seed_figures(row: Mapping[str, Any]) -> dict[str, float]:
         "goal_cycles": float(sum(int(g["cycles"]) for g in goals)),
         "samples": float(row["samples"]),
         "wall_s": float(row["wall_s"]),
+        "cpu_s": math.nan if row.get("cpu_s") is None else float(row["cpu_s"]),
     }
 
 
@@ -405,11 +413,11 @@ def markdown_table(results: Mapping[str, Any]) -> str:
     """``results.md``: one row per seed, then the median and the worst value of each column."""
     cfg, rows, summary = results["config"], results["seeds"], results["summary"]
     n_tasks = len(cfg["tasks"])
-    head = ("| seed | samples | wall (s) | forward (m/s) | drift (%) | tilt (rad) | falls | turn (rad/cycle) | "
+    head = ("| seed | samples | wall (s) | CPU (s) | forward (m/s) | drift (%) | tilt (rad) | falls | turn (rad/cycle) | "
             "turn motion (m/cycle) | goals reached | cycles | targets met |")
 
     def line(label: str, f: Mapping[str, float], met: str) -> str:
-        return (f"| {label} | {f['samples']:,.0f} | {f['wall_s']:.0f} | {_fmt(f['forward_speed_m_s'], '.3f')} | "
+        return (f"| {label} | {f['samples']:,.0f} | {f['wall_s']:.0f} | {_fmt(f['cpu_s'], '.0f')} | {_fmt(f['forward_speed_m_s'], '.3f')} | "
                 f"{_fmt(100 * f['forward_lateral_drift_ratio'], '.1f')} | "
                 f"{_fmt(f['forward_max_tilt_rad'], '.3f')} | {f['forward_falls']:.0f} | "
                 f"{_fmt(f['turn_rate_rad_per_cycle'], '.3f')} | {_fmt(f['turn_displacement_m_per_cycle'], '.3f')} | "
@@ -426,7 +434,7 @@ def markdown_table(results: Mapping[str, Any]) -> str:
         f"m / rad, at most {cfg['max_cycles']} cycles each, the coarse models "
         f"{'adapting to every cycle walked' if cfg.get('adapt') else 'as fitted'}; success = true final distance <= {PAPER.success_m} m "
         f"(square: every corner too). Figures at the {results['test_period_s']} s test cycle.", "",
-        head, "|" + "---|" * 12,
+        head, "|" + "---|" * 13,
     ]
     for r in rows:
         met = sum(r["targets"][t.name] for t in TARGETS)
