@@ -122,6 +122,13 @@ TILT_MULTIPLIER_RATE = {"forward": 500.0, "turn": 2000.0}
 #: (:attr:`TrainingConfig.displacement_constraint_m`; 0: none): the turn is wanted on the spot,
 #: under the target's 0.05 m per cycle.
 DISPLACEMENT_CONSTRAINT_M = {"forward": 0.0, "turn": 0.04}
+#: How far the displacement's multiplier moves per m of validated displacement per cycle past its
+#: constraint (:attr:`TrainingConfig.displacement_multiplier_rate`): a validation 0.01 m past it
+#: raises the charge on a cycle of 0.05 m/s net speed by 5 per sample, a quarter of what a turn of
+#: 1 rad/s is paid. At 2,000 the multiplier took five iterations to weigh anything, and a turn
+#: whose rate grew moved the body 0.05-0.07 m per cycle until the run's end
+#: (benchmarks/learning/README.md).
+DISPLACEMENT_MULTIPLIER_RATE = 10_000.0
 
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
@@ -248,7 +255,8 @@ class TrainingConfig:
     #: at a fixed weight, and runs whose turn grew moved the body 0.07-0.10 m per cycle while doing
     #: it (benchmarks/learning/README.md).
     displacement_constraint_m: float | None = None
-    displacement_multiplier_rate: float = 2000.0
+    #: ``None`` takes :data:`DISPLACEMENT_MULTIPLIER_RATE`.
+    displacement_multiplier_rate: float | None = None
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -268,6 +276,8 @@ class TrainingConfig:
                                TILT_CONSTRAINT_RAD[self.primitive] if self.validation_cycles else 0.0)
         if self.tilt_multiplier_rate is None:
             object.__setattr__(self, "tilt_multiplier_rate", TILT_MULTIPLIER_RATE[self.primitive])
+        if self.displacement_multiplier_rate is None:
+            object.__setattr__(self, "displacement_multiplier_rate", DISPLACEMENT_MULTIPLIER_RATE)
         if self.displacement_constraint_m is None:
             object.__setattr__(self, "displacement_constraint_m",
                                DISPLACEMENT_CONSTRAINT_M[self.primitive] if self.validation_cycles else 0.0)
@@ -344,7 +354,7 @@ class TrainingConfig:
     @property
     def constraints(self) -> tuple[Constraint, ...]:
         """Every constraint the run has (target not 0), in the order of the replay buffer's cost columns."""
-        assert self.tilt_multiplier_rate is not None  # set by __post_init__
+        assert self.tilt_multiplier_rate is not None and self.displacement_multiplier_rate is not None
         every = (Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", self.tilt_constraint,
                             self.tilt_multiplier_rate),
                  Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
