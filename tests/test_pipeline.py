@@ -81,7 +81,7 @@ def test_pipeline_json_table_and_files(local_run: tuple[Path, dict[str, Any], fl
         assert parts["coarse_models"] == 400 and parts["forward"] >= 100 and parts["turn"] >= 100
         assert row["samples"] == sum(parts.values()) and row["wall_s"] > 0
         # CPU time: this seed's process alone (its wall time on a core of its own), every stage counted.
-        assert 0 < row["cpu_s"] and row["figures"]["cpu_s"] == row["cpu_s"]
+        assert row["cpu_s"] > 0 and row["figures"]["cpu_s"] == row["cpu_s"]
         assert row["ran"] == ["forward", "turn", "fit", "goal:goal_5_0", "goal:square"]
         lib = out / f"seed{row['seed']}"
         assert (lib / "state.json").exists()

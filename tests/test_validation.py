@@ -30,6 +30,7 @@ from daisyd.learning.validation import (
     select_iteration,
     validation_figures,
     validation_score,
+    within_limits,
 )
 from daisyd.library import PrimitiveLibrary
 from daisyd.robot import STAND_POSE
@@ -98,8 +99,32 @@ def test_validation_score_ranks_by_the_targets() -> None:
 def test_select_iteration_takes_the_best_validated_one() -> None:
     rows: list[dict[str, Any]] = [{"iteration": 1, "validation": {"score": 0.1}}, {"iteration": 2, "validation": {"score": 0.4}},
                                   {"iteration": 3, "validation": {"score": None}}, {"iteration": 4, "eval": {"speed": 9}}]
-    assert select_iteration(rows, 4)[0] == 2
-    assert select_iteration([{"iteration": 1}], 5) == (5, "last iteration (no validated iteration)")
+    assert select_iteration(rows, 4, "forward")[0] == 2  # no figures: none is known within the limits
+    assert select_iteration([{"iteration": 1}], 5, "forward") == (5, "last iteration (no validated iteration)")
+
+
+def test_the_kept_iteration_is_the_best_within_the_limits_and_only_then_the_best_overall() -> None:
+    def row(i: int, **figures: float) -> dict[str, Any]:
+        e = _eval(**figures)
+        return {"iteration": i, "validation": {**e.to_json(), "score": validation_score(primitive, e)}}
+
+    primitive = "forward"  # the seed-0 case: a faster gait a little past the tilt limit
+    fast_tilted, level = row(1, speed=0.498, tilt=0.154), row(2, speed=0.372, tilt=0.134)
+    assert fast_tilted["validation"]["score"] > level["validation"]["score"]
+    assert select_iteration([fast_tilted, level], 2, primitive)[0] == 2
+    drifting = row(3, speed=0.6, drift=0.09, tilt=0.1)
+    assert select_iteration([fast_tilted, level, drifting], 3, primitive)[0] == 2
+    chosen, why = select_iteration([fast_tilted, drifting], 3, primitive)  # none within: the best score
+    assert chosen == max((fast_tilted, drifting), key=lambda r: r["validation"]["score"])["iteration"]
+    assert "none within the limits" in why
+    primitive = "turn"
+    fast_moving = row(1, turn=-0.75, disp=0.049, tilt=0.14)
+    slow = row(2, turn=-0.42, disp=0.007, tilt=0.136)
+    tilted = row(3, turn=-0.9, disp=0.01, tilt=0.16)
+    assert select_iteration([fast_moving, slow, tilted], 3, primitive)[0] == 2
+    assert within_limits("turn", _eval(disp=0.04)) and not within_limits("turn", _eval(falls=1))
+    with pytest.raises(ValueError):
+        within_limits("jump", _eval())
 
 
 def test_the_kept_iteration_is_chosen_by_validation_never_by_the_test_evaluation(tmp_path: Path) -> None:

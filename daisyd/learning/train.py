@@ -903,7 +903,7 @@ class TrainingSession:
         if c.rollback_fraction is None:
             return None
         rows = [r for r in self.store.iterations() if r["iteration"] != iteration]
-        best, _ = select_iteration(rows, 0)
+        best, _ = select_iteration(rows, 0, c.primitive)
         if best == 0:
             return None  # nothing validated before
         best_score = float(next(r for r in rows if r["iteration"] == best)["validation"]["score"])
@@ -1114,7 +1114,7 @@ class TrainingSession:
             raise ValueError(f"{self.run_dir} has no finished iteration")
         if not self.config.validation_cycles:
             return self.iteration, "last iteration (the run has no validation cycles)"
-        return select_iteration(self.store.iterations(), self.iteration)
+        return select_iteration(self.store.iterations(), self.iteration, self.config.primitive)
 
     def export_selected(self, library_dir: str | os.PathLike[str], command: str = "") -> tuple[int, int, str]:
         """Save the iteration :meth:`selected_iteration` chooses into the library (a new version);

@@ -13,12 +13,20 @@ sideways speed that the test's cycles would see (:func:`expected_drift_ratio`), 
 :data:`DRIFT_LIMIT`, and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
 what the body moves per cycle (steeply past a limit) and the tilt past the limit. A fall scores minus
 infinity.
+
+The limits are the targets with the margins two validation cycles need, and a run keeps the
+best-scoring iteration among those that validated within every limit (:func:`within_limits`); only
+when none did, the best score overall. Charged by the score alone, a limit traded against speed: a
+forward run kept an iteration that validated 0.498 m/s at 0.154 rad of tilt (tested 0.158, past the
+target) over one of 0.372 m/s at 0.134. The initial draws are chosen by the score alone: a start is
+not what the run keeps.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import fields
 
 import numpy as np
 
@@ -96,13 +104,44 @@ def validation_score(primitive: str, e: EvalResult) -> float:
     raise ValueError(f"unknown primitive {primitive!r}")
 
 
-def select_iteration(rows: Sequence[dict], last: int) -> tuple[int, str]:
-    """The iteration (1-based) with the best validation score among the learning-curve ``rows``
-    (ties: the later one), or ``last`` when none was validated."""
-    scored = [(float(r["validation"]["score"]), int(r["iteration"])) for r in rows
+def within_limits(primitive: str, e: EvalResult) -> bool:
+    """Whether validation figures ``e`` are inside every limit the score charges: no fall, tilt up
+    to :data:`TILT_LIMIT_RAD`, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
+    body motion up to :data:`TURN_DISPLACEMENT_LIMIT_M`."""
+    if e.falls or not e.max_tilt_rad <= TILT_LIMIT_RAD:
+        return False
+    if primitive == "forward":
+        return bool(expected_drift_ratio(e) <= DRIFT_LIMIT)
+    if primitive == "turn":
+        return bool(e.displacement_m_per_cycle <= TURN_DISPLACEMENT_LIMIT_M)
+    raise ValueError(f"unknown primitive {primitive!r}")
+
+
+#: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
+#: under another rule is chosen again).
+SELECTION = "within the limits first, then the best validation score"
+
+
+def _figures(validation: dict) -> EvalResult | None:
+    names = [f.name for f in fields(EvalResult)]
+    if not all(isinstance(validation.get(n), int | float) for n in names):
+        return None
+    return EvalResult(**{n: validation[n] for n in names})
+
+
+def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
+    """The iteration (1-based) the learning-curve ``rows`` keep: the best validation score among
+    those whose validation figures are :func:`within_limits` (ties: the later one), or among all
+    validated ones when none is; ``last`` when none was validated."""
+    scored = [(float(r["validation"]["score"]), int(r["iteration"]), _figures(r["validation"])) for r in rows
               if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
               and np.isfinite(r["validation"]["score"])]
     if not scored:
         return last, "last iteration (no validated iteration)"
-    score, iteration = max(scored)
-    return iteration, f"best validation score ({score:.4f}) of {len(scored)} validated iterations"
+    inside = [(score, iteration) for score, iteration, e in scored if e is not None and within_limits(primitive, e)]
+    if inside:
+        score, iteration = max(inside)
+        return iteration, (f"best validation score ({score:.4f}) of the {len(inside)} of {len(scored)} validated "
+                           "iterations within the limits")
+    score, iteration = max((score, iteration) for score, iteration, _ in scored)
+    return iteration, f"best validation score ({score:.4f}) of {len(scored)} validated iterations, none within the limits"

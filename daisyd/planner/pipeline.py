@@ -212,10 +212,12 @@ def _log_stderr(message: str) -> None:
 def _same_training(saved: Any, key: Mapping[str, Any]) -> bool:
     """Whether a training stage saved with key ``saved`` was done for ``key``: the same configuration
     (read back as a :class:`TrainingConfig`, so that a field added since with its default still
-    matches) after the same earlier stage."""
+    matches) after the same earlier stage, the kept iteration chosen by the same rule
+    (:data:`daisyd.learning.validation.SELECTION`; under another, the finished run chooses again)."""
     from daisyd.learning.train import TrainingConfig
 
-    if not isinstance(saved, Mapping) or saved.get("after") != key["after"]:
+    if not isinstance(saved, Mapping) or saved.get("after") != key["after"] or \
+            saved.get("selection") != key["selection"]:
         return False
     try:
         return bool(TrainingConfig.from_json(saved["config"]) == TrainingConfig.from_json(key["config"]))
@@ -229,9 +231,10 @@ def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, see
     configuration after the same earlier stage (``after``). Returns the stage's result."""
     from daisyd.learning.evaluate import evaluate_primitive
     from daisyd.learning.trainer import train_primitive
+    from daisyd.learning.validation import SELECTION
 
     config = cfg.training_config(primitive, seed, prior_runs)
-    key = {"config": config.to_json(), "after": after}
+    key = {"config": config.to_json(), "after": after, "selection": SELECTION}
     done = state.get(primitive, key, _same_training)
     if done is not None and done["version"] in list_versions(lib):
         return done
