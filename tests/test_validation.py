@@ -108,8 +108,8 @@ def test_the_kept_iteration_is_the_best_within_the_limits_and_only_then_the_best
         e = _eval(**figures)
         return {"iteration": i, "validation": {**e.to_json(), "score": validation_score(primitive, e)}}
 
-    primitive = "forward"  # the seed-0 case: a faster gait a little past the tilt limit
-    fast_tilted, level = row(1, speed=0.498, tilt=0.154), row(2, speed=0.372, tilt=0.134)
+    primitive = "forward"  # a faster gait a little past the tilt limit scores higher than a level one
+    fast_tilted, level = row(1, speed=0.498, tilt=0.148), row(2, speed=0.372, tilt=0.134)
     assert fast_tilted["validation"]["score"] > level["validation"]["score"]
     assert select_iteration([fast_tilted, level], 2, primitive)[0] == 2
     drifting = row(3, speed=0.6, drift=0.09, tilt=0.1)
@@ -120,7 +120,7 @@ def test_the_kept_iteration_is_the_best_within_the_limits_and_only_then_the_best
     primitive = "turn"
     fast_moving = row(1, turn=-0.75, disp=0.049, tilt=0.14)
     slow = row(2, turn=-0.42, disp=0.007, tilt=0.136)
-    tilted = row(3, turn=-0.9, disp=0.01, tilt=0.16)
+    tilted = row(3, turn=-0.9, disp=0.01, tilt=0.145)
     assert select_iteration([fast_moving, slow, tilted], 3, primitive)[0] == 2
     assert within_limits("turn", _eval(disp=0.04)) and not within_limits("turn", _eval(falls=1))
     with pytest.raises(ValueError):

@@ -35,8 +35,10 @@ from daisyd.defaults import TEST_CYCLES
 from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment
 from daisyd.learning.storage import has_fallen
 
-#: Tilt (rad) a gait may reach before its score pays for it (the forward target's limit).
-TILT_LIMIT_RAD = 0.15
+#: Tilt (rad) a gait may reach before its score pays for it: the forward target's 0.15 less what two
+#: validation cycles miss of the peak that ten test cycles see (a gait that validated at 0.148 rad
+#: tested at 0.171; most validate within 0.005 of their test).
+TILT_LIMIT_RAD = 0.14
 #: Score paid per rad of tilt past the limit (steep: the limit is a constraint, not a preference).
 TILT_COST_PER_RAD = 10.0
 #: Turn: score paid per metre the body moves per cycle (0.05 m per cycle costs 0.25 rad per cycle),
@@ -119,7 +121,8 @@ def within_limits(primitive: str, e: EvalResult) -> bool:
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = "within the limits first, then the best validation score"
+SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT}, turn motion "
+             f"{TURN_DISPLACEMENT_LIMIT_M} m per cycle), then the best validation score")
 
 
 def _figures(validation: dict) -> EvalResult | None:
