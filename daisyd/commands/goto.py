@@ -11,13 +11,28 @@ at arrival, at the cycle cap ("gave_up"), when no sequence makes progress ("stuc
 walks away while the plans predict progress ("diverging": the coarse models are wrong); any of these
 exits 0. A library whose coarse models were not fitted on its primitives as they are now is refused
 (exit 2: run ``daisyd fit``), and so is a goal inside a keep-out zone inflated by the body's clearance
-(exit 2)."""
+(exit 2).
+
+With ``--dead-joint NAME[:limp|locked]`` the simulated robot has that joint failed from the start, and
+the run goes in three steps: the walk starts and stops at the tick the joint is found dead (within a
+cycle; the event goes to stderr); recovery re-fits the coarse models on the damaged robot and re-trains
+the primitives that no longer carry it, from the library's own, with the KL-constrained SAC, within
+``--recovery-samples`` (``daisyd.planner.recovery``); then the robot walks to the goal again from the
+origin with the recovered library. That library is saved as a new version of ``--recover-into``
+(default: a temporary directory, removed at the end). ``--json`` then adds ``"damage"`` (the events,
+the recovery: samples per step and what was re-trained, and the first walk's outcome); the other fields
+are those of the walk after recovery."""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 from daisyd import defaults
 from daisyd.cliargs import (
@@ -28,6 +43,7 @@ from daisyd.cliargs import (
     positive_int,
     probability,
 )
+from daisyd.library import PrimitiveLibrary
 from daisyd.obstacles import (
     DEFAULT_MARGIN_M,
     KeepOut,
@@ -36,9 +52,19 @@ from daisyd.obstacles import (
     parse_polygon,
 )
 from daisyd.planner.adapt import AdaptConfig
+from daisyd.planner.coarse import CoarseModels
 from daisyd.planner.goals import DEFAULT_TOLERANCE_M, parse_waypoints
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
-from daisyd.planner.runner import CONTROLLERS, coarse_models_for, load_library, log_stderr, run_goal_episode
+from daisyd.planner.recovery import RecoveryConfig, recover
+from daisyd.planner.runner import (
+    CONTROLLERS,
+    EpisodeResult,
+    coarse_models_for,
+    load_library,
+    log_stderr,
+    run_goal_episode,
+)
+from daisyd.sim.damage import DEAD_JOINT_MODES, parse_dead_joint
 from daisyd.sim.floor import MAX_SLOPE_DEG, Floor, parse_friction_zone
 
 
@@ -96,6 +122,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--save-adapted", action="store_true",
                         help="save the adapted coarse models as a new version of --library (the one walked with is "
                              "kept as it was)")
+    parser.add_argument("--dead-joint", type=parsed_by(parse_dead_joint), default=None,
+                        metavar=f"NAME[:{'|'.join(DEAD_JOINT_MODES)}]",
+                        help="fail this joint from the start (limp by default): detect it, recover (re-fit, re-train "
+                             "what no longer carries the robot), then walk on five legs")
+    parser.add_argument("--recovery-samples", type=positive_int, default=RecoveryConfig().max_samples, metavar="N",
+                        help=f"the most samples recovery may spend (default {RecoveryConfig().max_samples})")
+    parser.add_argument("--recovery-iterations", type=positive_int, default=RecoveryConfig().max_iterations,
+                        metavar="N", help="the most training iterations per re-trained primitive "
+                                          f"(default {RecoveryConfig().max_iterations}; fewer if the budget is short)")
+    parser.add_argument("--recover-into", metavar="DIR",
+                        help="library directory the recovered library is saved into (default: a temporary one)")
     parser.add_argument("--json", action="store_true", help="print only the result as JSON")
     parser.set_defaults(func=_main)
 
@@ -107,6 +144,25 @@ def _forgetting(text: str) -> float:
     return value
 
 
+def _recover(args: argparse.Namespace, library: PrimitiveLibrary, models: CoarseModels,
+             walk: Callable[..., EpisodeResult]) -> tuple[PrimitiveLibrary, CoarseModels, dict[str, Any]]:
+    """The first walk, stopped where the dead joint is found, and the recovery after it."""
+    first = walk(library, models, stop_on_damage=True)
+    for event in first.damage:
+        log_stderr(f"dead joint: {event['message']} (t = {event['t']:.2f} s, cycle {first.cycles + 1})")
+    if not first.damage:
+        raise RuntimeError(f"the dead joint {args.dead_joint.name} was not detected in the first walk "
+                           f"({first.cycles} cycles, {first.state})")
+    config = RecoveryConfig(max_samples=args.recovery_samples, max_iterations=args.recovery_iterations,
+                            seed=args.seed, friction=args.friction)
+    with tempfile.TemporaryDirectory(prefix="daisyd-recover-") as work:
+        out = args.recover_into or str(Path(work) / "library")
+        recovered = recover(library, args.dead_joint, out, Path(work) / "runs", config, log=log_stderr)
+    return recovered.library, recovered.models, {
+        "events": first.damage, "detected_after_cycles": first.cycles, "first_walk": first.summary(),
+        "recovery": recovered.summary(), "library": args.recover_into}
+
+
 def _main(args: argparse.Namespace) -> int:
     waypoints = parse_waypoints(args.waypoints) if args.waypoints is not None else []
     waypoints.append((args.x, args.y))
@@ -116,6 +172,9 @@ def _main(args: argparse.Namespace) -> int:
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
     floor = Floor.of(args.friction_zone, args.slope_deg)
+    if args.save_adapted and args.dead_joint is not None:
+        raise ValueError("--save-adapted saves into --library, which --dead-joint does not walk with at the end: "
+                         "give --recover-into instead")
     if args.save_adapted and (args.no_adapt or args.library is None):
         raise ValueError("--save-adapted needs --library (a library of your own, not the shipped one) and adaptation "
                          "(not --no-adapt)")
@@ -127,19 +186,28 @@ def _main(args: argparse.Namespace) -> int:
         recorder = Recorder()
         recorder.open_file(args.record, {"kind": "goal", "command": "daisyd " + " ".join(sys.argv[1:]),
                                          "waypoints": json.dumps(waypoints)})
+    damage: dict[str, Any] | None = None
     try:
         models = coarse_models_for(library, seed=args.seed, friction=args.friction, log=log_stderr)
-        result = run_goal_episode(library, models, waypoints, friction=args.friction,
-                                  tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
-                                  max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
-                                  tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
-                                  progress_weight=args.progress_weight, context=args.coarse_context,
-                                  recorder=recorder, obstacles=obstacles, obstacle_margin_m=args.obstacle_margin,
-                                  floor=floor, adapt=None if args.no_adapt else AdaptConfig(args.forgetting))
+        walk = functools.partial(run_goal_episode, waypoints=waypoints, friction=args.friction,
+                                 tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
+                                 max_cycles=args.max_cycles, seed=args.seed, horizon=args.horizon,
+                                 tolerance_m=args.tolerance, orientation_weight=args.orientation_weight,
+                                 progress_weight=args.progress_weight, context=args.coarse_context,
+                                 recorder=recorder, obstacles=obstacles, obstacle_margin_m=args.obstacle_margin,
+                                 floor=floor, adapt=None if args.no_adapt else AdaptConfig(args.forgetting),
+                                 dead_joint=args.dead_joint)
+        if args.dead_joint is None:
+            result = walk(library, models)
+        else:
+            library, models, damage = _recover(args, library, models, walk)
+            result = walk(library, models)
     finally:
         if recorder is not None:
             recorder.close()
     summary = result.summary()
+    if damage is not None:
+        summary["damage"] = damage
     if args.save_adapted and result.adapted_models is not None:
         from daisyd.planner.coarse import save_models
 
@@ -151,6 +219,11 @@ def _main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        if damage is not None:
+            rec = damage["recovery"]
+            print(f"{args.dead_joint.name} found dead after {damage['detected_after_cycles']} cycle(s) "
+                  f"({damage['events'][0]['cause']}); recovered in {rec['samples']} samples "
+                  f"(re-trained: {', '.join(rec['retrained']) or 'none'})")
         verdict = "reached" if result.reached else "did not reach"
         print(f"{verdict} ({args.x:g}, {args.y:g}) after {result.cycles} cycles; "
               f"final distance {result.final_distance_m:.3f} m"

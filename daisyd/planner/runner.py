@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +31,7 @@ from daisyd.planner.goals import (
     GoalStatus,
 )
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
+from daisyd.sim.damage import DeadJoint
 from daisyd.sim.floor import Floor
 
 if TYPE_CHECKING:
@@ -115,6 +116,8 @@ class EpisodeResult:
     prediction_errors_m: list[float] = field(default_factory=list)
     #: The adapted models at the end (None when not adapting), to save as a library version.
     adapted_models: CoarseModels | None = None
+    #: Dead joints found while walking (:class:`daisyd.planner.damage.DamageEvent` as JSON), in order.
+    damage: list[dict[str, Any]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "state": self.state, "reason": self.reason,
@@ -144,12 +147,19 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      on_cycle: Callable[[GoalStatus], None] | None = None,
                      recorder: Recorder | None = None, obstacles: Sequence[Zone] = (),
                      obstacle_margin_m: float = DEFAULT_MARGIN_M, obstacle_detour: bool = True,
-                     floor: Floor | None = None, adapt: AdaptConfig | None = None) -> EpisodeResult:
+                     floor: Floor | None = None, adapt: AdaptConfig | None = None,
+                     dead_joint: DeadJoint | None = None, stop_on_damage: bool = False) -> EpisodeResult:
     """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
 
     ``floor``: friction zones and a slope (:class:`daisyd.sim.floor.Floor`; ``friction`` holds outside
     the zones). ``adapt``: update the coarse models from every cycle walked
     (:class:`daisyd.planner.adapt.AdaptConfig`); None keeps them as given.
+
+    ``dead_joint``: the simulated robot walks with that joint limp or locked
+    (:class:`daisyd.sim.damage.DeadJoint`). An episode with one, or with ``stop_on_damage``, watches
+    for dead joints (:class:`daisyd.planner.damage.DeadJointDetector`, a window of one cycle) and
+    reports them in ``damage``; with ``stop_on_damage`` the episode ends at the tick one is found (state "damaged",
+    the cycle under way cut short), for the caller to recover (:mod:`daisyd.planner.recovery`).
 
     ``obstacles``: keep-out zones, built as solids in the simulator and kept clear of by the planner
     with the body radius plus ``obstacle_margin_m`` (``obstacle_detour``: see
@@ -162,6 +172,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     Raises :class:`daisyd.planner.coarse.StaleModelsError` when ``models`` were not fitted on
     ``library``'s primitives as they are now, before anything is simulated."""
     from daisyd.control import ControlLoop
+    from daisyd.planner.coarse import planning_period_of
+    from daisyd.planner.damage import DeadJointDetector
     from daisyd.sim.backend import PyBulletBackend
 
     check_fitted_on(library, models)
@@ -170,7 +182,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     if keep is not None:
         for i, point in enumerate(waypoints):
             keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
-    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles), floor=floor)
+    backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles), floor=floor,
+                              dead_joint=dead_joint)
     try:
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
@@ -210,13 +223,25 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
 
         loop.cycle_listeners.append(cycle_end)
         loop.tick_listeners.append(tick_end)
+        detector = DeadJointDetector(max(2, int(round(planning_period_of(library) * backend.rate_hz))))
+        if dead_joint is not None or stop_on_damage:
+            loop.tick_listeners.append(detector.on_tick)
+        if recorder is not None:
+            detector.on_event = lambda e: recorder.event("dead_joint", e.message, "error")
         backend.enable()
         while not runner.done:
             if not backend.enabled:
                 raise RuntimeError("the backend disabled itself during the goal episode")
+            if stop_on_damage and detector.events:
+                loop.abort()
+                break
             loop.tick()
         backend.disable()
         status = runner.status()
+        damaged = bool(stop_on_damage and detector.events)
+        if damaged:
+            first = detector.events[0]
+            status = replace(status, state="damaged", reason=first.message)
         collisions = backend.collisions
         if recorder is not None:
             recorder.outcome(status)
@@ -235,7 +260,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                          primitives=names, tracked_path=list(status.path), fine_path=fine, state=status.state,
                          reason=status.reason, collisions=collisions, adapted=runner.adaptation(),
                          prediction_errors_m=list(runner.prediction_errors_m),
-                         adapted_models=runner.models if runner.adapter is not None else None)
+                         adapted_models=runner.models if runner.adapter is not None else None,
+                         damage=[e.to_json() for e in detector.events])
 
 
 def log_stderr(message: str) -> None:

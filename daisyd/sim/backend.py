@@ -30,6 +30,7 @@ import numpy as np
 from daisyd import robot, safety
 from daisyd.backend import Backend, BackendError, BackendInactive, check_command
 from daisyd.obstacles import Circle, Polygon, Zone
+from daisyd.sim.damage import DeadJoint
 from daisyd.sim.floor import Floor
 from daisyd.sim.model import daisy_urdf_path
 from daisyd.sim.pybullet_import import pybullet as p
@@ -67,6 +68,10 @@ OBSTACLE_HEIGHT_M = 0.6
 _OBSTACLE_RGBA = [0.8, 0.3, 0.2, 1.0]
 #: The longest a robot let go of (motors out of motor mode) is played out after a stop, waiting for it to rest (s).
 LIMP_SETTLE_S = 3.0
+#: A locked (seized) joint: the torque (N m) and the gain (1/s) of the velocity motor that keeps it at the angle it
+#: seized at, ten times the strongest actuator's peak, so that neither the load nor a command moves it.
+LOCKED_TORQUE_NM = 10 * float(robot.MAX_TORQUE.max())
+LOCKED_GAIN = 50.0
 
 
 class TeleportRefused(RuntimeError):
@@ -126,13 +131,16 @@ class PyBulletBackend(Backend):
     ``floor``: zones of their own friction and a slope (:class:`daisyd.sim.floor.Floor`): every tick each
     foot gets the friction of the zone its tip stands over (``friction`` outside every zone), and
     gravity leans by the slope.
+    ``dead_joint``: a joint whose motor is held limp or whose joint is locked from the start
+    (:class:`daisyd.sim.damage.DeadJoint`); :meth:`kill_joint` fails one later. Its encoder still
+    answers: ``read`` reports it as any other joint, and only its motion tells that it does not follow.
     """
 
     def __init__(self, rate_hz: float = 240.0, physics_hz: float = 240.0, friction: float = 0.85,
                  tracker: TrackerConfig | None = None, seed: int = 0, paced: bool = False,
                  solver_iterations: int = 10, gui: bool = False, stop: safety.StopSettings | None = None,
                  teleport: bool = True, tracked_area: Area | None = None, obstacles: tuple[Zone, ...] = (),
-                 floor: Floor | None = None):
+                 floor: Floor | None = None, dead_joint: DeadJoint | None = None):
         substeps = physics_hz / rate_hz
         if abs(substeps - round(substeps)) > 1e-9 or substeps < 1:
             raise ValueError(f"physics_hz ({physics_hz}) must be a whole multiple of rate_hz ({rate_hz})")
@@ -175,10 +183,38 @@ class PyBulletBackend(Backend):
         self.floor = floor or Floor()
         #: The friction coefficient each foot has now (robot.LEGS order).
         self.foot_friction: list[float] = []
+        #: The failed joint (None: all healthy), and the angle (rad) a locked one is held at.
+        self.dead_joint: DeadJoint | None = None
+        self._locked_at = 0.0
         self._build(friction)
+        if dead_joint is not None:
+            self.kill_joint(dead_joint, robot.STAND_POSE[dead_joint.index])
         for zone in obstacles:
             self.add_obstacle(zone)
         self.reset()
+
+    # -- damage ------------------------------------------------------------------------------------
+    def kill_joint(self, dead: DeadJoint, locked_at: float | None = None) -> None:
+        """Fail joint ``dead.name`` from the next tick on: limp, or locked at ``locked_at`` (rad; default
+        the angle it has now). One joint at a time: a second call replaces the first."""
+        with self._lock:
+            self.dead_joint = dead
+            q = float(p.getJointState(self.body, self.joint_ids[dead.index], physicsClientId=self.client)[0])
+            self._locked_at = q if locked_at is None else float(locked_at)
+
+    def _dead_motor(self) -> None:
+        """Override the dead joint's velocity motor: the gearbox's friction alone (limp) or a seized joint."""
+        dead = self.dead_joint
+        if dead is None:
+            return
+        j = self.joint_ids[dead.index]
+        if dead.mode == "limp":
+            target, force = 0.0, float(robot.BACKDRIVE_FRICTION[dead.index])
+        else:
+            q = p.getJointState(self.body, j, physicsClientId=self.client)[0]
+            target, force = LOCKED_GAIN * (self._locked_at - q), LOCKED_TORQUE_NM
+        p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL, targetVelocity=target, force=force,
+                                physicsClientId=self.client)
 
     # -- obstacles ---------------------------------------------------------------------------------
     def add_obstacle(self, zone: Zone) -> None:
@@ -311,6 +347,9 @@ class PyBulletBackend(Backend):
         p.resetBasePositionAndOrientation(self.body, [pose.x, pose.y, robot.stand_height() + 0.01], quat,
                                           physicsClientId=c)
         p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        if self.dead_joint is not None and self.dead_joint.mode == "locked":
+            q0 = q0.copy()
+            q0[self.dead_joint.index] = self._locked_at  # a person carrying the robot does not free a seized joint
         for j, v in zip(self.joint_ids, q0, strict=True):
             p.resetJointState(self.body, j, float(v), 0.0, physicsClientId=c)
         for _ in range(int(settle_s * self.physics_hz)):
@@ -390,9 +429,12 @@ class PyBulletBackend(Backend):
             # under a smaller load), the motors' law and the viscous friction as joint torques.
             p.setJointMotorControlArray(self.body, ids, p.VELOCITY_CONTROL, targetVelocities=[0.0] * len(ids),
                                         forces=robot.BACKDRIVE_FRICTION.tolist(), physicsClientId=c)
+            self._dead_motor()
             for _ in range(self.substeps):
                 q, qd = self._joint_state()[:2]
                 tau = np.clip(step.kp * (step.q - q) - step.kd * qd, -robot.MAX_TORQUE, robot.MAX_TORQUE)
+                if self.dead_joint is not None:
+                    tau[self.dead_joint.index] = 0.0  # a dead motor holds nothing
                 p.setJointMotorControlArray(self.body, ids, p.TORQUE_CONTROL,
                                             forces=(tau - robot.BACKDRIVE_DAMPING * qd).tolist(), physicsClientId=c)
                 p.stepSimulation(physicsClientId=c)
@@ -429,6 +471,7 @@ class PyBulletBackend(Backend):
         p.setJointMotorControlArray(self.body, self.joint_ids, p.VELOCITY_CONTROL,
                                     targetVelocities=self._cmd.tolist(), forces=self._forces,
                                     physicsClientId=self.client)
+        self._dead_motor()
 
     def write(self, qd_des: np.ndarray) -> None:
         with self._lock:

@@ -1,0 +1,155 @@
+"""Detecting a dead joint from what the control loop sees every tick.
+
+A joint is dead when its motor stops answering or stops acting. :class:`DeadJointDetector` is a tick
+listener of a :class:`daisyd.control.ControlLoop` that tells the three apart, on any backend:
+
+* ``fault``: the backend lists the joint in :attr:`daisyd.types.RobotState.faults` (hardware: the
+  motor reported an error code or missed ``watchdog.max_missed_replies`` replies in a row; the CAN
+  emulator's ``dead`` fault is such a motor). Reported at the first tick that shows it.
+* ``limp``: over the last window (one cycle of ticks) the joint's target moved by at least
+  ``min_target_motion_rad`` but its motor never gave more than ``limp_torque_fraction`` of its peak
+  torque. A healthy motor steering a leg through a cycle reaches most of its peak (13-38 N m of
+  20-38 measured on the shipped forward gait in the simulator); a limp one gives only its gearbox's
+  back-drive friction (0.4-0.8 N m).
+* ``locked``: over the window the joint's target moved by at least ``min_target_motion_rad`` and the
+  joint by less than ``locked_fraction`` of that (a seized joint moves by 0.02 rad when its target
+  sweeps 0.75; the healthy joints of the shipped gaits move by 0.4-1.3 times their target's range).
+
+"Moved" is the path length, the sum of the per-tick changes, leaving out the change at the first tick
+of a cycle: there the next primitive's target starts from the angles the joints have, not from where
+the last one's target was, and that jump (the joint's lag, 0.2-0.3 rad) is no motion asked of it.
+
+The window slides by one tick, so a joint that fails at any instant is reported once a whole window
+of ticks after the failure is in: within one cycle. Only enabled ticks with a target count; a tick
+disabled or without a target starts the window afresh. Each joint is reported once
+(:attr:`events`, and ``on_event`` as it happens).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from daisyd import robot
+from daisyd.control import Telemetry
+
+DEAD_CAUSES = ("fault", "limp", "locked")
+
+
+@dataclass(frozen=True)
+class DamageEvent:
+    """Joint ``joint`` found dead (``cause``: fault, limp or locked) at backend time ``t`` (s), tick ``tick``."""
+
+    joint: str
+    cause: str
+    t: float
+    tick: int
+    message: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"joint": self.joint, "cause": self.cause, "t": round(self.t, 4), "tick": self.tick,
+                "message": self.message}
+
+
+class DeadJointDetector:
+    """See the module docstring. ``window_ticks``: ticks per window (one cycle: ``period_s * rate_hz``)."""
+
+    def __init__(self, window_ticks: int, *, min_target_motion_rad: float = 0.1, limp_torque_fraction: float = 0.1,
+                 locked_fraction: float = 0.2, on_event: Callable[[DamageEvent], None] | None = None):
+        if window_ticks < 2:
+            raise ValueError(f"window_ticks must be >= 2, got {window_ticks}")
+        if not min_target_motion_rad > 0:
+            raise ValueError(f"min_target_motion_rad must be > 0, got {min_target_motion_rad}")
+        if not 0 < limp_torque_fraction < 1 or not 0 < locked_fraction < 1:
+            raise ValueError("limp_torque_fraction and locked_fraction must be in (0, 1)")
+        self.window_ticks = int(window_ticks)
+        self.min_target_motion_rad = float(min_target_motion_rad)
+        self.limp_torque_nm = limp_torque_fraction * robot.MAX_TORQUE
+        self.locked_fraction = float(locked_fraction)
+        self.on_event = on_event
+        self.events: list[DamageEvent] = []
+        n = (self.window_ticks, robot.N_JOINTS)
+        #: Per tick of the window: |change| of each joint's angle and target since the tick before, its |torque|.
+        self._dq = np.zeros(n)
+        self._dtarget = np.zeros(n)
+        self._strong = np.zeros(n, dtype=bool)
+        #: Their sums over the window, kept as ticks come and go (summed afresh at every wrap, against drift).
+        self._sum_dq = np.zeros(robot.N_JOINTS)
+        self._sum_dtarget = np.zeros(robot.N_JOINTS)
+        self._strong_ticks = np.zeros(robot.N_JOINTS, dtype=int)
+        self._filled = 0
+        self._next = 0
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def dead(self) -> dict[str, DamageEvent]:
+        """The joints found dead so far, by name."""
+        return {e.joint: e for e in self.events}
+
+    def reset_window(self) -> None:
+        self._filled = 0
+        self._next = 0
+        self._last = None
+        for a in (self._dq, self._dtarget, self._strong, self._sum_dq, self._sum_dtarget, self._strong_ticks):
+            a[...] = 0
+
+    def __call__(self, telemetry: Telemetry) -> None:
+        self.on_tick(telemetry)
+
+    def on_tick(self, telemetry: Telemetry) -> None:
+        state = telemetry.state
+        for name in state.faults:
+            if name in robot.JOINT_NAMES:
+                self._report(name, "fault", telemetry, f"motor {name} is faulted (it stopped answering or reported "
+                                                       "an error)")
+        if not telemetry.enabled or telemetry.target is None or state.tau is None:
+            self.reset_window()
+            return
+        q, target = np.asarray(state.q, dtype=float), np.asarray(telemetry.target, dtype=float)
+        last, self._last = self._last, (q, target)
+        if last is None:
+            return
+        i = self._next
+        dq = np.abs(q - last[0])
+        dtarget = np.zeros(robot.N_JOINTS) if telemetry.phase == 0.0 else np.abs(target - last[1])
+        tau = np.abs(np.asarray(state.tau, dtype=float))
+        strong = tau >= self.limp_torque_nm
+        self._sum_dq += dq - self._dq[i]
+        self._sum_dtarget += dtarget - self._dtarget[i]
+        self._strong_ticks += strong.astype(int) - self._strong[i]
+        self._dq[i], self._dtarget[i], self._strong[i] = dq, dtarget, strong
+        self._next = (i + 1) % self.window_ticks
+        if self._next == 0:
+            self._sum_dq = self._dq.sum(axis=0)
+            self._sum_dtarget = self._dtarget.sum(axis=0)
+        self._filled = min(self._filled + 1, self.window_ticks)
+        if self._filled < self.window_ticks:
+            return
+        asked = self._sum_dtarget
+        moving = asked >= self.min_target_motion_rad
+        if not moving.any():
+            return
+        moved = self._sum_dq
+        limp = moving & (self._strong_ticks == 0)
+        locked = moving & (moved < self.locked_fraction * asked)
+        for j in np.flatnonzero(limp | locked):
+            name = robot.JOINT_NAMES[j]
+            if limp[j]:
+                self._report(name, "limp", telemetry,
+                             f"joint {name} is limp: its target moved {asked[j]:.2f} rad over the last "
+                             f"{self.window_ticks} ticks and its motor never gave {self.limp_torque_nm[j]:.1f} N m")
+            else:
+                self._report(name, "locked", telemetry,
+                             f"joint {name} is locked: its target moved {asked[j]:.2f} rad over the last "
+                             f"{self.window_ticks} ticks and the joint {moved[j]:.3f} rad")
+
+    def _report(self, name: str, cause: str, telemetry: Telemetry, message: str) -> None:
+        if any(e.joint == name for e in self.events):
+            return
+        event = DamageEvent(name, cause, float(telemetry.state.t), int(telemetry.tick), message)
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
