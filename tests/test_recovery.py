@@ -1,0 +1,85 @@
+"""Recovery from a dead joint on a tiny budget: re-fit, re-train from the library's own, re-fit."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
+from daisyd.planner.coarse import CoarseModels, check_fitted_on
+from daisyd.planner.recovery import RecoveryConfig, carries, recover
+from daisyd.sim.damage import DeadJoint
+
+LIMP_SHOULDER = DeadJoint("front_left_shoulder", "limp")
+
+
+def test_carries() -> None:
+    c = RecoveryConfig()
+    healthy = np.array([0.5, 0.0, 0.0])
+    assert carries("forward", healthy, np.array([0.45, 0.02, 0.05]), c)
+    assert not carries("forward", healthy, np.array([0.2, 0.0, 0.0]), c)  # too slow
+    assert not carries("forward", healthy, np.array([0.45, 0.0, -0.4]), c)  # walks in a circle
+    turn = np.array([0.0, 0.0, -0.8])
+    assert carries("turn_right", turn, np.array([0.0, 0.0, -0.6]), c)
+    assert not carries("turn_right", turn, np.array([0.0, 0.0, -0.2]), c)
+    assert not carries("turn_right", turn, np.array([0.0, 0.0, 0.6]), c)  # the wrong way round
+    assert carries("stand", np.zeros(3), np.array([0.1, 0.1, 0.1]), c)
+
+
+def test_config_refusals() -> None:
+    for bad in ({"max_samples": 0}, {"fit_cycles": 0}, {"carry_fraction": 0.0}, {"validation_cycles": 0},
+                {"friction": -1.0}):
+        with pytest.raises(ValueError):
+            RecoveryConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    with pytest.raises(ValueError, match="budget"):
+        recover(library, LIMP_SHOULDER, tmp_path / "lib", tmp_path / "runs", RecoveryConfig(max_samples=300))
+
+
+def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    config = RecoveryConfig(max_samples=1000, fit_cycles=1, max_iterations=1, cycles_per_iteration=3,
+                            validation_cycles=1, validation_warmup_cycles=0)
+    result = recover(library, LIMP_SHOULDER, tmp_path / "lib", tmp_path / "runs", config)
+    # The limp front shoulder drops the shipped forward gait well under 60 % of its healthy pace.
+    assert result.carried["forward"] is False
+    assert "forward" in result.retrained
+    assert result.samples_by_step["fit"] == 4 * 100
+    assert result.training["forward"]["samples"] == 400  # 3 training cycles and 1 validation cycle
+    assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
+    assert result.kept["forward"] in ("retrained", "start")
+    saved = PrimitiveLibrary.load(tmp_path / "lib")
+    assert saved.version == result.version
+    models = CoarseModels.from_library(saved)
+    check_fitted_on(saved, models)  # the models are of the primitives the recovered library holds
+    assert models.info["dead_joint"] == "front_left_shoulder:limp"
+    assert saved.provenance["recovery"]["samples"] == result.samples
+    same = fingerprint(saved["forward"]) == fingerprint(library["forward"])
+    assert same == (result.kept["forward"] == "start")
+    json.dumps(result.summary())
+
+
+def test_goto_dead_joint_detects_recovers_and_walks(tmp_path: Path) -> None:
+    out = tmp_path / "recovered"
+    proc = subprocess.run([sys.executable, "-m", "daisyd", "goto", "1", "0", "--dead-joint", "back_right_elbow:locked",
+                           "--recovery-samples", "800", "--max-cycles", "2", "--recover-into", str(out), "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    damage = result["damage"]
+    assert [(e["joint"], e["cause"]) for e in damage["events"]] == [("back_right_elbow", "locked")]
+    assert damage["detected_after_cycles"] <= 1 and damage["first_walk"]["state"] == "damaged"
+    assert damage["recovery"]["samples"] == 800 and damage["recovery"]["retrained"] == []  # the re-fit took it all
+    assert result["cycles"] == 2 and "dead joint" in proc.stderr
+    assert PrimitiveLibrary.load(out).provenance["recovery"]["dead_joint"] == "back_right_elbow:locked"
+    bad = subprocess.run([sys.executable, "-m", "daisyd", "goto", "1", "0", "--dead-joint", "front_left_knee"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown joint" in bad.stderr
