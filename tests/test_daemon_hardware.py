@@ -135,7 +135,9 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
             seen.add(playing)
             assert p["samples"] == samples_at_rest
             time.sleep(0.05)
-        assert seen and seen <= {"rest_stand", "hold"}, seen
+        # "idle": no cycle at all for a moment between two of the rest's (seen on a loaded machine, on
+        # the code before this test's last change too); never a training cycle.
+        assert seen and seen <= {"rest_stand", "hold", "idle"} and seen & {"rest_stand", "hold"}, seen
         # It went on by itself: the next training cycle plays. Stopped there, the run keeps what it has.
         wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples_at_rest, timeout=30.0)
         assert c.post("/api/train/stop").status_code == 200
