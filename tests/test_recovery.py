@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daisyd.cli import main
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
 from daisyd.planner.coarse import CoarseModels, check_fitted_on
 from daisyd.planner.recovery import RecoveryConfig, carries, recover
@@ -80,6 +81,11 @@ def test_goto_dead_joint_detects_recovers_and_walks(tmp_path: Path) -> None:
     assert damage["recovery"]["samples"] == 800 and damage["recovery"]["retrained"] == []  # the re-fit took it all
     assert result["cycles"] == 2 and "dead joint" in proc.stderr
     assert PrimitiveLibrary.load(out).provenance["recovery"]["dead_joint"] == "back_right_elbow:locked"
-    bad = subprocess.run([sys.executable, "-m", "daisyd", "goto", "1", "0", "--dead-joint", "front_left_knee"],
-                         capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "unknown joint" in bad.stderr
+
+
+def test_goto_refuses_an_unknown_dead_joint(capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        code = main(["goto", "1", "0", "--dead-joint", "front_left_knee"])
+    except SystemExit as e:  # argparse's own error
+        code = int(e.code or 0)
+    assert code == 2 and "unknown joint" in capsys.readouterr().err
