@@ -199,7 +199,9 @@ def test_a_trip_while_training_waits_for_the_operator_and_goes_on_after_continue
     config = hot_shoulders_config(tmp_path, pause_above_c=200.0, resume_below_c=150.0)
     with in_process_daemon(config, tmp_path) as (daemon, c):
         assert c.post("/api/enable").status_code == 200
-        run = c.post("/api/train", json={"primitive": "forward", "iterations": 2, "updates_per_iteration": 10})
+        # One initial draw: the test is about the trip, not the choice between draws.
+        run = c.post("/api/train", json={"primitive": "forward", "iterations": 2, "updates_per_iteration": 10,
+                                         "init_candidates": 1})
         assert run.status_code == 201
         run_id = run.json()["run_id"]
         wait_for(lambda: c.get("/api/train").json()["progress"].get("samples", 0) > 0, timeout=30.0)
