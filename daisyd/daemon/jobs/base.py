@@ -26,7 +26,6 @@ from daisyd.workspace import Area
 
 #: How often (s) a worker writes its job's progress to the database.
 PROGRESS_EVERY_S = 1.0
-#: Time (s) the simulated robot holds its stand after an episode reset before the next episode starts
 
 
 class LibraryStore:
@@ -281,8 +280,6 @@ class JobManager:
         if job is None:
             return None
         return {**job.summary(), "active": job is self.active}
-
-
 
 
 def cycle_summary(record: CycleRecord) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from daisyd import defaults, robot
 from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.daemon import db as dbm
 from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext
+from daisyd.daemon.jobs.handoff import SessionHandoff
 from daisyd.daemon.loop import Conflict
 from daisyd.motorcare import MotorCare
 from daisyd.primitives import ToPose
@@ -34,16 +35,18 @@ REST_TRANSITION_S = 2.0
 REST_TAG = "rest"
 
 
-
 class TrainJob(Job):
     """Train the move-forward or turn primitive on the daemon's own robot.
 
-    The loop's thread only hands out the session's cycles (``next_request``) and commits each sample
+    The loop's side only hands out the session's cycles (``next_request``) and commits each sample
     the tick it is taken (``on_tick``: one SQLite commit, no fsync). Everything else runs on the
     worker: closing each cycle (``on_cycle``: transitions with every primitive's reward, fsync), the SAC
     updates with the robot standing, the simulator's episode resets (between two ticks), and saving the
-    trained primitive as a new library version when the run ends. While the worker is inside the
-    session the scheduler does not touch it, so the loop never waits on the session's lock.
+    trained primitive as a new library version when the run ends. Which of the two may call into the
+    session when is :class:`~.handoff.SessionHandoff`'s (``turn``), so the loop's side never waits on the
+    session's lock. The session's cycles reach the worker through it, not through :class:`Job`'s records
+    (``owns`` is False); the move onto six feet before a rest and the reset gait's walk back come before
+    the session's cycles in the scheduler.
 
     A resumed run reopens the run directory of the run it resumes: every sample stored there is kept.
     Turn training learns from the daemon's earlier forward runs' data too (relabelled), as the paper does.
@@ -66,10 +69,10 @@ class TrainJob(Job):
 
         super().__init__(ctx, params, resumed_from)
         self.session: Any = None
+        #: Whose turn it is with the session: the loop's side or this job's worker.
+        self.turn = SessionHandoff()
         self.resume_dir = Path(run_dir) if run_dir else None
         self.config: TrainingConfig | None = None if self.resume_dir else self._config(params)
-        self._busy = threading.Event()
-        self._cycles: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
         self.latest: dict[str, Any] = {}
         self.curve: list[list[float]] = []
         self.version: int | None = None
@@ -149,25 +152,18 @@ class TrainJob(Job):
         homing = self._homing
         if homing is not None and not self.stop_event.is_set():
             return homing(last)
-        if self.stop_event.is_set() or self.session is None or self._busy.is_set():
+        if self.stop_event.is_set():
             return None
-        request: CycleRequest | None = self.session.next_request()
-        if request is None:
-            # An update is due, an episode is over, or the run is finished: the worker sees to it.
-            self._busy.set()
-        return request
+        # None: the worker's turn, or the session has none to give (an update is due, an episode is
+        # over, the run is finished: the turn goes to the worker, which sees to it).
+        return self.turn.next_request()
 
     def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
         return self.schedule(last)
 
     def _on_tick(self, telemetry: Telemetry) -> None:
-        # While the worker is inside the session (closing a cycle, updating) no sample is pending, and
-        # the session's lock is the worker's: skip rather than wait for it. A sample taken on a cycle's
-        # last tick is in the cycle's record, which on_cycle stores.
         self.motor_care.observe(telemetry.state)
-        session = self.session
-        if session is not None and not self._busy.is_set():
-            session.on_tick(telemetry)
+        self.turn.on_tick(telemetry)
 
     def _on_cycle(self, record: CycleRecord) -> None:
         from daisyd.learning.train import SESSION_TAGS
@@ -177,8 +173,7 @@ class TrainJob(Job):
         elif record.tag == RESET_TAG:
             self._reset_records.put(record)
         elif record.tag.startswith(SESSION_TAGS):
-            self._busy.set()
-            self._cycles.put(record)
+            self.turn.cycle_ended(record)
 
     def _on_progress(self, p: Any) -> None:
         ret = float(p.ret)
@@ -224,14 +219,14 @@ class TrainJob(Job):
         self.operator_calls = len(session.operator_calls())
         runner = self.ctx.runner
         runner.add_listeners(tick=self._on_tick, cycle=self._on_cycle)
-        self.session = session
+        self.session = self.turn.session = session
         last_progress = 0.0
         try:
             while not self.stop_event.is_set():
                 self._drain(session)
                 if self._fault is not None and not self._recover_from_fault(session):
                     break  # stopped while waiting for the operator
-                if self._busy.is_set():
+                if self.turn.workers_turn:
                     if session.finished:
                         break
                     if session.update_due:
@@ -245,7 +240,7 @@ class TrainJob(Job):
                         session.start_episode()
                     if not session.finished and not self._cool_down():
                         break  # stopped while the motors cooled
-                    self._busy.clear()
+                    self.turn.release()
                 if time.monotonic() - last_progress > PROGRESS_EVERY_S:
                     self.ctx.db.update_progress(self.run_id, self.progress())
                     last_progress = time.monotonic()
@@ -296,7 +291,7 @@ class TrainJob(Job):
         if session is None or session.config.teleport or self.stop_event.is_set():
             return False
         self._fault = message
-        self._busy.set()
+        self.turn.claim()
         return True
 
     def _recover_from_fault(self, session: Any) -> bool:
@@ -313,7 +308,7 @@ class TrainJob(Job):
                 "check the robot and its motors, stand it in the area; continuing enables the motors again"):
             return False
         self.ctx.runner.enable()
-        self._busy.set()
+        self.turn.claim()  # the episode the fault ended: the worker starts the next one
         return True
 
     def _wait_for_operator(self, reason: str, what: str) -> bool:
@@ -335,7 +330,7 @@ class TrainJob(Job):
         return True
 
     def _cool_down(self) -> bool:
-        """Between cycles (the scheduler hands out none while ``_busy`` is set): if a motor is too hot,
+        """Between cycles (on the worker's turn: the scheduler hands out none): if a motor is too hot,
         rest the motors (:meth:`_rest_motors`). False if the run was stopped meanwhile."""
         hot = self.motor_care.too_hot()
         if hot is None:
@@ -445,20 +440,17 @@ class TrainJob(Job):
             self._drain(session, timeout=0.05)
 
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
-        try:
-            record = self._cycles.get(timeout=timeout)
-        except queue.Empty:
+        """Store the session's cycles that ended (waits up to ``timeout`` s for one); the turn goes back
+        to the loop's side unless something is due."""
+        records = self.turn.ended_cycles(timeout)
+        if not records:
             return
-        while True:
+        for record in records:
             session.on_cycle(record)
             self.cycles_done += int(record.complete)
-            try:
-                record = self._cycles.get_nowait()
-            except queue.Empty:
-                break
         if (not session.update_due and not session.episode_over and not session.finished
                 and self.motor_care.too_hot() is None):
-            self._busy.clear()  # else the worker sees to it (and rests the motors first if they are hot)
+            self.turn.release()  # else the worker sees to it (and rests the motors first if they are hot)
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
