@@ -54,12 +54,23 @@ class Pacer:
         if not self.periods:
             return {"ticks": 0, "mean_period_ms": 0.0, "p50_error_ms": 0.0, "p99_error_ms": 0.0, "max_error_ms": 0.0}
         arr = np.fromiter(self.periods, float)
-        err = np.abs(arr - self.period) * 1e3
+        err = np.sort(np.abs(arr - self.period) * 1e3)
         return {
             "ticks": float(arr.size),
             "mean_period_ms": float(arr.mean() * 1e3),
-            "p50_error_ms": float(np.percentile(err, 50)),
-            "p99_error_ms": float(np.percentile(err, 99)),
-            "max_error_ms": float(err.max()),
+            "p50_error_ms": _percentile(err, 50.0),
+            "p99_error_ms": _percentile(err, 99.0),
+            "max_error_ms": float(err[-1]),
             "overruns": float(self.overruns),
         }
+
+
+def _percentile(ordered: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (its default, linear interpolation) of values already sorted.
+
+    The loop's thread computes its statistics: ``np.percentile`` partitions through ``np.unique``, whose
+    first call imports ``numpy.ma`` (10-13 ms holding the interpreter lock, seen as a late tick)."""
+    pos = q / 100.0 * (ordered.size - 1)
+    lo = int(pos)
+    hi = min(lo + 1, ordered.size - 1)
+    return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))

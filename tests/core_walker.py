@@ -15,12 +15,20 @@ from pathlib import Path
 from daisyd.control import CycleRequest
 from daisyd.core import CoreClient
 from daisyd.daemon.config import load_config
+from daisyd.daemon.loop import freeze_heap
 from daisyd.gaits import tripod_forward
 
 KEY = b"core-test-key"
 
 
 def main(data_dir: str) -> None:
+    # As the daemon does before it attaches (daisyd.daemon.service.preload_heavy_modules): what it runs with
+    # imported (the client's simulator proxy imports the simulator's module) and out of the cyclic
+    # collector's reach, so that no import or full collection (100 ms and more: the library imports torch)
+    # silences its feed for the 100 ms the core is given below.
+    import daisyd.sim.backend  # noqa: F401
+
+    freeze_heap()
     client = CoreClient(load_config(None, data_dir=data_dir, control_process=True, camera_hz=0.0,
                                     core_timeout_ms=100.0), None, KEY)
     client.start()

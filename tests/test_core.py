@@ -10,6 +10,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -22,6 +23,7 @@ from core_walker import KEY
 
 from daisyd.control import AheadScheduler, CycleRecord, CycleRequest
 from daisyd.core import CoreClient
+from daisyd.core.client import HEARTBEAT_PRIORITY
 from daisyd.daemon.config import load_config
 from daisyd.daemon.loop import Conflict
 from daisyd.gaits import tripod_forward
@@ -62,6 +64,14 @@ def core(tmp_path: Path) -> Iterator[CoreClient]:
 
 def test_commands_cycles_and_the_estop_go_through_the_core(core: CoreClient) -> None:
     assert core.core_pid != os.getpid() and core.process is not None
+    # The daemon's side at normal priority, the receiver of the core's ticks included, but for the heartbeat
+    # (the lowest real-time priority, where this process may ask for it: root, as CI); the core's loop real
+    # time, and it says how the kernel preempts.
+    assert os.sched_getscheduler(core._receiver.native_id or 0) == os.SCHED_OTHER
+    if os.geteuid() == 0:
+        assert os.sched_getscheduler(core._heart.native_id or 0) == os.SCHED_FIFO
+        assert os.sched_getparam(core._heart.native_id or 0).sched_priority == HEARTBEAT_PRIORITY
+        assert core.scheduling.split(": ", 1)[1].startswith("fifo 10, kernel preemption ")
     assert core.rate_hz == 240.0 and isinstance(core.backend, PyBulletBackend)
     records: list[CycleRecord] = []
     core.add_listeners(cycle=records.append)
@@ -234,10 +244,11 @@ def test_the_core_stands_when_the_daemon_is_killed_and_a_new_daemon_takes_over(t
     try:
         assert client.core_pid == core_pid and client.process is None  # the same core, not a new one
         report = wait_until(lambda: client.held_reports[:1], timeout=5.0)[0]
-        # The connection closed (read) or broken (written), or on a loaded machine the silence of a walker
-        # starved of the CPU for 100 ms just before: stood within half a second of the kill on any load
-        # (how soon on a quiet machine is a figure of `daisyd bench failover`: 22-68 ms, benchmarks/core).
-        assert ("connection" in report.reason or "no message" in report.reason), report.reason
+        # The walker's process seen dying (its main thread's /proc stat), or its connection closed (read) or
+        # broken (written), or on a loaded machine the silence of a walker starved of the CPU for 100 ms
+        # just before: stood within half a second of the kill on any load (how soon is a figure of
+        # `daisyd bench failover`: 6-9 ms, benchmarks/core).
+        assert any(why in report.reason for why in ("daemon's process", "connection", "no message")), report.reason
         assert report.was_playing == "forward"
         assert report.held_at is not None and report.held_at - killed < 0.5
         assert math.isfinite(report.z_min) and report.z_at_stop - report.z_min < 0.03
@@ -251,3 +262,41 @@ def test_the_core_stands_when_the_daemon_is_killed_and_a_new_daemon_takes_over(t
         client.stop()
         client.close()
     assert not os.path.exists(f"/proc/{core_pid}") or "zombie" in Path(f"/proc/{core_pid}/status").read_text()
+
+
+def test_the_core_sees_a_killed_daemon_dying_before_its_connection_closes(tmp_path: Path) -> None:
+    """The core's watch on the daemon's process (daisyd.core.process._Peer): nothing while the daemon
+    lives or is stopped (SIGSTOP: the feed's timeout covers a hung daemon), dying from the moment it is
+    killed, whether its socket has closed yet or not, as a zombie and once reaped."""
+    from daisyd.core.process import _Peer
+
+    address = str(tmp_path / "peer.sock")
+    listener = socket.socket(socket.AF_UNIX)
+    listener.bind(address)
+    listener.listen()
+    child = subprocess.Popen([sys.executable, "-c", "import socket, sys, time\n"
+                              "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1]); time.sleep(60)", address])
+    try:
+        conn, _ = listener.accept()
+        peer = _Peer(conn)
+        assert peer.pid == child.pid and peer.dying() is None
+        child.send_signal(signal.SIGSTOP)
+        wait_until(lambda: Path(f"/proc/{child.pid}/stat").read_text().split(") ")[1][0] == "T")
+        assert peer.dying() is None
+        child.kill()
+        reason = wait_until(peer.dying, timeout=2.0)
+        assert f"({child.pid})" in reason and ("killed" in reason or "exiting" in reason)
+        child.wait(10)  # reaped: its /proc entry is gone, and a pid used again is not it
+        assert peer.dying() == f"the daemon's process ({child.pid}) is gone"
+        peer.close()
+        assert peer.dying() is None
+        conn.close()
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(10)
+        listener.close()
+    # A connection from this process itself (or one whose peer is unknown) is not watched.
+    a, b = socket.socketpair(socket.AF_UNIX)
+    with a, b:
+        assert _Peer(a).pid is None and _Peer(a).dying() is None

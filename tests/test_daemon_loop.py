@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -70,3 +71,55 @@ def test_a_stalled_loop_is_unhealthy_until_it_ticks_again(runner: LoopRunner) ->
     assert runner.health().healthy
     runner.stop()
     assert not runner.health().healthy and "not running" in runner.health().reason
+
+
+def test_a_late_tick_is_kept_with_the_work_before_it_and_the_wait_for_a_cpu(runner: LoopRunner) -> None:
+    runner.call_on_loop(lambda: time.sleep(0.02)).result(timeout=2.0)  # 20 ms of work handed to the loop
+    stall = wait_for_stall(runner)
+    assert stall["calls_before_ms"] >= 19.0 and stall["work_before_ms"] >= stall["calls_before_ms"]
+    # The kernel's schedstat, where it has one: the sleeping thread was not waiting for a CPU meanwhile.
+    assert stall["cpu_wait_ms"] is None or 0.0 <= stall["cpu_wait_ms"] < stall["error_ms"]
+
+
+def wait_for_stall(runner: LoopRunner) -> dict[str, Any]:
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        late = [s for s in list(runner.stalls) if s["calls_before_ms"] > 10.0]
+        if late:
+            return late[-1]
+        time.sleep(0.01)
+    raise AssertionError(f"no stall kept: {list(runner.stalls)}")
+
+
+def test_the_pacer_statistics_are_numpys_percentiles() -> None:
+    from daisyd.clock import Pacer
+
+    pacer = Pacer(200.0)
+    periods = np.random.default_rng(0).normal(0.005, 0.0002, 1999)
+    pacer.periods.extend(periods)
+    stats = pacer.stats()
+    errors = np.abs(periods - 0.005) * 1e3
+    assert stats["p50_error_ms"] == pytest.approx(np.percentile(errors, 50), abs=1e-12)
+    assert stats["p99_error_ms"] == pytest.approx(np.percentile(errors, 99), abs=1e-12)
+    assert stats["max_error_ms"] == pytest.approx(errors.max())
+
+
+def test_the_heap_frozen_at_start_is_out_of_the_collectors_reach() -> None:
+    import gc
+
+    from daisyd.daemon.loop import freeze_heap
+
+    try:
+        freeze_heap()
+        assert gc.get_freeze_count() > 10_000  # this process's modules and objects: none traversed again
+        started = time.thread_time()  # CPU time: a full collection took 100-200 ms of it before the freeze
+        gc.collect()
+        assert time.thread_time() - started < 0.05
+    finally:
+        gc.unfreeze()
+
+
+def test_the_kernels_preemption_model_is_named() -> None:
+    from daisyd.daemon.loop import kernel_preemption
+
+    assert kernel_preemption() in {"full", "rt", "lazy", "voluntary", "none", "unknown"}

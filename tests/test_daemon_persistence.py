@@ -64,8 +64,9 @@ def test_sigkill_mid_training_then_resume_keeps_every_sample(tmp_path: Path) -> 
         s.call("POST", "/api/enable")
         run = s.call("POST", "/api/train", TRAIN)
         run_id = run["run_id"]
-        # Into the second 2 s training cycle, then kill the process outright.
-        wait_for(lambda: (s.call("GET", "/api/train")["progress"].get("samples") or 0) >= 100, timeout=20.0)
+        # Into the second 2 s training cycle, then kill the process outright (20 s was not always enough on a
+        # loaded machine: load 12-16, the daemon at normal priority).
+        wait_for(lambda: (s.call("GET", "/api/train")["progress"].get("samples") or 0) >= 100, timeout=60.0)
         time.sleep(0.6)
         s.proc.send_signal(signal.SIGKILL)
         s.proc.wait(10)

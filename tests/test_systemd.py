@@ -50,15 +50,16 @@ def test_unit_is_notify_with_watchdog_restart_user_and_hardening() -> None:
 
 
 def test_the_core_runs_real_time_and_the_daemon_at_normal_priority_with_a_larger_cpu_share() -> None:
-    from daisyd.core.client import FEED_PRIORITY
+    from daisyd.core.client import HEARTBEAT_PRIORITY
     from daisyd.daemon.config import DaemonConfig
 
     s = unit()["Service"]
     config = DaemonConfig()
     # The unit starts the daemon with its loop in the control core (the default), the core's threads
-    # real time within the unit's limit, the daemon's feed threads below them.
+    # real time within the unit's limit, the daemon's heartbeat to the core below them (the rest of the
+    # daemon at normal priority: tests/test_core.py).
     assert config.control_process and "--no-control-process" not in s["ExecStart"]
-    assert 0 < FEED_PRIORITY < config.realtime_priority <= int(s["LimitRTPRIO"])
+    assert 0 < HEARTBEAT_PRIORITY < config.realtime_priority <= int(s["LimitRTPRIO"])
     # The daemon itself is not made real time by the unit: no scheduling policy for the whole unit.
     assert "CPUSchedulingPolicy" not in s and "CPUSchedulingPriority" not in s
     assert int(s["CPUWeight"]) > 100  # more than a default service while both want the CPU

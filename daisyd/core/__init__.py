@@ -16,12 +16,18 @@ token as its key), in order, both ways:
   the next cycle, queued ahead (one slot: the core starts it at the boundary without waiting).
 * core -> daemon: every tick's :class:`~daisyd.control.Telemetry`, every finished
   :class:`~daisyd.control.CycleRecord`, the loop's statistics four times a second, its events and faults.
+  A learning sample is pickled once, at the tick that took it: its tick's message carries those bytes,
+  and so does its cycle's record (the record pickled whole at its end, 100 samples, took 5-13 ms of the
+  loop's thread).
 
 The daemon's side asks the job's scheduler for the next cycle the moment a cycle's record arrives
 (within a tick of the cycle's end), and every tick while the robot stands, as the in-process loop does.
 If no cycle is queued when one ends, the core holds the joints (stands).
 
-If the daemon's connection closes (the process died) or no message came for ``[daemon] core_timeout_ms``
+If the daemon's process is seen dying (its main thread's ``/proc`` stat, read by the loop's thread after
+every tick: a SIGKILL pending or the kernel's exit under way, within a millisecond of the kill, where the
+connection of a killed daemon that imported torch closes only 50-70 ms later, once the kernel has torn
+the process down), its connection closes, or no message came for ``[daemon] core_timeout_ms``
 (500 ms), the core cuts the cycle short and holds the joints where they are (the robot stands), refuses
 cycles until a daemon is attached and fed again, and reports once, to the daemon that attaches next (or
 to the same one when its feed comes back), when and why it stood and how the body's height went

@@ -20,9 +20,11 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import contextlib
+import dataclasses
 import itertools
 import math
 import os
+import pickle
 import subprocess
 import sys
 import threading
@@ -53,8 +55,15 @@ T = TypeVar("T")
 CALL_TIMEOUT_S = 10.0
 #: How long (s) a freshly started core may take to build its backend and listen.
 START_TIMEOUT_S = 60.0
-#: SCHED_FIFO priority of the client's heartbeat and receiver threads (when the daemon asks for real time).
-FEED_PRIORITY = 1
+#: SCHED_FIFO priority of the heartbeat thread, where the daemon asks for real time (``realtime_priority``
+#: > 0): the lowest. The heartbeat says the daemon lives (a daemon silent for ``core_timeout_ms`` makes the
+#: core stand the robot); it takes 1 % of a CPU. Everything else of the daemon runs at normal priority, the
+#: receiver of the core's ticks included, which runs the jobs', the recorder's and the telemetry's
+#: listeners: at SCHED_FIFO 1, as it was, it took 9 % of a CPU at real-time priority while training.
+#: Measured under a load of 9-19 (benchmarks/core/README.md): the feed silent for over 100 ms in 1 run
+#: of 4 with the heartbeat alone at 1 (118 ms), in none of 5 with both at 1, in 3 of 7 with neither
+#: (100-251 ms); no stand in any (core_timeout_ms 500).
+HEARTBEAT_PRIORITY = 1
 
 
 class CoreGone(BackendError):
@@ -310,22 +319,15 @@ class CoreClient:
             self._calls.pop(call_id, None)
 
     def _heartbeat(self) -> None:
-        self._raise_priority()
+        if self.realtime_priority > 0:
+            set_thread_scheduling(HEARTBEAT_PRIORITY)
         while not self._closed and self._gone is None:
             with contextlib.suppress(CoreGone):
                 self._send(("hb",))
             time.sleep(HEARTBEAT_S)
 
     # -- receiving ------------------------------------------------------------------------------------
-    def _raise_priority(self) -> None:
-        # The two threads that keep the core fed run real-time at the lowest priority where the daemon
-        # asks for real time (the API, jobs and workers stay at normal priority): a daemon thread starved
-        # of the CPU for core_timeout_ms by other processes makes the core stand the robot.
-        if self.realtime_priority > 0:
-            set_thread_scheduling(FEED_PRIORITY)
-
     def _receive(self) -> None:
-        self._raise_priority()
         while True:
             try:
                 message = self._conn.recv()
@@ -340,7 +342,9 @@ class CoreClient:
     def _dispatch(self, message: tuple[Any, ...]) -> None:
         kind = message[0]
         if kind == "tick":
-            _, tel, seq = message
+            _, tel, seq, blob = message
+            if blob is not None:
+                tel = dataclasses.replace(tel, sample=pickle.loads(blob))  # the learning sample it took
             self.latest = tel
             self._enabled = tel.enabled
             self._last_tick = time.perf_counter()
@@ -356,7 +360,8 @@ class CoreClient:
                 # last queued: an AheadScheduler is asked for the next one now.
                 self._pump()
         elif kind == "cycle":
-            _, record_id, record = message
+            _, record_id, shell, blobs = message
+            record = dataclasses.replace(shell, samples=[pickle.loads(b) for b in blobs])
             self._records[record_id] = record
             while len(self._records) > 8:
                 self._records.popitem(last=False)

@@ -9,14 +9,17 @@ alone), each brief and rare. The main thread accepts connections; one daemon is 
 The loop's thread does the sending itself, after each tick: it pickles what waits in the outbox (a
 deque other threads append to) and writes it to the socket without waiting (what the kernel does not
 take now waits for the next tick), so no other thread of the core needs the interpreter lock per tick;
-it reads the queued cycle (one slot) and checks the daemon's feed. It never waits for the daemon, a
-socket or a lock the daemon side can hold.
+it reads the queued cycle (one slot) and checks the daemon's feed and its process (:class:`_Peer`). It
+never waits for the daemon, a socket or a lock the daemon side can hold. Once the backend is built and
+before the loop starts, the core's objects are frozen out of the cyclic collector's reach
+(:func:`daisyd.daemon.loop.freeze_heap`): a full collection of them took 125 ms.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import math
 import os
 import pickle
@@ -32,7 +35,7 @@ import traceback
 from multiprocessing.connection import Connection, Listener
 from typing import Any
 
-from daisyd.control import CycleRecord, CycleRequest, Telemetry
+from daisyd.control import CycleRecord, CycleRequest, Sample, Telemetry
 from daisyd.core.wire import (
     FEED_LATE_S,
     HELD_WATCH_S,
@@ -41,7 +44,7 @@ from daisyd.core.wire import (
     STATS_EVERY_S,
     HeldReport,
 )
-from daisyd.daemon.loop import LoopRunner, set_thread_scheduling
+from daisyd.daemon.loop import LoopRunner, freeze_heap, set_thread_scheduling
 
 #: The watchdog thread's period (s): statistics and the exit of a core left alone (the feed is checked
 #: every tick, on the loop's thread).
@@ -52,12 +55,70 @@ PENDING_MAX = 1 << 20
 #: The simulator's keep-out solids (:class:`daisyd.daemon.obstacles.ObstacleStore`), built by the core
 #: between two ticks.
 _OBSTACLE_CALLS = ("add_obstacle", "remove_obstacle", "clear_obstacles")
+#: The commands still taken from a daemon whose process is dying.
+_STOPS = ("estop", "disable", "stop_motors")
+
+
+class _Peer:
+    """The attached daemon's process, as the kernel sees it: its main thread's ``/proc`` stat, read by
+    the loop's thread after each tick (one ``pread``, about 6 us).
+
+    A daemon killed with SIGKILL (or dying of any fatal signal) has the signal pending in every thread
+    at once and its main thread flagged as exiting within a millisecond, but its socket closes only
+    once the kernel has torn the process down: 50-70 ms for a daemon that imported torch, at normal
+    priority on a loaded machine (measured here). :meth:`dying` sees the first, so the core stands
+    within a tick or two of the kill, not when the connection closes. The descriptor is opened when
+    the daemon attaches (its pid from the socket's ``SO_PEERCRED``), so a pid used again later cannot
+    be mistaken for it. Where ``/proc`` cannot be read, :meth:`dying` is always None and the closed
+    connection and the feed's timeout stand the robot as before.
+    """
+
+    #: ``PF_EXITING`` in the stat's flags: the thread is in the kernel's exit path.
+    PF_EXITING = 0x4
+    _KILL_BIT = 1 << (signal.SIGKILL - 1)
+
+    def __init__(self, sock: socket.socket):
+        self.pid: int | None = None
+        self.fd: int | None = None
+        with contextlib.suppress(OSError, struct.error, AttributeError):
+            creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+            pid = struct.unpack("3i", creds)[0]
+            if pid > 0 and pid != os.getpid():
+                self.fd = os.open(f"/proc/{pid}/task/{pid}/stat", os.O_RDONLY | os.O_CLOEXEC)
+                self.pid = pid
+
+    def dying(self) -> str | None:
+        """Why the daemon's process is ending (killed, exiting, gone), or None while it lives."""
+        if self.fd is None:
+            return None
+        try:
+            data = os.pread(self.fd, 1024, 0)
+        except ProcessLookupError:
+            return f"the daemon's process ({self.pid}) is gone"
+        except OSError:
+            return None
+        try:
+            fields = data[data.rindex(b")") + 2:].split()
+            state, flags, pending = fields[0], int(fields[6]), int(fields[28])
+        except (ValueError, IndexError):
+            return None
+        if pending & self._KILL_BIT:
+            return f"the daemon's process ({self.pid}) was killed (SIGKILL)"
+        if flags & self.PF_EXITING or state in (b"Z", b"X", b"x"):
+            return f"the daemon's process ({self.pid}) is exiting"
+        return None
+
+    def close(self) -> None:
+        if self.fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = None
 
 
 class _Wire:
     """The sending half of the daemon's connection, used by the loop's thread only: frames as
     :mod:`multiprocessing.connection` writes them (4-byte big-endian length, then the pickle), sent
-    without waiting."""
+    without waiting; and the daemon's process (:class:`_Peer`), watched after each tick."""
 
     def __init__(self, conn: Connection):
         self.conn = conn
@@ -65,6 +126,7 @@ class _Wire:
         # receiver thread reads the connection in blocking mode.
         self.sock = socket.socket(fileno=os.dup(conn.fileno()))
         self.pending = bytearray()
+        self.peer = _Peer(self.sock)
 
     def put(self, message: tuple[Any, ...]) -> None:
         data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
@@ -90,6 +152,7 @@ class _Wire:
                 select.select([], [self.sock], [], 0.05)
 
     def close(self) -> None:
+        self.peer.close()
         with contextlib.suppress(OSError):
             self.sock.close()
 
@@ -137,6 +200,11 @@ class Core:
         #: The seq of each cycle request handed over (the queued one and the one playing), by identity.
         self._seqs: dict[int, tuple[CycleRequest, int]] = {}
         self._record_id = 0
+        #: The samples of the cycle playing, pickled (by id, with the sample itself: ids are used again).
+        self._blobs: dict[int, tuple[Sample, bytes]] = {}
+        #: The connection of a daemon whose process was seen dying (:class:`_Peer`): what it sent before
+        #: neither resumes the loop nor commands it, but to stop the motors.
+        self._dying: Connection | None = None
         self._exit = threading.Event()
 
     # -- publishing (any thread; never blocks) --------------------------------------------------------
@@ -186,16 +254,39 @@ class Core:
         self._seqs = {k: v for k, v in self._seqs.items() if k in keep}
         self._seqs[id(request)] = (request, seq)
 
+    def _sample_blob(self, sample: Sample) -> bytes:
+        """``sample`` pickled, once: at the tick that took it, for its tick's message, and again from
+        here for its cycle's record."""
+        kept = self._blobs.get(id(sample))
+        if kept is None or kept[0] is not sample:
+            kept = (sample, pickle.dumps(sample, protocol=pickle.HIGHEST_PROTOCOL))
+            self._blobs[id(sample)] = kept
+        return kept[1]
+
     def _on_cycle(self, record: CycleRecord) -> None:
         self._record_id += 1
-        # Kept for the next daemon only when none is attached: a daemon that died mid-cycle lost that cycle.
-        self.publish(("cycle", self._record_id, record))
+        if self._conn is None:
+            # Kept for no one: a daemon that died mid-cycle lost that cycle.
+            self._blobs.clear()
+            return
+        # The samples go as the bytes their ticks were sent with: pickling a record's 100 samples (600
+        # small arrays) at its end took 5-13 ms of the loop's thread here, a late tick at every boundary.
+        blobs = [self._sample_blob(s) for s in record.samples]
+        self._blobs.clear()
+        self.publish(("cycle", self._record_id, dataclasses.replace(record, samples=[]), blobs))
 
     def _on_tick(self, telemetry: Telemetry) -> None:
         held = self.held
+        wire = self._wire
         if held is None and self._conn is not None:
             silent = time.monotonic() - self._last_feed
-            if silent > self.timeout_s:
+            dying = wire.peer.dying() if wire is not None else None
+            if dying is not None and wire is not None:
+                # For good: what that daemon sent before it died no longer counts as a feed.
+                self._dying = wire.conn
+                self._stand(dying, on_loop=True)
+                held = self.held
+            elif silent > self.timeout_s:
                 self._stand(f"no message from the daemon for {1e3 * silent:.0f} ms (limit "
                             f"{1e3 * self.timeout_s:.0f} ms)", on_loop=True)
                 held = self.held
@@ -206,9 +297,11 @@ class Core:
             playing = self.runner.control.playing
             # The seq of the cycle playing after this tick (-1: one the daemon did not hand over), or None.
             seq = None if playing is None else self._seqs.get(id(playing), (None, -1))[1]
-            wire = self._wire
+            sample = telemetry.sample
+            blob = self._sample_blob(sample) if sample is not None and wire is not None else None
             if wire is not None and len(wire.pending) < PENDING_MAX:
-                self.publish(("tick", telemetry, seq))
+                self.publish(("tick", dataclasses.replace(telemetry, sample=None) if blob is not None else telemetry,
+                              seq, blob))
         self._flush()
 
     def _watch(self, held: HeldReport, telemetry: Telemetry) -> None:
@@ -285,6 +378,9 @@ class Core:
 
     # -- connections ----------------------------------------------------------------------------------
     def serve(self) -> None:
+        # The main thread too (it takes the interpreter lock to accept and authenticate a daemon): one of
+        # the core's threads preempted by other work while it holds the lock would hold the loop up.
+        set_thread_scheduling(self._priority())
         threading.Thread(target=self._watchdog, name="core-watchdog", daemon=True).start()
         threading.Thread(target=self._executor, name="core-commands", daemon=True).start()
         while not self._exit.is_set():
@@ -362,6 +458,9 @@ class Core:
         runner.fault_listeners.append(lambda message: self.publish(("fault", message), keep=True))
         self.runner = runner
         self.settings = settings
+        # Everything the core runs with is built: out of the cyclic collector's reach, so that no full
+        # collection (125 ms here) stops the loop (daisyd.daemon.loop.freeze_heap).
+        freeze_heap()
         runner.start()
 
     def _backend_info(self) -> dict[str, Any]:
@@ -402,14 +501,16 @@ class Core:
             except (EOFError, OSError):
                 self._detach(conn, "the daemon's connection closed (its process ended)")
                 return
+            kind = message[0]
+            if self._dying is conn and not (kind == "bye" or (kind == "call" and message[2] in _STOPS)):
+                continue
             now = time.monotonic()
             silent, self._last_feed = now - self._last_feed, now
-            kind = message[0]
             if silent > FEED_LATE_S and self.held is None and self._conn is conn:
                 self.publish(("event", "core_feed_late", f"no message from the daemon for {1e3 * silent:.0f} ms "
                               f"(the core stands it at {1e3 * self.timeout_s:.0f} ms)", "warning",
                               {"silent_ms": round(1e3 * silent, 1)}))
-            if self.held is not None and self._conn is conn and kind != "bye":
+            if self.held is not None and self._conn is conn and kind != "bye" and self._dying is not conn:
                 self._resume(conn, fed_again=time.time())
             if kind == "hb":
                 continue

@@ -25,14 +25,17 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import contextlib
+import gc
 import math
 import os
 import queue
+import re
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -60,9 +63,72 @@ STALL_S = 0.1
 #: when, by how much, what was playing, and how long the tick before took inside the loop's own work
 #: (a long one there means something the tick called waited, and calls_before_ms how much of it went
 #: to work handed to the loop by call_on_loop; a short one, that the thread was not running: the GIL,
-#: or the CPU).
+#: or the CPU), and cpu_wait_ms, how long of the late period the thread was ready but waiting for a
+#: CPU (the kernel's schedstat: other work at the loop's priority or above; null where unknown); the
+#: rest of a late period with neither it waited for the interpreter lock, a page, or a stolen CPU.
 STALL_RECORD_MS = 2.0
 STALLS_KEPT = 100
+
+
+def freeze_heap() -> None:
+    """Collect the garbage, then move every object alive now out of the cyclic collector's reach
+    (:func:`gc.freeze`), once a process has imported and built what it runs with.
+
+    A full collection traverses every tracked object, holding the interpreter lock: measured here
+    (Python 3.11), 125 ms in the control core's process (170,000 objects: the simulator, numpy, torch) and
+    190-215 ms in the daemon's (360,000: FastAPI, torch, the learning stack). The collector starts one by
+    itself when enough objects have survived; in the core that was a late tick of the same length, in the
+    daemon a silence of its feed and of its API. Frozen, they are no longer traversed (the same
+    collection: 0.003 ms); what the process allocates afterwards is collected as before. The cost: a
+    frozen object that later becomes cyclic garbage is not freed until :func:`gc.unfreeze`.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def _schedstat_fd() -> int | None:
+    """The calling thread's ``/proc`` schedstat (CPU time, time spent runnable waiting for a CPU), or None."""
+    try:
+        return os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY | os.O_CLOEXEC)
+    except (OSError, AttributeError):
+        return None
+
+
+def _cpu_wait_s(fd: int | None) -> float:
+    """The thread's time (s) spent runnable waiting for a CPU since it started (0 where unknown)."""
+    if fd is None:
+        return 0.0
+    try:
+        return int(os.pread(fd, 100, 0).split()[1]) / 1e9
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
+def kernel_preemption() -> str:
+    """The running kernel's preemption model, as far as it says: ``full``, ``rt``, ``voluntary``,
+    ``none``, ``lazy``, or ``unknown``.
+
+    A real-time thread takes a CPU from a normal one at once only where the kernel preempts ("full",
+    "rt", "lazy"): with "none" or "voluntary" it waits until the other's system call, page fault or
+    kernel work reaches a preemption point. This machine's kernel is booted ``preempt=none`` (its
+    ``/proc/cmdline``): the control core's loop thread, at SCHED_FIFO above everything else of daisyd,
+    still waited 3-7 ms for a CPU at times under load (the stalls' ``cpu_wait_ms``)."""
+    try:
+        active = re.search(r"\((\w+)\)", Path("/sys/kernel/debug/sched/preempt").read_text())
+        if active:
+            return active.group(1)
+    except OSError:
+        pass
+    version = os.uname().version
+    if "PREEMPT_RT" in version:
+        return "rt"
+    if "PREEMPT_DYNAMIC" in version:
+        try:
+            chosen = re.search(r"(?:^|\s)preempt=(\w+)", Path("/proc/cmdline").read_text())
+        except OSError:
+            chosen = None
+        return chosen.group(1) if chosen else "unknown"
+    return "full" if "PREEMPT" in version.split() else "unknown"
 
 
 def set_thread_scheduling(priority: int) -> str:
@@ -133,7 +199,7 @@ class LoopRunner:
         self.rate_hz = float(rate_hz)
         self.events = events
         self.realtime_priority = int(realtime_priority)
-        #: "fifo N" once the loop's thread runs real-time, else why not.
+        #: "fifo N, kernel preemption M" once the loop's thread runs real-time, else why not.
         self.scheduling = "not started"
         self.control = ControlLoop(backend, gains, scheduler=self._schedule)
         self.pacer = Pacer(rate_hz)
@@ -333,7 +399,9 @@ class LoopRunner:
             return
         # pid 0 is the calling thread only: the loop's.
         self.scheduling = set_thread_scheduling(self.realtime_priority)
-        if not self.scheduling.startswith("fifo") and self.events is not None:
+        if self.scheduling.startswith("fifo"):
+            self.scheduling += f", kernel preemption {kernel_preemption()}"
+        elif self.events is not None:
             self.events.post("loop_priority", f"control loop at normal priority: {self.scheduling}", level="warning")
 
     def _backend_dropped_out(self) -> None:
@@ -353,42 +421,54 @@ class LoopRunner:
     def _run(self) -> None:
         self._raise_priority()
         n = 0
-        while not self._stop.is_set():
-            woke = self.pacer.wait()
-            if self.pacer.periods:
-                err_ms = abs(self.pacer.periods[-1] - self.pacer.period) * 1e3
-                self.error_histogram[min(int(err_ms / HIST_BIN_MS), HIST_BINS)] += 1
-                self.max_error_ms = max(self.max_error_ms, err_ms)
-                if err_ms > STALL_RECORD_MS:
-                    self.stalls.append({"tick": self.control.ticks, "time": time.time(), "error_ms": round(err_ms, 3),
-                                        "playing": self.control.active_name,
-                                        "work_before_ms": round(self._work_ms, 3),
-                                        "calls_before_ms": round(self._calls_ms, 3)})
-            with self._lock:
-                self._run_calls()
-                calls_done = time.perf_counter()
-                try:
-                    self.control.tick()
-                except BackendInactive:
-                    # An e-stop latched by another thread between this tick's enabled check and its write
-                    # is no fault: the motors are being stopped as asked.
-                    if not self.estopped:
-                        self._fail(sys.exc_info()[1])  # type: ignore[arg-type]
-                except Exception as e:  # noqa: BLE001 - any failure stops the motors, the loop carries on
-                    self._fail(e)
-                else:
-                    if self.consecutive_failures and self.events is not None:
-                        self.events.post("loop_recovered", "control ticks succeed again")
-                    self.consecutive_failures = 0
-                    self._last_tick = time.perf_counter()
-                if self._want_enabled and not self.backend.enabled:
-                    self._backend_dropped_out()
-            self._work_ms = (time.perf_counter() - woke) * 1e3
-            self._calls_ms = (calls_done - woke) * 1e3
-            n += 1
-            if n % self._stats_every == 0:
-                self.stats = self.pacer.stats()
-            self._first_tick.set()
+        schedstat = _schedstat_fd()
+        cpu_wait = _cpu_wait_s(schedstat)
+        try:
+            while not self._stop.is_set():
+                woke = self.pacer.wait()
+                waited, cpu_wait = cpu_wait, _cpu_wait_s(schedstat)
+                n += 1
+                self._tick_once(woke, (cpu_wait - waited) * 1e3 if schedstat is not None else None, n)
+        finally:
+            if schedstat is not None:
+                os.close(schedstat)
+
+    def _tick_once(self, woke: float, cpu_wait_ms: float | None, n: int) -> None:
+        """One tick: its timing recorded, the calls handed to the loop, the loop's tick, the statistics."""
+        if self.pacer.periods:
+            err_ms = abs(self.pacer.periods[-1] - self.pacer.period) * 1e3
+            self.error_histogram[min(int(err_ms / HIST_BIN_MS), HIST_BINS)] += 1
+            self.max_error_ms = max(self.max_error_ms, err_ms)
+            if err_ms > STALL_RECORD_MS:
+                self.stalls.append({"tick": self.control.ticks, "time": time.time(), "error_ms": round(err_ms, 3),
+                                    "playing": self.control.active_name,
+                                    "work_before_ms": round(self._work_ms, 3),
+                                    "calls_before_ms": round(self._calls_ms, 3),
+                                    "cpu_wait_ms": round(cpu_wait_ms, 3) if cpu_wait_ms is not None else None})
+        with self._lock:
+            self._run_calls()
+            calls_done = time.perf_counter()
+            try:
+                self.control.tick()
+            except BackendInactive:
+                # An e-stop latched by another thread between this tick's enabled check and its write
+                # is no fault: the motors are being stopped as asked.
+                if not self.estopped:
+                    self._fail(sys.exc_info()[1])  # type: ignore[arg-type]
+            except Exception as e:  # noqa: BLE001 - any failure stops the motors, the loop carries on
+                self._fail(e)
+            else:
+                if self.consecutive_failures and self.events is not None:
+                    self.events.post("loop_recovered", "control ticks succeed again")
+                self.consecutive_failures = 0
+                self._last_tick = time.perf_counter()
+            if self._want_enabled and not self.backend.enabled:
+                self._backend_dropped_out()
+        self._work_ms = (time.perf_counter() - woke) * 1e3
+        self._calls_ms = (calls_done - woke) * 1e3
+        if n % self._stats_every == 0:
+            self.stats = self.pacer.stats()
+        self._first_tick.set()
 
 
 class LoopControl(Protocol):

@@ -9,6 +9,7 @@ server's event loop; :meth:`Daemon.shutdown` stops the motors first, then saves 
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import shutil
 import time
@@ -24,7 +25,7 @@ from daisyd.daemon.auth import FailureLimiter, TicketBook, ensure_token, handsha
 from daisyd.daemon.camera import CameraView
 from daisyd.daemon.config import DaemonConfig
 from daisyd.daemon.jobs import GoalJob, JobContext, JobManager, LibraryStore
-from daisyd.daemon.loop import LoopRunner, Runner
+from daisyd.daemon.loop import LoopRunner, Runner, freeze_heap
 from daisyd.daemon.obstacles import ObstacleStore
 from daisyd.daemon.supervisor import TaskSupervisor
 from daisyd.daemon.telemetry import Broadcaster, telemetry_frame
@@ -64,6 +65,12 @@ def preload_heavy_modules() -> None:
     import daisyd.learning.train  # noqa: F401
     import daisyd.planner.coarse  # noqa: F401
     import daisyd.planner.goals  # noqa: F401
+
+    # What was imported and built so far stays for the daemon's life: out of the cyclic collector's
+    # reach, so that no full collection (190-215 ms holding the interpreter lock) silences the core's
+    # feed or, in process, stops the loop (daisyd.daemon.loop.freeze_heap). Again at each call: the
+    # collection then traverses only what was made since.
+    freeze_heap()
 
 
 def make_backend(config: DaemonConfig) -> Backend:
@@ -287,6 +294,8 @@ class Daemon:
             self.recorder.close()
         self.events.close()
         self.db.close()
+        # What was frozen at the start may be garbage now (a process that makes another daemon, the tests).
+        gc.unfreeze()
 
     # -- views ---------------------------------------------------------------------------------------
     def latest_state(self) -> RobotState | None:
