@@ -144,3 +144,22 @@ def test_bench_ws_prints_its_figures() -> None:
     assert figures["readers_min_rate_hz"] > 25.0 and figures["rest_requests"] > 50
     assert figures["robot_cycles_played"] >= 3 and figures["robot_displacement"]["dx_m"] > 0.5
     assert 0.0 <= figures["loop_p50_period_error_ms"] <= figures["loop_p99_period_error_ms"]
+
+
+@pytest.mark.slow
+def test_bench_ws_walks_to_goals_at_horizon_6() -> None:
+    import subprocess
+    import sys
+
+    from test_daemon_support import REPO
+
+    r = subprocess.run([sys.executable, "-m", "daisyd", "bench", "ws", "--seconds", "8", "--clients", "3",
+                        "--camera-hz", "0", "--goals", "--horizon", "6", "--json"], capture_output=True, text=True,
+                       timeout=150, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    figures = json.loads(r.stdout)
+    assert figures["workload"] == "goals at horizon 6" and figures["loop_ticks"] > 1000
+    # One goal run round the square, walking (a waypoint or two in 10 s), planned on the daemon's side.
+    goals = figures["goal_runs"]
+    assert goals["runs"] >= 1 and goals["cycles_last_run"] >= 3 and goals["state_last_run"] in ("running", "waiting_for_tracker")
+    assert figures["readers_dropped"] == 0 and figures["core_stands"] == []

@@ -7,7 +7,9 @@ forward primitive, kills the daemon's process outright (SIGKILL) and starts it a
 stood the robot on its own and reports it to the new daemon (the ``core_held`` event). Then the same
 during a training run, which is resumed (``POST /api/runs/ID/resume``) once the daemon is back.
 
-Per phase: ``stop_latency_ms`` (from the kill to the core's first tick holding the joints),
+Per phase: ``stop_latency_ms`` (from the kill to the core's first tick holding the joints;
+``detect_latency_ms``, to the core's decision, the rest the tick that follows; ``reason``, what the core
+saw: the daemon's process dying, its connection closed, or its silence),
 ``body_height_drop_m`` (the tracked body height when the core stood, less its lowest over the next
 2 s), ``samples_lost`` (training: samples stored before the kill that the resumed run does not have;
 walking plays no learning samples: 0 by construction, the count of cycles the play run had stored is
@@ -32,7 +34,7 @@ import urllib.error
 from pathlib import Path
 from typing import Any
 
-from daisyd.bench.ws import _free_port, _http, _walking_library
+from daisyd.bench.ws import _free_port, _http, _walking_library, core_pid, stop_daemon
 
 TRAIN = {"primitive": "forward", "iterations": 3, "cycles_per_iteration": 3, "updates_per_iteration": 50,
          "episode_cycles": 3}
@@ -49,7 +51,8 @@ class _Daemon:
         if config is not None:
             cmd += ["--backend", "hardware", "--config", str(config)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 90.0
+        # A restarted daemon imports torch and the learning stack again: minutes on a loaded machine.
+        deadline = time.monotonic() + 240.0
         while True:
             try:
                 if _http(self.base + "/api/health")["healthy"]:
@@ -71,13 +74,8 @@ class _Daemon:
         self.proc.wait(10)
         return t
 
-    def terminate(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+    def terminate(self, core: int | None) -> None:
+        stop_daemon(self.proc, core)
 
 
 def _held(d: _Daemon, after: float, timeout: float = 10.0) -> list[dict[str, Any]]:
@@ -97,7 +95,9 @@ def _figures(reports: list[dict[str, Any]], killed: float) -> dict[str, Any]:
     held = reports[0]
     held_at = held.get("held_at")
     z0, z1 = held.get("z_at_stop"), held.get("z_min")
+    at = held.get("at")
     return {"stop_latency_ms": round((float(held_at) - killed) * 1e3, 2) if held_at is not None else None,
+            "detect_latency_ms": round((float(at) - killed) * 1e3, 2) if at is not None else None,
             "body_height_drop_m": round(float(z0) - float(z1), 4) if z0 is not None and z1 is not None else None,
             "body_height_at_stop_m": z0, "reason": held.get("reason"),
             # Stands for any other reason since (a restarted daemon that went silent): none expected.
@@ -173,9 +173,9 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0, backend: str = "sim") -> di
     config = _emulated_config(tmp) if backend == "emulated" else None
     out: dict[str, Any] = {"rate_hz": rate_hz, "backend": backend}
     d = _Daemon(tmp, port, rate_hz, config)
-    core_pid = None
+    core: int | None = None
     try:
-        core_pid = int(d.call("GET", "/api/loop")["scheduling"].split()[2].rstrip(":"))
+        core = core_pid(d.call("GET", "/api/loop"))
         # -- walking ---------------------------------------------------------------------------------
         d.call("POST", "/api/enable")
         play = d.call("POST", "/api/play", {"primitive": "forward", "cycles": 1000})
@@ -186,7 +186,7 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0, backend: str = "sim") -> di
         rows = (tmp / "runs" / f"{int(play['run_id']):05d}" / "cycles.jsonl")
         walk["samples_lost"] = 0
         walk["cycles_stored"] = len(rows.read_text().splitlines()) if rows.exists() else 0
-        walk["same_core"] = int(d.call("GET", "/api/loop")["scheduling"].split()[2].rstrip(":")) == core_pid
+        walk["same_core"] = core_pid(d.call("GET", "/api/loop")) == core
         x0 = d.call("GET", "/api/state")["pose"]["x"]
         d.call("POST", "/api/play", {"primitive": "forward", "cycles": 3})
         walk["resumed"] = bool(_wait(lambda: d.call("GET", "/api/state")["pose"]["x"] > x0 + 0.2, 15.0))
@@ -196,14 +196,8 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0, backend: str = "sim") -> di
         out["train"] = _train(d, tmp, port, rate_hz, config)
         d = out["train"].pop("daemon")
     finally:
-        d.terminate()
-        if core_pid is not None:
-            # A clean stop of the daemon stops the core; make sure of it after a failure.
-            deadline = time.monotonic() + 20.0
-            while Path(f"/proc/{core_pid}").exists() and time.monotonic() < deadline:
-                time.sleep(0.1)
-            if Path(f"/proc/{core_pid}").exists():
-                os.kill(core_pid, signal.SIGTERM)
+        # A clean stop of the daemon stops the core; made sure of after a failure.
+        d.terminate(core)
         shutil.rmtree(tmp, ignore_errors=True)
     out["targets"] = {phase: {"stop_within_50ms": (f.get("stop_latency_ms") or 1e9) < 50.0,
                               "body_up": (f.get("body_height_drop_m") or 1e9) < 0.02,

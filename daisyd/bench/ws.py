@@ -1,8 +1,10 @@
 """``daisyd bench ws``: the daemon's control loop under WebSocket and REST load.
 
 Starts a real ``daisyd serve`` (simulated Daisy, 200 Hz loop by default, walking a forward primitive the
-whole time, or with ``--train`` running a training run: cycles on the loop, SAC updates off it), connects ``--clients`` WebSocket clients of which one completes the handshake and then never
-reads, and polls the REST API (``/api/status`` and ``/api/state``) meanwhile. Prints the loop's period
+whole time, or with ``--train`` running a training run: cycles on the loop, SAC updates off it, or with
+``--goals`` walking to goals with the planner: round a 2 m square again and again, at ``--horizon``,
+6 by default, each decision searched on the daemon's planning thread while the cycle before plays),
+connects ``--clients`` WebSocket clients of which one completes the handshake and then never reads, and polls the REST API (``/api/status`` and ``/api/state``) meanwhile. Prints the loop's period
 error over the run (from the daemon's lifetime histogram, the run's ticks only), each reader's frame rate,
 latency (server timestamp to receipt) and longest gap, the REST latencies, and when the stuck client was
 dropped. The target: p99 period error < 1 ms and no reader slowed by the stuck one.
@@ -63,6 +65,33 @@ def _walking_library(directory: Path) -> str:
     return "hand-written tripod gait (no library shipped)"
 
 
+def core_pid(loop: dict[str, Any]) -> int | None:
+    """The control core's pid from ``GET /api/loop`` (None with the loop in the daemon's process)."""
+    words = str(loop.get("scheduling", "")).split()
+    return int(words[2].rstrip(":")) if words[:2] == ["core", "process"] else None
+
+
+def stop_daemon(proc: subprocess.Popen[Any], core: int | None, timeout_s: float = 60.0) -> None:
+    """Stop a ``daisyd serve`` the benchmark started (SIGTERM: motors, then state, then its core), and make
+    sure of its control core: a daemon that had to be killed (an orderly stop longer than ``timeout_s``: a
+    SAC update finishing on a loaded machine) leaves its core standing the robot, at real-time priority,
+    for :data:`daisyd.core.ORPHAN_EXIT_S`, a load on every later measurement."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    if core is None:
+        return
+    deadline = time.monotonic() + 20.0
+    while Path(f"/proc/{core}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if Path(f"/proc/{core}").exists():
+        os.kill(core, signal.SIGTERM)
+
+
 def _percentile_of_histogram(counts: np.ndarray, bin_ms: float, q: float) -> float:
     total = counts.sum()
     if total == 0:
@@ -89,10 +118,17 @@ async def _reader(url: str, seconds: float, token: str) -> dict[str, float]:
     arrivals: list[float] = []
     made: list[float] = []
     latencies: list[float] = []
+    closed = 0.0
     async with websockets.connect(url, max_size=2**22, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5.0))
+            try:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5.0))
+            except websockets.ConnectionClosed:
+                # Dropped by the daemon as a slow reader (this benchmark's own process starved of the CPU on a
+                # loaded machine): counted, the figures are what it read until then.
+                closed = 1.0
+                break
             if msg.get("type") != "telemetry":
                 continue
             arrivals.append(time.monotonic())
@@ -103,8 +139,8 @@ async def _reader(url: str, seconds: float, token: str) -> dict[str, float]:
     # The same gaps by the server's clock (when the daemon made each frame): the daemon's own silence, apart
     # from this client's (a reader starved of the CPU on a loaded machine sees gaps the daemon did not make).
     made_gaps = np.diff(np.asarray(made)) * 1e3 if len(made) > 1 else np.zeros(1)
-    lat = np.asarray(latencies)
-    return {"frames": float(t.size), "rate_hz": float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 else 0.0,
+    lat = np.asarray(latencies) if latencies else np.zeros(1)
+    return {"closed": closed, "frames": float(t.size), "rate_hz": float((t.size - 1) / (t[-1] - t[0])) if t.size > 1 else 0.0,
             "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
             "max_gap_ms": float(gaps.max()), "max_server_gap_ms": float(made_gaps.max())}
 
@@ -124,6 +160,33 @@ async def _poller(base: str, seconds: float, hz: float) -> dict[str, float]:
     return {"requests": float(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))}
 
 
+#: The goals of ``--goals``: a 2 m square from the start, walked round eight times (one goal run).
+SQUARE = [(2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (0.0, 0.0)] * 8
+
+
+def _goal(base: str, token: str, horizon: int) -> int:
+    """Dispatch the square at ``horizon``; its run id."""
+    body = {"waypoints": [list(p) for p in SQUARE], "horizon": horizon, "max_cycles": 5000}
+    return int(_http(base + "/api/goals", "POST", body, token=token)["run_id"])
+
+
+async def _goal_driver(base: str, token: str, horizon: int, seconds: float, first: int) -> dict[str, Any]:
+    """Keep a goal run going for ``seconds`` (a run that ended, arrived or not, is dispatched again);
+    what the runs did: waypoints reached, cycles walked, how each ended."""
+    runs = [first]
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        await asyncio.sleep(1.0)
+        status = await asyncio.to_thread(_http, base + "/api/status")
+        if not (status.get("job") or {}).get("active"):
+            runs.append(await asyncio.to_thread(_goal, base, token, horizon))
+    goals = {g["run_id"]: g for g in await asyncio.to_thread(_http, base + "/api/goals?limit=100", "GET", None, token)}
+    plan = await asyncio.to_thread(_http, base + "/api/plan", "GET", None, token)
+    return {"runs": len(runs), "states": [goals.get(r, {}).get("status") for r in runs],
+            "waypoints_reached_last_run": plan.get("index"), "cycles_last_run": plan.get("cycles"),
+            "state_last_run": plan.get("state")}
+
+
 async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
     start = time.monotonic()
     while time.monotonic() - start < seconds:
@@ -136,9 +199,12 @@ async def _dropped_at(base: str, before: int, seconds: float) -> float | None:
 
 def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_hz: float = 20.0,
         camera_hz: float = 5.0, realtime_priority: int = 10, train: bool = False,
-        control_process: bool = True, record_runs: bool = False) -> dict[str, Any]:
+        control_process: bool = True, record_runs: bool = False, goals: bool = False,
+        horizon: int = 6) -> dict[str, Any]:
     if clients < 2:
         raise ValueError("need at least 2 clients (one of them never reads)")
+    if train and goals:
+        raise ValueError("--train and --goals are two workloads: one at a time")
     if not np.isfinite(seconds) or seconds <= 0:
         raise ValueError("seconds must be > 0")
     tmp = Path(tempfile.mkdtemp(prefix="daisyd-bench-ws-"))
@@ -153,6 +219,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     # A session of its own, as under systemd: on a kernel with autogroup scheduling the daemon then has
     # its own share of the CPU instead of splitting one with this benchmark's readers.
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    core: int | None = None
     try:
         deadline = time.monotonic() + 60.0
         while True:
@@ -165,11 +232,15 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
                 raise RuntimeError(f"daisyd serve did not start: {proc.stderr.read() if proc.stderr else ''}")
             time.sleep(0.2)
         token = (tmp / "token").read_text().strip()
+        core = core_pid(_http(base + "/api/loop"))
         _http(base + "/api/enable", "POST", token=token)
+        first_goal = 0
         if train:
             # A training run instead: 2 s training cycles, 3 per iteration, then 500 SAC updates off the loop.
             _http(base + "/api/train", "POST", {"primitive": "forward", "iterations": 500, "cycles_per_iteration": 3,
                                                 "updates_per_iteration": 500, "episode_cycles": 3}, token=token)
+        elif goals:
+            first_goal = _goal(base, token, horizon)
         else:
             _http(base + "/api/play", "POST", {"primitive": "forward", "cycles": 1000}, token=token)
         time.sleep(2.0)  # past the first cycle's start
@@ -178,14 +249,16 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         stuck = stuck_client(port, token)
         url = f"ws://127.0.0.1:{port}/ws"
 
-        async def everything() -> tuple[list[dict[str, float]], dict[str, float], float | None]:
+        async def everything() -> tuple[list[dict[str, float]], dict[str, float], float | None, dict[str, Any] | None]:
             readers = [asyncio.create_task(_reader(url, seconds, token)) for _ in range(clients - 1)]
             poll = asyncio.create_task(_poller(base, seconds, poll_hz))
             dropped_before = int(_http(base + "/api/status")["clients"]["dropped_clients"])
             drop = asyncio.create_task(_dropped_at(base, dropped_before, seconds))
-            return list(await asyncio.gather(*readers)), await poll, await drop
+            driver = asyncio.create_task(_goal_driver(base, token, horizon, seconds, first_goal)) if goals else None
+            return (list(await asyncio.gather(*readers)), await poll, await drop,
+                    await driver if driver is not None else None)
 
-        readers, rest, dropped_after = asyncio.run(everything())
+        readers, rest, dropped_after, goal_runs = asyncio.run(everything())
         after = _http(base + "/api/loop")
         stuck.close()
         status = _http(base + "/api/status")
@@ -197,11 +270,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         feed_late = [float(e["data"]["silent_ms"]) for e in events
                      if e["kind"] == "core_feed_late" and float(e["t"]) >= measured_from]
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_daemon(proc, core)
         shutil.rmtree(tmp, ignore_errors=True)
     n = max(len(before["counts"]), len(after["counts"]))
     hist = np.zeros(n, dtype=np.int64)
@@ -213,7 +282,8 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
     window_max = max((float(st["error_ms"]) for st in stalls), default=0.0)
     return {
         "rate_hz": rate_hz, "seconds": seconds, "clients": clients, "library": library_note,
-        "workload": "training run" if train else "forward primitive", "control_process": control_process,
+        "workload": "training run" if train else f"goals at horizon {horizon}" if goals else "forward primitive",
+        "control_process": control_process,
         "record_runs": record_runs,
         "loop_ticks": int(hist.sum()),
         "loop_p50_period_error_ms": round(_percentile_of_histogram(hist, bin_ms, 50), 3),
@@ -228,6 +298,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         "readers_median_latency_p50_ms": round(float(np.median([r["latency_p50_ms"] for r in readers])), 2),
         "readers_max_gap_ms": round(max(r["max_gap_ms"] for r in readers), 1),
         "readers_max_server_gap_ms": round(max(r["max_server_gap_ms"] for r in readers), 1),
+        "readers_dropped": int(sum(r["closed"] for r in readers)),
         "stuck_client_dropped_after_s": round(dropped_after, 2) if dropped_after is not None else None,
         "dropped_clients": status["clients"]["dropped_clients"],
         "rest_requests": int(rest["requests"]), "rest_p50_ms": round(rest["p50_ms"], 2),
@@ -237,6 +308,7 @@ def run(seconds: float = 30.0, clients: int = 20, rate_hz: float = 200.0, poll_h
         "core_feed_max_silence_ms": max(feed_late, default=None) if control_process else None,
         "robot_cycles_played": (status.get("job") or {}).get("progress", {}).get("cycles"),
         "robot_displacement": (status.get("job") or {}).get("progress", {}).get("displacement"),
+        "goal_runs": goal_runs,
     }
 
 
@@ -251,6 +323,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                         help="the daemon's realtime_priority (default 10; 0 = normal scheduling)")
     parser.add_argument("--train", action="store_true",
                         help="run a training run (cycles on the loop, SAC updates off it) instead of walking")
+    parser.add_argument("--goals", action="store_true",
+                        help="walk to goals with the planner (round a 2 m square, again and again) instead of "
+                             "walking one primitive")
+    parser.add_argument("--horizon", type=int, default=6,
+                        help="the planner's horizon with --goals (primitives, default 6)")
     parser.add_argument("--control-process", action=argparse.BooleanOptionalAction, default=True,
                         help="the daemon with its loop in the control core's process ([daemon] control_process, "
                              "the default); --no-control-process: on a thread of the daemon's own process")
@@ -263,7 +340,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 def _main(args: argparse.Namespace) -> int:
     figures = run(args.seconds, args.clients, args.rate, args.poll_hz, args.camera_hz, args.realtime_priority,
-                  args.train, args.control_process, args.record_runs)
+                  args.train, args.control_process, args.record_runs, args.goals, args.horizon)
     if args.json:
         print(json.dumps(figures))
         return 0
