@@ -60,8 +60,8 @@ START_TIMEOUT_S = 60.0
 #: core stand the robot); it takes 1 % of a CPU. Everything else of the daemon runs at normal priority, the
 #: receiver of the core's ticks included, which runs the jobs', the recorder's and the telemetry's
 #: listeners: at SCHED_FIFO 1, as it was, it took 9 % of a CPU at real-time priority while training.
-#: Measured under a load of 9-19 (benchmarks/core/README.md): the feed silent for over 100 ms in 1 run
-#: of 4 with the heartbeat alone at 1 (118 ms), in none of 5 with both at 1, in 3 of 7 with neither
+#: Measured under a load of 2-19 (benchmarks/core/README.md): the feed silent for over 100 ms in 2 runs
+#: of 10 with the heartbeat alone at 1 (104-242 ms), in none of 5 with both at 1, in 3 of 7 with neither
 #: (100-251 ms); no stand in any (core_timeout_ms 500).
 HEARTBEAT_PRIORITY = 1
 
