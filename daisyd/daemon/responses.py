@@ -27,7 +27,7 @@ from pydantic import (
     model_serializer,
 )
 
-RunKind = Literal["train", "fit", "goal", "play"]
+RunKind = Literal["train", "fit", "goal", "play", "recover"]
 #: A route's ``responses``: per status, its body model and description.
 Responses = dict[int | str, dict[str, Any]]
 
@@ -61,6 +61,32 @@ def binary(media_type: str, description: str) -> dict[str, Any]:
     """An entry of a route's ``responses``: a 200 whose body is a file of ``media_type`` (a JPEG, an MCAP
     recording), declared as OpenAPI's binary string so that clients generated from the spec read bytes."""
     return {"content": {media_type: {"schema": {"type": "string", "format": "binary"}}}, "description": description}
+
+
+def _link(operation_id: str, description: str, **parameters: str) -> dict[str, Any]:
+    return {"operationId": operation_id, "description": description, "parameters": parameters}
+
+
+def links(status: int, *, run: str | None = None, version: str | None = None,
+          obstacle: str | None = None) -> Responses:
+    """An entry of a route's ``responses``: where its ``status`` answer leads (OpenAPI links, which a client
+    may follow, schemathesis's stateful phase among them). Each argument is a JSON pointer into the body: a
+    run id (to the run, its recording, its resumption), a library version, a keep-out zone's id."""
+    out: dict[str, Any] = {}
+    if run is not None:
+        ref = f"$response.body#{run}"
+        out |= {"GetRun": _link("get_run_api_runs__run_id__get", "the run", run_id=ref),
+                "GetRunRecording": _link("run_recording_api_runs__run_id__recording_get", "its recording",
+                                         run_id=ref),
+                "ResumeRun": _link("resume_run_api_runs__run_id__resume_post",
+                                   "resume it (training and fitting runs)", run_id=ref)}
+    if version is not None:
+        out["GetLibraryVersion"] = _link("version_api_library__version__get", "that library version",
+                                         version=f"$response.body#{version}")
+    if obstacle is not None:
+        out["DeleteObstacle"] = _link("remove_obstacle_api_obstacles__obstacle_id__delete", "remove it",
+                                      obstacle_id=f"$response.body#{obstacle}")
+    return {status: {"links": out}}
 
 
 #: 422 as the daemon's handler writes it (``daisyd.daemon.app``), replacing FastAPI's default schema.
@@ -124,6 +150,8 @@ class Stall(BaseModel):
     playing: str | None
     work_before_ms: float
     calls_before_ms: float
+    cpu_wait_ms: float | None = Field(None, description="how long of the late period the loop's thread was ready "
+                                      "but waiting for a CPU (the kernel's schedstat); null where unknown")
 
 
 class LoopHistogram(LoopStatus):
@@ -218,7 +246,45 @@ class PlayParams(AsWritten):
     period_s: float | None = Field(None, description="cycle period (s)")
 
 
+class RecoverParams(AsWritten):
+    """A recovery's request (``POST /api/recover``), with the simulator's friction and the library version
+    it started from."""
+
+    dead_joint: str | None = Field(None, description="NAME:limp or NAME:locked")
+    max_samples: int | None = None
+    fit_cycles: int | None = None
+    max_iterations: int | None = None
+    cycles_per_iteration: int | None = None
+    validation_cycles: int | None = None
+    validation_warmup_cycles: int | None = None
+    seed: int | None = None
+    friction: float | None = None
+    from_version: int | None = None
+
+
 # -- each kind of run's progress ---------------------------------------------------------------------
+class RecoverProgress(AsWritten):
+    """A recovery's progress: its steps, the re-training in progress, and once done the samples it played on
+    the damaged robot, what it re-trained and the library version it saved."""
+
+    state: str | None = Field(None, description="starting, running, then done, stopped or failed")
+    message: str | None = Field(None, description="the step in progress, as a sentence")
+    log: list[str] | None = Field(None, description="every step so far")
+    samples: int | None = Field(None, description="samples played on the damaged robot in all (once done)")
+    max_samples: int | None = None
+    training: dict[str, Any] | None = Field(None, description="the primitive being re-trained: its iteration, "
+                                                              "iterations and samples")
+    carried: dict[str, bool] | None = Field(None, description="per primitive, whether it carried the damaged "
+                                                              "robot before re-training")
+    retrained: list[str] | None = None
+    kept: dict[str, str] | None = Field(None, description="per re-trained primitive: retrained or start")
+    samples_by_step: dict[str, int] | None = None
+    healthy: dict[str, list[float]] | None = Field(None, description="mean [dx m, dy m, dyaw rad] per cycle")
+    damaged: dict[str, list[float]] | None = None
+    recovered: dict[str, list[float]] | None = None
+    library_version: int | None = Field(None, description="the version the recovered library was saved as")
+
+
 class MotorCareOut(BaseModel):
     """Per motor (lists in ``joints`` order) over a training run: the latest and peak temperature (deg C,
     null where not reported), the work (J) and the heating integral (N^2 m^2 s)."""
@@ -337,8 +403,14 @@ class PlayRunSummary(RunSummaryBase):
     progress: PlayProgress
 
 
+class RecoverRunSummary(RunSummaryBase):
+    kind: Literal["recover"]
+    params: RecoverParams
+    progress: RecoverProgress
+
+
 #: A run as the daemon holds it while (or after) it runs, of any kind.
-RunSummary = Annotated[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary,
+RunSummary = Annotated[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary | RecoverRunSummary,
                        Field(discriminator="kind")]
 
 
@@ -358,8 +430,13 @@ class PlayRunStatus(PlayRunSummary):
     active: bool = Field(description="false once it has ended")
 
 
+class RecoverRunStatus(RecoverRunSummary):
+    active: bool = Field(description="false once it has ended")
+
+
 #: The run in progress, or the last one, of any kind.
-JobStatus = Annotated[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus, Field(discriminator="kind")]
+JobStatus = Annotated[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus | RecoverRunStatus,
+                      Field(discriminator="kind")]
 
 
 class Status(BaseModel):
@@ -467,12 +544,20 @@ class PlayRun(RunRow):
     progress: PlayProgress = Field(description="the latest progress saved")
 
 
-#: A row of the runs table, of any kind.
-RunRecord = Annotated[TrainRun | FitRun | GoalRun | PlayRun, Field(discriminator="kind")]
+class RecoverRun(RunRow):
+    kind: Literal["recover"]
+    params: RecoverParams
+    progress: RecoverProgress = Field(description="the latest progress saved")
 
-RUN_RECORD: TypeAdapter[TrainRun | FitRun | GoalRun | PlayRun] = TypeAdapter(RunRecord)
-RUN_SUMMARY: TypeAdapter[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary] = TypeAdapter(RunSummary)
-JOB_STATUS: TypeAdapter[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus] = TypeAdapter(JobStatus)
+
+#: A row of the runs table, of any kind.
+RunRecord = Annotated[TrainRun | FitRun | GoalRun | PlayRun | RecoverRun, Field(discriminator="kind")]
+
+RUN_RECORD: TypeAdapter[TrainRun | FitRun | GoalRun | PlayRun | RecoverRun] = TypeAdapter(RunRecord)
+RUN_SUMMARY: TypeAdapter[TrainRunSummary | FitRunSummary | GoalRunSummary | PlayRunSummary | RecoverRunSummary] = \
+    TypeAdapter(RunSummary)
+JOB_STATUS: TypeAdapter[TrainRunStatus | FitRunStatus | GoalRunStatus | PlayRunStatus | RecoverRunStatus] = \
+    TypeAdapter(JobStatus)
 
 
 class EventOut(BaseModel):

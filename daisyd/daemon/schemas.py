@@ -51,7 +51,8 @@ class Strict(BaseModel):
 class PlayRequest(Strict):
     """Play one primitive of the library for a number of cycles."""
 
-    primitive: str = Field(min_length=1, max_length=100, description="a primitive name of the current library")
+    primitive: str = Field(min_length=1, max_length=100, description="a primitive name of the current library",
+                           examples=["forward", "turn_left", "turn_right", "stand"])
     cycles: Int = Field(1, ge=1, le=1000)
     period_s: FiniteFloat | None = Field(None, gt=0.2, le=10.0,
                                          description="cycle period (s); default: the library's test period")

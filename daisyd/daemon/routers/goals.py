@@ -15,13 +15,15 @@ from daisyd.daemon.responses import (
     GoalRecord,
     GoalRunSummary,
     GoalStarted,
+    links,
 )
 from daisyd.daemon.schemas import GoalRequest
 
 router = APIRouter(prefix="/api", tags=["goals"])
 
 
-@router.post("/goals", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
+@router.post("/goals", dependencies=[TokenDep], status_code=201,
+             responses={**AUTH, **COMMAND, **INVALID, **CONFLICT, **links(201, run="/run_id")},
              summary="Walk to a goal, or through waypoints, with the planner, around the keep-out zones of "
                      "/api/obstacles (422 outside the configured area, inside a keep-out zone inflated by the body's "
                      "clearance or past what the planner can afford; 409 while another run is active, with the robot disabled "
@@ -46,7 +48,8 @@ def dispatch(daemon: DaemonDep, body: GoalRequest) -> GoalStarted:
     return GoalStarted.model_validate({**job.summary(), "plan": job.plan()})
 
 
-@router.post("/goals/cancel", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},
+@router.post("/goals/cancel", dependencies=[TokenDep],
+             responses={**AUTH, **COMMAND, **CONFLICT, **links(200, run="/run_id")},
              summary="Cancel the goal in progress; the robot stands (409 if no goal runs)")
 def cancel(daemon: DaemonDep) -> GoalRunSummary:
     job = daemon.jobs.stop("goal cancelled", kind=GoalJob)
@@ -61,7 +64,7 @@ def list_goals(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000)) -> lis
     return [GoalRecord.model_validate(g) for g in daemon.db.list_goals(limit)]
 
 
-@router.get("/plan", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+@router.get("/plan", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
             summary="The current (or last) goal's plan: waypoints, chosen sequence, predicted poses, path")
 def plan(daemon: DaemonDep) -> GoalPlan:
     job = daemon.goal_job()

@@ -20,6 +20,7 @@ from daisyd.daemon.responses import (
     FitRunSummary,
     LibraryDocument,
     LibraryIndex,
+    links,
 )
 from daisyd.daemon.schemas import FitRequest, Id
 from daisyd.library import current_version, list_versions
@@ -27,7 +28,8 @@ from daisyd.library import current_version, list_versions
 router = APIRouter(prefix="/api", tags=["library"])
 
 
-@router.get("/library", dependencies=[ReadDep], responses=AUTH, summary="Library versions and the current one")
+@router.get("/library", dependencies=[ReadDep], responses={**AUTH, **links(200, version="/versions/0/version")},
+            summary="Library versions and the current one")
 def versions(daemon: DaemonDep) -> LibraryIndex:
     directory = daemon.config.library_dir
     out = []
@@ -64,7 +66,7 @@ def models(daemon: DaemonDep) -> CoarseModelsOut:
     return CoarseModelsOut.model_validate({"library_version": library.version, **section, "stale": stale})
 
 
-@router.get("/models/adapted", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+@router.get("/models/adapted", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
             summary="The current (or last) goal run's coarse models as adapted by the cycles it walked: per "
                     "primitive the drift from the fitted model")
 def adapted_models(daemon: DaemonDep) -> AdaptedModelsOut:
@@ -76,7 +78,8 @@ def adapted_models(daemon: DaemonDep) -> AdaptedModelsOut:
 
 
 @router.post("/models/adapted", dependencies=[TokenDep], status_code=201,
-             responses={**AUTH, **COMMAND, **NOT_FOUND, **CONFLICT},
+             responses={**AUTH, **COMMAND, **NOT_FOUND, **CONFLICT,
+                        **links(201, run="/run_id", version="/library_version")},
              summary="Save the current (or last) goal run's adapted coarse models as a new library version (nothing "
                      "overwritten; 409 when the run does not adapt, has adapted nothing yet, or another version was "
                      "saved since it began)")
@@ -92,7 +95,8 @@ def save_adapted_models(daemon: DaemonDep) -> AdaptedModelsSaved:
                                               "from_version": job.library.version, "adapted": adapted})
 
 
-@router.post("/fit", dependencies=[TokenDep], status_code=201, responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
+@router.post("/fit", dependencies=[TokenDep], status_code=201,
+             responses={**AUTH, **COMMAND, **INVALID, **CONFLICT, **links(201, run="/run_id")},
              summary="Fit the coarse models on this robot, then save them as a new library version (409 while "
                      "another run is active, with the robot disabled or no primitive that moves)")
 def fit(daemon: DaemonDep, body: FitRequest | None = None) -> FitRunSummary:

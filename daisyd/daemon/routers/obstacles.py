@@ -14,6 +14,7 @@ from daisyd.daemon.responses import (
     ObstacleList,
     ObstacleOut,
     ObstaclesCleared,
+    links,
 )
 from daisyd.daemon.schemas import CircleObstacle, Id, ObstacleRequest
 from daisyd.daemon.service import Daemon
@@ -28,7 +29,7 @@ def _no_goal_running(daemon: Daemon) -> None:
                                  "(POST /api/goals/cancel)")
 
 
-@router.get("/obstacles", dependencies=[ReadDep], responses=AUTH,
+@router.get("/obstacles", dependencies=[ReadDep], responses={**AUTH, **links(200, obstacle="/obstacles/0/id")},
             summary="The keep-out zones goals plan around, and the clearance the body keeps from them")
 def list_obstacles(daemon: DaemonDep) -> ObstacleList:
     store = daemon.obstacles
@@ -38,7 +39,7 @@ def list_obstacles(daemon: DaemonDep) -> ObstacleList:
 
 
 @router.post("/obstacles", dependencies=[TokenDep], status_code=201,
-             responses={**AUTH, **COMMAND, **INVALID, **CONFLICT},
+             responses={**AUTH, **COMMAND, **INVALID, **CONFLICT, **links(201, obstacle="/id")},
              summary="Add a keep-out zone, a circle or a simple polygon (422 for a polygon whose edges cross or "
                      "a zone the robot stands in; 409 while a goal runs); on the simulator it is built as a solid")
 def add_obstacle(daemon: DaemonDep, body: ObstacleRequest) -> ObstacleOut:

@@ -25,6 +25,7 @@ from daisyd.daemon.responses import (
     RunRecord,
     RunSummary,
     binary,
+    links,
     problem,
 )
 from daisyd.daemon.schemas import MAX_ID, Id, PlayRequest
@@ -40,13 +41,14 @@ router = APIRouter(prefix="/api", tags=["runs"])
 STARTS: Responses = {**AUTH, **COMMAND, **INVALID, **CONFLICT}
 
 
-@router.get("/runs", dependencies=[ReadDep], responses=AUTH, summary="Runs, newest first")
+@router.get("/runs", dependencies=[ReadDep], responses={**AUTH, **links(200, run="/0/id")},
+            summary="Runs, newest first")
 def list_runs(daemon: DaemonDep, kind: RunKind | None = None,
               limit: int = Query(100, ge=1, le=1000)) -> list[RunRecord]:
     return [RUN_RECORD.validate_python(r) for r in daemon.db.list_runs(kind, limit)]
 
 
-@router.get("/runs/active", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+@router.get("/runs/active", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
             summary="The run in progress (or the last one) with its live progress")
 def active_run(daemon: DaemonDep) -> JobStatus:
     status = daemon.jobs.status()
@@ -55,7 +57,8 @@ def active_run(daemon: DaemonDep) -> JobStatus:
     return JOB_STATUS.validate_python(status)
 
 
-@router.get("/runs/{run_id}", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND}, summary="One run")
+@router.get("/runs/{run_id}", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/id")},
+            summary="One run")
 def get_run(daemon: DaemonDep, run_id: Id) -> RunRecord:
     run = daemon.db.get_run(run_id)
     if run is None:
@@ -82,7 +85,8 @@ def run_recording(daemon: DaemonDep, run_id: Id) -> FileResponse:
     return FileResponse(path, media_type=MCAP_MEDIA_TYPE, filename=f"daisyd-run-{run_id:05d}.mcap")
 
 
-@router.post("/runs/stop", dependencies=[TokenDep], responses={**AUTH, **COMMAND, **CONFLICT},
+@router.post("/runs/stop", dependencies=[TokenDep],
+             responses={**AUTH, **COMMAND, **CONFLICT, **links(200, run="/run_id")},
              summary="Stop the run in progress (its samples are kept; 409 if none runs)")
 def stop_run(daemon: DaemonDep) -> RunSummary:
     job = daemon.jobs.stop("stopped through the API")
@@ -91,7 +95,8 @@ def stop_run(daemon: DaemonDep) -> RunSummary:
     return RUN_SUMMARY.validate_python(job.summary())
 
 
-@router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201, responses={**STARTS, **NOT_FOUND},
+@router.post("/runs/{run_id}/resume", dependencies=[TokenDep], status_code=201,
+             responses={**STARTS, **NOT_FOUND, **links(201, run="/run_id")},
              summary="Resume an interrupted or stopped training or fitting run, keeping every sample it collected")
 def resume_run(daemon: DaemonDep, run_id: Id) -> RunSummary:
     run = daemon.db.get_run(run_id)
@@ -119,7 +124,7 @@ def events(daemon: DaemonDep, limit: int = Query(100, ge=1, le=1000),
     return [EventOut.model_validate(e) for e in daemon.db.list_events(limit, after_id)]
 
 
-@router.post("/play", dependencies=[TokenDep], status_code=201, responses=STARTS,
+@router.post("/play", dependencies=[TokenDep], status_code=201, responses={**STARTS, **links(201, run="/run_id")},
              summary="Play one primitive of the library for some cycles (422 for a primitive the library lacks)")
 def play(daemon: DaemonDep, body: PlayRequest) -> PlayRunSummary:
     library = daemon.library.current()

@@ -16,6 +16,7 @@ from daisyd.daemon.responses import (
     Responses,
     TrainRunStatus,
     TrainRunSummary,
+    links,
 )
 from daisyd.daemon.schemas import TrainRequest
 from daisyd.daemon.service import Daemon
@@ -34,14 +35,15 @@ def make_train_job(daemon: Daemon, params: dict[str, Any], resumed_from: int | N
     return job
 
 
-@router.post("/train", dependencies=[TokenDep], status_code=201, responses={**COMMANDS, **INVALID},
+@router.post("/train", dependencies=[TokenDep], status_code=201,
+             responses={**COMMANDS, **INVALID, **links(201, run="/run_id")},
              summary="Start a training run (409 while another run is active or with the robot disabled)")
 def train(daemon: DaemonDep, body: TrainRequest) -> TrainRunSummary:
     job = make_train_job(daemon, body.model_dump())
     return TrainRunSummary.model_validate(daemon.jobs.start(job).summary())
 
 
-@router.get("/train", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND},
+@router.get("/train", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
             summary="The training run in progress (or the last one): progress and learning curve")
 def training(daemon: DaemonDep) -> TrainRunStatus:
     job = daemon.jobs.active or daemon.jobs.last
@@ -56,7 +58,7 @@ def training(daemon: DaemonDep) -> TrainRunStatus:
     return TrainRunStatus.model_validate({**job.summary(), "active": job is daemon.jobs.active})
 
 
-@router.post("/train/continue", dependencies=[TokenDep], responses=COMMANDS,
+@router.post("/train/continue", dependencies=[TokenDep], responses={**COMMANDS, **links(200, run="/run_id")},
              summary="The operator put the robot back at the start: the waiting training run goes on (409 if none "
                      "waits)")
 def continue_training(daemon: DaemonDep) -> TrainRunSummary:
@@ -67,7 +69,7 @@ def continue_training(daemon: DaemonDep) -> TrainRunSummary:
     return TrainRunSummary.model_validate(job.summary())
 
 
-@router.post("/train/stop", dependencies=[TokenDep], responses=COMMANDS,
+@router.post("/train/stop", dependencies=[TokenDep], responses={**COMMANDS, **links(200, run="/run_id")},
              summary="Stop the training run in progress (every sample collected is kept; it can be resumed)")
 def stop_training(daemon: DaemonDep) -> TrainRunSummary:
     job = daemon.jobs.stop("training stopped through the API", kind=TrainJob)
