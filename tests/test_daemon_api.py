@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import pty
+import select
+import shutil
 import stat
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +19,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import gait_library, in_process_daemon, wait_for
+from test_daemon_support import REPO, Served, free_port, gait_library, in_process_daemon, wait_for
 
 from daisyd.daemon.app import create_app
 from daisyd.daemon.auth import ensure_token
@@ -371,6 +377,55 @@ def test_the_spec_declares_every_answer_with_its_body(client: TestClient) -> Non
     assert spec["components"]["schemas"]["WaypointGoal"]["required"] == ["waypoints"]
 
 
+def pointed_at(spec: dict, schema: dict, pointer: str) -> list[dict]:
+    """The schemas (one per branch of a union) that the JSON pointer ``pointer`` reaches from ``schema``."""
+    found = [schema]
+    for key in pointer.strip("/").split("/"):
+        reached = []
+        for s in found:
+            while "$ref" in s:
+                s = spec["components"]["schemas"][s["$ref"].rsplit("/", 1)[1]]
+            branches = s.get("oneOf") or s.get("anyOf") or [s]
+            for branch in branches:
+                while "$ref" in branch:
+                    branch = spec["components"]["schemas"][branch["$ref"].rsplit("/", 1)[1]]
+                if key.isdigit():
+                    reached.append(branch["items"])
+                else:
+                    assert key in branch.get("properties", {}), (pointer, key, sorted(branch.get("properties", {})))
+                    reached.append(branch["properties"][key])
+        found = reached
+    return found
+
+
+def test_the_spec_s_links_lead_from_an_answer_s_ids_to_operations_that_take_them(client: TestClient) -> None:
+    """OpenAPI links (what a client, or schemathesis's stateful phase, follows from a run, library version or
+    keep-out zone an answer names): each names an operation of the spec, gives it exactly its path parameters,
+    and points at an integer of the answer's body (in every branch of a union)."""
+    spec = client.get("/openapi.json").json()
+    by_id = {op["operationId"]: op for item in spec["paths"].values() for op in item.values()}
+    followed: set[str] = set()
+    sources = 0
+    for item in spec["paths"].values():
+        for op in item.values():
+            for answer in op["responses"].values():
+                for link in answer.get("links", {}).values():
+                    target = by_id[link["operationId"]]
+                    path_params = {p["name"] for p in target.get("parameters", []) if p["in"] == "path"}
+                    assert set(link["parameters"]) == path_params, link
+                    body = answer["content"]["application/json"]["schema"]
+                    for expression in link["parameters"].values():
+                        assert expression.startswith("$response.body#/"), link
+                        for reached in pointed_at(spec, body, expression.split("#", 1)[1]):
+                            assert reached.get("type") == "integer", (link, reached)
+                    followed.add(link["operationId"])
+                sources += bool(answer.get("links"))
+    assert sources >= 18
+    assert followed == {"get_run_api_runs__run_id__get", "run_recording_api_runs__run_id__recording_get",
+                        "resume_run_api_runs__run_id__resume_post", "version_api_library__version__get",
+                        "remove_obstacle_api_obstacles__obstacle_id__delete"}
+
+
 #: The reads of runs and their progress: each answers a typed body (the run's kind telling its params and
 #: progress apart), and each status it can answer besides 200.
 RUN_READS = {"/api/runs": {"401", "429"}, "/api/runs/active": {"401", "404", "429"},
@@ -469,6 +524,21 @@ def test_run_reads_declare_typed_answers_and_real_answers_conform(client: TestCl
     conforms(spec, "/api/runs/{run_id}", "404", missing.json())
     # A run's answer holds the keys it wrote, no more: none invented as null.
     assert None not in client.get(f"/api/runs/{run_ids[0]}").json()["progress"].values()
+
+
+def test_the_loop_s_stalls_are_answered_with_every_figure_the_loop_records(client: TestClient) -> None:
+    """A tick made late on purpose (20 ms of work handed to the loop's thread) is a stall in ``GET /api/loop``,
+    with every figure the loop records for it, ``cpu_wait_ms`` included, and the answer is what the spec says."""
+    daemon: Daemon = client.app.state.daemon  # type: ignore[attr-defined]
+    daemon.runner.call_on_loop(lambda: time.sleep(0.02)).result(timeout=10.0)
+    stall = wait_for(lambda: next((s for s in client.get("/api/loop").json()["stalls"]
+                                   if s["calls_before_ms"] >= 15.0), None), timeout=10.0)
+    recorded = next(s for s in daemon.runner.stalls if s["tick"] == stall["tick"])
+    assert set(stall) == set(recorded) and "cpu_wait_ms" in stall
+    assert stall["cpu_wait_ms"] is None or stall["cpu_wait_ms"] >= 0.0
+    spec = client.get("/openapi.json").json()
+    conforms(spec, "/api/loop", "200", client.get("/api/loop").json())
+    assert set(spec["components"]["schemas"]["Stall"]["properties"]) == set(recorded)
 
 
 def test_requests_the_schema_refuses_are_refused_by_it(client: TestClient) -> None:
@@ -596,3 +666,63 @@ def test_a_separate_estop_page_may_send_the_estop_and_nothing_else(tmp_path: Pat
     config.write_text('[daemon]\nestop_origins = ["panel.lab"]\n')
     with pytest.raises(ValueError, match="estop_origins"):
         load_config(config)
+
+
+def test_the_token_is_shown_only_at_a_terminal_and_never_logged(data_dir: Path, tmp_path: Path) -> None:
+    """``daisyd serve`` prints the dashboard's address with the token only when stderr is a terminal; with
+    stderr a pipe (under systemd: the journal) it names the token's file instead, and neither its output nor
+    its events (a wrong token's included) ever hold the token."""
+    data = tmp_path / "data"
+    shutil.copytree(data_dir / "library", data / "library")
+    served = Served(data, "--backend", "sim", "--camera-hz", "0")
+
+    def answering() -> bool:  # 200 or 503: on a loaded machine the loop may be late enough to be unhealthy
+        assert served.proc.poll() is None, served.proc.stderr.read()  # type: ignore[union-attr]
+        try:
+            return served.request("GET", "/api/health")[0] in (200, 503)
+        except OSError:  # not listening yet
+            return False
+
+    try:
+        wait_for(answering, timeout=300.0)  # a start at nice 15 beside training runs took 230 s
+        token = (data / "token").read_text().strip()
+        assert served.request("POST", "/api/enable", token="not-the-token")[0] == 401
+
+        def events() -> list[dict[str, object]]:
+            status, listed = served.request("GET", "/api/events?limit=1000", token=token)
+            assert status == 200
+            return list(listed)
+
+        wait_for(lambda: any(e["kind"] == "auth_failed" for e in events()), timeout=10.0)  # the wrong one's
+        assert token not in json.dumps(events())
+    finally:
+        served.terminate()
+    logged = served.proc.stderr.read()  # type: ignore[union-attr]
+    assert "dashboard:" in logged and f"the token is in {data / 'token'}" in logged
+    assert token not in logged and token not in served.proc.stdout.read()  # type: ignore[union-attr]
+
+    # At a terminal: the one-time address, token and all, for the person who started it.
+    master, slave = pty.openpty()
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "daisyd", "serve", "--backend", "sim", "--data-dir", str(data),
+                             "--port", str(port), "--camera-hz", "0"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=slave, cwd=REPO)
+    os.close(slave)
+    shown = b""
+    try:
+        deadline = time.monotonic() + 300.0  # a loaded machine takes its time over the imports
+        while b"dashboard:" not in shown and time.monotonic() < deadline and proc.poll() is None:
+            if select.select([master], [], [], 0.5)[0]:
+                try:
+                    shown += os.read(master, 4096)
+                except OSError:  # the terminal closed: the daemon exited
+                    break
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+    assert f"http://127.0.0.1:{port}/#token={token}".encode() in shown, shown[-500:]
