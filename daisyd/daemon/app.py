@@ -50,7 +50,17 @@ def create_app(daemon: Daemon) -> FastAPI:
 def build_app(config: DaemonConfig, lifespan: Any = None) -> FastAPI:
     """Routes, middleware and error handlers, without a daemon behind them (what :func:`openapi_spec`
     describes); :func:`create_app` adds the daemon and its lifespan."""
-    from daisyd.daemon.routers import goals, health, library, obstacles, robot, runs, telemetry, training
+    from daisyd.daemon.routers import (
+        goals,
+        health,
+        library,
+        obstacles,
+        recovery,
+        robot,
+        runs,
+        telemetry,
+        training,
+    )
 
     app = FastAPI(title="daisyd", version=__version__, lifespan=lifespan, responses=EVERY_ROUTE,
                   description="Hierarchical locomotion daemon for a Daisy-class hexapod. Commands that move the "
@@ -58,7 +68,7 @@ def build_app(config: DaemonConfig, lifespan: Any = None) -> FastAPI:
                               "where `[daemon] read_requires_token` is on (the default when the daemon listens "
                               "beyond loopback); the e-stop never does. The telemetry WebSocket is `/ws`: the "
                               "same header, or `?ticket=` from `POST /api/ws/ticket`.")
-    modules = (health, robot, runs, training, goals, obstacles, library, telemetry)
+    modules = (health, robot, runs, training, recovery, goals, obstacles, library, telemetry)
     # The last added runs first: the Host and Origin checks, then the methods and bodies no route takes.
     app.add_middleware(MethodGuard, routes=[r for m in modules for r in m.router.routes])
     app.add_middleware(OriginGuard, allowed_hosts=config.allowed_hosts, estop_origins=config.estop_origins)

@@ -45,6 +45,7 @@ a file, a command-line override and a configuration built in code alike. Example
     tracker_drift_m_per_sqrt_s = 0.0
     tracker_dropout_rate_hz = 0.0
     tracker_dropout_duration_s = 1.0
+    dead_joint = ""            # a joint failed from the start: "NAME[:limp|locked]", e.g. "front_left_shoulder:limp"
 
     [hardware]                 # passed as is to daisyd.drivers.hardware.make_hardware_backend
 
@@ -90,6 +91,16 @@ class SimConfig:
     #: False: the simulated robot behaves as hardware (no resets from nowhere; the tracker sees it
     #: inside the configured [area] only), and training walks it back between episodes.
     teleport: bool = True
+    #: A joint failed from the start, ``NAME[:limp|locked]`` (:func:`daisyd.sim.damage.parse_dead_joint`);
+    #: empty: none.
+    dead_joint: str = ""
+
+    @field_validator("dead_joint")
+    @classmethod
+    def _dead_joint(cls, text: str) -> str:
+        from daisyd.sim.damage import parse_dead_joint
+
+        return parse_dead_joint(text).to_text() if text.strip() else ""
 
 
 Port = Annotated[int, Field(ge=1, le=65535)]

@@ -77,6 +77,7 @@ def make_backend(config: DaemonConfig) -> Backend:
     """The robot the daemon owns: the simulated Daisy, CAN motors (``[hardware]``) or HEBI modules (``[hebi]``)."""
     if config.backend == "sim":
         from daisyd.sim.backend import PyBulletBackend, TrackerConfig
+        from daisyd.sim.damage import parse_dead_joint
 
         s = config.sim
         rate = config.loop_rate_hz
@@ -89,7 +90,8 @@ def make_backend(config: DaemonConfig) -> Backend:
         # Not paced by the backend: the daemon's loop paces every tick with daisyd.clock.Pacer.
         return PyBulletBackend(rate_hz=rate, physics_hz=rate * substeps, friction=s.friction, tracker=tracker,
                                seed=s.seed, paced=False, teleport=s.teleport,
-                               tracked_area=None if s.teleport else config.area)
+                               tracked_area=None if s.teleport else config.area,
+                               dead_joint=parse_dead_joint(s.dead_joint) if s.dead_joint else None)
     if config.backend == "hebi":
         if not config.hebi:
             raise ValueError("--backend hebi needs a [hebi] table in the --config file "

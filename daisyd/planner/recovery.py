@@ -22,6 +22,10 @@ The recovered library (primitives, the damaged robot's coarse models, provenance
 is saved as a new version of ``out_dir``. :attr:`RecoveryResult.samples` counts every sample played
 on the damaged robot: the fits, the training cycles and their validation cycles. The plan is checked
 against ``max_samples`` before anything is played.
+
+A caller on another thread (the daemon's recovery job) can ask for a stop (``stop``): it is heard at
+every tick of a fit and after every training cycle or update, and :func:`recover` then raises
+:class:`RecoveryStopped` without saving a recovered version.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +50,9 @@ from daisyd.planner.coarse import (
     save_models,
 )
 from daisyd.sim.damage import DeadJoint
+
+if TYPE_CHECKING:
+    from daisyd.learning.train import Progress
 
 #: The library's learned primitives that recovery can re-train, and the training run's name for each.
 TRAINABLE = {FORWARD: "forward", TURN_RIGHT: "turn"}
@@ -92,6 +99,10 @@ class RecoveryConfig:
         """Samples of one training iteration with its validation."""
         return (self.cycles_per_iteration + self.validation_cycles + self.validation_warmup_cycles) \
             * defaults.SAMPLES_PER_CYCLE
+
+
+class RecoveryStopped(Exception):
+    """:func:`recover` was asked to stop (its ``stop`` returned true) before it finished."""
 
 
 @dataclass
@@ -155,9 +166,10 @@ def damaged_backend(dead: DeadJoint, seed: int, friction: float, teleport: bool 
 
 
 def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each: int, dead: DeadJoint,
-                   seed: int, friction: float) -> list[CycleRecord]:
+                   seed: int, friction: float, stop: Callable[[], bool] | None = None) -> list[CycleRecord]:
     """Play every primitive of ``names`` ``cycles_each`` times (shuffled rounds) on the damaged robot,
-    in lockstep; returns the fitter's cycle records."""
+    in lockstep; returns the fitter's cycle records. Raises :class:`RecoveryStopped` at the first tick
+    ``stop()`` is true."""
     backend = damaged_backend(dead, seed, friction)
     try:
         fitter = CoarseFitter(library, cycles=cycles_each * len(names), seed=seed, names=names)
@@ -166,6 +178,8 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
         while not fitter.done:
             if not backend.enabled:
                 raise RuntimeError("the simulated robot disabled itself while fitting coarse models")
+            if stop is not None and stop():
+                raise RecoveryStopped("stopped while fitting coarse models on the damaged robot")
             loop.tick()
         backend.disable()
         return list(fitter.records)
@@ -185,12 +199,32 @@ def _row(models: CoarseModels, name: str) -> list[float]:
     return [round(float(v), 4) for v in models.mean[models.index(name)]]
 
 
+class _TrainingListener:
+    """A training session's ``on_progress``: each event passed on as ``on_training(name, progress)``,
+    and the session stopped (on its own thread, between cycles) once ``stop()`` is true."""
+
+    def __init__(self, name: str, stop: Callable[[], bool] | None,
+                 on_training: Callable[[str, Progress], None] | None):
+        self.name, self.stop, self.on_training = name, stop, on_training
+        self.session: Any = None
+
+    def __call__(self, progress: Progress) -> None:
+        if self.on_training is not None:
+            self.on_training(self.name, progress)
+        if self.stop is not None and self.stop() and self.session is not None:
+            self.session.stop()
+
+
 def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, work_dir: str | Path,
-            config: RecoveryConfig | None = None, log: Callable[[str], None] | None = None) -> RecoveryResult:
+            config: RecoveryConfig | None = None, log: Callable[[str], None] | None = None,
+            stop: Callable[[], bool] | None = None,
+            on_training: Callable[[str, Progress], None] | None = None) -> RecoveryResult:
     """Make ``library`` carry the robot with ``dead`` (see the module docstring). ``out_dir``: the
     library directory the recovered library is saved into (a new version; created if need be);
     ``work_dir``: where the training runs keep their run directories. ``library`` needs its coarse
-    models (the healthy robot's): they are what the damaged robot is measured against."""
+    models (the healthy robot's): they are what the damaged robot is measured against. ``log``: each
+    step as a sentence; ``stop``: polled (see the module docstring); ``on_training(name, progress)``:
+    every training cycle and update of the primitive ``name`` being re-trained."""
     from daisyd.learning.train import TrainingConfig, run_lockstep
     from daisyd.learning.warmstart import WarmStartSession
     from daisyd.planner.runner import controller_of
@@ -208,7 +242,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         raise ValueError(f"the re-fit alone takes {fit_samples} samples, over the budget of {c.max_samples}")
     say(f"{dead.name} is {dead.mode}: re-fitting the coarse models on the damaged robot "
         f"({c.fit_cycles} cycles of each primitive)")
-    first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction)
+    first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction, stop)
     spent = {"fit": sum(len(r.samples) for r in first)}
     damaged = _models(library, first, dead, spent["fit"])
     carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c) for n in names}
@@ -241,10 +275,16 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         run_dir = Path(work_dir) / f"recover_{primitive}"
         say(f"re-training {name} from the library's own on the damaged robot: {iterations} iteration(s), "
             f"{iterations * c.samples_per_iteration} samples")
-        session = WarmStartSession(run_dir, tc, start)
+        listener = _TrainingListener(name, stop, on_training)
+        session = WarmStartSession(run_dir, tc, start, on_progress=listener)
+        listener.session = session
         backend = damaged_backend(dead, c.seed, c.friction)
         try:
+            if stop is not None and stop():
+                raise RecoveryStopped(f"stopped before re-training {name}")
             run_lockstep(session, backend)
+            if session.stopped:
+                raise RecoveryStopped(f"stopped while re-training {name}")
             version, chosen, why = session.export_selected(out, command=f"recover {dead.to_text()}")
             spent[f"train:{primitive}"] = session.samples
             training[name] = {"iterations": iterations, "selected_iteration": chosen, "selected_by": why,
@@ -258,7 +298,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     records = [r for r in first if r.name not in refit_names]
     if refit_names:
         say(f"re-fitting {', '.join(refit_names)} after re-training ({c.fit_cycles} cycles each)")
-        second = fit_on_damaged(trained, refit_names, c.fit_cycles, dead, c.seed + 1, c.friction)
+        second = fit_on_damaged(trained, refit_names, c.fit_cycles, dead, c.seed + 1, c.friction, stop)
         spent["refit"] = sum(len(r.samples) for r in second)
         after = fit_records(second, refit_names, planning_period_of(trained))
         primitives = dict(trained.primitives)
