@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ from daisyd.cli import main
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
 from daisyd.planner.coarse import CoarseModels, check_fitted_on
 from daisyd.planner.recovery import RecoveryConfig, carries, recover
+from daisyd.planner.runner import run_goal_episode
 from daisyd.sim.damage import DeadJoint
 
 LIMP_SHOULDER = DeadJoint("front_left_shoulder", "limp")
@@ -79,8 +81,26 @@ def test_goto_dead_joint_detects_recovers_and_walks(tmp_path: Path) -> None:
     assert [(e["joint"], e["cause"]) for e in damage["events"]] == [("back_right_elbow", "locked")]
     assert damage["detected_after_cycles"] <= 1 and damage["first_walk"]["state"] == "damaged"
     assert damage["recovery"]["samples"] == 800 and damage["recovery"]["retrained"] == []  # the re-fit took it all
-    assert result["cycles"] == 2 and "dead joint" in proc.stderr
+    # From where the first walk stopped (about a cycle on), the second may arrive within its 2 cycles.
+    assert 1 <= result["cycles"] <= 2 and "dead joint" in proc.stderr
     assert PrimitiveLibrary.load(out).provenance["recovery"]["dead_joint"] == "back_right_elbow:locked"
+    # The walk after recovery goes on from where the first one stopped, not from the origin.
+    x, y, _ = damage["continued_from"]
+    assert math.hypot(x, y) > 0.1  # the first walk got somewhere before the joint was found
+    assert result["path"][0] == pytest.approx([x, y], abs=0.05)
+
+
+def test_a_walk_starts_where_it_is_put_down() -> None:
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    models = CoarseModels.from_library(library)
+    r = run_goal_episode(library, models, [(3.0, -2.0)], max_cycles=1, start_pose=(1.5, -0.5, -1.0))
+    assert r.path[0] == pytest.approx((1.5, -0.5), abs=0.03)
+    assert r.cycles == 1 and r.waypoint_index == 0
+    assert math.hypot(r.end_pose[0] - 1.5, r.end_pose[1] + 0.5) > 0.05  # it walked from there
+    # Where it stands once stopped: the last cycle's end, and what the stop sequence moved it on from there.
+    assert math.hypot(r.end_pose[0] - r.path[-1][0], r.end_pose[1] - r.path[-1][1]) < 0.15
+    with pytest.raises(ValueError, match="finite"):
+        run_goal_episode(library, models, [(3.0, -2.0)], max_cycles=1, start_pose=(math.nan, 0.0, 0.0))
 
 
 def test_goto_refuses_an_unknown_dead_joint(capsys: pytest.CaptureFixture[str]) -> None:

@@ -17,11 +17,12 @@ With ``--dead-joint NAME[:limp|locked]`` the simulated robot has that joint fail
 the run goes in three steps: the walk starts and stops at the tick the joint is found dead (within a
 cycle; the event goes to stderr); recovery re-fits the coarse models on the damaged robot and re-trains
 the primitives that no longer carry it, from the library's own, with the KL-constrained SAC, within
-``--recovery-samples`` (``daisyd.planner.recovery``); then the robot walks to the goal again from the
-origin with the recovered library. That library is saved as a new version of ``--recover-into``
-(default: a temporary directory, removed at the end). ``--json`` then adds ``"damage"`` (the events,
-the recovery: samples per step and what was re-trained, and the first walk's outcome); the other fields
-are those of the walk after recovery."""
+``--recovery-samples`` (``daisyd.planner.recovery``); then the robot walks on with the recovered library
+from where the first walk stopped (its true pose, put down standing there), to the waypoints it had not
+passed. That library is saved as a new version of ``--recover-into`` (default: a temporary directory,
+removed at the end). ``--json`` then adds ``"damage"`` (the events, the recovery: samples per step and
+what was re-trained, the first walk's outcome and ``continued_from``, the pose the walk went on from);
+the other fields are those of the walk after recovery."""
 
 from __future__ import annotations
 
@@ -145,7 +146,8 @@ def _forgetting(text: str) -> float:
 
 
 def _recover(args: argparse.Namespace, library: PrimitiveLibrary, models: CoarseModels,
-             walk: Callable[..., EpisodeResult]) -> tuple[PrimitiveLibrary, CoarseModels, dict[str, Any]]:
+             walk: Callable[..., EpisodeResult],
+             ) -> tuple[PrimitiveLibrary, CoarseModels, dict[str, Any], EpisodeResult]:
     """The first walk, stopped where the dead joint is found, and the recovery after it."""
     first = walk(library, models, stop_on_damage=True)
     for event in first.damage:
@@ -160,7 +162,8 @@ def _recover(args: argparse.Namespace, library: PrimitiveLibrary, models: Coarse
         recovered = recover(library, args.dead_joint, out, Path(work) / "runs", config, log=log_stderr)
     return recovered.library, recovered.models, {
         "events": first.damage, "detected_after_cycles": first.cycles, "first_walk": first.summary(),
-        "recovery": recovered.summary(), "library": args.recover_into}
+        "recovery": recovered.summary(), "library": args.recover_into,
+        "continued_from": [round(v, 4) for v in first.end_pose]}, first
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -200,8 +203,10 @@ def _main(args: argparse.Namespace) -> int:
         if args.dead_joint is None:
             result = walk(library, models)
         else:
-            library, models, damage = _recover(args, library, models, walk)
-            result = walk(library, models)
+            library, models, damage, first = _recover(args, library, models, walk)
+            # On from where it stopped, to the waypoints it had not passed.
+            result = walk(library, models, start_pose=first.end_pose,
+                          waypoints=waypoints[min(first.waypoint_index, len(waypoints) - 1):])
     finally:
         if recorder is not None:
             recorder.close()
@@ -223,7 +228,8 @@ def _main(args: argparse.Namespace) -> int:
             rec = damage["recovery"]
             print(f"{args.dead_joint.name} found dead after {damage['detected_after_cycles']} cycle(s) "
                   f"({damage['events'][0]['cause']}); recovered in {rec['samples']} samples "
-                  f"(re-trained: {', '.join(rec['retrained']) or 'none'})")
+                  f"(re-trained: {', '.join(rec['retrained']) or 'none'}); walking on from "
+                  f"({damage['continued_from'][0]:.2f}, {damage['continued_from'][1]:.2f})")
         verdict = "reached" if result.reached else "did not reach"
         print(f"{verdict} ({args.x:g}, {args.y:g}) after {result.cycles} cycles; "
               f"final distance {result.final_distance_m:.3f} m"

@@ -118,6 +118,10 @@ class EpisodeResult:
     adapted_models: CoarseModels | None = None
     #: Dead joints found while walking (:class:`daisyd.planner.damage.DamageEvent` as JSON), in order.
     damage: list[dict[str, Any]] = field(default_factory=list)
+    #: True (x m, y m, yaw rad) at the end, where a walk that goes on (``run_goal_episode(start_pose=)``) begins.
+    end_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Waypoints passed (the index of the one walked to when the episode ended).
+    waypoint_index: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "state": self.state, "reason": self.reason,
@@ -148,8 +152,10 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                      recorder: Recorder | None = None, obstacles: Sequence[Zone] = (),
                      obstacle_margin_m: float = DEFAULT_MARGIN_M, obstacle_detour: bool = True,
                      floor: Floor | None = None, adapt: AdaptConfig | None = None,
-                     dead_joint: DeadJoint | None = None, stop_on_damage: bool = False) -> EpisodeResult:
-    """Walk from the origin (facing +x) through ``waypoints`` on a fresh simulated Daisy.
+                     dead_joint: DeadJoint | None = None, stop_on_damage: bool = False,
+                     start_pose: tuple[float, float, float] | None = None) -> EpisodeResult:
+    """Walk from the origin (facing +x), or from ``start_pose`` (x m, y m, yaw rad: the robot put down
+    standing there), through ``waypoints`` on a fresh simulated Daisy.
 
     ``floor``: friction zones and a slope (:class:`daisyd.sim.floor.Floor`; ``friction`` holds outside
     the zones). ``adapt``: update the coarse models from every cycle walked
@@ -179,12 +185,19 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
     check_fitted_on(library, models)
     tracker = tracker_config(tracking_noise_m, tracking_dropout)
     keep = KeepOut(obstacles, obstacle_margin_m, detour=obstacle_detour) if obstacles else None
+    if start_pose is not None and not all(math.isfinite(v) for v in start_pose):
+        raise ValueError(f"the start pose must be finite, got {start_pose}")
+    origin = (0.0, 0.0) if start_pose is None else (float(start_pose[0]), float(start_pose[1]))
     if keep is not None:
         for i, point in enumerate(waypoints):
-            keep.check_goal(point, (0.0, 0.0) if i == 0 else waypoints[i - 1])
+            keep.check_goal(point, origin if i == 0 else waypoints[i - 1])
     backend = PyBulletBackend(friction=friction, tracker=tracker, seed=seed, obstacles=tuple(obstacles), floor=floor,
                               dead_joint=dead_joint)
     try:
+        if start_pose is not None:
+            from daisyd.types import Pose
+
+            backend.reset(Pose(origin[0], origin[1], 0.0, yaw=float(start_pose[2])))
         runner = GoalRunner(library, models, waypoints, horizon=horizon, tolerance_m=tolerance_m,
                             orientation_weight=orientation_weight, progress_weight=progress_weight, context=context,
                             max_cycles=max_cycles, diverge_cycles=diverge_cycles, diverge_margin_m=diverge_margin_m,
@@ -243,6 +256,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
             first = detector.events[0]
             status = replace(status, state="damaged", reason=first.message)
         collisions = backend.collisions
+        end = backend.true_pose()
         if recorder is not None:
             recorder.outcome(status)
             recorder.event(f"goal_{status.state}", f"goal {status.state.replace('_', ' ')} after {status.cycles} "
@@ -261,7 +275,8 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                          reason=status.reason, collisions=collisions, adapted=runner.adaptation(),
                          prediction_errors_m=list(runner.prediction_errors_m),
                          adapted_models=runner.models if runner.adapter is not None else None,
-                         damage=[e.to_json() for e in detector.events])
+                         damage=[e.to_json() for e in detector.events], end_pose=(end.x, end.y, end.yaw),
+                         waypoint_index=status.index)
 
 
 def log_stderr(message: str) -> None:
