@@ -56,6 +56,10 @@ def main() -> int:
     parser.add_argument("--baseline", action="store_true", help="also walk with the library as shipped")
     parser.add_argument("--out", required=True, help="directory for <joint>.json")
     args = parser.parse_args()
+    import torch
+
+    # One thread: two of torch's beside the simulator, on a shared machine, wait on each other (the pipeline's rule).
+    torch.set_num_threads(1)
     dead: DeadJoint = args.dead_joint
     library = PrimitiveLibrary.load(args.library)
     healthy = CoarseModels.from_library(library)
