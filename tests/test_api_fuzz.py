@@ -3,9 +3,13 @@ invalid, and sends them in process to the app on the simulated Daisy (the real l
 the SQLite file), with reads needing the token. Every answer must be no server error, of a status the spec
 declares for that operation, and of the body schema it declares for that status.
 
-Bounded (``DAISYD_FUZZ_EXAMPLES`` cases per operation and phase; the Hypothesis deadline off, as the loop
-shares the cores) so that it adds under a minute to the suite; ``benchmarks/api/fuzz.py`` runs the same
-checks, and schemathesis's others, for longer and with the stateful phase.
+The stateful part follows the spec's links from one answer to the next request (a run started, then read,
+its recording asked for, resumed; a library version listed, then read; a keep-out zone added, then removed).
+
+Bounded (``DAISYD_FUZZ_EXAMPLES`` cases per operation, ``DAISYD_FUZZ_SCENARIOS`` linked sequences of up to 6
+requests; the Hypothesis deadline off, as the loop shares the cores) so that it adds under a minute to the
+suite; ``benchmarks/api/fuzz.py`` runs the same checks, and schemathesis's others, for far longer against a
+real ``daisyd serve``.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from daisyd.daemon.config import load_config
 from daisyd.daemon.service import Daemon
 
 FUZZ_EXAMPLES = int(os.environ.get("DAISYD_FUZZ_EXAMPLES", "12"))
+FUZZ_SCENARIOS = int(os.environ.get("DAISYD_FUZZ_SCENARIOS", "10"))
 CHECKS = [not_a_server_error, status_code_conformance, response_schema_conformance]
 
 
@@ -80,3 +85,18 @@ def daemon() -> Iterator[Daemon]:
 @settings(deadline=None, suppress_health_check=list(HealthCheck))
 def test_every_operation_keeps_its_contract(case: Any) -> None:
     case.call_and_validate(checks=CHECKS, headers={"Authorization": f"Bearer {SERVED.token}"})
+
+
+class Workflows(schema.as_state_machine()):  # type: ignore[misc]
+    """Sequences of requests along the spec's links, each answer held to the same checks."""
+
+    def get_call_kwargs(self, case: Any) -> dict[str, Any]:
+        return {"headers": {"Authorization": f"Bearer {SERVED.token}"}}
+
+    def validate_response(self, response: Any, case: Any, additional_checks: Any = None, **kwargs: Any) -> None:
+        case.validate_response(response, checks=CHECKS)
+
+
+TestWorkflows = Workflows.TestCase
+TestWorkflows.settings = settings(max_examples=FUZZ_SCENARIOS, stateful_step_count=6, deadline=None,
+                                  suppress_health_check=list(HealthCheck))
