@@ -46,7 +46,7 @@ def test_a_client_generated_from_the_spec_walks_the_robot_to_a_goal(tmp_path: Pa
     data = tmp_path / "data"
     gait_library(data / "library")
     with Served(data, "--camera-hz", "0") as s:
-        with urllib.request.urlopen(s.url + "/openapi.json", timeout=10) as r:
+        with urllib.request.urlopen(s.url + "/openapi.json", timeout=60) as r:  # built on first request
             generate(json.loads(r.read()), tmp_path)
         sys.path.insert(0, str(tmp_path))
         try:
