@@ -213,3 +213,25 @@ def test_the_tilt_limit_charges_each_primitive_past_the_limit_only() -> None:
     assert RewardConfig.from_json(old).turn_tilt_limit_weight == 50.0
     del old["tilt_limit_weight"]
     assert RewardConfig.from_json(old).tilt_limit_weight == 0.0
+
+
+def test_the_turns_tilt_weight_is_its_own_and_forwards_configuration_does_not_change() -> None:
+    """A training configuration resolves an unset turn tilt weight: the turn's own for a turn run, 0 for
+    forward (so a forward run stored before the turn had a default keeps its configuration); one given
+    is kept, and an unresolved configuration charges nothing."""
+    from daisyd.learning.rewards import RewardConfig
+    from daisyd.learning.train import TURN_TILT_LIMIT_WEIGHT, TrainingConfig
+
+    assert RewardConfig().turn_tilt_limit_weight is None
+    turn, forward = TrainingConfig(primitive="turn"), TrainingConfig(primitive="forward")
+    assert turn.rewards.turn_tilt_limit_weight == TURN_TILT_LIMIT_WEIGHT > 0
+    assert forward.rewards.turn_tilt_limit_weight == 0.0
+    assert TrainingConfig(primitive="turn", rewards=RewardConfig(turn_tilt_limit_weight=0.0)) \
+        .rewards.turn_tilt_limit_weight == 0.0
+    for config in (turn, forward):
+        assert TrainingConfig.from_json(config.to_json()) == config
+    stored = forward.to_json()
+    stored["rewards"]["turn_tilt_limit_weight"] = 0.0  # as a forward run stored it before
+    assert TrainingConfig.from_json(stored) == forward
+    with pytest.raises(ValueError, match="turn_tilt_limit_weight"):
+        RewardConfig(turn_tilt_limit_weight=-1.0)

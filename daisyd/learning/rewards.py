@@ -126,22 +126,22 @@ class RewardConfig:
     #: Per sample, the heading's wiggle cost 1.0-1.6 a sample where the speed earned 0.1-1.3, and
     #: slow seeds stayed slow: the sway of a faster gait cost more than its speed paid.
     forward_form: str = "drift"
-    #: Optionally each sample is charged, per rad that the body's tilt (from vertical) at its end
-    #: exceeds ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and
-    #: ``turn_tilt_limit_weight`` in the turn's: the paper's roll and pitch terms are linear, so a
-    #: learner may trade more rocking for more speed, while what a gait must meet is a peak (0.15 rad).
-    #: Off by default (the paper's reward). Measured at 50 and 200 (ten times each primitive's main
-    #: weight): on seeds 0-4, which the values were chosen on, forward 2 of 5 at the target instead of
-    #: 1 and the turn 4 of 5 instead of 2; on held-out seeds 5, 7, 8 and 9 no better (forward 0 of 4
-    #: against 1, the turn 2 against 3; benchmarks/learning/README.md), so not the default.
+    #: Each sample is charged, per rad that the body's tilt (from vertical) at its end exceeds
+    #: ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and ``turn_tilt_limit_weight``
+    #: in the turn's: the paper's roll and pitch terms are linear, so a learner may trade more
+    #: rocking for more speed, while what a gait must meet is a peak. Forward's is off (at 50, on
+    #: held-out seeds no better: benchmarks/learning/README.md). ``turn_tilt_limit_weight`` None (the
+    #: default) is the primitive's own, resolved by the training configuration
+    #: (:data:`daisyd.learning.train.TURN_TILT_LIMIT_WEIGHT` for a turn run, 0 for forward); read as
+    #: 0 where unresolved.
     tilt_limit_rad: float = 0.12
     tilt_limit_weight: float = 0.0
-    turn_tilt_limit_weight: float = 0.0
+    turn_tilt_limit_weight: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("tilt_limit_rad", "tilt_limit_weight", "turn_tilt_limit_weight"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
+            if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
@@ -193,8 +193,12 @@ class RewardConfig:
                    str(data.get("turn_form", "error")),  # stored before the rate form existed
                    str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
                    # stored before the tilt limit existed: off; before the turn had its own: the same
-                   float(data.get("tilt_limit_weight", 0.0)),
-                   float(data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))))
+                   float(data.get("tilt_limit_weight", 0.0)), _optional_float(
+                       data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))))
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 @dataclass(frozen=True)
@@ -306,8 +310,9 @@ def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
     out = {"forward": forward_reward(c, config.forward, config.forward_form),
            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
-    if config.tilt_limit_weight or config.turn_tilt_limit_weight:
+    turn_weight = config.turn_tilt_limit_weight or 0.0
+    if config.tilt_limit_weight or turn_weight:
         excess = tilt_excess(c, config.tilt_limit_rad)
         out["forward"] = out["forward"] - config.tilt_limit_weight * excess
-        out["turn_right"] = out["turn_right"] - config.turn_tilt_limit_weight * excess
+        out["turn_right"] = out["turn_right"] - turn_weight * excess
     return out

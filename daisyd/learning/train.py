@@ -109,8 +109,16 @@ INIT_CANDIDATES = {"forward": 5, "turn": 5}
 #: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
 #: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
 #: (benchmarks/learning/README.md); the samples are what the robot pays for, the steps only computer
-#: time. The turn's runs are measured with one.
-UPDATES_PER_SAMPLE = {"forward": 3, "turn": 1}
+#: time. The turn's too: with one, and with it the tilt weight below, seeds 1, 3 and 4 kept turns of
+#: 0.35-0.51 rad per cycle; with three and the weight, 0.59-0.68 (benchmarks/learning/README.md).
+UPDATES_PER_SAMPLE = {"forward": 3, "turn": 3}
+#: The turn's reward charge per rad of tilt past ``RewardConfig.tilt_limit_rad`` (0.12), resolved
+#: into a turn run's :class:`~daisyd.learning.rewards.RewardConfig` where it leaves
+#: ``turn_tilt_limit_weight`` None. From the first sample, where the tilt constraint's multiplier
+#: acts only after validations past its target: the turns of seeds 1, 3 and 4 that grew by rocking
+#: the body (0.18-0.20 rad) were pulled back too late or collapsed to a turn of 0.02-0.05 under a
+#: multiplier of several hundred (benchmarks/learning/README.md).
+TURN_TILT_LIMIT_WEIGHT = 200.0
 #: The largest validated tilt (rad) each primitive is held to (:attr:`TrainingConfig.tilt_constraint_rad`;
 #: 0: none): under the target's 0.15 by what two validation cycles miss of ten test cycles.
 TILT_CONSTRAINT_RAD = {"forward": 0.13, "turn": 0.13}
@@ -266,6 +274,9 @@ class TrainingConfig:
         for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles", "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.rewards.turn_tilt_limit_weight is None:
+            object.__setattr__(self, "rewards", replace(
+                self.rewards, turn_tilt_limit_weight=TURN_TILT_LIMIT_WEIGHT if self.primitive == "turn" else 0.0))
         if self.updates_per_iteration is None:
             object.__setattr__(self, "updates_per_iteration", UPDATES_PER_SAMPLE[self.primitive]
                                * self.cycles_per_iteration * self.samples_per_cycle)
