@@ -284,6 +284,9 @@ class LoopRunner:
     def estop(self, source: str = "api") -> None:
         """Latch the e-stop and stop the motors. Always succeeds; idempotent."""
         self.estopped = True
+        # Before the latch: a tick between the latch's stop and stop_motors would otherwise take the
+        # disabled backend for a trip (a loop_fault) where the stop was asked for.
+        self._want_enabled = False
         latch = getattr(self.backend, "estop", None)
         if callable(latch):
             # The hardware backend has its own latch: its keeper thread starts the stop at once.
