@@ -13,6 +13,7 @@ from daisyd.daemon.deps import AUTH, DaemonDep, ReadDep, TokenDep
 from daisyd.daemon.jobs.recover import RecoverJob
 from daisyd.daemon.loop import Conflict
 from daisyd.daemon.responses import COMMAND, CONFLICT, INVALID, NOT_FOUND, RecoverRunStatus, RecoverRunSummary
+from daisyd.daemon.routers import latest_run
 from daisyd.daemon.schemas import Int, Seed, Strict
 from daisyd.planner.recovery import RecoveryConfig
 
@@ -72,12 +73,4 @@ def start_recovery(daemon: DaemonDep, body: RecoverRequest) -> RecoverRunSummary
             summary="The recovery in progress (or the last one): its steps, and once done the samples it took, what "
                     "it re-trained and the library version saved")
 def recovery(daemon: DaemonDep) -> RecoverRunStatus:
-    job = daemon.jobs.active or daemon.jobs.last
-    if not isinstance(job, RecoverJob):
-        runs = daemon.db.list_runs("recover", limit=1)
-        if not runs:
-            raise HTTPException(404, "no recovery yet")
-        r = runs[0]
-        return RecoverRunStatus.model_validate({"run_id": r["id"], "kind": "recover", "params": r["params"],
-                                                 "progress": r["progress"], "error": r["error"], "active": False})
-    return RecoverRunStatus.model_validate({**job.summary(), "active": job is daemon.jobs.active})
+    return RecoverRunStatus.model_validate(latest_run(daemon, RecoverJob, "recover", "no recovery yet"))

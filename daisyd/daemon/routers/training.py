@@ -18,6 +18,7 @@ from daisyd.daemon.responses import (
     TrainRunSummary,
     links,
 )
+from daisyd.daemon.routers import latest_run
 from daisyd.daemon.schemas import TrainRequest
 from daisyd.daemon.service import Daemon
 
@@ -46,16 +47,7 @@ def train(daemon: DaemonDep, body: TrainRequest) -> TrainRunSummary:
 @router.get("/train", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
             summary="The training run in progress (or the last one): progress and learning curve")
 def training(daemon: DaemonDep) -> TrainRunStatus:
-    job = daemon.jobs.active or daemon.jobs.last
-    if not isinstance(job, TrainJob):
-        runs = daemon.db.list_runs("train", limit=1)
-        if not runs:
-            raise HTTPException(404, "no training run yet")
-        # From an earlier start of the daemon: as saved, in the same shape as a run of this one.
-        r = runs[0]
-        return TrainRunStatus.model_validate({"run_id": r["id"], "kind": "train", "params": r["params"],
-                                               "progress": r["progress"], "error": r["error"], "active": False})
-    return TrainRunStatus.model_validate({**job.summary(), "active": job is daemon.jobs.active})
+    return TrainRunStatus.model_validate(latest_run(daemon, TrainJob, "train", "no training run yet"))
 
 
 @router.post("/train/continue", dependencies=[TokenDep], responses={**COMMANDS, **links(200, run="/run_id")},
