@@ -229,6 +229,8 @@ class JobManager:
             if self.ctx.runner.scheduler == job.scheduler:
                 self.ctx.runner.scheduler = None
         job.state = status
+        self.ctx.db.update_progress(job.run_id, job.progress())
+        self.ctx.db.finish_run(job.run_id, status, job.error)
         level = "error" if status == dbm.FAILED else "info"
         self.ctx.events.post("run_ended", f"{job.kind} run {job.run_id} {status}" + (f": {job.error}" if job.error
                              else ""), level=level, run_id=job.run_id, job_kind=job.kind, status=status)
@@ -238,10 +240,6 @@ class JobManager:
                 self.ctx.recorder.close_file(job.recording_path(), {"status": status, "error": job.error or ""})
             except Exception:  # noqa: BLE001 - a recording that cannot be finished does not fail the run
                 traceback.print_exc()
-        # The runs table says the run ended once its recording is finished: a client that saw it end
-        # and asked for the recording was told it was still in progress.
-        self.ctx.db.update_progress(job.run_id, job.progress())
-        self.ctx.db.finish_run(job.run_id, status, job.error)
         with self._lock:
             if self.active is job:
                 self.active = None
