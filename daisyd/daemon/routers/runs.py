@@ -35,6 +35,9 @@ from daisyd.recording import RECORDING_NAME
 
 #: The media type of MCAP files (as Foxglove registers it).
 MCAP_MEDIA_TYPE = "application/x-mcap"
+#: How long a recording asked for just after its run ended may take to be closed (s): the run's last
+#: events are flushed into it first (up to 1 s).
+RECORDING_CLOSE_WAIT_S = 5.0
 
 router = APIRouter(prefix="/api", tags=["runs"])
 
@@ -78,7 +81,10 @@ def run_recording(daemon: DaemonDep, run_id: Id) -> FileResponse:
         raise HTTPException(404, f"no run {run_id}")
     job = daemon.jobs.active
     path = daemon.config.runs_dir / f"{run_id:05d}" / RECORDING_NAME
-    if job is not None and job.run_id == run_id and not job.finished:
+    # A run the table says has ended is closing its recording (its last events go in first): wait for
+    # that rather than tell a client that saw it end that it is still in progress.
+    if job is not None and job.run_id == run_id and not job.finished and (
+            run["status"] == dbm.ACTIVE or not job.wait(RECORDING_CLOSE_WAIT_S)):
         raise HTTPException(404, f"run {run_id} is in progress: its recording is finished when it ends")
     if not path.is_file():
         raise HTTPException(404, f"run {run_id} has no recording")
