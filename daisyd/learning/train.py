@@ -109,8 +109,9 @@ INIT_CANDIDATES = {"forward": 5, "turn": 5}
 #: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
 #: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
 #: (benchmarks/learning/README.md); the samples are what the robot pays for, the steps only computer
-#: time. The turn's too: with one, and with it the tilt weight below, seeds 1, 3 and 4 kept turns of
-#: 0.35-0.51 rad per cycle; with three and the weight, 0.59-0.68 (benchmarks/learning/README.md).
+#: time. The turn's too: seeds 1, 3 and 4 kept turns of 0.16-0.51 rad per cycle with one step and the
+#: tilt weight below, 0.36-0.51 with three and no weight, 0.59-0.68 with both
+#: (benchmarks/learning/README.md).
 UPDATES_PER_SAMPLE = {"forward": 3, "turn": 3}
 #: The turn's reward charge per rad of tilt past ``RewardConfig.tilt_limit_rad`` (0.12), resolved
 #: into a turn run's :class:`~daisyd.learning.rewards.RewardConfig` where it leaves
