@@ -19,6 +19,7 @@ from typing import Any
 
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.daemon.jobs.base import Job, JobContext
+from daisyd.daemon.loop import Conflict
 from daisyd.library import PrimitiveLibrary
 from daisyd.planner.recovery import RecoveryConfig, RecoveryResult, RecoveryStopped, recover
 from daisyd.sim.damage import DeadJoint, parse_dead_joint
@@ -30,8 +31,9 @@ CONFIG_KEYS = ("max_samples", "fit_cycles", "max_iterations", "cycles_per_iterat
 
 class RecoverJob(Job):
     """Recover the current library for ``params["dead_joint"]`` (``NAME:limp|locked``); the params also
-    carry :data:`CONFIG_KEYS`. Raises ValueError for a joint the robot lacks, a bad setting or a library
-    without the healthy robot's coarse models."""
+    carry :data:`CONFIG_KEYS`, and get ``from_version``, the library version recovered. Raises ValueError
+    for a joint the robot lacks or a bad setting, Conflict for a library without the healthy robot's coarse
+    models."""
 
     kind = "recover"
 
@@ -44,8 +46,9 @@ class RecoverJob(Job):
         self.config = RecoveryConfig(**{k: params[k] for k in CONFIG_KEYS if params.get(k) is not None})
         self.library = ctx.library.current()
         if SECTION not in self.library.sections:
-            raise ValueError("the current library has no coarse models of the healthy robot to measure the damaged "
-                             "one against: fit them first (POST /api/fit)")
+            raise Conflict("the current library has no coarse models of the healthy robot to measure the damaged "
+                           "one against: fit them first (POST /api/fit)")
+        self.params["from_version"] = self.library.version
         fit = self.config.fit_cycles * len(self.library.names) * defaults.SAMPLES_PER_CYCLE
         if fit > self.config.max_samples:
             raise ValueError(f"the re-fit alone takes {fit} samples ({self.config.fit_cycles} cycles of each of "

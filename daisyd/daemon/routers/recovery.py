@@ -54,14 +54,8 @@ def start_recovery(daemon: DaemonDep, body: RecoverRequest) -> RecoverRunSummary
     if daemon.config.backend != "sim":
         # What recovery learns on the simulated damaged robot is not what the hardware does on five legs.
         raise Conflict(f"recovery plays on the simulated robot; the {daemon.config.backend} backend is not one")
-    from daisyd.planner.coarse import SECTION
-
-    library = daemon.library.current()
-    if SECTION not in library.sections:
-        raise Conflict("the current library has no coarse models of the healthy robot to measure the damaged one "
-                       "against: fit them first (POST /api/fit)")
     params = {"dead_joint": f"{body.joint}:{body.mode}", **body.model_dump(exclude={"joint", "mode"}),
-              "friction": daemon.config.sim.friction, "from_version": library.version}
+              "friction": daemon.config.sim.friction}
     try:
         job = RecoverJob(daemon.jobs.ctx, params)
     except ValueError as e:
