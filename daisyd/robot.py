@@ -182,6 +182,23 @@ GAIT_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
 }
 
 
+def _then(first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The joint map ``first`` followed by ``second`` (each ``q -> S q_P``), as one permutation and signs."""
+    (p1, s1), (p2, s2) = first, second
+    return p1[p2], s1[p2] * s2
+
+
+#: The body's own symmetries as maps of joint vectors, ``q -> S q_P``: a motion played through one
+#: is the same motion seen in that symmetry of the world, so its figures follow (see
+#: :func:`daisyd.learning.evaluate.EvalResult.reflected`). "mirror" reflects through the x-z plane
+#: (left <-> right: a turn's sense flips), "half_turn" turns half a turn about z (a walk's direction
+#: flips), "front_back" reflects through the y-z plane (the other two together: both flip).
+BODY_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    **GAIT_SYMMETRIES,
+    "front_back": _then(GAIT_SYMMETRIES["half_turn"], GAIT_SYMMETRIES["mirror"]),
+}
+
+
 def mirror_joints(q: np.ndarray) -> np.ndarray:
     """Reflect joint values (..., 18) left <-> right: the mirrored robot does the same motion in the mirror.
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,7 @@ from daisyd.learning.policies import (
     actor_primitive,
     make_actor,
     phase_features,
+    reflect_actor,
     symmetrize_sinusoid,
 )
 from daisyd.learning.train import TrainingConfig, exploration_noise
@@ -59,6 +62,63 @@ def test_symmetries_do_in_the_simulator_what_they_are_for() -> None:
     assert abs(raw.heading_change_rad_per_cycle) > 0.1 and raw.displacement_m_per_cycle > 0.1
     assert abs(mirror.heading_change_rad_per_cycle) < 0.02 and mirror.lateral_drift_ratio < 0.1
     assert half_turn.displacement_m_per_cycle < 0.03 and abs(half_turn.heading_change_rad_per_cycle) > 0.1
+
+
+def test_body_symmetries_are_involutions_that_commute() -> None:
+    q = np.random.default_rng(0).normal(size=(5, 18))
+
+    def apply(name: str, x: np.ndarray) -> np.ndarray:
+        perm, sign = robot.BODY_SYMMETRIES[name]
+        return x[:, perm] * sign
+
+    for a in robot.BODY_SYMMETRIES:
+        assert np.array_equal(apply(a, apply(a, q)), q), a
+        for b in robot.BODY_SYMMETRIES:
+            assert np.array_equal(apply(a, apply(b, q)), apply(b, apply(a, q))), (a, b)
+    assert np.array_equal(apply("front_back", q), apply("mirror", apply("half_turn", q)))
+    assert np.array_equal(apply("mirror", q), robot.mirror_joints(q))
+    lo, hi = robot.JOINT_LOWER[None], robot.JOINT_UPPER[None]
+    for name in robot.BODY_SYMMETRIES:  # the joint range is its own image (the network's reflection relies on it)
+        assert np.array_equal(np.sort(np.r_[apply(name, lo), apply(name, hi)], axis=0), np.r_[lo, hi]), name
+
+
+@pytest.mark.parametrize("controller", ["sinusoid", "nn"])
+@pytest.mark.parametrize("symmetry", ["none", *sorted(SYMMETRIES)])
+def test_a_reflected_actor_plays_its_image(controller: str, symmetry: str) -> None:
+    """Reflected in place, a policy plays ``S q_P`` of what it played, keeps its gait symmetry, and
+    is itself again when reflected twice."""
+    t = T + 0.0123  # off the cycle's ends, where the network's phase wraps
+    for name, (perm, sign) in robot.BODY_SYMMETRIES.items():
+        actor = make_actor(controller, np.random.default_rng(5), -2.0, symmetry, amplitude=0.3)
+        with torch.no_grad():
+            actor.log_std.copy_(torch.linspace(-3.0, -1.0, 18))
+        before, std = actor_primitive(actor).evaluate(t, robot.STAND_POSE)[0], actor.log_std.detach().clone()
+        reflect_actor(actor, name)
+        after = actor_primitive(actor).evaluate(t, robot.STAND_POSE)[0]
+        assert np.allclose(after, before[:, perm] * sign, atol=1e-5), name
+        assert torch.equal(actor.log_std.detach(), std[torch.as_tensor(perm)])
+        with torch.no_grad():  # the module trained is the primitive played
+            assert np.allclose(actor.mean_net(torch.as_tensor(phase_features(t))).numpy(), after, atol=1e-5)
+        reflect_actor(actor, name)
+        assert np.allclose(actor_primitive(actor).evaluate(t, robot.STAND_POSE)[0], before, atol=1e-5)
+
+
+def test_a_reflected_gait_shows_the_figures_its_image_predicts() -> None:
+    """The simulated robot is its own image under the body's symmetries: a draw played through one
+    walks and turns as :meth:`EvalResult.reflected` says (the turn's sense, the walk's direction)."""
+    actor = make_actor("sinusoid", np.random.default_rng([9, 1]), -2.0, "half_turn", amplitude=0.3)
+    seen = evaluate_primitive(actor_primitive(actor), 1.0, 2)
+    assert seen.heading_change_rad_per_cycle > 0.15  # it turns left
+    walker = make_actor("sinusoid", np.random.default_rng([0, 1]), -2.0, "mirror", amplitude=0.2)
+    walked = evaluate_primitive(actor_primitive(walker), 1.0, 2)
+    assert walked.speed_m_s < -0.08  # it walks backwards
+    for draw, figures in ((actor, seen), (walker, walked)):
+        for name in robot.BODY_SYMMETRIES:
+            image = copy.deepcopy(draw)
+            reflect_actor(image, name)
+            got, want = evaluate_primitive(actor_primitive(image), 1.0, 2), figures.reflected(name)
+            assert got.heading_change_rad_per_cycle == pytest.approx(want.heading_change_rad_per_cycle, abs=0.02)
+            assert got.speed_m_s == pytest.approx(want.speed_m_s, abs=0.02), name
 
 
 def test_training_config_symmetry_defaults_and_bad_values() -> None:

@@ -4,7 +4,7 @@ from the tracked pose; the test evaluation is never read. Also the n-step critic
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +33,11 @@ from daisyd.learning.validation import (
     within_limits,
 )
 from daisyd.library import PrimitiveLibrary
-from daisyd.robot import STAND_POSE
+from daisyd.robot import BODY_SYMMETRIES, STAND_POSE
 from daisyd.types import Pose, RobotState
+
+#: The images an initial candidate is counted as: itself, then each of the body's symmetries.
+IMAGES = ("identity", *BODY_SYMMETRIES)
 
 torch.set_num_threads(1)
 
@@ -281,7 +284,7 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     iteration 0); the run starts from the best, also when killed between two candidates."""
     import sqlite3
 
-    from daisyd.learning.policies import actor_primitive, make_actor
+    from daisyd.learning.policies import actor_primitive, make_actor, reflect_actor
 
     config = replace(TINY, primitive="turn", iterations=1, init_candidates=3)
     with pytest.raises(ValueError, match="validation"):
@@ -313,12 +316,23 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     run_lockstep(again)
     init = again.store.get_meta("init")
     assert init["scores"][0] == first["score"] and len(init["scores"]) == 3
-    best = int(np.argmax([s if s is not None else -np.inf for s in init["scores"]]))
-    assert init["chosen"] == best
-    # The first iteration's training cycles played the chosen draw.
+    # The best of the draws and their images under the body's symmetries, each image scored from
+    # its draw's own validation.
+    assert init["image_scores"]["identity"] == init["scores"]
+    table = np.array([[-np.inf if v is None else v for v in init["image_scores"][name]] for name in IMAGES]).T
+    best, image = np.unravel_index(int(np.argmax(table)), table.shape)
+    assert (init["chosen"], init["image"]) == (best, IMAGES[image])
+    for name in IMAGES[1:]:
+        for k, score in enumerate(init["image_scores"][name]):
+            entry = again.store.get_meta(f"init:{k}")
+            assert score is None or score == pytest.approx(validation_score("turn", EvalResult(
+                **{f.name: entry[f.name] for f in fields(EvalResult)}).reflected(name)), abs=1e-5)
+    # The first iteration's training cycles played the chosen draw, through the chosen image.
     c = config
     draw = make_actor(c.controller, np.random.default_rng(c.seed if best == 0 else [c.seed, best]), c.init_log_std,
                       c.gait_symmetry, c.init_amplitude_rad or 0.0)
+    if IMAGES[image] != "identity":
+        reflect_actor(draw, IMAGES[image])
     con = sqlite3.connect(tmp_path / "run" / "samples.sqlite")
     phase, want = con.execute("SELECT s.phase, s.target FROM samples s JOIN cycles c ON c.id = s.cycle "
                               "WHERE c.purpose = 'train' ORDER BY s.cycle, s.k LIMIT 1").fetchone()

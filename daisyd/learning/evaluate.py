@@ -15,10 +15,11 @@ body's heading when measurement starts (after the warm-up cycle), x forward and 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from daisyd import robot
 from daisyd.control import ControlLoop, CycleRequest, Telemetry
 from daisyd.defaults import SAMPLES_PER_CYCLE, SIM_RATE_HZ, TEST_CYCLES, TEST_PERIOD_S
 from daisyd.learning.storage import has_fallen
@@ -38,6 +39,18 @@ class EvalResult:
     falls: int
     cycles: int
     period_s: float
+
+    def reflected(self, symmetry: str) -> EvalResult:
+        """The figures that the same motion played through ``symmetry`` (a name of
+        :data:`daisyd.robot.BODY_SYMMETRIES`) shows on a body that is its own image under it: the
+        mirror flips the heading's sense, the half turn the walk's direction, the front/back
+        reflection both. Drift, displacement, tilt and falls are the same."""
+        if symmetry not in robot.BODY_SYMMETRIES:
+            raise ValueError(f"unknown symmetry {symmetry!r}; choose from {list(robot.BODY_SYMMETRIES)}")
+        walk = -1.0 if symmetry in ("half_turn", "front_back") else 1.0
+        turn = -1.0 if symmetry in ("mirror", "front_back") else 1.0
+        return replace(self, speed_m_s=walk * self.speed_m_s,
+                       heading_change_rad_per_cycle=turn * self.heading_change_rad_per_cycle)
 
     def to_json(self) -> dict[str, float | int]:
         return {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in asdict(self).items()}

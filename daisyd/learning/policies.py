@@ -188,6 +188,33 @@ def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
     return StateIndependentActor(mean, ACT_DIM, init_log_std, robot.JOINT_LOWER, robot.JOINT_UPPER)
 
 
+def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
+    """Play ``actor``'s policy through one of the body's symmetries from now on (in place): its mean
+    becomes ``S q_P`` (see :data:`daisyd.robot.BODY_SYMMETRIES`) and its spread follows the joints.
+
+    A sinusoid's amplitudes and phases move to the joints they now drive, a sign flip being half a
+    cycle of phase; the network's last layer is reflected, exact because the joint range is its own
+    image under every symmetry. A gait symmetry is kept, each body symmetry commuting with the others.
+    """
+    perm_np, sign_np = robot.BODY_SYMMETRIES[symmetry]
+    perm, sign = torch.as_tensor(perm_np), torch.as_tensor(sign_np, dtype=torch.float32)
+    mean = actor.mean_net
+    inner = mean.inner if isinstance(mean, SymmetricMean) else mean
+    with torch.no_grad():
+        if isinstance(inner, SinusoidMean):
+            inner.phase_offset.copy_(inner.phase_offset[perm] + math.pi * (sign < 0))
+            inner.amplitude.copy_(inner.amplitude[perm])
+            inner.offset.copy_(inner.offset[perm] * sign)
+        elif isinstance(inner, PhaseMLPMean):
+            last = inner.net.body[-1]
+            assert isinstance(last, nn.Linear)
+            last.weight.copy_(last.weight[perm] * sign[:, None])
+            last.bias.copy_(last.bias[perm] * sign)
+        else:
+            raise TypeError(f"actor mean {type(inner).__name__} cannot be reflected")
+        actor.log_std.copy_(actor.log_std[perm])
+
+
 def actor_primitive(actor: StateIndependentActor) -> Primitive:
     """The policy's mean as a playable primitive (a copy: later training does not change it)."""
     mean = actor.mean_net

@@ -44,7 +44,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,7 @@ from daisyd import defaults, robot
 from daisyd.backend import Backend
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Telemetry
 from daisyd.learning.critic import CRITIC_DIM, critic_features
+from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.policies import (
     ACT_DIM,
     CONTROLLERS,
@@ -64,6 +65,7 @@ from daisyd.learning.policies import (
     actor_std,
     make_actor,
     phase_features,
+    reflect_actor,
 )
 from daisyd.learning.rewards import RewardConfig, tilt_excess_of
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
@@ -243,6 +245,14 @@ class TrainingConfig:
     #: the samples), and SAC starts from the best. 1: start from the seed's own draw. ``None`` takes
     #: the primitive's own (:data:`INIT_CANDIDATES`).
     init_candidates: int | None = None
+    #: Count each initial candidate also as its images under the body's symmetries
+    #: (:data:`daisyd.robot.BODY_SYMMETRIES`), scored from its own validation with the figures those
+    #: images show (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`: no samples of their
+    #: own), so that a draw that turns left or walks backwards starts the turn right or the walk
+    #: forward it is the image of. Of the turn's five draws the best turned left in seeds 3, 5, 6
+    #: and 9 (0.15-0.23 rad per cycle, against 0.07-0.11 the other way); seed 9 then started from
+    #: 0.07 and kept a turn of 0.13 (benchmarks/learning/README.md).
+    init_reflections: bool = True
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
     #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With
     #: one, every sample is also charged ``lambda`` per rad that its tilt exceeds
@@ -419,6 +429,7 @@ class TrainingConfig:
         d.setdefault("displacement_constraint_m", 0.0)  # stored before it existed: none
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
+        d.setdefault("init_reflections", False)  # stored before they were counted: none
         d.setdefault("critic_state", False)
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
@@ -551,6 +562,17 @@ def cycle_net_speed(tr: TransitionArrays) -> np.ndarray:
     speed[(start[:, 7] < 0.5) | (end[:, 7] < 0.5)] = np.nan
     out[order] = np.repeat(speed, last - first + 1)
     return out
+
+
+def candidate_score(primitive: str, entry: Mapping[str, Any], image: str = "identity") -> float:
+    """The validation score of an initial candidate's entry (``init:k``), or of its image under
+    one of the body's symmetries (:data:`daisyd.robot.BODY_SYMMETRIES`); -inf for none."""
+    if entry.get("score") is None:
+        return -math.inf
+    if image == "identity":
+        return float(entry["score"])
+    figures = EvalResult(**{f.name: entry[f.name] for f in fields(EvalResult)})
+    return validation_score(primitive, figures.reflected(image))
 
 
 def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
@@ -902,12 +924,22 @@ class TrainingSession:
             self._validating = 0
             self._candidate_actor(pending[0])
             return
-        values = [s["score"] if s["score"] is not None else -math.inf for s in scores]
-        chosen = int(np.argmax(values))
-        self.store.set_meta("init", {"chosen": chosen, "scores": [s["score"] for s in scores]})
+        images = ("identity", *robot.BODY_SYMMETRIES) if c.init_reflections else ("identity",)
+        values = np.array([[candidate_score(c.primitive, s, image) for image in images] for s in scores])
+        chosen, image = np.unravel_index(int(np.argmax(values)), values.shape)  # the first of equals
+        choice: dict[str, Any] = {"chosen": int(chosen), "scores": [s["score"] for s in scores]}
+        if c.init_reflections:
+            choice.update(image=images[image], image_scores={
+                name: [None if not math.isfinite(v) else round(float(v), 5) for v in values[:, j]]
+                for j, name in enumerate(images)})
+        self.store.set_meta("init", choice)
         self._candidate = None
         self._validating = None
-        self._candidate_actor(chosen)
+        self._candidate_actor(int(chosen))
+        if images[image] != "identity":
+            reflect_actor(self.actor, images[image])
+            self.sac.snapshot_old_policy()
+            self._primitive = actor_primitive(self.actor)
 
     def _rollback_target(self, iteration: int, score: float | None) -> int | None:
         """The iteration to send the policy back to after ``iteration`` scored ``score``, or None."""
