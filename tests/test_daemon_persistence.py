@@ -112,6 +112,10 @@ def test_fit_stopped_then_resumed_saves_coarse_models(client: TestClient, tmp_pa
     assert client.get("/api/models").json()["models"] is None
     assert client.post("/api/goals", json={"x": 1.0, "y": 0.0}).status_code == 409  # no coarse models yet
     client.post("/api/enable")
+    # Recovery measures the damaged robot against the healthy one's coarse models: none yet.
+    refused = client.post("/api/recover", json={"joint": "front_left_shoulder"})
+    assert refused.status_code == 409 and "no coarse models of the healthy robot" in refused.json()["detail"]
+    assert client.get("/api/recover").status_code == 404 and client.get("/api/runs/active").status_code == 404
     run = client.post("/api/fit", json={"cycles": 4, "seed": 1}).json()
     wait_for(lambda: client.get(f"/api/runs/{run['run_id']}").json()["progress"].get("played", 0) >= 1
              or client.get("/api/runs/active").json()["progress"]["played"] >= 1, timeout=10.0)
