@@ -182,7 +182,7 @@ GAIT_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
 }
 
 
-def _then(first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def then(first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The joint map ``first`` followed by ``second`` (each ``q -> S q_P``), as one permutation and signs."""
     (p1, s1), (p2, s2) = first, second
     return p1[p2], s1[p2] * s2
@@ -195,7 +195,7 @@ def _then(first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.nda
 #: flips), "front_back" reflects through the y-z plane (the other two together: both flip).
 BODY_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
     **GAIT_SYMMETRIES,
-    "front_back": _then(GAIT_SYMMETRIES["half_turn"], GAIT_SYMMETRIES["mirror"]),
+    "front_back": then(GAIT_SYMMETRIES["half_turn"], GAIT_SYMMETRIES["mirror"]),
 }
 
 

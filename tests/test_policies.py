@@ -14,6 +14,7 @@ from daisyd.learning.policies import (
     SYMMETRIES,
     SinusoidMean,
     actor_primitive,
+    distinct_images,
     make_actor,
     phase_features,
     reflect_actor,
@@ -80,6 +81,26 @@ def test_body_symmetries_are_involutions_that_commute() -> None:
     lo, hi = robot.JOINT_LOWER[None], robot.JOINT_UPPER[None]
     for name in robot.BODY_SYMMETRIES:  # the joint range is its own image (the network's reflection relies on it)
         assert np.array_equal(np.sort(np.r_[apply(name, lo), apply(name, hi)], axis=0), np.r_[lo, hi]), name
+
+
+def test_the_distinct_images_of_a_symmetric_gait() -> None:
+    """A gait's own symmetry gives it back half a cycle on: a mirror-symmetric walk is counted as
+    itself and its half turn (its front/back reflection is that again), a half-turn-symmetric turn as
+    itself and its mirror; a gait held to no symmetry has four."""
+    assert distinct_images("none") == ("identity", "mirror", "half_turn", "front_back")
+    assert distinct_images("mirror") == ("identity", "half_turn")
+    assert distinct_images("half_turn") == ("identity", "mirror")
+    maps = {"identity": (np.arange(18), np.ones(18)), **robot.BODY_SYMMETRIES}
+    for symmetry in SYMMETRIES:  # each image dropped plays a kept one's gait half a cycle on
+        actor = make_actor("sinusoid", np.random.default_rng(1), -2.0, symmetry, amplitude=0.3)
+        later = actor_primitive(actor).evaluate(T + 0.5, robot.STAND_POSE)[0]
+        for name in set(robot.BODY_SYMMETRIES) - set(distinct_images(symmetry)):
+            image = copy.deepcopy(actor)
+            reflect_actor(image, name)
+            got = actor_primitive(image).evaluate(T, robot.STAND_POSE)[0]
+            twins = [k for k in distinct_images(symmetry)
+                     if np.allclose(got, later[:, maps[k][0]] * maps[k][1], atol=1e-6)]
+            assert len(twins) == 1, (symmetry, name)
 
 
 @pytest.mark.parametrize("controller", ["sinusoid", "nn"])

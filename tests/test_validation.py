@@ -33,11 +33,8 @@ from daisyd.learning.validation import (
     within_limits,
 )
 from daisyd.library import PrimitiveLibrary
-from daisyd.robot import BODY_SYMMETRIES, STAND_POSE
+from daisyd.robot import STAND_POSE
 from daisyd.types import Pose, RobotState
-
-#: The images an initial candidate is counted as: itself, then each of the body's symmetries.
-IMAGES = ("identity", *BODY_SYMMETRIES)
 
 torch.set_num_threads(1)
 
@@ -284,7 +281,7 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     iteration 0); the run starts from the best, also when killed between two candidates."""
     import sqlite3
 
-    from daisyd.learning.policies import actor_primitive, make_actor, reflect_actor
+    from daisyd.learning.policies import actor_primitive, distinct_images, make_actor, reflect_actor
 
     config = replace(TINY, primitive="turn", iterations=1, init_candidates=3)
     with pytest.raises(ValueError, match="validation"):
@@ -316,8 +313,10 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     run_lockstep(again)
     init = again.store.get_meta("init")
     assert init["scores"][0] == first["score"] and len(init["scores"]) == 3
-    # The best of the draws and their images under the body's symmetries, each image scored from
-    # its draw's own validation.
+    # The best of the draws and their images under the body's symmetries, each image scored from its
+    # draw's own validation.
+    IMAGES = distinct_images(config.gait_symmetry)
+    assert len(IMAGES) > 1 and list(init["image_scores"]) == list(IMAGES)
     assert init["image_scores"]["identity"] == init["scores"]
     table = np.array([[-np.inf if v is None else v for v in init["image_scores"][name]] for name in IMAGES]).T
     best, image = np.unravel_index(int(np.argmax(table)), table.shape)

@@ -188,6 +188,25 @@ def make_actor(controller: str, rng: np.random.Generator, init_log_std: float,
     return StateIndependentActor(mean, ACT_DIM, init_log_std, robot.JOINT_LOWER, robot.JOINT_UPPER)
 
 
+def distinct_images(symmetry: str = "none") -> tuple[str, ...]:
+    """"identity" and the body's symmetries (:data:`daisyd.robot.BODY_SYMMETRIES`) that take a gait
+    held to ``symmetry`` to another gait, one of each pair that give the same one: a gait's own
+    symmetry gives it back half a cycle on, and so takes each image to another image's gait (for a
+    mirror-symmetric walk, the half turn and the front/back reflection are the same walk)."""
+    identity = (np.arange(robot.N_JOINTS), np.ones(robot.N_JOINTS))
+    maps = {"identity": identity, **robot.BODY_SYMMETRIES}
+    own = identity if symmetry == "none" else SYMMETRIES[symmetry]
+
+    def same(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+        return bool(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]))
+
+    kept: list[str] = []
+    for name, m in maps.items():
+        if not any(same(m, maps[k]) or same(m, robot.then(maps[k], own)) for k in kept):
+            kept.append(name)
+    return tuple(kept)
+
+
 def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
     """Play ``actor``'s policy through one of the body's symmetries from now on (in place): its mean
     becomes ``S q_P`` (see :data:`daisyd.robot.BODY_SYMMETRIES`) and its spread follows the joints.

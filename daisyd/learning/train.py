@@ -63,6 +63,7 @@ from daisyd.learning.policies import (
     SYMMETRIES,
     actor_primitive,
     actor_std,
+    distinct_images,
     make_actor,
     phase_features,
     reflect_actor,
@@ -246,8 +247,9 @@ class TrainingConfig:
     #: the primitive's own (:data:`INIT_CANDIDATES`).
     init_candidates: int | None = None
     #: Count each initial candidate also as its images under the body's symmetries
-    #: (:data:`daisyd.robot.BODY_SYMMETRIES`), scored from its own validation with the figures those
-    #: images show (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`: no samples of their
+    #: (:data:`daisyd.robot.BODY_SYMMETRIES`; those that give another gait than its own symmetry
+    #: does, :func:`~daisyd.learning.policies.distinct_images`: the turn's mirror, forward's half
+    #: turn), scored from its own validation with the figures those images show (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`: no samples of their
     #: own), so that a draw that turns left or walks backwards starts the turn right or the walk
     #: forward it is the image of. Of the turn's five draws the best turned left in seeds 3, 5, 6
     #: and 9 (0.15-0.23 rad per cycle, against 0.07-0.11 the other way); seed 9 then started from
@@ -924,7 +926,7 @@ class TrainingSession:
             self._validating = 0
             self._candidate_actor(pending[0])
             return
-        images = ("identity", *robot.BODY_SYMMETRIES) if c.init_reflections else ("identity",)
+        images = distinct_images(c.gait_symmetry) if c.init_reflections else ("identity",)
         values = np.array([[candidate_score(c.primitive, s, image) for image in images] for s in scores])
         chosen, image = np.unravel_index(int(np.argmax(values)), values.shape)  # the first of equals
         choice: dict[str, Any] = {"chosen": int(chosen), "scores": [s["score"] for s in scores]}
