@@ -636,6 +636,36 @@ def test_failure_limiter_window_and_tickets() -> None:
     assert not book.redeem(late)
 
 
+def test_the_websocket_opens_with_a_one_use_ticket_or_the_header_never_the_token_in_its_address(
+        client: TestClient) -> None:
+    """``/ws`` through the app itself: a ticket from ``POST /api/ws/ticket`` opens one connection and is spent
+    by it; the bearer token in the query string is no credential (a URL ends up in logs and histories); the
+    ``Authorization`` header, which clients other than browsers can send, opens it too."""
+    from starlette.websockets import WebSocketDisconnect
+
+    daemon: Daemon = client.app.state.daemon  # type: ignore[attr-defined]
+
+    def opens(url: str, token: str = "") -> str:
+        headers = {"Authorization": f"Bearer {token}" if token else ""}  # not the client's own header
+        try:
+            with client.websocket_connect(url, headers=headers) as ws:
+                return str(ws.receive_json()["type"])
+        except WebSocketDisconnect as e:  # closed before the upgrade: HTTP 403 to a real client
+            return f"refused {e.code}: {e.reason}"
+
+    assert opens("/ws") == "refused 1008: bearer token or ticket required"
+    assert opens(f"/ws?token={daemon.token}") == "refused 1008: bearer token or ticket required"
+    assert no_token(client, "POST", "/api/ws/ticket") == 401
+    ticket = client.post("/api/ws/ticket").json()
+    assert ticket["expires_in_s"] == daemon.tickets.ttl_s == 30.0 and len(ticket["ticket"]) >= 24
+    assert opens(f"/ws?ticket={ticket['ticket']}") == "hello"
+    assert opens(f"/ws?ticket={ticket['ticket']}") == "refused 1008: unknown, spent or expired ticket"
+    # A token beside a spent ticket does not stand in for it.
+    assert opens(f"/ws?ticket={ticket['ticket']}&token={daemon.token}").startswith("refused 1008")
+    assert opens("/ws", token="not-the-token") == "refused 1008: wrong bearer token"
+    assert opens("/ws", token=daemon.token) == "hello"
+
+
 def test_a_separate_estop_page_may_send_the_estop_and_nothing_else(tmp_path: Path) -> None:
     """``[daemon] estop_origins``: a wall panel served from another origin may post /api/estop, and
     only that; other origins stay refused; a malformed origin in the configuration is an error."""
