@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print only a JSON summary on stdout")
     p.add_argument("--run-dir", help="run directory (default LIBRARY/runs/<primitive>_<controller>_seed<S>)")
     p.add_argument("--updates-per-iteration", type=int, default=None,
-                   help="SAC gradient steps per iteration (default: 3 per sample collected for forward, 1 for turn)")
+                   help="SAC gradient steps per iteration (default: 3 per sample collected, forward and turn alike)")
     p.add_argument("--kl-weight", type=float, default=None, help="weight of the KL penalty (0 = plain SAC)")
     p.add_argument("--symmetry", choices=["none", "mirror", "half_turn"], default=None,
                    help="gait symmetry the sinusoid is held to (default: mirror for forward, half_turn for turn; "

@@ -132,7 +132,7 @@ class TrainRequest(Strict):
         None, description="default: the paper's, 10 (1,000 samples) in the simulator and 5 (500) on the hardware")
     updates_per_iteration: Annotated[int, Field(ge=0, le=20000), BeforeValidator(_a_number)] | None = Field(
         None, description="SAC gradient steps per iteration (default: the primitive's per sample collected, 3 for "
-                          "forward and 1 for turn)")
+                          "forward and for turn)")
     episode_cycles: Int = Field(5, ge=1, le=1000, description="cycles between simulator resets")
     init_candidates: Annotated[int, Field(ge=1, le=20), BeforeValidator(_a_number)] | None = Field(
         None, description="initial policies drawn and validated before learning, the best kept (default: the "
