@@ -249,11 +249,14 @@ class TrainingConfig:
     #: Count each initial candidate also as its images under the body's symmetries
     #: (:data:`daisyd.robot.BODY_SYMMETRIES`; those that give another gait than its own symmetry
     #: does, :func:`~daisyd.learning.policies.distinct_images`: the turn's mirror, forward's half
-    #: turn), scored from its own validation with the figures those images show (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`: no samples of their
-    #: own), so that a draw that turns left or walks backwards starts the turn right or the walk
-    #: forward it is the image of. Of the turn's five draws the best turned left in seeds 3, 5, 6
-    #: and 9 (0.15-0.23 rad per cycle, against 0.07-0.11 the other way); seed 9 then started from
-    #: 0.07 and kept a turn of 0.13 (benchmarks/learning/README.md).
+    #: turn), scored from its own validation with the figures those images show
+    #: (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`: no samples of their own), so that a
+    #: draw that turns left or walks backwards starts the turn right or the walk forward it is the
+    #: image of. Of the turn's five draws the best turned left in seeds 3, 5, 6 and 9 (0.15-0.23
+    #: rad per cycle, against 0.07-0.11 the other way); from their mirrors seeds 5 and 9 kept turns
+    #: of 0.66 and 0.54 where they had kept 0.46 and 0.13. Forward's images helped seeds 2 and 3
+    #: (0.51 and 0.49 m/s against 0.33 and 0.34) and lost seed 9's walk (0.18 against 0.45)
+    #: (benchmarks/learning/README.md).
     init_reflections: bool = True
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
     #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With
