@@ -93,8 +93,10 @@ def hot_shoulders_config(tmp_path: Path, **changes: float) -> Path:
     x8_16 = re.sub(r"(?m)^heating_c_per_nm2_s = .*$", "heating_c_per_nm2_s = 0.15", x8_16)
     text = re.sub(r"(?m)^cooling_time_constant_s = .*$", "cooling_time_constant_s = 2.0",
                   x8_9 + "[hardware.models.x8-16]" + x8_16)
+    # Resuming below 52: a stand of up to 9.5 N m on a shoulder still cools under it (a rest that stood at
+    # 48 stayed above it for 12 minutes).
     text = text.replace("pause_above_c = 70.0", "pause_above_c = 60.0").replace("resume_below_c = 55.0",
-                                                                              "resume_below_c = 48.0")
+                                                                              "resume_below_c = 52.0")
     for key, value in changes.items():
         text = re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text)
     config = tmp_path / "emulated.toml"
@@ -127,11 +129,13 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
         samples_at_rest = resting["samples"]
         # While its motors cool the robot moves onto six feet and stands there: no training cycle plays.
         seen = set()
+        deadline = time.monotonic() + 120.0
         while True:
             playing = c.get("/api/state").json()["primitive"]
             p = c.get("/api/train").json()["progress"]
             if not p["waiting_for"].startswith("cooling"):
                 break
+            assert time.monotonic() < deadline, f"the rest did not end within 120 s: {p['waiting_for']}"
             seen.add(playing)
             assert p["samples"] == samples_at_rest
             time.sleep(0.05)
