@@ -913,9 +913,12 @@ class TrainingSession:
         self.write_curve()
         return self._progress("validation", row.get("eval"))
 
-    def _candidate_actor(self, k: int) -> None:
-        """Make the policy initial candidate ``k`` (:func:`initial_actor`), drawn afresh."""
+    def _candidate_actor(self, k: int, image: str = "identity") -> None:
+        """Make the policy initial candidate ``k`` (:func:`initial_actor`), drawn afresh, played through
+        ``image`` (one of :func:`~daisyd.learning.policies.distinct_images`)."""
         self.actor.load_state_dict(initial_actor(self.config, k).state_dict())
+        if image != "identity":
+            reflect_actor(self.actor, image)
         self.sac.snapshot_old_policy()
         self._primitive = actor_primitive(self.actor)
 
@@ -940,11 +943,7 @@ class TrainingSession:
         self.store.set_meta("init", choice)
         self._candidate = None
         self._validating = None
-        self._candidate_actor(int(chosen))
-        if images[image] != "identity":
-            reflect_actor(self.actor, images[image])
-            self.sac.snapshot_old_policy()
-            self._primitive = actor_primitive(self.actor)
+        self._candidate_actor(int(chosen), images[image])
 
     def _rollback_target(self, iteration: int, score: float | None) -> int | None:
         """The iteration to send the policy back to after ``iteration`` scored ``score``, or None."""
