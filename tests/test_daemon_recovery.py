@@ -138,3 +138,28 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     run = c.get(f"/api/runs/{run_id}").json()
     assert run["status"] == "done" and run["progress"]["library_version"] == start + 1
     assert daemon.library.current().version == start + 1
+
+
+def test_a_goal_walk_ends_on_the_dead_joint_and_says_how_to_go_on(damaged: tuple[Daemon, TestClient]) -> None:
+    """The limp shoulder is found within the walk's first cycles: the run ends failed in state damaged, the
+    robot stands (no run active), and a joint_dead event names the joint and the recovery to ask for."""
+    _, c = damaged
+    c.post("/api/enable")
+    r = c.post("/api/goals", json={"x": 3.0, "y": 0.0, "max_cycles": 30})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["run_id"]
+    run = wait_for(lambda: (lambda j: j if j["status"] != "running" else None)(c.get(f"/api/runs/{run_id}").json()),
+                   timeout=60.0)
+    assert run["status"] == "failed", run
+    progress = run["progress"]
+    assert progress["state"] == "damaged" and progress["sequence"] == [], progress
+    damage = progress["damage"]
+    assert (damage["joint"], damage["cause"]) == ("front_left_shoulder", "limp") and damage["after_cycles"] <= 3
+    assert progress["cycles"] <= damage["after_cycles"] + 1  # not a cycle more than the one cut
+    active = c.get("/api/runs/active").json()
+    assert active["run_id"] == run_id and active["active"] is False, active
+    assert 'POST /api/recover {"joint": "front_left_shoulder", "mode": "limp"}' in active["error"]
+    event = wait_for(lambda: [e for e in c.get("/api/events").json() if e["kind"] == "joint_dead"], timeout=5.0)[0]
+    assert event["level"] == "error" and event["data"]["joint"] == "front_left_shoulder"
+    assert 'POST /api/recover {"joint": "front_left_shoulder", "mode": "limp"}' in event["message"]
+    assert c.get("/api/plan").json()["state"] == "damaged"

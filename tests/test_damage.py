@@ -58,6 +58,34 @@ def test_a_healthy_robot_has_no_dead_joint(library: PrimitiveLibrary) -> None:
     assert detector.events == []
 
 
+def test_a_healthy_leg_swinging_at_top_speed_is_not_limp(library: PrimitiveLibrary) -> None:
+    """Between a turn and a walk the back-left elbow swings through the air at the motors' top speed and
+    gives under a tenth of its peak torque for more than a whole cycle (at the daemon's 200 Hz): torque
+    alone would call it limp. It follows its command, so it is not."""
+    rate = 200.0
+    window = int(round(defaults.TEST_PERIOD_S * rate))
+    backend = PyBulletBackend(rate_hz=rate, physics_hz=2 * rate)
+    detector = DeadJointDetector(window)
+    ticks: list[Telemetry] = []
+    loop = ControlLoop(backend)
+    loop.tick_listeners += [detector.on_tick, ticks.append]
+    backend.enable()
+    try:
+        for name in ["forward", "forward", "stand", "forward", "turn_left", "turn_left", "forward", "forward"]:
+            loop.play(CycleRequest(name, library[name], defaults.TEST_PERIOD_S))
+    finally:
+        backend.disable()
+        backend.close()
+    j = robot.JOINT_NAMES.index("back_left_elbow")
+    weak = [abs(t.state.tau[j]) < detector.limp_torque_nm[j] for t in ticks if t.state.tau is not None]
+    longest = run = 0
+    for w in weak:
+        run = run + 1 if w else 0
+        longest = max(longest, run)
+    assert longest >= window  # the case torque alone gets wrong is in this walk
+    assert detector.events == []
+
+
 @pytest.mark.parametrize("dead", [DeadJoint("front_left_shoulder", "limp"), DeadJoint("back_right_elbow", "limp"),
                                   DeadJoint("middle_right_base", "limp"), DeadJoint("front_left_elbow", "locked")])
 def test_a_joint_dead_from_the_start_is_found_within_the_first_cycle(library: PrimitiveLibrary, dead: DeadJoint) -> None:

@@ -172,7 +172,7 @@ class ClientStats(BaseModel):
 class Plan(BaseModel):
     """A goal run's plan: its waypoints, the primitive sequence chosen and the poses it predicts."""
 
-    state: str = Field(description="running, arrived, gave_up, stuck, diverging, stopped...")
+    state: str = Field(description="running, arrived, gave_up, stuck, diverging, damaged, stopped...")
     waypoints: list[list[float]] = Field(description="[x, y] (m, world frame)")
     index: int = Field(description="the waypoint walked to")
     distance_m: float | None
@@ -188,6 +188,9 @@ class Plan(BaseModel):
         None, description="the coarse models adapted by the cycles walked: updates, and per primitive the cycles, "
                           "fitted and adapted mean, drift, spread and standard error ([dx m, dy m, dyaw rad]); null "
                           "when the run does not adapt")
+    damage: dict[str, Any] | None = Field(
+        None, description="state damaged: the dead joint that ended the walk (joint, cause fault/limp/locked, t, "
+                          "tick, message, after_cycles)")
 
 
 class AsWritten(BaseModel):
@@ -344,7 +347,8 @@ class FitProgress(AsWritten):
 class GoalProgress(AsWritten):
     """A goal run's progress: the fields of its plan (see :class:`Plan`)."""
 
-    state: str | None = Field(None, description="running, arrived, gave_up, stuck, diverging, stopped...")
+    state: str | None = Field(None, description="running, arrived, gave_up, stuck, diverging, damaged, "
+                                                "stopped...")
     waypoints: list[list[float]] | None = None
     index: int | None = None
     distance_m: float | None = None
@@ -355,6 +359,7 @@ class GoalProgress(AsWritten):
     reason: str | None = None
     obstacles: list[dict[str, Any]] | None = None
     adapted: dict[str, Any] | None = None
+    damage: dict[str, Any] | None = None
 
 
 class Displacement(BaseModel):

@@ -6,11 +6,15 @@ listener of a :class:`daisyd.control.ControlLoop` that tells the three apart, on
 * ``fault``: the backend lists the joint in :attr:`daisyd.types.RobotState.faults` (hardware: the
   motor reported an error code or missed ``watchdog.max_missed_replies`` replies in a row; the CAN
   emulator's ``dead`` fault is such a motor). Reported at the first tick that shows it.
-* ``limp``: over the last window (one cycle of ticks) the joint's target moved by at least
-  ``min_target_motion_rad`` but its motor never gave more than ``limp_torque_fraction`` of its peak
-  torque. A healthy motor steering a leg through a cycle reaches most of its peak (13-38 N m of
-  20-38 measured on the shipped forward gait in the simulator); a limp one gives only its gearbox's
-  back-drive friction (0.4-0.8 N m).
+* ``limp``: over the last window (one cycle of ticks) the joint was commanded through at least
+  ``min_target_motion_rad``, did not follow (its speed missed the commanded speed by at least
+  ``limp_follow_fraction`` of the commanded path: sum |qd - cmd| >= that fraction of sum |cmd|), and
+  its motor never gave more than ``limp_torque_fraction`` of its peak torque. A limp motor gives only
+  its gearbox's back-drive friction (0.4-0.8 N m) and the joint goes where the leg's weight and the
+  floor take it: it misses 70-140 % of its commanded path. Torque alone does not tell: a healthy leg
+  swinging through the air at the motors' top speed needs little of it, for a whole cycle at times
+  (an elbow between a turn and a walk: 201 ticks under 2 N m at 200 Hz), but it follows its command
+  to within 13 % (measured on both shipped libraries in the simulator, benchmarks/damage).
 * ``locked``: over the window the joint's target moved by at least ``min_target_motion_rad`` and the
   joint by less than ``locked_fraction`` of that (a seized joint moves by 0.02 rad when its target
   sweeps 0.75; the healthy joints of the shipped gaits move by 0.4-1.3 times their target's range).
@@ -20,8 +24,9 @@ of a cycle: there the next primitive's target starts from the angles the joints 
 the last one's target was, and that jump (the joint's lag, 0.2-0.3 rad) is no motion asked of it.
 
 The window slides by one tick, so a joint that fails at any instant is reported once a whole window
-of ticks after the failure is in: within one cycle. Only enabled ticks with a target count; a tick
-disabled or without a target starts the window afresh. Each joint is reported once
+of ticks after the failure is in: within one cycle. Only enabled ticks with a target that moves count;
+a tick disabled, without a target, or holding still (a stand: the same target as the tick before, no
+motion asked of the motors) starts the window afresh. Each joint is reported once
 (:attr:`events`, and ``on_event`` as it happens).
 """
 
@@ -58,31 +63,40 @@ class DeadJointDetector:
     """See the module docstring. ``window_ticks``: ticks per window (one cycle: ``period_s * rate_hz``)."""
 
     def __init__(self, window_ticks: int, *, min_target_motion_rad: float = 0.1, limp_torque_fraction: float = 0.1,
-                 locked_fraction: float = 0.2, on_event: Callable[[DamageEvent], None] | None = None):
+                 limp_follow_fraction: float = 0.4, locked_fraction: float = 0.2,
+                 on_event: Callable[[DamageEvent], None] | None = None):
         if window_ticks < 2:
             raise ValueError(f"window_ticks must be >= 2, got {window_ticks}")
         if not min_target_motion_rad > 0:
             raise ValueError(f"min_target_motion_rad must be > 0, got {min_target_motion_rad}")
         if not 0 < limp_torque_fraction < 1 or not 0 < locked_fraction < 1:
             raise ValueError("limp_torque_fraction and locked_fraction must be in (0, 1)")
+        if not 0 < limp_follow_fraction < 2:
+            raise ValueError(f"limp_follow_fraction must be in (0, 2), got {limp_follow_fraction}")
         self.window_ticks = int(window_ticks)
         self.min_target_motion_rad = float(min_target_motion_rad)
         self.limp_torque_nm = limp_torque_fraction * robot.MAX_TORQUE
         self.locked_fraction = float(locked_fraction)
+        self.limp_follow_fraction = float(limp_follow_fraction)
         self.on_event = on_event
         self.events: list[DamageEvent] = []
         n = (self.window_ticks, robot.N_JOINTS)
-        #: Per tick of the window: |change| of each joint's angle and target since the tick before, its |torque|.
+        #: Per tick of the window: |change| of each joint's angle and target since the tick before, the
+        #: joint's commanded path |cmd| dt and its miss |qd - cmd| dt, and whether its |torque| was strong.
         self._dq = np.zeros(n)
         self._dtarget = np.zeros(n)
+        self._dcmd = np.zeros(n)
+        self._miss = np.zeros(n)
         self._strong = np.zeros(n, dtype=bool)
         #: Their sums over the window, kept as ticks come and go (summed afresh at every wrap, against drift).
         self._sum_dq = np.zeros(robot.N_JOINTS)
         self._sum_dtarget = np.zeros(robot.N_JOINTS)
+        self._sum_dcmd = np.zeros(robot.N_JOINTS)
+        self._sum_miss = np.zeros(robot.N_JOINTS)
         self._strong_ticks = np.zeros(robot.N_JOINTS, dtype=int)
         self._filled = 0
         self._next = 0
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last: tuple[np.ndarray, np.ndarray, float] | None = None
 
     @property
     def dead(self) -> dict[str, DamageEvent]:
@@ -93,7 +107,8 @@ class DeadJointDetector:
         self._filled = 0
         self._next = 0
         self._last = None
-        for a in (self._dq, self._dtarget, self._strong, self._sum_dq, self._sum_dtarget, self._strong_ticks):
+        for a in (self._dq, self._dtarget, self._dcmd, self._miss, self._strong, self._sum_dq, self._sum_dtarget,
+                  self._sum_dcmd, self._sum_miss, self._strong_ticks):
             a[...] = 0
 
     def __call__(self, telemetry: Telemetry) -> None:
@@ -109,38 +124,51 @@ class DeadJointDetector:
             self.reset_window()
             return
         q, target = np.asarray(state.q, dtype=float), np.asarray(telemetry.target, dtype=float)
-        last, self._last = self._last, (q, target)
+        last, self._last = self._last, (q, target, state.t)
         if last is None:
             return
+        if np.array_equal(target, last[1]):
+            self.reset_window()  # holding still (a stand): nothing asked of the motors, nothing to judge
+            self._last = (q, target, state.t)
+            return
         i = self._next
+        dt = max(float(state.t) - last[2], 0.0)
         dq = np.abs(q - last[0])
         dtarget = np.zeros(robot.N_JOINTS) if telemetry.phase == 0.0 else np.abs(target - last[1])
+        cmd = np.asarray(telemetry.command, dtype=float)
+        dcmd, miss = np.abs(cmd) * dt, np.abs(np.asarray(state.qd, dtype=float) - cmd) * dt
         tau = np.abs(np.asarray(state.tau, dtype=float))
         strong = tau >= self.limp_torque_nm
         self._sum_dq += dq - self._dq[i]
         self._sum_dtarget += dtarget - self._dtarget[i]
+        self._sum_dcmd += dcmd - self._dcmd[i]
+        self._sum_miss += miss - self._miss[i]
         self._strong_ticks += strong.astype(int) - self._strong[i]
-        self._dq[i], self._dtarget[i], self._strong[i] = dq, dtarget, strong
+        self._dq[i], self._dtarget[i], self._dcmd[i], self._miss[i], self._strong[i] = dq, dtarget, dcmd, miss, strong
         self._next = (i + 1) % self.window_ticks
         if self._next == 0:
             self._sum_dq = self._dq.sum(axis=0)
             self._sum_dtarget = self._dtarget.sum(axis=0)
+            self._sum_dcmd = self._dcmd.sum(axis=0)
+            self._sum_miss = self._miss.sum(axis=0)
         self._filled = min(self._filled + 1, self.window_ticks)
         if self._filled < self.window_ticks:
             return
-        asked = self._sum_dtarget
+        asked, commanded = self._sum_dtarget, self._sum_dcmd
         moving = asked >= self.min_target_motion_rad
-        if not moving.any():
+        driven = commanded >= self.min_target_motion_rad
+        if not (moving.any() or driven.any()):
             return
         moved = self._sum_dq
-        limp = moving & (self._strong_ticks == 0)
+        limp = driven & (self._strong_ticks == 0) & (self._sum_miss >= self.limp_follow_fraction * commanded)
         locked = moving & (moved < self.locked_fraction * asked)
         for j in np.flatnonzero(limp | locked):
             name = robot.JOINT_NAMES[j]
             if limp[j]:
                 self._report(name, "limp", telemetry,
-                             f"joint {name} is limp: its target moved {asked[j]:.2f} rad over the last "
-                             f"{self.window_ticks} ticks and its motor never gave {self.limp_torque_nm[j]:.1f} N m")
+                             f"joint {name} is limp: over the last {self.window_ticks} ticks it was commanded "
+                             f"through {commanded[j]:.2f} rad, missed {self._sum_miss[j]:.2f} rad of it and its "
+                             f"motor never gave {self.limp_torque_nm[j]:.1f} N m")
             else:
                 self._report(name, "locked", telemetry,
                              f"joint {name} is locked: its target moved {asked[j]:.2f} rad over the last "

@@ -11,6 +11,8 @@ from daisyd.control import CycleRecord, CycleRequest
 from daisyd.daemon import db as dbm
 from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext, append_jsonl, cycle_summary
 from daisyd.daemon.loop import Conflict
+from daisyd.planner.coarse import planning_period_of
+from daisyd.planner.damage import DamageEvent, DeadJointDetector
 from daisyd.types import RobotState
 
 
@@ -24,7 +26,13 @@ class GoalJob(Job):
 
     With ``params["adapt"]`` (the default) every cycle walked updates its primitive's coarse model
     (:mod:`daisyd.planner.adapt`); the plan shows the drift, and :meth:`save_adapted` saves the adapted
-    models as a new library version."""
+    models as a new library version.
+
+    Every tick goes through a :class:`daisyd.planner.damage.DeadJointDetector` (a window of one cycle).
+    A joint found dead (faulted, limp or locked) ends the walk at once: the cycle playing is cut, the
+    robot stands, the run ends ``failed`` in state ``damaged`` with the joint and its cause in its
+    progress, and a ``joint_dead`` event says how to go on (``POST /api/recover``). The models and the
+    plan were made for six legs: walking on would follow them blind."""
 
     kind = "goal"
 
@@ -58,6 +66,16 @@ class GoalJob(Job):
                                  planning_thread=True, obstacles=keep,
                                  adapt=AdaptConfig() if params.get("adapt", True) else None)
         self.goal_id: int | None = None
+        #: The first dead joint the detector found (set on the loop's thread), and when.
+        self.damage: DamageEvent | None = None
+        self._damage_cycles = 0
+
+    def _found_dead(self, event: DamageEvent) -> None:
+        """The detector's report (on the loop's thread: quick): the worker ends the walk."""
+        if self.damage is None:
+            self._damage_cycles = self.runner.status().cycles
+            self.damage = event
+            self.stop_event.set()
 
     def owns(self, record: CycleRecord) -> bool:
         return record.tag == self.goal_tag
@@ -74,6 +92,10 @@ class GoalJob(Job):
                                                float(self.params["tolerance_m"]))
         path = self.run_dir() / "cycles.jsonl"
         last_progress = 0.0
+        loop = self.ctx.runner
+        detector = DeadJointDetector(max(2, int(round(planning_period_of(self.library) * loop.rate_hz))),
+                                     on_event=self._found_dead)
+        loop.add_listeners(tick=detector.on_tick)
         try:
             while not self.stop_event.is_set() and not self.runner.done:
                 append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
@@ -81,11 +103,16 @@ class GoalJob(Job):
                     self.ctx.db.update_progress(self.run_id, self.progress())
                     last_progress = time.monotonic()
         finally:
+            loop.remove_listeners(tick=detector.on_tick)
+            if self.damage is not None:
+                loop.abort_cycle()  # not another tick on the dead joint than it takes to stand
             self.runner.close()
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         s = self.runner.status()
         if self.ctx.recorder is not None:
             self.ctx.recorder.outcome(s)
+        if self.damage is not None:
+            self._report_damage(self.damage)
         status = dbm.DONE if s.done else self.final_status
         distance = s.distance_m if math.isfinite(s.distance_m) else None
         self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,
@@ -97,13 +124,26 @@ class GoalJob(Job):
                                  level="info" if s.reached else "warning", run_id=self.run_id, reached=s.reached,
                                  state=s.state, reason=s.reason)
 
+    def _report_damage(self, event: DamageEvent) -> None:
+        mode = "locked" if event.cause == "locked" else "limp"  # a faulted motor gives no torque: limp
+        self.final_status = dbm.FAILED
+        self.error = (f"{event.message}; the walk is stopped and the robot stands. To go on with five legs: "
+                      f"POST /api/recover {{\"joint\": \"{event.joint}\", \"mode\": \"{mode}\"}}")
+        self.ctx.events.post("joint_dead", f"goal run {self.run_id}: {self.error}", level="error",
+                             run_id=self.run_id, joint=event.joint, cause=event.cause, mode=mode,
+                             after_cycles=self._damage_cycles)
+
     def plan(self) -> dict[str, Any]:
         s = self.runner.status()
-        return {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
-                "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
-                "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
-                "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason,
-                "obstacles": self.obstacles, "adapted": self.runner.adaptation()}
+        out = {"state": s.state, "waypoints": [list(w) for w in s.waypoints], "index": s.index,
+               "distance_m": round(s.distance_m, 4) if math.isfinite(s.distance_m) else None, "cycles": s.cycles,
+               "sequence": list(s.plan), "predicted": [[round(v, 4) for v in p] for p in s.predicted],
+               "path": [[round(x, 4), round(y, 4)] for x, y in s.path[-200:]], "reason": s.reason,
+               "obstacles": self.obstacles, "adapted": self.runner.adaptation()}
+        if self.damage is not None:  # no plan: the walk ended on the dead joint
+            out.update(state="damaged", reason=self.damage.message, sequence=[], predicted=[],
+                       damage={**self.damage.to_json(), "after_cycles": self._damage_cycles})
+        return out
 
     def save_adapted(self) -> tuple[int, dict[str, Any]]:
         """Save the adapted models as a new version of the library this run walked with: (the version,
