@@ -69,6 +69,8 @@ class RobotState:
     ``faults``: joint names that are faulted (hardware), empty when all is well.
     ``temperature``: each motor's own temperature report (deg C), (18,), NaN where a motor does not
     report one; None where the backend has no temperatures at all.
+    ``sent``: the joint velocities (rad/s, (18,)) the backend last sent to the motors, after its own
+    limits and holds (what moved the joints up to ``t``); None where the backend does not say.
     """
 
     t: float
@@ -79,3 +81,4 @@ class RobotState:
     tau: np.ndarray | None = None
     faults: tuple[str, ...] = field(default_factory=tuple)
     temperature: np.ndarray | None = None
+    sent: np.ndarray | None = None

@@ -136,6 +136,69 @@ def test_a_faulted_motor_is_reported_at_the_first_tick_that_shows_it() -> None:
     assert [(e.joint, e.cause, e.tick) for e in detector.events] == [("back_left_elbow", "fault", 2)]
 
 
+def _sweeping_ticks(n: int, *, sent_zero: bool = False, nan_at: int | None = None, skip_at: int | None = None,
+                    start: int = 0) -> list[Telemetry]:
+    """Ticks of a joint-space sweep in which every joint is commanded at 1 rad/s and none moves or
+    gives torque (a robot whose motors do nothing): limp by the loop's command, unless the backend
+    says it sent nothing (``sent_zero``: it held the joints, as a lost tracker's hold does)."""
+    out: list[Telemetry] = []
+    q = robot.STAND_POSE.copy()
+    tick = start
+    for k in range(n):
+        if skip_at is not None and k == skip_at:
+            tick += 3
+        qd = np.full(18, np.nan) if k == nan_at else np.zeros(18)
+        state = RobotState(t=tick / RATE, q=q, qd=qd, pose=Pose(0, 0, 0.2), pose_valid=True, tau=np.zeros(18),
+                           sent=np.zeros(18) if sent_zero else None)
+        target = q + 0.3 * np.sin(2 * np.pi * k / CYCLE_TICKS)
+        out.append(Telemetry(tick, state, np.ones(18), "forward", (k % CYCLE_TICKS) / CYCLE_TICKS, True,
+                             target=target))
+        tick += 1
+    return out
+
+
+def test_motors_the_backend_held_are_not_called_dead() -> None:
+    """A backend that holds the joints (tracking lost) says it sent them nothing: the loop's moving
+    command is then no motion asked of them. Told nothing, the same ticks are a robot that does not move."""
+    held, told_nothing = DeadJointDetector(CYCLE_TICKS), DeadJointDetector(CYCLE_TICKS)
+    for t in _sweeping_ticks(CYCLE_TICKS + 5, sent_zero=True):
+        held.on_tick(t)
+    for t in _sweeping_ticks(CYCLE_TICKS + 5):
+        told_nothing.on_tick(t)
+    assert held.events == []
+    assert {e.cause for e in told_nothing.events} == {"limp"} and len(told_nothing.events) == 18
+    assert told_nothing.events[0].tick == CYCLE_TICKS  # the first whole window (the first tick has no tick before)
+
+
+@pytest.mark.parametrize("gap", ["nan", "skipped"])
+def test_a_reading_not_finite_or_ticks_missed_start_the_window_afresh(gap: str) -> None:
+    detector = DeadJointDetector(CYCLE_TICKS)
+    at = CYCLE_TICKS // 2
+    for t in _sweeping_ticks(2 * CYCLE_TICKS, nan_at=at if gap == "nan" else None,
+                             skip_at=at if gap == "skipped" else None):
+        detector.on_tick(t)
+    first = min(e.tick for e in detector.events)
+    # A whole window after the gap, not the window that began before it.
+    assert first >= at + CYCLE_TICKS
+
+
+def test_a_joint_that_goes_limp_mid_walk_between_stands_is_found_within_a_cycle_of_walking(
+        library: PrimitiveLibrary) -> None:
+    """Stands between the cycles are left out of the window without starting it afresh: the joint is
+    reported once a cycle of walking after it died is in."""
+    dead = DeadJoint("back_left_shoulder", "limp")
+    at = CYCLE_TICKS + CYCLE_TICKS // 2
+    backend = PyBulletBackend(rate_hz=RATE, physics_hz=RATE)
+    try:
+        detector, ticks = _walk(library, backend, ["forward", "forward", "stand", "forward", "stand", "forward"],
+                                kill=(at, dead))
+    finally:
+        backend.close()
+    assert [(e.joint, e.cause) for e in detector.events] == [(dead.name, "limp")]
+    walking_after = [t.tick for t in ticks if t.tick > at and t.primitive != "stand"]
+    assert detector.events[0].tick <= walking_after[min(CYCLE_TICKS, len(walking_after) - 1)]
+
+
 def test_detector_refuses_bad_settings() -> None:
     with pytest.raises(ValueError):
         DeadJointDetector(1)

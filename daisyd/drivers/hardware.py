@@ -144,7 +144,7 @@ class HardwareBackend(ActuatedBackend):
             return RobotState(t=r.t - self._t0, q=np.where(np.isfinite(r.q), r.q, 0.0),
                               qd=np.where(np.isfinite(r.qd), r.qd, 0.0), pose=pose, pose_valid=valid,
                               tau=np.where(np.isfinite(r.tau), r.tau, 0.0), faults=faults,
-                              temperature=r.temperature.copy())
+                              temperature=r.temperature.copy(), sent=np.nan_to_num(self.last_sent))
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def enable(self) -> None:

@@ -513,7 +513,8 @@ class HebiBackend(ActuatedBackend):
             faults += ("estop",) if self.estop_latch.tripped else ()
             t = (r.t if math.isfinite(r.t) else time.monotonic()) - self._t0
             return RobotState(t=t, q=np.nan_to_num(r.q), qd=np.nan_to_num(r.qd), pose=pose, pose_valid=valid,
-                              tau=np.nan_to_num(r.tau), faults=faults, temperature=r.temperature.copy())
+                              tau=np.nan_to_num(r.tau), faults=faults, temperature=r.temperature.copy(),
+                              sent=np.nan_to_num(self.last_sent))
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def enable(self) -> None:

@@ -15,19 +15,26 @@ listener of a :class:`daisyd.control.ControlLoop` that tells the three apart, on
   swinging through the air at the motors' top speed needs little of it, for a whole cycle at times
   (an elbow between a turn and a walk: 201 ticks under 2 N m at 200 Hz), but it follows its command
   to within 13 % (measured on both shipped libraries in the simulator, benchmarks/damage).
-* ``locked``: over the window the joint's target moved by at least ``min_target_motion_rad`` and the
-  joint by less than ``locked_fraction`` of that (a seized joint moves by 0.02 rad when its target
+* ``locked``: over the window the joint's target moved by at least ``min_target_motion_rad``, it was
+  commanded through as much (not held by its backend), and the joint moved by less than
+  ``locked_fraction`` of the target's path (a seized joint moves by 0.02 rad when its target
   sweeps 0.75; the healthy joints of the shipped gaits move by 0.4-1.3 times their target's range).
 
 "Moved" is the path length, the sum of the per-tick changes, leaving out the change at the first tick
 of a cycle: there the next primitive's target starts from the angles the joints have, not from where
 the last one's target was, and that jump (the joint's lag, 0.2-0.3 rad) is no motion asked of it.
 
+The commanded path is what the backend says it sent (:attr:`daisyd.types.RobotState.sent`: after its
+speed limits, and zero while it holds the joints because tracking was lost), else the loop's command
+of the tick before: what moved the joints up to the tick read.
+
 The window slides by one tick, so a joint that fails at any instant is reported once a whole window
-of ticks after the failure is in: within one cycle. Only enabled ticks with a target that moves count;
-a tick disabled, without a target, or holding still (a stand: the same target as the tick before, no
-motion asked of the motors) starts the window afresh. Each joint is reported once
-(:attr:`events`, and ``on_event`` as it happens).
+of ticks of motion after the failure is in: within one cycle of walking. Ticks that hold still (a
+stand: the same target as the tick before, nothing asked of the motors) are left out and the window
+goes on after them. A tick disabled or without a target, a reading with a value that is not finite,
+or a gap in the tick count (a stalled loop) starts the window afresh. Without torques (a backend that
+measures none) limp is not judged; locked still is. Each joint is reported once (:attr:`events`, and
+``on_event`` as it happens).
 """
 
 from __future__ import annotations
@@ -96,7 +103,8 @@ class DeadJointDetector:
         self._strong_ticks = np.zeros(robot.N_JOINTS, dtype=int)
         self._filled = 0
         self._next = 0
-        self._last: tuple[np.ndarray, np.ndarray, float] | None = None
+        #: The last judged tick: angles, target, time, the loop's command and the tick's number.
+        self._last: tuple[np.ndarray, np.ndarray, float, np.ndarray, int] | None = None
 
     @property
     def dead(self) -> dict[str, DamageEvent]:
@@ -120,25 +128,38 @@ class DeadJointDetector:
             if name in robot.JOINT_NAMES:
                 self._report(name, "fault", telemetry, f"motor {name} is faulted (it stopped answering or reported "
                                                        "an error)")
-        if not telemetry.enabled or telemetry.target is None or state.tau is None:
+        if not telemetry.enabled or telemetry.target is None:
             self.reset_window()
             return
         q, target = np.asarray(state.q, dtype=float), np.asarray(telemetry.target, dtype=float)
-        last, self._last = self._last, (q, target, state.t)
+        command = np.asarray(telemetry.command, dtype=float)
+        qd = np.asarray(state.qd, dtype=float)
+        tau = None if state.tau is None else np.abs(np.asarray(state.tau, dtype=float))
+        if not all(np.isfinite(a).all() for a in (q, qd, target, command) + (() if tau is None else (tau,))):
+            self.reset_window()  # a reading the detector cannot judge: it starts again after it
+            return
+        last, self._last = self._last, (q, target, float(state.t), command, int(telemetry.tick))
         if last is None:
             return
-        if np.array_equal(target, last[1]):
-            self.reset_window()  # holding still (a stand): nothing asked of the motors, nothing to judge
-            self._last = (q, target, state.t)
+        if int(telemetry.tick) != last[4] + 1:
+            self.reset_window()  # ticks missed (a stalled or silent loop): the window's time would not hold
+            self._last = (q, target, float(state.t), command, int(telemetry.tick))
             return
+        if np.array_equal(target, last[1]):
+            return  # holding still (a stand): nothing asked of the motors; left out, the window goes on after it
         i = self._next
         dt = max(float(state.t) - last[2], 0.0)
         dq = np.abs(q - last[0])
         dtarget = np.zeros(robot.N_JOINTS) if telemetry.phase == 0.0 else np.abs(target - last[1])
-        cmd = np.asarray(telemetry.command, dtype=float)
-        dcmd, miss = np.abs(cmd) * dt, np.abs(np.asarray(state.qd, dtype=float) - cmd) * dt
-        tau = np.abs(np.asarray(state.tau, dtype=float))
-        strong = tau >= self.limp_torque_nm
+        # What moved the joints up to this tick: what the backend sent after its own limits and holds
+        # (a lost tracker's hold, a slower speed limit), else the loop's command of the tick before.
+        sent = last[3] if state.sent is None else np.asarray(state.sent, dtype=float)
+        if not np.isfinite(sent).all():
+            self.reset_window()
+            return
+        dcmd, miss = np.abs(sent) * dt, np.abs(qd - sent) * dt
+        # Without torques limp is not judged (every tick counts as strong); locked still is.
+        strong = np.ones(robot.N_JOINTS, dtype=bool) if tau is None else tau >= self.limp_torque_nm
         self._sum_dq += dq - self._dq[i]
         self._sum_dtarget += dtarget - self._dtarget[i]
         self._sum_dcmd += dcmd - self._dcmd[i]
@@ -161,7 +182,7 @@ class DeadJointDetector:
             return
         moved = self._sum_dq
         limp = driven & (self._strong_ticks == 0) & (self._sum_miss >= self.limp_follow_fraction * commanded)
-        locked = moving & (moved < self.locked_fraction * asked)
+        locked = moving & driven & (moved < self.locked_fraction * asked)
         for j in np.flatnonzero(limp | locked):
             name = robot.JOINT_NAMES[j]
             if limp[j]:

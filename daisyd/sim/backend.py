@@ -464,7 +464,7 @@ class PyBulletBackend(Backend):
         with self._lock:
             return RobotState(t=self._t, q=self._q.copy(), qd=self._qd.copy(), pose=self._pose,
                               pose_valid=self._pose_valid, tau=self._tau.copy(),
-                              faults=("estop",) if self._estop_reason else ())
+                              faults=("estop",) if self._estop_reason else (), sent=self._cmd.copy())
 
     def _apply(self, qd_des: np.ndarray) -> None:
         self._cmd = safety.clamp_velocities(qd_des)

@@ -66,16 +66,24 @@ class GoalJob(Job):
                                  planning_thread=True, obstacles=keep,
                                  adapt=AdaptConfig() if params.get("adapt", True) else None)
         self.goal_id: int | None = None
-        #: The first dead joint the detector found (set on the loop's thread), and when.
+        #: The first dead joint the detector found (set on the loop's thread), and when; with the
+        #: other joints found at the same tick (motors that fault together: a bus or power failure).
         self.damage: DamageEvent | None = None
+        self._damage_same_tick: list[DamageEvent] = []
         self._damage_cycles = 0
+        #: Whether the detector's reports still count (cleared once the walk's end has begun).
+        self._watching = True
 
     def _found_dead(self, event: DamageEvent) -> None:
         """The detector's report (on the loop's thread: quick): the worker ends the walk."""
+        if not self._watching:
+            return
         if self.damage is None:
             self._damage_cycles = self.runner.status().cycles
             self.damage = event
             self.stop_event.set()
+        if event.tick == self.damage.tick:
+            self._damage_same_tick.append(event)
 
     def owns(self, record: CycleRecord) -> bool:
         return record.tag == self.goal_tag
@@ -103,10 +111,13 @@ class GoalJob(Job):
                     self.ctx.db.update_progress(self.run_id, self.progress())
                     last_progress = time.monotonic()
         finally:
+            self._watching = False  # a report arriving while the listener is taken off does not count
             loop.remove_listeners(tick=detector.on_tick)
-            if self.damage is not None:
-                loop.abort_cycle()  # not another tick on the dead joint than it takes to stand
-            self.runner.close()
+            try:
+                if self.damage is not None:
+                    loop.abort_cycle()  # not another tick on the dead joint than it takes to stand
+            finally:
+                self.runner.close()
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         s = self.runner.status()
         if self.ctx.recorder is not None:
@@ -127,8 +138,15 @@ class GoalJob(Job):
     def _report_damage(self, event: DamageEvent) -> None:
         mode = "locked" if event.cause == "locked" else "limp"  # a faulted motor gives no torque: limp
         self.final_status = dbm.FAILED
-        self.error = (f"{event.message}; the walk is stopped and the robot stands. To go on with five legs: "
-                      f"POST /api/recover {{\"joint\": \"{event.joint}\", \"mode\": \"{mode}\"}}")
+        together = [e.joint for e in self._damage_same_tick if e.cause == "fault"]
+        if len(together) > 1:
+            # Several motors at one tick is the bus, the power or the group, not a leg: no recovery for five legs.
+            self.error = (f"motors {', '.join(together)} faulted at the same tick (a bus, power or network "
+                          "failure, not a dead joint); the walk is stopped and the robot stands. Check the "
+                          "robot's bus and power before going on")
+        else:
+            self.error = (f"{event.message}; the walk is stopped and the robot stands. To go on with five legs: "
+                          f"POST /api/recover {{\"joint\": \"{event.joint}\", \"mode\": \"{mode}\"}}")
         self.ctx.events.post("joint_dead", f"goal run {self.run_id}: {self.error}", level="error",
                              run_id=self.run_id, joint=event.joint, cause=event.cause, mode=mode,
                              after_cycles=self._damage_cycles)
