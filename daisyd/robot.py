@@ -197,6 +197,12 @@ BODY_SYMMETRIES: dict[str, tuple[np.ndarray, np.ndarray]] = {
     **GAIT_SYMMETRIES,
     "front_back": then(GAIT_SYMMETRIES["half_turn"], GAIT_SYMMETRIES["mirror"]),
 }
+#: What each of :data:`BODY_SYMMETRIES` does to a motion's figures: (sign of its walk, sign of its
+#: turn). The front/back reflection is the other two together, so its signs are their products.
+BODY_SYMMETRY_SIGNS: dict[str, tuple[float, float]] = {"mirror": (1.0, -1.0), "half_turn": (-1.0, 1.0),
+                                                       "front_back": (-1.0, -1.0)}
+#: The map that leaves every joint where it is, in the form of :data:`BODY_SYMMETRIES`.
+IDENTITY_MAP: tuple[np.ndarray, np.ndarray] = (np.arange(N_JOINTS), np.ones(N_JOINTS))
 
 
 def mirror_joints(q: np.ndarray) -> np.ndarray:

@@ -77,6 +77,11 @@ def test_body_symmetries_are_involutions_that_commute() -> None:
         for b in robot.BODY_SYMMETRIES:
             assert np.array_equal(apply(a, apply(b, q)), apply(b, apply(a, q))), (a, b)
     assert np.array_equal(apply("front_back", q), apply("mirror", apply("half_turn", q)))
+    # Their signs on a motion's figures compose as the maps do, and every symmetry has them.
+    assert set(robot.BODY_SYMMETRY_SIGNS) == set(robot.BODY_SYMMETRIES)
+    walk, turn = (np.prod([robot.BODY_SYMMETRY_SIGNS[n][k] for n in ("mirror", "half_turn")]) for k in (0, 1))
+    assert robot.BODY_SYMMETRY_SIGNS["front_back"] == (walk, turn)
+    assert np.array_equal(q[:, robot.IDENTITY_MAP[0]] * robot.IDENTITY_MAP[1], q)
     assert np.array_equal(apply("mirror", q), robot.mirror_joints(q))
     lo, hi = robot.JOINT_LOWER[None], robot.JOINT_UPPER[None]
     for name in robot.BODY_SYMMETRIES:  # the joint range is its own image (the network's reflection relies on it)
@@ -90,7 +95,7 @@ def test_the_distinct_images_of_a_symmetric_gait() -> None:
     assert distinct_images("none") == ("identity", "mirror", "half_turn", "front_back")
     assert distinct_images("mirror") == ("identity", "half_turn")
     assert distinct_images("half_turn") == ("identity", "mirror")
-    maps = {"identity": (np.arange(18), np.ones(18)), **robot.BODY_SYMMETRIES}
+    maps = {"identity": robot.IDENTITY_MAP, **robot.BODY_SYMMETRIES}
     for symmetry in SYMMETRIES:  # each image dropped plays a kept one's gait half a cycle on
         actor = make_actor("sinusoid", np.random.default_rng(1), -2.0, symmetry, amplitude=0.3)
         later = actor_primitive(actor).evaluate(T + 0.5, robot.STAND_POSE)[0]

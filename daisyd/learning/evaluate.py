@@ -47,8 +47,7 @@ class EvalResult:
         reflection both. Drift, displacement, tilt and falls are the same."""
         if symmetry not in robot.BODY_SYMMETRIES:
             raise ValueError(f"unknown symmetry {symmetry!r}; choose from {list(robot.BODY_SYMMETRIES)}")
-        walk = -1.0 if symmetry in ("half_turn", "front_back") else 1.0
-        turn = -1.0 if symmetry in ("mirror", "front_back") else 1.0
+        walk, turn = robot.BODY_SYMMETRY_SIGNS[symmetry]
         return replace(self, speed_m_s=walk * self.speed_m_s,
                        heading_change_rad_per_cycle=turn * self.heading_change_rad_per_cycle)
 

@@ -193,9 +193,8 @@ def distinct_images(symmetry: str = "none") -> tuple[str, ...]:
     held to ``symmetry`` to another gait, one of each pair that give the same one: a gait's own
     symmetry gives it back half a cycle on, and so takes each image to another image's gait (for a
     mirror-symmetric walk, the half turn and the front/back reflection are the same walk)."""
-    identity = (np.arange(robot.N_JOINTS), np.ones(robot.N_JOINTS))
-    maps = {"identity": identity, **robot.BODY_SYMMETRIES}
-    own = identity if symmetry == "none" else SYMMETRIES[symmetry]
+    maps = {"identity": robot.IDENTITY_MAP, **robot.BODY_SYMMETRIES}
+    own = robot.IDENTITY_MAP if symmetry == "none" else SYMMETRIES[symmetry]
 
     def same(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
         return bool(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]))
