@@ -113,17 +113,19 @@ class GoalJob(Job):
         finally:
             self._watching = False  # a report arriving while the listener is taken off does not count
             loop.remove_listeners(tick=detector.on_tick)
+            damage = self.damage  # read once: what the walk's end acts on and reports
             try:
-                if self.damage is not None:
+                if damage is not None:
                     loop.abort_cycle()  # not another tick on the dead joint than it takes to stand
             finally:
                 self.runner.close()
+        self.damage = damage
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         s = self.runner.status()
         if self.ctx.recorder is not None:
             self.ctx.recorder.outcome(s)
-        if self.damage is not None:
-            self._report_damage(self.damage)
+        if damage is not None:
+            self._report_damage(damage)
         status = dbm.DONE if s.done else self.final_status
         distance = s.distance_m if math.isfinite(s.distance_m) else None
         self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,
