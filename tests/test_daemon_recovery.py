@@ -163,3 +163,20 @@ def test_a_goal_walk_ends_on_the_dead_joint_and_says_how_to_go_on(damaged: tuple
     assert event["level"] == "error" and event["data"]["joint"] == "front_left_shoulder"
     assert 'POST /api/recover {"joint": "front_left_shoulder", "mode": "limp"}' in event["message"]
     assert c.get("/api/plan").json()["state"] == "damaged"
+
+
+def test_on_the_control_core_a_goal_walk_ends_on_the_dead_joint_too(tmp_path: Path) -> None:
+    """The daemon's default: the loop in the control core's process, its ticks reaching the goal run's
+    detector over the core's connection. The limp shoulder ends the walk there as it does in-process."""
+    config = tmp_path / "daisyd.toml"
+    config.write_text('[sim]\ndead_joint = "front_left_shoulder:limp"\n')
+    with in_process_daemon(tmp_path / "data", config, control_process=True) as (_, c):
+        assert c.post("/api/enable").status_code == 200
+        r = c.post("/api/goals", json={"x": 3.0, "y": 0.0, "max_cycles": 30})
+        assert r.status_code == 201, r.text
+        run_id = r.json()["run_id"]
+        run = wait_for(lambda: (lambda j: j if j["status"] != "running" else None)(
+            c.get(f"/api/runs/{run_id}").json()), timeout=90.0)
+        assert run["status"] == "failed", run
+        damage = run["progress"]["damage"]
+        assert (damage["joint"], damage["cause"]) == ("front_left_shoulder", "limp") and damage["after_cycles"] <= 3
