@@ -5,6 +5,7 @@ reads is dropped without slowing the loop or the other clients."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import time
 from collections.abc import Iterator
@@ -97,7 +98,14 @@ def test_stuck_client_is_dropped_and_others_keep_their_rate(served: Served) -> N
                         break
             return frames
 
-        frames = asyncio.run(watch())
+        # The gaps measured are the daemon's: a full collection in this test process (after hundreds of
+        # tests, 0.4-0.7 s) would stall the reader and show as one.
+        gc.collect()
+        gc.disable()
+        try:
+            frames = asyncio.run(watch())
+        finally:
+            gc.enable()
     finally:
         stuck.close()
     assert frames[-1][1]["clients"]["dropped_clients"] == before + 1  # type: ignore[index]
