@@ -49,6 +49,9 @@ from daisyd import robot
 from daisyd.control import Telemetry
 
 DEAD_CAUSES = ("fault", "limp", "locked")
+#: What each tick of the window holds per joint: |change| of its angle and of its target since the tick
+#: before, its commanded path |cmd| dt and its miss |qd - cmd| dt, and 1 where its |torque| was strong.
+_TERMS = ("dq", "dtarget", "dcmd", "miss", "strong")
 
 
 @dataclass(frozen=True)
@@ -87,20 +90,10 @@ class DeadJointDetector:
         self.limp_follow_fraction = float(limp_follow_fraction)
         self.on_event = on_event
         self.events: list[DamageEvent] = []
-        n = (self.window_ticks, robot.N_JOINTS)
-        #: Per tick of the window: |change| of each joint's angle and target since the tick before, the
-        #: joint's commanded path |cmd| dt and its miss |qd - cmd| dt, and whether its |torque| was strong.
-        self._dq = np.zeros(n)
-        self._dtarget = np.zeros(n)
-        self._dcmd = np.zeros(n)
-        self._miss = np.zeros(n)
-        self._strong = np.zeros(n, dtype=bool)
+        #: Per tick of the window, the :data:`_TERMS` of each joint.
+        self._ring = np.zeros((self.window_ticks, len(_TERMS), robot.N_JOINTS))
         #: Their sums over the window, kept as ticks come and go (summed afresh at every wrap, against drift).
-        self._sum_dq = np.zeros(robot.N_JOINTS)
-        self._sum_dtarget = np.zeros(robot.N_JOINTS)
-        self._sum_dcmd = np.zeros(robot.N_JOINTS)
-        self._sum_miss = np.zeros(robot.N_JOINTS)
-        self._strong_ticks = np.zeros(robot.N_JOINTS, dtype=int)
+        self._sums = np.zeros((len(_TERMS), robot.N_JOINTS))
         self._filled = 0
         self._next = 0
         #: The last judged tick: angles, target, time, the loop's command and the tick's number.
@@ -115,9 +108,8 @@ class DeadJointDetector:
         self._filled = 0
         self._next = 0
         self._last = None
-        for a in (self._dq, self._dtarget, self._dcmd, self._miss, self._strong, self._sum_dq, self._sum_dtarget,
-                  self._sum_dcmd, self._sum_miss, self._strong_ticks):
-            a[...] = 0
+        self._ring[...] = 0
+        self._sums[...] = 0
 
     def __call__(self, telemetry: Telemetry) -> None:
         self.on_tick(telemetry)
@@ -160,35 +152,28 @@ class DeadJointDetector:
         dcmd, miss = np.abs(sent) * dt, np.abs(qd - sent) * dt
         # Without torques limp is not judged (every tick counts as strong); locked still is.
         strong = np.ones(robot.N_JOINTS, dtype=bool) if tau is None else tau >= self.limp_torque_nm
-        self._sum_dq += dq - self._dq[i]
-        self._sum_dtarget += dtarget - self._dtarget[i]
-        self._sum_dcmd += dcmd - self._dcmd[i]
-        self._sum_miss += miss - self._miss[i]
-        self._strong_ticks += strong.astype(int) - self._strong[i]
-        self._dq[i], self._dtarget[i], self._dcmd[i], self._miss[i], self._strong[i] = dq, dtarget, dcmd, miss, strong
+        row = np.stack([dq, dtarget, dcmd, miss, strong])
+        self._sums += row - self._ring[i]
+        self._ring[i] = row
         self._next = (i + 1) % self.window_ticks
         if self._next == 0:
-            self._sum_dq = self._dq.sum(axis=0)
-            self._sum_dtarget = self._dtarget.sum(axis=0)
-            self._sum_dcmd = self._dcmd.sum(axis=0)
-            self._sum_miss = self._miss.sum(axis=0)
+            self._sums = self._ring.sum(axis=0)
         self._filled = min(self._filled + 1, self.window_ticks)
         if self._filled < self.window_ticks:
             return
-        asked, commanded = self._sum_dtarget, self._sum_dcmd
+        moved, asked, commanded, missed, strong_ticks = self._sums
         moving = asked >= self.min_target_motion_rad
         driven = commanded >= self.min_target_motion_rad
         if not (moving.any() or driven.any()):
             return
-        moved = self._sum_dq
-        limp = driven & (self._strong_ticks == 0) & (self._sum_miss >= self.limp_follow_fraction * commanded)
+        limp = driven & (strong_ticks == 0) & (missed >= self.limp_follow_fraction * commanded)
         locked = moving & driven & (moved < self.locked_fraction * asked)
         for j in np.flatnonzero(limp | locked):
             name = robot.JOINT_NAMES[j]
             if limp[j]:
                 self._report(name, "limp", telemetry,
                              f"joint {name} is limp: over the last {self.window_ticks} ticks it was commanded "
-                             f"through {commanded[j]:.2f} rad, missed {self._sum_miss[j]:.2f} rad of it and its "
+                             f"through {commanded[j]:.2f} rad, missed {missed[j]:.2f} rad of it and its "
                              f"motor never gave {self.limp_torque_nm[j]:.1f} N m")
             else:
                 self._report(name, "locked", telemetry,
