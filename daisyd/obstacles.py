@@ -131,8 +131,11 @@ class Polygon:
         a, b = self._edges
         px, py = points[:, 0:1], points[:, 1:2]
         crosses = ((a[:, 1] > py) != (b[:, 1] > py))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_at = a[:, 0] + (py - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+        # Where the edge crosses the point's row, (py - ay) / (by - ay) is in [0, 1]: divided there only, an
+        # edge a hair from level (a fuzzed vertex 1e-320 m off) gives no overflow and no infinity.
+        rise = np.broadcast_to(b[:, 1] - a[:, 1], crosses.shape)
+        t = np.divide(py - a[:, 1], rise, out=np.zeros(crosses.shape), where=crosses)
+        x_at = a[:, 0] + t * (b[:, 0] - a[:, 0])
         return np.asarray((crosses & (px < x_at)).sum(axis=1) % 2 == 1)
 
     def distance(self, points: np.ndarray) -> np.ndarray:

@@ -81,6 +81,17 @@ def test_segment_distances_match_dense_sampling() -> None:
     assert area == pytest.approx(2.0 * 0.5 + 0.5 * 1.5)
 
 
+@pytest.mark.filterwarnings("error")
+def test_a_polygon_with_an_edge_a_hair_from_level_is_measured_without_overflow() -> None:
+    # An edge rising 5e-324 m over 10 m (a fuzzed vertex): the crossing test divided by that rise for every
+    # point, and numpy warned of an overflow in the daemon's log.
+    wedge = Polygon(((0.0, 0.0), (10.0, 5e-324), (10.0, 10.0)))
+    points = np.array([[5.0, 2.0], [2.0, 5.0], [9.0, 1e-300], [11.0, 1.0], [5.0, -1.0]])
+    assert wedge.contains(points).tolist() == [True, False, True, False, False]
+    np.testing.assert_allclose(wedge.distance(points), [0.0, 3.0 / math.sqrt(2.0), 0.0, 1.0, 1.0])
+    assert KeepOut([wedge]).blocked((5.0, 2.0)) == [0]
+
+
 def test_cost_to_go_is_straight_in_the_open_and_goes_round_a_zone() -> None:
     keep = KeepOut([Circle(2.5, 0.0, 0.3)])
     r = keep.clearance_m + 0.3
