@@ -21,6 +21,15 @@ Progress goes to stderr every 1,000 cases; ``--partial FILE`` keeps the figures 
 (SIGTERM, Ctrl-C) stops its daemon and leaves the partial figures. ``--no-control-process`` puts the loop on
 a thread of the daemon, for a machine too loaded for the control core to listen within its start timeout.
 
+The stateful phase runs as many suites as it takes to reach ``--stateful-examples`` scenarios (or its time):
+Hypothesis replays the choices of earlier scenarios as the prefix of new ones, and the daemon answers them
+differently the second time (a run in progress, a zone added, the e-stop pressed by an earlier scenario), so
+a suite ends with ``FlakyStrategyDefinition`` ("Inconsistent data generation") after a few dozen scenarios,
+which schemathesis 4.32 counts as a clean end of the suite, not an error. It starts the next suite, with the
+next seed, only under a time limit (``max-time``), which this script therefore always sets for that pass
+(a week when ``--max-seconds`` is not given) and stops the engine once the scenarios asked for have run.
+Every request's latency is kept per operation (``latency_s``), with the stateful suites and their scenarios.
+
 ``positive_data_acceptance`` is replaced by :func:`valid_request_refused_without_reason`: a schema-valid
 request the daemon refuses for a reason the spec documents, a 422 whose ``detail`` is the route's sentence
 (``InvalidRequest``'s string form, "the reason a valid request cannot be done here": outside the configured
@@ -38,6 +47,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import signal
 import sys
 import tempfile
@@ -50,6 +60,7 @@ import schemathesis
 from schemathesis.config import SchemathesisConfig
 from schemathesis.core.result import Ok
 from schemathesis.engine import Status, events
+from schemathesis.engine.run import PhaseName
 from schemathesis.specs.openapi.checks import is_unexpected_http_status_case
 
 REPO = Path(__file__).resolve().parents[2]
@@ -63,6 +74,9 @@ SERVER_ERROR, UNDOCUMENTED_STATUS, SCHEMA_VIOLATION, VALID_REJECTED = (
     "valid_request_refused_without_reason")
 #: What ``positive_data_acceptance`` lets a schema-valid request be answered by default: credentials and state.
 ACCEPTABLE_REFUSALS = frozenset({401, 403, 404, 409, 429})
+#: The stateful pass's time limit when the run has none (schemathesis runs its suites again only under one);
+#: the pass ends when its scenarios have run.
+STATEFUL_UNBOUNDED_S = 7 * 24 * 3600.0
 
 
 def drain(stream: IO[str] | None, into: collections.deque[str]) -> threading.Thread:
@@ -168,12 +182,19 @@ class Tally:
         self.refused_with_reason = 0  # schema-valid requests refused with a documented 422
         self.refused_with_reason_examples: list[str] = []
         self.errors: list[str] = []
+        self.latencies: dict[str, list[float]] = collections.defaultdict(list)  # per operation, s
+        self.scenarios: collections.Counter[str] = collections.Counter()  # per phase, those that sent a request
+        self.suites: list[int] = []  # stateful suites: scenarios each
 
     def scenario(self, event: events.ScenarioFinished) -> None:
         recorder = event.recorder
         phase = str(event.phase.value if hasattr(event.phase, "value") else event.phase)
         self.cases += len(recorder.cases)
         self.per_phase[phase] += len(recorder.cases)
+        if recorder.cases:
+            self.scenarios[phase] += 1
+            if phase == "stateful" and self.suites:
+                self.suites[-1] += 1
         for case_id, node in recorder.cases.items():
             label = node.value.operation.label
             self.per_operation[label]["cases"] += 1
@@ -183,6 +204,7 @@ class Tally:
                 self.requests += 1
                 self.statuses[response.status_code] += 1
                 self.per_operation[label][str(response.status_code)] += 1
+                self.latencies[label].append(response.elapsed)
                 if refused_without_reason(response, node.value) is False and documented_refusal(response):
                     self.refused_with_reason += 1
                     if len(self.refused_with_reason_examples) < 12:
@@ -225,8 +247,30 @@ class Tally:
             "distinct_failures": len(self.failures),
             "failures": [{"check": c, "operation": op, "title": t, "count": n,
                           "example": self.examples.get((c, op, t), "")} for (c, op, t), n in listed],
+            "latency_s": self.latency(),
+            "stateful_scenarios": self.scenarios["stateful"], "stateful_suites": len(self.suites),
+            "stateful_scenarios_per_suite": _spread([float(n) for n in self.suites]),
             "errors": self.errors[:20],
         }
+
+    def latency(self) -> dict[str, Any]:
+        """Seconds from request to answer as schemathesis timed them: per operation, and the sum over all
+        (set against the run's wall time, what the rest of it went to: generating, checking, waiting)."""
+        every = [t for times in self.latencies.values() for t in times]
+        return {"all": {**_spread(every), "sum": round(sum(every), 1)},
+                "per_operation": {op: {**_spread(times), "sum": round(sum(times), 2)}
+                                  for op, times in sorted(self.latencies.items(), key=lambda kv: -sum(kv[1]))}}
+
+
+def _spread(values: list[float]) -> dict[str, float | int]:
+    """Count, mean, median, 95th percentile and largest of ``values``."""
+    if not values:
+        return {"n": 0}
+    ordered = sorted(values)
+    def at(q: float) -> float:
+        return round(ordered[min(len(ordered) - 1, int(q * len(ordered)))], 4)
+    return {"n": len(ordered), "mean": round(sum(ordered) / len(ordered), 4), "p50": at(0.5), "p95": at(0.95),
+            "max": round(ordered[-1], 4)}
 
 
 def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed: int, phases: list[str],
@@ -254,16 +298,23 @@ def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed:
             if max_steps is not None:
                 stateful["max-steps"] = max_steps
 
-            def settings_for(enabled: set[str]) -> SchemathesisConfig:
+            def settings_for(enabled: set[str], max_time: float | None) -> SchemathesisConfig:
                 return SchemathesisConfig.from_dict({
                     "seed": seed,
+                    # Under a time limit the engine runs the fuzzing and stateful phases again (a new seed each
+                    # time) until it is spent; without one it runs each once. The stateful phase needs that: each
+                    # of its suites ends at the first scenario Hypothesis cannot replay as it drew it (module
+                    # docstring), a few dozen scenarios in.
+                    **({"max-time": max(1, math.ceil(max_time))} if max_time is not None else {}),
                     "headers": {"Authorization": f"Bearer {served.token}"},
                     "generation": {"max-examples": max_examples},
                     "phases": {"examples": {"enabled": "examples" in enabled},
                                "coverage": {"enabled": "coverage" in enabled},
                                "fuzzing": {"enabled": "fuzzing" in enabled},
                                "stateful": {**stateful, "enabled": "stateful" in enabled}},
-                    "request-timeout": 30,
+                    # Longer than the daemon's longest wait (a stop waits up to 30 s for its run to end): after two
+                    # timeouts schemathesis cuts an operation's to 4 times its slowest answer, then stops sending it.
+                    "request-timeout": 60,
                     "cache": {"enabled": False},  # nothing left in the working directory
                     # valid_request_refused_without_reason instead (above)
                     "checks": {"positive_data_acceptance": {"enabled": False}},
@@ -279,9 +330,16 @@ def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed:
             next_report = 1000
             stopped_at_limit = False
             stopped_passes: list[str] = []
+            stopped_at_count = False
             for enabled in passes:
-                schema = schemathesis.openapi.from_url(f"{served.url}/openapi.json", config=settings_for(enabled),
-                                                       timeout=300)
+                limit = max_seconds
+                if max_seconds is not None and enabled != {"stateful"} and len(passes) > 1:
+                    limit = max_seconds * (1.0 - stateful_share)
+                budget = None if limit is None else limit - (time.monotonic() - started)
+                if enabled == {"stateful"} and budget is None:
+                    budget = STATEFUL_UNBOUNDED_S  # suites again and again, until the scenarios asked for have run
+                schema = schemathesis.openapi.from_url(f"{served.url}/openapi.json",
+                                                       config=settings_for(enabled, budget), timeout=300)
                 if tally is None:
                     tally = Tally(sorted(r.ok().label for r in schema.get_all_operations() if isinstance(r, Ok)))
                 if enabled == {"stateful"}:
@@ -289,14 +347,23 @@ def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed:
                                               for path in ("/api/estop/reset", "/api/enable")]
                 if stopped_at_limit:
                     break
-                limit = max_seconds
-                if max_seconds is not None and enabled != {"stateful"} and len(passes) > 1:
-                    limit = max_seconds * (1.0 - stateful_share)
                 pass_stopped = False
+                pass_started = time.monotonic()
                 engine = schemathesis.engine.from_schema(schema).execute()
                 for event in engine:
-                    if isinstance(event, events.ScenarioFinished):
+                    if isinstance(event, events.SuiteStarted) and event.phase == PhaseName.STATEFUL_TESTING:
+                        tally.suites.append(0)
+                    elif isinstance(event, events.ScenarioFinished):
                         tally.scenario(event)
+                        if (event.phase == PhaseName.STATEFUL_TESTING and not stopped_at_count
+                                and tally.scenarios["stateful"] >= stateful_examples):
+                            stopped_at_count = True
+                            engine.stop()  # the scenarios asked for have run
+                    elif isinstance(event, events.EngineFinished):
+                        run.setdefault("passes", []).append({
+                            "phases": sorted(enabled), "seconds": round(time.monotonic() - pass_started, 1),
+                            "engine_max_time": None if budget is None else math.ceil(budget),
+                            "stop_reason": str(getattr(event.stop_reason, "value", event.stop_reason))})
                     elif isinstance(event, events.NonFatalError):
                         tally.errors.append(f"{event.label}: {event.value!r}"[:300])
                     elif isinstance(event, events.FatalError):
@@ -323,6 +390,7 @@ def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed:
             for reader in readers:
                 reader.join(timeout=5)
     return {**run, "seconds": round(elapsed, 1), "stopped_at_time_limit": stopped_at_limit,
+            "stateful_stopped_at_its_scenarios": stopped_at_count,
             "passes_stopped_at_their_limit": stopped_passes, **tally.figures(),
             "daemon_healthy_after": status == 200 and bool(health and health["healthy"]),
             "daemon_health_after": health, "daemon_stderr_tail": list(stderr_tail)[-20:]}
