@@ -14,9 +14,10 @@ from test_daemon_support import in_process_daemon, wait_for
 from daisyd.daemon.config import load_config
 from daisyd.daemon.service import Daemon
 
-#: The smallest recovery that still re-trains: 1 fit cycle of each of the 4 primitives, one iteration of
-#: 3 training cycles and 1 validation cycle, 1 re-fit cycle (900 samples).
-TINY = {"max_samples": 1000, "fit_cycles": 1, "max_iterations": 1, "cycles_per_iteration": 3,
+#: The smallest recovery that still re-trains: a settling and a fitted cycle of each of the 4 primitives, one
+#: iteration of 3 training cycles and 1 validation cycle, and a settling and a fitted cycle of forward if the
+#: iteration is kept (1,200 or 1,400 samples).
+TINY = {"max_samples": 1400, "fit_cycles": 1, "max_iterations": 1, "cycles_per_iteration": 3,
         "validation_cycles": 1, "validation_warmup_cycles": 0}
 
 
@@ -69,7 +70,7 @@ def test_refusals(damaged: tuple[Daemon, TestClient]) -> None:
     assert r.status_code == 409 and "disabled" in r.json()["detail"]
     c.post("/api/enable")
     r = c.post("/api/recover", json={**body, "max_samples": 300})
-    assert r.status_code == 422 and "re-fit alone takes 400 samples" in r.json()["detail"]
+    assert r.status_code == 422 and "re-fit alone takes 800 samples" in r.json()["detail"]
     assert c.get("/api/recover").status_code == 404  # nothing ran
     assert _versions(c) == before
 
@@ -113,8 +114,9 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     p = status["progress"]
     assert p["state"] == "done"
     assert p["carried"]["forward"] is False and p["retrained"] == ["forward"]
-    assert p["samples_by_step"] == {"fit": 400, "train:forward": 400, "refit": 100}
-    assert p["samples"] == 900 <= TINY["max_samples"]
+    refit = {"refit": 200} if p["kept"]["forward"] == "retrained" else {}  # only a kept iteration is re-fitted
+    assert p["samples_by_step"] == {"fit": 800, "train:forward": 400, **refit}
+    assert p["samples"] == 1200 + sum(refit.values()) <= TINY["max_samples"]
     assert p["training"]["primitive"] == "forward" and p["training"]["samples"] == 400
     assert any("re-training forward" in m for m in p["log"])
 
@@ -126,7 +128,7 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     saved = c.get(f"/api/library/{start + 1}").json()
     assert saved["provenance"]["recovery"]["run_id"] == run_id
     assert saved["provenance"]["recovery"]["from_version"] == start
-    assert saved["provenance"]["recovery"]["samples"] == 900
+    assert saved["provenance"]["recovery"]["samples"] == p["samples"]
     models = c.get("/api/models").json()
     assert models["library_version"] == start + 1 and models["stale"] is None
     assert models["info"]["dead_joint"] == "front_left_shoulder:limp"

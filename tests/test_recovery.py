@@ -1,4 +1,5 @@
-"""Recovery from a dead joint on a tiny budget: re-fit, re-train from the library's own, re-fit."""
+"""Recovery from a dead joint: the steady-state re-fit, the choice against the start, and the whole of it on a
+tiny budget (re-fit, re-train from the library's own, re-fit)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,23 @@ import numpy as np
 import pytest
 
 from daisyd.cli import main
+from daisyd.learning.evaluate import EvalResult
+from daisyd.learning.validation import validation_score, within_limits
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
 from daisyd.planner.coarse import CoarseModels, check_fitted_on
-from daisyd.planner.recovery import RecoveryConfig, carries, recover
+from daisyd.planner.recovery import (
+    SETTLE_TAG,
+    RecoveryConfig,
+    carries,
+    choose_against_start,
+    fit_on_damaged,
+    recover,
+    recovery_score,
+    start_validation,
+)
 from daisyd.planner.runner import run_goal_episode
 from daisyd.sim.damage import DeadJoint
+from daisyd.types import body_frame_delta
 
 LIMP_SHOULDER = DeadJoint("front_left_shoulder", "limp")
 
@@ -35,10 +48,74 @@ def test_carries() -> None:
 
 
 def test_config_refusals() -> None:
-    for bad in ({"max_samples": 0}, {"fit_cycles": 0}, {"carry_fraction": 0.0}, {"validation_cycles": 0},
-                {"friction": -1.0}):
+    for bad in ({"max_samples": 0}, {"fit_cycles": 0}, {"settle_cycles": -1}, {"carry_fraction": 0.0},
+                {"validation_cycles": 0}, {"friction": -1.0}):
         with pytest.raises(ValueError):
             RecoveryConfig(**bad)  # type: ignore[arg-type]
+    # The start is validated from its re-fit run, which must be as long as a validation.
+    with pytest.raises(ValueError, match="settle_cycles \\+ fit_cycles"):
+        RecoveryConfig(settle_cycles=0, fit_cycles=2, validation_warmup_cycles=1, validation_cycles=2)
+    assert RecoveryConfig(settle_cycles=1, fit_cycles=3).fit_samples(4) == 1600  # settling cycles count
+
+
+def _validation(speed: float, tilt: float, turn: float = 0.0, drift: float = 0.0) -> dict[str, object]:
+    """A forward validation entry as a training run stores it (2 cycles at 1 s), with the training's score."""
+    e = EvalResult(speed, drift, turn, math.hypot(speed, drift * speed), tilt, 0, 2, 1.0)
+    return {**e.to_json(), "score": validation_score("forward", e)}
+
+
+def _rows(*validations: dict[str, object]) -> list[dict[str, object]]:
+    return [{"iteration": i + 1, "validation": v} for i, v in enumerate(validations)]
+
+
+def test_an_iteration_less_bad_than_a_start_outside_the_limits_is_kept() -> None:
+    """The limp shoulder's figures: the start barely walks with the body tilted past the limit, the first
+    iteration walks backwards, the second walks, turning, nearer the limit: the second is kept."""
+    c = RecoveryConfig()
+    start = _validation(0.0425, 0.258, turn=0.038, drift=0.958)
+    backwards, walks = _validation(-0.066, 0.312, turn=0.012, drift=0.387), _validation(0.110, 0.160, turn=0.223,
+                                                                                        drift=0.688)
+    chosen, why = choose_against_start("forward", start, _rows(backwards, walks), c)
+    assert chosen == 2 and "outside the limits" in why and "ranks above the start" in why
+    # The training's own score, its drift a ratio to the distance forward, ranks them the other way round.
+    assert backwards["score"] > start["score"] > walks["score"]  # type: ignore[operator]
+    # No iteration better than the start: the start is kept; a tie keeps it too.
+    chosen, why = choose_against_start("forward", start, _rows(backwards, _validation(0.02, 0.3)), c)
+    assert chosen == 0 and why.startswith("start") and "iteration 1" not in why
+    assert choose_against_start("forward", start, _rows(dict(start)), c)[0] == 0
+
+
+def test_within_the_limits_ranks_above_any_score_outside_them() -> None:
+    c = RecoveryConfig()
+    outside, inside = _validation(0.5, 0.2), _validation(0.05, 0.1)
+    assert within_limits("forward", EvalResult(0.05, 0.0, 0.0, 0.05, 0.1, 0, 2, 1.0))
+    assert choose_against_start("forward", outside, _rows(_validation(-0.1, 0.3), inside), c)[0] == 2
+    # A start within the limits is not replaced by an iteration outside them, however fast.
+    assert choose_against_start("forward", inside, _rows(outside, _validation(0.6, 0.3)), c)[0] == 0
+    # Among iterations within the limits, the fastest; a start that fell is beaten by any that scored.
+    rows = _rows(_validation(0.02, 0.1), _validation(0.04, 0.12), _validation(0.5, 0.3))
+    assert choose_against_start("forward", {"score": None, "falls": 1, "note": "fell during the warm-up"}, rows,
+                                c)[0] == 2
+    assert choose_against_start("forward", outside, _rows({"score": None, "note": "tracking lost"}), c)[0] == 0
+    # Forward that turns past the assessment's limit pays for the turn.
+    assert recovery_score("forward", EvalResult(0.3, 0.0, 0.45, 0.3, 0.1, 0, 2, 1.0), c) == pytest.approx(0.0)
+
+
+def test_the_refit_leaves_out_the_transient_after_a_stand() -> None:
+    """Played from a stand with the limp front shoulder, the shipped forward gait lunges in its first cycle
+    and barely walks after it: the first cycle is played and counted, not fitted."""
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    fit = fit_on_damaged(library, ["forward"], 2, LIMP_SHOULDER, seed=0, friction=0.85, settle_cycles=1)
+    run = fit.runs["forward"]
+    assert [r.tag for r in run] == [SETTLE_TAG, "coarse-fit", "coarse-fit"] and fit.records == run[1:]
+    assert fit.samples == 300  # the settling cycle's samples count
+    lunge = body_frame_delta(run[0].start_pose, run[0].end_pose)[0]
+    steady = [body_frame_delta(r.start_pose, r.end_pose)[0] for r in fit.records]
+    assert lunge > 0.2 and max(steady) < 0.1, (lunge, steady)
+    # The start's validation is its run's: one warm-up cycle, then the validation's cycles, from the stand.
+    entry = start_validation("forward", run, RecoveryConfig())
+    assert entry["cycles"] == 2 and entry["speed_m_s"] < 0.1 and entry["within_limits"] is False
+    assert entry["max_tilt_rad"] > 0.14  # the corner sags: the start is already outside the tilt limit
 
 
 def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
@@ -49,16 +126,21 @@ def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
 
 def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
-    config = RecoveryConfig(max_samples=1000, fit_cycles=1, max_iterations=1, cycles_per_iteration=3,
-                            validation_cycles=1, validation_warmup_cycles=0)
+    config = RecoveryConfig(max_samples=1500, fit_cycles=1, settle_cycles=1, max_iterations=1,
+                            cycles_per_iteration=3, validation_cycles=1, validation_warmup_cycles=1)
     result = recover(library, LIMP_SHOULDER, tmp_path / "lib", tmp_path / "runs", config)
     # The limp front shoulder drops the shipped forward gait well under 60 % of its healthy pace.
     assert result.carried["forward"] is False
     assert "forward" in result.retrained
-    assert result.samples_by_step["fit"] == 4 * 100
-    assert result.training["forward"]["samples"] == 400  # 3 training cycles and 1 validation cycle
+    assert result.samples_by_step["fit"] == 4 * 2 * 100  # a settling and a fitted cycle of each primitive
+    training = result.training["forward"]
+    assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
+    assert [v["iteration"] for v in training["validations"]] == [1]
+    assert training["start_validation"]["cycles"] == 1 and training["start_validation"]["max_tilt_rad"] > 0.14
+    assert result.kept["forward"] == ("retrained" if training["selected_iteration"] else "start")
+    # Only a kept re-trained primitive is re-fitted.
+    assert result.samples_by_step.get("refit", 0) == (200 if result.kept["forward"] == "retrained" else 0)
     assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
-    assert result.kept["forward"] in ("retrained", "start")
     saved = PrimitiveLibrary.load(tmp_path / "lib")
     assert saved.version == result.version
     models = CoarseModels.from_library(saved)
@@ -73,14 +155,14 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
 def test_goto_dead_joint_detects_recovers_and_walks(tmp_path: Path) -> None:
     out = tmp_path / "recovered"
     proc = subprocess.run([sys.executable, "-m", "daisyd", "goto", "1", "0", "--dead-joint", "back_right_elbow:locked",
-                           "--recovery-samples", "800", "--max-cycles", "2", "--recover-into", str(out), "--json"],
+                           "--recovery-samples", "1600", "--max-cycles", "2", "--recover-into", str(out), "--json"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     damage = result["damage"]
     assert [(e["joint"], e["cause"]) for e in damage["events"]] == [("back_right_elbow", "locked")]
     assert damage["detected_after_cycles"] <= 1 and damage["first_walk"]["state"] == "damaged"
-    assert damage["recovery"]["samples"] == 800 and damage["recovery"]["retrained"] == []  # the re-fit took it all
+    assert damage["recovery"]["samples"] == 1600 and damage["recovery"]["retrained"] == []  # the re-fit took it all
     # From where the first walk stopped (about a cycle on), the second may arrive within its 2 cycles.
     assert 1 <= result["cycles"] <= 2 and "dead joint" in proc.stderr
     assert PrimitiveLibrary.load(out).provenance["recovery"]["dead_joint"] == "back_right_elbow:locked"

@@ -4,24 +4,37 @@ Once :class:`daisyd.planner.damage.DeadJointDetector` has found a dead joint, :f
 library that carries the damaged robot, in the simulator (a :class:`~daisyd.sim.backend.PyBulletBackend`
 with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robot spends on it:
 
-1. *re-fit*: every primitive of the library is played ``fit_cycles`` times on the damaged robot and
-   its coarse model fitted from those cycles (:class:`~daisyd.planner.coarse.CoarseFitter`).
+1. *re-fit*: every primitive of the library is played in a run of its own from a stand (the simulator
+   put back between runs): ``settle_cycles`` cycles that are not fitted, then ``fit_cycles`` that are
+   (:func:`fit_on_damaged`). The coarse models are the damaged robot's steady state: played from a
+   stand, the shipped forward gait with a limp front shoulder walks 0.32 m in its first cycle and
+   0.03-0.05 m in each after, so a fit of two cycles from a stand (what this did before) said 0.23.
+   The settling cycles are played and counted like the others.
 2. *assess*: a primitive still carries the robot when its damaged model keeps ``carry_fraction`` of
    what the healthy one did (forward: the metres forward per cycle, with at most ``max_forward_turn_rad``
    of turn per cycle; turn right: the clockwise turn per cycle). The healthy models are the library's own.
 3. *re-train* each learned primitive that does not carry (forward; turn right, whose mirror turn left
-   follows it; a weak turn left alone re-trains nothing), starting from the library's current one (:class:`daisyd.learning.warmstart.WarmStartSession`,
-   the KL-constrained SAC of :mod:`daisyd.learning.train` as it is, without a gait symmetry: one dead
-   leg makes the robot asymmetric), for as many iterations as the sample budget leaves. The turn's run
-   also learns from the forward run's samples (relabelled), as the pipeline's does. The run keeps its
-   best-validated iteration.
-4. *re-fit* the re-trained primitives; one whose model is worse by the same measure than the
-   primitive it started from is dropped again, and the start kept.
+   follows it; a weak turn left alone re-trains nothing), starting from the library's current one
+   (:class:`daisyd.learning.warmstart.WarmStartSession`, the KL-constrained SAC of
+   :mod:`daisyd.learning.train` as it is, without a gait symmetry: one dead leg makes the robot
+   asymmetric), for as many iterations as the sample budget leaves (forward first: when the budget
+   does not give both one iteration, the turn is not re-trained; the planner turns either way with
+   the turn it has). The turn's run also learns from the forward run's samples (relabelled), as the
+   pipeline's does.
+4. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
+   (:mod:`daisyd.learning.validation`); the start is validated the same way from its own re-fit run
+   (its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles``
+   measured). The iterations are ranked as the run ranks them (those within the limits first, then
+   the score) and the best one is kept only if it ranks above the start: within the limits where the
+   start is not, or the same way and scoring higher. So a start that is already outside the tilt
+   limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a re-trained gait that
+   is less bad, and the result says whether the one kept is within the limits.
+5. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
 
 The recovered library (primitives, the damaged robot's coarse models, provenance with the samples)
 is saved as a new version of ``out_dir``. :attr:`RecoveryResult.samples` counts every sample played
-on the damaged robot: the fits, the training cycles and their validation cycles. The plan is checked
-against ``max_samples`` before anything is played.
+on the damaged robot: the fits with their settling cycles, the training cycles and their validation
+cycles. The plan is checked against ``max_samples`` before anything is played.
 
 A caller on another thread (the daemon's recovery job) can ask for a stop (``stop``): it is heard at
 every tick of a fit and after every training cycle or update, and :func:`recover` then raises
@@ -31,30 +44,32 @@ every tick of a fit and after every training cycle or update, and :func:`recover
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from daisyd import defaults
-from daisyd.control import ControlLoop, CycleRecord
-from daisyd.library import FORWARD, TURN_LEFT, TURN_RIGHT, PrimitiveLibrary, fingerprint
-from daisyd.planner.coarse import (
-    SECTION,
-    CoarseFitter,
-    CoarseModels,
-    fit_records,
-    planning_period_of,
-    save_models,
+from daisyd.control import ControlLoop, CycleRecord, CycleRequest
+from daisyd.learning.evaluate import EvalResult
+from daisyd.learning.validation import (
+    TILT_COST_PER_RAD,
+    TILT_LIMIT_RAD,
+    validation_figures,
+    validation_score,
+    within_limits,
 )
+from daisyd.library import FORWARD, TURN_LEFT, TURN_RIGHT, PrimitiveLibrary, fingerprint
+from daisyd.planner.coarse import FIT_TAG, SECTION, CoarseModels, fit_records, planning_period_of, save_models
 from daisyd.sim.damage import DeadJoint
 
 if TYPE_CHECKING:
     from daisyd.learning.train import Progress
 
-#: The library's learned primitives that recovery can re-train, and the training run's name for each.
+#: The library's learned primitives that recovery can re-train, and the training run's name for each,
+#: in the order the budget is given to them.
 TRAINABLE = {FORWARD: "forward", TURN_RIGHT: "turn"}
 
 
@@ -62,16 +77,20 @@ TRAINABLE = {FORWARD: "forward", TURN_RIGHT: "turn"}
 class RecoveryConfig:
     """How :func:`recover` spends its samples.
 
-    ``max_samples``: the most samples recovery may play on the damaged robot (fits, training and
-    validation together). ``fit_cycles``: cycles of each primitive in the re-fit. ``max_iterations``:
-    the most training iterations per re-trained primitive (fewer when the budget leaves fewer).
-    ``cycles_per_iteration``: training cycles per iteration (the paper's 10). ``carry_fraction`` and
-    ``max_forward_turn_rad``: the assessment (module docstring). ``seed``: simulator, fit and training
-    seed. ``friction``: the floor's.
+    ``max_samples``: the most samples recovery may play on the damaged robot (fits with their settling
+    cycles, training and validation together). ``settle_cycles``: cycles each primitive plays from a
+    stand before its fitted ones, not fitted (the transient). ``fit_cycles``: fitted cycles of each
+    primitive in a re-fit. ``max_iterations``: the most training iterations per re-trained primitive
+    (fewer when the budget leaves fewer). ``cycles_per_iteration``: training cycles per iteration (the
+    paper's 10). ``validation_cycles`` / ``validation_warmup_cycles``: each iteration's validation, and
+    the start's from its re-fit run (so ``settle_cycles + fit_cycles`` must cover them).
+    ``carry_fraction`` and ``max_forward_turn_rad``: the assessment (module docstring). ``seed``:
+    simulator and training seed. ``friction``: the floor's.
     """
 
     max_samples: int = 5000
-    fit_cycles: int = 2
+    fit_cycles: int = 3
+    settle_cycles: int = 1
     max_iterations: int = 3
     cycles_per_iteration: int = defaults.CYCLES_PER_ITERATION
     validation_cycles: int = 2
@@ -85,14 +104,29 @@ class RecoveryConfig:
         for name in ("max_samples", "fit_cycles", "max_iterations", "cycles_per_iteration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.settle_cycles < 0:
+            raise ValueError(f"settle_cycles must be >= 0, got {self.settle_cycles}")
         if self.validation_cycles < 1 or self.validation_warmup_cycles < 0:
             raise ValueError("recovery validates every iteration: validation_cycles >= 1, warm-up >= 0")
+        if self.run_cycles < self.validation_warmup_cycles + self.validation_cycles:
+            raise ValueError(f"the start is validated from its re-fit run: settle_cycles + fit_cycles "
+                             f"({self.run_cycles}) must be at least validation_warmup_cycles + validation_cycles "
+                             f"({self.validation_warmup_cycles + self.validation_cycles})")
         if not 0 < self.carry_fraction <= 1:
             raise ValueError(f"carry_fraction must be in (0, 1], got {self.carry_fraction}")
         if not (math.isfinite(self.max_forward_turn_rad) and self.max_forward_turn_rad > 0):
             raise ValueError(f"max_forward_turn_rad must be > 0, got {self.max_forward_turn_rad}")
         if not (math.isfinite(self.friction) and self.friction > 0):
             raise ValueError(f"friction must be > 0, got {self.friction}")
+
+    @property
+    def run_cycles(self) -> int:
+        """Cycles of one primitive's run in a re-fit: the settling ones and the fitted ones."""
+        return self.settle_cycles + self.fit_cycles
+
+    def fit_samples(self, primitives: int) -> int:
+        """Samples of a re-fit of ``primitives`` primitives, settling cycles included."""
+        return self.run_cycles * primitives * defaults.SAMPLES_PER_CYCLE
 
     @property
     def samples_per_iteration(self) -> int:
@@ -112,8 +146,9 @@ class RecoveryResult:
     fit still carried it; ``healthy`` / ``damaged`` / ``recovered``: mean (dx m, dy m, dyaw rad) per
     cycle of each primitive on the healthy robot, on the damaged one before and after re-training.
     ``retrained``: the primitives re-trained; ``kept``: per re-trained primitive "retrained" or "start".
-    ``library`` and ``models``: the recovered library with its coarse models, saved as ``version`` of
-    ``out_dir``."""
+    ``training``: per re-trained primitive, the start's validation, every iteration's, which was kept
+    and why. ``library`` and ``models``: the recovered library with its coarse models, saved as
+    ``version`` of ``out_dir``."""
 
     dead_joint: DeadJoint
     library: PrimitiveLibrary
@@ -150,11 +185,78 @@ def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: Recover
     return True
 
 
-def _score(name: str, delta: np.ndarray) -> float:
-    """Forward: metres forward less the turn's share; a turn: the turn per cycle in its direction."""
-    if name == FORWARD:
-        return float(delta[0] - abs(delta[2]) * 0.5)
-    return float(abs(delta[2]) - 5.0 * math.hypot(delta[0], delta[1]))
+def _figures(entry: Mapping[str, Any]) -> EvalResult | None:
+    """A stored validation entry's figures (None when it has none: tracking lost, a fall in the warm-up)."""
+    names = [f.name for f in fields(EvalResult)]
+    if not all(isinstance(entry.get(n), int | float) for n in names):
+        return None
+    return EvalResult(**{n: entry[n] for n in names})
+
+
+#: Forward's recovery score: m/s paid per rad per cycle of turn past ``max_forward_turn_rad``.
+FORWARD_TURN_COST = 1.0
+
+
+def recovery_score(primitive: str, e: EvalResult, config: RecoveryConfig) -> float:
+    """How much a validated gait helps the damaged robot reach goals, higher is better.
+
+    Forward: the net forward speed (m/s), less :data:`FORWARD_TURN_COST` per rad per cycle of turn past
+    the assessment's ``max_forward_turn_rad`` and the validation's tilt cost past its limit
+    (:data:`~daisyd.learning.validation.TILT_COST_PER_RAD` past
+    :data:`~daisyd.learning.validation.TILT_LIMIT_RAD`). The training's own score charges the sideways
+    drift as a ratio to the distance forward, which is meant for gaits near their target and ranks
+    gaits that barely walk by their ratio: on the limp shoulder it put an iteration that walked
+    backwards (-0.066 m/s, tilt 0.31) above the start (0.043 m/s, tilt 0.26) and both above one that
+    walked 0.110 m/s at a tilt of 0.16, turning 0.22 rad per cycle. The damaged robot's coarse model
+    carries the sideways motion and the turn, and the planner plans with it. Turn: the training's score
+    (:func:`~daisyd.learning.validation.validation_score`), which has no ratio."""
+    if e.falls:
+        return -math.inf
+    if primitive == "forward":
+        tilt_cost = TILT_COST_PER_RAD * max(0.0, e.max_tilt_rad - TILT_LIMIT_RAD)
+        turn_cost = FORWARD_TURN_COST * max(0.0, abs(e.heading_change_rad_per_cycle) - config.max_forward_turn_rad)
+        return float(e.speed_m_s - turn_cost - tilt_cost)
+    return validation_score(primitive, e)
+
+
+def _rank(primitive: str, entry: Mapping[str, Any] | None, config: RecoveryConfig) -> tuple[bool, float] | None:
+    """A validation's rank, higher is better: within the limits first, then :func:`recovery_score`;
+    None when it has no figures or no finite score (a fall, tracking lost)."""
+    e = _figures(entry) if entry is not None else None
+    if e is None:
+        return None
+    score = recovery_score(primitive, e, config)
+    if not math.isfinite(score):
+        return None
+    return (within_limits(primitive, e), score)
+
+
+def choose_against_start(primitive: str, start: Mapping[str, Any] | None, rows: Sequence[Mapping[str, Any]],
+                         config: RecoveryConfig) -> tuple[int, str]:
+    """Which to keep of a re-training run's iterations and the primitive it started from (step 4 of
+    the module docstring): the iteration (1-based), or 0 for the start, and why.
+
+    ``primitive``: the training name ("forward" or "turn"). ``start``: the start's validation entry
+    (:func:`start_validation`); ``rows``: the run's learning-curve rows (``validation`` entries with
+    the figures). Each is ranked by (within the limits, :func:`recovery_score`); the best iteration is
+    kept when it ranks above the start; ties keep the start (the gait the library had). A start
+    without a score (it fell) ranks below every iteration that has one."""
+    ranked = [(rank, int(r["iteration"])) for r in rows
+              if (rank := _rank(primitive, r.get("validation") if isinstance(r.get("validation"), dict) else None,
+                                config)) is not None]
+    if not ranked:
+        return 0, "start: no iteration validated with a score"
+    (inside, score), iteration = max(ranked)  # ties: the later iteration, as the training run chooses
+    where = "within the limits" if inside else "outside the limits"
+    start_rank = _rank(primitive, start, config)
+    if start_rank is None:
+        return iteration, f"iteration {iteration} ({where}, recovery score {score:.4f}): the start scored nothing"
+    start_where = "within the limits" if start_rank[0] else "outside the limits"
+    if (inside, score) > start_rank:
+        return iteration, (f"iteration {iteration} ({where}, recovery score {score:.4f}) ranks above the start "
+                           f"({start_where}, recovery score {start_rank[1]:.4f})")
+    return 0, (f"start ({start_where}, recovery score {start_rank[1]:.4f}): no iteration ranks above it, the best "
+               f"is iteration {iteration} ({where}, recovery score {score:.4f})")
 
 
 def damaged_backend(dead: DeadJoint, seed: int, friction: float, teleport: bool = True) -> Any:
@@ -165,33 +267,104 @@ def damaged_backend(dead: DeadJoint, seed: int, friction: float, teleport: bool 
                            seed=seed, teleport=teleport, dead_joint=dead)
 
 
+#: Tag of the settling cycles of a re-fit run (played and counted, not fitted).
+SETTLE_TAG = "coarse-settle"
+
+
+@dataclass
+class DamagedFit:
+    """What :func:`fit_on_damaged` played: per primitive, its run's cycles in order (the first
+    ``settle_cycles`` tagged :data:`SETTLE_TAG`, the fitted ones :data:`~daisyd.planner.coarse.FIT_TAG`)."""
+
+    runs: dict[str, list[CycleRecord]]
+    settle_cycles: int
+
+    @property
+    def samples(self) -> int:
+        """Every sample played, settling cycles included."""
+        return sum(len(r.samples) for run in self.runs.values() for r in run)
+
+    @property
+    def records(self) -> list[CycleRecord]:
+        """The fitted cycles, run after run (each run's back to back)."""
+        return [r for run in self.runs.values() for r in run[self.settle_cycles:]]
+
+
 def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each: int, dead: DeadJoint,
-                   seed: int, friction: float, stop: Callable[[], bool] | None = None) -> list[CycleRecord]:
-    """Play every primitive of ``names`` ``cycles_each`` times (shuffled rounds) on the damaged robot,
-    in lockstep; returns the fitter's cycle records. Raises :class:`RecoveryStopped` at the first tick
-    ``stop()`` is true."""
+                   seed: int, friction: float, stop: Callable[[], bool] | None = None,
+                   settle_cycles: int = 1) -> DamagedFit:
+    """Play every primitive of ``names`` in a run of its own on the damaged robot, in lockstep: the
+    simulator puts the robot back standing at the origin, then the primitive plays ``settle_cycles``
+    cycles (not fitted) and ``cycles_each`` fitted ones back to back, at the library's planning
+    period. Raises :class:`RecoveryStopped` at the first tick ``stop()`` is true."""
+    if cycles_each < 1 or settle_cycles < 0:
+        raise ValueError(f"a re-fit run needs cycles_each >= 1 and settle_cycles >= 0, got {cycles_each}, "
+                         f"{settle_cycles}")
+    period = planning_period_of(library)
     backend = damaged_backend(dead, seed, friction)
+    runs: dict[str, list[CycleRecord]] = {}
     try:
-        fitter = CoarseFitter(library, cycles=cycles_each * len(names), seed=seed, names=names)
-        loop = ControlLoop(backend, scheduler=fitter)
+        loop = ControlLoop(backend)
+        played: list[CycleRecord] = []
+        loop.cycle_listeners.append(played.append)
         backend.enable()
-        while not fitter.done:
-            if not backend.enabled:
-                raise RuntimeError("the simulated robot disabled itself while fitting coarse models")
-            if stop is not None and stop():
-                raise RecoveryStopped("stopped while fitting coarse models on the damaged robot")
-            loop.tick()
+        for name in names:
+            backend.reset()
+            loop.hold_here()
+            runs[name] = []
+            for k in range(settle_cycles + cycles_each):
+                tag = SETTLE_TAG if k < settle_cycles else FIT_TAG
+                request = CycleRequest(name, library[name], period, defaults.SAMPLES_PER_CYCLE, tag=tag)
+                loop.start(request)
+                while loop.playing is request:
+                    if not backend.enabled:
+                        raise RuntimeError("the simulated robot disabled itself while fitting coarse models")
+                    if stop is not None and stop():
+                        raise RecoveryStopped("stopped while fitting coarse models on the damaged robot")
+                    loop.tick()
+                runs[name].append(played[-1])
         backend.disable()
-        return list(fitter.records)
+        return DamagedFit(runs, settle_cycles)
     finally:
         backend.close()
 
 
-def _models(library: PrimitiveLibrary, records: Sequence[CycleRecord], dead: DeadJoint, samples: int) -> CoarseModels:
+def start_validation(primitive: str, run: Sequence[CycleRecord], config: RecoveryConfig) -> dict[str, Any]:
+    """The start's validation entry from its re-fit ``run`` (played from a stand, as a validation is):
+    its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles`` measured,
+    scored as the training run scores its iterations (``primitive``: "forward" or "turn")."""
+    records = list(run)[:config.validation_warmup_cycles + config.validation_cycles]
+    figures = validation_figures(records, config.validation_warmup_cycles)
+    if figures is None:
+        return {"score": None, "note": "tracking lost during the start's re-fit run"}
+    score, ours = validation_score(primitive, figures), recovery_score(primitive, figures, config)
+    return {**figures.to_json(), "score": round(score, 5) if math.isfinite(score) else None,
+            "recovery_score": round(ours, 5) if math.isfinite(ours) else None,
+            "within_limits": within_limits(primitive, figures)}
+
+
+def _validations(rows: Sequence[Mapping[str, Any]], primitive: str, config: RecoveryConfig) -> list[dict[str, Any]]:
+    """Each iteration's validation as reported: the figures, the training's score, the recovery score
+    and whether it is within the limits."""
+    out = []
+    for r in rows:
+        v = r.get("validation")
+        if not isinstance(v, dict):
+            continue
+        e = _figures(v)
+        ours = recovery_score(primitive, e, config) if e is not None else math.nan
+        out.append({"iteration": int(r["iteration"]), **{k: v[k] for k in v if k != "samples"},
+                    "recovery_score": round(ours, 5) if math.isfinite(ours) else None,
+                    "within_limits": e is not None and within_limits(primitive, e)})
+    return out
+
+
+def _models(library: PrimitiveLibrary, records: Sequence[CycleRecord], dead: DeadJoint, samples: int,
+            settle_cycles: int) -> CoarseModels:
     names = library.names
     return fit_records(records, names, planning_period_of(library),
                        {"backend": "pybullet", "dead_joint": dead.to_text(), "samples": samples,
-                        "cycles_played": len(records)},
+                        "cycles_fitted": len(records), "settle_cycles_per_run": settle_cycles},
                        {n: fingerprint(library[n]) for n in names})
 
 
@@ -215,6 +388,11 @@ class _TrainingListener:
             self.session.stop()
 
 
+def _group(name: str, names: Sequence[str]) -> list[str]:
+    """The primitives that change with ``name``: turn right and its mirror turn left."""
+    return [name, TURN_LEFT] if name == TURN_RIGHT and TURN_LEFT in names else [name]
+
+
 def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, work_dir: str | Path,
             config: RecoveryConfig | None = None, log: Callable[[str], None] | None = None,
             stop: Callable[[], bool] | None = None,
@@ -236,15 +414,14 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                          "run daisyd fit first")
     healthy = CoarseModels.from_library(library)
     names = library.names
-    per_cycle = defaults.SAMPLES_PER_CYCLE
-    fit_samples = c.fit_cycles * len(names) * per_cycle
-    if fit_samples > c.max_samples:
-        raise ValueError(f"the re-fit alone takes {fit_samples} samples, over the budget of {c.max_samples}")
-    say(f"{dead.name} is {dead.mode}: re-fitting the coarse models on the damaged robot "
-        f"({c.fit_cycles} cycles of each primitive)")
-    first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction, stop)
-    spent = {"fit": sum(len(r.samples) for r in first)}
-    damaged = _models(library, first, dead, spent["fit"])
+    if c.fit_samples(len(names)) > c.max_samples:
+        raise ValueError(f"the re-fit alone takes {c.fit_samples(len(names))} samples, over the budget of "
+                         f"{c.max_samples}")
+    say(f"{dead.name} is {dead.mode}: re-fitting the coarse models on the damaged robot (each primitive from a "
+        f"stand: {c.settle_cycles} settling cycle(s), then {c.fit_cycles} fitted)")
+    first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
+    spent = {"fit": first.samples}
+    damaged = _models(library, first.records, dead, spent["fit"], c.settle_cycles)
     carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c) for n in names}
     say("carried on five legs: " + ", ".join(f"{n} {'yes' if ok else 'no'} {_row(damaged, n)}"
                                            for n, ok in carried.items()))
@@ -252,21 +429,27 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     # the planner turns either way with the turn that is left (a turn of 3/4 of a circle the other way round).
     retrain = [n for n in TRAINABLE if n in library.primitives and library[n].kind in ("sinusoid", "nn")
                and not carried[n]]
-    refit_names = [m for n in retrain for m in ([n, TURN_LEFT] if n == TURN_RIGHT and TURN_LEFT in names else [n])]
-    left = c.max_samples - spent["fit"] - c.fit_cycles * len(refit_names) * per_cycle
-    iterations = min(c.max_iterations, left // (c.samples_per_iteration * len(retrain))) if retrain else 0
-    if retrain and iterations < 1:
-        say(f"the budget leaves {left} samples: too few for one training iteration of {', '.join(retrain)}")
-        retrain, refit_names = [], []
+    iterations = 0
+    while retrain:
+        refit = [m for n in retrain for m in _group(n, names)]
+        left = c.max_samples - spent["fit"] - c.fit_samples(len(refit))
+        iterations = min(c.max_iterations, left // (c.samples_per_iteration * len(retrain)))
+        if iterations >= 1:
+            break
+        dropped = retrain.pop()  # the last in TRAINABLE's order: forward is the one the goals need most
+        say(f"the budget leaves {left} samples: too few for one training iteration of each of "
+            f"{', '.join([*retrain, dropped])}; not re-training {dropped}")
     out = Path(out_dir)
     current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
     current.save(out)  # the start, as version 1 (or the next) of the recovered library
     controller = controller_of(library) or "sinusoid"
     runs: list[str] = []
     training: dict[str, dict[str, Any]] = {}
+    kept: dict[str, str] = {}
     for name in retrain:
         primitive = TRAINABLE[name]
         start = library[name]
+        before = start_validation(primitive, first.runs[name], c)
         symmetry = getattr(start, "symmetry", "none") if controller == "nn" else "none"
         tc = TrainingConfig(primitive=primitive, controller=controller, iterations=iterations, seed=c.seed,
                             cycles_per_iteration=c.cycles_per_iteration, symmetry=symmetry, init_candidates=1,
@@ -274,7 +457,10 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                             test_period_s=planning_period_of(library), prior_runs=tuple(runs))
         run_dir = Path(work_dir) / f"recover_{primitive}"
         say(f"re-training {name} from the library's own on the damaged robot: {iterations} iteration(s), "
-            f"{iterations * c.samples_per_iteration} samples")
+            f"{iterations * c.samples_per_iteration} samples; the start validated recovery score "
+            f"{before.get('recovery_score')}, "
+            f"tilt {before.get('max_tilt_rad')} rad, {'within' if before.get('within_limits') else 'outside'} "
+            f"the limits")
         listener = _TrainingListener(name, stop, on_training)
         session = WarmStartSession(run_dir, tc, start, on_progress=listener)
         listener.session = session
@@ -285,38 +471,33 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
             run_lockstep(session, backend)
             if session.stopped:
                 raise RecoveryStopped(f"stopped while re-training {name}")
-            version, chosen, why = session.export_selected(out, command=f"recover {dead.to_text()}")
+            rows = session.store.iterations()
+            chosen, why = choose_against_start(primitive, before, rows, c)
+            if chosen:
+                session.export_library(out, command=f"recover {dead.to_text()}", iteration=chosen,
+                                       extra_provenance={"selected_iteration": chosen, "selected_by": why})
+            kept[name] = "retrained" if chosen else "start"
+            say(f"{name}: keeping the {why}")
             spent[f"train:{primitive}"] = session.samples
             training[name] = {"iterations": iterations, "selected_iteration": chosen, "selected_by": why,
-                              "samples": session.samples}
+                              "samples": session.samples, "start_validation": before,
+                              "validations": _validations(rows, primitive, c)}
         finally:
             backend.close()
             session.close()
         runs.append(str(run_dir))
-    trained = PrimitiveLibrary.load(out) if retrain else current
-    kept: dict[str, str] = {}
-    records = [r for r in first if r.name not in refit_names]
+    trained = PrimitiveLibrary.load(out)
+    refit_names = [m for n in retrain if kept[n] == "retrained" for m in _group(n, names)]
+    records = [r for r in first.records if r.name not in refit_names]
     if refit_names:
-        say(f"re-fitting {', '.join(refit_names)} after re-training ({c.fit_cycles} cycles each)")
-        second = fit_on_damaged(trained, refit_names, c.fit_cycles, dead, c.seed + 1, c.friction, stop)
-        spent["refit"] = sum(len(r.samples) for r in second)
-        after = fit_records(second, refit_names, planning_period_of(trained))
-        primitives = dict(trained.primitives)
-        for name in retrain:
-            better = _score(name, after.delta(name)) > _score(name, damaged.delta(name))
-            kept[name] = "retrained" if better else "start"
-            group = [m for m in refit_names if m == name or (name == TURN_RIGHT and m == TURN_LEFT)]
-            if better:
-                records += [r for r in second if r.name in group]
-            else:
-                say(f"re-trained {name} does worse on the damaged robot than the one it started from: keeping that")
-                primitives[name] = library[name]
-                if name == TURN_RIGHT and TURN_LEFT in primitives:
-                    primitives[TURN_LEFT] = library[TURN_LEFT]
-                records += [r for r in first if r.name in group]
-        trained = PrimitiveLibrary(primitives, dict(trained.sections), dict(trained.provenance))
+        say(f"re-fitting {', '.join(refit_names)} after re-training ({c.settle_cycles} settling and {c.fit_cycles} "
+            "fitted cycles each)")
+        second = fit_on_damaged(trained, refit_names, c.fit_cycles, dead, c.seed + 1, c.friction, stop,
+                                c.settle_cycles)
+        spent["refit"] = second.samples
+        records += second.records
     samples = sum(spent.values())
-    models = _models(trained, records, dead, samples)
+    models = _models(trained, records, dead, samples, c.settle_cycles)
     trained.provenance = {**trained.provenance, "recovery": {
         "dead_joint": dead.to_text(), "samples": samples, "samples_by_step": spent, "kept": kept,
         "from_version": library.version}}
@@ -327,4 +508,3 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     say(f"recovered in {samples} samples ({', '.join(f'{k} {v}' for k, v in spent.items())}); library version "
         f"{version} of {out}")
     return result
-

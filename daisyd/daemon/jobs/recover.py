@@ -38,7 +38,6 @@ class RecoverJob(Job):
     kind = "recover"
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None):
-        from daisyd import defaults
         from daisyd.planner.coarse import SECTION
 
         super().__init__(ctx, params, resumed_from)
@@ -49,9 +48,9 @@ class RecoverJob(Job):
             raise Conflict("the current library has no coarse models of the healthy robot to measure the damaged "
                            "one against: fit them first (POST /api/fit)")
         self.params["from_version"] = self.library.version
-        fit = self.config.fit_cycles * len(self.library.names) * defaults.SAMPLES_PER_CYCLE
+        fit = self.config.fit_samples(len(self.library.names))
         if fit > self.config.max_samples:
-            raise ValueError(f"the re-fit alone takes {fit} samples ({self.config.fit_cycles} cycles of each of "
+            raise ValueError(f"the re-fit alone takes {fit} samples ({self.config.run_cycles} cycles of each of "
                              f"{len(self.library.names)} primitives), over max_samples {self.config.max_samples}")
         self._lock = threading.Lock()
         self._log: list[str] = []

@@ -31,7 +31,9 @@ class RecoverRequest(Strict):
     mode: Literal["limp", "locked"] = Field("limp", description="limp: no torque; locked: seized where it stopped")
     max_samples: Int = Field(_DEFAULT.max_samples, ge=100, le=100_000,
                              description="the most samples recovery plays on the damaged robot, all steps together")
-    fit_cycles: Int = Field(_DEFAULT.fit_cycles, ge=1, le=50, description="cycles of each primitive per re-fit")
+    fit_cycles: Int = Field(_DEFAULT.fit_cycles, ge=1, le=50,
+                            description="fitted cycles of each primitive per re-fit, after a settling cycle from a "
+                                        "stand that is played and counted, not fitted")
     max_iterations: Int = Field(_DEFAULT.max_iterations, ge=1, le=50,
                                 description="training iterations per re-trained primitive, at most")
     cycles_per_iteration: Int = Field(_DEFAULT.cycles_per_iteration, ge=1, le=100)
