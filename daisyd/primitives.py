@@ -152,6 +152,12 @@ class NeuralPrimitive(Primitive):
             cfg["symmetry"] = self.symmetry
         return cfg
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled as its numbers: multiprocessing's pickler (the control core's connection) would send the
+        # tensors as file descriptors that only a child of this process may fetch, and the core could not
+        # read the cycle (its receiver died on "digest sent was rejected", wedging the loop).
+        return NeuralPrimitive.from_config, (self.to_config(),)
+
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> NeuralPrimitive:
         net = PhaseMLP()

@@ -1,4 +1,7 @@
 import json
+import subprocess
+import sys
+from multiprocessing.connection import Listener
 
 import numpy as np
 import pytest
@@ -55,6 +58,44 @@ def test_neural_primitive_stays_inside_the_joint_range_and_differentiates():
     # The paper's architecture: 1 -> 64 -> 64 -> 18.
     shapes = [tuple(layer.weight.shape) for layer in prim.net.body if isinstance(layer, torch.nn.Linear)]
     assert shapes == [(64, 1), (64, 64), (18, 64)]
+
+
+CORE_LIKE_RECEIVER = """
+import sys
+from multiprocessing.connection import Client
+import numpy as np
+from daisyd import robot
+conn = Client(sys.argv[1], family="AF_UNIX", authkey=b"daisyd-test")
+prim = conn.recv()
+q, dq = prim.evaluate(np.linspace(0, 1, 8, endpoint=False), robot.STAND_POSE)
+conn.send((q, dq))
+"""
+
+
+def test_a_neural_primitive_reaches_a_process_it_did_not_start_through_multiprocessing(tmp_path):
+    # As the daemon sends a cycle to the control core: multiprocessing's pickler over a connection to a
+    # process with its own authkey. Tensors pickled as torch shares them (file descriptors fetched from this
+    # process) cannot be fetched there ("digest sent was rejected"), which killed the core's receiver.
+    torch.manual_seed(3)
+    prim = NeuralPrimitive(symmetry="mirror")
+    address = str(tmp_path / "sock")
+    with Listener(address, family="AF_UNIX", authkey=b"daisyd-test") as listener:
+        child = subprocess.Popen([sys.executable, "-c", CORE_LIKE_RECEIVER, address], stderr=subprocess.PIPE)
+        answer = None
+        try:
+            with listener.accept() as conn:
+                conn.send(prim)
+                if conn.poll(60):
+                    answer = conn.recv()
+        except EOFError:
+            pass  # the receiver died: its stderr says why
+        finally:
+            _, err = child.communicate(timeout=60)
+    assert child.returncode == 0 and answer is not None, err.decode()[-800:]
+    q, dq = answer
+    q_here, dq_here = prim.evaluate(np.linspace(0, 1, 8, endpoint=False), robot.STAND_POSE)
+    np.testing.assert_array_equal(q, q_here)
+    np.testing.assert_array_equal(dq, dq_here)
 
 
 def test_mirror_of_a_primitive_is_its_reflection(rng):
