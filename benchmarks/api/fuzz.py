@@ -393,7 +393,10 @@ def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed:
             "stateful_stopped_at_its_scenarios": stopped_at_count,
             "passes_stopped_at_their_limit": stopped_passes, **tally.figures(),
             "daemon_healthy_after": status == 200 and bool(health and health["healthy"]),
-            "daemon_health_after": health, "daemon_stderr_tail": list(stderr_tail)[-20:]}
+            "daemon_health_after": health,
+            # Paths relative to the repository and the data directory, so that the figures can be kept.
+            "daemon_stderr_tail": [line.replace(str(REPO) + "/", "").replace(tmp, "DATA_DIR")
+                                   for line in list(stderr_tail)[-20:]]}
 
 
 def main() -> int:
