@@ -23,7 +23,7 @@ from core_walker import KEY
 
 from daisyd.control import AheadScheduler, CycleRecord, CycleRequest
 from daisyd.core import CoreClient
-from daisyd.core.client import HEARTBEAT_PRIORITY
+from daisyd.core.client import HEARTBEAT_PRIORITY, CoreGone
 from daisyd.daemon.config import load_config
 from daisyd.daemon.loop import Conflict
 from daisyd.gaits import tripod_forward
@@ -300,3 +300,34 @@ def test_the_core_sees_a_killed_daemon_dying_before_its_connection_closes(tmp_pa
     a, b = socket.socketpair(socket.AF_UNIX)
     with a, b:
         assert _Peer(a).pid is None and _Peer(a).dying() is None
+
+
+def test_a_message_the_core_cannot_read_stands_the_robot_and_ends_that_connection(tmp_path: Path) -> None:
+    # What a tensor sent by file descriptor did (an AuthenticationError in the core's receiver): the thread
+    # that reads the daemon's messages died, the loop went unfed and every call waited out its timeout.
+    client = attach(tmp_path)  # started the core: closing it ends the core, so it stays open to the end
+    try:
+        client.enable()
+        client.scheduler = lambda last: CycleRequest("forward", tripod_forward(), 1.0)
+        wait_until(lambda: client.latest_state() is not None)
+        x0 = client.latest_state().pose.x  # type: ignore[union-attr]
+        wait_until(lambda: client.latest_state().pose.x > x0 + 0.05)  # type: ignore[union-attr]
+        with client._send_lock:
+            client._conn.send_bytes(b"\x80\x05 not a pickle")
+        # The core lets this daemon go at once (its calls fail fast), and stands the robot.
+        gone = wait_until(lambda: client._gone, timeout=5.0)
+        assert "connection closed" in gone and not client.health().healthy
+        with pytest.raises(CoreGone):
+            client.enable()
+        other = attach(tmp_path)
+        try:
+            assert other.core_pid == client.core_pid
+            report = wait_until(lambda: other.held_reports[:1], timeout=5.0)[0]
+            assert "could not be read" in report.reason and "UnpicklingError" in report.reason
+            assert report.was_playing == "forward" and report.z_at_stop - report.z_min < 0.03
+            assert other.enabled and other.latest_state().pose.z > 0.15  # type: ignore[union-attr]
+        finally:
+            other.close()
+    finally:
+        client.stop()
+        client.close()

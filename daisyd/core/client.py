@@ -334,6 +334,9 @@ class CoreClient:
             except (EOFError, OSError) as e:
                 self._lost(f"the control core's connection closed ({type(e).__name__})")
                 return
+            except Exception as e:  # noqa: BLE001 - a message that cannot be read ends the connection
+                self._lost(f"a message from the control core could not be read ({type(e).__name__}: {e})")
+                return
             try:
                 self._dispatch(message)
             except Exception as e:  # noqa: BLE001 - a failing listener stops the motors, as on the loop

@@ -501,6 +501,11 @@ class Core:
             except (EOFError, OSError):
                 self._detach(conn, "the daemon's connection closed (its process ended)")
                 return
+            except Exception as e:  # noqa: BLE001 - a message that cannot be read ends the connection
+                # Which call it carried is lost with it, so its caller could only wait: the core stands the
+                # robot and lets the daemon go (it sees its connection close) rather than read on blind.
+                self._detach(conn, f"a message from the daemon could not be read ({type(e).__name__}: {e})")
+                return
             kind = message[0]
             if self._dying is conn and not (kind == "bye" or (kind == "call" and message[2] in _STOPS)):
                 continue
