@@ -11,7 +11,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -237,6 +237,13 @@ def test_colored_noise_keeps_the_policy_marginal_and_correlates_along_the_cycle(
     assert lag1(red) == pytest.approx(np.exp(-1 / 10.0), abs=0.03)
     with pytest.raises(ValueError, match="noise_correlation_samples"):
         TrainingConfig(noise_correlation_samples=-1.0)
+    # Each primitive's own for its controller unless a run says otherwise; a stored run keeps what it had.
+    assert TrainingConfig(primitive="forward").noise_correlation_samples == 25.0
+    assert TrainingConfig(primitive="forward", controller="nn").noise_correlation_samples == 10.0
+    assert TrainingConfig(primitive="turn").noise_correlation_samples == 10.0
+    assert TrainingConfig(primitive="forward", noise_correlation_samples=10.0).correlation_samples == 10.0
+    stored = TrainingConfig.from_json(asdict(TrainingConfig(primitive="forward", noise_correlation_samples=4.0)))
+    assert stored.noise_correlation_samples == 4.0
 
 
 def test_a_running_session_writes_its_table_and_draws_its_curve_only_at_the_end_or_when_closed(tmp_path: Path) -> None:

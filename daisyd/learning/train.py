@@ -142,6 +142,15 @@ DISPLACEMENT_CONSTRAINT_M = {"forward": 0.0, "turn": 0.04}
 #: (benchmarks/learning/README.md).
 DISPLACEMENT_MULTIPLIER_RATE = 10_000.0
 
+#: Correlation time of the exploration noise (samples, :attr:`TrainingConfig.noise_correlation_samples`)
+#: per (primitive, controller). With white noise a 20 ms perturbation of a joint target barely moves
+#: the joint, and a forward gait reached 0.07 m/s after 4,000 samples; with 10, 0.23-0.30 m/s. The
+#: sinusoid's forward runs with 25 (a quarter of a cycle) kept a gait at the whole target on 7 of 8
+#: seeds (10-17) against 4 of 8 with 10, one seed far worse (0.024 m/s against 0.330); the network's
+#: and the turn's runs were not measured with it (benchmarks/learning/README.md).
+NOISE_CORRELATION_SAMPLES = {("forward", "sinusoid"): 25.0, ("forward", "nn"): 10.0,
+                             ("turn", "sinusoid"): 10.0, ("turn", "nn"): 10.0}
+
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
 SESSION_TAGS = (TRAIN_TAG, VALIDATE_TAG)
@@ -187,10 +196,9 @@ class TrainingConfig:
     #: Correlation time of the exploration noise, in samples: within a cycle the noise is an AR(1)
     #: process ``n[k] = rho n[k-1] + sqrt(1 - rho^2) std e[k]`` with ``rho = exp(-1 / this)``, so
     #: each sample is still drawn from the policy's Gaussian but a perturbation lasts long enough
-    #: for the joints to follow it (colored exploration noise). 0 gives white noise. With white
-    #: noise a forward gait reached 0.07 m/s after 4,000 samples; with 10, 0.23-0.30 m/s
-    #: (benchmarks/learning/README.md).
-    noise_correlation_samples: float = 10.0
+    #: for the joints to follow it (colored exploration noise). 0 gives white noise. ``None`` takes
+    #: the primitive's own for its controller (:data:`NOISE_CORRELATION_SAMPLES`).
+    noise_correlation_samples: float | None = None
     #: Gait symmetry of the policy's mean: "mirror", "half_turn" or "none"; ``None`` takes the
     #: primitive's own (:data:`PRIMITIVE_SYMMETRY`) for the sinusoid and none for the network, and
     #: the configuration keeps the name it took.
@@ -339,7 +347,10 @@ class TrainingConfig:
             raise ValueError(f"n_step must be >= 1, got {self.n_step}")
         if self.validation_cycles < 0 or self.validation_warmup_cycles < 0:
             raise ValueError("validation_cycles and validation_warmup_cycles must be >= 0")
-        if not (math.isfinite(self.noise_correlation_samples) and self.noise_correlation_samples >= 0):
+        if self.noise_correlation_samples is None:
+            object.__setattr__(self, "noise_correlation_samples",
+                               NOISE_CORRELATION_SAMPLES[(self.primitive, self.controller)])
+        if not (math.isfinite(self.correlation_samples) and self.correlation_samples >= 0):
             raise ValueError(f"noise_correlation_samples must be >= 0, got {self.noise_correlation_samples}")
         for name in ("train_period_s", "test_period_s"):
             v = getattr(self, name)
@@ -387,6 +398,12 @@ class TrainingConfig:
                  Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
                             self.displacement_constraint, self.displacement_multiplier_rate))
         return tuple(c for c in every if c.target != 0)
+
+    @property
+    def correlation_samples(self) -> float:
+        """The exploration noise's correlation time (:attr:`noise_correlation_samples` as resolved)."""
+        assert self.noise_correlation_samples is not None  # set by __post_init__
+        return self.noise_correlation_samples
 
     @property
     def candidates(self) -> int:
@@ -487,7 +504,7 @@ def exploration_noise(rng: np.random.Generator, config: TrainingConfig, std: np.
     """One cycle's exploration noise (samples_per_cycle, ACT_DIM), rad: colored (:func:`colored_noise`)
     and scaled by the policy's spread ``std`` (ACT_DIM,); with ``symmetric_noise`` the second half
     of the cycle repeats the first on the legs opposite, as the gait symmetry has the mean do."""
-    unit = colored_noise(rng, config.samples_per_cycle, config.noise_correlation_samples)
+    unit = colored_noise(rng, config.samples_per_cycle, config.correlation_samples)
     if config.symmetric_noise and config.gait_symmetry != "none":
         perm, sign = SYMMETRIES[config.gait_symmetry]
         half = config.samples_per_cycle // 2
