@@ -25,8 +25,9 @@ not what the run keeps.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import fields
+from typing import Any
 
 import numpy as np
 
@@ -125,7 +126,8 @@ SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drif
              f"{TURN_DISPLACEMENT_LIMIT_M} m per cycle), then the best validation score")
 
 
-def _figures(validation: dict) -> EvalResult | None:
+def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
+    """A stored validation entry's figures (None when it has none: tracking lost, a fall in the warm-up)."""
     names = [f.name for f in fields(EvalResult)]
     if not all(isinstance(validation.get(n), int | float) for n in names):
         return None
@@ -136,7 +138,7 @@ def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[i
     """The iteration (1-based) the learning-curve ``rows`` keep: the best validation score among
     those whose validation figures are :func:`within_limits` (ties: the later one), or among all
     validated ones when none is; ``last`` when none was validated."""
-    scored = [(float(r["validation"]["score"]), int(r["iteration"]), _figures(r["validation"])) for r in rows
+    scored = [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
               if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
               and np.isfinite(r["validation"]["score"])]
     if not scored:

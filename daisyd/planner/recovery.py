@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -57,6 +57,7 @@ from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.validation import (
     TILT_COST_PER_RAD,
     TILT_LIMIT_RAD,
+    figures_of,
     validation_figures,
     validation_score,
     within_limits,
@@ -185,14 +186,6 @@ def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: Recover
     return True
 
 
-def _figures(entry: Mapping[str, Any]) -> EvalResult | None:
-    """A stored validation entry's figures (None when it has none: tracking lost, a fall in the warm-up)."""
-    names = [f.name for f in fields(EvalResult)]
-    if not all(isinstance(entry.get(n), int | float) for n in names):
-        return None
-    return EvalResult(**{n: entry[n] for n in names})
-
-
 #: Forward's recovery score: m/s paid per rad per cycle of turn past ``max_forward_turn_rad``.
 FORWARD_TURN_COST = 1.0
 
@@ -222,7 +215,7 @@ def recovery_score(primitive: str, e: EvalResult, config: RecoveryConfig) -> flo
 def _rank(primitive: str, entry: Mapping[str, Any] | None, config: RecoveryConfig) -> tuple[bool, float] | None:
     """A validation's rank, higher is better: within the limits first, then :func:`recovery_score`;
     None when it has no figures or no finite score (a fall, tracking lost)."""
-    e = _figures(entry) if entry is not None else None
+    e = figures_of(entry) if entry is not None else None
     if e is None:
         return None
     score = recovery_score(primitive, e, config)
@@ -351,7 +344,7 @@ def _validations(rows: Sequence[Mapping[str, Any]], primitive: str, config: Reco
         v = r.get("validation")
         if not isinstance(v, dict):
             continue
-        e = _figures(v)
+        e = figures_of(v)
         ours = recovery_score(primitive, e, config) if e is not None else math.nan
         out.append({"iteration": int(r["iteration"]), **{k: v[k] for k in v if k != "samples"},
                     "recovery_score": round(ours, 5) if math.isfinite(ours) else None,
