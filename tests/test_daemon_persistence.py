@@ -131,3 +131,39 @@ def test_fit_stopped_then_resumed_saves_coarse_models(client: TestClient, tmp_pa
     models = client.get("/api/models").json()
     assert models["library_version"] == 2 and models["models"]["forward"]["mean"][0] > 0.2
     assert models["info"]["cycles_played"] >= 4
+
+
+def test_a_stop_during_the_updates_ends_the_run_at_once_and_the_resumed_run_finds_them_due(
+        client: TestClient, tmp_path: Path) -> None:
+    """20,000 gradient steps take minutes here; a stop among them undoes them and ends the run within
+    the stop's wait (the run is ``stopped`` in the stop's own answer), every sample kept. The
+    resumed run finds the update due again: it starts updating before it plays another cycle."""
+    client.post("/api/enable")
+    run = client.post("/api/train", json={"primitive": "forward", "iterations": 1, "cycles_per_iteration": 3,
+                                          "updates_per_iteration": 20000, "init_candidates": 1,
+                                          "episode_cycles": 3}).json()
+    # Three training cycles from the seed's own draw (a batch's worth of 256 samples): the update is due.
+    wait_for(lambda: (client.get("/api/train").json()["progress"].get("samples") or 0) >= 300, timeout=60.0)
+    time.sleep(1.0)
+    answer = client.post("/api/runs/stop")
+    assert answer.status_code == 200, answer.text
+    stopped = answer.json()
+    assert stopped["progress"]["state"] == "stopped", stopped["progress"]["state"]
+    assert client.get(f"/api/runs/{run['run_id']}").json()["status"] == "stopped"
+    assert stopped["progress"]["iteration"] == 0 and stopped["progress"]["samples"] >= 300
+    run_dir = Path(client.get(f"/api/runs/{run['run_id']}").json()["run_dir"])
+    kept = sample_keys(run_dir)
+    assert len(kept) >= 300
+    from daisyd.learning.storage import SampleStore
+
+    store = SampleStore(run_dir / "samples.sqlite")
+    try:
+        assert store.iterations() == []  # no row of an update undone
+    finally:
+        store.close()
+    assert client.get("/api/library").json()["current"] == 1  # nothing saved from it
+    resumed = client.post(f"/api/runs/{run['run_id']}/resume").json()
+    time.sleep(3.0)  # longer than a training cycle
+    again = client.post("/api/runs/stop").json()
+    assert again["run_id"] == resumed["run_id"] and again["progress"]["state"] == "stopped"
+    assert again["progress"]["samples"] == stopped["progress"]["samples"] and sample_keys(run_dir) == kept

@@ -212,7 +212,7 @@ def test_cli_eval_and_bad_input(tmp_path: Path) -> None:
     assert run.returncode == 0, run.stderr
     figures = json.loads(run.stdout)
     assert set(figures) == {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle",
-                            "displacement_m_per_cycle", "max_tilt_rad", "falls"}
+                            "displacement_m_per_cycle", "max_tilt_rad", "falls", "lateral_m_per_cycle"}
     missing = subprocess.run([sys.executable, "-m", "daisyd", "eval", "turn", "--library", str(tmp_path / "none")],
                              cwd=REPO, capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "no library" in missing.stderr
@@ -261,3 +261,47 @@ def test_a_running_session_writes_its_table_and_draws_its_curve_only_at_the_end_
     assert table.exists() and not png.exists()
     session.close()
     assert png.stat().st_size > 0  # stopped before its end: drawn as far as it got
+
+
+def test_updates_cancelled_midway_are_undone_and_the_run_learns_as_one_never_cancelled(tmp_path: Path) -> None:
+    """A cancel among an iteration's gradient steps (a stop) leaves the learner as it was before
+    them: every tensor of its state (networks, optimisers, temperature) equal, no row, the update due
+    again; the run that then goes on ends with the same policy as one that was never cancelled."""
+    config = replace(TINY, updates_per_iteration=40)
+    plain = run_lockstep(TrainingSession(tmp_path / "plain", config))
+    session = TrainingSession(tmp_path / "cancelled", config)
+    update = session.update
+    asked = 0
+
+    def cancel() -> bool:
+        nonlocal asked
+        asked += 1
+        return asked > 7
+
+    def cancelled_first(cancel_: object = None) -> object:
+        if asked == 0:
+            before = dict(_flat(session.sac.state_dict()))
+            assert update(cancel=cancel) is None
+            assert asked == 8 and session.update_due and session.iteration == 0 and not session.store.iterations()
+            after = dict(_flat(session.sac.state_dict()))
+            assert before.keys() == after.keys()
+            for k, v in before.items():
+                same = torch.equal(v, after[k]) if isinstance(v, torch.Tensor) else v == after[k]
+                assert same, k
+        return update()
+
+    session.update = cancelled_first  # type: ignore[method-assign]
+    run_lockstep(session)
+    assert asked == 8
+    assert np.array_equal(session.primitive.params, plain.primitive.params)
+    plain.close()
+    session.close()
+
+
+def _flat(state: object, prefix: str = "") -> list[tuple[str, object]]:
+    """Every leaf of a nested state dict, as (dotted key, a copy of the value)."""
+    if isinstance(state, dict):
+        return [kv for k, v in state.items() for kv in _flat(v, f"{prefix}{k}.")]
+    if isinstance(state, list | tuple):
+        return [kv for i, v in enumerate(state) for kv in _flat(v, f"{prefix}{i}.")]
+    return [(prefix, state.clone() if isinstance(state, torch.Tensor) else state)]

@@ -62,6 +62,7 @@ def test_validation_figures_come_from_the_tracked_pose_after_the_warm_up() -> No
     assert e is not None and e.cycles == 2 and e.falls == 0
     assert e.speed_m_s == pytest.approx(0.3, abs=1e-6)
     assert e.lateral_drift_ratio == pytest.approx(0.05, abs=1e-6)
+    assert e.lateral_m_per_cycle == pytest.approx(0.03 / 2, abs=1e-6)  # left, in each cycle's own frame
     assert e.displacement_m_per_cycle == pytest.approx((0.3 + math.hypot(0.3, 0.03)) / 2, abs=1e-6)
     # A sample the tracker lost makes the figures meaningless; warm-up cycles are not measured.
     assert validation_figures([_record(0.0, 0.5, valid=False), _record(0.5, 0.8)], warmup_cycles=1) is not None
@@ -84,8 +85,22 @@ def test_validation_score_ranks_by_the_targets() -> None:
     assert validation_score("forward", _eval(0.5, falls=1)) == -math.inf
     # A gait that turns drifts more over the test's ten cycles than its two validation cycles show:
     # 0.04 rad per cycle adds 4 x 0.04 to the 0.05 seen, past the limit, and costs steeply.
+    # Figures stored without their sideways motion: the drift seen plus the turn's share unseen.
     assert expected_drift_ratio(_eval(0.3, drift=0.05, turn=0.04)) == pytest.approx(0.21)
     assert expected_drift_ratio(replace(_eval(0.3, drift=0.05, turn=0.04), cycles=10)) == pytest.approx(0.05)
+    # With it, the cycle's motion composed ten times: the arc of a turn alone (about h n / 2 of the
+    # way, less the chord's shortening) ...
+    arc = expected_drift_ratio(replace(_eval(0.3, turn=0.04), lateral_m_per_cycle=0.0))
+    assert arc == pytest.approx(math.tan(4.5 * 0.04), rel=1e-6)  # the chord of ten equal steps turns 4.5 h
+    # ... a straight crab of 3 cm per 30 cm cycle, 0.1 whatever the cycles ...
+    crab = replace(_eval(0.3, drift=0.1), lateral_m_per_cycle=0.03)
+    assert expected_drift_ratio(crab) == pytest.approx(0.1)
+    # ... and a gait that crabs left while it turns right: the two cancel over the test's cycles, as
+    # the walk of forward seed 11's iteration 12 did (validated 0.13 the old way, tested 0.014).
+    cancel = replace(_eval(0.3, drift=0.08, turn=-0.0133), lateral_m_per_cycle=0.018)
+    assert expected_drift_ratio(cancel) < 0.01 < expected_drift_ratio(replace(cancel, lateral_m_per_cycle=-0.018))
+    for name in ("mirror", "half_turn", "front_back"):  # the same drift seen through each symmetry
+        assert expected_drift_ratio(cancel.reflected(name)) == pytest.approx(expected_drift_ratio(cancel))
     assert validation_score("forward", _eval(0.34, drift=0.05, turn=0.04)) < validation_score("forward", _eval(0.29))
     assert validation_score("forward", _eval(0.0, drift=math.inf)) == 0.0
     # Turn right: the clockwise turn (negative heading change) less what the body moves.
@@ -246,7 +261,7 @@ def test_rollback_sends_the_policy_back_to_the_best_validated_iteration(tmp_path
     session reopened on the run has that policy too."""
     import sqlite3
 
-    config = replace(TINY, iterations=5, rollback_fraction=0.01, rollback_min=1e-9)
+    config = replace(TINY, iterations=5, rollback_fraction=0.01, rollback_min=1e-9, follow_images=False)
     session = TrainingSession(tmp_path / "run", config)
     run_lockstep(session)
     rows = session.store.iterations()
@@ -272,6 +287,47 @@ def test_rollback_sends_the_policy_back_to_the_best_validated_iteration(tmp_path
     again = TrainingSession(tmp_path / "run")
     if last:
         assert np.allclose(again.primitive.params, again.primitive_at(int(last)).params)
+    assert np.allclose(again.primitive.params, primitive.params)
+    again.close()
+
+
+def test_a_policy_whose_image_validates_better_is_played_through_it_from_then_on(tmp_path: Path) -> None:
+    """With the image followed at any gain, an iteration whose walk went backwards (its half turn
+    validates better) is followed by training cycles played with its image (the stored targets say
+    so), the KL penalty measured from the image; a session reopened on the run has that policy too."""
+    import sqlite3
+
+    from daisyd import robot
+
+    with pytest.raises(ValueError, match="reflection_margin"):
+        replace(TINY, reflection_margin=-0.1)
+    with pytest.raises(ValueError, match="validation"):
+        replace(TINY, follow_images=True, validation_cycles=0)
+    assert TrainingConfig(validation_cycles=0).follow_images is False
+    assert TrainingConfig().follow_images is True
+    assert TrainingConfig(primitive="turn").follow_images is False
+    config = replace(TINY, iterations=6, follow_images=True, reflection_margin=0.0)
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    rows = session.store.iterations()
+    flipped = [r for r in rows if r["validation"].get("reflected_to")]
+    assert flipped, "no iteration validated better as its image: the test needs another seed"
+    perm, sign = robot.BODY_SYMMETRIES["half_turn"]
+    con = sqlite3.connect(tmp_path / "run" / "samples.sqlite")
+    for r in flipped:
+        assert r["validation"]["reflected_to"] == "half_turn"
+        assert r["validation"]["speed_m_s"] < 0  # what the half turn makes a walk forward
+        if r["iteration"] == config.iterations:
+            continue
+        phase, want = con.execute(
+            "SELECT s.phase, s.target FROM samples s JOIN cycles c ON c.id = s.cycle "
+            "WHERE c.iteration = ? AND c.purpose = 'train' ORDER BY s.cycle, s.k LIMIT 1", (r["iteration"],)).fetchone()
+        q, _ = session.primitive_at(r["iteration"]).evaluate(np.array([phase]), STAND_POSE)
+        assert np.allclose(q[0][perm] * sign, np.frombuffer(want), atol=1e-5)
+    con.close()
+    primitive = session.primitive
+    session.close()
+    again = TrainingSession(tmp_path / "run")
     assert np.allclose(again.primitive.params, primitive.params)
     again.close()
 

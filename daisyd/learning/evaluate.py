@@ -7,6 +7,10 @@ body's heading when measurement starts (after the warm-up cycle), x forward and 
 * ``lateral_drift_ratio``: |lateral displacement| / |forward displacement| (inf if it did not move).
 * ``heading_change_rad_per_cycle``: mean heading change per cycle, signed (counter-clockwise
   positive: turn right gives a negative figure).
+* ``lateral_m_per_cycle``: mean sideways motion per cycle in the frame of the body at that cycle's
+  start, signed (left positive): with the forward motion and the heading change, the motion one
+  cycle repeats, from which more cycles than were measured can be predicted (NaN in figures stored
+  before it was measured).
 * ``displacement_m_per_cycle``: mean planar distance between each cycle's start and end.
 * ``max_tilt_rad``: the largest body tilt seen at any control tick.
 * ``falls``: cycles in which the robot fell (it is then put back on its feet and warmed up again).
@@ -39,17 +43,20 @@ class EvalResult:
     falls: int
     cycles: int
     period_s: float
+    lateral_m_per_cycle: float = math.nan
 
     def reflected(self, symmetry: str) -> EvalResult:
         """The figures that the same motion played through ``symmetry`` (a name of
         :data:`daisyd.robot.BODY_SYMMETRIES`) shows on a body that is its own image under it: the
         mirror flips the heading's sense, the half turn the walk's direction, the front/back
-        reflection both. Drift, displacement, tilt and falls are the same."""
+        reflection both; the sideways motion flips with one of them alone. Drift, displacement, tilt
+        and falls are the same."""
         if symmetry not in robot.BODY_SYMMETRIES:
             raise ValueError(f"unknown symmetry {symmetry!r}; choose from {list(robot.BODY_SYMMETRIES)}")
         walk, turn = robot.BODY_SYMMETRY_SIGNS[symmetry]
         return replace(self, speed_m_s=walk * self.speed_m_s,
-                       heading_change_rad_per_cycle=turn * self.heading_change_rad_per_cycle)
+                       heading_change_rad_per_cycle=turn * self.heading_change_rad_per_cycle,
+                       lateral_m_per_cycle=walk * turn * self.lateral_m_per_cycle)
 
     def to_json(self) -> dict[str, float | int]:
         return {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in asdict(self).items()}
@@ -75,7 +82,7 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
 
         request = CycleRequest(name, primitive, period_s, SAMPLES_PER_CYCLE)
         falls, done = 0, 0
-        forward = lateral = heading = distance = 0.0
+        forward = lateral = heading = distance = sideways = 0.0
         while done < cycles:
             for _ in range(warmup_cycles):
                 loop.play(request)
@@ -92,39 +99,42 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
                 segment.append(pose)
                 done += 1
             loop.tick_listeners.remove(watch)
-            f, lat, head, dist = measure_segment(segment)
+            f, lat, head, dist, side = measure_segment(segment)
             forward, lateral, heading, distance = forward + f, lateral + lat, heading + head, distance + dist
+            sideways += side
             if fell:
                 falls += 1
                 done += 1
                 backend.reset()
                 if falls > cycles:
                     break
-        return eval_result(forward, lateral, heading, distance, max_tilt, falls, done, period_s)
+        return eval_result(forward, lateral, heading, distance, sideways, max_tilt, falls, done, period_s)
     finally:
         backend.close()
 
 
-def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float]:
+def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float, float]:
     """What the body did over a run of cycles, from its pose at each cycle boundary (at least one):
     forward and lateral displacement (m) in the frame of the first pose, the summed heading change
-    (rad, counter-clockwise positive) and the summed planar distance between consecutive boundaries (m)."""
+    (rad, counter-clockwise positive), the summed planar distance between consecutive boundaries (m)
+    and the summed sideways motion of each cycle in the frame of its own start (m, left positive)."""
     d = body_frame_delta(poses[0], poses[-1])
-    heading = distance = 0.0
+    heading = distance = sideways = 0.0
     for a, b in zip(poses[:-1], poses[1:], strict=True):
         heading += float(wrap_angle(b.yaw - a.yaw))
         distance += float(np.hypot(b.x - a.x, b.y - a.y))
-    return float(d[0]), float(d[1]), heading, distance
+        sideways += float(body_frame_delta(a, b)[1])
+    return float(d[0]), float(d[1]), heading, distance, sideways
 
 
-def eval_result(forward: float, lateral: float, heading: float, distance: float, max_tilt: float, falls: int,
-                cycles: int, period_s: float) -> EvalResult:
+def eval_result(forward: float, lateral: float, heading: float, distance: float, sideways: float, max_tilt: float,
+                falls: int, cycles: int, period_s: float) -> EvalResult:
     """The figures of :class:`EvalResult` from the sums of :func:`measure_segment` over ``cycles``
     cycles (``falls`` of them ended in a fall and are not measured)."""
     measured = max(cycles - falls, 1)
     drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
     return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
-                      max_tilt, falls, cycles, period_s)
+                      max_tilt, falls, cycles, period_s, sideways / measured)
 
 
 @dataclass(frozen=True)

@@ -300,7 +300,7 @@ class SAC:
         self.qf1, self.qf2 = QNetwork(q_in, act_dim, c.q_hidden), QNetwork(q_in, act_dim, c.q_hidden)
         self.qf1_target, self.qf2_target = copy.deepcopy(self.qf1), copy.deepcopy(self.qf2)
         self.q_optimizer = torch.optim.Adam(list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=c.q_lr)
-        self.actor_optimizer = torch.optim.Adam(_actor_groups(self.actor, c), lr=c.policy_lr)
+        self.reset_actor_optimizer()
         self.target_entropy = float(c.target_entropy if c.target_entropy is not None else -act_dim)
         self.log_alpha = torch.tensor(math.log(c.alpha), requires_grad=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
@@ -309,6 +309,11 @@ class SAC:
     @property
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp()) if self.config.autotune else self.config.alpha
+
+    def reset_actor_optimizer(self) -> None:
+        """A fresh optimiser for the actor: its moments start again (after its parameters were set
+        from elsewhere: another iteration's policy, its image)."""
+        self.actor_optimizer = torch.optim.Adam(_actor_groups(self.actor, self.config), lr=self.config.policy_lr)
 
     def snapshot_old_policy(self) -> None:
         """Make the current actor the ``pi_old`` of the KL penalty (call at the start of an iteration)."""

@@ -34,6 +34,7 @@ with every collected sample kept (cycles it cut short are closed on the samples 
 
 from __future__ import annotations
 
+import copy
 import csv
 import fcntl
 import io
@@ -44,7 +45,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +56,6 @@ from daisyd import defaults, robot
 from daisyd.backend import Backend
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest, Telemetry
 from daisyd.learning.critic import CRITIC_DIM, critic_features
-from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.policies import (
     ACT_DIM,
     CONTROLLERS,
@@ -71,7 +71,7 @@ from daisyd.learning.policies import (
 from daisyd.learning.rewards import RewardConfig, tilt_excess_of
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
 from daisyd.learning.storage import SampleStore, TransitionArrays
-from daisyd.learning.validation import select_iteration, validation_figures, validation_score
+from daisyd.learning.validation import figures_of, select_iteration, validation_figures, validation_score
 from daisyd.library import FORMAT as LIBRARY_FORMAT
 from daisyd.library import (
     FORWARD,
@@ -108,6 +108,10 @@ SYMMETRIC_NOISE = {"forward": True, "turn": True}
 #: draws is what keeps a larger start from that. The turn's runs from 0.02 rad hardly turned in
 #: 14,000 samples (0.02-0.13 rad per cycle). (benchmarks/learning/README.md)
 INIT_AMPLITUDE_RAD = {"forward": 0.2, "turn": 0.3}
+#: Whether each primitive's policy follows its better image while learning
+#: (:attr:`TrainingConfig.follow_images`; benchmarks/learning/README.md). The turn's runs turned
+#: left at 5 of 428 validations stored here: not measured for it.
+FOLLOW_IMAGES = {"forward": True, "turn": False}
 INIT_CANDIDATES = {"forward": 5, "turn": 5}
 #: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
 #: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
@@ -266,6 +270,17 @@ class TrainingConfig:
     #: (0.51 and 0.49 m/s against 0.33 and 0.34) and lost seed 9's walk (0.18 against 0.45)
     #: (benchmarks/learning/README.md).
     init_reflections: bool = True
+    #: Keep following the better image while learning: after an iteration's validation, when one
+    #: of its images (as ``init_reflections`` counts them, from the same figures) scores above the
+    #: iteration's own by more than ``reflection_margin``, the policy is played through that image
+    #: from then on (its data and critics kept, the KL penalty measured from the image). An update
+    #: that turns the walk backwards carries on as the walk forward it is the image of: forward's
+    #: seed 11 went from -0.03 to -0.13 m/s and then stood still for the rest of its run (kept 0.024
+    #: m/s); followed through its half turn after iterations 1 and 4, it walked 0.52 m/s by
+    #: iteration 12. Seed 13 kept 0.67 m/s against 0.32 (benchmarks/learning/README.md). ``None``
+    #: takes the primitive's own (:data:`FOLLOW_IMAGES`).
+    follow_images: bool | None = None
+    reflection_margin: float = 0.02
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
     #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With
     #: one, every sample is also charged ``lambda`` per rad that its tilt exceeds
@@ -318,6 +333,12 @@ class TrainingConfig:
                                DISPLACEMENT_CONSTRAINT_M[self.primitive] if self.validation_cycles else 0.0)
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
+        if self.follow_images is None:
+            object.__setattr__(self, "follow_images", FOLLOW_IMAGES[self.primitive] and bool(self.validation_cycles))
+        if not (math.isfinite(self.reflection_margin) and self.reflection_margin >= 0):
+            raise ValueError(f"reflection_margin must be finite and >= 0, got {self.reflection_margin}")
+        if self.follow_images and not self.validation_cycles:
+            raise ValueError("follow_images needs validation cycles to score the images")
         if self.init_candidates is None:
             object.__setattr__(self, "init_candidates", INIT_CANDIDATES[self.primitive] if self.validation_cycles else 1)
         if self.candidates < 1:
@@ -452,6 +473,7 @@ class TrainingConfig:
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
+        d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
@@ -593,8 +615,8 @@ def candidate_score(primitive: str, entry: Mapping[str, Any], image: str = "iden
         return -math.inf
     if image == "identity":
         return float(entry["score"])
-    figures = EvalResult(**{f.name: entry[f.name] for f in fields(EvalResult)})
-    return validation_score(primitive, figures.reflected(image))
+    figures = figures_of(entry)
+    return -math.inf if figures is None else validation_score(primitive, figures.reflected(image))
 
 
 def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
@@ -658,7 +680,8 @@ class TrainingSession:
         #: CPU seconds this run's processes spent (every thread: the simulator stepped in lockstep,
         #: the updates), over the run's whole life as ``wall_s``: its wall time on a core of its own.
         self.cpu_s = 0.0
-        #: The iteration after whose validation the policy was last sent back (see rollback_fraction).
+        #: The iteration after whose validation the policy was last sent back or reflected (see
+        #: rollback_fraction, follow_images).
         self._restored_after: int | None = None
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
@@ -694,8 +717,11 @@ class TrainingSession:
             row = next((r for r in self.store.iterations() if r["iteration"] == self.iteration), None)
             if row is not None and "validation" not in row:
                 self._validating = self.iteration  # killed while validating: validate again
-            elif row is not None and row["validation"].get("rolled_back_to") and self._restored_after != self.iteration:
-                self._restore_actor(int(row["validation"]["rolled_back_to"]))  # killed before the checkpoint
+            elif row is not None and self._restored_after != self.iteration:  # killed before the checkpoint
+                if row["validation"].get("rolled_back_to"):
+                    self._restore_actor(int(row["validation"]["rolled_back_to"]))
+                if row["validation"].get("reflected_to"):
+                    self._reflect_actor(str(row["validation"]["reflected_to"]))
         # The initial candidate being scored (None: none, or chosen already).
         self._candidate: int | None = None
         if self.iteration == 0 and config.candidates > 1:
@@ -918,12 +944,18 @@ class TrainingSession:
         rows = {r["iteration"]: r for r in self.store.iterations()}
         row = rows.get(self._validating, {"iteration": self._validating})
         target = self._rollback_target(self._validating, entry["score"])
+        image = self._better_image(entry) if target is None else None
         if target is not None:
             entry["rolled_back_to"] = target
+        if image is not None:
+            entry["reflected_to"] = image
         row["validation"] = entry
         self.store.add_iteration(self._validating, row)
         if target is not None:
             self._restore_actor(target)
+        if image is not None:
+            self._reflect_actor(image)
+        if target is not None or image is not None:
             self._restored_after = self._validating
             self._save_checkpoint()
         self._validating = None
@@ -975,6 +1007,26 @@ class TrainingSession:
         margin = max(c.rollback_fraction * abs(best_score), c.rollback_min)
         return best if score is None or score < best_score - margin else None
 
+    def _better_image(self, entry: Mapping[str, Any]) -> str | None:
+        """The image of the policy just validated that scores above its own by more than
+        ``reflection_margin`` from ``entry``'s figures (see ``follow_images``), or None."""
+        c = self.config
+        if not c.follow_images or entry.get("score") is None:
+            return None
+        images = [i for i in distinct_images(c.gait_symmetry) if i != "identity"]
+        scores = [candidate_score(c.primitive, entry, image) for image in images]
+        if not scores or max(scores) <= float(entry["score"]) + c.reflection_margin:
+            return None
+        return images[int(np.argmax(scores))]
+
+    def _reflect_actor(self, image: str) -> None:
+        """Play the policy through ``image`` from now on: the KL penalty's reference is the image
+        and the policy's Adam moments start afresh (they belong to the joints it drove before)."""
+        reflect_actor(self.actor, image)
+        self.sac.snapshot_old_policy()
+        self.sac.reset_actor_optimizer()
+        self._primitive = actor_primitive(self.actor)
+
     def _restore_actor(self, iteration: int) -> None:
         """The policy as it was after ``iteration`` (its Adam moments start afresh)."""
         saved = self.store.get_meta(f"actor:{iteration}")
@@ -982,12 +1034,17 @@ class TrainingSession:
             raise ValueError(f"{self.run_dir} keeps no policy of iteration {iteration}")
         self.actor.load_state_dict({k: torch.tensor(v, dtype=torch.float32) for k, v in saved.items()})
         self.sac.snapshot_old_policy()
-        self.sac.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.sac.config.policy_lr)
+        self.sac.reset_actor_optimizer()
         self._primitive = actor_primitive(self.actor)
 
     # -- learning -------------------------------------------------------------------------------------
-    def update(self) -> dict[str, Any]:
-        """The iteration's SAC updates, its learning-curve row, and a checkpoint. Returns the row."""
+    def update(self, cancel: Callable[[], bool] | None = None) -> dict[str, Any] | None:
+        """The iteration's SAC updates, its learning-curve row, and a checkpoint. Returns the row.
+
+        ``cancel`` is asked before each gradient step (a stop requested from another thread): when
+        it answers True, the steps taken are undone (the learner is as before them, as a run resumed
+        from its checkpoint finds it), nothing is recorded and None is returned. The samples stay
+        and the update is due again."""
         with self._lock:
             if not self.update_due:
                 raise RuntimeError("no update is due: the iteration's cycles are not all in")
@@ -999,8 +1056,13 @@ class TrainingSession:
             info: dict[str, float] = {}
             multipliers = self.multipliers()
             self.buffer.cost_weight = np.array(list(multipliers.values()) or [0.0])
+            before = copy.deepcopy(self.sac.state_dict()) if cancel is not None else None
             if len(self.buffer) >= self.sac.config.batch_size:
                 for _ in range(c.updates):
+                    if cancel is not None and cancel():
+                        assert before is not None
+                        self.sac.load_state_dict(before)
+                        return None
                     info = self.sac.update(self.buffer.sample(self.sac.config.batch_size))
             update_s = time.perf_counter() - t0
             stats = self._iteration_stats(self.iteration)

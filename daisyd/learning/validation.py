@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import fields
+from dataclasses import MISSING, fields
 from typing import Any
 
 import numpy as np
@@ -58,16 +58,30 @@ DRIFT_EXCESS_COST = 2.0
 def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
     """The sideways drift ratio that ``cycles`` cycles would show, from the figures of fewer.
 
-    A gait that turns h rad per cycle while it walks d m per cycle walks an arc: after n cycles it is
-    about d h n^2 / 2 to the side of its first heading, a ratio of h n / 2 to the n d it walked, so
-    the drift of the ten test cycles is about 5 h, of which two validation cycles see only h (a
-    validation that turned 0.04 rad per cycle showed 0.10 where the test's ten cycles showed 0.17).
-    The figures' own drift plus the turn's share over the cycles they did not see.
+    A cyclic gait repeats one planar motion each cycle: forward d, sideways l (in the frame of the
+    cycle's start) and a turn h. ``cycles`` of them compose into a path whose end's sideways offset
+    from the first heading, over its forward one, is the drift the test's cycles see. The turn alone
+    walks an arc (about d h n^2 / 2 to the side after n cycles, a ratio of h n / 2: two validation
+    cycles see a fifth of what ten see), and a gait that crabs one way while it turns the other
+    cancels part of it: of 578 validated iterations of 54 forward runs that walked over 0.1 m/s in
+    their test, the composed motion predicted the test's drift within 0.007 (median; the sum of the
+    drift and the turn's share, without the sides, 0.013), and 45 at the drift target were outside
+    :data:`DRIFT_LIMIT` against 81 (``benchmarks/learning/drift_prediction.py``). Figures stored
+    without their sideways motion take that sum.
     """
     if not math.isfinite(e.lateral_drift_ratio):
         return math.inf
-    unseen = max(cycles - e.cycles, 0) / 2.0
-    return float(e.lateral_drift_ratio + unseen * abs(e.heading_change_rad_per_cycle))
+    if e.cycles >= cycles:
+        return float(e.lateral_drift_ratio)
+    if not math.isfinite(e.lateral_m_per_cycle):
+        return float(e.lateral_drift_ratio + (cycles - e.cycles) / 2.0 * abs(e.heading_change_rad_per_cycle))
+    step = e.speed_m_s * e.period_s
+    x = y = heading = 0.0
+    for _ in range(cycles):
+        x += step * math.cos(heading) - e.lateral_m_per_cycle * math.sin(heading)
+        y += step * math.sin(heading) + e.lateral_m_per_cycle * math.cos(heading)
+        heading += e.heading_change_rad_per_cycle
+    return abs(y) / abs(x) if abs(x) > 1e-9 else math.inf
 
 
 def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
@@ -83,9 +97,9 @@ def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> Ev
         return None
     boundaries = [measured[0].start.pose] + [r.end.pose for r in measured if r.end is not None]
     fell = any(has_fallen(s.pose) for s in states)
-    forward, lateral, heading, distance = measure_segment(boundaries)
+    forward, lateral, heading, distance, sideways = measure_segment(boundaries)
     max_tilt = max(s.pose.tilt for s in states)
-    return eval_result(forward, lateral, heading, distance, max_tilt, int(fell), len(measured),
+    return eval_result(forward, lateral, heading, distance, sideways, max_tilt, int(fell), len(measured),
                        measured[0].period_s)
 
 
@@ -122,16 +136,18 @@ def within_limits(primitive: str, e: EvalResult) -> bool:
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT}, turn motion "
-             f"{TURN_DISPLACEMENT_LIMIT_M} m per cycle), then the best validation score")
+SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's "
+             f"motion composed, turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle), then the best validation score")
 
 
 def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
     """A stored validation entry's figures (None when it has none: tracking lost, a fall in the warm-up)."""
-    names = [f.name for f in fields(EvalResult)]
+    names = [f.name for f in fields(EvalResult) if f.default is MISSING]
     if not all(isinstance(validation.get(n), int | float) for n in names):
         return None
-    return EvalResult(**{n: validation[n] for n in names})
+    optional = {f.name: validation[f.name] for f in fields(EvalResult)
+                if f.default is not MISSING and isinstance(validation.get(f.name), int | float)}
+    return EvalResult(**{n: validation[n] for n in names}, **optional)
 
 
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:

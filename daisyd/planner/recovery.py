@@ -446,6 +446,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         symmetry = getattr(start, "symmetry", "none") if controller == "nn" else "none"
         tc = TrainingConfig(primitive=primitive, controller=controller, iterations=iterations, seed=c.seed,
                             cycles_per_iteration=c.cycles_per_iteration, symmetry=symmetry, init_candidates=1,
+                            follow_images=False,  # a damaged body is not its own image
                             validation_cycles=c.validation_cycles, validation_warmup_cycles=c.validation_warmup_cycles,
                             test_period_s=planning_period_of(library), prior_runs=tuple(runs))
         run_dir = Path(work_dir) / f"recover_{primitive}"

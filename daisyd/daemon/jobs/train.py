@@ -230,7 +230,8 @@ class TrainJob(Job):
                     if session.finished:
                         break
                     if session.update_due:
-                        session.update()  # seconds of SAC; the robot holds its joints meanwhile
+                        # Seconds of SAC, the robot holding its joints; a stop undoes them at once.
+                        session.update(cancel=self.stop_event.is_set)
                         self.ctx.db.update_progress(self.run_id, self.progress())
                     elif session.episode_over:
                         if session.config.teleport:
