@@ -21,6 +21,7 @@ never a torn array.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -54,15 +55,48 @@ class MotorCareSettings:
     #: keeps warm, or one that no longer cools, needs a person (15 minutes: several times the two
     #: minutes an emulated X8 takes from 70 to 55).
     max_rest_s: float = 900.0
+    #: A rest whose hottest motor fell less than ``min_cooling_c`` over the last ``cooling_window_s``
+    #: asks the operator at once: the stand's own load holds it there, and waiting out ``max_rest_s``
+    #: would not cool it. An emulated X8 cooling from 70 towards a stand at 50 still falls 3.7 deg C
+    #: in the two minutes before it reaches 55; one settling above 55 falls less than 1 within about
+    #: five minutes of rest.
+    cooling_window_s: float = 120.0
+    min_cooling_c: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.pause_above_c) and math.isfinite(self.resume_below_c)):
             raise ValueError("motor_care: pause_above_c and resume_below_c must be finite")
-        if not (math.isfinite(self.max_rest_s) and self.max_rest_s > 0):
-            raise ValueError(f"motor_care: max_rest_s must be > 0, got {self.max_rest_s}")
+        for name in ("max_rest_s", "cooling_window_s", "min_cooling_c"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"motor_care: {name} must be > 0, got {value}")
         if not self.resume_below_c < self.pause_above_c:
             raise ValueError(f"motor_care: resume_below_c ({self.resume_below_c}) must be below pause_above_c "
                              f"({self.pause_above_c})")
+
+
+class CoolingWatch:
+    """Whether a rest still cools its motors: the hottest temperature over the last ``window_s``
+    (readings at any pace, the clock the caller's)."""
+
+    def __init__(self, window_s: float, min_drop_c: float):
+        self.window_s, self.min_drop_c = window_s, min_drop_c
+        self._readings: deque[tuple[float, float]] = deque()
+        self._first: float | None = None
+
+    def add(self, t: float, hottest_c: float) -> None:
+        if self._first is None:
+            self._first = t
+        self._readings.append((t, hottest_c))
+        while len(self._readings) > 1 and t - self._readings[1][0] >= self.window_s:
+            self._readings.popleft()
+
+    def stalled(self) -> bool:
+        """Readings cover a whole window and the hottest motor fell less than ``min_drop_c`` over it
+        (from the window's warmest reading to the latest)."""
+        if self._first is None or self._readings[-1][0] - self._first < self.window_s:
+            return False
+        return max(c for _, c in self._readings) - self._readings[-1][1] < self.min_drop_c
 
 
 class MotorCare:

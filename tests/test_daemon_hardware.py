@@ -195,6 +195,28 @@ def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(
         assert c.post("/api/train/stop").status_code == 200
 
 
+def test_a_rest_that_stopped_cooling_asks_the_operator_before_max_rest_s(tmp_path: Path) -> None:
+    """A motor the stand keeps warmer than resume_below_c, with max_rest_s far away: once the hottest
+    motor fell less than min_cooling_c over cooling_window_s, the run asks the operator at once."""
+    config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=900.0, cooling_window_s=3.0,
+                                  min_cooling_c=0.5)
+    with in_process_daemon(config, tmp_path) as (daemon, c):
+        assert c.post("/api/enable").status_code == 200
+        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
+                                          "init_candidates": 1}).status_code == 201
+        resting = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                           .startswith("cooling") else None, timeout=60.0)
+        assert resting["operator_calls"] == 0
+        asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                         .startswith("operator") else None, timeout=60.0)
+        assert re.search(r"motor \w+ at \d+ deg C has not cooled by 0.5 deg C in the last 3 s of rest",
+                         asked["waiting_for"]), asked["waiting_for"]
+        assert asked["operator_calls"] == 1 and asked["cooling"]["seconds"] < 900.0
+        kinds = [e["kind"] for e in c.get("/api/events?limit=500").json()]
+        assert "train_waiting" in kinds
+        assert c.post("/api/train/stop").status_code == 200
+
+
 def test_a_trip_while_training_waits_for_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
     """A motor that stops answering mid-run trips the robot: the training run does not end, it waits for
     the operator with every sample kept, and their continue enables the motors and the run goes on."""

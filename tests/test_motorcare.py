@@ -179,3 +179,25 @@ def test_motor_care_settings_are_checked_and_read_from_the_hardware_config() -> 
     table["hardware"]["motor_care"] = {"pause_at": 45.0}
     with pytest.raises(ValueError, match="unknown key"):
         HardwareConfig.from_dict(table)
+
+
+def test_cooling_watch_stalls_only_after_a_whole_window_without_the_drop() -> None:
+    """A rest still cooling never stalls; one that settled stalls once its readings cover a whole
+    window with less than the drop asked for, whatever their pace."""
+    from daisyd.motorcare import CoolingWatch
+
+    cooling, settled = CoolingWatch(10.0, 1.0), CoolingWatch(10.0, 1.0)
+    for k in range(200):
+        t = 0.1 * k
+        cooling.add(t, 70.0 - 0.5 * t)  # 5 deg C per window
+        settled.add(t, 56.0 + 0.2 * math.exp(-t))  # within 0.2 of where the stand holds it
+        assert not cooling.stalled()
+        assert settled.stalled() == (t >= 10.0)
+    slow = CoolingWatch(10.0, 1.0)  # one reading a window apart is enough
+    slow.add(0.0, 60.0)
+    slow.add(10.0, 59.5)
+    assert slow.stalled()
+    with pytest.raises(ValueError, match="cooling_window_s"):
+        MotorCareSettings(cooling_window_s=0.0)
+    with pytest.raises(ValueError, match="min_cooling_c"):
+        MotorCareSettings(min_cooling_c=math.nan)

@@ -18,7 +18,7 @@ from daisyd.daemon import db as dbm
 from daisyd.daemon.jobs.base import PROGRESS_EVERY_S, Job, JobContext
 from daisyd.daemon.jobs.handoff import SessionHandoff
 from daisyd.daemon.loop import Conflict
-from daisyd.motorcare import MotorCare
+from daisyd.motorcare import CoolingWatch, MotorCare
 from daisyd.primitives import ToPose
 from daisyd.recording import curve_row
 from daisyd.workspace import RESET_TAG, Homing
@@ -378,12 +378,20 @@ class TrainJob(Job):
             return False
         self.ctx.runner.control.hold_here()
         last_progress = time.monotonic()
+        watch = CoolingWatch(care.cooling_window_s, care.min_cooling_c)
         while not self.motor_care.cooled():
             if self.stop_event.wait(0.1):
                 return False
             hottest = self.motor_care.hottest()
+            if hottest is not None:
+                watch.add(time.monotonic(), hottest[1])
+            joint, temp = hottest if hottest is not None else (joint, temp)
+            if watch.stalled():
+                return self._wait_for_operator(
+                    f"motor {joint} at {temp:.0f} deg C has not cooled by {care.min_cooling_c:g} deg C in the last "
+                    f"{care.cooling_window_s:g} s of rest (it should fall below {care.resume_below_c:g}): the "
+                    "stand's own load may keep it warm", "unload the robot or let it cool")
             if time.monotonic() - started > care.max_rest_s:
-                joint, temp = hottest if hottest is not None else (joint, temp)
                 return self._wait_for_operator(
                     f"motor {joint} still at {temp:.0f} deg C after {care.max_rest_s:g} s of rest (it should fall below "
                     f"{care.resume_below_c:g})", "check what keeps it warm, let it cool")
