@@ -56,6 +56,7 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
 import schemathesis
 from schemathesis.config import SchemathesisConfig
 from schemathesis.core.result import Ok
@@ -266,11 +267,10 @@ def _spread(values: list[float]) -> dict[str, float | int]:
     """Count, mean, median, 95th percentile and largest of ``values``."""
     if not values:
         return {"n": 0}
-    ordered = sorted(values)
-    def at(q: float) -> float:
-        return round(ordered[min(len(ordered) - 1, int(q * len(ordered)))], 4)
-    return {"n": len(ordered), "mean": round(sum(ordered) / len(ordered), 4), "p50": at(0.5), "p95": at(0.95),
-            "max": round(ordered[-1], 4)}
+    a = np.asarray(values, dtype=float)
+    p50, p95 = np.percentile(a, [50, 95], method="higher")
+    return {"n": int(a.size), "mean": round(float(a.mean()), 4), "p50": round(float(p50), 4),
+            "p95": round(float(p95), 4), "max": round(float(a.max()), 4)}
 
 
 def fuzz(max_examples: int, stateful_examples: int, max_steps: int | None, seed: int, phases: list[str],

@@ -330,10 +330,17 @@ def start_validation(primitive: str, run: Sequence[CycleRecord], config: Recover
     figures = validation_figures(records, config.validation_warmup_cycles)
     if figures is None:
         return {"score": None, "note": "tracking lost during the start's re-fit run"}
-    score, ours = validation_score(primitive, figures), recovery_score(primitive, figures, config)
+    score = validation_score(primitive, figures)
     return {**figures.to_json(), "score": round(score, 5) if math.isfinite(score) else None,
-            "recovery_score": round(ours, 5) if math.isfinite(ours) else None,
-            "within_limits": within_limits(primitive, figures)}
+            **_judged(primitive, figures, config)}
+
+
+def _judged(primitive: str, figures: EvalResult | None, config: RecoveryConfig) -> dict[str, Any]:
+    """What recovery reports of validation ``figures`` beside the training's own score: the recovery
+    score and whether they are within the limits (None, False: no figures)."""
+    ours = recovery_score(primitive, figures, config) if figures is not None else math.nan
+    return {"recovery_score": round(ours, 5) if math.isfinite(ours) else None,
+            "within_limits": figures is not None and within_limits(primitive, figures)}
 
 
 def _validations(rows: Sequence[Mapping[str, Any]], primitive: str, config: RecoveryConfig) -> list[dict[str, Any]]:
@@ -344,11 +351,8 @@ def _validations(rows: Sequence[Mapping[str, Any]], primitive: str, config: Reco
         v = r.get("validation")
         if not isinstance(v, dict):
             continue
-        e = figures_of(v)
-        ours = recovery_score(primitive, e, config) if e is not None else math.nan
         out.append({"iteration": int(r["iteration"]), **{k: v[k] for k in v if k != "samples"},
-                    "recovery_score": round(ours, 5) if math.isfinite(ours) else None,
-                    "within_limits": e is not None and within_limits(primitive, e)})
+                    **_judged(primitive, figures_of(v), config)})
     return out
 
 
