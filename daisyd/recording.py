@@ -44,7 +44,8 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -528,6 +529,11 @@ class Recorder:
     def on_cycle(self, record: CycleRecord) -> None:
         self._put(("cycle", record))
 
+    def attach(self, loop: Any) -> None:
+        """Record every tick and cycle of ``loop`` (a :class:`daisyd.control.ControlLoop`)."""
+        loop.tick_listeners.append(self.on_tick)
+        loop.cycle_listeners.append(self.on_cycle)
+
     def plan(self, status: Any, playing: str = "") -> None:
         """A goal run's decision (a :class:`daisyd.planner.goals.GoalStatus`) that chose the cycle of
         ``playing`` about to start."""
@@ -813,3 +819,18 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON")
+
+
+@contextmanager
+def recording_to(path: str | Path | None, metadata: Mapping[str, str]) -> Iterator[Recorder | None]:
+    """A :class:`Recorder` writing one MCAP file at ``path`` for the ``with`` block (finished when it
+    ends, however it ends), or None when ``path`` is None (a command run without ``--record``)."""
+    if path is None:
+        yield None
+        return
+    recorder = Recorder()
+    try:
+        recorder.open_file(path, metadata)
+        yield recorder
+    finally:
+        recorder.close()

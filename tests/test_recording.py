@@ -393,3 +393,30 @@ def test_a_session_rotates_its_files_and_keeps_the_newest(tmp_path, sim, limit):
     assert ticks[-1][-1] == 12 * 30 - 1 and recording.EVENTS in read_all(files[-1])
     with pytest.raises(ValueError):
         recording.Session(tmp_path, 0, 1.0, 1, {})
+
+
+def test_train_and_fit_record_their_runs(tmp_path: Path) -> None:
+    """``daisyd train --record`` and ``daisyd fit --record``: every tick's state (no tick missing),
+    every cycle, and for the training its learning curve, one row per iteration; ``replay`` reads them."""
+    library = tmp_path / "lib"
+    shutil.copytree(Path(__file__).resolve().parent.parent / "daisyd" / "default_library", library)
+    train = tmp_path / "train.mcap"
+    out = daisyd("train", "forward", "--library", str(library), "--iterations", "2", "--updates-per-iteration", "20",
+                 "--eval-cycles", "1", "--validation-cycles", "1", "--record", str(train), "--json", timeout=300.0)
+    assert out.returncode == 0, out.stderr
+    topics = read_all(train)
+    states = [recording.decode_state(d) for _, d, _ in topics[recording.STATE]]
+    ticks = np.array([s["tick"] for s in states])
+    assert ticks[0] == 0 and np.all(np.diff(ticks) == 1), "a tick is missing from /daisyd/state"
+    curve = [json.loads(d) for _, d, _ in topics[recording.LEARNING_CURVE]]
+    assert [row["iteration"] for row in curve] == [1, 2] and all(row["eval"] for row in curve)
+    cycles = [json.loads(d) for _, d, _ in topics[recording.CYCLE]]
+    assert cycles and all(c["name"] == "forward" for c in cycles)
+    summary = json.loads(daisyd("replay", str(train), "--json").stdout)
+    assert summary["metadata"]["kind"] == "train" and summary["topics"][recording.LEARNING_CURVE]["messages"] == 2
+    fit = tmp_path / "fit.mcap"
+    out = daisyd("fit", "--library", str(library), "--cycles", "4", "--record", str(fit), "--json")
+    assert out.returncode == 0, out.stderr
+    topics = read_all(fit)
+    assert len(topics[recording.CYCLE]) >= 4 and topics[recording.STATE]
+    assert json.loads(daisyd("replay", str(fit), "--json").stdout)["metadata"]["kind"] == "fit"

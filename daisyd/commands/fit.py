@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from daisyd.cliargs import non_negative_float, positive_float, positive_int
 from daisyd.planner.coarse import fit_in_sim, save_models
 from daisyd.planner.runner import load_library
+from daisyd.recording import recording_to
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,13 +23,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--tracking-noise", type=non_negative_float, default=0.0, metavar="METRES",
                         help="tracker position noise, standard deviation (default 0)")
     parser.add_argument("--json", action="store_true", help="print only the fitted models as JSON")
+    parser.add_argument("--record", metavar="FILE.mcap",
+                        help="record the fit (state every tick, each cycle) into an MCAP file (needs the record extra)")
     parser.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     library, path = load_library(args.library, None)
-    models = fit_in_sim(library, cycles=args.cycles, seed=args.seed, friction=args.friction,
-                        tracking_noise_m=args.tracking_noise)
+    with recording_to(args.record, {"kind": "fit", "command": "daisyd " + " ".join(sys.argv[1:]),
+                                    "library": str(path)}) as recorder:
+        models = fit_in_sim(library, cycles=args.cycles, seed=args.seed, friction=args.friction,
+                            tracking_noise_m=args.tracking_noise, recorder=recorder)
     version = save_models(library, models, str(path))
     if args.json:
         print(json.dumps({"library": str(path), "version": version, **models.to_section()}))

@@ -65,6 +65,7 @@ from daisyd.planner.runner import (
     log_stderr,
     run_goal_episode,
 )
+from daisyd.recording import recording_to
 from daisyd.sim.damage import DEAD_JOINT_MODES, parse_dead_joint
 from daisyd.sim.floor import MAX_SLOPE_DEG, Floor, parse_friction_zone
 
@@ -182,15 +183,9 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError("--save-adapted needs --library (a library of your own, not the shipped one) and adaptation "
                          "(not --no-adapt)")
     library, _ = load_library(args.library, args.controller)
-    recorder = None
-    if args.record is not None:
-        from daisyd.recording import Recorder
-
-        recorder = Recorder()
-        recorder.open_file(args.record, {"kind": "goal", "command": "daisyd " + " ".join(sys.argv[1:]),
-                                         "waypoints": json.dumps(waypoints)})
     damage: dict[str, Any] | None = None
-    try:
+    with recording_to(args.record, {"kind": "goal", "command": "daisyd " + " ".join(sys.argv[1:]),
+                                    "waypoints": json.dumps(waypoints)}) as recorder:
         models = coarse_models_for(library, seed=args.seed, friction=args.friction, log=log_stderr)
         walk = functools.partial(run_goal_episode, waypoints=waypoints, friction=args.friction,
                                  tracking_noise_m=args.tracking_noise, tracking_dropout=args.tracking_dropout,
@@ -207,9 +202,6 @@ def _main(args: argparse.Namespace) -> int:
             # On from where it stopped, to the waypoints it had not passed.
             result = walk(library, models, start_pose=first.end_pose,
                           waypoints=waypoints[min(first.waypoint_index, len(waypoints) - 1):])
-    finally:
-        if recorder is not None:
-            recorder.close()
     summary = result.summary()
     if damage is not None:
         summary["damage"] = damage

@@ -72,6 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prior", action="append", default=None, help="run directory whose data to reuse (repeatable)")
     p.add_argument("--no-prior", action="store_true", help="learn from this run's data only")
     p.add_argument("--eval-cycles", type=positive_int, default=10, help="test cycles after each iteration")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="record the run (state every tick, each cycle, the learning curve) into an MCAP file (needs "
+                        "the record extra)")
     p.add_argument("--validation-cycles", type=non_negative_int, default=2,
                    help="cycles of the policy's mean played after each update (after a warm-up cycle) to choose "
                         "the iteration the run keeps; counted in the samples (default 2; 0: keep the last)")
@@ -168,9 +171,12 @@ def _main(args: argparse.Namespace) -> int:
 
     previous = signal.getsignal(signal.SIGTERM)
     command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    from daisyd.recording import recording_to
+
     try:
-        result = train_primitive(library, config, run_dir=run_dir, command=command, on_progress=progress,
-                                 evaluator=evaluator, on_session=on_session)
+        with recording_to(args.record, {"kind": "train", "command": command, "run_dir": str(run_dir)}) as recorder:
+            result = train_primitive(library, config, run_dir=run_dir, command=command, on_progress=progress,
+                                     evaluator=evaluator, on_session=on_session, recorder=recorder)
     finally:
         signal.signal(signal.SIGTERM, previous)
         bar.close()

@@ -47,7 +47,7 @@ import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -84,6 +84,9 @@ from daisyd.library import (
 )
 from daisyd.primitives import Primitive, StandStill
 from daisyd.types import Pose, RobotState, body_frame_delta
+
+if TYPE_CHECKING:
+    from daisyd.recording import Recorder
 from daisyd.workspace import Area, Homing, home_pose, near_edge
 
 #: The primitives this module trains, and the library name each is saved under.
@@ -1343,7 +1346,7 @@ def plot_curve(rows: list[dict[str, Any]], path: Path, primitive: str) -> None:
 
 
 def run_lockstep(session: TrainingSession, backend: Backend | None = None,
-                 operator: Callable[[str], None] | None = None) -> TrainingSession:
+                 operator: Callable[[str], None] | None = None, recorder: Recorder | None = None) -> TrainingSession:
     """Drive ``session`` to its end (or its stop) on ``backend`` in lockstep; by default a private
     :class:`~daisyd.sim.backend.PyBulletBackend`, reset at every episode end.
 
@@ -1351,6 +1354,7 @@ def run_lockstep(session: TrainingSession, backend: Backend | None = None,
     robot back to the area's centre (:func:`walk_home`), its cycles stored apart, and where it cannot
     (a fall, tracking lost, too far) ``operator(reason)`` is called, which must see that the robot
     stands at the start again (default: a simulator's :meth:`operator_place`, a person carrying it).
+    With ``recorder`` (:class:`daisyd.recording.Recorder`) every tick and cycle goes to its outputs.
     """
     own = backend is None
     config = session.config
@@ -1364,6 +1368,8 @@ def run_lockstep(session: TrainingSession, backend: Backend | None = None,
     try:
         loop = ControlLoop(backend)
         session.attach(loop)
+        if recorder is not None:
+            recorder.attach(loop)
         backend.enable()
         while not session.finished and not session.stopped:
             if session.update_due:

@@ -15,9 +15,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from daisyd.learning.train import Progress, TrainingConfig, TrainingSession, run_lockstep
+
+if TYPE_CHECKING:
+    from daisyd.recording import Recorder
 
 
 def default_run_dir(library: str | os.PathLike[str], config: TrainingConfig) -> Path:
@@ -56,22 +59,33 @@ def train_primitive(library: str | os.PathLike[str], config: TrainingConfig, *, 
                     command: str = "", on_progress: Callable[[Progress], None] | None = None,
                     evaluator: Callable[[Any], dict[str, Any]] | None = None,
                     on_session: Callable[[TrainingSession], None] | None = None,
-                    eval_cycles: int = 10) -> TrainResult:
+                    eval_cycles: int = 10, recorder: Recorder | None = None) -> TrainResult:
     """Train (or resume) ``config``'s primitive in the simulator and save it into ``library``.
 
     ``evaluator`` (optional) is called on each iteration's primitive for the learning curve (the
     test evaluation: reported, never used to choose). ``on_session`` gets the session before it runs
     (to wire a stop signal to :meth:`TrainingSession.stop`). A run that stops early exports nothing.
+    ``recorder`` gets every tick and cycle (:func:`run_lockstep`) and each iteration's learning-curve row.
     """
     from daisyd.learning.evaluate import evaluate_primitive
 
     rd = Path(run_dir) if run_dir is not None else default_run_dir(library, config)
     t0 = time.perf_counter()
-    session = TrainingSession(rd, config, on_progress=on_progress, evaluator=evaluator)
+    progress = on_progress
+    if recorder is not None:
+        from daisyd.recording import curve_row
+
+        def progress(p: Progress) -> None:
+            if p.event == "update":
+                recorder.curve(curve_row(p))
+            if on_progress is not None:
+                on_progress(p)
+
+    session = TrainingSession(rd, config, on_progress=progress, evaluator=evaluator)
     try:
         if on_session is not None:
             on_session(session)
-        run_lockstep(session)
+        run_lockstep(session, recorder=recorder)
         if not session.finished:
             return TrainResult(rd, False, session.samples, session.prior_samples, time.perf_counter() - t0,
                                curve=session.store.iterations(), reset_samples=session.reset_samples,

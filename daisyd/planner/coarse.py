@@ -25,7 +25,7 @@ import math
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from daisyd import defaults
 from daisyd.control import CycleRecord, CycleRequest
 from daisyd.library import MirroredPrimitive, PrimitiveLibrary, fingerprint
 from daisyd.types import body_frame_delta, wrap_angle
+
+if TYPE_CHECKING:
+    from daisyd.recording import Recorder
 
 #: Key of the coarse models in ``PrimitiveLibrary.sections``.
 SECTION = "coarse_models"
@@ -348,8 +351,10 @@ def save_models(library: PrimitiveLibrary, models: CoarseModels, directory: str)
 
 
 def fit_in_sim(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, friction: float = 0.85,
-               tracking_noise_m: float = 0.0, period_s: float | None = None) -> CoarseModels:
-    """Fit coarse models in lockstep on a private simulated Daisy (started standing at the origin)."""
+               tracking_noise_m: float = 0.0, period_s: float | None = None,
+               recorder: Recorder | None = None) -> CoarseModels:
+    """Fit coarse models in lockstep on a private simulated Daisy (started standing at the origin);
+    with ``recorder`` (:class:`daisyd.recording.Recorder`) every tick and cycle goes to its outputs."""
     from daisyd.control import ControlLoop
     from daisyd.sim.backend import PyBulletBackend, TrackerConfig
 
@@ -358,6 +363,8 @@ def fit_in_sim(library: PrimitiveLibrary, cycles: int = 50, seed: int = 0, frict
     try:
         fitter = CoarseFitter(library, cycles=cycles, period_s=period_s, seed=seed)
         loop = ControlLoop(backend, scheduler=fitter)
+        if recorder is not None:
+            recorder.attach(loop)
         backend.enable()
         while not fitter.done:
             if not backend.enabled:  # a backend that trips stops being asked for cycles: do not wait for ever

@@ -213,8 +213,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
 
         loop = ControlLoop(backend, scheduler=scheduler)
         if recorder is not None:
-            loop.tick_listeners.append(recorder.on_tick)
-            loop.cycle_listeners.append(recorder.on_cycle)
+            recorder.attach(loop)
         start = backend.true_pose()
         path = [(start.x, start.y)]
         names: list[str] = []
