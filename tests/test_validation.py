@@ -261,7 +261,7 @@ def test_rollback_sends_the_policy_back_to_the_best_validated_iteration(tmp_path
     session reopened on the run has that policy too."""
     import sqlite3
 
-    config = replace(TINY, iterations=5, rollback_fraction=0.01, rollback_min=1e-9, follow_images=False)
+    config = replace(TINY, iterations=5, rollback_fraction=0.01, rollback_min=1e-9)
     session = TrainingSession(tmp_path / "run", config)
     run_lockstep(session)
     rows = session.store.iterations()
@@ -304,7 +304,7 @@ def test_a_policy_whose_image_validates_better_is_played_through_it_from_then_on
     with pytest.raises(ValueError, match="validation"):
         replace(TINY, follow_images=True, validation_cycles=0)
     assert TrainingConfig(validation_cycles=0).follow_images is False
-    assert TrainingConfig().follow_images is True
+    assert TrainingConfig().follow_images is False  # off by default (FOLLOW_IMAGES)
     assert TrainingConfig(primitive="turn").follow_images is False
     config = replace(TINY, iterations=6, follow_images=True, reflection_margin=0.0)
     session = TrainingSession(tmp_path / "run", config)

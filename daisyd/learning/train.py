@@ -112,9 +112,12 @@ SYMMETRIC_NOISE = {"forward": True, "turn": True}
 #: 14,000 samples (0.02-0.13 rad per cycle). (benchmarks/learning/README.md)
 INIT_AMPLITUDE_RAD = {"forward": 0.2, "turn": 0.3}
 #: Whether each primitive's policy follows its better image while learning
-#: (:attr:`TrainingConfig.follow_images`; benchmarks/learning/README.md). The turn's runs turned
-#: left at 5 of 428 validations stored here: not measured for it.
-FOLLOW_IMAGES = {"forward": True, "turn": False}
+#: (:attr:`TrainingConfig.follow_images`). Off: on the two seeds it was found on (11, 13) forward
+#: kept 0.52 and 0.67 m/s against 0.02 and 0.32, but on the two fresh ones where it acted (0, 4 of
+#: the pipeline) it kept 0.022 and 0.133, and seed 0 without it 0.199, reaching every goal where
+#: with it none (benchmarks/learning/README.md). The turn's runs turned left at 5 of 428
+#: validations stored here.
+FOLLOW_IMAGES = {"forward": False, "turn": False}
 INIT_CANDIDATES = {"forward": 5, "turn": 5}
 #: SAC gradient steps per sample collected, per primitive. Forward's runs that climbed slowly (seeds
 #: still under 0.15 m/s at 10,000 samples with one step per sample) reached 0.34-0.39 m/s with three
@@ -280,8 +283,8 @@ class TrainingConfig:
     #: that turns the walk backwards carries on as the walk forward it is the image of: forward's
     #: seed 11 went from -0.03 to -0.13 m/s and then stood still for the rest of its run (kept 0.024
     #: m/s); followed through its half turn after iterations 1 and 4, it walked 0.52 m/s by
-    #: iteration 12. Seed 13 kept 0.67 m/s against 0.32 (benchmarks/learning/README.md). ``None``
-    #: takes the primitive's own (:data:`FOLLOW_IMAGES`).
+    #: iteration 12. On fresh seeds it did not hold (see :data:`FOLLOW_IMAGES`). ``None`` takes
+    #: the primitive's own (:data:`FOLLOW_IMAGES`).
     follow_images: bool | None = None
     reflection_margin: float = 0.02
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
