@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from daisyd.control import CycleRecord, Sample
+from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.storage import blob_to_state
 from daisyd.learning.validation import (
     DRIFT_LIMIT,
@@ -34,8 +35,7 @@ from daisyd.learning.validation import (
     validation_figures,
     validation_score,
 )
-
-DRIFT_TARGET = 0.10
+from daisyd.planner.pipeline import TARGETS
 
 
 def _records(db: sqlite3.Connection, iteration: int) -> list[CycleRecord]:
@@ -51,24 +51,37 @@ def _records(db: sqlite3.Connection, iteration: int) -> list[CycleRecord]:
     return out
 
 
-def rows_of(path: Path, min_speed: float) -> list[dict[str, Any]]:
+def _forward_run(path: Path) -> tuple[sqlite3.Connection, int, int] | None:
+    """A forward run's samples, read only, with its validation's warm-up and measured cycles; None
+    (and nothing left open) for another primitive or a run without validation."""
     db_path = path / "samples.sqlite" if path.is_dir() else path
     db = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    config = json.loads(db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
+    if config.get("primitive") != "forward" or not config.get("validation_cycles"):
+        db.close()
+        return None
+    return db, int(config.get("validation_warmup_cycles", 1)), int(config["validation_cycles"])
+
+
+def _validated_again(db: sqlite3.Connection, iteration: int, warmup: int, measured: int) -> EvalResult | None:
+    """``iteration``'s validation figures measured again from its stored cycles (None: incomplete)."""
+    records = _records(db, iteration)[-(warmup + measured):]
+    return validation_figures(records, warmup) if len(records) == warmup + measured else None
+
+
+def rows_of(path: Path, min_speed: float) -> list[dict[str, Any]]:
+    run = _forward_run(path)
+    if run is None:
+        return []
+    db, warmup, measured = run
     try:
-        config = json.loads(db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
-        if config.get("primitive") != "forward" or not config.get("validation_cycles"):
-            return []
-        measured, warmup = int(config["validation_cycles"]), int(config.get("validation_warmup_cycles", 1))
         out = []
         for (data,) in db.execute("SELECT data FROM iterations ORDER BY iteration"):
             row = json.loads(data)
             test = row.get("eval")
             if not test or not row.get("validation") or test["speed_m_s"] <= min_speed:
                 continue
-            records = _records(db, row["iteration"])[-(warmup + measured):]
-            if len(records) < warmup + measured:
-                continue
-            figures = validation_figures(records, warmup)
+            figures = _validated_again(db, row["iteration"], warmup, measured)
             if figures is None or figures.falls:
                 continue
             out.append({"run": str(path), "iteration": row["iteration"], "test_drift": test["lateral_drift_ratio"],
@@ -79,38 +92,39 @@ def rows_of(path: Path, min_speed: float) -> list[dict[str, Any]]:
         db.close()
 
 
+#: The forward targets (:data:`daisyd.planner.pipeline.TARGETS`), by the test figure each holds.
+FORWARD_TARGETS = {t.figure.removeprefix("forward_"): t for t in TARGETS if t.name.startswith("forward_")}
+DRIFT_TARGET = FORWARD_TARGETS["lateral_drift_ratio"].threshold
+
+
 def meets_target(e: dict[str, Any]) -> bool:
-    """The forward target: 0.30 m/s, drift under 10 %, tilt under 0.15 rad, no falls."""
-    return bool(e["speed_m_s"] >= 0.3 and e["lateral_drift_ratio"] < DRIFT_TARGET and e["max_tilt_rad"] < 0.15
-                and e["falls"] == 0)
+    """Test figures ``e`` at every forward target: speed, drift, tilt, no falls."""
+    return all(t.met(float(e[figure])) for figure, t in FORWARD_TARGETS.items())
 
 
 def reselect(path: Path) -> dict[str, Any] | None:
     """The iteration a forward run kept, and the one it keeps with its validations measured and
     scored again (the sideways motion included), each with its test figures."""
-    db_path = path / "samples.sqlite" if path.is_dir() else path
-    db = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    run = _forward_run(path)
+    if run is None:
+        return None
+    db, warmup, measured = run
     try:
-        config = json.loads(db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
-        if config.get("primitive") != "forward" or not config.get("validation_cycles"):
-            return None
-        measured, warmup = int(config["validation_cycles"]), int(config.get("validation_warmup_cycles", 1))
         rows = [json.loads(d) for (d,) in db.execute("SELECT data FROM iterations ORDER BY iteration")]
         if not rows or any(not r.get("eval") for r in rows):
             return None
         again = []
         for row in rows:
             row = dict(row)
-            records = _records(db, row["iteration"])[-(warmup + measured):]
-            figures = validation_figures(records, warmup) if len(records) == warmup + measured else None
+            figures = _validated_again(db, row["iteration"], warmup, measured)
             if figures is not None:
                 score = validation_score("forward", figures)
                 row["validation"] = {**figures.to_json(), "score": score if math.isfinite(score) else None}
             again.append(row)
         kept, _ = select_iteration(rows, len(rows), "forward")
         now, _ = select_iteration(again, len(again), "forward")
-        best = max(r["eval"]["speed_m_s"] for r in rows if meets_target(r["eval"])) if any(
-            meets_target(r["eval"]) for r in rows) else None
+        at_target = [r["eval"]["speed_m_s"] for r in rows if meets_target(r["eval"])]
+        best = max(at_target) if at_target else None
         return {"run": str(path), "iterations": len(rows), "kept": kept, "kept_eval": rows[kept - 1]["eval"],
                 "now": now, "now_eval": rows[now - 1]["eval"], "best_at_target_m_s": best}
     finally:
