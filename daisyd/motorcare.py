@@ -81,12 +81,10 @@ class CoolingWatch:
 
     def __init__(self, window_s: float, min_drop_c: float):
         self.window_s, self.min_drop_c = window_s, min_drop_c
+        #: Readings from the latest one a whole window old (or the first) on.
         self._readings: deque[tuple[float, float]] = deque()
-        self._first: float | None = None
 
     def add(self, t: float, hottest_c: float) -> None:
-        if self._first is None:
-            self._first = t
         self._readings.append((t, hottest_c))
         while len(self._readings) > 1 and t - self._readings[1][0] >= self.window_s:
             self._readings.popleft()
@@ -94,7 +92,7 @@ class CoolingWatch:
     def stalled(self) -> bool:
         """Readings cover a whole window and the hottest motor fell less than ``min_drop_c`` over it
         (from the window's warmest reading to the latest)."""
-        if self._first is None or self._readings[-1][0] - self._first < self.window_s:
+        if not self._readings or self._readings[-1][0] - self._readings[0][0] < self.window_s:
             return False
         return max(c for _, c in self._readings) - self._readings[-1][1] < self.min_drop_c
 

@@ -142,12 +142,10 @@ SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drif
 
 def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
     """A stored validation entry's figures (None when it has none: tracking lost, a fall in the warm-up)."""
-    names = [f.name for f in fields(EvalResult) if f.default is MISSING]
-    if not all(isinstance(validation.get(n), int | float) for n in names):
+    present = {f.name: validation[f.name] for f in fields(EvalResult) if isinstance(validation.get(f.name), int | float)}
+    if any(f.default is MISSING and f.name not in present for f in fields(EvalResult)):
         return None
-    optional = {f.name: validation[f.name] for f in fields(EvalResult)
-                if f.default is not MISSING and isinstance(validation.get(f.name), int | float)}
-    return EvalResult(**{n: validation[n] for n in names}, **optional)
+    return EvalResult(**present)
 
 
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
