@@ -1029,9 +1029,7 @@ class TrainingSession:
         """Play the policy through ``image`` from now on: the KL penalty's reference is the image
         and the policy's Adam moments start afresh (they belong to the joints it drove before)."""
         reflect_actor(self.actor, image)
-        self.sac.snapshot_old_policy()
-        self.sac.reset_actor_optimizer()
-        self._primitive = actor_primitive(self.actor)
+        self._adopt_actor()
 
     def _restore_actor(self, iteration: int) -> None:
         """The policy as it was after ``iteration`` (its Adam moments start afresh)."""
@@ -1039,6 +1037,11 @@ class TrainingSession:
         if saved is None:
             raise ValueError(f"{self.run_dir} keeps no policy of iteration {iteration}")
         self.actor.load_state_dict({k: torch.tensor(v, dtype=torch.float32) for k, v in saved.items()})
+        self._adopt_actor()
+
+    def _adopt_actor(self) -> None:
+        """Learning goes on from the policy the actor was just set to: the KL penalty's reference,
+        fresh Adam moments, and the primitive played."""
         self.sac.snapshot_old_policy()
         self.sac.reset_actor_optimizer()
         self._primitive = actor_primitive(self.actor)
