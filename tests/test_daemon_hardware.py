@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fastapi.testclient import TestClient
 from test_daemon_support import REPO, Served, free_port, gait_library, wait_for
 from test_daemon_support import in_process_daemon as support_daemon
 
@@ -176,17 +177,27 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
     assert short == 0 and stored > samples_at_rest and stored >= p["samples"]
 
 
+def start_short_training(c: TestClient) -> None:
+    """Enable the robot and start one forward iteration of the hardware's size from one initial draw."""
+    assert c.post("/api/enable").status_code == 200
+    assert c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
+                                      "init_candidates": 1}).status_code == 201
+
+
+def progress_waiting_for(c: TestClient, what: str) -> dict[str, Any]:
+    """The training run's progress once its ``waiting_for`` starts with ``what`` (within 60 s)."""
+    return wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
+                    .startswith(what) else None, timeout=60.0)
+
+
 def test_a_rest_that_does_not_cool_asks_the_operator_and_goes_on_after_continue(tmp_path: Path) -> None:
     """A motor the stand keeps warmer than resume_below_c: after max_rest_s the run asks the operator
     instead of waiting for ever, and goes on once they continue."""
 
     config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=1.0)
     with in_process_daemon(config, tmp_path) as (daemon, c):
-        assert c.post("/api/enable").status_code == 200
-        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
-                                          "init_candidates": 1}).status_code == 201
-        asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
-                         .startswith("operator") else None, timeout=60.0)
+        start_short_training(c)
+        asked = progress_waiting_for(c, "operator")
         assert re.search(r"motor \w+ still at \d+ deg C after 1 s of rest", asked["waiting_for"]), asked["waiting_for"]
         assert asked["operator_calls"] == 1
         samples = asked["samples"]
@@ -201,14 +212,10 @@ def test_a_rest_that_stopped_cooling_asks_the_operator_before_max_rest_s(tmp_pat
     config = hot_shoulders_config(tmp_path, resume_below_c=20.0, max_rest_s=900.0, cooling_window_s=3.0,
                                   min_cooling_c=0.5)
     with in_process_daemon(config, tmp_path) as (daemon, c):
-        assert c.post("/api/enable").status_code == 200
-        assert c.post("/api/train", json={"primitive": "forward", "iterations": 1, "updates_per_iteration": 10,
-                                          "init_candidates": 1}).status_code == 201
-        resting = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
-                           .startswith("cooling") else None, timeout=60.0)
+        start_short_training(c)
+        resting = progress_waiting_for(c, "cooling")
         assert resting["operator_calls"] == 0
-        asked = wait_for(lambda: p if (p := c.get("/api/train").json()["progress"])["waiting_for"]
-                         .startswith("operator") else None, timeout=60.0)
+        asked = progress_waiting_for(c, "operator")
         assert re.search(r"motor \w+ at \d+ deg C has not cooled by 0.5 deg C in the last 3 s of rest",
                          asked["waiting_for"]), asked["waiting_for"]
         assert asked["operator_calls"] == 1 and asked["cooling"]["seconds"] < 900.0
