@@ -28,7 +28,7 @@ from daisyd.control import ControlLoop, CycleRequest, Telemetry
 from daisyd.defaults import SAMPLES_PER_CYCLE, SIM_RATE_HZ, TEST_CYCLES, TEST_PERIOD_S
 from daisyd.learning.storage import has_fallen
 from daisyd.primitives import Primitive
-from daisyd.types import Pose, body_frame_delta, wrap_angle
+from daisyd.types import Pose, body_frame_delta
 
 
 @dataclass(frozen=True)
@@ -121,9 +121,10 @@ def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float, floa
     d = body_frame_delta(poses[0], poses[-1])
     heading = distance = sideways = 0.0
     for a, b in zip(poses[:-1], poses[1:], strict=True):
-        heading += float(wrap_angle(b.yaw - a.yaw))
-        distance += float(np.hypot(b.x - a.x, b.y - a.y))
-        sideways += float(body_frame_delta(a, b)[1])
+        dx, dy, dyaw = body_frame_delta(a, b)
+        heading += float(dyaw)
+        distance += float(np.hypot(dx, dy))
+        sideways += float(dy)
     return float(d[0]), float(d[1]), heading, distance, sideways
 
 
