@@ -228,3 +228,20 @@ def test_a_network_starts_as_the_sinusoid_drawn_from_the_same_generator() -> Non
         swing = (q_sin.max(axis=0) - q_sin.min(axis=0)) / 2
         assert swing.mean() > amplitude / 4  # the draw moves: what is fitted is a real gait
         assert np.allclose((q_net.max(axis=0) - q_net.min(axis=0)) / 2, swing, atol=0.06)
+
+
+@pytest.mark.parametrize("symmetry", sorted(SYMMETRIES))
+def test_a_symmetric_sinusoid_computes_its_definition(symmetry: str) -> None:
+    """The sinusoid's symmetric mean, one product per batch, is ``(f(t) + S f_P(t + 1/2)) / 2``, and
+    so are its gradients."""
+    actor = make_actor("sinusoid", np.random.default_rng(4), -1.0, symmetry, 0.3)
+    mean, inner = actor.mean_net, actor.mean_net.inner
+    perm, sign = SYMMETRIES[symmetry]
+    obs = torch.as_tensor(phase_features(T))
+    fast = mean(obs)
+    plain = 0.5 * (inner(obs) + inner(-obs)[:, perm] * torch.as_tensor(sign, dtype=torch.float32))
+    assert torch.allclose(fast, plain, atol=1e-6)
+    w = torch.randn_like(fast)
+    grads = [torch.autograd.grad((y * w).sum(), list(inner.parameters())) for y in (fast, plain)]
+    for a, b in zip(*grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)

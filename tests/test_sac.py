@@ -167,3 +167,70 @@ def test_offsets_learn_at_their_own_rate() -> None:
     assert free[0] > 0.01
     with pytest.raises(ValueError):
         SACConfig(offset_lr_scale=-1.0)
+
+
+def test_an_update_is_the_textbook_step() -> None:
+    """One update of the critics and two of the actor (policy_frequency 2, with the KL penalty) give
+    the parameters that CleanRL's plain form of the same step gives from the same state and draws."""
+    import copy
+
+    import torch.nn.functional as F
+
+    from daisyd.learning.policies import make_actor
+
+    cfg = SACConfig(gamma=0.9, q_hidden=16, batch_size=32, policy_lr=1e-2, q_lr=1e-2, alpha_lr=1e-2,
+                    kl_weight=0.3, policy_frequency=2)
+    agent = SAC(2, 18, make_actor("sinusoid", np.random.default_rng(0), -1.0, "mirror", 0.2), cfg, critic_obs_dim=5)
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(2, 18, 64, critic_obs_dim=5)
+    buf.add_many(rng.normal(size=(64, 2)).astype(np.float32), rng.normal(size=(64, 18)).astype(np.float32),
+                 rng.normal(size=64).astype(np.float32), rng.normal(size=(64, 2)).astype(np.float32), np.zeros(64),
+                 critic_obs=rng.normal(size=(64, 5)).astype(np.float32),
+                 next_critic_obs=rng.normal(size=(64, 5)).astype(np.float32))
+    with torch.no_grad():
+        agent.actor.mean_net.inner.offset.add_(0.1)  # pi differs from pi_old: the KL term acts
+    batch = buf.sample(32)
+    ref = copy.deepcopy(agent)
+    torch.manual_seed(5)
+    agent.update(batch)
+
+    torch.manual_seed(5)
+    q_opt = torch.optim.Adam(list(ref.qf1.parameters()) + list(ref.qf2.parameters()), lr=cfg.q_lr)
+    a_opt = torch.optim.Adam(ref.actor.parameters(), lr=cfg.policy_lr)
+    al_opt = torch.optim.Adam([ref.log_alpha], lr=cfg.alpha_lr)
+    alpha = ref.alpha
+    with torch.no_grad():
+        next_a, next_logp, _ = ref.actor.sample(batch.next_obs)
+        q_next = torch.min(ref.qf1_target(batch.next_critic_obs, next_a), ref.qf2_target(batch.next_critic_obs, next_a))
+        target = batch.rewards + cfg.gamma ** batch.steps * (1 - batch.dones) * (q_next - alpha * next_logp)
+    q_loss = F.mse_loss(ref.qf1(batch.critic_obs, batch.actions), target) + \
+        F.mse_loss(ref.qf2(batch.critic_obs, batch.actions), target)
+    q_opt.zero_grad()
+    q_loss.backward()
+    q_opt.step()
+    for _ in range(2):
+        action, logp, _ = ref.actor.sample(batch.obs)
+        q_pi = torch.min(ref.qf1(batch.critic_obs, action), ref.qf2(batch.critic_obs, action))
+        mean, log_std = ref.actor.distribution(batch.obs)
+        with torch.no_grad():
+            old = ref.actor_old.distribution(batch.obs)
+        loss = (alpha * logp - q_pi).mean() + cfg.kl_weight * gaussian_kl(mean, log_std, *old).mean()
+        a_opt.zero_grad()
+        loss.backward()
+        a_opt.step()
+        alpha_loss = -(ref.log_alpha.exp() * (logp.detach() + ref.target_entropy)).mean()
+        al_opt.zero_grad()
+        alpha_loss.backward()
+        al_opt.step()
+        alpha = ref.alpha
+    with torch.no_grad():
+        for net, tgt in ((ref.qf1, ref.qf1_target), (ref.qf2, ref.qf2_target)):
+            for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
+                tp.mul_(1 - cfg.tau).add_(p, alpha=cfg.tau)
+
+    for name in ("actor", "qf1", "qf2", "qf1_target", "qf2_target"):
+        for (key, p), q in zip(getattr(agent, name).state_dict().items(), getattr(ref, name).state_dict().values(),
+                               strict=True):
+            assert torch.allclose(p, q, atol=1e-6), (name, key)
+    assert torch.allclose(agent.log_alpha, ref.log_alpha, atol=1e-6)
+    assert all(p.requires_grad for net in (agent.qf1, agent.qf2) for p in net.parameters())

@@ -69,9 +69,14 @@ class SinusoidMean(nn.Module):
         return cls(rng.uniform(0.0, amplitude, ACT_DIM), rng.uniform(-np.pi, np.pi, ACT_DIM),
                    robot.STAND_POSE + rng.normal(0.0, offset_noise, ACT_DIM))
 
+    def coefficients(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean as ``obs @ W + C``: ``W`` (2, 18), the coefficients of sin and cos, and ``C`` (18,)."""
+        return torch.stack([self.amplitude * torch.cos(self.phase_offset),
+                            self.amplitude * torch.sin(self.phase_offset)]), self.offset
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        s, c = obs[:, :1], obs[:, 1:2]
-        return self.amplitude * (s * torch.cos(self.phase_offset) + c * torch.sin(self.phase_offset)) + self.offset
+        weight, offset = self.coefficients()
+        return torch.addmm(offset, obs, weight)
 
     def primitive(self) -> SinusoidPrimitive:
         with torch.no_grad():
@@ -153,6 +158,11 @@ class SymmetricMean(nn.Module):
         self.register_buffer("sign", torch.as_tensor(sign, dtype=torch.float32), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.inner, SinusoidMean):
+            # A sinusoid's symmetric part is a sinusoid (see symmetrize_sinusoid): one product per batch.
+            weight, offset = self.inner.coefficients()
+            return torch.addmm(0.5 * (offset + offset[self.perm] * self.sign), obs,
+                               0.5 * (weight - weight[:, self.perm] * self.sign))
         return 0.5 * (self.inner(obs) + self.inner(-obs)[:, self.perm] * self.sign)
 
     def primitive(self) -> SinusoidPrimitive | NeuralPrimitive:

@@ -53,6 +53,10 @@ class SACConfig:
     alpha_lr: float = 3e-4
     #: Hidden units of each of the critics' two hidden layers.
     q_hidden: int = 256
+    #: Layer normalisation after each of the critics' hidden layers (Ball et al., "Efficient Online
+    #: Reinforcement Learning with Offline Data", 2023): it bounds what a critic extrapolates, which
+    #: is what many gradient steps on few samples otherwise feed the actor.
+    critic_layer_norm: bool = False
     #: Initial temperature; learned when ``autotune``.
     alpha: float = 0.2
     autotune: bool = True
@@ -107,10 +111,13 @@ class GaussianActor(nn.Module, ABC):
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reparameterised sample: action (B, A), its log-probability (B,), deterministic action (B, A)."""
-        mean, log_std = self.distribution(obs)
-        std = log_std.exp()
-        u = mean + std * torch.randn_like(mean)
-        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return self.sample_from(*self.distribution(obs))
+
+    def sample_from(self, mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`sample` from the Gaussian's mean and log-std already computed (see :meth:`distribution`)."""
+        noise = torch.randn_like(mean)
+        u = mean + log_std.exp() * noise
+        log_prob = (-0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         action, log_det = self.squash(u)
         det_action, _ = self.squash(mean)
         return action, log_prob - log_det, det_action
@@ -178,10 +185,13 @@ class StateIndependentActor(GaussianActor):
 class QNetwork(nn.Module):
     """Q(s, a): (B, obs_dim) x (B, act_dim) -> (B,)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, layer_norm: bool = False):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
-                                 nn.ReLU(), nn.Linear(hidden, 1))
+
+        def hidden_layer(n_in: int) -> list[nn.Module]:
+            return [nn.Linear(n_in, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
+
+        self.net = nn.Sequential(*hidden_layer(obs_dim + act_dim), *hidden_layer(hidden), nn.Linear(hidden, 1))
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
@@ -297,13 +307,14 @@ class SAC:
         q_in = obs_dim if critic_obs_dim is None else critic_obs_dim
         self.actor = actor
         self.actor_old = copy.deepcopy(actor).requires_grad_(False)
-        self.qf1, self.qf2 = QNetwork(q_in, act_dim, c.q_hidden), QNetwork(q_in, act_dim, c.q_hidden)
+        self.qf1, self.qf2 = (QNetwork(q_in, act_dim, c.q_hidden, c.critic_layer_norm) for _ in range(2))
         self.qf1_target, self.qf2_target = copy.deepcopy(self.qf1), copy.deepcopy(self.qf2)
-        self.q_optimizer = torch.optim.Adam(list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=c.q_lr)
+        self.q_optimizer = torch.optim.Adam(list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=c.q_lr,
+                                            fused=True)
         self.reset_actor_optimizer()
         self.target_entropy = float(c.target_entropy if c.target_entropy is not None else -act_dim)
         self.log_alpha = torch.tensor(math.log(c.alpha), requires_grad=True)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr, fused=True)
         self.updates = 0
 
     @property
@@ -313,7 +324,8 @@ class SAC:
     def reset_actor_optimizer(self) -> None:
         """A fresh optimiser for the actor: its moments start again (after its parameters were set
         from elsewhere: another iteration's policy, its image)."""
-        self.actor_optimizer = torch.optim.Adam(_actor_groups(self.actor, self.config), lr=self.config.policy_lr)
+        self.actor_optimizer = torch.optim.Adam(_actor_groups(self.actor, self.config), lr=self.config.policy_lr,
+                                                fused=True)
 
     def snapshot_old_policy(self) -> None:
         """Make the current actor the ``pi_old`` of the KL penalty (call at the start of an iteration)."""
@@ -349,28 +361,39 @@ class SAC:
         info = {"q_loss": float(q_loss.detach()), "q_mean": float(q1.detach().mean()), "alpha": alpha}
 
         if self.updates % c.policy_frequency == 0:
-            for _ in range(c.policy_frequency):
-                action, logp, _ = self.actor.sample(batch.obs)
-                q_pi = torch.min(self.qf1(q_obs, action), self.qf2(q_obs, action))
-                actor_loss = (alpha * logp - q_pi).mean()
-                if c.kl_weight > 0:
+            # The actor's loss differentiates the critics with respect to the actions only: their own
+            # gradients would be computed and then thrown away.
+            critics = [p for net in (self.qf1, self.qf2) for p in net.parameters()]
+            old = None
+            if c.kl_weight > 0:
+                with torch.no_grad():
+                    old = self.actor_old.distribution(batch.obs)
+            try:
+                for p in critics:
+                    p.requires_grad_(False)
+                for _ in range(c.policy_frequency):
                     mean, log_std = self.actor.distribution(batch.obs)
-                    with torch.no_grad():
-                        mean_old, log_std_old = self.actor_old.distribution(batch.obs)
-                    kl = gaussian_kl(mean, log_std, mean_old, log_std_old).mean()
-                    actor_loss = actor_loss + c.kl_weight * kl
-                    info["kl"] = float(kl.detach())
-                self.actor_optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor_optimizer.step()
-                info["actor_loss"] = float(actor_loss.detach())
-                if c.autotune:
-                    alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
-                    self.alpha_optimizer.zero_grad()
-                    alpha_loss.backward()
-                    self.alpha_optimizer.step()
-                    alpha = self.alpha
-                info["entropy"] = float(-logp.detach().mean())
+                    action, logp, _ = self.actor.sample_from(mean, log_std)
+                    q_pi = torch.min(self.qf1(q_obs, action), self.qf2(q_obs, action))
+                    actor_loss = (alpha * logp - q_pi).mean()
+                    if old is not None:
+                        kl = gaussian_kl(mean, log_std, *old).mean()
+                        actor_loss = actor_loss + c.kl_weight * kl
+                        info["kl"] = float(kl.detach())
+                    self.actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    self.actor_optimizer.step()
+                    info["actor_loss"] = float(actor_loss.detach())
+                    if c.autotune:
+                        alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
+                        self.alpha_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        self.alpha_optimizer.step()
+                        alpha = self.alpha
+                    info["entropy"] = float(-logp.detach().mean())
+            finally:
+                for p in critics:
+                    p.requires_grad_(True)
 
         with torch.no_grad():
             for net, tgt in ((self.qf1, self.qf1_target), (self.qf2, self.qf2_target)):
