@@ -230,11 +230,12 @@ def test_a_network_starts_as_the_sinusoid_drawn_from_the_same_generator() -> Non
         assert np.allclose((q_net.max(axis=0) - q_net.min(axis=0)) / 2, swing, atol=0.06)
 
 
+@pytest.mark.parametrize("controller", ["sinusoid", "nn"])
 @pytest.mark.parametrize("symmetry", sorted(SYMMETRIES))
-def test_a_symmetric_sinusoid_computes_its_definition(symmetry: str) -> None:
-    """The sinusoid's symmetric mean, one product per batch, is ``(f(t) + S f_P(t + 1/2)) / 2``, and
-    so are its gradients."""
-    actor = make_actor("sinusoid", np.random.default_rng(4), -1.0, symmetry, 0.3)
+def test_a_symmetric_mean_computes_its_definition(controller: str, symmetry: str) -> None:
+    """The symmetric mean (the sinusoid's one product per batch, the network's one pass over both
+    half-cycles) is ``(f(t) + S f_P(t + 1/2)) / 2``, and so are its gradients."""
+    actor = make_actor(controller, np.random.default_rng(4), -1.0, symmetry, 0.3)
     mean, inner = actor.mean_net, actor.mean_net.inner
     perm, sign = SYMMETRIES[symmetry]
     obs = torch.as_tensor(phase_features(T))

@@ -163,7 +163,8 @@ class SymmetricMean(nn.Module):
             weight, offset = self.inner.coefficients()
             return torch.addmm(0.5 * (offset + offset[self.perm] * self.sign), obs,
                                0.5 * (weight - weight[:, self.perm] * self.sign))
-        return 0.5 * (self.inner(obs) + self.inner(-obs)[:, self.perm] * self.sign)
+        both = self.inner(torch.cat([obs, -obs]))  # the phases and half a cycle on, in one pass
+        return 0.5 * (both[:len(obs)] + both[len(obs):, self.perm] * self.sign)
 
     def primitive(self) -> SinusoidPrimitive | NeuralPrimitive:
         if isinstance(self.inner, PhaseMLPMean):

@@ -380,16 +380,21 @@ class SAC:
                         kl = gaussian_kl(mean, log_std, *old).mean()
                         actor_loss = actor_loss + c.kl_weight * kl
                         info["kl"] = float(kl.detach())
-                    self.actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    self.actor_optimizer.step()
                     info["actor_loss"] = float(actor_loss.detach())
+                    self.actor_optimizer.zero_grad()
                     if c.autotune:
-                        alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
+                        # One backward pass for both losses: neither depends on the other's parameters
+                        # (alpha enters the actor's loss as a number, the log-probability the
+                        # temperature's detached).
                         self.alpha_optimizer.zero_grad()
-                        alpha_loss.backward()
+                        alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
+                        (actor_loss + alpha_loss).backward()
+                        self.actor_optimizer.step()
                         self.alpha_optimizer.step()
                         alpha = self.alpha
+                    else:
+                        actor_loss.backward()
+                        self.actor_optimizer.step()
                     info["entropy"] = float(-logp.detach().mean())
             finally:
                 for p in critics:
