@@ -55,7 +55,9 @@ class SACConfig:
     q_hidden: int = 256
     #: Layer normalisation after each of the critics' hidden layers (Ball et al., "Efficient Online
     #: Reinforcement Learning with Offline Data", 2023): it bounds what a critic extrapolates, which
-    #: is what many gradient steps on few samples otherwise feed the actor.
+    #: is what many gradient steps on few samples otherwise feed the actor. Off: forward's seeds 0-4
+    #: kept gaits at the target on 2 of 5 with it as without, the worst at 0.03 m/s against 0.20
+    #: (benchmarks/learning/README.md).
     critic_layer_norm: bool = False
     #: Initial temperature; learned when ``autotune``.
     alpha: float = 0.2
