@@ -383,20 +383,19 @@ class SAC:
                         actor_loss = actor_loss + c.kl_weight * kl
                         info["kl"] = float(kl.detach())
                     info["actor_loss"] = float(actor_loss.detach())
-                    self.actor_optimizer.zero_grad()
+                    # One backward pass for the actor's and the temperature's losses: neither depends
+                    # on the other's parameters (alpha enters the actor's loss as a number, the
+                    # log-probability the temperature's detached).
+                    loss = actor_loss
                     if c.autotune:
-                        # One backward pass for both losses: neither depends on the other's parameters
-                        # (alpha enters the actor's loss as a number, the log-probability the
-                        # temperature's detached).
+                        loss = loss - (self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
                         self.alpha_optimizer.zero_grad()
-                        alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
-                        (actor_loss + alpha_loss).backward()
-                        self.actor_optimizer.step()
+                    self.actor_optimizer.zero_grad()
+                    loss.backward()
+                    self.actor_optimizer.step()
+                    if c.autotune:
                         self.alpha_optimizer.step()
                         alpha = self.alpha
-                    else:
-                        actor_loss.backward()
-                        self.actor_optimizer.step()
                     info["entropy"] = float(-logp.detach().mean())
             finally:
                 for p in critics:
