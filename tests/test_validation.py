@@ -27,6 +27,7 @@ from daisyd.learning.train import (
 from daisyd.learning.trainer import train_primitive
 from daisyd.learning.validation import (
     expected_drift_ratio,
+    limits_met,
     select_iteration,
     validation_figures,
     validation_score,
@@ -118,7 +119,7 @@ def test_select_iteration_takes_the_best_validated_one() -> None:
     assert select_iteration([{"iteration": 1}], 5, "forward") == (5, "last iteration (no validated iteration)")
 
 
-def test_the_kept_iteration_is_the_best_within_the_limits_and_only_then_the_best_overall() -> None:
+def test_the_kept_iteration_meets_the_most_limits_and_then_scores_best() -> None:
     def row(i: int, **figures: float) -> dict[str, Any]:
         e = _eval(**figures)
         return {"iteration": i, "validation": {**e.to_json(), "score": validation_score(primitive, e)}}
@@ -129,17 +130,29 @@ def test_the_kept_iteration_is_the_best_within_the_limits_and_only_then_the_best
     assert select_iteration([fast_tilted, level], 2, primitive)[0] == 2
     drifting = row(3, speed=0.6, drift=0.09, tilt=0.1)
     assert select_iteration([fast_tilted, level, drifting], 3, primitive)[0] == 2
-    chosen, why = select_iteration([fast_tilted, drifting], 3, primitive)  # none within: the best score
+    chosen, why = select_iteration([fast_tilted, drifting], 3, primitive)  # two limits each: the best score
     assert chosen == max((fast_tilted, drifting), key=lambda r: r["validation"]["score"])["iteration"]
-    assert "none within the limits" in why
+    assert "met 2 of the 3 limits" in why
+    # Within both margins but standing nearly still, against walking at the target a little past the
+    # drift margin (a run kept the first, 0.04 m/s, over 0.53 at 8.6 %): the walk is kept.
+    still, walking = row(4, speed=0.04, drift=0.05, tilt=0.12), row(5, speed=0.53, drift=0.086, tilt=0.125)
+    assert within_limits(primitive, _eval(speed=0.04, drift=0.05, tilt=0.12))
+    assert select_iteration([still, walking], 5, primitive)[0] == 5
+    assert select_iteration([still, walking, level], 5, primitive)[0] == 2  # all three met
+    fallen = {"iteration": 6, "validation": {**_eval(speed=0.9, falls=1).to_json(), "score": -math.inf}}
+    assert select_iteration([still, fallen], 6, primitive)[0] == 4
     primitive = "turn"
     fast_moving = row(1, turn=-0.75, disp=0.049, tilt=0.14)
     slow = row(2, turn=-0.42, disp=0.007, tilt=0.136)
-    tilted = row(3, turn=-0.9, disp=0.01, tilt=0.145)
-    assert select_iteration([fast_moving, slow, tilted], 3, primitive)[0] == 2
+    on_the_spot = row(3, turn=-0.55, disp=0.02, tilt=0.12)
+    assert select_iteration([fast_moving, slow, on_the_spot], 3, primitive)[0] == 3
+    assert select_iteration([fast_moving, slow], 3, primitive)[0] == 2  # two each: the better score
+    assert limits_met("turn", _eval(turn=-0.5, disp=0.04, tilt=0.14)) == 3
+    assert limits_met("turn", _eval(turn=0.6, disp=0.04, tilt=0.14)) == 2  # the wrong way
     assert within_limits("turn", _eval(disp=0.04)) and not within_limits("turn", _eval(falls=1))
-    with pytest.raises(ValueError):
-        within_limits("jump", _eval())
+    for check in (within_limits, limits_met):
+        with pytest.raises(ValueError):
+            check("jump", _eval())
 
 
 def test_the_kept_iteration_is_chosen_by_validation_never_by_the_test_evaluation(tmp_path: Path) -> None:

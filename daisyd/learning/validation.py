@@ -14,12 +14,14 @@ sideways speed that the test's cycles would see (:func:`expected_drift_ratio`), 
 what the body moves per cycle (steeply past a limit) and the tilt past the limit. A fall scores minus
 infinity.
 
-The limits are the targets with the margins two validation cycles need, and a run keeps the
-best-scoring iteration among those that validated within every limit (:func:`within_limits`); only
-when none did, the best score overall. Charged by the score alone, a limit traded against speed: a
-forward run kept an iteration that validated 0.498 m/s at 0.154 rad of tilt (tested 0.158, past the
-target) over one of 0.372 m/s at 0.134. The initial draws are chosen by the score alone: a start is
-not what the run keeps.
+The limits are the targets with the margins two validation cycles need, and what the primitive is
+for (forward's speed, the turn's rate); a run keeps the best-scoring iteration among those that met
+the most of them (:func:`limits_met`, :func:`select_iteration`). Charged by the score alone, a limit
+traded against speed: a forward run kept an iteration that validated 0.498 m/s at 0.154 rad of tilt
+(tested 0.158, past the target) over one of 0.372 m/s at 0.134. Held to the margins before the
+purpose, a run whose fast iterations all validated a little past one kept a gait standing nearly
+still: 0.04 m/s within every margin over 0.53 m/s at 8.6 % expected drift (the limit 8 %, the target
+10 %). The initial draws are chosen by the score alone: a start is not what the run keeps.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ TURN_DISPLACEMENT_EXCESS_COST_PER_M = 20.0
 #: of drift ratio past it.
 DRIFT_LIMIT = 0.08
 DRIFT_EXCESS_COST = 2.0
+#: What each primitive is for (the project's targets): forward's net speed (m/s) and the turn's
+#: clockwise rate (rad per cycle) that a kept gait should validate at.
+FORWARD_SPEED_TARGET_M_S = 0.30
+TURN_RATE_TARGET_RAD = 0.5
 
 
 def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
@@ -121,23 +127,42 @@ def validation_score(primitive: str, e: EvalResult) -> float:
     raise ValueError(f"unknown primitive {primitive!r}")
 
 
+def _margins(primitive: str, e: EvalResult) -> tuple[bool, bool]:
+    """Whether ``e`` is inside the tilt limit, and inside forward's expected drift limit or the
+    turn's body-motion limit."""
+    if primitive == "forward":
+        side = expected_drift_ratio(e) <= DRIFT_LIMIT
+    elif primitive == "turn":
+        side = e.displacement_m_per_cycle <= TURN_DISPLACEMENT_LIMIT_M
+    else:
+        raise ValueError(f"unknown primitive {primitive!r}")
+    return bool(e.max_tilt_rad <= TILT_LIMIT_RAD), bool(side)
+
+
 def within_limits(primitive: str, e: EvalResult) -> bool:
     """Whether validation figures ``e`` are inside every limit the score charges: no fall, tilt up
     to :data:`TILT_LIMIT_RAD`, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
     body motion up to :data:`TURN_DISPLACEMENT_LIMIT_M`."""
-    if e.falls or not e.max_tilt_rad <= TILT_LIMIT_RAD:
-        return False
-    if primitive == "forward":
-        return bool(expected_drift_ratio(e) <= DRIFT_LIMIT)
-    if primitive == "turn":
-        return bool(e.displacement_m_per_cycle <= TURN_DISPLACEMENT_LIMIT_M)
-    raise ValueError(f"unknown primitive {primitive!r}")
+    tilt, side = _margins(primitive, e)
+    return not e.falls and tilt and side
+
+
+def limits_met(primitive: str, e: EvalResult) -> int:
+    """How many of the primitive's three limits validation figures ``e`` meet: the two margins that
+    :func:`within_limits` checks besides falls, and what the primitive is for (forward's speed
+    :data:`FORWARD_SPEED_TARGET_M_S`, the turn's clockwise rate :data:`TURN_RATE_TARGET_RAD`)."""
+    tilt, side = _margins(primitive, e)
+    purpose = e.speed_m_s >= FORWARD_SPEED_TARGET_M_S if primitive == "forward" else \
+        -e.heading_change_rad_per_cycle >= TURN_RATE_TARGET_RAD
+    return int(tilt) + int(side) + int(bool(purpose))
 
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = (f"within the limits first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's "
-             f"motion composed, turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle), then the best validation score")
+SELECTION = (f"the most limits met first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's "
+             f"motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
+             f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the best "
+             "validation score")
 
 
 def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
@@ -149,18 +174,20 @@ def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
 
 
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
-    """The iteration (1-based) the learning-curve ``rows`` keep: the best validation score among
-    those whose validation figures are :func:`within_limits` (ties: the later one), or among all
-    validated ones when none is; ``last`` when none was validated."""
+    """The iteration (1-based) the learning-curve ``rows`` keep: among the validated ones that did not
+    fall, those that met the most of the primitive's limits (:func:`limits_met`; an entry without
+    figures meets none), and of those the best validation score (ties: the later one); ``last`` when
+    none was validated.
+
+    A gait that walks at the target a little past a margin is kept over one that meets the margins
+    standing nearly still: what it misses, the score already charges steeply."""
     scored = [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
               if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
               and np.isfinite(r["validation"]["score"])]
     if not scored:
         return last, "last iteration (no validated iteration)"
-    inside = [(score, iteration) for score, iteration, e in scored if e is not None and within_limits(primitive, e)]
-    if inside:
-        score, iteration = max(inside)
-        return iteration, (f"best validation score ({score:.4f}) of the {len(inside)} of {len(scored)} validated "
-                           "iterations within the limits")
-    score, iteration = max((score, iteration) for score, iteration, _ in scored)
-    return iteration, f"best validation score ({score:.4f}) of {len(scored)} validated iterations, none within the limits"
+    ranked = [(0 if e is None else limits_met(primitive, e), score, iteration) for score, iteration, e in scored]
+    met, score, iteration = max(ranked)
+    tied = sum(1 for m, _, _ in ranked if m == met)
+    return iteration, (f"best validation score ({score:.4f}) of the {tied} of {len(scored)} validated iterations "
+                       f"that met {met} of the 3 limits")

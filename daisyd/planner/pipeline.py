@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
 from daisyd.planner.adapt import AdaptConfig
 from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim, save_models
@@ -84,11 +85,11 @@ class Target:
 
 #: The targets of the issue "Learning that works from any seed", in the order the table shows them.
 TARGETS = (
-    Target("forward_speed", "forward_speed_m_s", ">=", 0.30, "forward >= 0.30 m/s"),
+    Target("forward_speed", "forward_speed_m_s", ">=", FORWARD_SPEED_TARGET_M_S, "forward >= 0.30 m/s"),
     Target("forward_drift", "forward_lateral_drift_ratio", "<", 0.10, "lateral drift < 10 %"),
     Target("forward_tilt", "forward_max_tilt_rad", "<", 0.15, "tilt < 0.15 rad"),
     Target("forward_no_falls", "forward_falls", "==", 0, "no falls walking forward"),
-    Target("turn_rate", "turn_rate_rad_per_cycle", ">=", 0.5, "turn >= 0.5 rad/cycle clockwise"),
+    Target("turn_rate", "turn_rate_rad_per_cycle", ">=", TURN_RATE_TARGET_RAD, "turn >= 0.5 rad/cycle clockwise"),
     Target("turn_on_the_spot", "turn_displacement_m_per_cycle", "<", 0.05, "turn moves the body < 0.05 m/cycle"),
     Target("goals_all_reached", "goals_missed", "==", 0, "every goal task reached"),
 )

@@ -24,8 +24,9 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
 4. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
    (:mod:`daisyd.learning.validation`); the start is validated the same way from its own re-fit run
    (its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles``
-   measured). The iterations are ranked as the run ranks them (those within the limits first, then
-   the score) and the best one is kept only if it ranks above the start: within the limits where the
+   measured). The iterations are ranked within the limits first, then by :func:`recovery_score` (a
+   damaged body is not held to the healthy one's speed), and the best one is kept only if it ranks
+   above the start: within the limits where the
    start is not, or the same way and scoring higher. So a start that is already outside the tilt
    limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a re-trained gait that
    is less bad, and the result says whether the one kept is within the limits.
