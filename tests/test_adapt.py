@@ -168,7 +168,7 @@ def _goto(*args: str) -> dict:  # type: ignore[type-arg]
 
 
 def test_goto_adapts_by_default_and_no_adapt_keeps_the_models() -> None:
-    floor = ("--friction-zone=-50,-50,50,50,0.15", "--slope-deg", "1", "--max-cycles", "6")
+    floor = ("--friction-zone=-50,-50,50,50,0.15", "--slope-deg", "2", "--max-cycles", "6")
     adapted = _goto("2", "0", *floor)
     fixed = _goto("2", "0", *floor, "--no-adapt")
     for result in (adapted, fixed):
@@ -177,7 +177,8 @@ def test_goto_adapts_by_default_and_no_adapt_keeps_the_models() -> None:
     assert fixed["adapted"] is None
     forward = adapted["adapted"]["models"]["forward"]
     assert adapted["adapted"]["updates"] >= 4 and forward["cycles"] >= 4
-    # On friction 0.15 uphill the shipped forward walks less per cycle than on the floor it was fitted on.
+    # On friction 0.15, 2 degrees uphill, the shipped forward walks less per cycle than on the floor it was
+    # fitted on (the shipped gait of seed 1: 0.40 m against 0.51; at 1 degree 0.46, within 10 %).
     assert forward["drift"][0] < -0.1 * forward["fitted"][0] and forward["mean"][0] < forward["fitted"][0]
 
 

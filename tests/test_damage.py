@@ -58,10 +58,10 @@ def test_a_healthy_robot_has_no_dead_joint(library: PrimitiveLibrary) -> None:
     assert detector.events == []
 
 
-def test_a_healthy_leg_swinging_at_top_speed_is_not_limp(library: PrimitiveLibrary) -> None:
-    """Between a turn and a walk the back-left elbow swings through the air at the motors' top speed and
-    gives under a tenth of its peak torque for more than a whole cycle (at the daemon's 200 Hz): torque
-    alone would call it limp. It follows its command, so it is not."""
+def test_healthy_joints_weak_for_over_a_cycle_are_not_limp(library: PrimitiveLibrary) -> None:
+    """Between turns, stands and walks some healthy joints swing through the air or hold a light leg
+    and give under a tenth of their peak torque for more than a whole cycle (at the daemon's 200 Hz):
+    torque alone would call them limp. They follow their commands, so they are not."""
     rate = 200.0
     window = int(round(defaults.TEST_PERIOD_S * rate))
     backend = PyBulletBackend(rate_hz=rate, physics_hz=2 * rate)
@@ -76,13 +76,14 @@ def test_a_healthy_leg_swinging_at_top_speed_is_not_limp(library: PrimitiveLibra
     finally:
         backend.disable()
         backend.close()
-    j = robot.JOINT_NAMES.index("back_left_elbow")
-    weak = [abs(t.state.tau[j]) < detector.limp_torque_nm[j] for t in ticks if t.state.tau is not None]
-    longest = run = 0
-    for w in weak:
-        run = run + 1 if w else 0
-        longest = max(longest, run)
-    assert longest >= window  # the case torque alone gets wrong is in this walk
+    weak = np.array([np.abs(t.state.tau) < detector.limp_torque_nm for t in ticks if t.state.tau is not None])
+    longest = np.zeros(weak.shape[1], dtype=int)
+    run = np.zeros(weak.shape[1], dtype=int)
+    for row in weak:
+        run = np.where(row, run + 1, 0)
+        longest = np.maximum(longest, run)
+    weak_joints = [robot.JOINT_NAMES[j] for j in np.flatnonzero(longest >= window)]
+    assert weak_joints  # the case torque alone gets wrong is in this walk
     assert detector.events == []
 
 

@@ -1,30 +1,81 @@
 """Copy the current version of a trained library into the shipped library as its only version:
 ``daisyd/default_library`` (sinusoid primitives) or, with ``--nn``, ``daisyd/default_library_nn``.
 
+Given several libraries (a pipeline's seeds, in the order they were fixed before training), it ships
+the first whose kept forward and turn primitives each met every limit of their run's own validation
+(:func:`daisyd.learning.validation.limits_met`, read from the run's stored validation of the kept
+iteration): a choice by validation cycles counted in the runs' budget, never by the test evaluation.
+The choice is recorded in each primitive's provenance (``shipped_because``).
+
     .venv/bin/python benchmarks/learning/ship_default_library.py /tmp/daisyd_default_library
+    .venv/bin/python benchmarks/learning/ship_default_library.py PIPE/seed0 PIPE/seed1 PIPE/seed2
     .venv/bin/python benchmarks/learning/ship_default_library.py --nn /tmp/daisyd_default_library_nn
 """
 
 from __future__ import annotations
 
+import json
 import shutil
+import sqlite3
 import sys
+from pathlib import Path
 
+from daisyd.learning.validation import figures_of, limits_met
 from daisyd.library import FORWARD, SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, TURN_RIGHT, PrimitiveLibrary
 
+LIMITS = 3  # what limits_met counts
+KIND = {FORWARD: "forward", TURN_RIGHT: "turn"}
 
-def main() -> None:
-    args = [a for a in sys.argv[1:] if a != "--nn"]
-    if len(args) != 1:
-        raise SystemExit("usage: ship_default_library.py [--nn] TRAINED_LIBRARY_DIR")
-    controller, dest = ("nn", SHIPPED_NN_LIBRARY) if "--nn" in sys.argv else ("sinusoid", SHIPPED_LIBRARY)
-    lib = PrimitiveLibrary.load(args[0])
+
+def kept_limits_met(lib: PrimitiveLibrary, name: str) -> int:
+    """How many limits the kept iteration of ``name``'s training run met in its own validation
+    (0 when the run or that iteration's validation is not there to read)."""
+    prov = lib.provenance.get(name, {})
+    db_path = Path(str(prov.get("run_dir", ""))) / "samples.sqlite"
+    if not db_path.is_file() or prov.get("selected_iteration") is None:
+        return 0
+    db = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        row = db.execute("SELECT data FROM iterations WHERE iteration = ?", (int(prov["selected_iteration"]),)).fetchone()
+    finally:
+        db.close()
+    validation = json.loads(row[0]).get("validation") if row else None
+    figures = figures_of(validation) if isinstance(validation, dict) else None
+    return 0 if figures is None else limits_met(KIND[name], figures)
+
+
+def trained(path: str, controller: str) -> PrimitiveLibrary:
+    lib = PrimitiveLibrary.load(path)
     for name in (FORWARD, TURN_RIGHT):
         prov = lib.provenance.get(name, {})
         if name not in lib or "command" not in prov:
-            raise SystemExit(f"{args[0]} has no trained {name!r} primitive with provenance")
+            raise SystemExit(f"{path} has no trained {name!r} primitive with provenance")
         if prov.get("controller") != controller:
-            raise SystemExit(f"{args[0]}'s {name!r} is a {prov.get('controller')} primitive, not {controller}")
+            raise SystemExit(f"{path}'s {name!r} is a {prov.get('controller')} primitive, not {controller}")
+    return lib
+
+
+def main() -> None:
+    paths = [a for a in sys.argv[1:] if a != "--nn"]
+    if not paths:
+        raise SystemExit("usage: ship_default_library.py [--nn] TRAINED_LIBRARY_DIR [TRAINED_LIBRARY_DIR ...]")
+    controller, dest = ("nn", SHIPPED_NN_LIBRARY) if "--nn" in sys.argv else ("sinusoid", SHIPPED_LIBRARY)
+    libs = [(p, trained(p, controller)) for p in paths]
+    if len(libs) == 1:
+        path, lib = libs[0]
+        because = "the only library given"
+    else:
+        met = {p: {n: kept_limits_met(lib, n) for n in (FORWARD, TURN_RIGHT)} for p, lib in libs}
+        for p, m in met.items():
+            print(f"{p}: kept {FORWARD} met {m[FORWARD]}, {TURN_RIGHT} {m[TURN_RIGHT]} of {LIMITS} limits in validation")
+        chosen = next(((p, lib) for p, lib in libs if all(v == LIMITS for v in met[p].values())), None)
+        if chosen is None:
+            raise SystemExit(f"none of {len(libs)} libraries kept primitives that met every limit in validation")
+        path, lib = chosen
+        because = (f"the first of {', '.join(paths)} whose kept {FORWARD} and {TURN_RIGHT} met all {LIMITS} limits "
+                   "in their own validation")
+    for name in (FORWARD, TURN_RIGHT):
+        lib.provenance[name] = {**lib.provenance[name], "shipped_because": because}
     for old in ("versions", "CURRENT"):
         target = dest / old
         if target.is_dir():
@@ -33,7 +84,7 @@ def main() -> None:
             target.unlink()
     dest.mkdir(parents=True, exist_ok=True)
     version = lib.save(dest)
-    print(f"shipped {lib.names} as version {version} in {dest}")
+    print(f"shipped {path}'s {lib.names} as version {version} in {dest} ({because})")
 
 
 if __name__ == "__main__":
