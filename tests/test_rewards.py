@@ -103,6 +103,30 @@ def test_forward_drift_form_pays_each_samples_speed_and_charges_the_cycles_net_d
     assert np.allclose(side.mean(), 5.0 * 0.3 - 3.0 * 0.1 - 8.0 * 0.05, atol=0.03)
 
 
+def test_forward_mixed_form_pays_a_share_of_the_cycles_net_speed() -> None:
+    """The mixed form is the drift form with each sample's speed term a blend: ``share`` of the cycle's
+    net forward speed and the rest the sample's own; share 0 is the drift form, share 1 pays every
+    sample the net speed."""
+    w = PRESETS["daisyd-forward"]
+    c = straight((0.3, 0.0, 0.0), n=100)
+    pose = c.pose.copy()
+    pose[:, 0] += 0.02 * np.sin(2 * np.pi * c.phase)
+    pose[:, 1] = 0.05 * np.sin(2 * np.pi * c.phase)
+    surge = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    drift = forward_reward(surge, w, "drift")
+    assert np.allclose(forward_reward(surge, w, "mixed", 0.0), drift)
+    assert np.allclose(forward_reward(surge, w, "mixed", 1.0), 5.0 * 0.3, atol=1e-6)
+    half = forward_reward(surge, w, "mixed", 0.5)
+    assert np.allclose(half, 0.5 * drift + 0.5 * 5.0 * 0.3, atol=1e-6)
+    config = RewardConfig(forward_form="mixed", forward_cycle_share=0.25)
+    back = RewardConfig.from_json(config.to_json())
+    assert (back.forward_form, back.forward_cycle_share) == ("mixed", 0.25)
+    assert np.allclose(all_rewards(surge, config)["forward"], forward_reward(surge, w, "mixed", 0.25))
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match="forward_cycle_share"):
+            RewardConfig(forward_cycle_share=bad)
+
+
 def test_forward_is_measured_in_the_heading_of_each_sample() -> None:
     # Facing +y (yaw 90 deg) and moving along world +y is forward.
     c = straight((0.0, 0.3, 0.0), yaw0=math.pi / 2)

@@ -62,6 +62,8 @@ def main() -> None:
                     help="the turn reward's heading term (daisyd.learning.rewards.RewardConfig.turn_form)")
     ap.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=RewardConfig.forward_form,
                     help="forward's motion terms (daisyd.learning.rewards.RewardConfig.forward_form)")
+    ap.add_argument("--forward-cycle-share", type=float, default=RewardConfig.forward_cycle_share,
+                    help="the mixed forward form's share of the cycle's net speed (RewardConfig.forward_cycle_share)")
     ap.add_argument("--tilt-limit-weight", type=float, default=None,
                     help="reward cost per rad of tilt past RewardConfig.tilt_limit_rad, for both primitives "
                          "(default: the config's, RewardConfig.tilt_limit_weight and turn_tilt_limit_weight)")
@@ -90,7 +92,8 @@ def main() -> None:
                                 rewards=RewardConfig.from_presets(overrides=overrides, turn_form=args.turn_form,
                                                                   forward_form=args.forward_form,
                                                                   tilt_limit_weight=args.tilt_limit_weight,
-                                                                  turn_tilt_limit_weight=args.tilt_limit_weight),
+                                                                  turn_tilt_limit_weight=args.tilt_limit_weight,
+                                                                  forward_cycle_share=args.forward_cycle_share),
                                 **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         # The test evaluation after each iteration is for the curve only: the run keeps the
         # iteration its own validation cycles chose (TrainingSession.selected_iteration).

@@ -57,7 +57,7 @@ from daisyd.types import Pose, RobotState, wrap_angle
 #: Primitive names whose reward every transition carries (turn left is the mirror of turn right).
 REWARD_NAMES = ("forward", "turn_right")
 TURN_FORMS = ("error", "rate", "cycle")
-FORWARD_FORMS = ("sample", "cycle", "drift")
+FORWARD_FORMS = ("sample", "cycle", "drift", "mixed")
 
 
 @dataclass(frozen=True)
@@ -122,9 +122,11 @@ class RewardConfig:
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" (the
     #: default) keeps the forward speed per sample and charges the cycle's net sideways speed and
-    #: net heading rate (what the drift target measures) instead of each sample's sway and wiggle.
-    #: Per sample, the heading's wiggle cost 1.0-1.6 a sample where the speed earned 0.1-1.3, and
-    #: slow seeds stayed slow: the sway of a faster gait cost more than its speed paid.
+    #: net heading rate (what the drift target measures) instead of each sample's sway and wiggle;
+    #: "mixed" is the drift form with the forward speed paid ``forward_cycle_share`` of the cycle's
+    #: net speed and the rest the sample's own. Per sample, the heading's wiggle cost 1.0-1.6 a
+    #: sample where the speed earned 0.1-1.3, and slow seeds stayed slow: the sway of a faster gait
+    #: cost more than its speed paid.
     forward_form: str = "drift"
     #: Each sample is charged, per rad that the body's tilt (from vertical) at its end exceeds
     #: ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and ``turn_tilt_limit_weight``
@@ -137,12 +139,16 @@ class RewardConfig:
     tilt_limit_rad: float = 0.12
     tilt_limit_weight: float = 0.0
     turn_tilt_limit_weight: float | None = None
+    #: The "mixed" forward form's share of the cycle's net forward speed in each sample's.
+    forward_cycle_share: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("tilt_limit_rad", "tilt_limit_weight", "turn_tilt_limit_weight"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.forward_cycle_share) and 0.0 <= self.forward_cycle_share <= 1.0):
+            raise ValueError(f"forward_cycle_share must be within [0, 1], got {self.forward_cycle_share}")
         if not math.isfinite(self.turn_per_cycle_rad):
             raise ValueError("turn_per_cycle_rad must be finite")
         if self.turn_form not in TURN_FORMS:
@@ -155,7 +161,8 @@ class RewardConfig:
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
                      turn_form: str = "cycle", forward_form: str = "drift",
                      tilt_limit_weight: float | None = None,
-                     turn_tilt_limit_weight: float | None = None) -> RewardConfig:
+                     turn_tilt_limit_weight: float | None = None,
+                     forward_cycle_share: float = 0.5) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -173,7 +180,8 @@ class RewardConfig:
         return cls(weights["forward"], weights["turn_right"], turn_per_cycle_rad, turn_form, forward_form,
                    **({} if tilt_limit_weight is None else {"tilt_limit_weight": float(tilt_limit_weight)}),
                    **({} if turn_tilt_limit_weight is None else
-                      {"turn_tilt_limit_weight": float(turn_tilt_limit_weight)}))
+                      {"turn_tilt_limit_weight": float(turn_tilt_limit_weight)}),
+                   forward_cycle_share=float(forward_cycle_share))
 
     def to_json(self) -> dict[str, Any]:
         return {"forward": {"w1": list(self.forward.w1), "w2": list(self.forward.w2), "w3": self.forward.w3},
@@ -181,7 +189,8 @@ class RewardConfig:
                                "w3": self.turn_right.w3},
                 "turn_per_cycle_rad": self.turn_per_cycle_rad, "turn_form": self.turn_form,
                 "forward_form": self.forward_form, "tilt_limit_rad": self.tilt_limit_rad,
-                "tilt_limit_weight": self.tilt_limit_weight, "turn_tilt_limit_weight": self.turn_tilt_limit_weight}
+                "tilt_limit_weight": self.tilt_limit_weight, "turn_tilt_limit_weight": self.turn_tilt_limit_weight,
+                "forward_cycle_share": self.forward_cycle_share}
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> RewardConfig:
@@ -194,7 +203,8 @@ class RewardConfig:
                    str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
                    # stored before the tilt limit existed: off; before the turn had its own: the same
                    float(data.get("tilt_limit_weight", 0.0)), _optional_float(
-                       data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))))
+                       data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))),
+                   float(data.get("forward_cycle_share", 0.5)))
 
 
 def _optional_float(value: Any) -> float | None:
@@ -261,17 +271,20 @@ def _cycle_means(c: CycleStates, dt: np.ndarray) -> tuple[np.ndarray, float]:
     return v, float(turned[ok].sum()) / seconds
 
 
-def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample") -> np.ndarray:
-    """The move-forward reward of each of the cycle's N samples, (N,)."""
+def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample", cycle_share: float = 0.5) -> np.ndarray:
+    """The move-forward reward of each of the cycle's N samples, (N,); ``cycle_share`` is the
+    "mixed" form's share of the cycle's net forward speed."""
     v, dt = _velocities(c)
     theta = _theta(c, dt, 0.0)
-    if form in ("cycle", "drift"):
+    if form in ("cycle", "drift", "mixed"):
         net, rate = _cycle_means(c, dt)
         if form == "cycle":
             v = np.broadcast_to(net, v.shape)
         else:
             v = v.copy()
             v[:, 1] = net[1]
+            if form == "mixed":
+                v[:, 0] = cycle_share * net[0] + (1.0 - cycle_share) * v[:, 0]
         theta[:, 2] = abs(rate)
     r = (w.w1[0] * v[:, 0] - abs(w.w1[1]) * np.abs(v[:, 1]) - abs(w.w1[2]) * np.abs(v[:, 2])
          - theta @ np.asarray(w.w2) - w.w3 * np.abs(c.qd[1:]).sum(axis=1))
@@ -308,7 +321,7 @@ def tilt_excess(c: CycleStates, limit_rad: float) -> np.ndarray:
 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
-    out = {"forward": forward_reward(c, config.forward, config.forward_form),
+    out = {"forward": forward_reward(c, config.forward, config.forward_form, config.forward_cycle_share),
            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
     turn_weight = config.turn_tilt_limit_weight or 0.0
     if config.tilt_limit_weight or turn_weight:
