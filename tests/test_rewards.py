@@ -80,15 +80,21 @@ def test_forward_cycle_form_pays_every_sample_the_cycles_net_motion() -> None:
         RewardConfig(forward_form="stride")
 
 
-def test_forward_drift_form_pays_each_samples_speed_and_charges_the_cycles_net_drift() -> None:
-    """The drift form keeps the speed per sample (a surge within the cycle is paid where it
-    happens) and charges sideways motion and the heading rate by the cycle's net, not its sway."""
-    w = PRESETS["daisyd-forward"]
+def surging_and_swaying() -> CycleStates:
+    """A cycle walking 0.3 m/s forward that surges 0.02 m ahead and back and sways 0.05 m sideways."""
     c = straight((0.3, 0.0, 0.0), n=100)
     pose = c.pose.copy()
     pose[:, 0] += 0.02 * np.sin(2 * np.pi * c.phase)
     pose[:, 1] = 0.05 * np.sin(2 * np.pi * c.phase)
-    sway = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    return CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+
+
+def test_forward_drift_form_pays_each_samples_speed_and_charges_the_cycles_net_drift() -> None:
+    """The drift form keeps the speed per sample (a surge within the cycle is paid where it
+    happens) and charges sideways motion and the heading rate by the cycle's net, not its sway."""
+    w = PRESETS["daisyd-forward"]
+    sway = surging_and_swaying()
+    c, pose = sway, sway.pose.copy()
     drift = forward_reward(sway, w, "drift")
     vx = np.diff(pose[:, 0]) / np.diff(c.t)
     assert np.allclose(drift, 5.0 * vx, atol=1e-6)
@@ -108,11 +114,7 @@ def test_forward_mixed_form_pays_a_share_of_the_cycles_net_speed() -> None:
     net forward speed and the rest the sample's own; share 0 is the drift form, share 1 pays every
     sample the net speed."""
     w = PRESETS["daisyd-forward"]
-    c = straight((0.3, 0.0, 0.0), n=100)
-    pose = c.pose.copy()
-    pose[:, 0] += 0.02 * np.sin(2 * np.pi * c.phase)
-    pose[:, 1] = 0.05 * np.sin(2 * np.pi * c.phase)
-    surge = CycleStates(c.t, c.phase, pose, c.valid, c.qd, c.cycle_start, c.episode_start)
+    surge = surging_and_swaying()
     drift = forward_reward(surge, w, "drift")
     assert np.allclose(forward_reward(surge, w, "mixed", 0.0), drift)
     assert np.allclose(forward_reward(surge, w, "mixed", 1.0), 5.0 * 0.3, atol=1e-6)
