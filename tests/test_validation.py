@@ -28,6 +28,7 @@ from daisyd.learning.trainer import train_primitive
 from daisyd.learning.validation import (
     expected_drift_ratio,
     limits_met,
+    purpose_met,
     select_iteration,
     validation_figures,
     validation_score,
@@ -146,11 +147,18 @@ def test_the_kept_iteration_meets_the_most_limits_and_then_scores_best() -> None
     slow = row(2, turn=-0.42, disp=0.007, tilt=0.136)
     on_the_spot = row(3, turn=-0.55, disp=0.02, tilt=0.12)
     assert select_iteration([fast_moving, slow, on_the_spot], 3, primitive)[0] == 3
-    assert select_iteration([fast_moving, slow], 3, primitive)[0] == 2  # two each: the better score
+    # Two limits each: the one turning at the rate, a little past the motion margin (0.04 m, inside the
+    # target's 0.05), over the better-scoring one that turns too slowly (a run kept 0.448 rad per cycle
+    # over 0.52 at 0.0405 m, which tested 0.54 at 0.048 m).
+    assert slow["validation"]["score"] > fast_moving["validation"]["score"]
+    chosen, why = select_iteration([fast_moving, slow], 3, primitive)
+    assert chosen == 1 and "met 2 of the 3 limits, the turn among them" in why
+    assert purpose_met("turn", _eval(turn=-0.5)) and not purpose_met("turn", _eval(turn=-0.49))
+    assert purpose_met("forward", _eval(speed=0.3)) and not purpose_met("forward", _eval(speed=0.29))
     assert limits_met("turn", _eval(turn=-0.5, disp=0.04, tilt=0.14)) == 3
     assert limits_met("turn", _eval(turn=0.6, disp=0.04, tilt=0.14)) == 2  # the wrong way
     assert within_limits("turn", _eval(disp=0.04)) and not within_limits("turn", _eval(falls=1))
-    for check in (within_limits, limits_met):
+    for check in (within_limits, limits_met, purpose_met):
         with pytest.raises(ValueError):
             check("jump", _eval())
 

@@ -1,18 +1,21 @@
-"""Which iteration each stored run keeps under the selection rule in force and under the one before
+"""Which iteration each stored run keeps under the selection rule in force and under the ones before
 it, read from the learning curves the training benchmarks committed (``results/**/*.json`` written by
-``train_primitives.py``: every iteration's validation figures beside its test figures).
+``train_primitives.py``: every iteration's validation figures beside its test figures), and from run
+directories (``samples.sqlite``, as a pipeline leaves them) given on the command line.
 
-Both rules see the same validations, scored with today's :func:`validation_score`:
+Every rule sees the same validations, scored with today's :func:`validation_score`:
 
-- ``within_limits`` (before): the best score among the iterations validated within every margin
+- ``within_limits`` (the first): the best score among the iterations validated within every margin
   (tilt, forward's expected drift or the turn's body motion), or the best score of all when none is;
-- ``most_limits`` (now, :func:`select_iteration`): the best score among the iterations that met the
-  most of the three limits, the primitive's speed or rate among them.
+- ``most_limits`` (the second): the best score among the iterations that met the most of the three
+  limits, the primitive's speed or rate among them;
+- ``most_limits_then_purpose`` (now, :func:`select_iteration`): as the second, and among those that met
+  as many, the ones that met the speed or rate first.
 
 For each rule: the runs whose kept iteration's *test* figures meet the primitive's target, and the
 median kept headline (m/s or clockwise rad per cycle). The test figures are read only to report.
 
-    .venv/bin/python benchmarks/learning/selection_rules.py [FILE.json ...] [--json]
+    .venv/bin/python benchmarks/learning/selection_rules.py [FILE.json | RUN_DIR ...] [--json]
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from collections.abc import Sequence
+import sqlite3
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,20 +32,44 @@ import numpy as np
 from train_primitives import headline, meets_target  # a sibling script: run this file as a script
 
 from daisyd.learning.evaluate import EvalResult
-from daisyd.learning.validation import figures_of, select_iteration, validation_score, within_limits
+from daisyd.learning.validation import (
+    figures_of,
+    limits_met,
+    select_iteration,
+    validation_score,
+    within_limits,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
+Rule = Callable[[Sequence[dict[str, Any]], int, str], int]
 
 
-def previous_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str) -> int:
-    """The iteration the rule before the present one kept (see the module docstring)."""
-    scored = [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
-              if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
-              and math.isfinite(r["validation"]["score"])]
+def _scored(rows: Sequence[dict[str, Any]]) -> list[tuple[float, int, EvalResult | None]]:
+    return [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
+            if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
+            and math.isfinite(r["validation"]["score"])]
+
+
+def within_limits_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str) -> int:
+    """The iteration the first rule kept (see the module docstring)."""
+    scored = _scored(rows)
     if not scored:
         return last
     inside = [(s, i) for s, i, e in scored if e is not None and within_limits(primitive, e)]
     return max(inside or [(s, i) for s, i, _ in scored])[1]
+
+
+def most_limits_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str) -> int:
+    """The iteration the second rule kept: the most limits met, then the best score."""
+    scored = _scored(rows)
+    if not scored:
+        return last
+    return max((0 if e is None else limits_met(primitive, e), s, i) for s, i, e in scored)[2]
+
+
+RULES: dict[str, Rule] = {"within_limits": within_limits_rule, "most_limits": most_limits_rule,
+                          "most_limits_then_purpose": lambda rows, last, p: select_iteration(rows, last, p)[0]}
+NOW = "most_limits_then_purpose"
 
 
 def _rows(primitive: str, curve: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -50,22 +78,45 @@ def _rows(primitive: str, curve: Sequence[dict[str, Any]]) -> list[dict[str, Any
     for k, point in enumerate(curve, start=1):
         validation = {key.removeprefix("validation_"): v for key, v in point.items()
                       if key.startswith("validation_") and key not in ("validation_score", "validation_samples")}
-        figures = figures_of(validation)
-        if figures is not None:
-            score = validation_score(primitive, figures)
-            validation["score"] = score if math.isfinite(score) else None
-        rows.append({"iteration": k, "validation": validation if figures is not None else None})
+        rows.append({"iteration": k, "validation": _rescored(primitive, validation)})
     return rows
 
 
-def _test(point: dict[str, Any]) -> dict[str, Any] | None:
+def _rescored(primitive: str, validation: dict[str, Any] | None) -> dict[str, Any] | None:
+    figures = figures_of(validation) if isinstance(validation, dict) else None
+    if figures is None or validation is None:
+        return None
+    score = validation_score(primitive, figures)
+    return {**validation, "score": score if math.isfinite(score) else None}
+
+
+def _test(point: dict[str, Any] | None) -> dict[str, Any] | None:
     names = {f for f in EvalResult.__dataclass_fields__}
-    e = {k: v for k, v in point.items() if k in names}
+    e = {k: v for k, v in (point or {}).items() if k in names}
     return e if {"speed_m_s", "heading_change_rad_per_cycle", "falls"} <= e.keys() else None
 
 
+def _run(label: str, primitive: str, controller: Any, seed: Any, rows: list[dict[str, Any]],
+         tests: list[dict[str, Any] | None]) -> dict[str, Any] | None:
+    """What every rule keeps of one run's ``rows`` (validations) and ``tests`` (test figures)."""
+    if not rows or any(t is None for t in tests) or not any(r["validation"] for r in rows):
+        return None
+    kept = {}
+    for rule, choose in RULES.items():
+        iteration = choose(rows, len(rows), primitive)
+        e = tests[iteration - 1]
+        assert e is not None
+        kept[rule] = {"iteration": iteration, "headline": round(headline(primitive, e), 4),
+                      "at_target": meets_target(primitive, e), "test": e}
+    return {"file": label, "primitive": primitive, "controller": controller, "seed": seed, "iterations": len(rows),
+            **kept}
+
+
 def runs_in(path: Path) -> list[dict[str, Any]]:
-    """Each run of one results file: its primitive, seed and what either rule keeps."""
+    """Each run of one results file, or the run directory ``path``: its primitive, seed and what each
+    rule keeps."""
+    if (path / "samples.sqlite").is_file():
+        return _runs_in_dir(path)
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
@@ -75,27 +126,28 @@ def runs_in(path: Path) -> list[dict[str, Any]]:
     primitive = (data.get("summary") or {}).get("primitive")
     if primitive not in ("forward", "turn"):
         return []
+    label = str(path.relative_to(RESULTS) if path.is_relative_to(RESULTS) else path)
     out = []
     for run in data["runs"]:
         curve = run.get("curve") or []
-        tests = [_test(p) for p in curve]
-        if not curve or any(t is None for t in tests):
-            continue
-        rows = _rows(primitive, curve)
-        if not any(r["validation"] for r in rows):
-            continue
-        before = previous_rule(rows, len(rows), primitive)
-        now, _ = select_iteration(rows, len(rows), primitive)
-        kept = {}
-        for rule, iteration in (("within_limits", before), ("most_limits", now)):
-            e = tests[iteration - 1]
-            assert e is not None
-            kept[rule] = {"iteration": iteration, "headline": round(headline(primitive, e), 4),
-                          "at_target": meets_target(primitive, e), "test": e}
-        out.append({"file": str(path.relative_to(RESULTS) if path.is_relative_to(RESULTS) else path),
-                    "primitive": primitive, "controller": (data.get("summary") or {}).get("controller"),
-                    "seed": run.get("seed"), "iterations": len(rows), **kept})
+        found = _run(label, primitive, (data.get("summary") or {}).get("controller"), run.get("seed"),
+                     _rows(primitive, curve), [_test(p) for p in curve])
+        out += [found] if found else []
     return out
+
+
+def _runs_in_dir(path: Path) -> list[dict[str, Any]]:
+    db = sqlite3.connect(f"file:{path / 'samples.sqlite'}?mode=ro", uri=True)
+    try:
+        config = json.loads(db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
+        stored = [json.loads(d) for (d,) in db.execute("SELECT data FROM iterations ORDER BY iteration")]
+    finally:
+        db.close()
+    primitive = config["primitive"]
+    rows = [{"iteration": int(d["iteration"]), "validation": _rescored(primitive, d.get("validation"))} for d in stored]
+    found = _run(str(path), primitive, config.get("controller"), config.get("seed"), rows,
+                 [_test(d.get("eval")) for d in stored])
+    return [found] if found else []
 
 
 def summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -104,35 +156,39 @@ def summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         mine = [r for r in runs if r["primitive"] == primitive]
         if not mine:
             continue
-        changed = [r for r in mine if r["within_limits"]["iteration"] != r["most_limits"]["iteration"]]
         out[primitive] = {
-            "runs": len(mine), "kept_another_iteration": len(changed),
-            **{f"at_target_{rule}": sum(r[rule]["at_target"] for r in mine) for rule in ("within_limits", "most_limits")},
+            "runs": len(mine),
+            **{f"at_target_{rule}": sum(r[rule]["at_target"] for r in mine) for rule in RULES},
             **{f"median_headline_{rule}": round(float(np.median([r[rule]["headline"] for r in mine])), 4)
-               for rule in ("within_limits", "most_limits")},
-            "gained_target": sum(r["most_limits"]["at_target"] and not r["within_limits"]["at_target"] for r in mine),
-            "lost_target": sum(r["within_limits"]["at_target"] and not r["most_limits"]["at_target"] for r in mine),
+               for rule in RULES},
         }
+        for rule in RULES:
+            if rule == NOW:
+                continue
+            out[primitive][f"against_{rule}"] = {
+                "kept_another_iteration": sum(r[rule]["iteration"] != r[NOW]["iteration"] for r in mine),
+                "gained_target": sum(r[NOW]["at_target"] and not r[rule]["at_target"] for r in mine),
+                "lost_target": sum(r[rule]["at_target"] and not r[NOW]["at_target"] for r in mine)}
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("files", type=Path, nargs="*", help="results files (default: every one under results/)")
+    ap.add_argument("paths", type=Path, nargs="*",
+                    help="results files or run directories (default: every results file under results/)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    files = args.files or sorted(RESULTS.rglob("*.json"))
-    runs = [r for f in files for r in runs_in(f)]
+    paths = args.paths or sorted(RESULTS.rglob("*.json"))
+    runs = [r for f in paths for r in runs_in(f)]
     result = {"summary": summary(runs), "runs": runs}
     if args.json:
         print(json.dumps(result, indent=1))
         return
     for r in runs:
-        a, b = r["within_limits"], r["most_limits"]
-        if a["iteration"] != b["iteration"]:
-            print(f"{r['file']} seed {r['seed']} ({r['primitive']}): iteration {a['iteration']} "
-                  f"{a['headline']:.3f}{' *' if a['at_target'] else ''} -> {b['iteration']} "
-                  f"{b['headline']:.3f}{' *' if b['at_target'] else ''}")
+        kept = [r[rule] for rule in RULES]
+        if len({k["iteration"] for k in kept}) > 1:
+            print(f"{r['file']} seed {r['seed']} ({r['primitive']}): " + " -> ".join(
+                f"{k['iteration']} {k['headline']:.3f}{' *' if k['at_target'] else ''}" for k in kept))
     for primitive, s in result["summary"].items():
         print(primitive, s)
 

@@ -152,17 +152,25 @@ def limits_met(primitive: str, e: EvalResult) -> int:
     :func:`within_limits` checks besides falls, and what the primitive is for (forward's speed
     :data:`FORWARD_SPEED_TARGET_M_S`, the turn's clockwise rate :data:`TURN_RATE_TARGET_RAD`)."""
     tilt, side = _margins(primitive, e)
-    purpose = e.speed_m_s >= FORWARD_SPEED_TARGET_M_S if primitive == "forward" else \
-        -e.heading_change_rad_per_cycle >= TURN_RATE_TARGET_RAD
-    return int(tilt) + int(side) + int(bool(purpose))
+    return int(tilt) + int(side) + int(purpose_met(primitive, e))
+
+
+def purpose_met(primitive: str, e: EvalResult) -> bool:
+    """Whether validation figures ``e`` do what the primitive is for: forward's speed
+    :data:`FORWARD_SPEED_TARGET_M_S`, the turn's clockwise rate :data:`TURN_RATE_TARGET_RAD`."""
+    if primitive == "forward":
+        return bool(e.speed_m_s >= FORWARD_SPEED_TARGET_M_S)
+    if primitive == "turn":
+        return bool(-e.heading_change_rad_per_cycle >= TURN_RATE_TARGET_RAD)
+    raise ValueError(f"unknown primitive {primitive!r}")
 
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
 SELECTION = (f"the most limits met first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's "
              f"motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
-             f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the best "
-             "validation score")
+             f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the speed or "
+             "turn met, then the best validation score")
 
 
 def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
@@ -176,18 +184,24 @@ def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
     """The iteration (1-based) the learning-curve ``rows`` keep: among the validated ones that did not
     fall, those that met the most of the primitive's limits (:func:`limits_met`; an entry without
-    figures meets none), and of those the best validation score (ties: the later one); ``last`` when
-    none was validated.
+    figures meets none), of those the ones that met what the primitive is for (:func:`purpose_met`),
+    and of those the best validation score (ties: the later one); ``last`` when none was validated.
 
     A gait that walks at the target a little past a margin is kept over one that meets the margins
-    standing nearly still: what it misses, the score already charges steeply."""
+    standing nearly still: what it misses, the score already charges steeply. Where each misses one
+    limit, the margins (0.14 rad of tilt, 8 % of drift, 0.04 m of turn motion) lie inside the targets
+    (0.15 rad, 10 %, 0.05 m) and the speed and rate limits are the targets themselves: an iteration
+    past a margin may still meet the target, one short of the speed or rate does not."""
     scored = [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
               if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
               and np.isfinite(r["validation"]["score"])]
     if not scored:
         return last, "last iteration (no validated iteration)"
-    ranked = [(0 if e is None else limits_met(primitive, e), score, iteration) for score, iteration, e in scored]
-    met, score, iteration = max(ranked)
-    tied = sum(1 for m, _, _ in ranked if m == met)
+    ranked = [(0, False, score, iteration) if e is None else
+              (limits_met(primitive, e), purpose_met(primitive, e), score, iteration) for score, iteration, e in scored]
+    met, purpose, score, iteration = max(ranked)
+    tied = sum(1 for m, p, _, _ in ranked if (m, p) == (met, purpose))
+    what = "the speed" if primitive == "forward" else "the turn"
+    among = "" if met in (0, 3) else f", {what} {'among them' if purpose else 'not'}"
     return iteration, (f"best validation score ({score:.4f}) of the {tied} of {len(scored)} validated iterations "
-                       f"that met {met} of the 3 limits")
+                       f"that met {met} of the 3 limits{among}")
