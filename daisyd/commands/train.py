@@ -6,7 +6,9 @@ again with the same arguments after any interruption, even SIGKILL, it resumes w
 Turn training also learns from every ``LIBRARY/runs/forward_*`` run's data, relabelled with the
 turn reward (``--prior`` chooses other runs, ``--no-prior`` none). After each update the run plays the
 policy's mean for a warm-up and ``--validation-cycles`` cycles at the test period and saves the
-iteration that those cycles score best (never the test evaluation, which is reported only).
+iteration those cycles choose (:func:`daisyd.learning.validation.select_iteration`: the most limits
+met, then the speed or rate met, then the best score; never the test evaluation, which is reported
+only).
 
 ``--json`` prints ``{"samples", "wall_s", "forward_speed_m_s"}`` (forward) or
 ``{"samples", "wall_s", "turn_rate_rad_per_cycle"}`` (turn: the clockwise turn per cycle, negative
