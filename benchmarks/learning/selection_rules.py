@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sqlite3
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,10 +31,12 @@ import numpy as np
 from train_primitives import headline, meets_target  # a sibling script: run this file as a script
 
 from daisyd.learning.evaluate import EvalResult
+from daisyd.learning.storage import read_run
 from daisyd.learning.validation import (
     figures_of,
     limits_met,
     select_iteration,
+    validated,
     validation_score,
     within_limits,
 )
@@ -44,15 +45,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 Rule = Callable[[Sequence[dict[str, Any]], int, str], int]
 
 
-def _scored(rows: Sequence[dict[str, Any]]) -> list[tuple[float, int, EvalResult | None]]:
-    return [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
-            if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
-            and math.isfinite(r["validation"]["score"])]
-
-
 def within_limits_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str) -> int:
     """The iteration the first rule kept (see the module docstring)."""
-    scored = _scored(rows)
+    scored = validated(rows)
     if not scored:
         return last
     inside = [(s, i) for s, i, e in scored if e is not None and within_limits(primitive, e)]
@@ -61,7 +56,7 @@ def within_limits_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str
 
 def most_limits_rule(rows: Sequence[dict[str, Any]], last: int, primitive: str) -> int:
     """The iteration the second rule kept: the most limits met, then the best score."""
-    scored = _scored(rows)
+    scored = validated(rows)
     if not scored:
         return last
     return max((0 if e is None else limits_met(primitive, e), s, i) for s, i, e in scored)[2]
@@ -137,12 +132,7 @@ def runs_in(path: Path) -> list[dict[str, Any]]:
 
 
 def _runs_in_dir(path: Path) -> list[dict[str, Any]]:
-    db = sqlite3.connect(f"file:{path / 'samples.sqlite'}?mode=ro", uri=True)
-    try:
-        config = json.loads(db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()[0])
-        stored = [json.loads(d) for (d,) in db.execute("SELECT data FROM iterations ORDER BY iteration")]
-    finally:
-        db.close()
+    config, stored = read_run(path)
     primitive = config["primitive"]
     rows = [{"iteration": int(d["iteration"]), "validation": _rescored(primitive, d.get("validation"))} for d in stored]
     found = _run(str(path), primitive, config.get("controller"), config.get("seed"), rows,

@@ -14,16 +14,14 @@ The choice is recorded in each primitive's provenance (``shipped_because``).
 
 from __future__ import annotations
 
-import json
 import shutil
-import sqlite3
 import sys
 from pathlib import Path
 
-from daisyd.learning.validation import figures_of, limits_met
+from daisyd.learning.storage import read_run
+from daisyd.learning.validation import LIMITS, figures_of, limits_met
 from daisyd.library import FORWARD, SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, TURN_RIGHT, PrimitiveLibrary
 
-LIMITS = 3  # what limits_met counts
 KIND = {FORWARD: "forward", TURN_RIGHT: "turn"}
 
 
@@ -31,15 +29,12 @@ def kept_limits_met(lib: PrimitiveLibrary, name: str) -> int:
     """How many limits the kept iteration of ``name``'s training run met in its own validation
     (0 when the run or that iteration's validation is not there to read)."""
     prov = lib.provenance.get(name, {})
-    db_path = Path(str(prov.get("run_dir", ""))) / "samples.sqlite"
-    if not db_path.is_file() or prov.get("selected_iteration") is None:
+    run_dir = Path(str(prov.get("run_dir", "")))
+    if not (run_dir / "samples.sqlite").is_file() or prov.get("selected_iteration") is None:
         return 0
-    db = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        row = db.execute("SELECT data FROM iterations WHERE iteration = ?", (int(prov["selected_iteration"]),)).fetchone()
-    finally:
-        db.close()
-    validation = json.loads(row[0]).get("validation") if row else None
+    _, rows = read_run(run_dir)
+    row = next((r for r in rows if r.get("iteration") == int(prov["selected_iteration"])), None)
+    validation = row.get("validation") if row else None
     figures = figures_of(validation) if isinstance(validation, dict) else None
     return 0 if figures is None else limits_met(KIND[name], figures)
 

@@ -104,6 +104,18 @@ class TransitionArrays:
         return len(self.phase)
 
 
+def read_run(run_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A stored run's configuration (its ``config`` meta entry, as stored) and its iteration rows (as
+    :meth:`SampleStore.iterations`), read only: nothing in ``run_dir`` is created or changed."""
+    db = sqlite3.connect(f"file:{Path(run_dir) / 'samples.sqlite'}?mode=ro", uri=True)
+    try:
+        row = db.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
+        rows = [json.loads(d) for (d,) in db.execute("SELECT data FROM iterations ORDER BY iteration")]
+    finally:
+        db.close()
+    return (json.loads(row[0]) if row else {}), rows
+
+
 class SampleStore:
     """One run's SQLite file. Not thread-safe: use it from one thread (the loop's, or the driver's)."""
 

@@ -147,6 +147,10 @@ def within_limits(primitive: str, e: EvalResult) -> bool:
     return not e.falls and tilt and side
 
 
+#: How many limits :func:`limits_met` counts.
+LIMITS = 3
+
+
 def limits_met(primitive: str, e: EvalResult) -> int:
     """How many of the primitive's three limits validation figures ``e`` meet: the two margins that
     :func:`within_limits` checks besides falls, and what the primitive is for (forward's speed
@@ -181,6 +185,14 @@ def figures_of(validation: Mapping[str, Any]) -> EvalResult | None:
     return EvalResult(**present)
 
 
+def validated(rows: Sequence[dict]) -> list[tuple[float, int, EvalResult | None]]:
+    """(score, iteration, figures) of the learning-curve ``rows`` whose validation scored a finite
+    score (figures None where the entry holds none)."""
+    return [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
+            if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
+            and np.isfinite(r["validation"]["score"])]
+
+
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
     """The iteration (1-based) the learning-curve ``rows`` keep: among the validated ones that did not
     fall, those that met the most of the primitive's limits (:func:`limits_met`; an entry without
@@ -192,9 +204,7 @@ def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[i
     limit, the margins (0.14 rad of tilt, 8 % of drift, 0.04 m of turn motion) lie inside the targets
     (0.15 rad, 10 %, 0.05 m) and the speed and rate limits are the targets themselves: an iteration
     past a margin may still meet the target, one short of the speed or rate does not."""
-    scored = [(float(r["validation"]["score"]), int(r["iteration"]), figures_of(r["validation"])) for r in rows
-              if isinstance(r.get("validation"), dict) and r["validation"].get("score") is not None
-              and np.isfinite(r["validation"]["score"])]
+    scored = validated(rows)
     if not scored:
         return last, "last iteration (no validated iteration)"
     ranked = [(0, False, score, iteration) if e is None else
@@ -202,6 +212,6 @@ def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[i
     met, purpose, score, iteration = max(ranked)
     tied = sum(1 for m, p, _, _ in ranked if (m, p) == (met, purpose))
     what = "the speed" if primitive == "forward" else "the turn"
-    among = "" if met in (0, 3) else f", {what} {'among them' if purpose else 'not'}"
+    among = "" if met in (0, LIMITS) else f", {what} {'among them' if purpose else 'not'}"
     return iteration, (f"best validation score ({score:.4f}) of the {tied} of {len(scored)} validated iterations "
-                       f"that met {met} of the 3 limits{among}")
+                       f"that met {met} of the {LIMITS} limits{among}")
