@@ -3,6 +3,7 @@ tiny budget (re-fit, re-train from the library's own, re-fit)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import subprocess
@@ -109,7 +110,7 @@ def test_the_refit_leaves_out_the_transient_after_a_stand() -> None:
     run = fit.runs["forward"]
     assert [r.tag for r in run] == [SETTLE_TAG, "coarse-fit", "coarse-fit"] and fit.records == run[1:]
     assert fit.samples == 300  # the settling cycle's samples count
-    for before, after in zip(run, run[1:], strict=False):
+    for before, after in itertools.pairwise(run):
         assert after.start_pose == before.end_pose
     # The start's validation is its run's: one warm-up cycle, then the validation's cycles, from the stand.
     entry = start_validation("forward", run, RecoveryConfig())

@@ -58,6 +58,8 @@ from daisyd.types import Pose, RobotState, wrap_angle
 REWARD_NAMES = ("forward", "turn_right")
 TURN_FORMS = ("error", "rate", "cycle")
 FORWARD_FORMS = ("sample", "cycle", "drift", "mixed")
+#: The "mixed" forward form's share of the cycle's net forward speed, unless set.
+FORWARD_CYCLE_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -140,7 +142,7 @@ class RewardConfig:
     tilt_limit_weight: float = 0.0
     turn_tilt_limit_weight: float | None = None
     #: The "mixed" forward form's share of the cycle's net forward speed in each sample's.
-    forward_cycle_share: float = 0.5
+    forward_cycle_share: float = FORWARD_CYCLE_SHARE
 
     def __post_init__(self) -> None:
         for name in ("tilt_limit_rad", "tilt_limit_weight", "turn_tilt_limit_weight"):
@@ -162,7 +164,7 @@ class RewardConfig:
                      turn_form: str = "cycle", forward_form: str = "drift",
                      tilt_limit_weight: float | None = None,
                      turn_tilt_limit_weight: float | None = None,
-                     forward_cycle_share: float = 0.5) -> RewardConfig:
+                     forward_cycle_share: float = FORWARD_CYCLE_SHARE) -> RewardConfig:
         """Presets by name, then overrides such as ``{"forward.w3": 0.02, "turn_right.w2": [0.1, 0.1, 10]}``
         (daisyd's frame)."""
         weights = {"forward": preset(forward), "turn_right": preset(turn)}
@@ -204,7 +206,7 @@ class RewardConfig:
                    # stored before the tilt limit existed: off; before the turn had its own: the same
                    float(data.get("tilt_limit_weight", 0.0)), _optional_float(
                        data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))),
-                   float(data.get("forward_cycle_share", 0.5)))
+                   float(data.get("forward_cycle_share", FORWARD_CYCLE_SHARE)))
 
 
 def _optional_float(value: Any) -> float | None:
@@ -271,7 +273,8 @@ def _cycle_means(c: CycleStates, dt: np.ndarray) -> tuple[np.ndarray, float]:
     return v, float(turned[ok].sum()) / seconds
 
 
-def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample", cycle_share: float = 0.5) -> np.ndarray:
+def forward_reward(c: CycleStates, w: RewardWeights, form: str = "sample",
+                   cycle_share: float = FORWARD_CYCLE_SHARE) -> np.ndarray:
     """The move-forward reward of each of the cycle's N samples, (N,); ``cycle_share`` is the
     "mixed" form's share of the cycle's net forward speed."""
     v, dt = _velocities(c)
