@@ -64,6 +64,8 @@ CREATE INDEX IF NOT EXISTS events_t ON events(t);
 
 #: Run and goal states. ``interrupted``: the daemon stopped (crash, restart, SIGTERM) while it ran.
 ACTIVE, DONE, STOPPED, FAILED, INTERRUPTED = "running", "done", "stopped", "failed", "interrupted"
+#: The statuses a run ends in.
+FINAL_STATUSES = (DONE, STOPPED, FAILED, INTERRUPTED)
 
 
 @dataclass(frozen=True)

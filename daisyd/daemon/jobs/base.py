@@ -168,6 +168,11 @@ class Job(ABC):
     def finished(self) -> bool:
         return self._finished.is_set()
 
+    @property
+    def ended(self) -> bool:
+        """Whether the run's final status is set (it may still be closing its recording)."""
+        return self.state in dbm.FINAL_STATUSES
+
     def wait(self, timeout: float | None = None) -> bool:
         return self._finished.wait(timeout)
 
@@ -279,7 +284,12 @@ class JobManager:
         job = self.active or self.last
         if job is None:
             return None
-        return {**job.summary(), "active": job is self.active}
+        return {**job.summary(), "active": self.is_active(job)}
+
+    def is_active(self, job: Job) -> bool:
+        """Whether ``job`` is the run in progress: the active one, its final status not yet set (once
+        it is, the API reports the run ended, while it closes its recording)."""
+        return job is self.active and not job.ended
 
 
 def cycle_summary(record: CycleRecord) -> dict[str, Any]:

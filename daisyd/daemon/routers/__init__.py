@@ -16,7 +16,7 @@ def latest_run(daemon: Daemon, job_class: type[Job], kind: str, none: str) -> di
     daemon, in the same shape). 404 with ``none`` when there is none."""
     job = daemon.jobs.active or daemon.jobs.last
     if isinstance(job, job_class):
-        return {**job.summary(), "active": job is daemon.jobs.active}
+        return {**job.summary(), "active": daemon.jobs.is_active(job)}
     runs = daemon.db.list_runs(kind, limit=1)
     if not runs:
         raise HTTPException(404, none)

@@ -70,4 +70,4 @@ def plan(daemon: DaemonDep) -> GoalPlan:
     job = daemon.goal_job()
     if job is None:
         raise HTTPException(404, "no goal since the daemon started")
-    return GoalPlan.model_validate({"run_id": job.run_id, "active": job is daemon.jobs.active, **job.plan()})
+    return GoalPlan.model_validate({"run_id": job.run_id, "active": daemon.jobs.is_active(job), **job.plan()})

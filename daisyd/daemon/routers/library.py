@@ -73,7 +73,7 @@ def adapted_models(daemon: DaemonDep) -> AdaptedModelsOut:
     job = daemon.goal_job()
     if job is None:
         raise HTTPException(404, "no goal since the daemon started")
-    return AdaptedModelsOut.model_validate({"run_id": job.run_id, "active": job is daemon.jobs.active,
+    return AdaptedModelsOut.model_validate({"run_id": job.run_id, "active": daemon.jobs.is_active(job),
                                             "library_version": job.library.version, "adapted": job.plan()["adapted"]})
 
 
