@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 
 from daisyd.cli import main
+from daisyd.learning.rewards import RewardConfig
 from daisyd.library import PrimitiveLibrary, list_versions
 from daisyd.planner.experiment import TASKS
 
@@ -177,7 +178,7 @@ def test_bad_input_is_refused_before_anything_runs(tmp_path: Path, capsys: pytes
 
 
 @pytest.mark.parametrize("args", [["--seeds", "--controller", "sinusoid"], ["--seeds", "0", "--controller", "rnn"],
-                                  ["--seeds", "-1"]])
+                                  ["--seeds", "-1"], ["--seeds", "0", "--forward-form", "fast"]])
 def test_bad_arguments_are_usage_errors(tmp_path: Path, args: list[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         main(["experiment", "pipeline", *args, "--out", str(tmp_path / "out")])
@@ -188,3 +189,14 @@ def test_every_paper_task_is_the_default() -> None:
     from daisyd.planner.pipeline import PipelineConfig
 
     assert PipelineConfig(seeds=(0,)).tasks == tuple(TASKS) and len(TASKS) == 7
+
+
+def test_the_forward_form_reaches_the_forward_run_and_is_part_of_its_key() -> None:
+    from daisyd.planner.pipeline import PipelineConfig
+
+    mixed = PipelineConfig(seeds=(0,), forward_form="mixed").training_config("forward", 0)
+    default = PipelineConfig(seeds=(0,)).training_config("forward", 0)
+    assert mixed.rewards.forward_form == "mixed" and default.rewards.forward_form == RewardConfig.forward_form
+    assert mixed.to_json() != default.to_json()  # a resumed pipeline trains again under another form
+    with pytest.raises(ValueError, match="unknown forward reward form"):
+        PipelineConfig(seeds=(0,), forward_form="fast")

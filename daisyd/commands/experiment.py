@@ -14,6 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from daisyd.cliargs import non_negative_float, non_negative_int, positive_int
+from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
 from daisyd.planner.runner import DEFAULT_LIBRARY_DIRS, load_library
 
 
@@ -141,6 +142,9 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--no-adapt", action="store_true",
                    help="walk the goal tasks on the coarse models as fitted (default: adapting them to every "
                         "cycle walked, as daisyd goto and the daemon do)")
+    p.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=RewardConfig.forward_form,
+                   help="forward's reward form (daisyd.learning.rewards.RewardConfig.forward_form; default "
+                        f"{RewardConfig.forward_form})")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="local processes, one seed each (default: the number of cores)")
     p.add_argument("--ray", metavar="ADDRESS",
@@ -163,7 +167,7 @@ def _pipeline(args: argparse.Namespace) -> int:
                          coarse_cycles=args.coarse_cycles, tasks=args.tasks or tuple(TASKS),
                          max_cycles=args.max_cycles, tracking_noise_m=args.tracking_noise,
                          eval_cycles=args.eval_cycles, cycles_per_iteration=args.cycles_per_iteration,
-                         adapt=not args.no_adapt, command=command)
+                         adapt=not args.no_adapt, forward_form=args.forward_form, command=command)
     results = run_pipeline(cfg, Path(args.out), workers=args.workers, ray_address=args.ray)
     if args.json:
         print(json.dumps({"seeds": results["seeds"], "summary": results["summary"], "config": results["config"],

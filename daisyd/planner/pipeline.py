@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
 from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
 from daisyd.planner.adapt import AdaptConfig
@@ -129,6 +130,9 @@ class PipelineConfig:
     eval_cycles: int = 10
     cycles_per_iteration: int | None = None
     adapt: bool = True
+    #: Forward's reward form (:attr:`~daisyd.learning.rewards.RewardConfig.forward_form`); the rest
+    #: of the rewards are the defaults.
+    forward_form: str = RewardConfig.forward_form
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -151,6 +155,8 @@ class PipelineConfig:
         for name in ("forward_iterations", "turn_iterations", "coarse_cycles", "max_cycles", "eval_cycles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.forward_form not in FORWARD_FORMS:
+            raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
         if self.cycles_per_iteration is not None and self.cycles_per_iteration < 1:
             raise ValueError(f"cycles_per_iteration must be >= 1, got {self.cycles_per_iteration}")
         if not (math.isfinite(self.tracking_noise_m) and self.tracking_noise_m >= 0):
@@ -165,7 +171,8 @@ class PipelineConfig:
         extra: dict[str, Any] = {} if self.cycles_per_iteration is None else {
             "cycles_per_iteration": self.cycles_per_iteration}
         return TrainingConfig(primitive=primitive, controller=self.controller, seed=seed, iterations=iterations,
-                              prior_runs=tuple(prior_runs), **extra)
+                              prior_runs=tuple(prior_runs), rewards=RewardConfig(forward_form=self.forward_form),
+                              **extra)
 
 
 def seed_dir(out: str | os.PathLike[str], seed: int) -> Path:
@@ -432,7 +439,8 @@ def markdown_table(results: Mapping[str, Any]) -> str:
 
     lines = [
         "# The pipeline from scratch (simulation)", "",
-        f"Controller {cfg['controller']}; per seed: forward {cfg['forward_iterations']} iterations, turn "
+        f"Controller {cfg['controller']}; per seed: forward {cfg['forward_iterations']} iterations "
+        f"({cfg.get('forward_form', 'drift')} reward form), turn "
         f"{cfg['turn_iterations']} iterations on the forward run's data, coarse models from {cfg['coarse_cycles']} "
         f"cycles, then {n_tasks} goal tasks ({', '.join(cfg['tasks'])}) with tracker noise {cfg['tracking_noise_m']} "
         f"m / rad, at most {cfg['max_cycles']} cycles each, the coarse models "
