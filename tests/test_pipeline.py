@@ -20,6 +20,7 @@ from daisyd.cli import main
 from daisyd.learning.rewards import RewardConfig
 from daisyd.library import PrimitiveLibrary, list_versions
 from daisyd.planner.experiment import TASKS
+from daisyd.planner.pipeline import processor
 
 REPO = Path(__file__).resolve().parent.parent
 #: 1 iteration of 1 cycle (100 samples) per primitive, coarse models from 4 cycles, 2 short goal tasks.
@@ -84,6 +85,7 @@ def test_pipeline_json_table_and_files(local_run: tuple[Path, dict[str, Any], fl
         # CPU time: this seed's process alone (its wall time on a core of its own), every stage counted.
         assert row["cpu_s"] > 0 and row["figures"]["cpu_s"] == row["cpu_s"]
         assert row["ran"] == ["forward", "turn", "fit", "goal:goal_5_0", "goal:square"]
+        assert row["processor"] == {"forward": processor(), "turn": processor()}
         lib = out / f"seed{row['seed']}"
         assert (lib / "state.json").exists()
         for run in ("forward_sinusoid", "turn_sinusoid"):
@@ -107,6 +109,7 @@ def test_pipeline_json_table_and_files(local_run: tuple[Path, dict[str, Any], fl
     assert saved["seeds"] == result["seeds"] and saved["summary"] == result["summary"]
     table = (out / "results.md").read_text()
     assert "| seed | samples | wall (s) | CPU (s) |" in table and "coarse models adapting" in table and "\n| 0 | " in table and "\n| 1 | " in table and "| worst |" in table
+    assert f"Trained on: {processor()}." in table
 
 
 def test_ray_tasks_give_the_same_figures(local_run: tuple[Path, dict[str, Any], float], ray_local: Any,

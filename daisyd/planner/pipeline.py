@@ -175,6 +175,24 @@ class PipelineConfig:
                               **extra)
 
 
+def processor() -> str:
+    """The processor and torch's CPU kernels this process trains on. Runs of one seed have parted
+    between machine starts (another processor's kernels round otherwise), so a result says where
+    its runs were trained."""
+    import platform
+
+    import torch
+
+    info: dict[str, str] = {}
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    name = info.get("model name") or platform.processor() or platform.machine()
+    family = f" (family {info['cpu family']} model {info.get('model', '?')})" if "cpu family" in info else ""
+    return f"{name}{family}, torch {torch.__version__} {torch.backends.cpu.get_cpu_capability()}"
+
+
 def seed_dir(out: str | os.PathLike[str], seed: int) -> Path:
     """``OUT/seed<S>``: the seed's library, its runs and its ``state.json``."""
     return Path(out) / f"seed{seed}"
@@ -263,7 +281,7 @@ def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, see
     result = {"eval": r.final_eval, "samples": r.samples, "prior_samples": r.prior_samples,
               "version": r.version, "iteration": r.exported_iteration, "selected_by": r.selected_by,
               "run_dir": str(r.run_dir), "wall_s": round(max(r.wall_s, session_wall), 1),
-              "cpu_s": r.curve[-1].get("cpu_s") if r.curve else None}
+              "cpu_s": r.curve[-1].get("cpu_s") if r.curve else None, "processor": processor()}
     state.put(primitive, key, result)
     ran.append(primitive)
     return result
@@ -344,6 +362,7 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
         "kept_iterations": {"forward": forward["iteration"], "turn": turn["iteration"]},
         "selected_by": {"forward": forward["selected_by"], "turn": turn["selected_by"]},
         "ran": ran,
+        "processor": {"forward": forward.get("processor"), "turn": turn.get("processor")},
     }
     row["figures"] = seed_figures(row)
     row["targets"] = {t.name: t.met(row["figures"][t.figure]) for t in TARGETS}
@@ -462,6 +481,9 @@ def markdown_table(results: Mapping[str, Any]) -> str:
         lines.append(f"| {t.text} | {entry['met']}/{len(rows)}" + (f" (missed: {', '.join(missed)})" if missed else "")
                      + " |")
     lines += ["", f"Wall time of this command: {results['wall_s']:.0f} s ({results['execution']}).", ""]
+    trained_on = sorted({p for r in rows for p in (r.get("processor") or {}).values() if p})
+    if trained_on:
+        lines += [f"Trained on: {'; '.join(trained_on)}.", ""]
     return "\n".join(lines)
 
 
