@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from typing import Any
 
 import numpy as np
 import pytest
@@ -182,19 +183,58 @@ def test_goto_adapts_by_default_and_no_adapt_keeps_the_models() -> None:
     assert forward["drift"][0] < -0.1 * forward["fitted"][0] and forward["mean"][0] < forward["fitted"][0]
 
 
+def _experiment(tmp_path: Any, *args: str) -> dict[str, Any]:
+    out = subprocess.run([sys.executable, "-m", "daisyd", "experiment", "adaptation", *args, "--out", str(tmp_path),
+                          "--json"], capture_output=True, text=True, timeout=300, check=True)
+    return json.loads(out.stdout)  # type: ignore[no-any-return]
+
+
 def test_experiment_adaptation_writes_its_table_for_every_seed_and_method(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    out = subprocess.run([sys.executable, "-m", "daisyd", "experiment", "adaptation", "--seeds", "0", "1",
-                          "--tasks", "goal_0_5", "--floors", "slippery_beyond_x2", "--max-cycles", "2",
-                          "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=120, check=True)
-    result = json.loads(out.stdout)
+    result = _experiment(tmp_path, "--seeds", "0", "1", "--tasks", "goal_0_5", "--scenarios", "slippery_beyond_x2",
+                         "--max-cycles", "2")
     runs = result["runs"]
     assert sorted((r["seed"], r["method"]) for r in runs) == [(0, "adapt"), (0, "fixed"), (1, "adapt"), (1, "fixed")]
     assert all(r["cycles"] == 2 and not r["success"] and r["state"] == "gave_up" for r in runs)
     assert all((r["adapted"] is None) == (r["method"] == "fixed") for r in runs)
+    assert all(r["collisions"] == 0 and r["recovery_samples"] is None for r in runs) and result["recoveries"] == []
     assert result["summary"]["adapt"]["runs"] == 2 and len(result["summary"]["fixed"]["failures"]) == 2
     table = (tmp_path / "results.md").read_text()
     assert "daisyd experiment adaptation --seeds 0 1" in table and table.count("| slippery_beyond_x2 | goal_0_5 |") == 2
     assert (tmp_path / "paths.png").stat().st_size > 0 and json.loads((tmp_path / "results.json").read_text())["runs"]
+
+
+def test_experiment_adaptation_recovers_from_a_dead_joint_once_and_walks_around_obstacles(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    args = ("--seeds", "0", "--tasks", "goal_5_0", "--scenarios", "dead_middle_right_base,all_three",
+            "--max-cycles", "2", "--recovery-samples", "1600")
+    result = _experiment(tmp_path, *args)
+    # One recovery for the joint and seed, shared by both scenarios' adapt walks: the base still carries
+    # the limp robot, so it is a re-fit of the four primitives, 1,600 samples.
+    [recovery] = result["recoveries"]
+    assert recovery["joint"] == "middle_right_base:limp" and recovery["samples"] == 1600
+    assert recovery["retrained"] == [] and "error" not in recovery
+    for r in result["runs"]:
+        assert r["recovery_samples"] == (1600 if r["method"] == "adapt" else None)
+    rows = {(row["scenario"], row["method"]): row for row in result["by_scenario"]}
+    assert set(rows) == {(s, m) for s in ("dead_middle_right_base", "all_three") for m in ("adapt", "fixed")}
+    assert rows[("all_three", "adapt")]["recovery_samples_max"] == 1600
+    saved = tmp_path / "recovered" / "middle_right_base_limp_seed0" / "recovery.json"
+    first = saved.stat().st_mtime_ns
+    again = _experiment(tmp_path, *args)  # the same command again: the recovery is reused, not played again
+    assert saved.stat().st_mtime_ns == first and again["recoveries"] == result["recoveries"]
+    table = (tmp_path / "results.md").read_text()
+    assert "| middle_right_base:limp | 0 | 1600 |" in table and "| all_three | goal_5_0 | adapt |" in table
+
+
+def test_every_obstacle_scenario_keeps_its_goal_clear() -> None:
+    from daisyd.obstacles import KeepOut
+    from daisyd.planner.adaptation_experiment import SCENARIOS, obstacles_for
+    from daisyd.planner.experiment import TASKS
+
+    for name, scenario in SCENARIOS.items():
+        if scenario.obstacles:
+            for task in scenario.tasks:
+                goal = TASKS[task][-1]
+                KeepOut(obstacles_for(goal)).check_goal(goal, (0.0, 0.0))  # raises for a goal inside a zone
 
 
 def test_goto_saves_the_adapted_models_as_a_new_version_without_overwriting(tmp_path) -> None:  # type: ignore[no-untyped-def]

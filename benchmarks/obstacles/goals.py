@@ -27,22 +27,18 @@ import numpy as np
 GOALS = [(5.0, 0.0), (5.0, 5.0), (0.0, 5.0), (-5.0, 5.0), (-5.0, 0.0)]
 
 
-def obstacles_for(goal: tuple[float, float], radius: float) -> list[tuple[float, float, float]]:
-    """Two circles (x, y, r) centred on the line from the origin to ``goal``, at 1/3 and 2/3 of it."""
-    return [(goal[0] * f, goal[1] * f, radius) for f in (1 / 3, 2 / 3)]
-
-
 def run_one(goal: tuple[float, float], seed: int, radius: float, noise: float, margin: float | None,
             max_cycles: int, detour: bool) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from daisyd.obstacles import DEFAULT_MARGIN_M, Circle
+    from daisyd.obstacles import DEFAULT_MARGIN_M
+    from daisyd.planner.adaptation_experiment import obstacles_for
     from daisyd.planner.runner import coarse_models_for, load_library, run_goal_episode
 
     library, _ = load_library(None, "sinusoid")
     models = coarse_models_for(library)
-    zones = [Circle(*c) for c in obstacles_for(goal, radius)]
+    zones = obstacles_for(goal, radius)
     result = run_goal_episode(library, models, [goal], tracking_noise_m=noise, max_cycles=max_cycles, seed=seed,
                               obstacles=zones, obstacle_margin_m=DEFAULT_MARGIN_M if margin is None else margin,
                               obstacle_detour=detour)
@@ -64,6 +60,8 @@ def main() -> None:
     ap.add_argument("--straight", action="store_true", help="score the straight distance (the baseline)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    from daisyd.planner.adaptation_experiment import obstacles_for
+
     jobs = [(g, s) for g in GOALS for s in args.seeds]
     with concurrent.futures.ProcessPoolExecutor(args.workers) as pool:
         futures = [pool.submit(run_one, g, s, args.radius, args.tracking_noise, args.margin, args.max_cycles,
@@ -80,7 +78,7 @@ def main() -> None:
     print("| goal | obstacles (x, y, r) | seed | reached | cycles | collisions | final distance (m) | closest edge (m) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        obs = "; ".join(f"({x:.2f}, {y:.2f}, {rad:g})" for x, y, rad in obstacles_for(tuple(r["goal"]), args.radius))
+        obs = "; ".join(f"({c.x:.2f}, {c.y:.2f}, {c.radius:g})" for c in obstacles_for(r["goal"], args.radius))
         print(f"| ({r['goal'][0]:g}, {r['goal'][1]:g}) | {obs} | {r['seed']} | {'yes' if r['reached'] else r['state']} "
               f"| {r['cycles']} | {r['collisions']} | {r['final_distance_m']:.3f} | {r['closest_edge_m']:.3f} |")
     print(f"\nreached {total['reached']}/{total['runs']}, collisions {total['collisions']}, median cycles "

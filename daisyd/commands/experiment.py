@@ -69,46 +69,55 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _register_adaptation(inner: argparse._SubParsersAction) -> None:
-    from daisyd.planner.adaptation_experiment import FLOORS
+    from daisyd.planner.adaptation_experiment import SCENARIOS
 
-    p = inner.add_parser("adaptation", help="goal tasks on floors of lower friction and a slope, with and without "
-                                            "online coarse-model adaptation",
-                         description="Each paper goal task on each floor (friction 0.3 beyond x = 2 m, or beyond the "
-                                     "4 m x 4 m square around the start; a 1 deg slope rising towards +x), per seed, "
-                                     "with the coarse models adapting to every cycle walked and as fitted. Writes "
-                                     "OUT/results.json, OUT/results.md and OUT/paths.png.")
+    p = inner.add_parser("adaptation", help="goal tasks on other floors, around obstacles and with a dead joint, "
+                                            "with and without adaptation and recovery",
+                         description="Each scenario's goal tasks, per seed: floors of friction 0.3 beyond x = 2 m or "
+                                     "beyond the 4 m x 4 m square around the start (a 1 deg slope rising towards +x), "
+                                     "two obstacles on the line to each paper goal, one dead joint of each kind, and "
+                                     "all three together; with the coarse models adapting to every cycle walked (and "
+                                     "the library recovered first from a dead joint) and with the healthy models as "
+                                     "fitted. Writes OUT/results.json, OUT/results.md and OUT/paths.png; recovered "
+                                     "libraries in OUT/recovered are reused by the same command again.")
     p.add_argument("--seeds", type=non_negative_int, nargs="+", default=[0, 1, 2], help="seeds (default 0 1 2)")
     p.add_argument("--out", required=True, help="directory for results.json, results.md and paths.png")
     p.add_argument("--library", help="library with coarse models (default: the shipped sinusoid library)")
-    p.add_argument("--tasks", type=_names, help="comma-separated subset of the paper's goal tasks (default: all 7)")
-    p.add_argument("--floors", type=_names, help=f"comma-separated subset of {', '.join(FLOORS)} (default: all)")
+    p.add_argument("--scenarios", type=_names,
+                   help=f"comma-separated subset of {', '.join(SCENARIOS)} (default: all)")
+    p.add_argument("--tasks", type=_names, help="comma-separated subset of the paper's goal tasks (default: each "
+                                                "scenario's own: all 7 on the floors, the 5 goals otherwise)")
     p.add_argument("--tracking-noise", type=non_negative_float, default=0.03, metavar="METRES",
                    help="tracker noise std, m (and rad for heading); default 0.03")
     p.add_argument("--max-cycles", type=positive_int, default=200, help="cycle cap per run (default 200)")
+    p.add_argument("--recovery-samples", type=positive_int, default=None,
+                   help="sample budget of each recovery from a dead joint (default: the recovery's, 5000)")
     p.add_argument("--workers", type=positive_int, default=1, help="local processes (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary and every run (without paths) as JSON")
     p.set_defaults(func=_adaptation)
 
 
 def _adaptation(args: argparse.Namespace) -> int:
-    from daisyd.planner.adaptation_experiment import FLOORS, AdaptationConfig, Run, run_adaptation
+    from daisyd.planner.adaptation_experiment import SCENARIOS, AdaptationConfig, Run, run_adaptation
     from daisyd.planner.experiment import TASKS
 
     cfg = AdaptationConfig(seeds=tuple(args.seeds), tasks=args.tasks or tuple(TASKS),
-                           floors=args.floors or tuple(FLOORS), tracking_noise_m=args.tracking_noise,
-                           max_cycles=args.max_cycles)
+                           scenarios=args.scenarios or tuple(SCENARIOS), tracking_noise_m=args.tracking_noise,
+                           max_cycles=args.max_cycles,
+                           **({} if args.recovery_samples is None else {"recovery_samples": args.recovery_samples}))
     library_dir = load_library(args.library, "sinusoid" if args.library is None else None)[1]
     command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
     def progress(run: Run) -> None:
-        print(f"{run.floor} {run.task} seed {run.seed} {run.method}: {'reached' if run.success else run.state} "
-              f"{run.final_distance_m:.2f} m, {run.cycles} cycles", file=sys.stderr)
+        print(f"{run.scenario} {run.task} seed {run.seed} {run.method}: {'reached' if run.success else run.state} "
+              f"{run.final_distance_m:.2f} m, {run.cycles} cycles", file=sys.stderr, flush=True)
 
     results = run_adaptation(cfg, Path(args.out), library_dir, workers=args.workers, command=command,
-                             progress=progress)
+                             progress=progress, log=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:
         runs = [{k: v for k, v in r.items() if k != "path"} for r in results["runs"]]
-        print(json.dumps({"summary": results["summary"], "runs": runs, "config": results["config"],
+        print(json.dumps({"summary": results["summary"], "by_scenario": results["by_scenario"],
+                          "recoveries": results["recoveries"], "runs": runs, "config": results["config"],
                           "wall_s": results["wall_s"]}))
     else:
         print((Path(args.out) / "results.md").read_text())
