@@ -230,7 +230,7 @@ def test_every_obstacle_scenario_keeps_its_goal_clear() -> None:
     from daisyd.planner.adaptation_experiment import SCENARIOS, obstacles_for
     from daisyd.planner.experiment import TASKS
 
-    for name, scenario in SCENARIOS.items():
+    for scenario in SCENARIOS.values():
         if scenario.obstacles:
             for task in scenario.tasks:
                 goal = TASKS[task][-1]

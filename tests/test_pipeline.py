@@ -203,3 +203,8 @@ def test_the_forward_form_reaches_the_forward_run_and_is_part_of_its_key() -> No
     assert mixed.to_json() != default.to_json()  # a resumed pipeline trains again under another form
     with pytest.raises(ValueError, match="unknown forward reward form"):
         PipelineConfig(seeds=(0,), forward_form="fast")
+    with pytest.raises(ValueError, match="for the sinusoid controller only"):
+        PipelineConfig(seeds=(0,), controller="nn", turn_from_forward=True)
+    gait = tuple(float(v) for v in range(54))
+    turn = PipelineConfig(seeds=(0,), turn_from_forward=True).training_config("turn", 0, (), gait)
+    assert turn.init_gait == gait and turn.candidates == turn.init_candidates + 1

@@ -305,3 +305,41 @@ def _flat(state: object, prefix: str = "") -> list[tuple[str, object]]:
     if isinstance(state, list | tuple):
         return [kv for i, v in enumerate(state) for kv in _flat(v, f"{prefix}{i}.")]
     return [(prefix, state.clone() if isinstance(state, torch.Tensor) else state)]
+
+
+def test_a_turn_made_from_a_forward_gait_is_half_turn_symmetric_and_starts_as_the_last_candidate() -> None:
+    from daisyd.learning.policies import actor_primitive, symmetrize_sinusoid
+    from daisyd.learning.train import initial_actor, turn_from_forward
+
+    rng = np.random.default_rng(3)
+    forward = symmetrize_sinusoid(SinusoidPrimitive(rng.uniform(0, 0.4, 18), rng.uniform(-np.pi, np.pi, 18),
+                                                    robot.STAND_POSE + rng.normal(0, 0.05, 18)), "mirror")
+    gait = SinusoidPrimitive.from_params(np.array(turn_from_forward(forward)))
+    phases = np.linspace(0, 1, 50, endpoint=False)
+    # Already the half turn's own: its symmetric part is itself.
+    np.testing.assert_allclose(symmetrize_sinusoid(gait, "half_turn").evaluate(phases, robot.STAND_POSE)[0],
+                               gait.evaluate(phases, robot.STAND_POSE)[0], atol=1e-9)
+    # The left legs walk as forward does; each right leg plays the left leg opposite it half a cycle later.
+    q_f, q = forward.evaluate(phases, robot.STAND_POSE)[0], gait.evaluate(phases + 0.5, robot.STAND_POSE)[0]
+    for leg in robot.LEGS:
+        for kind in robot.JOINT_KINDS:
+            i = robot.joint_index(leg, kind)
+            if "left" in leg:
+                np.testing.assert_allclose(gait.evaluate(phases, robot.STAND_POSE)[0][:, i], q_f[:, i], atol=1e-9)
+            else:
+                np.testing.assert_allclose(q[:, i], q_f[:, robot.HALF_TURN_PERMUTATION[i]], atol=1e-9)
+    config = TrainingConfig(primitive="turn", seed=2, init_gait=turn_from_forward(forward))
+    assert config.candidates == config.init_candidates + 1
+    assert TrainingConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    start = actor_primitive(initial_actor(config, config.candidates - 1))
+    np.testing.assert_allclose(start.evaluate(phases, robot.STAND_POSE)[0], gait.evaluate(phases, robot.STAND_POSE)[0],
+                               atol=1e-5)  # float32 parameters
+    # The drawn candidates are the same draws with or without it.
+    plain = replace(config, init_gait=None)
+    for k in range(plain.candidates):
+        np.testing.assert_array_equal(actor_primitive(initial_actor(config, k)).params,
+                                      actor_primitive(initial_actor(plain, k)).params)
+    with pytest.raises(ValueError, match="sinusoid controller only"):
+        TrainingConfig(primitive="turn", controller="nn", init_gait=turn_from_forward(forward))
+    with pytest.raises(ValueError, match="54 finite"):
+        TrainingConfig(primitive="turn", init_gait=(0.0,) * 53)

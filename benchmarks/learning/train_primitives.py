@@ -28,8 +28,9 @@ import torch
 
 from daisyd.learning.evaluate import evaluate_primitive
 from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
-from daisyd.learning.train import TrainingConfig, default_sac_config
+from daisyd.learning.train import TrainingConfig, default_sac_config, turn_from_forward
 from daisyd.learning.trainer import train_primitive
+from daisyd.library import PrimitiveLibrary
 
 
 def meets_target(primitive: str, e: dict[str, Any]) -> bool:
@@ -69,6 +70,9 @@ def main() -> None:
                          "(default: the config's, RewardConfig.tilt_limit_weight and turn_tilt_limit_weight)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="a TrainingConfig field (or sac.FIELD) for every run, e.g. noise_correlation_samples=8")
+    ap.add_argument("--turn-from-forward", action="store_true",
+                    help="turn: one more initial candidate made from the forward gait of the prior library's "
+                         "current version (TrainingConfig.init_gait, daisyd.learning.train.turn_from_forward)")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = ap.parse_args()
@@ -84,6 +88,11 @@ def main() -> None:
         if args.primitive == "turn":
             base = (args.prior_library or args.work) / f"seed{seed}" / "runs"
             prior = tuple(sorted(str(d) for d in base.glob("forward_*") if (d / "samples.sqlite").exists()))
+        if args.turn_from_forward:
+            forward = PrimitiveLibrary.load((args.prior_library or args.work) / f"seed{seed}")["forward"]
+            fields_gait: dict[str, Any] = {"init_gait": turn_from_forward(forward)}
+        else:
+            fields_gait = {}
         overrides = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.reward)}
         fields = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.set)}
         run_sac = replace(sac, **{k[4:]: v for k, v in fields.items() if k.startswith("sac.")})
@@ -94,7 +103,7 @@ def main() -> None:
                                                                   tilt_limit_weight=args.tilt_limit_weight,
                                                                   turn_tilt_limit_weight=args.tilt_limit_weight,
                                                                   forward_cycle_share=args.forward_cycle_share),
-                                **{k: v for k, v in fields.items() if not k.startswith("sac.")})
+                                **{k: v for k, v in fields.items() if not k.startswith("sac.")}, **fields_gait)
         # The test evaluation after each iteration is for the curve only: the run keeps the
         # iteration its own validation cycles chose (TrainingSession.selected_iteration).
         out = train_primitive(lib, config, run_dir=run_dir,

@@ -154,6 +154,9 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=RewardConfig.forward_form,
                    help="forward's reward form (daisyd.learning.rewards.RewardConfig.forward_form; default "
                         f"{RewardConfig.forward_form})")
+    p.add_argument("--turn-from-forward", action="store_true",
+                   help="the turn's initial candidates include one made from the seed's forward gait "
+                        "(daisyd.learning.train.turn_from_forward; sinusoid only)")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="local processes, one seed each (default: the number of cores)")
     p.add_argument("--ray", metavar="ADDRESS",
@@ -176,7 +179,8 @@ def _pipeline(args: argparse.Namespace) -> int:
                          coarse_cycles=args.coarse_cycles, tasks=args.tasks or tuple(TASKS),
                          max_cycles=args.max_cycles, tracking_noise_m=args.tracking_noise,
                          eval_cycles=args.eval_cycles, cycles_per_iteration=args.cycles_per_iteration,
-                         adapt=not args.no_adapt, forward_form=args.forward_form, command=command)
+                         adapt=not args.no_adapt, forward_form=args.forward_form,
+                         turn_from_forward=args.turn_from_forward, command=command)
     results = run_pipeline(cfg, Path(args.out), workers=args.workers, ray_address=args.ray)
     if args.json:
         print(json.dumps({"seeds": results["seeds"], "summary": results["summary"], "config": results["config"],

@@ -244,6 +244,19 @@ def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
         actor.log_std.copy_(actor.log_std[perm])
 
 
+def set_sinusoid(actor: StateIndependentActor, prim: SinusoidPrimitive) -> None:
+    """Make a sinusoid policy's mean ``prim`` (in place; a gait symmetry the mean is held to then
+    plays ``prim``'s symmetric part, :func:`symmetrize_sinusoid`)."""
+    mean = actor.mean_net
+    inner = mean.inner if isinstance(mean, SymmetricMean) else mean
+    if not isinstance(inner, SinusoidMean):
+        raise TypeError(f"actor mean {type(inner).__name__} is not a sinusoid")
+    with torch.no_grad():
+        inner.amplitude.copy_(torch.as_tensor(prim.amplitude, dtype=torch.float32))
+        inner.phase_offset.copy_(torch.as_tensor(prim.phase_offset, dtype=torch.float32))
+        inner.offset.copy_(torch.as_tensor(prim.offset, dtype=torch.float32))
+
+
 def actor_primitive(actor: StateIndependentActor) -> Primitive:
     """The policy's mean as a playable primitive (a copy: later training does not change it)."""
     mean = actor.mean_net

@@ -67,6 +67,7 @@ from daisyd.learning.policies import (
     make_actor,
     phase_features,
     reflect_actor,
+    set_sinusoid,
 )
 from daisyd.learning.rewards import RewardConfig, tilt_excess_of
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
@@ -82,7 +83,7 @@ from daisyd.library import (
     atomic_write_text,
     fsync_dir,
 )
-from daisyd.primitives import Primitive, StandStill
+from daisyd.primitives import Primitive, SinusoidPrimitive, StandStill
 from daisyd.types import Pose, RobotState, body_frame_delta
 
 if TYPE_CHECKING:
@@ -276,6 +277,11 @@ class TrainingConfig:
     #: (0.51 and 0.49 m/s against 0.33 and 0.34) and lost seed 9's walk (0.18 against 0.45)
     #: (benchmarks/learning/README.md).
     init_reflections: bool = True
+    #: One more initial candidate, after the drawn ones: a sinusoid gait's 54 parameters (amplitudes,
+    #: phases, offsets, as :attr:`~daisyd.primitives.SinusoidPrimitive.params`), held to the run's
+    #: gait symmetry, validated and counted (with its images) as the draws are. For the turn,
+    #: :func:`turn_from_forward` makes one from the forward gait learned before it. Sinusoid only.
+    init_gait: tuple[float, ...] | None = None
     #: Keep following the better image while learning: after an iteration's validation, when one
     #: of its images (as ``init_reflections`` counts them, from the same figures) scores above the
     #: iteration's own by more than ``reflection_margin``, the policy is played through that image
@@ -351,6 +357,12 @@ class TrainingConfig:
             raise ValueError(f"init_candidates must be >= 1, got {self.init_candidates}")
         if self.candidates > 1 and not self.validation_cycles:
             raise ValueError("init_candidates > 1 needs validation cycles to score them")
+        if self.init_gait is not None:
+            object.__setattr__(self, "init_gait", tuple(float(v) for v in self.init_gait))
+            if self.controller != "sinusoid":
+                raise ValueError("init_gait is a sinusoid's parameters: for the sinusoid controller only")
+            if len(self.init_gait) != SinusoidPrimitive.n_params or not all(map(math.isfinite, self.init_gait)):
+                raise ValueError(f"init_gait must be {SinusoidPrimitive.n_params} finite sinusoid parameters")
         if self.area is not None:
             object.__setattr__(self, "area", tuple(float(v) for v in self.area))
             if len(self.area) != 4:
@@ -434,9 +446,9 @@ class TrainingConfig:
 
     @property
     def candidates(self) -> int:
-        """Initial policies drawn (:attr:`init_candidates` as resolved)."""
+        """Initial candidates validated: :attr:`init_candidates` as resolved, and :attr:`init_gait`."""
         assert self.init_candidates is not None  # set by __post_init__
-        return self.init_candidates
+        return self.init_candidates + (self.init_gait is not None)
 
     @property
     def gait_symmetry(self) -> str:
@@ -479,6 +491,8 @@ class TrainingConfig:
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
+        if d.get("init_gait") is not None:
+            d["init_gait"] = tuple(d["init_gait"])
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
         if d.get("area") is not None:
@@ -630,7 +644,29 @@ def initial_actor(config: TrainingConfig, k: int = 0) -> StateIndependentActor:
     candidates validated before learning starts (``init_candidates``)."""
     assert config.init_amplitude_rad is not None  # set by __post_init__
     rng = np.random.default_rng(config.seed if k == 0 else [config.seed, k])
-    return make_actor(config.controller, rng, config.init_log_std, config.gait_symmetry, config.init_amplitude_rad)
+    actor = make_actor(config.controller, rng, config.init_log_std, config.gait_symmetry, config.init_amplitude_rad)
+    if config.init_gait is not None and k == config.candidates - 1:
+        set_sinusoid(actor, SinusoidPrimitive.from_params(np.asarray(config.init_gait)))
+    return actor
+
+
+def turn_from_forward(forward: Primitive) -> tuple[float, ...]:
+    """A turn to start from, made from a forward gait: the left legs walk it forward and each right
+    leg plays the left leg opposite it (:data:`daisyd.robot.HALF_TURN_PERMUTATION`) half a cycle
+    later, that is the walk backwards seen from the right side, so the two sides push the body round
+    on the spot. Half-turn symmetric by construction (``q(t + 1/2) = q_P(t)``), with each side's
+    stance timing as in the walk. Its mirror turns the other way; which way it turns is scored, as for
+    every initial candidate, with its images (``init_reflections``)."""
+    if not isinstance(forward, SinusoidPrimitive):
+        raise ValueError(f"a turn is made from a sinusoid forward gait, not a {forward.kind} one")
+    amplitude, phase, offset = forward.amplitude.copy(), forward.phase_offset.copy(), forward.offset.copy()
+    for leg in robot.LEGS:
+        if "right" in leg:
+            for kind in robot.JOINT_KINDS:
+                i = robot.joint_index(leg, kind)
+                o = int(robot.HALF_TURN_PERMUTATION[i])
+                amplitude[i], phase[i], offset[i] = amplitude[o], phase[o] + math.pi, offset[o]
+    return tuple(float(v) for v in SinusoidPrimitive(amplitude, np.angle(np.exp(1j * phase)), offset).params)
 
 
 def git_commit() -> str:

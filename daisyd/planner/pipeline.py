@@ -7,7 +7,8 @@ Per seed ``S`` everything lives in ``OUT/seed<S>/``, which is that seed's primit
 1. ``forward``: :func:`daisyd.learning.trainer.train_primitive` on a :class:`TrainingConfig` that names
    only primitive, controller, seed, iterations (and ``prior_runs`` for the turn), so that the
    project's training defaults apply.
-2. ``turn``: the same, with the seed's forward run as prior data (as the paper does).
+2. ``turn``: the same, with the seed's forward run as prior data (as the paper does), and with
+   ``turn_from_forward`` one more initial candidate made from the forward gait it kept.
 3. ``fit``: :func:`daisyd.planner.coarse.fit_in_sim` on the library the turn saved, stored as a new
    library version (what ``daisyd fit`` does).
 4. ``goals``: :func:`daisyd.planner.runner.run_goal_episode` on each of
@@ -133,6 +134,9 @@ class PipelineConfig:
     #: Forward's reward form (:attr:`~daisyd.learning.rewards.RewardConfig.forward_form`); the rest
     #: of the rewards are the defaults.
     forward_form: str = RewardConfig.forward_form
+    #: The turn's initial candidates include one made from the seed's forward gait
+    #: (:func:`daisyd.learning.train.turn_from_forward`); sinusoid only.
+    turn_from_forward: bool = False
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -157,12 +161,15 @@ class PipelineConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.forward_form not in FORWARD_FORMS:
             raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
+        if self.turn_from_forward and self.controller != "sinusoid":
+            raise ValueError("turn_from_forward makes a sinusoid turn: for the sinusoid controller only")
         if self.cycles_per_iteration is not None and self.cycles_per_iteration < 1:
             raise ValueError(f"cycles_per_iteration must be >= 1, got {self.cycles_per_iteration}")
         if not (math.isfinite(self.tracking_noise_m) and self.tracking_noise_m >= 0):
             raise ValueError(f"tracking noise must be finite and >= 0 m, got {self.tracking_noise_m}")
 
-    def training_config(self, primitive: str, seed: int, prior_runs: Sequence[str] = ()) -> Any:
+    def training_config(self, primitive: str, seed: int, prior_runs: Sequence[str] = (),
+                        init_gait: Sequence[float] | None = None) -> Any:
         """The :class:`~daisyd.learning.train.TrainingConfig` of ``primitive``'s run: everything not
         named here is the project's default."""
         from daisyd.learning.train import TrainingConfig
@@ -170,6 +177,8 @@ class PipelineConfig:
         iterations = self.forward_iterations if primitive == "forward" else self.turn_iterations
         extra: dict[str, Any] = {} if self.cycles_per_iteration is None else {
             "cycles_per_iteration": self.cycles_per_iteration}
+        if init_gait is not None:
+            extra["init_gait"] = tuple(init_gait)
         return TrainingConfig(primitive=primitive, controller=self.controller, seed=seed, iterations=iterations,
                               prior_runs=tuple(prior_runs), rewards=RewardConfig(forward_form=self.forward_form),
                               **extra)
@@ -252,14 +261,15 @@ def _same_training(saved: Any, key: Mapping[str, Any]) -> bool:
 
 
 def _train(cfg: PipelineConfig, lib: Path, state: SeedState, primitive: str, seed: int, ran: list[str],
-           log: Callable[[str], None], prior_runs: Sequence[str] = (), after: Any = None) -> dict[str, Any]:
+           log: Callable[[str], None], prior_runs: Sequence[str] = (), after: Any = None,
+           init_gait: Sequence[float] | None = None) -> dict[str, Any]:
     """Train ``primitive`` (or resume its run), unless ``state`` holds it done with the same
     configuration after the same earlier stage (``after``). Returns the stage's result."""
     from daisyd.learning.evaluate import evaluate_primitive
     from daisyd.learning.trainer import train_primitive
     from daisyd.learning.validation import SELECTION
 
-    config = cfg.training_config(primitive, seed, prior_runs)
+    config = cfg.training_config(primitive, seed, prior_runs, init_gait)
     key = {"config": config.to_json(), "after": after, "selection": SELECTION}
     done = state.get(primitive, key, _same_training)
     if done is not None and done["version"] in list_versions(lib):
@@ -302,8 +312,14 @@ def run_seed(cfg: PipelineConfig, out: str | os.PathLike[str], seed: int,
     ran: list[str] = []
 
     forward = _train(cfg, lib, state, "forward", seed, ran, log)
+    gait = None
+    if cfg.turn_from_forward:
+        from daisyd.learning.train import turn_from_forward
+
+        gait = turn_from_forward(PrimitiveLibrary.load(lib, version=forward["version"])["forward"])
     turn = _train(cfg, lib, state, "turn", seed, ran, log, forward_runs(lib),
-                  after={"forward_version": forward["version"], "forward_samples": forward["samples"]})
+                  after={"forward_version": forward["version"], "forward_samples": forward["samples"]},
+                  init_gait=gait)
 
     trained = PrimitiveLibrary.load(lib, version=turn["version"])
     fit_key = _key("fit", trained.to_json()["primitives"], cfg.coarse_cycles, seed, cfg.tracking_noise_m)
@@ -460,6 +476,7 @@ def markdown_table(results: Mapping[str, Any]) -> str:
         "# The pipeline from scratch (simulation)", "",
         f"Controller {cfg['controller']}; per seed: forward {cfg['forward_iterations']} iterations "
         f"({cfg.get('forward_form', 'drift')} reward form), turn "
+        f"{'(one initial candidate made from the forward gait) ' if cfg.get('turn_from_forward') else ''}"
         f"{cfg['turn_iterations']} iterations on the forward run's data, coarse models from {cfg['coarse_cycles']} "
         f"cycles, then {n_tasks} goal tasks ({', '.join(cfg['tasks'])}) with tracker noise {cfg['tracking_noise_m']} "
         f"m / rad, at most {cfg['max_cycles']} cycles each, the coarse models "
