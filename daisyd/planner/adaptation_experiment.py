@@ -8,8 +8,8 @@ Each run is one goal task (:data:`daisyd.planner.experiment.TASKS`) in one of :d
   1 deg rising towards +x; every task;
 * **obstacles**: two round keep-out zones of :data:`OBSTACLE_RADIUS_M` on the straight line to each of
   the paper's five goals (a third and two thirds of the way), solids in the simulator;
-* **a dead joint**, one of each kind (:data:`DEAD_JOINTS`: a base, a shoulder, an elbow), limp;
-  the five goals;
+* **a dead joint**, one of each kind (:data:`DEAD_JOINTS`: a base, a shoulder, an elbow), limp or
+  locked where it stopped; the five goals;
 * **all three together**: the first floor, the obstacles and the dead base.
 
 Every scenario runs for every seed with daisyd's answer (``adapt``) and without it (``fixed``), from
@@ -68,8 +68,15 @@ FLOORS: dict[str, Floor] = {
 PAPER_GOALS = ("goal_5_0", "goal_5_5", "goal_0_5", "goal_-5_5", "goal_-5_0")
 #: Radius (m) of each of the two obstacles on the line to a goal.
 OBSTACLE_RADIUS_M = 0.3
-#: One dead joint of each kind (base, shoulder, elbow), on three different legs.
-DEAD_JOINTS = ("middle_right_base:limp", "front_left_shoulder:limp", "back_right_elbow:limp")
+#: One dead joint of each kind (base, shoulder, elbow), on three different legs, limp (the first
+#: three) and locked where it stopped (the scenarios' names end in ``_locked``).
+DEAD_JOINTS = ("middle_right_base:limp", "front_left_shoulder:limp", "back_right_elbow:limp",
+               "middle_right_base:locked", "front_left_shoulder:locked", "back_right_elbow:locked")
+
+
+def _dead_scenario_name(joint: str) -> str:
+    name, _, mode = joint.partition(":")
+    return f"dead_{name}" + ("" if mode == "limp" else f"_{mode}")
 
 
 @dataclass(frozen=True)
@@ -92,7 +99,7 @@ class Scenario:
 SCENARIOS: dict[str, Scenario] = {
     **{name: Scenario(floor=name) for name in FLOORS},
     "obstacles": Scenario(obstacles=True, tasks=PAPER_GOALS),
-    **{f"dead_{joint.partition(':')[0]}": Scenario(dead_joint=joint, tasks=PAPER_GOALS) for joint in DEAD_JOINTS},
+    **{_dead_scenario_name(joint): Scenario(dead_joint=joint, tasks=PAPER_GOALS) for joint in DEAD_JOINTS},
     "all_three": Scenario(floor="slippery_beyond_x2", obstacles=True, dead_joint=DEAD_JOINTS[0], tasks=PAPER_GOALS),
 }
 METHODS = ("adapt", "fixed")
