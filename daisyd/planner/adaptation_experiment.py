@@ -108,6 +108,8 @@ METHODS = ("adapt", "fixed")
 def obstacles_for(goal: Sequence[float], radius: float = OBSTACLE_RADIUS_M) -> list[Circle]:
     """Two circles centred on the line from the origin to ``goal``, at 1/3 and 2/3 of it."""
     return [Circle(float(goal[0]) * f, float(goal[1]) * f, radius) for f in (1 / 3, 2 / 3)]
+
+
 #: The plot's path resolution (s): every fifth of the episode's 0.1 s points.
 PATH_EVERY_S = 0.5
 
