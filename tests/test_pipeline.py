@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 
 from daisyd.cli import main
-from daisyd.learning.rewards import RewardConfig
+from daisyd.learning.train import FORWARD_FORM
 from daisyd.library import PrimitiveLibrary, list_versions
 from daisyd.planner.experiment import TASKS
 from daisyd.planner.pipeline import processor
@@ -199,8 +199,11 @@ def test_the_forward_form_reaches_the_forward_run_and_is_part_of_its_key() -> No
 
     mixed = PipelineConfig(seeds=(0,), forward_form="mixed").training_config("forward", 0)
     default = PipelineConfig(seeds=(0,)).training_config("forward", 0)
-    assert mixed.rewards.forward_form == "mixed" and default.rewards.forward_form == RewardConfig.forward_form
-    assert mixed.to_json() != default.to_json()  # a resumed pipeline trains again under another form
+    drift = PipelineConfig(seeds=(0,), forward_form="drift").training_config("forward", 0)
+    assert mixed.rewards.forward_form == "mixed" and drift.rewards.forward_form == "drift"
+    assert default.rewards.forward_form == FORWARD_FORM["sinusoid"] == "mixed"  # the controller's own
+    assert PipelineConfig(seeds=(0,), controller="nn").training_config("forward", 0).rewards.forward_form == "drift"
+    assert mixed.to_json() != drift.to_json()  # a resumed pipeline trains again under another form
     with pytest.raises(ValueError, match="unknown forward reward form"):
         PipelineConfig(seeds=(0,), forward_form="fast")
     with pytest.raises(ValueError, match="for the sinusoid controller only"):

@@ -343,3 +343,20 @@ def test_a_turn_made_from_a_forward_gait_is_half_turn_symmetric_and_starts_as_th
         TrainingConfig(primitive="turn", controller="nn", init_gait=turn_from_forward(forward))
     with pytest.raises(ValueError, match="54 finite"):
         TrainingConfig(primitive="turn", init_gait=(0.0,) * 53)
+
+
+def test_the_forward_form_and_the_replay_are_the_controllers_own_unless_named() -> None:
+    from daisyd.learning.rewards import RewardConfig
+    from daisyd.learning.train import REPLAY_CAPACITY_DEFAULT
+
+    sinusoid, nn = TrainingConfig(primitive="forward"), TrainingConfig(primitive="forward", controller="nn")
+    assert (sinusoid.rewards.forward_form, sinusoid.replay_capacity) == ("mixed", 6000)
+    assert (nn.rewards.forward_form, nn.replay_capacity) == ("drift", REPLAY_CAPACITY_DEFAULT)
+    assert TrainingConfig(primitive="turn").replay_capacity == REPLAY_CAPACITY_DEFAULT
+    named = TrainingConfig(primitive="forward", rewards=RewardConfig(forward_form="drift"), replay_capacity=50_000)
+    assert (named.rewards.forward_form, named.replay_capacity) == ("drift", 50_000)
+    # A stored configuration says what its run trained with, so resuming it keeps it.
+    assert TrainingConfig.from_json(json.loads(json.dumps(sinusoid.to_json()))) == sinusoid
+    old = sinusoid.to_json()
+    del old["replay_capacity"]
+    assert TrainingConfig.from_json(old).replay_capacity == REPLAY_CAPACITY_DEFAULT  # stored before it was per primitive

@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from daisyd.cliargs import non_negative_float, non_negative_int, positive_int
-from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
+from daisyd.learning.rewards import FORWARD_FORMS
 from daisyd.planner.runner import DEFAULT_LIBRARY_DIRS, load_library
 
 
@@ -151,9 +151,10 @@ def _register_pipeline(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--no-adapt", action="store_true",
                    help="walk the goal tasks on the coarse models as fitted (default: adapting them to every "
                         "cycle walked, as daisyd goto and the daemon do)")
-    p.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=RewardConfig.forward_form,
-                   help="forward's reward form (daisyd.learning.rewards.RewardConfig.forward_form; default "
-                        f"{RewardConfig.forward_form})")
+    p.add_argument("--forward-form", choices=list(FORWARD_FORMS), default=None,
+                   help="forward's reward form (daisyd.learning.rewards.RewardConfig.forward_form; default: the "
+                        "controller's own, daisyd.learning.train.FORWARD_FORM: mixed for the sinusoid, drift for "
+                        "the network)")
     p.add_argument("--turn-from-forward", action="store_true",
                    help="the turn's initial candidates include one made from the seed's forward gait "
                         "(daisyd.learning.train.turn_from_forward; sinusoid only)")

@@ -60,6 +60,8 @@ TURN_FORMS = ("error", "rate", "cycle")
 FORWARD_FORMS = ("sample", "cycle", "drift", "mixed")
 #: The "mixed" forward form's share of the cycle's net forward speed, unless set.
 FORWARD_CYCLE_SHARE = 0.5
+#: The forward form of a :class:`RewardConfig` whose ``forward_form`` no training configuration resolved.
+UNRESOLVED_FORWARD_FORM = "drift"
 
 
 @dataclass(frozen=True)
@@ -123,13 +125,15 @@ class RewardConfig:
     #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" (the
-    #: default) keeps the forward speed per sample and charges the cycle's net sideways speed and
+    #: network's default) keeps the forward speed per sample and charges the cycle's net sideways speed and
     #: net heading rate (what the drift target measures) instead of each sample's sway and wiggle;
-    #: "mixed" is the drift form with the forward speed paid ``forward_cycle_share`` of the cycle's
-    #: net speed and the rest the sample's own. Per sample, the heading's wiggle cost 1.0-1.6 a
+    #: "mixed" (the sinusoid's default) is the drift form with the forward speed paid
+    #: ``forward_cycle_share`` of the cycle's net speed and the rest the sample's own. Per sample, the heading's wiggle cost 1.0-1.6 a
     #: sample where the speed earned 0.1-1.3, and slow seeds stayed slow: the sway of a faster gait
-    #: cost more than its speed paid.
-    forward_form: str = "drift"
+    #: cost more than its speed paid. None (the default): the training configuration's own for its
+    #: controller (:data:`daisyd.learning.train.FORWARD_FORM`), read as :data:`UNRESOLVED_FORWARD_FORM`
+    #: where unresolved.
+    forward_form: str | None = None
     #: Each sample is charged, per rad that the body's tilt (from vertical) at its end exceeds
     #: ``tilt_limit_rad``, ``tilt_limit_weight`` in forward's reward and ``turn_tilt_limit_weight``
     #: in the turn's: the paper's roll and pitch terms are linear, so a learner may trade more
@@ -155,13 +159,13 @@ class RewardConfig:
             raise ValueError("turn_per_cycle_rad must be finite")
         if self.turn_form not in TURN_FORMS:
             raise ValueError(f"unknown turn reward form {self.turn_form!r}; choose from {list(TURN_FORMS)}")
-        if self.forward_form not in FORWARD_FORMS:
+        if self.forward_form is not None and self.forward_form not in FORWARD_FORMS:
             raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
 
     @classmethod
     def from_presets(cls, forward: str = "daisyd-forward", turn: str = "daisyd-turn",
                      overrides: Mapping[str, Any] | None = None, turn_per_cycle_rad: float = 1.0,
-                     turn_form: str = "cycle", forward_form: str = "drift",
+                     turn_form: str = "cycle", forward_form: str | None = None,
                      tilt_limit_weight: float | None = None,
                      turn_tilt_limit_weight: float | None = None,
                      forward_cycle_share: float = FORWARD_CYCLE_SHARE) -> RewardConfig:
@@ -202,7 +206,7 @@ class RewardConfig:
 
         return cls(weights(data["forward"]), weights(data["turn_right"]), float(data["turn_per_cycle_rad"]),
                    str(data.get("turn_form", "error")),  # stored before the rate form existed
-                   str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
+                   _optional_str(data.get("forward_form", "sample")), float(data.get("tilt_limit_rad", 0.12)),
                    # stored before the tilt limit existed: off; before the turn had its own: the same
                    float(data.get("tilt_limit_weight", 0.0)), _optional_float(
                        data.get("turn_tilt_limit_weight", data.get("tilt_limit_weight", 0.0))),
@@ -211,6 +215,10 @@ class RewardConfig:
 
 def _optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
+
+
+def _optional_str(value: Any) -> str | None:
+    return None if value is None else str(value)
 
 
 @dataclass(frozen=True)
@@ -324,7 +332,8 @@ def tilt_excess(c: CycleStates, limit_rad: float) -> np.ndarray:
 
 def all_rewards(c: CycleStates, config: RewardConfig) -> dict[str, np.ndarray]:
     """The reward of every primitive for each of the cycle's samples: name -> (N,)."""
-    out = {"forward": forward_reward(c, config.forward, config.forward_form, config.forward_cycle_share),
+    out = {"forward": forward_reward(c, config.forward, config.forward_form or UNRESOLVED_FORWARD_FORM,
+                                     config.forward_cycle_share),
            "turn_right": turn_reward(c, config.turn_right, config.turn_per_cycle_rad, config.turn_form)}
     turn_weight = config.turn_tilt_limit_weight or 0.0
     if config.tilt_limit_weight or turn_weight:

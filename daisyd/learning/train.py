@@ -162,6 +162,21 @@ DISPLACEMENT_MULTIPLIER_RATE = 10_000.0
 NOISE_CORRELATION_SAMPLES = {("forward", "sinusoid"): 25.0, ("forward", "nn"): 10.0,
                              ("turn", "sinusoid"): 10.0, ("turn", "nn"): 10.0}
 
+#: Forward's reward form (:attr:`~daisyd.learning.rewards.RewardConfig.forward_form`) per controller,
+#: where a run's rewards leave it None. The sinusoid's "mixed": forward at its whole target on 17 of 20
+#: seeds (0-19; 14 of the 17 that played no part in choosing it), against 3 of 5 fresh seeds (10-14)
+#: with "drift", which failed on other seeds there; the network's "drift" (measured over seeds 0-4 with
+#: it, not with "mixed") (benchmarks/learning/README.md).
+FORWARD_FORM = {"sinusoid": "mixed", "nn": "drift"}
+#: Transitions the replay holds (:attr:`TrainingConfig.replay_capacity`) per (primitive, controller),
+#: where a run leaves it None; the others keep :data:`REPLAY_CAPACITY_DEFAULT` (every sample of a run).
+#: The state is the phase alone and the cycle-level reward terms pay each sample for its whole cycle,
+#: so an old sample's reward is what its own iteration's gait did: with the last 6,000 samples the
+#: sinusoid's forward (mixed form) was faster on 9 of 10 fresh seeds (10-19) and at its whole target on
+#: 9 of 10 against 8 of 10 (benchmarks/learning/README.md).
+REPLAY_CAPACITY = {("forward", "sinusoid"): 6_000}
+REPLAY_CAPACITY_DEFAULT = 200_000
+
 #: Tag prefixes of the cycles a session hands out: exploring (training) cycles and validation cycles.
 TRAIN_TAG, VALIDATE_TAG = "train:", "validate:"
 SESSION_TAGS = (TRAIN_TAG, VALIDATE_TAG)
@@ -253,7 +268,8 @@ class TrainingConfig:
     #: (:class:`daisyd.workspace.Homing`), or waits for the operator when it cannot.
     teleport: bool = True
     #: Transitions the replay buffer holds; when full, the oldest go first (they stay on disk).
-    replay_capacity: int = 200_000
+    #: ``None`` takes the primitive's own for its controller (:data:`REPLAY_CAPACITY`).
+    replay_capacity: int | None = None
     #: With validation, an iteration that scores worse than the best one so far by more than this
     #: fraction of the best score (and at least ``rollback_min``, in score units) sends the policy
     #: back to the best iteration's, and learning goes on from there (its data and critics kept).
@@ -322,6 +338,11 @@ class TrainingConfig:
             raise ValueError(f"unknown primitive {self.primitive!r}; choose from {sorted(PRIMITIVES)}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose from {list(CONTROLLERS)}")
+        if self.replay_capacity is None:
+            object.__setattr__(self, "replay_capacity", REPLAY_CAPACITY.get((self.primitive, self.controller),
+                                                                             REPLAY_CAPACITY_DEFAULT))
+        if self.rewards.forward_form is None:
+            object.__setattr__(self, "rewards", replace(self.rewards, forward_form=FORWARD_FORM[self.controller]))
         for name in ("iterations", "cycles_per_iteration", "samples_per_cycle", "episode_cycles", "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -495,6 +516,7 @@ class TrainingConfig:
             d["init_gait"] = tuple(d["init_gait"])
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
+        d.setdefault("replay_capacity", REPLAY_CAPACITY_DEFAULT)  # stored before it was per primitive
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
         return cls(**d)
@@ -727,6 +749,7 @@ class TrainingSession:
         self._restored_after: int | None = None
         self._load_checkpoint()
         self.resumed_cycles = self.store.close_open_cycles(config.rewards)
+        assert config.replay_capacity is not None  # set by __post_init__
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, capacity=config.replay_capacity, seed=config.seed,
                                    critic_obs_dim=critic_dim, n_costs=max(1, len(config.constraints)))
         self.prior_samples = 0

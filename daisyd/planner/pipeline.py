@@ -131,9 +131,10 @@ class PipelineConfig:
     eval_cycles: int = 10
     cycles_per_iteration: int | None = None
     adapt: bool = True
-    #: Forward's reward form (:attr:`~daisyd.learning.rewards.RewardConfig.forward_form`); the rest
-    #: of the rewards are the defaults.
-    forward_form: str = RewardConfig.forward_form
+    #: Forward's reward form (:attr:`~daisyd.learning.rewards.RewardConfig.forward_form`; None: the
+    #: controller's own, :data:`daisyd.learning.train.FORWARD_FORM`); the rest of the rewards are the
+    #: defaults.
+    forward_form: str | None = None
     #: The turn's initial candidates include one made from the seed's forward gait
     #: (:func:`daisyd.learning.train.turn_from_forward`); sinusoid only.
     turn_from_forward: bool = False
@@ -159,7 +160,7 @@ class PipelineConfig:
         for name in ("forward_iterations", "turn_iterations", "coarse_cycles", "max_cycles", "eval_cycles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.forward_form not in FORWARD_FORMS:
+        if self.forward_form is not None and self.forward_form not in FORWARD_FORMS:
             raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
         if self.turn_from_forward and self.controller != "sinusoid":
             raise ValueError("turn_from_forward makes a sinusoid turn: for the sinusoid controller only")
@@ -451,6 +452,15 @@ def finite_json(value: Any) -> Any:
     return value
 
 
+def _forward_form_of(cfg: Mapping[str, Any]) -> str:
+    """The forward form a pipeline's configuration trained with: named, the controller's own where it
+    named none, drift in results written before the form could be chosen."""
+    from daisyd.learning.train import FORWARD_FORM
+
+    form = cfg.get("forward_form", "drift")
+    return str(form) if form is not None else FORWARD_FORM[cfg["controller"]]
+
+
 def _fmt(v: float, spec: str) -> str:
     return format(v, spec) if math.isfinite(v) else "n/a"
 
@@ -475,7 +485,7 @@ def markdown_table(results: Mapping[str, Any]) -> str:
     lines = [
         "# The pipeline from scratch (simulation)", "",
         f"Controller {cfg['controller']}; per seed: forward {cfg['forward_iterations']} iterations "
-        f"({cfg.get('forward_form', 'drift')} reward form), turn "
+        f"({_forward_form_of(cfg)} reward form), turn "
         f"{'(one initial candidate made from the forward gait) ' if cfg.get('turn_from_forward') else ''}"
         f"{cfg['turn_iterations']} iterations on the forward run's data, coarse models from {cfg['coarse_cycles']} "
         f"cycles, then {n_tasks} goal tasks ({', '.join(cfg['tasks'])}) with tracker noise {cfg['tracking_noise_m']} "

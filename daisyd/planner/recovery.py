@@ -401,7 +401,8 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     models (the healthy robot's): they are what the damaged robot is measured against. ``log``: each
     step as a sentence; ``stop``: polled (see the module docstring); ``on_training(name, progress)``:
     every training cycle and update of the primitive ``name`` being re-trained."""
-    from daisyd.learning.train import TrainingConfig, run_lockstep
+    from daisyd.learning.rewards import RewardConfig
+    from daisyd.learning.train import REPLAY_CAPACITY_DEFAULT, TrainingConfig, run_lockstep
     from daisyd.learning.warmstart import WarmStartSession
     from daisyd.planner.runner import controller_of
 
@@ -453,7 +454,9 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                             cycles_per_iteration=c.cycles_per_iteration, symmetry=symmetry, init_candidates=1,
                             follow_images=False,  # a damaged body is not its own image
                             validation_cycles=c.validation_cycles, validation_warmup_cycles=c.validation_warmup_cycles,
-                            test_period_s=planning_period_of(library), prior_runs=tuple(runs))
+                            test_period_s=planning_period_of(library), prior_runs=tuple(runs),
+                            # as recovery was measured (benchmarks/adaptation): the drift form, every sample replayed
+                            rewards=RewardConfig(forward_form="drift"), replay_capacity=REPLAY_CAPACITY_DEFAULT)
         run_dir = Path(work_dir) / f"recover_{primitive}"
         say(f"re-training {name} from the library's own on the damaged robot: {iterations} iteration(s), "
             f"{iterations * c.samples_per_iteration} samples; the start validated recovery score "
