@@ -88,13 +88,11 @@ def main() -> None:
         if args.primitive == "turn":
             base = (args.prior_library or args.work) / f"seed{seed}" / "runs"
             prior = tuple(sorted(str(d) for d in base.glob("forward_*") if (d / "samples.sqlite").exists()))
-        if args.turn_from_forward:
-            forward = PrimitiveLibrary.load((args.prior_library or args.work) / f"seed{seed}")["forward"]
-            fields_gait: dict[str, Any] = {"init_gait": turn_from_forward(forward)}
-        else:
-            fields_gait = {}
         overrides = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.reward)}
         fields = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.set)}
+        if args.turn_from_forward:
+            fields["init_gait"] = turn_from_forward(
+                PrimitiveLibrary.load((args.prior_library or args.work) / f"seed{seed}")["forward"])
         run_sac = replace(sac, **{k[4:]: v for k, v in fields.items() if k.startswith("sac.")})
         config = TrainingConfig(primitive=args.primitive, controller=args.controller, iterations=args.iterations,
                                 seed=seed, sac=run_sac, prior_runs=prior,
@@ -103,7 +101,7 @@ def main() -> None:
                                                                   tilt_limit_weight=args.tilt_limit_weight,
                                                                   turn_tilt_limit_weight=args.tilt_limit_weight,
                                                                   forward_cycle_share=args.forward_cycle_share),
-                                **{k: v for k, v in fields.items() if not k.startswith("sac.")}, **fields_gait)
+                                **{k: v for k, v in fields.items() if not k.startswith("sac.")})
         # The test evaluation after each iteration is for the curve only: the run keeps the
         # iteration its own validation cycles chose (TrainingSession.selected_iteration).
         out = train_primitive(lib, config, run_dir=run_dir,

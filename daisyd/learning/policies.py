@@ -217,6 +217,12 @@ def distinct_images(symmetry: str = "none") -> tuple[str, ...]:
     return tuple(kept)
 
 
+def _inner_mean(actor: StateIndependentActor) -> nn.Module:
+    """The mean a policy learns: the inner one where it is held to a gait symmetry."""
+    mean = actor.mean_net
+    return mean.inner if isinstance(mean, SymmetricMean) else mean
+
+
 def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
     """Play ``actor``'s policy through one of the body's symmetries from now on (in place): its mean
     becomes ``S q_P`` (see :data:`daisyd.robot.BODY_SYMMETRIES`) and its spread follows the joints.
@@ -227,8 +233,7 @@ def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
     """
     perm_np, sign_np = robot.BODY_SYMMETRIES[symmetry]
     perm, sign = torch.as_tensor(perm_np), torch.as_tensor(sign_np, dtype=torch.float32)
-    mean = actor.mean_net
-    inner = mean.inner if isinstance(mean, SymmetricMean) else mean
+    inner = _inner_mean(actor)
     with torch.no_grad():
         if isinstance(inner, SinusoidMean):
             inner.phase_offset.copy_(inner.phase_offset[perm] + math.pi * (sign < 0))
@@ -247,8 +252,7 @@ def reflect_actor(actor: StateIndependentActor, symmetry: str) -> None:
 def set_sinusoid(actor: StateIndependentActor, prim: SinusoidPrimitive) -> None:
     """Make a sinusoid policy's mean ``prim`` (in place; a gait symmetry the mean is held to then
     plays ``prim``'s symmetric part, :func:`symmetrize_sinusoid`)."""
-    mean = actor.mean_net
-    inner = mean.inner if isinstance(mean, SymmetricMean) else mean
+    inner = _inner_mean(actor)
     if not isinstance(inner, SinusoidMean):
         raise TypeError(f"actor mean {type(inner).__name__} is not a sinusoid")
     with torch.no_grad():

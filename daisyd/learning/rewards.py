@@ -125,12 +125,12 @@ class RewardConfig:
     #: Forward's motion terms (w1, and the heading rate of w2): "sample" charges each sample's own
     #: velocity and rate; "cycle" pays every sample the cycle's net velocity and heading rate (in
     #: the frame of the cycle's start), as the "cycle" turn form does for the heading; "drift" (the
-    #: network's default) keeps the forward speed per sample and charges the cycle's net sideways speed and
-    #: net heading rate (what the drift target measures) instead of each sample's sway and wiggle;
-    #: "mixed" (the sinusoid's default) is the drift form with the forward speed paid
-    #: ``forward_cycle_share`` of the cycle's net speed and the rest the sample's own. Per sample, the heading's wiggle cost 1.0-1.6 a
-    #: sample where the speed earned 0.1-1.3, and slow seeds stayed slow: the sway of a faster gait
-    #: cost more than its speed paid. None (the default): the training configuration's own for its
+    #: network's default) keeps the forward speed per sample and charges the cycle's net sideways
+    #: speed and net heading rate (what the drift target measures) instead of each sample's sway and
+    #: wiggle; "mixed" (the sinusoid's default) is the drift form with the forward speed paid
+    #: ``forward_cycle_share`` of the cycle's net speed and the rest the sample's own. Per sample,
+    #: the heading's wiggle cost 1.0-1.6 a sample where the speed earned 0.1-1.3, and slow seeds
+    #: stayed slow: the sway of a faster gait cost more than its speed paid. None (the default): the training configuration's own for its
     #: controller (:data:`daisyd.learning.train.FORWARD_FORM`), read as :data:`UNRESOLVED_FORWARD_FORM`
     #: where unresolved.
     forward_form: str | None = None

@@ -512,8 +512,6 @@ class TrainingConfig:
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
-        if d.get("init_gait") is not None:
-            d["init_gait"] = tuple(d["init_gait"])
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
         d.setdefault("replay_capacity", REPLAY_CAPACITY_DEFAULT)  # stored before it was per primitive

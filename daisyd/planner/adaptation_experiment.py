@@ -320,29 +320,29 @@ def _recorded_path(path: Path) -> str:
     return str(resolved.relative_to(repo)) if resolved.is_relative_to(repo) else str(path)
 
 
-def _worst_distance(runs: Sequence[Run]) -> float | None:
+def _outcomes(runs: Sequence[Run]) -> dict[str, Any]:
+    """What every table says of a group of runs: how many, how many reached, the contacts with
+    obstacles, the worst final distance (m) and the median cycles of those reached."""
+    won = [r for r in runs if r.success]
     distances = [r.final_distance_m for r in runs if math.isfinite(r.final_distance_m)]
-    return round(max(distances), 3) if distances else None
+    return {"runs": len(runs), "successes": len(won), "collisions": sum(r.collisions for r in runs),
+            "worst_final_distance_m": round(max(distances), 3) if distances else None,
+            "median_cycles_of_successes": float(np.median([r.cycles for r in won])) if won else None}
 
 
 def summarise(runs: Sequence[Run]) -> dict[str, dict[str, Any]]:
-    """Per method: runs, successes, the worst final distance (m), the median cycles of the successes,
-    the mean one-cycle prediction error (m), the contacts with obstacles, and each failure's scenario,
-    task and seed."""
+    """Per method: :func:`_outcomes`, the mean cycles and one-cycle prediction error (m), and each
+    failure's scenario, task and seed."""
     out: dict[str, dict[str, Any]] = {}
     for method in METHODS:
         mine = [r for r in runs if r.method == method]
         if not mine:
             continue
-        won = [r for r in mine if r.success]
         errors = [r.prediction_error_m for r in mine if math.isfinite(r.prediction_error_m)]
         out[method] = {
-            "runs": len(mine), "successes": len(won),
-            "worst_final_distance_m": _worst_distance(mine),
-            "median_cycles_of_successes": float(np.median([r.cycles for r in won])) if won else None,
+            **_outcomes(mine),
             "mean_cycles": round(float(np.mean([r.cycles for r in mine])), 1),
             "mean_prediction_error_m": round(float(np.mean(errors)), 3) if errors else None,
-            "collisions": sum(r.collisions for r in mine),
             "failures": [{"scenario": r.scenario, "task": r.task, "seed": r.seed, "state": r.state,
                           "final_distance_m": round(r.final_distance_m, 3)} for r in mine if not r.success],
         }
@@ -350,20 +350,15 @@ def summarise(runs: Sequence[Run]) -> dict[str, dict[str, Any]]:
 
 
 def by_scenario(runs: Sequence[Run]) -> list[dict[str, Any]]:
-    """Per scenario and method: runs, successes, contacts with obstacles, the worst final distance,
-    the median cycles of the successes and the most samples a recovery of it took (over seeds)."""
+    """Per scenario and method: :func:`_outcomes` and the most samples a recovery of it took (over seeds)."""
     rows = []
     for scenario in dict.fromkeys(r.scenario for r in runs):
         for method in METHODS:
             mine = [r for r in runs if r.scenario == scenario and r.method == method]
             if not mine:
                 continue
-            won = [r for r in mine if r.success]
             spent = [r.recovery_samples for r in mine if r.recovery_samples is not None]
-            rows.append({"scenario": scenario, "method": method, "runs": len(mine), "successes": len(won),
-                         "collisions": sum(r.collisions for r in mine),
-                         "worst_final_distance_m": _worst_distance(mine),
-                         "median_cycles_of_successes": float(np.median([r.cycles for r in won])) if won else None,
+            rows.append({"scenario": scenario, "method": method, **_outcomes(mine),
                          "recovery_samples_max": max(spent) if spent else None})
     return rows
 

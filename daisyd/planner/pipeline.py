@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
+from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
 from daisyd.planner.adapt import AdaptConfig
@@ -160,8 +160,7 @@ class PipelineConfig:
         for name in ("forward_iterations", "turn_iterations", "coarse_cycles", "max_cycles", "eval_cycles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.forward_form is not None and self.forward_form not in FORWARD_FORMS:
-            raise ValueError(f"unknown forward reward form {self.forward_form!r}; choose from {list(FORWARD_FORMS)}")
+        RewardConfig(forward_form=self.forward_form)  # refuses an unknown form here, not in a worker
         if self.turn_from_forward and self.controller != "sinusoid":
             raise ValueError("turn_from_forward makes a sinusoid turn: for the sinusoid controller only")
         if self.cycles_per_iteration is not None and self.cycles_per_iteration < 1:
