@@ -3,9 +3,11 @@
 A :class:`Recorder` takes what the control loop and the jobs produce (every tick's
 :class:`~daisyd.control.Telemetry`, every finished :class:`~daisyd.control.CycleRecord`, the planner's
 decisions, events, the learning curve) and writes it to any number of *outputs*: MCAP files (one per run),
-a session's rotating files (:class:`Session`) and a Foxglove context that a WebSocket server serves live. The loop's listeners only put a reference on a
-queue; the messages are built and written on the recorder's own thread, so recording never adds more than
-a queue put to a control tick.
+a session's rotating files (:class:`Session`) and a Foxglove WebSocket server's live view. The loop's
+listeners only put a reference on a queue; a feeder thread packs what was queued into arrays every
+:data:`BATCH_S` and hands it to a process of the recorder's own, which builds and writes every message
+(:func:`writer_main`), so a control tick pays a queue put, and the loop's process a few microseconds a tick
+once per batch.
 
 Topics (JSON with a JSON schema unless a Foxglove well-known schema fits, and the state, written every
 tick, packed in the ROS 1 encoding (:data:`STATE_DEFINITION`), which Foxglove decodes as well; joint arrays (18,) in
@@ -38,22 +40,32 @@ the first tick, such as the first plan, at the first tick's). Needs the ``record
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import json
 import math
+import os
+import pickle
 import queue
+import signal
+import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from daisyd import robot
-from daisyd.control import CycleRecord, Telemetry
-from daisyd.types import Pose, RobotState
+from daisyd.types import RobotState
+
+if TYPE_CHECKING:
+    from daisyd.control import CycleRecord, Telemetry
 
 STATE = "/daisyd/state"
 POSE = "/daisyd/pose"
@@ -67,10 +79,8 @@ TOPICS = (STATE, POSE, CYCLE, PLAN, PLAN_SCENE, EVENTS, LEARNING_CURVE, OUTCOME)
 #: ``/daisyd/pose`` messages per second of the backend's clock (the 3D panel's; the state has every tick's).
 POSE_HZ = 50.0
 POSE_PERIOD_NS = int(1e9 / POSE_HZ)
-#: How often (s) the recorder's thread writes what was queued.
+#: How often (s) the recorder sends what was queued to its process.
 BATCH_S = 0.05
-#: Items the recorder's thread handles between two hand-overs of the interpreter lock.
-YIELD_EVERY = 32
 #: The file name of a run's recording in its run directory.
 RECORDING_NAME = "recording.mcap"
 #: The frame the poses are in (the tracker's).
@@ -175,7 +185,19 @@ _POSE_ETC = struct.Struct("<6d??di")
 _U32 = struct.Struct("<I")
 _F8 = np.dtype("<f8")
 _EMPTY = _U32.pack(0)
-_NAN18_BYTES = np.full(robot.N_JOINTS, np.nan, dtype=_F8).tobytes()
+_NAN18 = np.full(robot.N_JOINTS, np.nan, dtype=_F8)
+_JOINT_ROW = (_F8, (robot.N_JOINTS,))
+#: The part of a state message every tick has (ROS 1: packed, little-endian), as one row of an array, so
+#: that a block of ticks is packed in a few array operations; the strings and the variable-length arrays
+#: follow it.
+STATE_FIXED = np.dtype([("tick", "<u4"), ("t", _F8), ("q", *_JOINT_ROW), ("qd", *_JOINT_ROW),
+                        ("command", *_JOINT_ROW), ("target", *_JOINT_ROW), ("pose", _F8, (6,)),
+                        ("pose_valid", "?"), ("enabled", "?"), ("phase", _F8), ("sample", "<i4")])
+assert STATE_FIXED.itemsize == _HEAD.size + 4 * robot.N_JOINTS * 8 + _POSE_ETC.size
+
+#: One tick's fields: tick, state, command, target (None while disabled), primitive, phase, enabled, the
+#: learning sample's index (-1 for none), cycle tag.
+Step = tuple[int, RobotState, np.ndarray, "np.ndarray | None", str, float, bool, int, str]
 
 
 def _ros_string(text: str) -> bytes:
@@ -186,13 +208,8 @@ def _ros_string(text: str) -> bytes:
 def _ros_floats(a: np.ndarray | None) -> bytes:
     if a is None:
         return _EMPTY
-    if a.dtype != _F8 or a.ndim != 1:
-        a = np.asarray(a, dtype=_F8).ravel()
+    a = np.asarray(a, dtype=_F8).ravel()
     return _U32.pack(a.size) + a.tobytes()
-
-
-def _f8(a: np.ndarray) -> bytes:
-    return a.tobytes() if a.dtype == _F8 else np.asarray(a, dtype=_F8).tobytes()
 
 
 def _strings(primitive: str, cycle_tag: str, faults: tuple[str, ...]) -> bytes:
@@ -200,37 +217,84 @@ def _strings(primitive: str, cycle_tag: str, faults: tuple[str, ...]) -> bytes:
                      *(_ros_string(f) for f in faults)))
 
 
-Suffixes = dict[tuple[str, str, tuple[str, ...]], bytes]
+def telemetry_step(tel: Telemetry) -> Step:
+    """The :data:`Step` of one tick's :class:`~daisyd.control.Telemetry`."""
+    return (tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
+            tel.sample.index if tel.sample is not None else -1, tel.cycle_tag)
 
 
-def encode_state(tel: Telemetry, suffixes: Suffixes | None = None) -> bytes:
-    """``/daisyd/state`` for one tick, in the ROS 1 encoding of :data:`STATE_DEFINITION`. ``suffixes``: a
-    cache of the strings (primitive, cycle tag, faults), which repeat from tick to tick, kept by the caller
-    (the recorder: a microsecond a tick, which on a simulator stepped faster than real time counts)."""
-    return encode_step(tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
-                       tel.sample.index if tel.sample is not None else -1, tel.cycle_tag, suffixes)
+def _optional_rows(arrays: list[np.ndarray | None]) -> Any:
+    """A column of optional arrays: None where none has one, one (n, k) array where all have k values, else
+    the list as it is."""
+    sizes = {a.size if a is not None else -1 for a in arrays}
+    if sizes == {-1}:
+        return None
+    if len(sizes) == 1:
+        return _rows(arrays, sizes.pop())  # type: ignore[arg-type]
+    return arrays
 
 
-def encode_step(tick: int, s: RobotState, command: np.ndarray, target: np.ndarray | None, primitive: str,
-                phase: float, enabled: bool, sample: int = -1, cycle_tag: str = "",
-                suffixes: Suffixes | None = None) -> bytes:
-    """:func:`encode_state` from the fields of a :class:`~daisyd.control.Telemetry` (``sample``: its
-    index, -1 for none), for a loop that has none (``daisyd bench sim``)."""
-    p = s.pose
-    if suffixes is not None:
-        key = (primitive, cycle_tag, s.faults)
-        strings = suffixes.get(key)
-        if strings is None:
-            if len(suffixes) > 256:
-                suffixes.clear()
-            strings = suffixes[key] = _strings(primitive, cycle_tag, s.faults)
-    else:
-        strings = _strings(primitive, cycle_tag, s.faults)
-    return b"".join((
-        _HEAD.pack(tick & 0xFFFFFFFF, s.t), _f8(s.q), _f8(s.qd), _f8(command),
-        _f8(target) if target is not None else _NAN18_BYTES,
-        _POSE_ETC.pack(p.x, p.y, p.z, p.roll, p.pitch, p.yaw, bool(s.pose_valid), bool(enabled), phase, sample),
-        strings, _ros_floats(s.tau), _ros_floats(s.temperature)))
+def _rows(arrays: list[np.ndarray], k: int = robot.N_JOINTS) -> np.ndarray:
+    """(n, k) from n arrays of k values each (a third of np.stack's time; a wrong size is an error)."""
+    return np.concatenate(arrays).reshape(len(arrays), k)
+
+
+def pack_steps(steps: list[Step]) -> dict[str, Any]:
+    """A block of ticks as columns (arrays, and the few distinct strings): what the recording process is
+    sent, and :func:`encode_block` makes the state messages of. A handful of array operations per block:
+    a few microseconds a tick, where building each tick's message here took several times that."""
+    n = len(steps)
+    states = [s[1] for s in steps]
+    distinct: dict[tuple[str, str, tuple[str, ...]], int] = {}
+    key = np.fromiter((distinct.setdefault((s[4], s[8], st.faults), len(distinct))
+                       for s, st in zip(steps, states, strict=True)), np.int32, n)
+    return {
+        "n": n,
+        "tick": np.fromiter((s[0] for s in steps), np.int64, n),
+        "t": np.fromiter((st.t for st in states), _F8, n),
+        "q": _rows([st.q for st in states]), "qd": _rows([st.qd for st in states]),
+        "command": _rows([s[2] for s in steps]),
+        "target": _rows([s[3] if s[3] is not None else _NAN18 for s in steps]),
+        "pose": np.array([(p.x, p.y, p.z, p.roll, p.pitch, p.yaw) for p in (st.pose for st in states)],
+                         dtype=_F8).reshape(n, 6),
+        "pose_valid": np.fromiter((st.pose_valid for st in states), bool, n),
+        "enabled": np.fromiter((s[6] for s in steps), bool, n),
+        "phase": np.fromiter((s[5] for s in steps), _F8, n),
+        "sample": np.fromiter((s[7] for s in steps), np.int32, n),
+        "strings": list(distinct), "key": key,
+        "tau": _optional_rows([st.tau for st in states]),
+        "temperature": _optional_rows([st.temperature for st in states]),
+    }
+
+
+def _float_rows(column: Any, n: int) -> list[bytes]:
+    if column is None:
+        return [_EMPTY] * n
+    if isinstance(column, np.ndarray):
+        head = _U32.pack(column.shape[1])
+        return [head + row.tobytes() for row in np.ascontiguousarray(column, dtype=_F8)]
+    return [_ros_floats(a) for a in column]
+
+
+def encode_block(block: Mapping[str, Any]) -> list[bytes]:
+    """``/daisyd/state`` of each tick of a :func:`pack_steps` block, in the ROS 1 encoding of
+    :data:`STATE_DEFINITION`."""
+    n = int(block["n"])
+    fixed = np.empty(n, STATE_FIXED)
+    fixed["tick"] = block["tick"].astype(np.uint32)  # modulo 2**32, as the field is
+    for name in ("t", "q", "qd", "command", "target", "pose", "pose_valid", "enabled", "phase", "sample"):
+        fixed[name] = block[name]
+    rows = memoryview(fixed.tobytes())
+    size = STATE_FIXED.itemsize
+    strings = [_strings(*k) for k in block["strings"]]
+    key = block["key"]
+    tau, temperature = _float_rows(block["tau"], n), _float_rows(block["temperature"], n)
+    return [b"".join((rows[i * size:(i + 1) * size], strings[key[i]], tau[i], temperature[i])) for i in range(n)]
+
+
+def encode_state(tel: Telemetry) -> bytes:
+    """``/daisyd/state`` for one tick (what :func:`encode_block` makes of a block of one)."""
+    return encode_block(pack_steps([telemetry_step(tel)]))[0]
 
 
 def decode_state(data: bytes) -> dict[str, Any]:
@@ -339,9 +403,10 @@ class _Foxglove:
         qx, qy, qz, qw = quaternion(*rpy)
         return self.m.Pose(position=self.m.Vector3(x=x, y=y, z=z), orientation=self.m.Quaternion(x=qx, y=qy, z=qz, w=qw))
 
-    def pose_in_frame(self, p: Pose, ns: int) -> Any:
+    def pose_in_frame(self, p: list[float], ns: int) -> Any:
+        """``p``: x, y, z, roll, pitch, yaw."""
         return self.m.PoseInFrame(timestamp=self.timestamp(ns), frame_id=WORLD_FRAME,
-                                  pose=self.pose(p.x, p.y, p.z, (p.roll, p.pitch, p.yaw)))
+                                  pose=self.pose(p[0], p[1], p[2], (p[3], p[4], p[5])))
 
     def log(self, level: str, message: str, name: str, ns: int) -> Any:
         lv = {"warning": self.m.LogLevel.Warning, "error": self.m.LogLevel.Error}.get(level, self.m.LogLevel.Info)
@@ -426,10 +491,6 @@ class Output:
             self.writer = None
 
 
-#: The recorder's commands (the other items are messages).
-_COMMANDS = ("open", "close", "live", "session", "stop")
-
-
 class Session:
     """A recording of everything, in files of ``directory`` that rotate: the current one is finished and a
     new one started once it holds ``max_bytes`` on disk or ``max_s`` of the recording's clock, and only the
@@ -477,10 +538,28 @@ class Session:
                 pass
 
 
+#: The recorder's commands, answered by its process (the other items are messages).
+_COMMANDS = ("open", "close", "live", "session", "stop")
+#: How long (s) :meth:`Recorder.close` waits for the recording process to finish its files and exit.
+CLOSE_TIMEOUT_S = 30.0
+
+
+class RecorderGone(RuntimeError):
+    """The recording process ended (or could not be reached): nothing more is recorded."""
+
+
 class Recorder:
-    """Records the loop, the jobs and the events into its outputs, on a thread of its own (see the module
-    docstring). Every method may be called from any thread and returns at once, but :meth:`open_file`,
-    :meth:`close_file` and :meth:`close`, which wait for the recorder's thread to have done it.
+    """Records the loop, the jobs and the events into its outputs, which a process of its own writes
+    (see the module docstring). Every method may be called from any thread and returns at once, but
+    :meth:`open_file`, :meth:`close_file`, :meth:`open_session`, :meth:`add_live` and :meth:`close`, which
+    wait for the recording process to have done it.
+
+    Here, the sources only put a reference on a queue; a feeder thread takes what is queued every
+    :data:`BATCH_S`, packs the ticks among it into arrays (:func:`pack_steps`: a few array operations for
+    a whole batch) and sends the batch, in order, to the recording process (:func:`writer_main`), which
+    builds and writes every message. A loop that steps a simulator faster than real time thus shares the
+    interpreter lock with one short burst per batch, not with the building and writing of every message.
+    If this process dies, the recording process reads the end of its input and finishes every file.
 
     ``on_tick`` and ``on_cycle`` are the control loop's listeners. ``max_queue`` bounds the backlog
     (items, about 4 minutes of a 200 Hz loop): past it, items are dropped and counted (``dropped``),
@@ -488,32 +567,42 @@ class Recorder:
 
     def __init__(self, max_queue: int = 50_000):
         require()
-        self._fox = _Foxglove()
-        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self.max_queue = max_queue
-        self._outputs: list[Output] = []
-        self.dropped = 0
+        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self._dropped_here = 0
+        self._dropped_there = 0
         self.written = 0
         self.last_error: str | None = None
-        self._anchor: tuple[int, float] | None = None  # (wall ns, backend t) of the first tick
-        self._shift_ns = 0
-        self._last_tick_ns = 0
-        self._now_ns = 0
-        self._next_pose_ns = 0
-        # Messages handled before the first tick: they wait for it, to be stamped at its time.
-        self._early: list[tuple[Any, ...]] = []
-        self._session: Session | None = None
-        self._suffixes: Suffixes = {}
-        #: Per output that wants the state: it and its channel's log (None: to be made again, when the
-        #: outputs or a live one's subscribers may have changed).
-        self._state_logs: list[tuple[Output, Any]] | None = None
-        self._thread = threading.Thread(target=self._run, name="daisyd-recorder", daemon=True)
-        self._thread.start()
+        self._files = 0
+        self._session_dir: Path | None = None
+        self._pending: dict[int, concurrent.futures.Future[Any]] = {}
+        self._ids = itertools.count(1)
+        self._gone: str | None = None
+        here, there = socket.socketpair()
+        package_root = str(Path(__file__).resolve().parents[1])
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)}
+        try:
+            # A session of its own: a Ctrl-C at the terminal is for the command, which finishes the files.
+            self._process = subprocess.Popen(
+                [sys.executable, "-c", "import sys; from daisyd.recording import writer_main; "
+                 "writer_main(int(sys.argv[1]))", str(there.fileno())],
+                pass_fds=(there.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env,
+                start_new_session=True)
+        finally:
+            there.close()
+        self._conn = Connection(here.detach())
+        self._running = True
+        self._wake = threading.Event()
+        self._feeder = threading.Thread(target=self._feed, name="daisyd-recorder", daemon=True)
+        self._receiver = threading.Thread(target=self._receive, name="daisyd-recorder-replies", daemon=True)
+        self._feeder.start()
+        self._receiver.start()
 
     # -- sources (any thread, never blocking) ---------------------------------------------------------
     def _put(self, item: tuple[Any, ...]) -> None:
-        if self._queue.qsize() >= self.max_queue:
-            self.dropped += 1
+        if not self._running or self._queue.qsize() >= self.max_queue:
+            self._dropped_here += 1
             return
         self._queue.put(item)
 
@@ -524,7 +613,7 @@ class Recorder:
                 primitive: str = "", phase: float = 0.0, enabled: bool = True) -> None:
         """:meth:`on_tick` for a loop without a :class:`~daisyd.control.Telemetry` (``daisyd bench sim``:
         building one costs more than recording it)."""
-        self._put(("step", tick, state, command, target, primitive, phase, enabled))
+        self._put(("step", tick, state, command, target, primitive, phase, enabled, -1, ""))
 
     def on_cycle(self, record: CycleRecord) -> None:
         self._put(("cycle", record))
@@ -549,48 +638,202 @@ class Recorder:
         """One training iteration's row of the learning curve (plain JSON values)."""
         self._put(("curve", dict(row)))
 
-    # -- outputs (wait for the recorder's thread) ----------------------------------------------------
+    @property
+    def dropped(self) -> int:
+        """Items not recorded: past ``max_queue`` here, or that could not be written there."""
+        return self._dropped_here + self._dropped_there
+
+    # -- outputs (wait for the recording process) ----------------------------------------------------
     def _call(self, *item: Any, timeout: float = 30.0) -> Any:
         future: concurrent.futures.Future[Any] = concurrent.futures.Future()
-        # Commands are never dropped: they are rare and must not be lost.
+        if self._gone is not None or not self._running:
+            raise RecorderGone(self._gone or "the recorder is closed")
+        # Commands are never dropped: they are rare and must not be lost; the feeder sends them at once.
         self._queue.put((*item, future))
+        self._wake.set()
         return future.result(timeout)
 
     def open_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
         """Start recording into a new MCAP file at ``path`` (replaced if it exists)."""
-        return Path(self._call("open", Path(path), dict(metadata or {})))
+        opened = Path(self._call("open", Path(path).absolute(), dict(metadata or {})))
+        self._files += 1
+        return opened
 
     def close_file(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> int:
         """Finish the file at ``path`` (after everything queued before); returns its message count."""
-        return int(self._call("close", Path(path), dict(metadata or {})))
+        messages = int(self._call("close", Path(path).absolute(), dict(metadata or {})))
+        self._files -= 1
+        return messages
 
     def open_session(self, directory: str | Path, max_bytes: int, max_s: float, keep: int,
                      metadata: Mapping[str, str] | None = None) -> Path:
         """Record everything into rotating files in ``directory`` (see :class:`Session`) until :meth:`close`;
         returns the first file's path."""
-        return Path(self._call("session", Session(Path(directory), max_bytes, max_s, keep, dict(metadata or {}))))
+        session = Session(Path(directory).absolute(), max_bytes, max_s, keep, dict(metadata or {}))
+        first = Path(self._call("session", session))
+        self._session_dir = session.directory
+        return first
 
     @property
     def session_files(self) -> list[Path]:
         """The session's files on disk, oldest first (the last one is being written)."""
-        s = self._session
-        return sorted(s.directory.glob(SESSION_GLOB)) if s is not None else []
+        d = self._session_dir
+        return sorted(d.glob(SESSION_GLOB)) if d is not None else []
 
-    def add_live(self, context: Any) -> None:
-        """Also publish into ``context`` (a Foxglove context a WebSocket server serves)."""
-        self._call("live", context)
+    def add_live(self, name: str = "daisyd") -> int:
+        """Also publish into a Foxglove WebSocket server that the recording process starts on a loopback
+        port; returns that port (:class:`daisyd.daemon.foxglove_live.FoxgloveLive` is the gate to it)."""
+        return int(self._call("live", name))
 
     @property
     def recording(self) -> bool:
-        return any(not o.live for o in self._outputs)
+        return self._files > 0 or self._session_dir is not None
 
     def close(self) -> None:
-        """Write what is queued, finish every file and stop the thread."""
-        if self._thread.is_alive():
-            self._call("stop")
-            self._thread.join(5.0)
+        """Write what is queued, finish every file and end the recording process."""
+        if self._running:
+            try:
+                self._call("stop", timeout=CLOSE_TIMEOUT_S)
+            except (RecorderGone, concurrent.futures.TimeoutError) as e:
+                self.last_error = self.last_error or f"{type(e).__name__}: {e}"
+            self._running = False
+            self._feeder.join(5.0)
+        try:
+            self._process.wait(CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
+        self._conn.close()
+        self._receiver.join(5.0)
 
-    # -- the recorder's thread -----------------------------------------------------------------------
+    # -- the feeder thread: what is queued, in order, to the recording process -------------------------
+    def _pack(self, steps: list[Step], segments: list[tuple[Any, ...]]) -> None:
+        try:
+            segments.append(("ticks", pack_steps(steps)))
+        except Exception as e:  # noqa: BLE001 - ticks that cannot be packed must not stop recording
+            self._dropped_here += len(steps)
+            self.last_error = f"{type(e).__name__}: {e}"
+
+    def _batch(self) -> tuple[list[tuple[Any, ...]], bool]:
+        """What is queued, as the recording process's segments: blocks of ticks (:func:`pack_steps`) and
+        the other items, in the order they came; and whether the stop is among them."""
+        segments: list[tuple[Any, ...]] = []
+        steps: list[Step] = []
+        stop = False
+        get = self._queue.get_nowait
+        while True:
+            try:
+                item = get()
+            except queue.Empty:
+                break
+            kind = item[0]
+            if kind == "step":
+                steps.append(item[1:])
+                continue
+            if kind == "tick":
+                steps.append(telemetry_step(item[1]))
+                continue
+            if steps:
+                self._pack(steps, segments)
+                steps = []
+            if kind == "cycle":
+                try:
+                    segments.append(("cycle", cycle_message(item[1])))
+                except Exception as e:  # noqa: BLE001 - as in _pack
+                    self._dropped_here += 1
+                    self.last_error = f"{type(e).__name__}: {e}"
+            elif kind in _COMMANDS:
+                ident = next(self._ids)
+                self._pending[ident] = item[-1]
+                segments.append(("command", ident, *item[:-1]))
+                stop = stop or kind == "stop"
+            else:
+                segments.append(item)
+        if steps:
+            self._pack(steps, segments)
+        return segments, stop
+
+    def _feed(self) -> None:
+        while self._running:
+            self._wake.wait(BATCH_S)
+            self._wake.clear()
+            segments, stop = self._batch()
+            if not segments:
+                continue
+            try:
+                self._conn.send_bytes(self._pickle(segments))
+            except (OSError, ValueError) as e:
+                self._end(f"the recording process cannot be reached: {type(e).__name__}: {e}")
+                return
+            if stop:
+                return
+
+    def _pickle(self, segments: list[tuple[Any, ...]]) -> bytes:
+        """The batch as it is sent; a segment that cannot be pickled is dropped (and a command's caller told)."""
+        try:
+            return pickle.dumps(segments, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - whatever pickling raises: find the segment
+            kept = []
+            for segment in segments:
+                try:
+                    pickle.dumps(segment, protocol=pickle.HIGHEST_PROTOCOL)
+                except Exception as e:  # noqa: BLE001
+                    self._dropped_here += 1
+                    self.last_error = f"{type(e).__name__}: {e}"
+                    if segment[0] == "command":
+                        self._pending.pop(segment[1]).set_exception(ValueError(f"cannot record it: {e}"))
+                    continue
+                kept.append(segment)
+            return pickle.dumps(kept, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def _receive(self) -> None:
+        """The recording process's answer to each batch: its counts, and the commands' results."""
+        while True:
+            try:
+                _, written, dropped, last_error, replies = self._conn.recv()
+            except (EOFError, OSError, ValueError):
+                code = self._process.poll()
+                self._end("the recording process ended" + (f" (exit status {code})" if code else ""))
+                return
+            self.written, self._dropped_there = written, dropped
+            if last_error:
+                self.last_error = last_error
+            for ident, ok, value in replies:
+                future = self._pending.pop(ident, None)
+                if future is not None:
+                    if ok:
+                        future.set_result(value)
+                    else:
+                        future.set_exception(value)
+
+    def _end(self, why: str) -> None:
+        if self._gone is None:
+            self._gone = why
+        for future in list(self._pending.values()):
+            if not future.done():
+                future.set_exception(RecorderGone(why))
+        self._pending.clear()
+
+
+class _Writer:
+    """The recording process's state: its outputs and the recording's clock (see :class:`Recorder`)."""
+
+    def __init__(self) -> None:
+        self._fox = _Foxglove()
+        self._outputs: list[Output] = []
+        self._servers: list[Any] = []
+        self.dropped = 0
+        self.written = 0
+        self.last_error: str | None = None
+        self._anchor: tuple[int, float] | None = None  # (wall ns, backend t) of the first tick
+        self._shift_ns = 0
+        self._last_tick_ns = 0
+        self._now_ns = 0
+        self._next_pose_ns = 0
+        # Messages handled before the first tick: they wait for it, to be stamped at its time.
+        self._early: list[tuple[Any, ...]] = []
+        self._session: Session | None = None
+
     def _stamp(self, t: float) -> int:
         """The log time (ns) of a tick at backend time ``t``: on one increasing clock even where the
         backend's clock starts again (a simulator's reset)."""
@@ -613,18 +856,10 @@ class Recorder:
             self._now_ns = time.time_ns()
         return self._now_ns
 
-    def _flush_early(self) -> None:
+    def _flush_early(self, replies: list[tuple[int, bool, Any]]) -> None:
         early, self._early = self._early, []
-        for item in early:
-            self._handle_safely(item)
-
-    def _handle_safely(self, item: tuple[Any, ...]) -> bool:
-        try:
-            return self._handle(item)
-        except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
-            self.dropped += 1
-            self.last_error = f"{type(e).__name__}: {e}"
-            return True
+        for segment in early:
+            self._handle(segment, replies)
 
     def _emit(self, topic: str, build: Any, ns: int, json_message: bool = True) -> None:
         targets = [o for o in self._outputs if o.wants(topic)]
@@ -637,75 +872,86 @@ class Recorder:
             o.log(topic, message, ns)
         self.written += 1
 
-    def _tick(self, tick: int, state: RobotState, command: np.ndarray, target: np.ndarray | None, primitive: str,
-              phase: float, enabled: bool, sample: int = -1, cycle_tag: str = "") -> None:
-        # The path every tick takes, kept short: on a simulator stepped faster than real time it is most of
-        # what recording costs (benchmarks/recording).
-        ns = self._stamp(state.t)
-        if self._early:
-            self._flush_early()
-        logs = self._state_logs
-        if logs is None:
-            logs = self._state_logs = [(o, o.channel(STATE).base.log) for o in self._outputs if o.wants(STATE)]
-        if logs:
-            data = encode_step(tick, state, command, target, primitive, phase, enabled, sample, cycle_tag,
-                               self._suffixes)
+    def _ticks(self, block: Mapping[str, Any], replies: list[tuple[int, bool, Any]]) -> None:
+        states = encode_block(block)
+        logs = [(o, o.channel(STATE).base.log) for o in self._outputs if o.wants(STATE)]
+        t, pose, valid = block["t"], block["pose"], block["pose_valid"]
+        fox = self._fox
+        for i, data in enumerate(states):
+            ns = self._stamp(float(t[i]))
+            if self._early:
+                self._flush_early(replies)
+                logs = [(o, o.channel(STATE).base.log) for o in self._outputs if o.wants(STATE)]
             for o, log in logs:
                 log(data, ns)
                 o.messages += 1
                 if not o.first_ns:
                     o.first_ns = ns
-            self.written += 1
-        # The 3D panel's pose at POSE_HZ (the state carries it every tick).
-        if ns >= self._next_pose_ns and state.pose_valid and _finite(state.pose):
-            self._next_pose_ns = ns + POSE_PERIOD_NS
-            fox = self._fox
-            self._emit(POSE, lambda: fox.pose_in_frame(state.pose, ns), ns, json_message=False)
+            if logs:
+                self.written += 1
+            # The 3D panel's pose at POSE_HZ (the state carries it every tick).
+            if ns >= self._next_pose_ns and valid[i] and np.isfinite(pose[i]).all():
+                self._next_pose_ns = ns + POSE_PERIOD_NS
+                row = [float(v) for v in pose[i]]
+                self._emit(POSE, lambda row=row, ns=ns: fox.pose_in_frame(row, ns), ns, json_message=False)
 
-    def _handle(self, item: tuple[Any, ...]) -> bool:
-        kind = item[0]
+    def batch(self, segments: list[tuple[Any, ...]]) -> tuple[list[tuple[int, bool, Any]], bool]:
+        """Handle one batch; returns the commands' replies and whether to go on (no stop among them)."""
+        replies: list[tuple[int, bool, Any]] = []
+        running = True
+        for segment in segments:
+            try:
+                running = self._handle(segment, replies) and running
+            except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
+                self.dropped += int(segment[1]["n"]) if segment[0] == "ticks" else 1
+                self.last_error = f"{type(e).__name__}: {e}"
+        # Between two batches, so a file ends after a whole tick's messages and the next begins with a tick.
+        if running and self._session is not None and self._session.due(self._last_tick_ns):
+            try:
+                self._rotate()
+            except Exception as e:  # noqa: BLE001 - recording carries on into the outputs it has
+                self.last_error = f"{type(e).__name__}: {e}"
+        return replies, running
+
+    def _handle(self, segment: tuple[Any, ...], replies: list[tuple[int, bool, Any]]) -> bool:
+        kind = segment[0]
         fox = self._fox
-        if kind == "tick":
-            tel: Telemetry = item[1]
-            self._tick(tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
-                       tel.sample.index if tel.sample is not None else -1, tel.cycle_tag)
+        if kind == "ticks":
+            self._ticks(segment[1], replies)
             return True
-        if kind == "step":
-            self._tick(*item[1:])
-            return True
-        if kind not in _COMMANDS and not self._now_ns:
+        if kind != "command" and not self._now_ns:
             # Before the first tick: its time is unknown until it is handled, and the wall clock of this
-            # thread's batch would put the message up to BATCH_S before the file's clock starts.
-            self._early.append(item)
+            # batch would put the message up to BATCH_S before the file's clock starts.
+            self._early.append(segment)
             return True
         if kind == "cycle":
-            record: CycleRecord = item[1]
-            self._emit(CYCLE, lambda: cycle_message(record), self._now())
+            self._emit(CYCLE, lambda: segment[1], self._now())
         elif kind == "plan":
-            plan = item[1]
+            plan = segment[1]
             ns = self._now()
             self._emit(PLAN, lambda: plan, ns)
             self._emit(PLAN_SCENE, lambda: fox.plan_scene(plan, ns), ns, json_message=False)
         elif kind == "outcome":
-            self._emit(OUTCOME, lambda: item[1], self._now())
+            self._emit(OUTCOME, lambda: segment[1], self._now())
         elif kind == "event":
-            _, name, message, level = item
+            _, name, message, level = segment
             ns = self._now()
             self._emit(EVENTS, lambda: fox.log(level, message, name, ns), ns, json_message=False)
         elif kind == "curve":
-            self._emit(LEARNING_CURVE, lambda: item[1], self._now())
-        else:
+            self._emit(LEARNING_CURVE, lambda: segment[1], self._now())
+        elif kind == "command":
             if self._early:
                 # A file opened, closed or stopped with no tick yet: what waited goes out on the wall clock.
                 self._now()
-                self._flush_early()
-            future: concurrent.futures.Future[Any] = item[-1]
-            self._state_logs = None
+                self._flush_early(replies)
+            ident, command = segment[1], segment[2:]
             try:
-                future.set_result(self._command(item))
+                replies.append((ident, True, self._command(command)))
             except Exception as e:  # noqa: BLE001 - handed to the caller
-                future.set_exception(e)
-            return kind != "stop"
+                replies.append((ident, False, _sendable(e)))
+            return command[0] != "stop"
+        else:
+            raise ValueError(f"unknown recorder item {kind!r}")
         return True
 
     def _open(self, path: Path, metadata: Mapping[str, str]) -> Output:
@@ -759,58 +1005,63 @@ class Recorder:
                     return o.messages
             raise ValueError(f"no recording open at {path}")
         if kind == "live":
-            self._outputs.append(Output(item[1], live=True))
-            return None
+            import foxglove
+
+            context = foxglove.Context()
+            server = foxglove.start_server(name=item[1], host="127.0.0.1", port=0, context=context)
+            self._servers.append(server)
+            self._outputs.append(Output(context, live=True))
+            return int(server.port)
         if kind == "stop":
-            for o in self._outputs:
-                o.close()
-            self._outputs.clear()
-            if self._session is not None:
-                self._session.output = None
+            self.finish()
             return None
         raise ValueError(f"unknown recorder command {kind!r}")
 
-    def _run(self) -> None:
-        # In batches, BATCH_S apart: a thread woken for every tick would take the interpreter lock from the
-        # loop's thread hundreds of times a second (a simulator stepped in lockstep lost a quarter of its
-        # steps per second to that), where one drain per batch takes it a few dozen times.
-        running = True
-        while running:
-            time.sleep(BATCH_S)
-            self._state_logs = None  # a live output's subscribers come and go
-            handled = 0
-            get = self._queue.get_nowait
-            while running:
-                try:
-                    item = get()
-                except queue.Empty:
-                    break
-                if item[0] == "step" and not self._early:
-                    try:  # the path of every tick of a loop without Telemetry, with the fewest calls
-                        self._tick(*item[1:])
-                    except Exception as e:  # noqa: BLE001 - as in _handle_safely
-                        self.dropped += 1
-                        self.last_error = f"{type(e).__name__}: {e}"
-                else:
-                    running = self._handle_safely(item)
-                handled += 1
-                if handled % YIELD_EVERY == 0:
-                    # Hand the interpreter lock back now and then: a loop thread that let it go (a C call)
-                    # would otherwise wait for the interpreter's switch interval (5 ms) to get it back.
-                    time.sleep(0)
-            # Between two items, so a file ends after a whole tick's messages and the next begins with a tick.
-            if running and self._session is not None and self._session.due(self._last_tick_ns):
-                self._state_logs = None
-                try:
-                    self._rotate()
-                except Exception as e:  # noqa: BLE001 - recording carries on into the outputs it has
-                    self.last_error = f"{type(e).__name__}: {e}"
+    def finish(self) -> None:
+        """Finish every file and stop the live servers."""
+        for o in self._outputs:
+            o.close()
+        self._outputs.clear()
+        if self._session is not None:
+            self._session.output = None
+        for server in self._servers:
+            server.stop()
+        self._servers.clear()
 
 
-def _finite(p: Pose) -> bool:
-    """``p.is_finite()`` without numpy (per tick, on the recorder's thread)."""
-    return (math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(p.z) and math.isfinite(p.roll)
-            and math.isfinite(p.pitch) and math.isfinite(p.yaw))
+def writer_main(fd: int) -> None:
+    """The recording process (started by :class:`Recorder`, its socket ``fd``): handles each batch it is
+    sent and answers it; finishes every file when told to stop or when its input ends (the process that
+    started it is gone). Interrupts and terminations are the starting process's to handle: it stops this one."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn = Connection(fd)
+    writer = _Writer()
+    try:
+        while True:
+            try:
+                segments = conn.recv()
+            except (EOFError, OSError):
+                return
+            replies, running = writer.batch(segments)
+            try:
+                conn.send(("done", writer.written, writer.dropped, writer.last_error, replies))
+            except (OSError, ValueError):
+                return
+            if not running:
+                return
+    finally:
+        writer.finish()
+        conn.close()
+
+
+def _sendable(error: Exception) -> Exception:
+    """``error``, or where it cannot be pickled (an extension's own), a RuntimeError saying what it was."""
+    try:
+        pickle.dumps(error)
+    except Exception:  # noqa: BLE001 - whatever pickling raises
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
 
 
 def _jsonable(value: Any) -> Any:

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -190,20 +191,23 @@ def test_state_message_round_trips_and_has_the_declared_layout():
     assert "float64[18] q" in recording.STATE_DEFINITION
     with pytest.raises(ValueError):
         recording.decode_state(data + b"\0")
-    # The recorder's path: the strings cached from tick to tick, the fields without a Telemetry, float32
-    # arrays converted: the same bytes.
-    cache: dict = {}
+    # The recorder's path: a block of ticks packed into arrays (float32 arrays converted, a target missing,
+    # the temperature on some ticks only, the strings told apart) gives each tick the bytes it has alone.
     state32 = RobotState(12.5, q.astype(np.float32), qd, state.pose, False, tau=state.tau.astype(np.float32),
                          faults=state.faults, temperature=np.full(N_JOINTS, 41.0))
-    for st in (state, state32, state):
-        tel = Telemetry(42, st, cmd, "forward", 0.25, True, sample, "train-3", target)
-        once = recording.encode_state(tel)
-        assert recording.encode_state(tel, cache) == once == recording.encode_step(
-            42, st, cmd, target, "forward", 0.25, True, 7, "train-3", cache)
-    assert np.array_equal(recording.decode_state(once)["tau"], state.tau)
-    assert np.array_equal(recording.decode_state(recording.encode_state(
-        Telemetry(42, state32, cmd, "forward", 0.25, True, sample, "train-3", target), cache))["temperature"],
-        np.full(N_JOINTS, 41.0))
+    tels = [Telemetry(42, state, cmd, "forward", 0.25, True, sample, "train-3", target),
+            Telemetry(43, state32, cmd, "forward", 0.5, True, None, "train-3", target),
+            Telemetry(2**32 + 5, state, cmd, "idle", 0.0, False),
+            Telemetry(45, state32, cmd, "turn_right", 0.75, True, sample, "", target)]
+    block = recording.pack_steps([recording.telemetry_step(t) for t in tels])
+    assert recording.encode_block(block) == [recording.encode_state(t) for t in tels]
+    assert len(block["strings"]) == 3 and block["temperature"][1].size == N_JOINTS
+    assert recording.decode_state(recording.encode_state(tels[2]))["tick"] == 5
+    assert np.array_equal(recording.decode_state(recording.encode_state(tels[1]))["tau"], state.tau.astype(np.float32))
+    assert np.array_equal(recording.decode_state(recording.encode_state(tels[1]))["temperature"],
+                          np.full(N_JOINTS, 41.0))
+    one_kind = recording.pack_steps([recording.telemetry_step(t) for t in (tels[1], tels[3])])
+    assert one_kind["tau"].shape == (2, N_JOINTS) and one_kind["temperature"].shape == (2, N_JOINTS)
 
 
 def test_quaternion_is_the_intrinsic_zyx_rotation():
@@ -420,3 +424,66 @@ def test_train_and_fit_record_their_runs(tmp_path: Path) -> None:
     topics = read_all(fit)
     assert len(topics[recording.CYCLE]) >= 4 and topics[recording.STATE]
     assert json.loads(daisyd("replay", str(fit), "--json").stdout)["metadata"]["kind"] == "fit"
+
+
+# -- the recording process -------------------------------------------------------------------------------------
+_KILLED_MID_RUN = """
+import os, signal, sys, time
+from daisyd import recording
+from daisyd.control import ControlLoop
+from daisyd.sim.backend import PyBulletBackend
+sim = PyBulletBackend(rate_hz=240.0, physics_hz=240.0)
+rec = recording.Recorder()
+rec.open_file(sys.argv[1], {"kind": "test"})
+loop = ControlLoop(sim)
+rec.attach(loop)
+sim.enable()
+for _ in range(120):
+    loop.tick()
+rec.event("last", "the last message before the kill")
+time.sleep(4 * recording.BATCH_S)  # sent to the recording process
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_recording_survives_its_process_being_killed(tmp_path):
+    """kill -9 of the process that records: the recording process reads the end of its input and finishes
+    the file, every tick in it (nothing is lost with the process that made it)."""
+    path = tmp_path / "killed.mcap"
+    out = subprocess.run([sys.executable, "-c", _KILLED_MID_RUN, str(path)], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == -9, out.stderr
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            with path.open("rb") as f:
+                summary = make_reader(f).get_summary()
+            if summary is not None:
+                break
+        except Exception:  # noqa: BLE001 - not finished yet
+            pass
+        time.sleep(0.1)
+    topics = read_all(path)
+    assert summary is not None and summary.statistics.message_count == sum(len(v) for v in topics.values())
+    ticks = [recording.decode_state(d)["tick"] for _, d, _ in topics[recording.STATE]]
+    assert ticks == list(range(120))
+    assert len(topics[recording.EVENTS]) == 1
+
+
+def test_a_recording_process_that_dies_is_reported_not_waited_for(tmp_path):
+    """The recording process killed: the next command says so at once, and ticks are dropped, not queued."""
+    rec = recording.Recorder()
+    rec.open_file(tmp_path / "r.mcap", {"kind": "test"})
+    rec._process.kill()
+    rec._process.wait()
+    deadline = time.monotonic() + 10
+    while rec._gone is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    started = time.monotonic()
+    with pytest.raises(recording.RecorderGone, match="ended"):
+        rec.open_file(tmp_path / "s.mcap")
+    assert time.monotonic() - started < 1.0
+    rec.close()
+    before = rec.dropped
+    rec.event("after", "the recorder is closed")
+    assert rec.dropped == before + 1

@@ -1,7 +1,8 @@
 """The Foxglove WebSocket server beside the API (``daisyd serve --foxglove-port PORT``).
 
 The Foxglove SDK's server (foxglove-sdk, its own threads in Rust) serves the recorder's topics
-(:mod:`daisyd.recording`) from a context of its own, on a loopback port the system picks. The SDK's server
+(:mod:`daisyd.recording`) from the recording process, on a loopback port the system picks
+(:meth:`daisyd.recording.Recorder.add_live`). The SDK's server
 has no authentication, so what listens on ``PORT`` is a gate: it reads each connection's HTTP upgrade
 request, checks it with the rules of ``/ws`` (``Authorization: Bearer TOKEN``, or ``?ticket=`` from ``POST
 /api/ws/ticket``; wrong tokens count towards the same per-client limit) and answers a refused one ``403``;
@@ -19,8 +20,6 @@ from collections.abc import Callable
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from daisyd.recording import require
-
 #: ``check(client address, Authorization header, ticket)`` -> why it is refused, or None.
 Check = Callable[[str, str | None, str | None], str | None]
 #: The longest upgrade request the gate reads (bytes), and how long it waits for it (s).
@@ -29,14 +28,12 @@ HEAD_TIMEOUT_S = 10.0
 
 
 class FoxgloveLive:
-    """The SDK's server on loopback and the gate on ``host:port`` in front of it (see the module docstring)."""
+    """The gate on ``host:port`` in front of the SDK's server on loopback port ``inner_port`` (see the module
+    docstring)."""
 
-    def __init__(self, host: str, port: int, check: Check, name: str = "daisyd"):
-        foxglove = require()
+    def __init__(self, host: str, port: int, check: Check, inner_port: int):
         self.check = check
-        self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=name, host="127.0.0.1", port=0, context=self.context)
-        self.inner_port = int(self.server.port)
+        self.inner_port = inner_port
         self.refused = 0
         self.relayed = 0
         self._loop = asyncio.new_event_loop()
@@ -59,7 +56,6 @@ class FoxgloveLive:
         self._thread.start()
         ready.wait(10.0)
         if not started or isinstance(started[0], OSError):
-            self.server.stop()
             why = started[0].strerror if started else "the gate did not start"
             raise ValueError(f"cannot serve Foxglove on {host}:{port}: {why}")
         self._gate: asyncio.Server = started[0]
@@ -115,7 +111,6 @@ class FoxgloveLive:
                 asyncio.run_coroutine_threadsafe(stop(), self._loop).result(5.0)
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(5.0)
-        self.server.stop()
 
 
 async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

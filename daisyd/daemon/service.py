@@ -225,11 +225,10 @@ class Daemon:
                 live = FoxgloveLive(config.host, config.foxglove_port,
                                     lambda client, authorization, ticket: handshake_refusal(
                                         self.token, self.auth, self.tickets, client, authorization, ticket,
-                                        "foxglove"))
+                                        "foxglove"), recorder.add_live("daisyd"))
             except ValueError:
                 recorder.close()
                 raise
-            recorder.add_live(live.context)
         self.events.listeners.append(lambda e: recorder.event(e.kind, e.message, e.level))
         return recorder, live, ""
 
