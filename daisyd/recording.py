@@ -436,7 +436,7 @@ class _Foxglove:
 
 class Output:
     """One destination of the recorder's topics: a Foxglove context with an MCAP file on it, or one that a
-    live server serves. Used on the recorder's thread only.
+    live server serves. Used in the recording process only.
 
     A file's channels are made on a topic's first message (every topic in a file has messages); a live
     one's all at once, so that a client sees them advertised, and nothing is encoded for a topic no

@@ -2,7 +2,8 @@
 read every step.
 
 Prints ``steps_per_s`` and ``realtime_factor`` (wall clock), and ``cpu_steps_per_s`` (per second of the
-process's CPU time)."""
+process's CPU time); with ``--record``, also the recording process's CPU per step
+(``recording_process_cpu_us_per_step``, not in ``cpu_steps_per_s``)."""
 
 from __future__ import annotations
 
@@ -26,8 +27,11 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0,
     ``record``: an MCAP file each step's state goes to (:meth:`daisyd.recording.Recorder.on_step`, what the
     control loop's listener sends, without the loop's Telemetry object, which this loop has no other use
     for), its writing included in the time: the file is finished before the clock stops."""
+    import resource
+
     from daisyd.sim.backend import PyBulletBackend
 
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     backend = PyBulletBackend(rate_hz=rate_hz, physics_hz=rate_hz)
     recorder = None
     if record is not None:
@@ -60,7 +64,11 @@ def run(seconds: float = 20.0, rate_hz: float = 240.0, period_s: float = 1.0,
     figures: dict[str, Any] = {"steps_per_s": round(sps, 1), "realtime_factor": round(sps / rate_hz, 2),
                                "cpu_steps_per_s": round(steps / cpu, 1)}
     if record is not None:
-        figures.update({"recorded_messages": messages, "recording": record})
+        # The recording process's CPU (reaped by the recorder's close), beside this process's.
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        writer_cpu = after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime
+        figures.update({"recorded_messages": messages, "recording": record,
+                        "recording_process_cpu_us_per_step": round(1e6 * writer_cpu / steps, 1)})
     return figures
 
 

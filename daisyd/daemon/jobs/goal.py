@@ -91,7 +91,7 @@ class GoalJob(Job):
     def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
         request = self.runner(last if last is not None and self.owns(last) else None)
         if request is not None and self.ctx.recorder is not None:
-            # One decision per cycle played, into the run's recording (the recorder's thread builds it).
+            # One decision per cycle played, into the run's recording (the recording process builds it).
             self.ctx.recorder.plan(self.runner.status(), request.name)
         return request
 
