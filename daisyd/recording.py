@@ -39,13 +39,13 @@ the first tick, such as the first plan, at the first tick's). Needs the ``record
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import itertools
 import json
 import math
 import os
 import pickle
-import queue
 import signal
 import socket
 import struct
@@ -79,8 +79,10 @@ TOPICS = (STATE, POSE, CYCLE, PLAN, PLAN_SCENE, EVENTS, LEARNING_CURVE, OUTCOME)
 #: ``/daisyd/pose`` messages per second of the backend's clock (the 3D panel's; the state has every tick's).
 POSE_HZ = 50.0
 POSE_PERIOD_NS = int(1e9 / POSE_HZ)
-#: How often (s) the recorder sends what was queued to its process.
+#: How often (s) the recorder sends what came to its process (commands go at once).
 BATCH_S = 0.05
+#: How often (s) at most the recording process reports its counts (written, dropped) between commands.
+COUNTS_S = 1.0
 #: The file name of a run's recording in its run directory.
 RECORDING_NAME = "recording.mcap"
 #: The frame the poses are in (the tracker's).
@@ -185,19 +187,45 @@ _POSE_ETC = struct.Struct("<6d??di")
 _U32 = struct.Struct("<I")
 _F8 = np.dtype("<f8")
 _EMPTY = _U32.pack(0)
-_NAN18 = np.full(robot.N_JOINTS, np.nan, dtype=_F8)
-_JOINT_ROW = (_F8, (robot.N_JOINTS,))
+_N = robot.N_JOINTS
+_NAN18 = np.full(_N, np.nan, dtype=_F8)
+_JOINT_ROW = (_F8, (_N,))
 #: The part of a state message every tick has (ROS 1: packed, little-endian), as one row of an array, so
 #: that a block of ticks is packed in a few array operations; the strings and the variable-length arrays
 #: follow it.
 STATE_FIXED = np.dtype([("tick", "<u4"), ("t", _F8), ("q", *_JOINT_ROW), ("qd", *_JOINT_ROW),
                         ("command", *_JOINT_ROW), ("target", *_JOINT_ROW), ("pose", _F8, (6,)),
                         ("pose_valid", "?"), ("enabled", "?"), ("phase", _F8), ("sample", "<i4")])
-assert STATE_FIXED.itemsize == _HEAD.size + 4 * robot.N_JOINTS * 8 + _POSE_ETC.size
+assert STATE_FIXED.itemsize == _HEAD.size + 4 * _N * 8 + _POSE_ETC.size
 
-#: One tick's fields: tick, state, command, target (None while disabled), primitive, phase, enabled, the
-#: learning sample's index (-1 for none), cycle tag.
-Step = tuple[int, RobotState, np.ndarray, "np.ndarray | None", str, float, bool, int, str]
+#: A tick as the recorder keeps it until it is sent: one float64 row of a ring array, written by the
+#: tick's own thread in two array operations (:func:`fill_row`) while its arrays are in the cache. The
+#: joint arrays (q, qd, command, target, tau, temperature; NaN where there is none), then the scalars, the
+#: index of the tick's strings (primitive, cycle tag, faults) in the recorder's table among them.
+ROW_ARRAYS = ("q", "qd", "command", "target", "tau", "temperature")
+ROW_SCALARS = ("tick", "t", "x", "y", "z", "roll", "pitch", "yaw", "phase", "pose_valid", "enabled", "sample",
+               "strings", "has_tau", "has_temperature")
+_SCALAR0 = len(ROW_ARRAYS) * _N
+ROW_WIDTH = _SCALAR0 + len(ROW_SCALARS)
+_COL = {name: _SCALAR0 + i for i, name in enumerate(ROW_SCALARS)}
+_TICK, _T, _X, _PHASE, _VALID, _ENABLED, _SAMPLE, _STRINGS, _HAS_TAU, _HAS_TEMP = (
+    _COL[k] for k in ("tick", "t", "x", "phase", "pose_valid", "enabled", "sample", "strings", "has_tau",
+                      "has_temperature"))
+
+#: The strings of a tick: primitive, cycle tag, faults.
+Strings = tuple[str, str, tuple[str, ...]]
+
+
+def fill_row(row: np.ndarray, tick: int, state: RobotState, command: np.ndarray, target: np.ndarray | None,
+             phase: float, enabled: bool, sample: int, strings: int) -> None:
+    """Write one tick into ``row`` (:data:`ROW_WIDTH` float64s); ``strings``: its strings' index. ValueError
+    where a joint array does not hold 18 values."""
+    tau, temperature, p = state.tau, state.temperature, state.pose
+    np.concatenate((state.q, state.qd, command, _NAN18 if target is None else target,
+                    _NAN18 if tau is None else tau, _NAN18 if temperature is None else temperature),
+                   out=row[:_SCALAR0])
+    row[_SCALAR0:] = (tick, state.t, p.x, p.y, p.z, p.roll, p.pitch, p.yaw, phase, state.pose_valid, enabled,
+                      sample, strings, tau is not None, temperature is not None)
 
 
 def _ros_string(text: str) -> bytes:
@@ -205,96 +233,47 @@ def _ros_string(text: str) -> bytes:
     return _U32.pack(len(b)) + b
 
 
-def _ros_floats(a: np.ndarray | None) -> bytes:
-    if a is None:
-        return _EMPTY
-    a = np.asarray(a, dtype=_F8).ravel()
-    return _U32.pack(a.size) + a.tobytes()
-
-
-def _strings(primitive: str, cycle_tag: str, faults: tuple[str, ...]) -> bytes:
+def strings_bytes(strings: Strings) -> bytes:
+    """The ROS 1 encoding of a tick's strings, as they follow the fixed part of its state message."""
+    primitive, cycle_tag, faults = strings
     return b"".join((_ros_string(primitive), _ros_string(cycle_tag), _U32.pack(len(faults)),
                      *(_ros_string(f) for f in faults)))
 
 
-def telemetry_step(tel: Telemetry) -> Step:
-    """The :data:`Step` of one tick's :class:`~daisyd.control.Telemetry`."""
-    return (tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
-            tel.sample.index if tel.sample is not None else -1, tel.cycle_tag)
+def _joint_floats(rows: np.ndarray, start: int, present: np.ndarray) -> list[bytes]:
+    head = _U32.pack(_N)
+    block = np.ascontiguousarray(rows[:, start:start + _N])
+    return [head + block[i].tobytes() if present[i] else _EMPTY for i in range(len(rows))]
 
 
-def _optional_rows(arrays: list[np.ndarray | None]) -> Any:
-    """A column of optional arrays: None where none has one, one (n, k) array where all have k values, else
-    the list as it is."""
-    sizes = {a.size if a is not None else -1 for a in arrays}
-    if sizes == {-1}:
-        return None
-    if len(sizes) == 1:
-        return _rows(arrays, sizes.pop())  # type: ignore[arg-type]
-    return arrays
-
-
-def _rows(arrays: list[np.ndarray], k: int = robot.N_JOINTS) -> np.ndarray:
-    """(n, k) from n arrays of k values each (a third of np.stack's time; a wrong size is an error)."""
-    return np.concatenate(arrays).reshape(len(arrays), k)
-
-
-def pack_steps(steps: list[Step]) -> dict[str, Any]:
-    """A block of ticks as columns (arrays, and the few distinct strings): what the recording process is
-    sent, and :func:`encode_block` makes the state messages of. A handful of array operations per block:
-    a few microseconds a tick, where building each tick's message here took several times that."""
-    n = len(steps)
-    states = [s[1] for s in steps]
-    distinct: dict[tuple[str, str, tuple[str, ...]], int] = {}
-    key = np.fromiter((distinct.setdefault((s[4], s[8], st.faults), len(distinct))
-                       for s, st in zip(steps, states, strict=True)), np.int32, n)
-    return {
-        "n": n,
-        "tick": np.fromiter((s[0] for s in steps), np.int64, n),
-        "t": np.fromiter((st.t for st in states), _F8, n),
-        "q": _rows([st.q for st in states]), "qd": _rows([st.qd for st in states]),
-        "command": _rows([s[2] for s in steps]),
-        "target": _rows([s[3] if s[3] is not None else _NAN18 for s in steps]),
-        "pose": np.array([(p.x, p.y, p.z, p.roll, p.pitch, p.yaw) for p in (st.pose for st in states)],
-                         dtype=_F8).reshape(n, 6),
-        "pose_valid": np.fromiter((st.pose_valid for st in states), bool, n),
-        "enabled": np.fromiter((s[6] for s in steps), bool, n),
-        "phase": np.fromiter((s[5] for s in steps), _F8, n),
-        "sample": np.fromiter((s[7] for s in steps), np.int32, n),
-        "strings": list(distinct), "key": key,
-        "tau": _optional_rows([st.tau for st in states]),
-        "temperature": _optional_rows([st.temperature for st in states]),
-    }
-
-
-def _float_rows(column: Any, n: int) -> list[bytes]:
-    if column is None:
-        return [_EMPTY] * n
-    if isinstance(column, np.ndarray):
-        head = _U32.pack(column.shape[1])
-        return [head + row.tobytes() for row in np.ascontiguousarray(column, dtype=_F8)]
-    return [_ros_floats(a) for a in column]
-
-
-def encode_block(block: Mapping[str, Any]) -> list[bytes]:
-    """``/daisyd/state`` of each tick of a :func:`pack_steps` block, in the ROS 1 encoding of
-    :data:`STATE_DEFINITION`."""
-    n = int(block["n"])
+def encode_rows(rows: np.ndarray, strings: list[bytes]) -> list[bytes]:
+    """``/daisyd/state`` of each tick of ``rows`` (:func:`fill_row`'s), in the ROS 1 encoding of
+    :data:`STATE_DEFINITION`; ``strings``: the encoded strings (:func:`strings_bytes`) by index."""
+    n = len(rows)
     fixed = np.empty(n, STATE_FIXED)
-    fixed["tick"] = block["tick"].astype(np.uint32)  # modulo 2**32, as the field is
-    for name in ("t", "q", "qd", "command", "target", "pose", "pose_valid", "enabled", "phase", "sample"):
-        fixed[name] = block[name]
-    rows = memoryview(fixed.tobytes())
+    fixed["tick"] = rows[:, _TICK].astype(np.int64).astype(np.uint32)  # modulo 2**32, as the field is
+    fixed["t"] = rows[:, _T]
+    for i, name in enumerate(ROW_ARRAYS[:4]):
+        fixed[name] = rows[:, i * _N:(i + 1) * _N]
+    fixed["pose"] = rows[:, _X:_X + 6]
+    fixed["pose_valid"] = rows[:, _VALID] != 0
+    fixed["enabled"] = rows[:, _ENABLED] != 0
+    fixed["phase"] = rows[:, _PHASE]
+    fixed["sample"] = rows[:, _SAMPLE].astype(np.int32)
+    packed = memoryview(fixed.tobytes())
     size = STATE_FIXED.itemsize
-    strings = [_strings(*k) for k in block["strings"]]
-    key = block["key"]
-    tau, temperature = _float_rows(block["tau"], n), _float_rows(block["temperature"], n)
-    return [b"".join((rows[i * size:(i + 1) * size], strings[key[i]], tau[i], temperature[i])) for i in range(n)]
+    key = rows[:, _STRINGS].astype(np.int64)
+    tau = _joint_floats(rows, 4 * _N, rows[:, _HAS_TAU] != 0)
+    temperature = _joint_floats(rows, 5 * _N, rows[:, _HAS_TEMP] != 0)
+    return [b"".join((packed[i * size:(i + 1) * size], strings[key[i]], tau[i], temperature[i])) for i in range(n)]
 
 
 def encode_state(tel: Telemetry) -> bytes:
-    """``/daisyd/state`` for one tick (what :func:`encode_block` makes of a block of one)."""
-    return encode_block(pack_steps([telemetry_step(tel)]))[0]
+    """``/daisyd/state`` for one tick (what the recorder writes of it)."""
+    row = np.empty((1, ROW_WIDTH), _F8)
+    fill_row(row[0], tel.tick, tel.state, tel.command, tel.target, tel.phase, tel.enabled,
+             tel.sample.index if tel.sample is not None else -1, 0)
+    return encode_rows(row, [strings_bytes((tel.primitive, tel.cycle_tag, tel.state.faults))])[0]
 
 
 def decode_state(data: bytes) -> dict[str, Any]:
@@ -554,21 +533,30 @@ class Recorder:
     :meth:`open_file`, :meth:`close_file`, :meth:`open_session`, :meth:`add_live` and :meth:`close`, which
     wait for the recording process to have done it.
 
-    Here, the sources only put a reference on a queue; a feeder thread takes what is queued every
-    :data:`BATCH_S`, packs the ticks among it into arrays (:func:`pack_steps`: a few array operations for
-    a whole batch) and sends the batch, in order, to the recording process (:func:`writer_main`), which
-    builds and writes every message. A loop that steps a simulator faster than real time thus shares the
-    interpreter lock with one short burst per batch, not with the building and writing of every message.
-    If this process dies, the recording process reads the end of its input and finishes every file.
+    Here, a tick is written into a row of a ring array by the thread that reports it (:func:`fill_row`: two
+    array operations, while its arrays are in the cache) and the other items are queued as they are; a
+    feeder thread sends what came every :data:`BATCH_S`, in order, to the recording process
+    (:func:`writer_main`), which builds and writes every message. A loop that steps a simulator faster
+    than real time thus pays a few microseconds a tick and shares the interpreter lock with one short copy
+    per batch. If this process dies, the recording process reads the end of its input and finishes every
+    file.
 
-    ``on_tick`` and ``on_cycle`` are the control loop's listeners. ``max_queue`` bounds the backlog
-    (items, about 4 minutes of a 200 Hz loop): past it, items are dropped and counted (``dropped``),
-    never waited for."""
+    ``on_tick`` and ``on_cycle`` are the control loop's listeners. ``max_ticks`` (rows of the ring: 82 s of
+    a 200 Hz loop) and ``max_queue`` (other items) bound the backlog: past them, items are dropped and
+    counted (``dropped``), never waited for."""
 
-    def __init__(self, max_queue: int = 50_000):
+    def __init__(self, max_ticks: int = 16_384, max_queue: int = 50_000):
         require()
         self.max_queue = max_queue
-        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        #: Items other than ticks, each with the number of ticks written before it: (ticks, item).
+        self._queue: collections.deque[tuple[int, tuple[Any, ...]]] = collections.deque()
+        self._ring = np.empty((max_ticks, ROW_WIDTH), _F8)
+        self._written_ticks = 0  # ticks written into the ring (by the sources)
+        self._sent_ticks = 0  # ticks sent (by the feeder)
+        self._tick_lock = threading.Lock()
+        self._strings: dict[Strings, int] = {}
+        self._string_list: list[Strings] = []
+        self._strings_sent = 0
         self._dropped_here = 0
         self._dropped_there = 0
         self.written = 0
@@ -601,19 +589,41 @@ class Recorder:
 
     # -- sources (any thread, never blocking) ---------------------------------------------------------
     def _put(self, item: tuple[Any, ...]) -> None:
-        if not self._running or self._queue.qsize() >= self.max_queue:
+        if not self._running or len(self._queue) >= self.max_queue:
             self._dropped_here += 1
             return
-        self._queue.put(item)
-
-    def on_tick(self, telemetry: Telemetry) -> None:
-        self._put(("tick", telemetry))
+        self._queue.append((self._written_ticks, item))
 
     def on_step(self, tick: int, state: RobotState, command: np.ndarray, target: np.ndarray | None = None,
-                primitive: str = "", phase: float = 0.0, enabled: bool = True) -> None:
-        """:meth:`on_tick` for a loop without a :class:`~daisyd.control.Telemetry` (``daisyd bench sim``:
-        building one costs more than recording it)."""
-        self._put(("step", tick, state, command, target, primitive, phase, enabled, -1, ""))
+                primitive: str = "", phase: float = 0.0, enabled: bool = True, sample: int = -1,
+                cycle_tag: str = "") -> None:
+        """One tick, from its fields (``sample``: the learning sample's index, -1 for none): what
+        :meth:`on_tick` records of a :class:`~daisyd.control.Telemetry`, for a loop that has none
+        (``daisyd bench sim``: building one costs more than recording it)."""
+        key = (primitive, cycle_tag, state.faults)
+        strings = self._strings.get(key)
+        with self._tick_lock:
+            if strings is None:
+                strings = self._strings.setdefault(key, len(self._string_list))
+                if strings == len(self._string_list):
+                    self._string_list.append(key)
+            w = self._written_ticks
+            ring = self._ring
+            if not self._running or w - self._sent_ticks >= len(ring):
+                self._dropped_here += 1
+                return
+            try:
+                fill_row(ring[w % len(ring)], tick, state, command, target, phase, enabled, sample, strings)
+            except (ValueError, TypeError) as e:
+                self._dropped_here += 1
+                self.last_error = f"a tick not recorded: {type(e).__name__}: {e}"
+                return
+            self._written_ticks = w + 1
+
+    def on_tick(self, telemetry: Telemetry) -> None:
+        tel = telemetry
+        self.on_step(tel.tick, tel.state, tel.command, tel.target, tel.primitive, tel.phase, tel.enabled,
+                     tel.sample.index if tel.sample is not None else -1, tel.cycle_tag)
 
     def on_cycle(self, record: CycleRecord) -> None:
         self._put(("cycle", record))
@@ -649,7 +659,7 @@ class Recorder:
         if self._gone is not None or not self._running:
             raise RecorderGone(self._gone or "the recorder is closed")
         # Commands are never dropped: they are rare and must not be lost; the feeder sends them at once.
-        self._queue.put((*item, future))
+        self._queue.append((self._written_ticks, (*item, future)))
         self._wake.set()
         return future.result(timeout)
 
@@ -707,39 +717,40 @@ class Recorder:
         self._receiver.join(5.0)
 
     # -- the feeder thread: what is queued, in order, to the recording process -------------------------
-    def _pack(self, steps: list[Step], segments: list[tuple[Any, ...]]) -> None:
-        try:
-            segments.append(("ticks", pack_steps(steps)))
-        except Exception as e:  # noqa: BLE001 - ticks that cannot be packed must not stop recording
-            self._dropped_here += len(steps)
-            self.last_error = f"{type(e).__name__}: {e}"
+    def _rows(self, start: int, end: int) -> np.ndarray:
+        """A copy of the ring's rows of ticks ``start`` to ``end`` (not included)."""
+        n = len(self._ring)
+        a, b = start % n, end % n
+        if end - start == 0:
+            return self._ring[:0].copy()
+        if a < b:
+            return self._ring[a:b].copy()
+        return np.concatenate((self._ring[a:], self._ring[:b]))
 
     def _batch(self) -> tuple[list[tuple[Any, ...]], bool]:
-        """What is queued, as the recording process's segments: blocks of ticks (:func:`pack_steps`) and
-        the other items, in the order they came; and whether the stop is among them."""
+        """What came since the last batch, as the recording process's segments, in order: the strings new
+        to its table, the ticks' rows and the other items; and whether the stop is among them."""
+        pop = self._queue.popleft
+        items = [pop() for _ in range(len(self._queue))]
+        # Read after the items: every item taken was queued after the ticks it counts, and the rows of
+        # every tick counted here, and their strings, are written.
+        end = self._written_ticks
         segments: list[tuple[Any, ...]] = []
-        steps: list[Step] = []
+        known = len(self._string_list)
+        if known > self._strings_sent:
+            segments.append(("strings", [strings_bytes(k) for k in self._string_list[self._strings_sent:known]]))
+            self._strings_sent = known
+        sent = self._sent_ticks
         stop = False
-        get = self._queue.get_nowait
-        while True:
-            try:
-                item = get()
-            except queue.Empty:
-                break
+        for ticks, item in items:
+            if ticks > sent:
+                segments.append(("rows", self._rows(sent, ticks)))
+                sent = ticks
             kind = item[0]
-            if kind == "step":
-                steps.append(item[1:])
-                continue
-            if kind == "tick":
-                steps.append(telemetry_step(item[1]))
-                continue
-            if steps:
-                self._pack(steps, segments)
-                steps = []
             if kind == "cycle":
                 try:
                     segments.append(("cycle", cycle_message(item[1])))
-                except Exception as e:  # noqa: BLE001 - as in _pack
+                except Exception as e:  # noqa: BLE001 - a record that cannot be read must not stop recording
                     self._dropped_here += 1
                     self.last_error = f"{type(e).__name__}: {e}"
             elif kind in _COMMANDS:
@@ -749,8 +760,9 @@ class Recorder:
                 stop = stop or kind == "stop"
             else:
                 segments.append(item)
-        if steps:
-            self._pack(steps, segments)
+        if end > sent:
+            segments.append(("rows", self._rows(sent, end)))
+        self._sent_ticks = end
         return segments, stop
 
     def _feed(self) -> None:
@@ -833,6 +845,8 @@ class _Writer:
         # Messages handled before the first tick: they wait for it, to be stamped at its time.
         self._early: list[tuple[Any, ...]] = []
         self._session: Session | None = None
+        #: The ticks' strings, encoded (:func:`strings_bytes`), by the index the rows carry.
+        self._strings: list[bytes] = []
 
     def _stamp(self, t: float) -> int:
         """The log time (ns) of a tick at backend time ``t``: on one increasing clock even where the
@@ -872,10 +886,10 @@ class _Writer:
             o.log(topic, message, ns)
         self.written += 1
 
-    def _ticks(self, block: Mapping[str, Any], replies: list[tuple[int, bool, Any]]) -> None:
-        states = encode_block(block)
+    def _ticks(self, rows: np.ndarray, replies: list[tuple[int, bool, Any]]) -> None:
+        states = encode_rows(rows, self._strings)
         logs = [(o, o.channel(STATE).base.log) for o in self._outputs if o.wants(STATE)]
-        t, pose, valid = block["t"], block["pose"], block["pose_valid"]
+        t, pose, valid = rows[:, _T], rows[:, _X:_X + 6], rows[:, _VALID]
         fox = self._fox
         for i, data in enumerate(states):
             ns = self._stamp(float(t[i]))
@@ -903,7 +917,7 @@ class _Writer:
             try:
                 running = self._handle(segment, replies) and running
             except Exception as e:  # noqa: BLE001 - a message that cannot be written must not stop recording
-                self.dropped += int(segment[1]["n"]) if segment[0] == "ticks" else 1
+                self.dropped += len(segment[1]) if segment[0] == "rows" else 1
                 self.last_error = f"{type(e).__name__}: {e}"
         # Between two batches, so a file ends after a whole tick's messages and the next begins with a tick.
         if running and self._session is not None and self._session.due(self._last_tick_ns):
@@ -916,8 +930,11 @@ class _Writer:
     def _handle(self, segment: tuple[Any, ...], replies: list[tuple[int, bool, Any]]) -> bool:
         kind = segment[0]
         fox = self._fox
-        if kind == "ticks":
+        if kind == "rows":
             self._ticks(segment[1], replies)
+            return True
+        if kind == "strings":
+            self._strings.extend(segment[1])
             return True
         if kind != "command" and not self._now_ns:
             # Before the first tick: its time is unknown until it is handled, and the wall clock of this
@@ -1037,6 +1054,7 @@ def writer_main(fd: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     conn = Connection(fd)
     writer = _Writer()
+    next_counts = 0.0
     try:
         while True:
             try:
@@ -1044,6 +1062,10 @@ def writer_main(fd: int) -> None:
             except (EOFError, OSError):
                 return
             replies, running = writer.batch(segments)
+            now = time.monotonic()
+            if not (replies or now >= next_counts) and running:
+                continue  # the counts at most every COUNTS_S: each answer takes the other side's interpreter lock
+            next_counts = now + COUNTS_S
             try:
                 conn.send(("done", writer.written, writer.dropped, writer.last_error, replies))
             except (OSError, ValueError):

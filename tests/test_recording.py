@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -191,23 +192,28 @@ def test_state_message_round_trips_and_has_the_declared_layout():
     assert "float64[18] q" in recording.STATE_DEFINITION
     with pytest.raises(ValueError):
         recording.decode_state(data + b"\0")
-    # The recorder's path: a block of ticks packed into arrays (float32 arrays converted, a target missing,
-    # the temperature on some ticks only, the strings told apart) gives each tick the bytes it has alone.
+    # The recorder's path: ticks written into rows (float32 arrays converted, a target missing, the
+    # temperature on some ticks only, the strings by index) give each tick the bytes it has alone.
     state32 = RobotState(12.5, q.astype(np.float32), qd, state.pose, False, tau=state.tau.astype(np.float32),
                          faults=state.faults, temperature=np.full(N_JOINTS, 41.0))
     tels = [Telemetry(42, state, cmd, "forward", 0.25, True, sample, "train-3", target),
             Telemetry(43, state32, cmd, "forward", 0.5, True, None, "train-3", target),
             Telemetry(2**32 + 5, state, cmd, "idle", 0.0, False),
             Telemetry(45, state32, cmd, "turn_right", 0.75, True, sample, "", target)]
-    block = recording.pack_steps([recording.telemetry_step(t) for t in tels])
-    assert recording.encode_block(block) == [recording.encode_state(t) for t in tels]
-    assert len(block["strings"]) == 3 and block["temperature"][1].size == N_JOINTS
+    keys = [(t.primitive, t.cycle_tag, t.state.faults) for t in tels]
+    table = list(dict.fromkeys(keys))
+    rows = np.empty((len(tels), recording.ROW_WIDTH))
+    for row, t, k in zip(rows, tels, keys, strict=True):
+        recording.fill_row(row, t.tick, t.state, t.command, t.target, t.phase, t.enabled,
+                           t.sample.index if t.sample is not None else -1, table.index(k))
+    assert recording.encode_rows(rows, [recording.strings_bytes(k) for k in table]) == \
+        [recording.encode_state(t) for t in tels]
     assert recording.decode_state(recording.encode_state(tels[2]))["tick"] == 5
     assert np.array_equal(recording.decode_state(recording.encode_state(tels[1]))["tau"], state.tau.astype(np.float32))
     assert np.array_equal(recording.decode_state(recording.encode_state(tels[1]))["temperature"],
                           np.full(N_JOINTS, 41.0))
-    one_kind = recording.pack_steps([recording.telemetry_step(t) for t in (tels[1], tels[3])])
-    assert one_kind["tau"].shape == (2, N_JOINTS) and one_kind["temperature"].shape == (2, N_JOINTS)
+    with pytest.raises(ValueError):  # a joint array of another size is refused, not recorded
+        recording.fill_row(rows[0], 1, RobotState(0.0, q[:6], qd, state.pose, True), cmd, target, 0.0, True, -1, 0)
 
 
 def test_quaternion_is_the_intrinsic_zyx_rotation():
@@ -487,3 +493,28 @@ def test_a_recording_process_that_dies_is_reported_not_waited_for(tmp_path):
     before = rec.dropped
     rec.event("after", "the recorder is closed")
     assert rec.dropped == before + 1
+
+
+def test_ticks_go_round_the_ring_in_order_and_past_it_are_dropped(tmp_path, sim):
+    """A ring of 64 rows, written 40 ticks at a time between batches, wraps and keeps every tick and the
+    place of the items between them; a burst longer than the ring loses its excess, counted."""
+    rec = recording.Recorder(max_ticks=64)
+    path = rec.open_file(tmp_path / "ring.mcap", {"kind": "test"})
+    state = sim.read()
+    command = np.zeros(N_JOINTS)
+    for burst in range(10):
+        for i in range(40):
+            rec.on_step(40 * burst + i, replace(state, t=(40 * burst + i) / RATE_HZ), command, None, "idle")
+        rec.event("burst", f"after {40 * (burst + 1)} ticks")
+        time.sleep(3 * recording.BATCH_S)
+    assert rec.dropped == 0
+    for i in range(100):
+        rec.on_step(400 + i, replace(state, t=(400 + i) / RATE_HZ), command, None, "idle")
+    assert rec.dropped == 36
+    rec.close_file(path)
+    rec.close()
+    topics = read_all(path)
+    states = topics[recording.STATE]
+    assert [recording.decode_state(d)["tick"] for _, d, _ in states] == list(range(464))
+    stamp = {recording.decode_state(d)["tick"]: t for t, d, _ in states}
+    assert [t for t, _, _ in topics[recording.EVENTS]] == [stamp[40 * (b + 1) - 1] for b in range(10)]
