@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import itertools
 import json
 import math
@@ -54,7 +55,6 @@ import sys
 import threading
 import time
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -1052,6 +1052,10 @@ def writer_main(fd: int) -> None:
     started it is gone). Interrupts and terminations are the starting process's to handle: it stops this one."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError, AttributeError):
+        # Normal scheduling whatever the starting thread had (a daemon under SCHED_FIFO): writing files is
+        # not real-time work, and must not take a core from the loop.
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     conn = Connection(fd)
     writer = _Writer()
     next_counts = 0.0
@@ -1094,7 +1098,7 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON")
 
 
-@contextmanager
+@contextlib.contextmanager
 def recording_to(path: str | Path | None, metadata: Mapping[str, str]) -> Iterator[Recorder | None]:
     """A :class:`Recorder` writing one MCAP file at ``path`` for the ``with`` block (finished when it
     ends, however it ends), or None when ``path`` is None (a command run without ``--record``)."""
