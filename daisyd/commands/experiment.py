@@ -92,6 +92,8 @@ def _register_adaptation(inner: argparse._SubParsersAction) -> None:
     p.add_argument("--max-cycles", type=positive_int, default=200, help="cycle cap per run (default 200)")
     p.add_argument("--recovery-samples", type=positive_int, default=None,
                    help="sample budget of each recovery from a dead joint (default: the recovery's, 5000)")
+    p.add_argument("--recovery-iterations", type=positive_int, default=None,
+                   help="most training iterations per re-trained primitive of a recovery (default: the recovery's, 3)")
     p.add_argument("--workers", type=positive_int, default=1, help="local processes (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary and every run (without paths) as JSON")
     p.set_defaults(func=_adaptation)
@@ -104,7 +106,9 @@ def _adaptation(args: argparse.Namespace) -> int:
     cfg = AdaptationConfig(seeds=tuple(args.seeds), tasks=args.tasks or tuple(TASKS),
                            scenarios=args.scenarios or tuple(SCENARIOS), tracking_noise_m=args.tracking_noise,
                            max_cycles=args.max_cycles,
-                           **({} if args.recovery_samples is None else {"recovery_samples": args.recovery_samples}))
+                           **({} if args.recovery_samples is None else {"recovery_samples": args.recovery_samples}),
+                           **({} if args.recovery_iterations is None else
+                              {"recovery_iterations": args.recovery_iterations}))
     library_dir = load_library(args.library, "sinusoid" if args.library is None else None)[1]
     command = "daisyd " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 

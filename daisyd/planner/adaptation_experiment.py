@@ -136,6 +136,7 @@ class AdaptationConfig:
     forgetting: float = AdaptConfig().forgetting
     prior_cycles: float = AdaptConfig().prior_cycles
     recovery_samples: int = RecoveryConfig().max_samples
+    recovery_iterations: int = RecoveryConfig().max_iterations
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seeds", tuple(self.seeds))
@@ -150,7 +151,7 @@ class AdaptationConfig:
         if not self.jobs():
             raise ValueError(f"none of the scenarios {list(self.scenarios)} walks any of the tasks {list(self.tasks)}")
         AdaptConfig(self.forgetting, self.prior_cycles)  # refuses bad settings here, not in a worker
-        RecoveryConfig(max_samples=self.recovery_samples)
+        RecoveryConfig(max_samples=self.recovery_samples, max_iterations=self.recovery_iterations)
 
     def tasks_of(self, scenario: str) -> list[str]:
         return [t for t in SCENARIOS[scenario].tasks if t in self.tasks]
@@ -217,10 +218,11 @@ def _one(library_dir: str, cfg: AdaptationConfig, scenario: str, task: str, seed
                thin_path(result.fine_path))
 
 
-def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int) -> dict[str, Any]:
+def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, iterations: int) -> dict[str, Any]:
     """The library recovered from ``joint`` for ``seed``, under ``OUT/recovered/<joint>_seed<S>``:
-    ``{"joint", "seed", "budget", "library_version", "samples", "retrained", "kept", "library"}``, or
-    with ``"error"`` where recovery failed. A record for the same library version and budget is reused."""
+    ``{"joint", "seed", "budget", "iterations", "library_version", "samples", "retrained", "kept",
+    "library"}``, or with ``"error"`` where recovery failed. A record for the same library version, budget
+    and iterations is reused."""
     import torch
 
     from daisyd.planner.recovery import recover
@@ -229,7 +231,7 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int) -> 
     library = PrimitiveLibrary.load(library_dir)
     where = Path(out) / "recovered" / f"{joint.replace(':', '_')}_seed{seed}"
     record_path = where / "recovery.json"
-    key = {"joint": joint, "seed": seed, "budget": budget, "library_version": library.version,
+    key = {"joint": joint, "seed": seed, "budget": budget, "iterations": iterations, "library_version": library.version,
            "library_dir": str(Path(library_dir).resolve())}
     if record_path.exists():
         saved = json.loads(record_path.read_text())
@@ -241,7 +243,7 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int) -> 
     started = time.monotonic()
     try:
         rec = recover(library, parse_dead_joint(joint), where / "library", where / "runs",
-                      RecoveryConfig(max_samples=budget, seed=seed))
+                      RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed))
         record = {**key, "samples": rec.samples, "samples_by_step": rec.samples_by_step,
                   "retrained": rec.retrained, "kept": rec.kept, "library": str(where / "library")}
     except (ValueError, RuntimeError) as e:
@@ -288,7 +290,8 @@ def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, worke
                 f"recovered in {record['samples']} samples (re-trained: {', '.join(record['retrained']) or 'none'})"))
 
     recoveries = cfg.recoveries()
-    records = _pool_map(_recover, [(str(library_dir), str(out), j, s, cfg.recovery_samples) for j, s in recoveries],
+    records = _pool_map(_recover, [(str(library_dir), str(out), j, s, cfg.recovery_samples, cfg.recovery_iterations)
+                                   for j, s in recoveries],
                         workers, recovered_one)
     by_joint = dict(zip(recoveries, records, strict=True))
     jobs = cfg.jobs()
@@ -376,7 +379,8 @@ def markdown(results: dict[str, Any]) -> str:
     lines += [f"Library {results['library']} (version {results['library_version']}), tracker noise "
               f"{cfg['tracking_noise_m']} m / rad, cap {cfg['max_cycles']} cycles, H = {cfg['horizon']}; adaptation: "
               f"forgetting {cfg['forgetting']}, prior {cfg['prior_cycles']:g} cycles; recovery budget "
-              f"{cfg['recovery_samples']} samples. adapt: the models adapting (and, with a dead joint, the library "
+              f"{cfg['recovery_samples']} samples, at most {cfg.get('recovery_iterations', 3)} iterations per re-trained "
+              "primitive. adapt: the models adapting (and, with a dead joint, the library "
               "recovered first); fixed: the healthy models as fitted. Success: true final distance "
               f"<= {cfg['success_m']} m (square: every corner too). Cells: success, final distance (m), cycles, "
               "mean one-cycle prediction error (m), and contacts with the obstacles where there were any.", ""]
