@@ -3,11 +3,10 @@
 A :class:`Recorder` takes what the control loop and the jobs produce (every tick's
 :class:`~daisyd.control.Telemetry`, every finished :class:`~daisyd.control.CycleRecord`, the planner's
 decisions, events, the learning curve) and writes it to any number of *outputs*: MCAP files (one per run),
-a session's rotating files (:class:`Session`) and a Foxglove WebSocket server's live view. The loop's
-listeners only put a reference on a queue; a feeder thread packs what was queued into arrays every
-:data:`BATCH_S` and hands it to a process of the recorder's own, which builds and writes every message
-(:func:`writer_main`), so a control tick pays a queue put, and the loop's process a few microseconds a tick
-once per batch.
+a session's rotating files (:class:`Session`) and a Foxglove WebSocket server's live view. A tick is written
+into a row of an array by the thread that reports it (a few microseconds) and the other items are queued;
+every :data:`BATCH_S` a feeder thread hands what came, in order, to a process of the recorder's own, which
+builds and writes every message (:func:`writer_main`).
 
 Topics (JSON with a JSON schema unless a Foxglove well-known schema fits, and the state, written every
 tick, packed in the ROS 1 encoding (:data:`STATE_DEFINITION`), which Foxglove decodes as well; joint arrays (18,) in
