@@ -108,7 +108,7 @@ def test_keep_out_zones_are_built_as_solids_in_the_core_s_simulator(client: Test
 def test_the_emulated_hardware_on_the_core_walks_and_its_events_and_estop_reach_the_daemon(tmp_path: Path) -> None:
     import re
 
-    from test_daemon_support import REPO, Served, free_port, wait_for
+    from test_daemon_support import REPO, Served, free_port, wait_for, wait_for_events
 
     emulated = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
     gait_library(tmp_path / "library", fit_cycles=0)
@@ -125,9 +125,7 @@ def test_the_emulated_hardware_on_the_core_walks_and_its_events_and_estop_reach_
                         timeout=20.0)
         assert done["progress"]["displacement"]["dx_m"] > 0.2
         s.call("POST", "/api/estop")
-        events = wait_for(lambda: [e for e in s.call("GET", "/api/events?limit=200")
-                                   if e["kind"] == "hardware_estop"] and s.call("GET", "/api/events?limit=200"),
-                          timeout=5.0)
+        events = wait_for_events(s, {"estop", "hardware_estop"})
         kinds = [e["kind"] for e in events]
         assert "estop" in kinds and "loop_fault" not in kinds
         assert s.call("GET", "/api/state")["enabled"] is False

@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import REPO, Served, free_port, gait_library, wait_for
+from test_daemon_support import REPO, Served, free_port, gait_library, wait_for, wait_for_events
 from test_daemon_support import in_process_daemon as support_daemon
 
 EMULATED = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
@@ -44,9 +44,7 @@ def test_hardware_backend_walks_and_reports_its_events(tmp_path: Path) -> None:
                         timeout=20.0)
         assert done["progress"]["displacement"]["dx_m"] > 0.2
         s.call("POST", "/api/estop")
-        events = wait_for(lambda: [e for e in s.call("GET", "/api/events?limit=200")
-                                   if e["kind"] == "hardware_estop"] and s.call("GET", "/api/events?limit=200"),
-                          timeout=5.0)
+        events = wait_for_events(s, {"estop", "hardware_estop"})
         kinds = [e["kind"] for e in events]
         assert "estop" in kinds and "hardware_estop" in kinds
         assert "loop_fault" not in kinds

@@ -145,3 +145,13 @@ def wait_for(predicate: Any, timeout: float, interval: float = 0.1) -> Any:
             return value
         time.sleep(interval)
     raise TimeoutError(f"condition not met within {timeout} s")
+
+
+def wait_for_events(served: Any, kinds: set[str], timeout: float = 5.0) -> list[dict[str, Any]]:
+    """The daemon's latest events (``GET /api/events``) once every one of ``kinds`` is among them: an event
+    reaches the endpoint once the event log's writer has stored it, events of other threads in any order."""
+    def present() -> list[dict[str, Any]] | None:
+        events = served.call("GET", "/api/events?limit=200")
+        return events if kinds <= {e["kind"] for e in events} else None
+
+    return list(wait_for(present, timeout))
