@@ -122,6 +122,15 @@ def _wait(predicate: Any, timeout: float) -> Any:
     raise TimeoutError("the benchmark's condition was not met in time")
 
 
+def _enable_again(d: _Daemon) -> bool:
+    """Whether the restarted daemon found the robot still enabled; if not, enable it, as an operator would
+    (the emulated robot's motors are disabled by the time a daemon attaches again; the simulator's stay on)."""
+    if d.call("GET", "/api/state")["enabled"]:
+        return True
+    d.call("POST", "/api/enable")
+    return False
+
+
 def _emulated_config(tmp: Path) -> Path:
     import re
 
@@ -153,6 +162,7 @@ def _train(d: _Daemon, tmp: Path, port: int, rate_hz: float, config: Path | None
         before = _sample_keys(run_dir)
         d = _Daemon(tmp, port, rate_hz, config)
         train = _figures(_held(d, killed), killed)
+        train["enabled_after_restart"] = _enable_again(d)
         resumed = d.call("POST", f"/api/runs/{run_id}/resume")
         _wait(lambda: len(_sample_keys(run_dir)) >= len(before) + 100, 60.0)
         after = _sample_keys(run_dir)
@@ -188,6 +198,7 @@ def run(rate_hz: float = 200.0, walk_s: float = 3.0, backend: str = "sim") -> di
         walk["cycles_stored"] = len(rows.read_text().splitlines()) if rows.exists() else 0
         walk["same_core"] = core_pid(d.call("GET", "/api/loop")) == core
         x0 = d.call("GET", "/api/state")["pose"]["x"]
+        walk["enabled_after_restart"] = _enable_again(d)
         d.call("POST", "/api/play", {"primitive": "forward", "cycles": 3})
         walk["resumed"] = bool(_wait(lambda: d.call("GET", "/api/state")["pose"]["x"] > x0 + 0.2, 15.0))
         _wait(lambda: not (d.call("GET", "/api/status").get("job") or {}).get("active"), 15.0)
