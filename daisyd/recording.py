@@ -717,14 +717,8 @@ class Recorder:
 
     # -- the feeder thread: what is queued, in order, to the recording process -------------------------
     def _rows(self, start: int, end: int) -> np.ndarray:
-        """A copy of the ring's rows of ticks ``start`` to ``end`` (not included)."""
-        n = len(self._ring)
-        a, b = start % n, end % n
-        if end - start == 0:
-            return self._ring[:0].copy()
-        if a < b:
-            return self._ring[a:b].copy()
-        return np.concatenate((self._ring[a:], self._ring[:b]))
+        """A copy of the ring's rows of ticks ``start`` to ``end`` (not included), across its wrap."""
+        return self._ring[np.arange(start, end) % len(self._ring)]
 
     def _batch(self) -> tuple[list[tuple[Any, ...]], bool]:
         """What came since the last batch, as the recording process's segments, in order: the strings new
@@ -798,7 +792,8 @@ class Recorder:
             return pickle.dumps(kept, protocol=pickle.HIGHEST_PROTOCOL)
 
     def _receive(self) -> None:
-        """The recording process's answer to each batch: its counts, and the commands' results."""
+        """The recording process's answers: its counts (with each command's result, and at most every
+        :data:`COUNTS_S` between them), and the commands' results."""
         while True:
             try:
                 _, written, dropped, last_error, replies = self._conn.recv()

@@ -376,10 +376,11 @@ def markdown(results: dict[str, Any]) -> str:
     lines = ["# Adaptation: the paper's goal tasks where the coarse models no longer hold", ""]
     if results.get("command"):
         lines += ["```sh", results["command"], "```", ""]
+    iterations = cfg.get("recovery_iterations", 3)  # results stored before it could be set: the default then
     lines += [f"Library {results['library']} (version {results['library_version']}), tracker noise "
               f"{cfg['tracking_noise_m']} m / rad, cap {cfg['max_cycles']} cycles, H = {cfg['horizon']}; adaptation: "
               f"forgetting {cfg['forgetting']}, prior {cfg['prior_cycles']:g} cycles; recovery budget "
-              f"{cfg['recovery_samples']} samples, at most {cfg.get('recovery_iterations', 3)} iterations per re-trained "
+              f"{cfg['recovery_samples']} samples, at most {iterations} iterations per re-trained "
               "primitive. adapt: the models adapting (and, with a dead joint, the library "
               "recovered first); fixed: the healthy models as fitted. Success: true final distance "
               f"<= {cfg['success_m']} m (square: every corner too). Cells: success, final distance (m), cycles, "
