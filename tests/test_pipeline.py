@@ -27,9 +27,10 @@ REPO = Path(__file__).resolve().parent.parent
 TINY = ["--forward-iterations", "1", "--turn-iterations", "1", "--cycles-per-iteration", "1", "--eval-cycles", "1",
         "--coarse-cycles", "4", "--tasks", "goal_5_0,square", "--max-cycles", "3"]
 EVAL_KEYS = {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle", "displacement_m_per_cycle",
-             "max_tilt_rad", "falls", "cycles", "period_s", "lateral_m_per_cycle"}
+             "max_tilt_rad", "falls", "cycles", "period_s", "lateral_m_per_cycle",
+             "peak_speed_ratio"}
 TARGETS = {"forward_speed", "forward_drift", "forward_tilt", "forward_no_falls", "turn_rate", "turn_on_the_spot",
-           "goals_all_reached", "all"}
+           "joint_speeds", "goals_all_reached", "all"}
 
 
 def pipeline(*args: str) -> tuple[dict[str, Any], float]:

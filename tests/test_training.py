@@ -212,7 +212,8 @@ def test_cli_eval_and_bad_input(tmp_path: Path) -> None:
     assert run.returncode == 0, run.stderr
     figures = json.loads(run.stdout)
     assert set(figures) == {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle",
-                            "displacement_m_per_cycle", "max_tilt_rad", "falls", "lateral_m_per_cycle"}
+                            "displacement_m_per_cycle", "max_tilt_rad", "falls", "lateral_m_per_cycle",
+                            "peak_speed_ratio"}
     missing = subprocess.run([sys.executable, "-m", "daisyd", "eval", "turn", "--library", str(tmp_path / "none")],
                              cwd=REPO, capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "no library" in missing.stderr

@@ -15,7 +15,8 @@ import torch
 from daisyd.control import CycleRecord, Sample
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.sac import SAC, Batch, ReplayBuffer, SACConfig, StateIndependentActor
-from daisyd.learning.storage import STATE_LEN, TransitionArrays
+from daisyd.learning import train
+from daisyd.learning.storage import STATE_LEN, STATE_QD, TransitionArrays
 from daisyd.learning.train import (
     Constraint,
     TrainingConfig,
@@ -26,6 +27,8 @@ from daisyd.learning.train import (
 )
 from daisyd.learning.trainer import train_primitive
 from daisyd.learning.validation import (
+    SPEED_EXCESS_COST,
+    SPEED_RATIO_LIMIT,
     expected_drift_ratio,
     limits_met,
     purpose_met,
@@ -35,6 +38,7 @@ from daisyd.learning.validation import (
     within_limits,
 )
 from daisyd.library import PrimitiveLibrary
+from daisyd import robot
 from daisyd.robot import STAND_POSE
 from daisyd.types import Pose, RobotState
 
@@ -158,6 +162,36 @@ def test_the_kept_iteration_meets_the_most_limits_and_then_scores_best() -> None
     assert limits_met("turn", _eval(turn=-0.5, disp=0.04, tilt=0.14)) == 3
     assert limits_met("turn", _eval(turn=0.6, disp=0.04, tilt=0.14)) == 2  # the wrong way
     assert within_limits("turn", _eval(disp=0.04)) and not within_limits("turn", _eval(falls=1))
+
+
+def test_a_joint_faster_than_the_limit_is_a_limit_missed_and_charged() -> None:
+    """A gait whose fastest joint validated past SPEED_RATIO_LIMIT times its rating is outside the
+    body's limits and pays for it; one whose speed was never measured (stored before) is not charged."""
+    for primitive, figures in (("forward", {"speed": 0.4}), ("turn", {"speed": 0.0, "turn": -0.6})):
+        calm = replace(_eval(**figures), peak_speed_ratio=SPEED_RATIO_LIMIT)
+        swung = replace(calm, peak_speed_ratio=SPEED_RATIO_LIMIT + 0.3)
+        unknown = _eval(**figures)
+        assert within_limits(primitive, calm) and within_limits(primitive, unknown)
+        assert not within_limits(primitive, swung)
+        assert limits_met(primitive, swung) == limits_met(primitive, calm) - 1
+        assert validation_score(primitive, swung) == pytest.approx(
+            validation_score(primitive, calm) - SPEED_EXCESS_COST * 0.3)
+        assert validation_score(primitive, unknown) == validation_score(primitive, calm)
+    # Kept: the slower gait that stays under the limit over the faster one that swings a leg past it.
+    rows = [{"iteration": i, "validation": {**e.to_json(), "score": validation_score("forward", e)}}
+            for i, e in ((1, replace(_eval(0.5), peak_speed_ratio=2.3)), (2, replace(_eval(0.35), peak_speed_ratio=1.6)))]
+    assert select_iteration(rows, 2, "forward")[0] == 2
+
+
+def test_validation_figures_measure_the_fastest_joint_against_its_rating() -> None:
+    records = [_record(0.0, 0.5), _record(0.5, 0.8)]
+    still = validation_figures(records, warmup_cycles=1)
+    assert still is not None and still.peak_speed_ratio == 0.0
+    qd = np.zeros(18)
+    qd[4] = -2.5 * robot.MAX_SPEED[4]
+    records[1].samples[3] = replace(records[1].samples[3], state=replace(records[1].samples[3].state, qd=qd))
+    swung = validation_figures(records, warmup_cycles=1)
+    assert swung is not None and swung.peak_speed_ratio == pytest.approx(2.5)
     for check in (within_limits, limits_met, purpose_met):
         with pytest.raises(ValueError):
             check("jump", _eval())
@@ -517,7 +551,7 @@ def test_a_displacement_constrained_turn_charges_each_sample_its_cycles_net_spee
         replace(TINY, displacement_constraint_m=0.04)
     with pytest.raises(ValueError, match="needs validation cycles"):
         replace(config, validation_cycles=0, tilt_constraint_rad=0.0)
-    assert [c.name for c in config.constraints] == ["tilt", "displacement"]
+    assert [c.name for c in config.constraints] == ["tilt", "displacement", "speed"]
     session = TrainingSession(tmp_path / "run", config)
     run_lockstep(session)
     rows = session.store.iterations()
@@ -532,4 +566,34 @@ def test_a_displacement_constrained_turn_charges_each_sample_its_cycles_net_spee
     want = np.nan_to_num(cycle_net_speed(tr), nan=0.0)[ok]
     assert want.max() > 0
     assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer), 1]), np.sort(want), atol=1e-5)
+    session.close()
+
+
+def test_a_speed_constrained_run_charges_each_sample_its_fastest_joint(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """On the simulator: the speed constraint's column is each stored sample's fastest joint's speed
+    over its rating past the charge's start (moved to 0.1 here so that a slow tiny run pays), and its
+    multiplier follows the validations' measured peak."""
+    monkeypatch.setattr(train, "SPEED_COST_FROM_RATIO", 0.1)
+    config = replace(TINY, tilt_constraint_rad=0.0, speed_constraint_ratio=0.01, speed_multiplier_rate=100.0)
+    assert [c.name for c in config.constraints] == ["speed"]
+    assert TrainingConfig(primitive="turn").speed_constraint_ratio == train.SPEED_CONSTRAINT_RATIO["turn"]
+    assert TrainingConfig.from_json({**config.to_json(), "speed_constraint_ratio": None}).speed_constraint_ratio > 0
+    stored = {k: v for k, v in config.to_json().items() if k != "speed_constraint_ratio"}
+    assert TrainingConfig.from_json(stored).speed_constraint_ratio == 0.0  # a run stored before it: none
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    rows = session.store.iterations()
+    peaks = [r["validation"]["peak_speed_ratio"] for r in rows]
+    assert all(0 < p < 5 for p in peaks)
+    for i, row in enumerate(rows):
+        want = max(0.0, sum(100.0 * (p - 0.01) for p in peaks[:i])) if i else 0.0
+        assert row["speed_multiplier"] == pytest.approx(want, rel=1e-3, abs=1e-3)
+    tr = session.store.transitions(purpose="train", states=True)
+    assert tr.next_state is not None
+    ok = np.isfinite(tr.rewards["forward"])
+    ratio = (np.abs(tr.next_state[:, STATE_QD]) / robot.MAX_SPEED).max(axis=1)
+    want_costs = np.maximum(ratio - 0.1, 0.0)[ok]
+    assert want_costs.max() > 0
+    assert np.allclose(np.sort(session.buffer.costs[:len(session.buffer), 0]), np.sort(want_costs), atol=1e-5)
     session.close()

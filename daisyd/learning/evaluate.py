@@ -14,6 +14,11 @@ body's heading when measurement starts (after the warm-up cycle), x forward and 
 * ``displacement_m_per_cycle``: mean planar distance between each cycle's start and end.
 * ``max_tilt_rad``: the largest body tilt seen at any control tick.
 * ``falls``: cycles in which the robot fell (it is then put back on its feet and warmed up again).
+* ``peak_speed_ratio``: the largest measured joint speed over that joint's rated speed
+  (:data:`daisyd.robot.MAX_SPEED`) at any control tick. The command law never asks for more than the
+  rating, but a leg the body's weight swings can move faster; the hardware's safety layer stops the
+  robot past ``limits.overspeed_factor`` (2) times the rating (NaN in figures stored before it was
+  measured).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ class EvalResult:
     cycles: int
     period_s: float
     lateral_m_per_cycle: float = math.nan
+    peak_speed_ratio: float = math.nan
 
     def reflected(self, symmetry: str) -> EvalResult:
         """The figures that the same motion played through ``symmetry`` (a name of
@@ -74,11 +80,12 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
     try:
         backend.enable()
         loop = ControlLoop(backend)
-        max_tilt = 0.0
+        max_tilt = peak_speed = 0.0
 
         def watch(t: Telemetry) -> None:
-            nonlocal max_tilt
+            nonlocal max_tilt, peak_speed
             max_tilt = max(max_tilt, backend.true_pose().tilt)
+            peak_speed = max(peak_speed, speed_ratio(t.state.qd))
 
         request = CycleRequest(name, primitive, period_s, SAMPLES_PER_CYCLE)
         falls, done = 0, 0
@@ -108,7 +115,8 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
                 backend.reset()
                 if falls > cycles:
                     break
-        return eval_result(forward, lateral, heading, distance, sideways, max_tilt, falls, done, period_s)
+        return eval_result(forward, lateral, heading, distance, sideways, max_tilt, falls, done, period_s,
+                           peak_speed)
     finally:
         backend.close()
 
@@ -128,14 +136,21 @@ def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float, floa
     return float(d[0]), float(d[1]), heading, distance, sideways
 
 
+def speed_ratio(qd: np.ndarray) -> float:
+    """The largest of the joint speeds ``qd`` (rad/s, (..., 18)) over its joint's rated speed (NaN
+    readings skipped; 0 for none)."""
+    ratio = np.abs(np.asarray(qd, float)) / robot.MAX_SPEED
+    return float(np.nanmax(ratio, initial=0.0))
+
+
 def eval_result(forward: float, lateral: float, heading: float, distance: float, sideways: float, max_tilt: float,
-                falls: int, cycles: int, period_s: float) -> EvalResult:
+                falls: int, cycles: int, period_s: float, peak_speed_ratio: float = math.nan) -> EvalResult:
     """The figures of :class:`EvalResult` from the sums of :func:`measure_segment` over ``cycles``
     cycles (``falls`` of them ended in a fall and are not measured)."""
     measured = max(cycles - falls, 1)
     drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
     return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
-                      max_tilt, falls, cycles, period_s, sideways / measured)
+                      max_tilt, falls, cycles, period_s, sideways / measured, peak_speed_ratio)
 
 
 @dataclass(frozen=True)

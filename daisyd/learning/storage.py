@@ -41,6 +41,9 @@ from daisyd.learning.rewards import REWARD_NAMES, CycleStates, RewardConfig, all
 from daisyd.types import Pose, RobotState
 
 STATE_LEN = 8 + 2 * robot.N_JOINTS
+#: Where a stored state's joint angles and speeds are.
+STATE_Q = slice(8, 8 + robot.N_JOINTS)
+STATE_QD = slice(8 + robot.N_JOINTS, STATE_LEN)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -74,7 +77,7 @@ def blob_to_state(b: bytes) -> RobotState:
     a = np.frombuffer(b, dtype=np.float64)
     if a.shape != (STATE_LEN,):
         raise ValueError(f"stored state has {a.size} values, expected {STATE_LEN}")
-    return RobotState(t=float(a[0]), q=a[8:26].copy(), qd=a[26:44].copy(), pose=Pose.from_array(a[1:7]),
+    return RobotState(t=float(a[0]), q=a[STATE_Q].copy(), qd=a[STATE_QD].copy(), pose=Pose.from_array(a[1:7]),
                       pose_valid=bool(a[7] > 0.5))
 
 

@@ -71,7 +71,7 @@ from daisyd.learning.policies import (
 )
 from daisyd.learning.rewards import RewardConfig, tilt_excess_of
 from daisyd.learning.sac import SAC, ReplayBuffer, SACConfig, StateIndependentActor
-from daisyd.learning.storage import SampleStore, TransitionArrays
+from daisyd.learning.storage import STATE_QD, SampleStore, TransitionArrays
 from daisyd.learning.validation import figures_of, select_iteration, validation_figures, validation_score
 from daisyd.library import FORMAT as LIBRARY_FORMAT
 from daisyd.library import (
@@ -152,6 +152,20 @@ DISPLACEMENT_CONSTRAINT_M = {"forward": 0.0, "turn": 0.04}
 #: whose rate grew moved the body 0.05-0.07 m per cycle until the run's end
 #: (benchmarks/learning/README.md).
 DISPLACEMENT_MULTIPLIER_RATE = 10_000.0
+#: The largest validated joint speed, over its rating, each primitive is held to
+#: (:attr:`TrainingConfig.speed_constraint_ratio`; 0: none): under the validation's
+#: :data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT` (1.8) and the hardware's overspeed trip at
+#: twice the rating. The shipped forward gait of before swung its back shoulders at 2.3 times their
+#: rating at a 1 s cycle, and the safety layer stopped the emulated robot in its second cycle.
+SPEED_CONSTRAINT_RATIO = {"forward": 1.7, "turn": 1.7}
+#: Each sample is charged, per unit of the multiplier, its fastest joint's speed over its rating past
+#: this ratio (at the sample's end).
+SPEED_COST_FROM_RATIO = 1.5
+#: How far the speed multiplier moves per unit of validated ratio past its constraint
+#: (:attr:`TrainingConfig.speed_multiplier_rate`): a validation at twice the rating charges a sample
+#: at that speed 2.4 after one validation, five times what forward's speed pays it; the turn's
+#: rewards are ~20 times forward's.
+SPEED_MULTIPLIER_RATE = {"forward": 10.0, "turn": 200.0}
 
 #: Correlation time of the exploration noise (samples, :attr:`TrainingConfig.noise_correlation_samples`)
 #: per (primitive, controller). With white noise a 20 ms perturbation of a joint target barely moves
@@ -332,6 +346,14 @@ class TrainingConfig:
     displacement_constraint_m: float | None = None
     #: ``None`` takes :data:`DISPLACEMENT_MULTIPLIER_RATE`.
     displacement_multiplier_rate: float | None = None
+    #: A constraint on the joints' speed that the validation cycles measure (their fastest joint's
+    #: largest speed over its rating; 0: none; ``None`` takes the primitive's own,
+    #: :data:`SPEED_CONSTRAINT_RATIO`). With one, every sample is also charged ``nu`` per unit of its
+    #: fastest joint's ratio past :data:`SPEED_COST_FROM_RATIO`, and ``nu`` follows the validations
+    #: as the tilt's multiplier does, at ``speed_multiplier_rate`` per unit past the constraint.
+    speed_constraint_ratio: float | None = None
+    #: ``None`` takes the primitive's own (:data:`SPEED_MULTIPLIER_RATE`).
+    speed_multiplier_rate: float | None = None
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -364,6 +386,11 @@ class TrainingConfig:
         if self.displacement_constraint_m is None:
             object.__setattr__(self, "displacement_constraint_m",
                                DISPLACEMENT_CONSTRAINT_M[self.primitive] if self.validation_cycles else 0.0)
+        if self.speed_constraint_ratio is None:
+            object.__setattr__(self, "speed_constraint_ratio",
+                               SPEED_CONSTRAINT_RATIO[self.primitive] if self.validation_cycles else 0.0)
+        if self.speed_multiplier_rate is None:
+            object.__setattr__(self, "speed_multiplier_rate", SPEED_MULTIPLIER_RATE[self.primitive])
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.follow_images is None:
@@ -453,10 +480,13 @@ class TrainingConfig:
     def constraints(self) -> tuple[Constraint, ...]:
         """Every constraint the run has (target not 0), in the order of the replay buffer's cost columns."""
         assert self.tilt_multiplier_rate is not None and self.displacement_multiplier_rate is not None
+        assert self.speed_constraint_ratio is not None and self.speed_multiplier_rate is not None
         every = (Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", self.tilt_constraint,
                             self.tilt_multiplier_rate),
                  Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
-                            self.displacement_constraint, self.displacement_multiplier_rate))
+                            self.displacement_constraint, self.displacement_multiplier_rate),
+                 Constraint("speed", "speed_constraint_ratio", "peak_speed_ratio", self.speed_constraint_ratio,
+                            self.speed_multiplier_rate))
         return tuple(c for c in every if c.target != 0)
 
     @property
@@ -509,6 +539,7 @@ class TrainingConfig:
         d.setdefault("tilt_constraint_rad", 0.0)  # stored before the constraint existed: none
         d.setdefault("tilt_multiplier_rate", 500.0)
         d.setdefault("displacement_constraint_m", 0.0)  # stored before it existed: none
+        d.setdefault("speed_constraint_ratio", 0.0)  # nor this one
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
@@ -1205,13 +1236,17 @@ class TrainingSession:
 
     def _cost(self, constraint: Constraint, tr: TransitionArrays) -> np.ndarray:
         """What each of ``tr``'s transitions is charged per unit of ``constraint``'s multiplier:
-        its tilt past ``rewards.tilt_limit_rad`` at its end (rad), or its cycle's net planar speed
-        (m/s; 0 where the cycle's ends were not tracked)."""
+        its tilt past ``rewards.tilt_limit_rad`` at its end (rad), its cycle's net planar speed
+        (m/s; 0 where the cycle's ends were not tracked), or its fastest joint's speed over its rating
+        past :data:`SPEED_COST_FROM_RATIO` at its end."""
         assert tr.next_state is not None
         if constraint.name == "tilt":
             return tilt_excess_of(tr.next_state[:, 4], tr.next_state[:, 5], self.config.rewards.tilt_limit_rad)
         if constraint.name == "displacement":
             return np.nan_to_num(cycle_net_speed(tr), nan=0.0)
+        if constraint.name == "speed":
+            ratio = np.abs(tr.next_state[:, STATE_QD]) / robot.MAX_SPEED
+            return np.maximum(np.nan_to_num(ratio, nan=0.0).max(axis=1, initial=0.0) - SPEED_COST_FROM_RATIO, 0.0)
         raise ValueError(f"unknown constraint {constraint.name!r}")
 
     @property

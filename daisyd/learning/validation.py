@@ -11,7 +11,10 @@ kept for reporting.
 The score ranks iterations by the primitive's targets: forward, the net forward speed less the
 sideways speed that the test's cycles would see (:func:`expected_drift_ratio`), steeply past
 :data:`DRIFT_LIMIT`, and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
-what the body moves per cycle (steeply past a limit) and the tilt past the limit. A fall scores minus
+what the body moves per cycle (steeply past a limit) and the tilt past the limit. Both pay steeply
+for a joint that moves faster than :data:`SPEED_RATIO_LIMIT` times its rating at a sample: the
+hardware's safety layer stops the robot at twice the rating (``limits.overspeed_factor``), and the
+shipped forward gait of before did so in its second cycle on the emulated robot. A fall scores minus
 infinity.
 
 The limits are the targets with the margins two validation cycles need, and what the primitive is
@@ -35,7 +38,7 @@ import numpy as np
 
 from daisyd.control import CycleRecord
 from daisyd.defaults import TEST_CYCLES
-from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment
+from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment, speed_ratio
 from daisyd.learning.storage import has_fallen
 
 #: Tilt (rad) a gait may reach before its score pays for it: the forward target's 0.15 less what two
@@ -55,6 +58,12 @@ TURN_DISPLACEMENT_EXCESS_COST_PER_M = 20.0
 #: of drift ratio past it.
 DRIFT_LIMIT = 0.08
 DRIFT_EXCESS_COST = 2.0
+#: The largest joint speed, over its rating, a gait may reach at a validation sample: under the
+#: safety layer's overspeed trip (twice the rating, for 3 ticks in a row) by what two validation
+#: cycles' samples (every 10 ms at the test period) miss of the ten test cycles' ticks. Past it the
+#: score pays :data:`SPEED_EXCESS_COST` per unit of the ratio (m/s for forward, rad per cycle for the turn).
+SPEED_RATIO_LIMIT = 1.8
+SPEED_EXCESS_COST = 2.0
 #: What each primitive is for (the project's targets): forward's net speed (m/s) and the turn's
 #: clockwise rate (rad per cycle) that a kept gait should validate at.
 FORWARD_SPEED_TARGET_M_S = 0.30
@@ -106,7 +115,7 @@ def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> Ev
     forward, lateral, heading, distance, sideways = measure_segment(boundaries)
     max_tilt = max(s.pose.tilt for s in states)
     return eval_result(forward, lateral, heading, distance, sideways, max_tilt, int(fell), len(measured),
-                       measured[0].period_s)
+                       measured[0].period_s, speed_ratio(np.stack([s.qd for s in states])))
 
 
 def validation_score(primitive: str, e: EvalResult) -> float:
@@ -114,6 +123,8 @@ def validation_score(primitive: str, e: EvalResult) -> float:
     if e.falls:
         return -math.inf
     tilt_cost = TILT_COST_PER_RAD * max(0.0, e.max_tilt_rad - TILT_LIMIT_RAD)
+    if e.peak_speed_ratio > SPEED_RATIO_LIMIT:  # NaN (stored before it was measured): not charged
+        tilt_cost += SPEED_EXCESS_COST * (e.peak_speed_ratio - SPEED_RATIO_LIMIT)
     if primitive == "forward":
         drift = expected_drift_ratio(e)
         if not math.isfinite(drift):
@@ -128,20 +139,21 @@ def validation_score(primitive: str, e: EvalResult) -> float:
 
 
 def _margins(primitive: str, e: EvalResult) -> tuple[bool, bool]:
-    """Whether ``e`` is inside the tilt limit, and inside forward's expected drift limit or the
-    turn's body-motion limit."""
+    """Whether ``e`` is inside the body's limits (the tilt, and the joints' speed where it was
+    measured), and inside forward's expected drift limit or the turn's body-motion limit."""
     if primitive == "forward":
         side = expected_drift_ratio(e) <= DRIFT_LIMIT
     elif primitive == "turn":
         side = e.displacement_m_per_cycle <= TURN_DISPLACEMENT_LIMIT_M
     else:
         raise ValueError(f"unknown primitive {primitive!r}")
-    return bool(e.max_tilt_rad <= TILT_LIMIT_RAD), bool(side)
+    body = e.max_tilt_rad <= TILT_LIMIT_RAD and not e.peak_speed_ratio > SPEED_RATIO_LIMIT
+    return bool(body), bool(side)
 
 
 def within_limits(primitive: str, e: EvalResult) -> bool:
     """Whether validation figures ``e`` are inside every limit the score charges: no fall, tilt up
-    to :data:`TILT_LIMIT_RAD`, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
+    to :data:`TILT_LIMIT_RAD` and joint speeds up to :data:`SPEED_RATIO_LIMIT` times their rating, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
     body motion up to :data:`TURN_DISPLACEMENT_LIMIT_M`."""
     tilt, side = _margins(primitive, e)
     return not e.falls and tilt and side
@@ -171,8 +183,8 @@ def purpose_met(primitive: str, e: EvalResult) -> bool:
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = (f"the most limits met first (tilt {TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's "
-             f"motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
+SELECTION = (f"the most limits met first (tilt {TILT_LIMIT_RAD} rad and joint speed {SPEED_RATIO_LIMIT} x rating, "
+             f"expected drift {DRIFT_LIMIT} from the cycle's motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
              f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the speed or "
              "turn met, then the best validation score")
 

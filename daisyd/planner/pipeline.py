@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from daisyd.drivers.config import LimitSettings
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
@@ -85,6 +86,8 @@ class Target:
         return value == self.threshold
 
 
+#: The measured joint speed, over its rating, past which the hardware's safety layer stops the robot.
+OVERSPEED_FACTOR = LimitSettings().overspeed_factor
 #: The targets of the issue "Learning that works from any seed", in the order the table shows them.
 TARGETS = (
     Target("forward_speed", "forward_speed_m_s", ">=", FORWARD_SPEED_TARGET_M_S, "forward >= 0.30 m/s"),
@@ -93,13 +96,15 @@ TARGETS = (
     Target("forward_no_falls", "forward_falls", "==", 0, "no falls walking forward"),
     Target("turn_rate", "turn_rate_rad_per_cycle", ">=", TURN_RATE_TARGET_RAD, "turn >= 0.5 rad/cycle clockwise"),
     Target("turn_on_the_spot", "turn_displacement_m_per_cycle", "<", 0.05, "turn moves the body < 0.05 m/cycle"),
+    Target("joint_speeds", "peak_speed_ratio", "<", OVERSPEED_FACTOR,
+           f"joint speeds under the overspeed trip ({OVERSPEED_FACTOR:g} x rating), forward and turn"),
     Target("goals_all_reached", "goals_missed", "==", 0, "every goal task reached"),
 )
 #: Per figure: True when a larger value is better (for the worst seed's figures).
 FIGURES = {
     "forward_speed_m_s": True, "forward_lateral_drift_ratio": False, "forward_max_tilt_rad": False,
     "forward_falls": False, "turn_rate_rad_per_cycle": True, "turn_displacement_m_per_cycle": False,
-    "goals_reached": True, "goals_missed": False, "goal_final_distance_max_m": False, "goal_cycles": False,
+    "peak_speed_ratio": False, "goals_reached": True, "goals_missed": False, "goal_final_distance_max_m": False, "goal_cycles": False,
     "samples": False, "wall_s": False, "cpu_s": False,
 }
 
@@ -398,6 +403,8 @@ def seed_figures(row: Mapping[str, Any]) -> dict[str, float]:
         "forward_falls": float(fwd["falls"]),
         "turn_rate_rad_per_cycle": -float(turn["heading_change_rad_per_cycle"]),
         "turn_displacement_m_per_cycle": float(turn["displacement_m_per_cycle"]),
+        # NaN (the target not met) in results made before the joints' speed was measured.
+        "peak_speed_ratio": max(float(fwd.get("peak_speed_ratio", math.nan)), float(turn.get("peak_speed_ratio", math.nan))),
         "goals_reached": float(reached),
         "goals_missed": float(len(goals) - reached),
         "goal_final_distance_max_m": max(float(g["final_distance_m"]) for g in goals),
@@ -469,14 +476,14 @@ def markdown_table(results: Mapping[str, Any]) -> str:
     cfg, rows, summary = results["config"], results["seeds"], results["summary"]
     n_tasks = len(cfg["tasks"])
     head = ("| seed | samples | wall (s) | CPU (s) | forward (m/s) | drift (%) | tilt (rad) | falls | turn (rad/cycle) | "
-            "turn motion (m/cycle) | goals reached | cycles | targets met |")
+            "turn motion (m/cycle) | peak joint speed (x rating) | goals reached | cycles | targets met |")
 
     def line(label: str, f: Mapping[str, float], met: str) -> str:
         return (f"| {label} | {f['samples']:,.0f} | {f['wall_s']:.0f} | {_fmt(f['cpu_s'], '.0f')} | {_fmt(f['forward_speed_m_s'], '.3f')} | "
                 f"{_fmt(100 * f['forward_lateral_drift_ratio'], '.1f')} | "
                 f"{_fmt(f['forward_max_tilt_rad'], '.3f')} | {f['forward_falls']:.0f} | "
                 f"{_fmt(f['turn_rate_rad_per_cycle'], '.3f')} | {_fmt(f['turn_displacement_m_per_cycle'], '.3f')} | "
-                f"{f['goals_reached']:.0f}/{n_tasks} | {f['goal_cycles']:.0f} | {met} |")
+                f"{_fmt(f['peak_speed_ratio'], '.2f')} | {f['goals_reached']:.0f}/{n_tasks} | {f['goal_cycles']:.0f} | {met} |")
 
     def nums(f: Mapping[str, Any]) -> dict[str, float]:
         return {k: (math.nan if v is None else float(v)) for k, v in f.items()}
@@ -491,7 +498,7 @@ def markdown_table(results: Mapping[str, Any]) -> str:
         f"m / rad, at most {cfg['max_cycles']} cycles each, the coarse models "
         f"{'adapting to every cycle walked' if cfg.get('adapt') else 'as fitted'}; success = true final distance <= {PAPER.success_m} m "
         f"(square: every corner too). Figures at the {results['test_period_s']} s test cycle.", "",
-        head, "|" + "---|" * 13,
+        head, "|" + "---|" * 14,
     ]
     for r in rows:
         met = sum(r["targets"][t.name] for t in TARGETS)
