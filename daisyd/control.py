@@ -73,6 +73,10 @@ class CycleRecord:
 
     ``start``/``end``: robot states at the cycle's first tick and after its last. ``complete`` is
     False when the cycle was cut short (a stop, a fault); its samples are kept all the same.
+    ``peak_speed_ratio``: the largest joint speed over its rating (:func:`daisyd.robot.speed_ratio`)
+    that the loop measured at any of the cycle's ticks, where the samples see one tick in two or
+    three: a foot striking the ground back-drives a joint past twice its rating for a few ticks, and
+    the hardware's safety layer stops the robot at that.
     """
 
     name: str
@@ -82,6 +86,7 @@ class CycleRecord:
     end: RobotState | None = None
     complete: bool = False
     tag: str = ""
+    peak_speed_ratio: float = 0.0
 
     @property
     def start_pose(self) -> Pose:
@@ -229,6 +234,9 @@ class ControlLoop:
             if cycle is not None:
                 i = cycle.tick
                 phase = i / cycle.n_ticks
+                ratio = robot.speed_ratio(state.qd)
+                if ratio > cycle.record.peak_speed_ratio:
+                    cycle.record.peak_speed_ratio = ratio
                 target = cycle.q_table[i]
                 k = cycle.sample_ticks.get(i)
                 if k is not None:

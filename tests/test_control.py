@@ -26,6 +26,24 @@ def test_a_cycle_has_its_period_and_its_samples(sim, period_s):
     assert [s.index for s in record.samples] == list(range(100))
 
 
+def test_a_cycle_records_its_fastest_joint_at_every_tick(sim):
+    """The record's peak joint speed is the largest of every tick's, not only the samples' (one tick
+    in two or three at 240 Hz and 100 samples per cycle)."""
+    sim.enable()
+    loop = ControlLoop(sim)
+    ticks: list[float] = []
+    loop.tick_listeners.append(lambda t: ticks.append(robot.speed_ratio(t.state.qd)) if t.primitive == "forward" else None)
+    loop.play(CycleRequest("forward", tripod_forward(), 1.0))
+    ticks.clear()
+    record = loop.play(CycleRequest("forward", tripod_forward(), 1.0))
+    samples = max(robot.speed_ratio(s.state.qd) for s in record.samples)
+    assert record.peak_speed_ratio == pytest.approx(max(ticks)) and record.peak_speed_ratio >= samples > 0.5
+    qd = np.zeros(18)
+    qd[[2, 5]] = [np.nan, -3.0 * robot.MAX_SPEED[5]]
+    assert robot.speed_ratio(qd) == pytest.approx(3.0)  # a joint that gives no reading is skipped
+    assert robot.speed_ratio(np.full(18, np.nan)) == 0.0
+
+
 def test_the_primitive_is_tracked(sim):
     sim.enable()
     loop = ControlLoop(sim)

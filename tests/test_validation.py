@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import torch
 
+from daisyd import robot
 from daisyd.control import CycleRecord, Sample
+from daisyd.learning import train
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.sac import SAC, Batch, ReplayBuffer, SACConfig, StateIndependentActor
-from daisyd.learning import train
 from daisyd.learning.storage import STATE_LEN, STATE_QD, TransitionArrays
 from daisyd.learning.train import (
     Constraint,
@@ -38,7 +39,6 @@ from daisyd.learning.validation import (
     within_limits,
 )
 from daisyd.library import PrimitiveLibrary
-from daisyd import robot
 from daisyd.robot import STAND_POSE
 from daisyd.types import Pose, RobotState
 
@@ -173,14 +173,20 @@ def test_a_joint_faster_than_the_limit_is_a_limit_missed_and_charged() -> None:
         unknown = _eval(**figures)
         assert within_limits(primitive, calm) and within_limits(primitive, unknown)
         assert not within_limits(primitive, swung)
-        assert limits_met(primitive, swung) == limits_met(primitive, calm) - 1
+        assert limits_met(primitive, swung) == limits_met(primitive, calm)
         assert validation_score(primitive, swung) == pytest.approx(
             validation_score(primitive, calm) - SPEED_EXCESS_COST * 0.3)
         assert validation_score(primitive, unknown) == validation_score(primitive, calm)
-    # Kept: the slower gait that stays under the limit over the faster one that swings a leg past it.
-    rows = [{"iteration": i, "validation": {**e.to_json(), "score": validation_score("forward", e)}}
-            for i, e in ((1, replace(_eval(0.5), peak_speed_ratio=2.3)), (2, replace(_eval(0.35), peak_speed_ratio=1.6)))]
-    assert select_iteration(rows, 2, "forward")[0] == 2
+    # Kept: a gait under the limit over any that swings a leg past it, even one standing nearly still
+    # (past the limit the hardware's safety layer stops the robot), and among those past it, as before.
+    def row(i: int, e: EvalResult) -> dict[str, Any]:
+        return {"iteration": i, "validation": {**e.to_json(), "score": validation_score("forward", e)}}
+
+    fast, tilted_fast = replace(_eval(0.5), peak_speed_ratio=2.3), replace(_eval(0.6, tilt=0.16), peak_speed_ratio=2.0)
+    slow = replace(_eval(0.05, tilt=0.16), peak_speed_ratio=1.6)
+    assert select_iteration([row(1, fast), row(2, slow)], 2, "forward")[0] == 2
+    chosen, why = select_iteration([row(1, fast), row(2, tilted_fast)], 2, "forward")
+    assert chosen == 1 and "faster than" in why
 
 
 def test_validation_figures_measure_the_fastest_joint_against_its_rating() -> None:

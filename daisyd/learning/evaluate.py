@@ -85,7 +85,7 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
         def watch(t: Telemetry) -> None:
             nonlocal max_tilt, peak_speed
             max_tilt = max(max_tilt, backend.true_pose().tilt)
-            peak_speed = max(peak_speed, speed_ratio(t.state.qd))
+            peak_speed = max(peak_speed, robot.speed_ratio(t.state.qd))
 
         request = CycleRequest(name, primitive, period_s, SAMPLES_PER_CYCLE)
         falls, done = 0, 0
@@ -134,13 +134,6 @@ def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float, floa
         distance += float(np.hypot(dx, dy))
         sideways += float(dy)
     return float(d[0]), float(d[1]), heading, distance, sideways
-
-
-def speed_ratio(qd: np.ndarray) -> float:
-    """The largest of the joint speeds ``qd`` (rad/s, (..., 18)) over its joint's rated speed (NaN
-    readings skipped; 0 for none)."""
-    ratio = np.abs(np.asarray(qd, float)) / robot.MAX_SPEED
-    return float(np.nanmax(ratio, initial=0.0))
 
 
 def eval_result(forward: float, lateral: float, heading: float, distance: float, sideways: float, max_tilt: float,

@@ -36,9 +36,10 @@ from typing import Any
 
 import numpy as np
 
+from daisyd import robot
 from daisyd.control import CycleRecord
 from daisyd.defaults import TEST_CYCLES
-from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment, speed_ratio
+from daisyd.learning.evaluate import EvalResult, eval_result, measure_segment
 from daisyd.learning.storage import has_fallen
 
 #: Tilt (rad) a gait may reach before its score pays for it: the forward target's 0.15 less what two
@@ -100,8 +101,8 @@ def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
 
 
 def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
-    """The :class:`EvalResult` figures of validation cycles from their tracked poses, the first
-    ``warmup_cycles`` not measured. None when the tracker lost the body at a measured sample or
+    """The :class:`EvalResult` figures of validation cycles from their tracked poses (the joints'
+    speed from every tick, as the loop measured it), the first ``warmup_cycles`` not measured. None when the tracker lost the body at a measured sample or
     boundary (the figures would not mean anything), or when no cycle is measured."""
     measured = list(records[warmup_cycles:])
     if not measured or any(r.end is None for r in measured):
@@ -115,7 +116,9 @@ def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> Ev
     forward, lateral, heading, distance, sideways = measure_segment(boundaries)
     max_tilt = max(s.pose.tilt for s in states)
     return eval_result(forward, lateral, heading, distance, sideways, max_tilt, int(fell), len(measured),
-                       measured[0].period_s, speed_ratio(np.stack([s.qd for s in states])))
+                       measured[0].period_s,
+                       max(robot.speed_ratio(np.stack([s.qd for s in states])),
+                           max(r.peak_speed_ratio for r in measured)))
 
 
 def validation_score(primitive: str, e: EvalResult) -> float:
@@ -139,16 +142,15 @@ def validation_score(primitive: str, e: EvalResult) -> float:
 
 
 def _margins(primitive: str, e: EvalResult) -> tuple[bool, bool]:
-    """Whether ``e`` is inside the body's limits (the tilt, and the joints' speed where it was
-    measured), and inside forward's expected drift limit or the turn's body-motion limit."""
+    """Whether ``e`` is inside the tilt limit, and inside forward's expected drift limit or the
+    turn's body-motion limit."""
     if primitive == "forward":
         side = expected_drift_ratio(e) <= DRIFT_LIMIT
     elif primitive == "turn":
         side = e.displacement_m_per_cycle <= TURN_DISPLACEMENT_LIMIT_M
     else:
         raise ValueError(f"unknown primitive {primitive!r}")
-    body = e.max_tilt_rad <= TILT_LIMIT_RAD and not e.peak_speed_ratio > SPEED_RATIO_LIMIT
-    return bool(body), bool(side)
+    return bool(e.max_tilt_rad <= TILT_LIMIT_RAD), bool(side)
 
 
 def within_limits(primitive: str, e: EvalResult) -> bool:
@@ -156,7 +158,13 @@ def within_limits(primitive: str, e: EvalResult) -> bool:
     to :data:`TILT_LIMIT_RAD` and joint speeds up to :data:`SPEED_RATIO_LIMIT` times their rating, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
     body motion up to :data:`TURN_DISPLACEMENT_LIMIT_M`."""
     tilt, side = _margins(primitive, e)
-    return not e.falls and tilt and side
+    return not e.falls and tilt and side and speed_ok(e)
+
+
+def speed_ok(e: EvalResult) -> bool:
+    """Whether no joint of validation figures ``e`` moved faster than :data:`SPEED_RATIO_LIMIT` times
+    its rating (figures stored before the speed was measured: taken as within)."""
+    return not e.peak_speed_ratio > SPEED_RATIO_LIMIT
 
 
 #: How many limits :func:`limits_met` counts.
@@ -165,7 +173,7 @@ LIMITS = 3
 
 def limits_met(primitive: str, e: EvalResult) -> int:
     """How many of the primitive's three limits validation figures ``e`` meet: the two margins that
-    :func:`within_limits` checks besides falls, and what the primitive is for (forward's speed
+    :func:`within_limits` checks besides falls and the joints' speed, and what the primitive is for (forward's speed
     :data:`FORWARD_SPEED_TARGET_M_S`, the turn's clockwise rate :data:`TURN_RATE_TARGET_RAD`)."""
     tilt, side = _margins(primitive, e)
     return int(tilt) + int(side) + int(purpose_met(primitive, e))
@@ -183,8 +191,8 @@ def purpose_met(primitive: str, e: EvalResult) -> bool:
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = (f"the most limits met first (tilt {TILT_LIMIT_RAD} rad and joint speed {SPEED_RATIO_LIMIT} x rating, "
-             f"expected drift {DRIFT_LIMIT} from the cycle's motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
+SELECTION = (f"joint speeds within {SPEED_RATIO_LIMIT} x rating first, then the most limits met (tilt {TILT_LIMIT_RAD} "
+             f"rad, expected drift {DRIFT_LIMIT} from the cycle's motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
              f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the speed or "
              "turn met, then the best validation score")
 
@@ -207,7 +215,9 @@ def validated(rows: Sequence[dict]) -> list[tuple[float, int, EvalResult | None]
 
 def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[int, str]:
     """The iteration (1-based) the learning-curve ``rows`` keep: among the validated ones that did not
-    fall, those that met the most of the primitive's limits (:func:`limits_met`; an entry without
+    fall, those whose joints stayed under the speed limit (:func:`speed_ok`: past it the hardware's
+    safety layer would stop the robot, whatever else the gait does), of those the ones that met the
+    most of the primitive's limits (:func:`limits_met`; an entry without
     figures meets none), of those the ones that met what the primitive is for (:func:`purpose_met`),
     and of those the best validation score (ties: the later one); ``last`` when none was validated.
 
@@ -219,11 +229,13 @@ def select_iteration(rows: Sequence[dict], last: int, primitive: str) -> tuple[i
     scored = validated(rows)
     if not scored:
         return last, "last iteration (no validated iteration)"
-    ranked = [(0, False, score, iteration) if e is None else
-              (limits_met(primitive, e), purpose_met(primitive, e), score, iteration) for score, iteration, e in scored]
-    met, purpose, score, iteration = max(ranked)
-    tied = sum(1 for m, p, _, _ in ranked if (m, p) == (met, purpose))
+    ranked = [(True, 0, False, score, iteration) if e is None else
+              (speed_ok(e), limits_met(primitive, e), purpose_met(primitive, e), score, iteration)
+              for score, iteration, e in scored]
+    calm, met, purpose, score, iteration = max(ranked)
+    tied = sum(1 for c, m, p, _, _ in ranked if (c, m, p) == (calm, met, purpose))
     what = "the speed" if primitive == "forward" else "the turn"
     among = "" if met in (0, LIMITS) else f", {what} {'among them' if purpose else 'not'}"
+    joints = "" if calm else f"; every one moved a joint faster than {SPEED_RATIO_LIMIT} x its rating"
     return iteration, (f"best validation score ({score:.4f}) of the {tied} of {len(scored)} validated iterations "
-                       f"that met {met} of the {LIMITS} limits{among}")
+                       f"that met {met} of the {LIMITS} limits{among}{joints}")
