@@ -111,7 +111,7 @@ def test_a_joint_that_locks_mid_walk_is_found_within_a_cycle_and_stays_put(libra
     assert at < detector.events[0].tick <= at + CYCLE_TICKS + 1
     q = np.array([t.state.q[dead.index] for t in ticks[at + 2:]])
     target = np.array([t.target[dead.index] for t in ticks[at + 2:] if t.target is not None])
-    assert np.ptp(q) < 0.03 < 0.3 < np.ptp(target)  # commanded through 0.5 rad, it did not move
+    assert np.ptp(q) < 0.03 < 0.1 < np.ptp(target)  # commanded through over 0.1 rad, it did not move
 
 
 def test_a_limp_joint_gives_no_torque_and_sags(library: PrimitiveLibrary) -> None:

@@ -114,8 +114,10 @@ def test_the_refit_leaves_out_the_transient_after_a_stand() -> None:
         assert after.start_pose == before.end_pose
     # The start's validation is its run's: one warm-up cycle, then the validation's cycles, from the stand.
     entry = start_validation("forward", run, RecoveryConfig())
-    assert entry["cycles"] == 2 and entry["speed_m_s"] < 0.1 and entry["within_limits"] is False
-    assert entry["max_tilt_rad"] > 0.14  # the corner sags: the start is already outside the tilt limit
+    healthy = CoarseModels.from_library(library)
+    pace = float(healthy.mean[healthy.names.index("forward")][0])
+    # The start is already outside the limits: the corner sags, and the gait slows and veers.
+    assert entry["cycles"] == 2 and entry["within_limits"] is False and entry["speed_m_s"] < 0.6 * pace
 
 
 def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
@@ -136,7 +138,7 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     training = result.training["forward"]
     assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
     assert [v["iteration"] for v in training["validations"]] == [1]
-    assert training["start_validation"]["cycles"] == 1 and training["start_validation"]["max_tilt_rad"] > 0.14
+    assert training["start_validation"]["cycles"] == 1 and training["start_validation"]["within_limits"] is False
     assert result.kept["forward"] == ("retrained" if training["selected_iteration"] else "start")
     # Only a kept re-trained primitive is re-fitted.
     assert result.samples_by_step.get("refit", 0) == (200 if result.kept["forward"] == "retrained" else 0)

@@ -4,7 +4,8 @@
 Given several libraries (a pipeline's seeds, in the order they were fixed before training), it ships
 the first whose kept forward and turn primitives each met every limit of their run's own validation
 (:func:`daisyd.learning.validation.limits_met`, read from the run's stored validation of the kept
-iteration): a choice by validation cycles counted in the runs' budget, never by the test evaluation.
+iteration) with every joint under the speed limit (:func:`~daisyd.learning.validation.speed_ok`): a
+choice by validation cycles counted in the runs' budget, never by the test evaluation.
 The choice is recorded in each primitive's provenance (``shipped_because``).
 
     .venv/bin/python benchmarks/learning/ship_default_library.py /tmp/daisyd_default_library
@@ -19,7 +20,7 @@ import sys
 from pathlib import Path
 
 from daisyd.learning.storage import read_run
-from daisyd.learning.validation import LIMITS, figures_of, limits_met
+from daisyd.learning.validation import LIMITS, figures_of, limits_met, speed_ok
 from daisyd.library import FORWARD, SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, TURN_RIGHT, PrimitiveLibrary
 
 KIND = {FORWARD: "forward", TURN_RIGHT: "turn"}
@@ -27,7 +28,8 @@ KIND = {FORWARD: "forward", TURN_RIGHT: "turn"}
 
 def kept_limits_met(lib: PrimitiveLibrary, name: str) -> int:
     """How many limits the kept iteration of ``name``'s training run met in its own validation
-    (0 when the run or that iteration's validation is not there to read)."""
+    (0 when the run or that iteration's validation is not there to read, or a joint in it moved
+    faster than the speed limit: such a gait stops the robot)."""
     prov = lib.provenance.get(name, {})
     run_dir = Path(str(prov.get("run_dir", "")))
     if not (run_dir / "samples.sqlite").is_file() or prov.get("selected_iteration") is None:
@@ -36,7 +38,7 @@ def kept_limits_met(lib: PrimitiveLibrary, name: str) -> int:
     row = next((r for r in rows if r.get("iteration") == int(prov["selected_iteration"])), None)
     validation = row.get("validation") if row else None
     figures = figures_of(validation) if isinstance(validation, dict) else None
-    return 0 if figures is None else limits_met(KIND[name], figures)
+    return 0 if figures is None or not speed_ok(figures) else limits_met(KIND[name], figures)
 
 
 def trained(path: str, controller: str) -> PrimitiveLibrary:
@@ -68,7 +70,7 @@ def main() -> None:
             raise SystemExit(f"none of {len(libs)} libraries kept primitives that met every limit in validation")
         path, lib = chosen
         because = (f"the first of {', '.join(paths)} whose kept {FORWARD} and {TURN_RIGHT} met all {LIMITS} limits "
-                   "in their own validation")
+                   "in their own validation, every joint under the speed limit")
     for name in (FORWARD, TURN_RIGHT):
         lib.provenance[name] = {**lib.provenance[name], "shipped_because": because}
     for old in ("versions", "CURRENT"):
