@@ -12,7 +12,7 @@ The score ranks iterations by the primitive's targets: forward, the net forward 
 sideways speed that the test's cycles would see (:func:`expected_drift_ratio`), steeply past
 :data:`DRIFT_LIMIT`, and the tilt past :data:`TILT_LIMIT_RAD`; turn, the clockwise turn per cycle less
 what the body moves per cycle (steeply past a limit) and the tilt past the limit. Both pay steeply
-for a joint that moves faster than :data:`SPEED_RATIO_LIMIT` times its rating at a sample: the
+for a joint that moves faster than :data:`SPEED_RATIO_LIMIT` times its rating at any tick: the
 hardware's safety layer stops the robot at twice the rating (``limits.overspeed_factor``), and the
 shipped forward gait of before did so in its second cycle on the emulated robot. A fall scores minus
 infinity.
@@ -59,10 +59,10 @@ TURN_DISPLACEMENT_EXCESS_COST_PER_M = 20.0
 #: of drift ratio past it.
 DRIFT_LIMIT = 0.08
 DRIFT_EXCESS_COST = 2.0
-#: The largest joint speed, over its rating, a gait may reach at a validation sample: under the
-#: safety layer's overspeed trip (twice the rating, for 3 ticks in a row) by what two validation
-#: cycles' samples (every 10 ms at the test period) miss of the ten test cycles' ticks. Past it the
-#: score pays :data:`SPEED_EXCESS_COST` per unit of the ratio (m/s for forward, rad per cycle for the turn).
+#: The largest joint speed, over its rating, a gait may reach at any tick of its validation cycles:
+#: under the safety layer's overspeed trip (twice the rating, for 3 ticks in a row) by what two
+#: validation cycles miss of the peak that ten test cycles see. Past it the score pays
+#: :data:`SPEED_EXCESS_COST` per unit of the ratio (m/s for forward, rad per cycle for the turn).
 SPEED_RATIO_LIMIT = 1.8
 SPEED_EXCESS_COST = 2.0
 #: What each primitive is for (the project's targets): forward's net speed (m/s) and the turn's
@@ -102,7 +102,8 @@ def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
 
 def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
     """The :class:`EvalResult` figures of validation cycles from their tracked poses (the joints'
-    speed from every tick, as the loop measured it), the first ``warmup_cycles`` not measured. None when the tracker lost the body at a measured sample or
+    speed from every tick, as the loop measured it), the first ``warmup_cycles`` not measured. None
+    when the tracker lost the body at a measured sample or
     boundary (the figures would not mean anything), or when no cycle is measured."""
     measured = list(records[warmup_cycles:])
     if not measured or any(r.end is None for r in measured):
@@ -155,7 +156,8 @@ def _margins(primitive: str, e: EvalResult) -> tuple[bool, bool]:
 
 def within_limits(primitive: str, e: EvalResult) -> bool:
     """Whether validation figures ``e`` are inside every limit the score charges: no fall, tilt up
-    to :data:`TILT_LIMIT_RAD` and joint speeds up to :data:`SPEED_RATIO_LIMIT` times their rating, and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
+    to :data:`TILT_LIMIT_RAD` and joint speeds up to :data:`SPEED_RATIO_LIMIT` times their rating,
+    and forward's expected drift up to :data:`DRIFT_LIMIT` or the turn's
     body motion up to :data:`TURN_DISPLACEMENT_LIMIT_M`."""
     tilt, side = _margins(primitive, e)
     return not e.falls and tilt and side and speed_ok(e)
@@ -173,7 +175,8 @@ LIMITS = 3
 
 def limits_met(primitive: str, e: EvalResult) -> int:
     """How many of the primitive's three limits validation figures ``e`` meet: the two margins that
-    :func:`within_limits` checks besides falls and the joints' speed, and what the primitive is for (forward's speed
+    :func:`within_limits` checks besides falls and the joints' speed, and what the primitive is for
+    (forward's speed
     :data:`FORWARD_SPEED_TARGET_M_S`, the turn's clockwise rate :data:`TURN_RATE_TARGET_RAD`)."""
     tilt, side = _margins(primitive, e)
     return int(tilt) + int(side) + int(purpose_met(primitive, e))
@@ -191,8 +194,9 @@ def purpose_met(primitive: str, e: EvalResult) -> bool:
 
 #: How :func:`select_iteration` chooses, as recorded with what it chose (a pipeline stage done
 #: under another rule is chosen again).
-SELECTION = (f"joint speeds within {SPEED_RATIO_LIMIT} x rating first, then the most limits met (tilt {TILT_LIMIT_RAD} "
-             f"rad, expected drift {DRIFT_LIMIT} from the cycle's motion composed or turn motion {TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
+SELECTION = (f"joint speeds within {SPEED_RATIO_LIMIT} x rating first, then the most limits met (tilt "
+             f"{TILT_LIMIT_RAD} rad, expected drift {DRIFT_LIMIT} from the cycle's motion composed or turn motion "
+             f"{TURN_DISPLACEMENT_LIMIT_M} m per cycle, speed "
              f"{FORWARD_SPEED_TARGET_M_S} m/s or turn {TURN_RATE_TARGET_RAD} rad per cycle), then the speed or "
              "turn met, then the best validation score")
 

@@ -403,8 +403,7 @@ def seed_figures(row: Mapping[str, Any]) -> dict[str, float]:
         "forward_falls": float(fwd["falls"]),
         "turn_rate_rad_per_cycle": -float(turn["heading_change_rad_per_cycle"]),
         "turn_displacement_m_per_cycle": float(turn["displacement_m_per_cycle"]),
-        # NaN (the target not met) in results made before the joints' speed was measured.
-        "peak_speed_ratio": max(float(fwd.get("peak_speed_ratio", math.nan)), float(turn.get("peak_speed_ratio", math.nan))),
+        "peak_speed_ratio": _fastest(fwd, turn),
         "goals_reached": float(reached),
         "goals_missed": float(len(goals) - reached),
         "goal_final_distance_max_m": max(float(g["final_distance_m"]) for g in goals),
@@ -413,6 +412,13 @@ def seed_figures(row: Mapping[str, Any]) -> dict[str, float]:
         "wall_s": float(row["wall_s"]),
         "cpu_s": math.nan if row.get("cpu_s") is None else float(row["cpu_s"]),
     }
+
+
+def _fastest(*figures: Mapping[str, Any]) -> float:
+    """The largest ``peak_speed_ratio`` of evaluation ``figures``; NaN (the target not met) where one
+    was made before the joints' speed was measured."""
+    peaks = [float(f.get("peak_speed_ratio", math.nan)) for f in figures]
+    return math.nan if any(math.isnan(p) for p in peaks) else max(peaks)
 
 
 def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
