@@ -20,7 +20,8 @@ topic                       schema                  what, when
                                                     phase, enabled, the learning sample taken (or null)
 ``/daisyd/pose``            ``foxglove.PoseInFrame`` at :data:`POSE_HZ` while the tracker sees the body (frame
                                                     ``world``), for the 3D panel
-``/daisyd/cycle``           ``daisyd.Cycle``        every finished cycle: name, tag, start and end poses, samples
+``/daisyd/cycle``           ``daisyd.Cycle``        every finished cycle: name, tag, start and end poses, samples,
+                                                    its fastest joint over its rating
 ``/daisyd/plan``            ``daisyd.Plan``         every cycle of a goal run, as it starts: the decision that
                                                     chose it (waypoints, sequence, predicted poses, distance)
 ``/daisyd/plan_scene``      ``foxglove.SceneUpdate`` the same decision for the 3D panel: waypoints, the predicted
@@ -129,7 +130,9 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "properties": {"name": {"type": "string"}, "tag": {"type": "string"}, "period_s": _NUM,
                        "complete": {"type": "boolean"}, "tracked": {"type": "boolean"},
                        "samples": {"type": "integer"}, "start": _POSE6, "end": _POSE6,
-                       "start_t": _NUM, "end_t": {"type": ["number", "null"]}}}),
+                       "start_t": _NUM, "end_t": {"type": ["number", "null"]},
+                       "peak_speed_ratio": {"type": "number", "description": "the cycle's fastest joint at any "
+                                            "tick, over its rated speed (the safety layer trips past 2)"}}}),
     PLAN: ("daisyd.Plan", {
         "type": "object", "title": "daisyd.Plan",
         "properties": {"state": {"type": "string"}, "waypoints": _XY, "index": {"type": "integer"},
@@ -330,7 +333,8 @@ def cycle_message(record: CycleRecord) -> dict[str, Any]:
             "tracked": record.tracked, "samples": len(record.samples),
             "start": _floats(record.start.pose.as_array()),
             "end": _floats(end.pose.as_array()) if end is not None else None,
-            "start_t": record.start.t, "end_t": end.t if end is not None else None}
+            "start_t": record.start.t, "end_t": end.t if end is not None else None,
+            "peak_speed_ratio": round(record.peak_speed_ratio, 4)}
 
 
 def plan_message(status: Any, playing: str = "") -> dict[str, Any]:

@@ -18,7 +18,7 @@ pytest.importorskip("foxglove")
 
 from mcap.reader import make_reader  # noqa: E402
 
-from daisyd import recording  # noqa: E402
+from daisyd import recording, robot  # noqa: E402
 from daisyd.robot import N_JOINTS  # noqa: E402
 
 RATE_HZ = 240.0
@@ -81,6 +81,12 @@ def test_goal_run_recording_has_every_topic_one_state_per_tick_and_one_plan_per_
     assert len(cycles) == result["cycles"] == len(plans) == len(topics[recording.PLAN_SCENE])
     assert [p["playing"] for p in plans] == [c["name"] for c in cycles]
     assert all(c["samples"] > 0 and c["complete"] for c in cycles)
+    # Each cycle's fastest joint is the largest of its ticks' (the state topic's joint speeds).
+    t = np.array([st["t"] for st in states])
+    for c in cycles:
+        mine = [robot.speed_ratio(np.array(st["qd"])) for st, at in zip(states, t, strict=True)
+                if c["start_t"] <= at < c["end_t"]]
+        assert c["peak_speed_ratio"] == pytest.approx(max(mine), abs=1e-3)
     # Well-known schemas where they fit, so Foxglove's 3D panel draws the pose and the plan.
     assert topics[recording.STATE][0][2] == recording.STATE_SCHEMA_NAME
     assert topics[recording.POSE][0][2] == "foxglove.PoseInFrame"

@@ -299,7 +299,8 @@ def cycle_summary(record: CycleRecord) -> dict[str, Any]:
             "tracked": record.tracked, "samples": len(record.samples),
             "start": record.start.pose.as_array().round(5).tolist(),
             "end": end.pose.as_array().round(5).tolist() if end is not None else None,
-            "start_valid": record.start.pose_valid, "end_valid": bool(end is not None and end.pose_valid)}
+            "start_valid": record.start.pose_valid, "end_valid": bool(end is not None and end.pose_valid),
+            "peak_speed_ratio": round(record.peak_speed_ratio, 4)}
 
 
 def append_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
