@@ -123,3 +123,39 @@ def test_the_kernels_preemption_model_is_named() -> None:
     from daisyd.daemon.loop import kernel_preemption
 
     assert kernel_preemption() in {"full", "rt", "lazy", "voluntary", "none", "unknown"}
+
+
+def test_a_cycle_past_the_overspeed_trip_is_warned_of_once_per_primitive() -> None:
+    """A job's finished cycle whose fastest joint moved past the hardware's overspeed trip posts one
+    warning per primitive and run (the simulator does not stop; the robot would)."""
+    from types import SimpleNamespace
+
+    from daisyd.control import CycleRecord
+    from daisyd.daemon.jobs.base import Job
+    from daisyd.drivers.config import OVERSPEED_FACTOR
+    from daisyd.robot import STAND_POSE
+    from daisyd.types import Pose, RobotState
+
+    posted: list[tuple[str, str, dict[str, Any]]] = []
+
+    class Events:
+        def post(self, kind: str, message: str, level: str = "info", **data: Any) -> None:
+            posted.append((kind, level, data))
+
+    class Walk(Job):
+        kind = "play"
+
+        def next_cycle(self, last: CycleRecord | None) -> CycleRequest | None:
+            return None
+
+        def work(self) -> None:
+            pass
+
+    start = RobotState(0.0, STAND_POSE.copy(), np.zeros(18), Pose(0, 0, 0.2, 0, 0, 0), True)
+    job = Walk(SimpleNamespace(events=Events()), {})  # type: ignore[arg-type]
+    for name, peak in (("forward", 1.5), ("forward", OVERSPEED_FACTOR + 0.3), ("forward", 3.0), ("turn_right", 2.2)):
+        job.records.put(CycleRecord(name, 1.0, start, complete=True, peak_speed_ratio=peak))
+    assert len(job.take_records(timeout=0.0)) == 4
+    assert [(k, lvl, d["primitive"], d["peak_speed_ratio"]) for k, lvl, d in posted] == [
+        ("joint_overspeed", "warning", "forward", round(OVERSPEED_FACTOR + 0.3, 3)),
+        ("joint_overspeed", "warning", "turn_right", 2.2)]

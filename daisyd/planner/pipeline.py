@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from daisyd.drivers.config import LimitSettings
+from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
@@ -86,8 +86,6 @@ class Target:
         return value == self.threshold
 
 
-#: The measured joint speed, over its rating, past which the hardware's safety layer stops the robot.
-OVERSPEED_FACTOR = LimitSettings().overspeed_factor
 #: The targets of the issue "Learning that works from any seed", in the order the table shows them.
 TARGETS = (
     Target("forward_speed", "forward_speed_m_s", ">=", FORWARD_SPEED_TARGET_M_S, "forward >= 0.30 m/s"),

@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 from daisyd.control import AheadScheduler, CycleRecord, CycleRequest, Scheduler
 from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, Runner, set_thread_scheduling
+from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.library import PrimitiveLibrary
 from daisyd.motorcare import MotorCareSettings
 from daisyd.recording import RECORDING_NAME
@@ -99,6 +100,7 @@ class Job(ABC):
         self.started = time.time()
         self._finished = threading.Event()
         self._thread: threading.Thread | None = None
+        self._overspeed_warned: set[str] = set()
 
     # -- loop thread ---------------------------------------------------------------------------------
     def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
@@ -149,7 +151,22 @@ class Job(ABC):
         except queue.Empty:
             pass
         self.cycles_done += sum(1 for r in out if r.complete)
+        for r in out:
+            self._watch_joint_speed(r)
         return out
+
+    def _watch_joint_speed(self, record: CycleRecord) -> None:
+        """Warn, once per primitive and run, of a cycle whose fastest joint moved faster than the
+        hardware's overspeed trip: on the simulator nothing stops it, on the robot the safety layer
+        would (held for ``limits.persist_ticks``), and the joint was driven past its rating."""
+        if record.peak_speed_ratio <= OVERSPEED_FACTOR or record.name in self._overspeed_warned:
+            return
+        self._overspeed_warned.add(record.name)
+        self.ctx.events.post("joint_overspeed",
+                             f"{self.kind} run {self.run_id}: a joint of {record.name} moved at "
+                             f"{record.peak_speed_ratio:.2f} times its rated speed (the hardware stops the robot "
+                             f"past {OVERSPEED_FACTOR:g} times)", level="warning", run_id=self.run_id,
+                             primitive=record.name, peak_speed_ratio=round(record.peak_speed_ratio, 3))
 
     def run_dir(self) -> Path:
         d = self.ctx.runs_dir / f"{self.run_id:05d}"
