@@ -59,6 +59,8 @@ def test_refusals(damaged: tuple[Daemon, TestClient]) -> None:
     assert daemon.backend.dead_joint is not None  # type: ignore[attr-defined]
     assert daemon.backend.dead_joint.to_text() == "front_left_shoulder:limp"  # type: ignore[attr-defined]
     before = _versions(c)
+    # The module's daemon is shared: a recovery of another test may have run on it before this one.
+    last = c.get("/api/recover")
     body = {"joint": "front_left_shoulder", **TINY}
     no_token = c.post("/api/recover", json=body, headers={"Authorization": ""})
     assert no_token.status_code == 401
@@ -71,7 +73,8 @@ def test_refusals(damaged: tuple[Daemon, TestClient]) -> None:
     c.post("/api/enable")
     r = c.post("/api/recover", json={**body, "max_samples": 300})
     assert r.status_code == 422 and "re-fit alone takes 800 samples" in r.json()["detail"]
-    assert c.get("/api/recover").status_code == 404  # nothing ran
+    after = c.get("/api/recover")  # nothing ran: what it reports is what it reported before
+    assert after.status_code == last.status_code and (after.status_code == 404 or after.json() == last.json())
     assert _versions(c) == before
 
 
