@@ -80,6 +80,9 @@ class RecoverJob(Job):
         except RecoveryStopped as e:
             self._say(f"{e}: nothing saved")
             return
+        if self.stop_event.is_set():  # a stop that came during the last step: the run ends stopped, as it says
+            self._say("stopped before the recovered library was saved: nothing saved")
+            return
         recovered = PrimitiveLibrary.from_json(result.library.to_json())
         recovered.provenance = {**recovered.provenance, "recovery": {
             **recovered.provenance.get("recovery", {}), "run_id": self.run_id, "from_version": self.library.version}}
