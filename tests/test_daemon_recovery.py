@@ -82,14 +82,16 @@ def test_a_stopped_recovery_saves_nothing(damaged: tuple[Daemon, TestClient]) ->
     _, c = damaged
     before = _versions(c)
     c.post("/api/enable")
-    r = c.post("/api/recover", json={"joint": "middle_right_base", "mode": "locked", **TINY})
+    # The limp front shoulder: its forward is re-trained, so the stop lands while the run works (a
+    # recovery that only re-fits can end before the stop reaches it).
+    r = c.post("/api/recover", json={"joint": "front_left_shoulder", "mode": "limp", **TINY})
     assert r.status_code == 201, r.text
     run_id = r.json()["run_id"]
     assert c.post("/api/runs/stop").status_code == 200
     run = wait_for(lambda: (lambda j: j if j["status"] != "running" else None)(c.get(f"/api/runs/{run_id}").json()),
                    timeout=120)
     assert run["status"] == "stopped" and run["kind"] == "recover"
-    assert run["params"]["dead_joint"] == "middle_right_base:locked"
+    assert run["params"]["dead_joint"] == "front_left_shoulder:limp"
     assert _versions(c) == before
 
 
