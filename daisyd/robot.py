@@ -137,11 +137,16 @@ for _arr in (JOINT_LOWER, JOINT_UPPER, MAX_SPEED, MAX_TORQUE, STAND_POSE, BACKDR
 _INVERSE_MAX_SPEED = 1.0 / MAX_SPEED
 
 
+def speed_ratios(qd: np.ndarray) -> np.ndarray:
+    """Per row of joint speeds ``qd`` (rad/s, (N, 18)), the largest over its joint's rated speed
+    (:data:`MAX_SPEED`; NaN readings skipped; 0 for none), (N,)."""
+    return np.fmax.reduce(np.abs(np.asarray(qd, float)) * _INVERSE_MAX_SPEED, axis=-1, initial=0.0)
+
+
 def speed_ratio(qd: np.ndarray) -> float:
     """The largest of the joint speeds ``qd`` (rad/s, (18,) or (N, 18)) over its joint's rated speed
     (:data:`MAX_SPEED`; NaN readings skipped; 0 for none)."""
-    ratio = np.abs(np.asarray(qd, float)) * _INVERSE_MAX_SPEED
-    return float(np.fmax.reduce(ratio, axis=None, initial=0.0))
+    return float(np.fmax.reduce(speed_ratios(np.atleast_2d(qd)), initial=0.0))
 
 
 def joint_index(leg: str, kind: str) -> int:

@@ -83,9 +83,8 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
         max_tilt = peak_speed = 0.0
 
         def watch(t: Telemetry) -> None:
-            nonlocal max_tilt, peak_speed
+            nonlocal max_tilt
             max_tilt = max(max_tilt, backend.true_pose().tilt)
-            peak_speed = max(peak_speed, robot.speed_ratio(t.state.qd))
 
         request = CycleRequest(name, primitive, period_s, SAMPLES_PER_CYCLE)
         falls, done = 0, 0
@@ -98,7 +97,7 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
             segment: list[Pose] = [origin]
             fell = False
             while done < cycles:
-                loop.play(request)
+                peak_speed = max(peak_speed, loop.play(request).peak_speed_ratio)  # the loop's, every tick
                 pose = backend.true_pose()
                 if has_fallen(pose):
                     fell = True

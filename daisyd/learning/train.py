@@ -1245,8 +1245,7 @@ class TrainingSession:
         if constraint.name == "displacement":
             return np.nan_to_num(cycle_net_speed(tr), nan=0.0)
         if constraint.name == "speed":
-            ratio = np.abs(tr.next_state[:, STATE_QD]) / robot.MAX_SPEED
-            return np.maximum(np.nan_to_num(ratio, nan=0.0).max(axis=1, initial=0.0) - SPEED_COST_FROM_RATIO, 0.0)
+            return np.maximum(robot.speed_ratios(tr.next_state[:, STATE_QD]) - SPEED_COST_FROM_RATIO, 0.0)
         raise ValueError(f"unknown constraint {constraint.name!r}")
 
     @property
