@@ -126,7 +126,8 @@ Scheduler = Callable[[CycleRecord | None], CycleRequest | None]
 
 @dataclass(frozen=True)
 class AheadScheduler:
-    """A scheduler whose next cycle does not depend on the record of the cycle playing (playback).
+    """A scheduler whose next cycle does not depend on the record of the cycle playing (playback; a
+    training session's cycles inside an episode, ``now`` saying when).
 
     A loop that cannot ask between two ticks (the control core's client, in another process) asks it
     for cycle k+1 as soon as cycle k has started, handing it the record of cycle k-1, so that k+1 is
@@ -135,9 +136,21 @@ class AheadScheduler:
     """
 
     fn: Scheduler
+    #: Asked ahead only while this says so (None: always); otherwise asked at the boundary, as a plain
+    #: scheduler, with the record of the cycle that ended.
+    now: Callable[[], bool] | None = None
+    #: A request handed out ahead and dropped unplayed (a stand, a stop) is offered again only while this
+    #: holds for it (None: always); otherwise ``fn`` is asked afresh.
+    keep: Callable[[CycleRequest], bool] | None = None
 
     def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
         return self.fn(last)
+
+    def asks_ahead(self) -> bool:
+        return self.now is None or self.now()
+
+    def keeps(self, request: CycleRequest) -> bool:
+        return self.keep is None or self.keep(request)
 
 
 class _ActiveCycle:

@@ -6,7 +6,9 @@ daemon sees is kept. Prints one JSON line: ``overspeed_trips`` (the hardware's t
 ``faults`` (``loop_fault`` events), ``replies_missed``, ``boundary_hold_ticks`` (median and max ticks held
 between two training cycles), ``cycle_start_command_step`` (largest change of a joint's velocity command
 from the tick before a cycle's first, rad/s: median and max over the cycles) and
-``ticks_over_twice_max_speed`` (single readings past the overspeed limit, a trip needs several in a row).
+``ticks_over_twice_max_speed`` (single readings past the overspeed limit, a trip needs several in a row),
+and ``session`` (:func:`daisyd.bench._boundaries.session_boundaries`: the holds inside an episode apart
+from those between episodes, and the samples taken against those stored).
 
     .venv/bin/python benchmarks/core/emulated_training.py core|in_process [--seconds 40]
 """
@@ -26,6 +28,7 @@ import numpy as np
 from fastapi.testclient import TestClient
 
 from daisyd import robot
+from daisyd.bench._boundaries import session_boundaries
 from daisyd.daemon.app import create_app
 from daisyd.daemon.config import load_config
 from daisyd.daemon.loop import API_PRIORITY_BELOW, set_thread_scheduling
@@ -55,11 +58,11 @@ def main() -> None:
     if config.realtime_priority > 0 and not core:  # as daisyd serve does
         set_thread_scheduling(max(1, config.realtime_priority - API_PRIORITY_BELOW))
     daemon = Daemon(config)
-    ticks: list[tuple[str, str, bool, np.ndarray, np.ndarray]] = []
+    ticks: list[tuple[str, str, bool, np.ndarray, np.ndarray, bool]] = []
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
         daemon.runner.add_listeners(tick=lambda t: ticks.append((t.primitive, t.cycle_tag, t.enabled, t.state.qd,
-                                                                 t.command)))
+                                                                 t.command, t.sample is not None)))
         c.post("/api/enable").raise_for_status()
         run = c.post("/api/train", json={"primitive": "forward", "iterations": 50, "cycles_per_iteration": 3,
                                          "updates_per_iteration": 50, "episode_cycles": 3}).json()
@@ -101,6 +104,7 @@ def main() -> None:
         "cycle_start_command_step": {"median": round(float(np.median(steps)), 2) if steps else None,
                                      "max": round(max(steps), 2) if steps else None},
         "ticks_over_twice_max_speed": over, "ticks": len(ticks),
+        "session": session_boundaries([(tag, t[5]) for tag, t in zip(tags, ticks, strict=True)], Path(r["run_dir"])),
         "load": [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]}))
 
 

@@ -8,7 +8,7 @@ core's loop produced them (a cycle's record before its last tick's telemetry, as
 The scheduler (a job's) is asked on the receiver thread: when a cycle's record arrives (the core's loop
 then stands until the answer, queued in its one slot, is there: within a tick when the daemon keeps up),
 and at each tick while the robot stands, as the in-process loop asks. An
-:class:`~daisyd.control.AheadScheduler` (playback) is asked as soon as the cycle queued before starts
+:class:`~daisyd.control.AheadScheduler` (playback, training) is asked as soon as the cycle queued before starts
 playing, so the next one waits in the core's slot before the boundary and no boundary waits on the
 daemon. ``call_on_loop(fn)`` runs ``fn``
 here, one call at a time; the backend it reaches (:class:`CoreBackend`) forwards each call to the core,
@@ -435,10 +435,11 @@ class CoreClient:
             scheduler = self._scheduler
             if self._queued is not None or not self._enabled or self._gone is not None or scheduler is None:
                 return
-            if self._core_active and not isinstance(scheduler, AheadScheduler):
+            ahead = scheduler if isinstance(scheduler, AheadScheduler) else None
+            if self._core_active and not (ahead is not None and ahead.asks_ahead()):
                 return
             retry, self._retry = self._retry, None
-            if retry is not None and retry[0] == self._generation:
+            if retry is not None and retry[0] == self._generation and ahead is not None and ahead.keeps(retry[1]):
                 request: CycleRequest | None = retry[1]
             else:
                 last, self._pending_last = self._pending_last, None
@@ -447,7 +448,7 @@ class CoreClient:
                 return
             seq = next(self._seq)
             self._queued = seq
-            if isinstance(scheduler, AheadScheduler):
+            if ahead is not None:
                 self._queued_request = (self._generation, request)
             with contextlib.suppress(CoreGone):
                 self._send(("queue", self._generation, seq, request))

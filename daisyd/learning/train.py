@@ -21,6 +21,12 @@ private simulator)::
     #     session.episode_over   -> a simulator driver resets the robot, then every driver calls
     #                               session.start_episode() (hardware just carries on)
     #     session.busy           -> a cycle handed out has not finished yet
+    # A driver that must queue the next cycle before the last one ends (the daemon's, on the control
+    # core) asks next_request(ahead=True): a second cycle while the first plays, never past a boundary
+    # the counts say is due (an update, an episode's last cycle, a validation's last). When a cycle's end
+    # ends its episode early (a fall, the area's edge, tracking lost, cut short), the one handed out
+    # after it is session.overrun(): the driver cuts it short (its samples are stored with the episode
+    # it ended) or, not started, takes it back (session.forget_unstarted()).
     session.export_library(library_dir, command="...")  # saves the trained primitive
 
 ``on_tick`` commits each sample to SQLite the tick it is collected, ``on_cycle`` computes the
@@ -576,6 +582,8 @@ class _Active:
     period_s: float
     cycle_id: int | None = None
     written: set[int] = field(default_factory=set)
+    #: Handed out ahead, and the episode ended early before it (see TrainingSession.overrun).
+    overrun: bool = False
 
 
 def colored_noise(rng: np.random.Generator, n: int, correlation_samples: float) -> np.ndarray:
@@ -798,7 +806,8 @@ class TrainingSession:
         self.episode_end_reason = ""
         self._episode_cycles = 0
         self._episode_start: RobotState | None = None
-        self._active: _Active | None = None
+        #: The cycles handed out and not ended yet, oldest first, by tag (two at most: see next_request).
+        self._out: dict[str, _Active] = {}
         self._counter = self.store.max_cycle()
         self._primitive = actor_primitive(self.actor)
         self._started, self._cpu_started = time.perf_counter(), time.process_time()
@@ -847,7 +856,32 @@ class TrainingSession:
 
     @property
     def busy(self) -> bool:
-        return self._active is not None
+        """A cycle handed out has not ended yet."""
+        return bool(self._out)
+
+    @property
+    def in_flight(self) -> bool:
+        """A cycle handed out has started (a sample of it is stored) and its end is not in yet."""
+        return any(a.cycle_id is not None for a in list(self._out.values()))
+
+    def overrun(self) -> list[str]:
+        """Tags of the cycles handed out past the episode's end (ended early by the cycle before them:
+        see the module docstring), oldest first."""
+        with self._lock:
+            return [t for t, a in self._out.items() if a.overrun]
+
+    def forget_unstarted(self, tags: Sequence[str] | None = None) -> int:
+        """Take back the cycles handed out (of ``tags``; default: all) that never started: no sample of
+        them was stored, and none will be. Returns how many."""
+        with self._lock:
+            gone = [t for t, a in self._out.items() if a.cycle_id is None and (tags is None or t in tags)]
+            for t in gone:
+                del self._out[t]
+            return len(gone)
+
+    def holds(self, tag: str) -> bool:
+        """``tag`` is a cycle handed out that has not ended (nor been taken back)."""
+        return tag in self._out
 
     @property
     def primitive(self) -> Primitive:
@@ -874,20 +908,25 @@ class TrainingSession:
         with self._lock:
             self.episode_over = True
             self.episode_end_reason = reason
+            self._mark_overrun()
 
     def attach(self, loop: ControlLoop) -> None:
         """Listen to ``loop``'s ticks and cycles (needed for every sample to be stored as it comes)."""
         loop.tick_listeners.append(self.on_tick)
         loop.cycle_listeners.append(self.on_cycle)
 
-    def next_request(self) -> CycleRequest | None:
-        """The next training cycle, or None (see the module docstring for why)."""
+    def next_request(self, ahead: bool = False) -> CycleRequest | None:
+        """The next training cycle, or None (see the module docstring for why). ``ahead``: one may be
+        out still (the next is queued while it plays), unless the cycles out end the iteration, the
+        episode or the validation by their count."""
         # Checked before taking the lock: a loop's scheduler asks every idle tick, also while
         # update() holds the lock on another thread.
-        if self._stop or self.finished or self.update_due or self.episode_over or self._active is not None:
+        if (self._stop or self.finished or self.update_due or self.episode_over or len(self._out) >= 1 + ahead
+                or self._boundary_out()):
             return None
         with self._lock:
-            if self._stop or self.finished or self.update_due or self.episode_over or self._active is not None:
+            if (self._stop or self.finished or self.update_due or self.episode_over
+                    or len(self._out) >= 1 + ahead or self._boundary_out()):
                 return None
             self._counter += 1
             c = self.config
@@ -898,9 +937,20 @@ class TrainingSession:
                 rng = np.random.default_rng([c.seed, self._counter])
                 noise = exploration_noise(rng, c, actor_std(self.actor))
                 active = _Active(f"{TRAIN_TAG}{uuid.uuid4().hex[:12]}", noise, "train", self.iteration, c.train_period_s)
-            self._active = active
+            self._out[active.tag] = active
             return CycleRequest(c.library_name, self._primitive, active.period_s, c.samples_per_cycle, active.noise,
                                 active.tag)
+
+    def _boundary_out(self) -> bool:
+        """The cycles out, once ended, make an update, an episode's end or a validation's end due (lock
+        held): nothing more is handed out after them (the policy, the episode or the purpose changes)."""
+        n = len(self._out)
+        if n == 0:
+            return False
+        c = self.config
+        if self._validating is not None:  # an iteration's validation, or an initial candidate's
+            return len(self._validation_records) + n >= c.validation_warmup_cycles + c.validation_cycles
+        return self.cycles_in_iteration + n >= c.cycles_per_iteration or self._episode_cycles + n >= c.episode_cycles
 
     def _write_sample(self, active: _Active, k: int, phase: float, state: RobotState, action: np.ndarray,
                       target: np.ndarray) -> None:
@@ -918,32 +968,34 @@ class TrainingSession:
         # Fast path without the lock: the loop calls this every tick, also while update() runs on
         # another thread (no cycle is out then), and must never wait for it.
         sample = telemetry.sample
-        if sample is None or self._active is None or telemetry.cycle_tag != self._active.tag:
+        if sample is None or telemetry.cycle_tag not in self._out:
             return
         with self._lock:
-            active = self._active
-            if active is None or telemetry.cycle_tag != active.tag:
+            active = self._out.get(telemetry.cycle_tag)
+            if active is None:
                 return
             self._write_sample(active, sample.index, sample.phase, sample.state, sample.action, sample.target)
 
     def on_cycle(self, record: CycleRecord) -> None:
         """Cycle listener: stores the cycle's transitions (fsynced) and advances the protocol."""
-        if self._active is None or record.tag != self._active.tag:
+        if record.tag not in self._out:
             return  # not ours (the loop also plays other cycles); no lock taken
         with self._lock:
-            active = self._active
-            if active is None or record.tag != active.tag:
+            active = self._out.pop(record.tag, None)
+            if active is None:
                 return
-            self._active = None
             for s in record.samples:
                 self._write_sample(active, s.index, s.phase, s.state, s.action, s.target)
             if active.cycle_id is None:
                 self.episode_over = True
+                self._mark_overrun()
                 return
             fell = self.store.close_cycle(active.cycle_id, record.end, record.complete, self.config.rewards)
             self._load_new_transitions()
             progress: Progress | None
-            if active.purpose == "validate":
+            if active.overrun:
+                progress = None  # stored, as every cycle played; the protocol counts it nowhere
+            elif active.purpose == "validate":
                 progress = self._validation_cycle(record, fell)
             else:
                 if record.complete:
@@ -955,8 +1007,16 @@ class TrainingSession:
                 if why or not record.complete or self._episode_cycles >= self.config.episode_cycles:
                     self.episode_over = True
                 progress = self._progress("cycle")
+            if self.episode_over:
+                self._mark_overrun()
         if self.on_progress is not None and progress is not None:
             self.on_progress(progress)
+
+    def _mark_overrun(self) -> None:
+        """The episode is over: the cycles still out were handed out ahead, past an end that came early
+        (lock held)."""
+        for later in self._out.values():
+            later.overrun = True
 
     def _workspace_end(self, record: CycleRecord) -> str:
         """Why the tracked-area rules end the episode after ``record`` ("" if they do not; only with

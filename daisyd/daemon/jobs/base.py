@@ -114,7 +114,17 @@ class Job(ABC):
     @functools.cached_property
     def scheduler(self) -> Scheduler:
         """What the loop is handed: :meth:`schedule`, marked to be asked ahead where :attr:`ahead`."""
-        return AheadScheduler(self.schedule) if self.ahead else self.schedule
+        return AheadScheduler(self.schedule, now=self.asks_ahead, keep=self.keeps) if self.ahead else self.schedule
+
+    def asks_ahead(self) -> bool:
+        """With :attr:`ahead`: whether the next cycle may be asked for now, while one plays (else it is
+        asked for at the boundary, with the record of the cycle that ended)."""
+        return True
+
+    def keeps(self, request: CycleRequest) -> bool:
+        """With :attr:`ahead`: whether ``request``, handed out ahead and dropped unplayed (a stand, a stop),
+        is offered again when the loop asks next (else the scheduler is asked afresh)."""
+        return True
 
     def owns(self, record: CycleRecord) -> bool:
         return record.tag == self.tag

@@ -10,25 +10,28 @@ session only through it.
 
 Two turns, and who moves between them::
 
-    LOOP    the loop's side hands out the session's cycles (SessionHandoff.next_request) and commits its
-            samples (SessionHandoff.on_tick); the worker does not call into the session.
-      |  the loop's side: the session has no cycle to give (an update, an episode reset, the end is due:
-      |  next_request returned None), or one of its cycles ended (cycle_ended: the record goes to the
-      v  worker); the worker: a fault stopped the motors (claim)
-    WORKER  the worker is inside the session (ended_cycles, then whatever is due); the loop's side
-            hands out no cycle of it and passes it no tick (the robot stands: the core, or the loop,
-            holds the joints while no cycle is queued).
-      |  the worker, only: nothing is due any more (release)
+    LOOP    the loop's side hands out the session's cycles (SessionHandoff.next_request), asks the
+            session for the one after the cycle playing (the spare), and commits samples
+            (SessionHandoff.on_tick); the worker does not call into the session.
+      |  the loop's side: the session has no cycle to give and none is out (an update, an episode
+      |  reset, the end is due: the worker sees to it), or one of its cycles ended (cycle_ended: the
+      v  record goes to the worker); the worker: a fault stopped the motors (claim)
+    WORKER  the worker is inside the session (ended_cycles, store_ticks, then whatever is due); the
+            loop's side does not call into it: it hands out the spare if there is one (asked for
+            before: the next cycle plays at the boundary, its samples wait for the worker in a queue),
+            else nothing (the robot stands: the core, or the loop, holds the joints).
+      |  the worker, only: nothing is due any more and no cycle's end waits (release)
       v
     LOOP
 
-The loop's side never takes a lock the worker holds: it reads one flag (a :class:`threading.Event`) and
-puts records on a queue. A sample taken on a cycle's last tick while the turn is already the worker's is
-not lost: it is in the cycle's record, which the worker stores.
+The loop's side never takes a lock the worker holds for longer than a few bytecodes: it reads one flag
+and puts records and ticks on queues. A sample taken while the turn is the worker's is not lost: it
+waits on the queue for whoever has the turn next, and it is in its cycle's record too.
 """
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 from typing import Any
@@ -43,7 +46,13 @@ class SessionHandoff:
     def __init__(self, session: Any = None):
         self.session = session
         self._worker = threading.Event()
+        #: Guards the turn's moves against a record arriving at the same time (held for a few bytecodes).
+        self._moves = threading.Lock()
         self._cycles: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
+        #: Ticks with a sample of the session's, taken on the worker's turn, oldest first.
+        self._ticks: queue.SimpleQueue[Telemetry] = queue.SimpleQueue()
+        #: The session's next cycle, asked for on the loop's turn while one plays (at most one).
+        self._spare: collections.deque[CycleRequest] = collections.deque(maxlen=1)
 
     @property
     def workers_turn(self) -> bool:
@@ -51,26 +60,49 @@ class SessionHandoff:
 
     # -- the loop's side (never waits) ---------------------------------------------------------------
     def next_request(self) -> CycleRequest | None:
-        """The session's next cycle on the loop's turn, else None. A session with nothing to hand out
-        gives the turn to the worker, which sees to what is due."""
+        """The session's next cycle: the spare, whoever's turn it is; else, on the loop's turn, one
+        the session hands out now (a second while one plays), else None. A session with nothing to hand
+        out and nothing out gives the turn to the worker, which sees to what is due."""
+        try:
+            return self._spare.popleft()
+        except IndexError:
+            pass
         session = self.session
         if session is None or self._worker.is_set():
             return None
-        request: CycleRequest | None = session.next_request()
-        if request is None:
+        self._store_ticks(session)
+        request: CycleRequest | None = session.next_request(ahead=True)
+        if request is None and not session.busy:
             self._worker.set()
         return request
 
     def on_tick(self, telemetry: Telemetry) -> None:
-        """Commit the tick's sample, on the loop's turn (on the worker's no sample is pending)."""
+        """Commit the tick's sample (on the worker's turn: queue it for the worker), and while a cycle
+        plays, have the next one ready (the spare)."""
         session = self.session
-        if session is not None and not self._worker.is_set():
-            session.on_tick(telemetry)
+        if session is None:
+            return
+        if self._worker.is_set():
+            if telemetry.sample is not None and session.holds(telemetry.cycle_tag):
+                self._ticks.put(telemetry)
+            return
+        self._store_ticks(session)
+        session.on_tick(telemetry)
+        if not self._spare and session.busy:
+            request = session.next_request(ahead=True)
+            if request is not None:
+                self._spare.append(request)
 
     def cycle_ended(self, record: CycleRecord) -> None:
         """One of the session's cycles ended (or was cut short): the turn and the record go to the worker."""
-        self._worker.set()
-        self._cycles.put(record)
+        with self._moves:
+            self._worker.set()
+            self._cycles.put(record)
+
+    def keeps(self, request: CycleRequest) -> bool:
+        """``request``, handed out and dropped unplayed (a stand, a stop), is still the session's to play."""
+        session = self.session
+        return session is not None and session.holds(request.tag)
 
     # -- the worker ----------------------------------------------------------------------------------
     def claim(self) -> None:
@@ -89,6 +121,32 @@ class SessionHandoff:
             pass
         return out
 
-    def release(self) -> None:
-        """Give the turn back to the loop's side (the worker: only once nothing is due)."""
-        self._worker.clear()
+    def store_ticks(self) -> None:
+        """Commit the samples queued on the worker's turn (the worker, on its turn)."""
+        if self.session is not None:
+            self._store_ticks(self.session)
+
+    def take_spare(self) -> CycleRequest | None:
+        """Take back the spare before the loop's side hands it out (None: there is none, or it is out)."""
+        try:
+            return self._spare.popleft()
+        except IndexError:
+            return None
+
+    def release(self) -> bool:
+        """Give the turn back to the loop's side (the worker: only once nothing is due). False, the turn
+        kept, when a cycle's end came in meanwhile: the worker stores it first."""
+        with self._moves:
+            if not self._cycles.empty():
+                return False
+            self._worker.clear()
+            return True
+
+    # -- either side, on its turn --------------------------------------------------------------------
+    def _store_ticks(self, session: Any) -> None:
+        while True:
+            try:
+                telemetry = self._ticks.get_nowait()
+            except queue.Empty:
+                return
+            session.on_tick(telemetry)

@@ -48,13 +48,19 @@ class TrainJob(Job):
     (``owns`` is False); the move onto six feet before a rest and the reset gait's walk back come before
     the session's cycles in the scheduler.
 
+    Inside an episode the next cycle is asked for while one plays (``ahead``; the core's client queues it
+    in the core, the in-process loop finds it ready in the handoff), so the robot goes from one cycle to
+    the next without a tick held while the worker stores the last. When a cycle's end ends its episode
+    early (a fall, the area's edge, tracking lost, a fault), the cycle queued after it is cut short at
+    once (:meth:`_cut_overrun`), its samples kept.
+
     A resumed run reopens the run directory of the run it resumes: every sample stored there is kept.
     Turn training learns from the daemon's earlier forward runs' data too (relabelled), as the paper does.
 
     Motor care: every tick feeds a :class:`daisyd.motorcare.MotorCare` (per-motor temperature, work and
     heating over the run, in its progress as ``motors``). When a motor reports more than
-    ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, or the update or
-    the walk back under way): the robot moves onto all six feet and stands there holding its joints,
+    ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, one queued in the
+    core already included, or the update or the walk back under way): the robot moves onto all six feet and stands there holding its joints,
     ``waiting_for`` says which motor is how hot, until every motor is below ``resume_below_c``; then it
     goes on by itself, every sample kept (the next cycle starts from the stand).
     On the hardware an iteration is :data:`HARDWARE_CYCLES_PER_ITERATION` cycles unless asked otherwise,
@@ -62,6 +68,9 @@ class TrainJob(Job):
     """
 
     kind = "train"
+    #: The session's next cycle is queued while one plays (no pause at the boundary): the core's client
+    #: asks for it ahead, except while the reset gait walks back (planned from the last cycle's record).
+    ahead = True
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None,
                  run_dir: str | None = None):
@@ -142,6 +151,16 @@ class TrainJob(Job):
 
     def owns(self, record: CycleRecord) -> bool:
         return False  # the session's cycles come through _on_cycle, never through the base class
+
+    def asks_ahead(self) -> bool:
+        return self._homing is None
+
+    def keeps(self, request: CycleRequest) -> bool:
+        """A cycle dropped unplayed is offered again if the session still holds it, or if it is the move
+        onto six feet of a rest the worker waits for; never a reset cycle (planned from a pose gone by)."""
+        if request.tag == REST_TAG:
+            return not self._rested.is_set()
+        return self.turn.keeps(request)
 
     # -- loop thread ---------------------------------------------------------------------------------
     def schedule(self, last: CycleRecord | None) -> CycleRequest | None:
@@ -302,6 +321,7 @@ class TrainJob(Job):
         reason, self._fault = self._fault, None
         self._drain_cut_cycle(session)
         session.end_episode("fault")
+        self._cut_overrun(session)
         self.ctx.events.post("train_fault", f"training run {self.run_id} paused by a fault: {reason}",
                              level="error", run_id=self.run_id, reason=reason)
         if not self._wait_for_operator(
@@ -355,6 +375,10 @@ class TrainJob(Job):
                                 f"is below {care.resume_below_c:g} deg C")
 
         say(joint, temp)
+        if self.session is not None:
+            # The next training cycle, not started yet, waits until after the rest; one started already
+            # (queued in the core while the last played) is the cycle in progress, and the rest follows it.
+            self._take_back_spare(self.session)
         self.ctx.events.post("train_cooling", f"training run {self.run_id} rests the motors: {joint} at {temp:.0f} "
                              f"deg C (above {care.pause_above_c:g})", level="warning", run_id=self.run_id,
                              joint=joint, temperature_c=round(temp, 1))
@@ -443,10 +467,15 @@ class TrainJob(Job):
 
     def _drain_cut_cycle(self, session: Any, timeout: float = 2.0) -> None:
         """The cycle cut short by a stop or a fault reaches us after it: keep its samples too (waits up
-        to ``timeout`` s for it)."""
+        to ``timeout`` s for it). The cycles handed out that never started are taken back."""
         deadline = time.monotonic() + timeout
-        while session.busy and time.monotonic() < deadline:
+        while time.monotonic() < deadline:
             self._drain(session, timeout=0.05)
+            self.turn.store_ticks()  # a cycle that started while the turn was the worker's is in flight
+            if not session.in_flight:
+                break
+        self._take_back_spare(session)
+        session.forget_unstarted()
 
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
         """Store the session's cycles that ended (waits up to ``timeout`` s for one); the turn goes back
@@ -454,12 +483,40 @@ class TrainJob(Job):
         records = self.turn.ended_cycles(timeout)
         if not records:
             return
-        for record in records:
-            session.on_cycle(record)
-            self.cycles_done += int(record.complete)
+        self._store(session, records)
+        self._cut_overrun(session)
         if (not session.update_due and not session.episode_over and not session.finished
                 and self.motor_care.too_hot() is None):
             self.turn.release()  # else the worker sees to it (and rests the motors first if they are hot)
+
+    def _take_back_spare(self, session: Any) -> None:
+        """The session's next cycle, asked for ahead and not handed to the loop yet, is not played."""
+        spare = self.turn.take_spare()
+        if spare is not None:
+            session.forget_unstarted([spare.tag])
+
+    def _store(self, session: Any, records: list[CycleRecord]) -> None:
+        """Store ended cycles (on the worker's turn), after the samples queued while they played."""
+        self.turn.store_ticks()
+        for record in records:
+            session.on_cycle(record)
+            self.cycles_done += int(record.complete)
+        self.turn.store_ticks()
+
+    def _cut_overrun(self, session: Any) -> None:
+        """A cycle's end ended its episode early (a fall, the area's edge, tracking lost, a fault) while
+        the next cycle was handed out ahead: that one does not play on. Not started, it is taken back;
+        playing, it is cut short at once, its samples stored with the episode it ran past."""
+        if not session.overrun():
+            return
+        self._take_back_spare(session)
+        if not session.overrun():
+            return
+        # The record of a cycle it cuts short reaches the listeners before abort_cycle returns (in
+        # process: inside it; from the core: ahead of the reply naming it).
+        self.ctx.runner.abort_cycle()
+        self._store(session, self.turn.ended_cycles(timeout=0.0))
+        session.forget_unstarted(session.overrun())  # dropped from the core's slot unplayed
 
     def progress(self) -> dict[str, Any]:
         return {"state": self.state, "primitive": self.params.get("primitive"), **self.latest,
