@@ -99,13 +99,36 @@ def test_the_next_cycle_plays_at_the_boundary_while_the_worker_stores_the_last(t
         tags = [t.cycle_tag for t in ticks]
         first = tags[0]
         assert first and set(tags) == {first} and session.busy
-        # The worker has not stored the first cycle yet; the second plays from the next tick all the same.
+        # The worker has not stored the first cycle yet; the second plays from the next tick all the same,
+        # its samples committed as they come while the worker is not inside the session.
         for _ in range(10):
             loop.tick()
         second = ticks[-1].cycle_tag
         assert second not in ("", first) and ticks[-11].cycle_tag == first
+        assert session.samples > CONFIG.samples_per_cycle
+        # The worker inside the session (its lock held): the loop's side does not wait for it, the samples
+        # wait on the queue, and are committed at the first tick after the worker is out.
+        inside, out = threading.Event(), threading.Event()
+
+        def worker_inside() -> None:
+            with session._lock:
+                inside.set()
+                out.wait(10.0)
+
+        worker = threading.Thread(target=worker_inside)
+        worker.start()
+        inside.wait(5.0)
         stored = session.samples
-        assert stored <= CONFIG.samples_per_cycle  # the second's samples wait for the worker
+        started = time.perf_counter()
+        for _ in range(6):
+            loop.tick()
+        assert time.perf_counter() - started < 1.0
+        waiting = sum(t.sample is not None for t in ticks[-6:])
+        assert waiting >= 3 and session.samples == stored
+        out.set()
+        worker.join(5.0)
+        loop.tick()
+        assert session.samples == stored + waiting + (ticks[-1].sample is not None)  # the tick's own, if it took one
         # The worker: stores the first cycle and the second's samples so far, and gives the turn back.
         records = turn.ended_cycles(timeout=0.0)
         assert [r.tag for r in records] == [first]

@@ -173,8 +173,11 @@ class SampleStore:
                         (cycle, k, float(phase), state_to_blob(state), np.asarray(action, np.float64).tobytes(),
                          np.asarray(target, np.float64).tobytes()))
 
-    def close_cycle(self, cycle: int, end: RobotState | None, complete: bool, rewards: RewardConfig) -> bool:
-        """Record the cycle's end, compute its transitions with every primitive's reward, and fsync.
+    def close_cycle(self, cycle: int, end: RobotState | None, complete: bool, rewards: RewardConfig,
+                    fsync: bool = True) -> bool:
+        """Record the cycle's end, compute its transitions with every primitive's reward, and fsync (unless
+        ``fsync`` is False: the caller calls :meth:`fsync` itself; committed, the cycle survives the process
+        being killed all the same).
 
         Returns True when the robot fell during the cycle. A cycle without an end state (the process
         died) closes on its own samples: each sample but the last gets a transition."""
@@ -211,7 +214,8 @@ class SampleStore:
         except BaseException:
             self.db.execute("ROLLBACK")
             raise
-        self.fsync()
+        if fsync:
+            self.fsync()
         return fell
 
     def close_open_cycles(self, rewards: RewardConfig) -> list[int]:

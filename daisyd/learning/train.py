@@ -46,6 +46,7 @@ import fcntl
 import io
 import math
 import os
+import queue
 import subprocess
 import threading
 import time
@@ -976,6 +977,21 @@ class TrainingSession:
                 return
             self._write_sample(active, sample.index, sample.phase, sample.state, sample.action, sample.target)
 
+    def on_ticks(self, pending: queue.SimpleQueue[Telemetry], wait: bool = True) -> bool:
+        """Commit the ticks waiting on ``pending``, oldest first (:meth:`on_tick` each). ``wait`` False:
+        only if no other thread is inside the session at this instant (else False: they wait there)."""
+        if not self._lock.acquire(blocking=wait):
+            return False
+        try:
+            while True:
+                try:
+                    telemetry = pending.get_nowait()
+                except queue.Empty:
+                    return True
+                self.on_tick(telemetry)
+        finally:
+            self._lock.release()
+
     def on_cycle(self, record: CycleRecord) -> None:
         """Cycle listener: stores the cycle's transitions (fsynced) and advances the protocol."""
         if record.tag not in self._out:
@@ -990,7 +1006,9 @@ class TrainingSession:
                 self.episode_over = True
                 self._mark_overrun()
                 return
-            fell = self.store.close_cycle(active.cycle_id, record.end, record.complete, self.config.rewards)
+            # Fsynced below, out of the lock: meanwhile the next cycle's samples can be committed.
+            fell = self.store.close_cycle(active.cycle_id, record.end, record.complete, self.config.rewards,
+                                          fsync=False)
             self._load_new_transitions()
             progress: Progress | None
             if active.overrun:
@@ -1009,6 +1027,7 @@ class TrainingSession:
                 progress = self._progress("cycle")
             if self.episode_over:
                 self._mark_overrun()
+        self.store.fsync()
         if self.on_progress is not None and progress is not None:
             self.on_progress(progress)
 

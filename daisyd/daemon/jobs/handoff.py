@@ -17,16 +17,19 @@ Two turns, and who moves between them::
       |  reset, the end is due: the worker sees to it), or one of its cycles ended (cycle_ended: the
       v  record goes to the worker); the worker: a fault stopped the motors (claim)
     WORKER  the worker is inside the session (ended_cycles, store_ticks, then whatever is due); the
-            loop's side does not call into it: it hands out the spare if there is one (asked for
-            before: the next cycle plays at the boundary, its samples wait for the worker in a queue),
-            else nothing (the robot stands: the core, or the loop, holds the joints).
+            loop's side hands out the spare if there is one (asked for before: the next cycle plays at
+            the boundary), else nothing (the robot stands: the core, or the loop, holds the joints). It
+            calls into the session only to commit a sample, and only while the worker is not inside it
+            at that instant (its lock taken without waiting); otherwise the sample waits on a queue for
+            whoever is inside next.
       |  the worker, only: nothing is due any more and no cycle's end waits (release)
       v
     LOOP
 
-The loop's side never takes a lock the worker holds for longer than a few bytecodes: it reads one flag
-and puts records and ticks on queues. A sample taken while the turn is the worker's is not lost: it
-waits on the queue for whoever has the turn next, and it is in its cycle's record too.
+The loop's side never waits for a lock the worker holds for longer than a few bytecodes: it reads one
+flag, puts records and ticks on queues, and tries the session's lock without waiting. A sample that
+waits on the queue is in memory only until then (the worker stores a cycle's transitions with the lock
+held, a few milliseconds, and fsyncs them after letting go of it); it is in its cycle's record too.
 """
 
 from __future__ import annotations
@@ -77,14 +80,16 @@ class SessionHandoff:
         return request
 
     def on_tick(self, telemetry: Telemetry) -> None:
-        """Commit the tick's sample (on the worker's turn: queue it for the worker), and while a cycle
-        plays, have the next one ready (the spare)."""
+        """Commit the tick's sample (on the worker's turn: unless the worker is inside the session, see
+        the module docstring), and while a cycle plays, have the next one ready (the spare)."""
         session = self.session
         if session is None:
             return
         if self._worker.is_set():
             if telemetry.sample is not None and session.holds(telemetry.cycle_tag):
                 self._ticks.put(telemetry)
+            if not self._ticks.empty():
+                session.on_ticks(self._ticks, wait=False)  # now, unless the worker is inside the session
             return
         self._store_ticks(session)
         session.on_tick(telemetry)
@@ -144,9 +149,5 @@ class SessionHandoff:
 
     # -- either side, on its turn --------------------------------------------------------------------
     def _store_ticks(self, session: Any) -> None:
-        while True:
-            try:
-                telemetry = self._ticks.get_nowait()
-            except queue.Empty:
-                return
-            session.on_tick(telemetry)
+        if not self._ticks.empty():
+            session.on_ticks(self._ticks)
