@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -122,6 +123,29 @@ def test_fitter_plays_balanced_random_rounds_and_makes_up_for_lost_tracking() ->
     models = fitter.result()
     assert list(models.counts) == [2, 2, 2, 2]
     np.testing.assert_allclose(models.delta("forward"), [0.1, 0.0, 0.0])
+
+
+def test_a_fitter_asked_ahead_plays_what_one_asked_at_each_boundary_plays() -> None:
+    """Asked for cycle k+1 while k plays, with the record of k-1 (the control core's client): the cycles
+    handed out count as played, so it plays the same rounds and no more; then it waits for none."""
+    at_boundary = CoarseFitter(gait_library(), cycles=8, seed=4)
+    ahead = CoarseFitter(gait_library(), cycles=8, seed=4)
+    played: list[str] = []
+    request = at_boundary(None)
+    while request is not None:
+        played.append(request.name)
+        request = at_boundary(record(request.name, state(0, 0, 0), state(0.1, 0, 0)))
+    handed = [ahead(None)]
+    made: list[Any] = []  # the records of the cycles played, in order
+    while handed[-1] is not None:
+        i = len(handed) - 1  # cycle i plays: k+1 is asked for with the record of k-1
+        handed.append(ahead(made[i - 1] if i >= 1 else None))
+        assert ahead.outstanding == sum(r is not None for r in handed) - i
+        made.append(record(handed[i].name, state(0, 0, 0), state(0.1, 0, 0)))  # type: ignore[union-attr]
+    assert [r.name for r in handed if r is not None] == played and ahead.done
+    assert ahead.outstanding == 1  # the last record is not in: the driver waits for it
+    assert ahead(made[-1]) is None
+    assert ahead.outstanding == 0 and list(ahead.result().counts) == list(at_boundary.result().counts)
 
 
 def test_fit_in_sim_separates_the_primitives_and_round_trips_through_the_library(tmp_path: Path) -> None:

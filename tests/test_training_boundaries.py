@@ -1,6 +1,7 @@
-"""A daemon training run's cycles back to back: inside an episode the next cycle is queued while one
+"""A daemon run's cycles back to back. Training: inside an episode the next cycle is queued while one
 plays, so the robot is never held between them, in process and on the control core; an episode that
-ends early (the tracked area's edge) cuts short the cycle queued after it; every sample taken is stored."""
+ends early (the tracked area's edge) cuts short the cycle queued after it; every sample taken is stored.
+Fitting: on the control core, every cycle is queued before the one before it ends."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from daisyd.daemon.app import create_app
 from daisyd.daemon.config import load_config
 from daisyd.daemon.service import Daemon
 from daisyd.learning.storage import SampleStore
+from daisyd.planner.coarse import FIT_TAG, CoarseFitter
 
 TRAIN = {"primitive": "forward", "iterations": 1, "cycles_per_iteration": 4, "updates_per_iteration": 5,
          "episode_cycles": 4, "init_candidates": 1}
@@ -92,3 +94,32 @@ def test_an_episode_ended_at_the_area_s_edge_cuts_short_the_cycle_queued_after_i
     # The cycle queued after the first was cut short within ticks of the first's end, its samples kept.
     cut = [(complete, n) for _, complete, n in rows if not complete]
     assert cut and all(n < 100 for _, n in cut), rows
+
+
+def test_fit_cycles_are_queued_in_the_core_before_the_boundary(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With a daemon slow to answer (each draw of the next cycle takes 8 ticks), no tick is held between two."""
+    draw = CoarseFitter.__call__
+
+    def slow_draw(fitter: CoarseFitter, last: object) -> object:
+        if not fitter.done:
+            time.sleep(0.04)
+        return draw(fitter, last)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(CoarseFitter, "__call__", slow_draw)
+    gait_library(tmp_path / "library", fit_cycles=0)
+    daemon = Daemon(load_config(None, data_dir=str(tmp_path), camera_hz=0.0, allowed_hosts=["testserver"],
+                                control_process=True))
+    tags: list[str] = []
+    with TestClient(create_app(daemon)) as client:
+        client.headers["Authorization"] = f"Bearer {daemon.token}"
+        daemon.runner.add_listeners(tick=lambda tel: tags.append(tel.cycle_tag))
+        assert client.post("/api/enable").status_code == 200
+        r = client.post("/api/fit", json={"cycles": 8})
+        assert r.status_code == 201, r.text
+        run_id = r.json()["run_id"]
+        run = wait_for(lambda: q if (q := client.get(f"/api/runs/{run_id}").json())["status"] not in
+                       ("running", "starting") else None, timeout=60.0)
+    assert run["status"] == "done", run
+    first, last = tags.index(FIT_TAG), len(tags) - 1 - tags[::-1].index(FIT_TAG)
+    assert set(tags[first:last + 1]) == {FIT_TAG}
+    assert run["progress"]["played"] == 8 and (last - first + 1) >= 8 * 190  # 8 cycles of 1 s, 200 Hz or more

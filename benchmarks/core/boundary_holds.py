@@ -2,7 +2,8 @@
 
 ``play`` (default): the daemon in this process with ``control_process = true`` plays ``--cycles`` cycles of
 the forward primitive; counted, over every tick the daemon was sent: the boundaries at which the core held
-the joints before the next cycle came, and for how many ticks.
+the joints before the next cycle came, and for how many ticks. ``--fit``: the same over a coarse-model fit
+of ``--cycles`` cycles (``POST /api/fit``).
 
 ``--train``: a training run of the forward primitive (``--iterations``, ``--cycles-per-iteration``,
 ``--episode-cycles``), on the core, or with ``--in-process`` on the daemon's own loop. Counted at every
@@ -13,7 +14,7 @@ samples the session's cycles took (none may be missing). ``--slow-fsync-ms N``: 
 N ms more (a slow disk: an SD card on the robot's computer), so that storing a cycle takes the worker
 longer than a tick. Prints one JSON line.
 
-    .venv/bin/python benchmarks/core/boundary_holds.py [--cycles 20] [--period 0.5]
+    .venv/bin/python benchmarks/core/boundary_holds.py [--cycles 20] [--period 0.5] [--fit]
     .venv/bin/python benchmarks/core/boundary_holds.py --train [--in-process] [--iterations 2] [--slow-fsync-ms 80]
 """
 
@@ -56,25 +57,29 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
     _walking_library(tmp / "library")
     daemon = Daemon(load_config(None, data_dir=str(tmp), camera_hz=0.0, allowed_hosts=["testserver"],
                                 control_process=True, rate_hz=200.0))
-    names: list[str] = []
+    tags: list[str] = []
     with TestClient(create_app(daemon)) as c:
         c.headers["Authorization"] = f"Bearer {daemon.token}"
-        daemon.runner.add_listeners(tick=lambda tel: names.append(tel.primitive))
+        daemon.runner.add_listeners(tick=lambda tel: tags.append(tel.cycle_tag))
         c.post("/api/enable").raise_for_status()
-        run = c.post("/api/play", json={"primitive": "forward", "cycles": args.cycles, "period_s": args.period}).json()
+        if args.fit:
+            run = c.post("/api/fit", json={"cycles": args.cycles}).json()
+        else:
+            run = c.post("/api/play", json={"primitive": "forward", "cycles": args.cycles,
+                                            "period_s": args.period}).json()
         _wait(c, run["run_id"])
-    first = names.index("forward")
-    last = len(names) - 1 - names[::-1].index("forward")
+    played = [i for i, tag in enumerate(tags) if tag]
     holds: list[int] = []
     run_length = 0
-    for name in names[first:last + 1]:
-        if name == "forward":
+    for tag in tags[played[0]:played[-1] + 1]:
+        if tag:
             if run_length:
                 holds.append(run_length)
             run_length = 0
         else:
             run_length += 1
-    return {"mode": "play", "cycles": args.cycles, "period_s": args.period, "boundaries": args.cycles - 1,
+    return {"mode": "fit" if args.fit else "play", "cycles": args.cycles,
+            "period_s": None if args.fit else args.period, "boundaries": args.cycles - 1,
             "boundaries_held": len(holds), "hold_ticks": holds, "load": _load()}
 
 
@@ -115,6 +120,7 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=20)
     parser.add_argument("--period", type=float, default=0.5, help="cycle period (s)")
     parser.add_argument("--train", action="store_true", help="a training run instead of a play run")
+    parser.add_argument("--fit", action="store_true", help="a coarse-model fit instead of a play run")
     parser.add_argument("--in-process", action="store_true", help="--train on the daemon's own loop")
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--cycles-per-iteration", type=int, default=6)

@@ -275,6 +275,11 @@ class CoarseFitter:
     gets more, up to ``cycles`` extra in all; then the scheduler returns None and :meth:`result`
     gives the models. Records of cycles it did not ask for are ignored; all of its own are kept in
     :attr:`records`.
+
+    Its next cycle does not depend on the record of the one playing, so it can be asked ahead
+    (:class:`daisyd.control.AheadScheduler`): the cycles handed out whose records are not in yet
+    (:attr:`outstanding`) count as played; once :attr:`done`, :meth:`result` waits for none of them, so
+    a driver asking ahead waits until :attr:`outstanding` is 0 first.
     """
 
     def __init__(self, library: PrimitiveLibrary, cycles: int = 50, period_s: float | None = None,
@@ -295,6 +300,7 @@ class CoarseFitter:
         self.records: list[CycleRecord] = []
         self._round: list[str] = []
         self._done = False
+        self._outstanding = 0
         self._lock = threading.Lock()
 
     def _tracked_counts(self) -> dict[str, int]:
@@ -305,7 +311,7 @@ class CoarseFitter:
         return counts
 
     def _next_name(self) -> str | None:
-        played = len(self.records)
+        played = len(self.records) + self._outstanding
         if played < self.cycles:
             if not self._round:
                 self._round = [str(n) for n in self.rng.permutation(list(self.names))]
@@ -319,17 +325,24 @@ class CoarseFitter:
         with self._lock:
             if last is not None and last.tag == FIT_TAG:
                 self.records.append(last)
+                self._outstanding = max(0, self._outstanding - 1)
             if self._done:
                 return None
             name = self._next_name()
             if name is None:
                 self._done = True
                 return None
+            self._outstanding += 1
             return CycleRequest(name, self.library[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=FIT_TAG)
 
     @property
     def done(self) -> bool:
         return self._done
+
+    @property
+    def outstanding(self) -> int:
+        """Cycles handed out whose records have not come back yet."""
+        return self._outstanding
 
     def progress(self) -> FitProgress:
         with self._lock:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,8 @@ class FitJob(Job):
     """
 
     kind = "fit"
+    #: The next cycle is drawn whatever the last did: queued while one plays, no pause at the boundary.
+    ahead = True
 
     def __init__(self, ctx: JobContext, params: dict[str, Any], resumed_from: int | None = None,
                  previous_rows: list[dict[str, Any]] | None = None):
@@ -60,6 +63,10 @@ class FitJob(Job):
         path = self.run_dir() / "cycles.jsonl"
         append_jsonl(path, self.previous_rows)
         while not self.stop_event.is_set() and not self.fitter.done:
+            append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
+        # Asked ahead: the last cycles' records reach the fitter at the boundaries after them.
+        deadline = time.monotonic() + 2 * self.fitter.period_s + 5.0
+        while not self.stop_event.is_set() and self.fitter.outstanding and time.monotonic() < deadline:
             append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         if self.stop_event.is_set() and not self.fitter.done:
