@@ -943,8 +943,9 @@ class TrainingSession:
                                 active.tag)
 
     def _boundary_out(self) -> bool:
-        """The cycles out, once ended, make an update, an episode's end or a validation's end due (lock
-        held): nothing more is handed out after them (the policy, the episode or the purpose changes)."""
+        """The cycles out, once ended, make an update, an episode's end or a validation's end due:
+        nothing more is handed out after them (the policy, the episode or the purpose changes). Reads
+        only (checked before the lock too)."""
         n = len(self._out)
         if n == 0:
             return False

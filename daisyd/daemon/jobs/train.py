@@ -60,9 +60,10 @@ class TrainJob(Job):
     Motor care: every tick feeds a :class:`daisyd.motorcare.MotorCare` (per-motor temperature, work and
     heating over the run, in its progress as ``motors``). When a motor reports more than
     ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, one queued in the
-    core already included, or the update or the walk back under way): the robot moves onto all six feet and stands there holding its joints,
-    ``waiting_for`` says which motor is how hot, until every motor is below ``resume_below_c``; then it
-    goes on by itself, every sample kept (the next cycle starts from the stand).
+    core already included, or the update or the walk back under way): the robot moves onto all six feet
+    and stands there holding its joints, ``waiting_for`` says which motor is how hot, until every motor is
+    below ``resume_below_c``; then it goes on by itself, every sample kept (the next cycle starts from the
+    stand).
     On the hardware an iteration is :data:`HARDWARE_CYCLES_PER_ITERATION` cycles unless asked otherwise,
     and the rewards are the paper's hardware weights (Table I's hw-forward / hw-turn).
     """
