@@ -125,6 +125,23 @@ def test_fitter_plays_balanced_random_rounds_and_makes_up_for_lost_tracking() ->
     np.testing.assert_allclose(models.delta("forward"), [0.1, 0.0, 0.0])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(seed: int) -> None:
+    """The first round lost tracking on both turns, and the fitter is asked ahead (for k+1 while k
+    plays, with the record of k-1): the next two cycles are one of each turn, a cycle out counting for
+    its primitive (drawn from the records alone, one turn could be played until the cap)."""
+    fitter = CoarseFitter(gait_library(), cycles=4, seed=seed)
+    handed = [fitter(None)]
+    made: list[Any] = []
+    while handed[-1] is not None:
+        i = len(handed) - 1
+        handed.append(fitter(made[i - 1] if i >= 1 else None))
+        name = handed[i].name  # type: ignore[union-attr]
+        made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=not (name.startswith("turn") and i < 4))))
+    played = [r.name for r in handed if r is not None]
+    assert sorted(played[4:]) == ["turn_left", "turn_right"] and fitter.done
+
+
 def test_a_fitter_asked_ahead_plays_what_one_asked_at_each_boundary_plays() -> None:
     """Asked for cycle k+1 while k plays, with the record of k-1 (the control core's client): the cycles
     handed out count as played, so it plays the same rounds and no more; then it waits for none."""

@@ -3,7 +3,8 @@
 ``play`` (default): the daemon in this process with ``control_process = true`` plays ``--cycles`` cycles of
 the forward primitive; counted, over every tick the daemon was sent: the boundaries at which the core held
 the joints before the next cycle came, and for how many ticks. ``--fit``: the same over a coarse-model fit
-of ``--cycles`` cycles (``POST /api/fit``).
+of ``--cycles`` cycles (``POST /api/fit``); ``--goal``: over a goal run to (3, 0) at horizon 3
+(``POST /api/goals``), with the shipped library and its coarse models.
 
 ``--train``: a training run of the forward primitive (``--iterations``, ``--cycles-per-iteration``,
 ``--episode-cycles``), on the core, or with ``--in-process`` on the daemon's own loop. Counted at every
@@ -14,7 +15,7 @@ samples the session's cycles took (none may be missing). ``--slow-fsync-ms N``: 
 N ms more (a slow disk: an SD card on the robot's computer), so that storing a cycle takes the worker
 longer than a tick. Prints one JSON line.
 
-    .venv/bin/python benchmarks/core/boundary_holds.py [--cycles 20] [--period 0.5] [--fit]
+    .venv/bin/python benchmarks/core/boundary_holds.py [--cycles 20] [--period 0.5] [--fit | --goal]
     .venv/bin/python benchmarks/core/boundary_holds.py --train [--in-process] [--iterations 2] [--slow-fsync-ms 80]
 """
 
@@ -64,10 +65,12 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
         c.post("/api/enable").raise_for_status()
         if args.fit:
             run = c.post("/api/fit", json={"cycles": args.cycles}).json()
+        elif args.goal:
+            run = c.post("/api/goals", json={"waypoints": [[3.0, 0.0]], "horizon": 3, "max_cycles": 60}).json()
         else:
             run = c.post("/api/play", json={"primitive": "forward", "cycles": args.cycles,
                                             "period_s": args.period}).json()
-        _wait(c, run["run_id"])
+        finished = _wait(c, run["run_id"])
     played = [i for i, tag in enumerate(tags) if tag]
     holds: list[int] = []
     run_length = 0
@@ -78,8 +81,10 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
             run_length = 0
         else:
             run_length += 1
-    return {"mode": "fit" if args.fit else "play", "cycles": args.cycles,
-            "period_s": None if args.fit else args.period, "boundaries": args.cycles - 1,
+    cycles = int((finished.get("progress") or {}).get("cycles", 0)) if args.goal else args.cycles
+    return {"mode": "fit" if args.fit else "goal" if args.goal else "play", "status": finished["status"],
+            "cycles": cycles, "period_s": args.period if not (args.fit or args.goal) else None,
+            "boundaries": cycles - 1,
             "boundaries_held": len(holds), "hold_ticks": holds, "load": _load()}
 
 
@@ -121,6 +126,7 @@ def main() -> None:
     parser.add_argument("--period", type=float, default=0.5, help="cycle period (s)")
     parser.add_argument("--train", action="store_true", help="a training run instead of a play run")
     parser.add_argument("--fit", action="store_true", help="a coarse-model fit instead of a play run")
+    parser.add_argument("--goal", action="store_true", help="a goal run instead of a play run")
     parser.add_argument("--in-process", action="store_true", help="--train on the daemon's own loop")
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--cycles-per-iteration", type=int, default=6)

@@ -486,8 +486,10 @@ class CoreClient:
             if scheduler is self._scheduler:
                 return
             self._scheduler = scheduler
-            # A cycle the old scheduler queued is not played.
+            # A cycle the old scheduler queued is not played, and the record of one it played is not
+            # handed to the new one (as on the in-process loop, which hands it to no one).
             self._generation += 1
+            self._pending_last = None
             with contextlib.suppress(CoreGone):
                 self._send(("generation", self._generation))
 

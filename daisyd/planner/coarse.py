@@ -21,6 +21,7 @@ beside the old models) is refused for planning by :func:`check_fitted_on`, and s
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 from collections.abc import Mapping, Sequence
@@ -300,7 +301,8 @@ class CoarseFitter:
         self.records: list[CycleRecord] = []
         self._round: list[str] = []
         self._done = False
-        self._outstanding = 0
+        #: The primitives of the cycles handed out whose records are not in yet, oldest first.
+        self._out: collections.deque[str] = collections.deque()
         self._lock = threading.Lock()
 
     def _tracked_counts(self) -> dict[str, int]:
@@ -311,28 +313,37 @@ class CoarseFitter:
         return counts
 
     def _next_name(self) -> str | None:
-        played = len(self.records) + self._outstanding
+        played = len(self.records) + len(self._out)
         if played < self.cycles:
             if not self._round:
                 self._round = [str(n) for n in self.rng.permutation(list(self.names))]
             return self._round.pop()
         if played >= 2 * self.cycles:
             return None
-        short = [n for n, c in self._tracked_counts().items() if c < self.min_tracked]
-        return str(self.rng.choice(short)) if short else None
+        # Those short of tracked cycles, counting the ones out as tracked: the one furthest short first
+        # (ties drawn), so that no primitive waits behind another's draws until the cap.
+        counts = self._tracked_counts()
+        for name in self._out:
+            counts[name] += 1
+        short = [n for n in self.names if counts[n] < self.min_tracked]
+        if not short:
+            return None
+        draws = self.rng.random(len(short))
+        return min(zip(short, draws, strict=True), key=lambda nd: (counts[nd[0]], nd[1]))[0]
 
     def __call__(self, last: CycleRecord | None) -> CycleRequest | None:
         with self._lock:
             if last is not None and last.tag == FIT_TAG:
                 self.records.append(last)
-                self._outstanding = max(0, self._outstanding - 1)
+                if self._out:
+                    self._out.popleft()
             if self._done:
                 return None
             name = self._next_name()
             if name is None:
                 self._done = True
                 return None
-            self._outstanding += 1
+            self._out.append(name)
             return CycleRequest(name, self.library[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=FIT_TAG)
 
     @property
@@ -342,7 +353,7 @@ class CoarseFitter:
     @property
     def outstanding(self) -> int:
         """Cycles handed out whose records have not come back yet."""
-        return self._outstanding
+        return len(self._out)
 
     def progress(self) -> FitProgress:
         with self._lock:
