@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import signal
 import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from test_daemon_support import Served, gait_library, wait_for
+from test_daemon_support import Served, gait_library, in_process_daemon, wait_for
 
 from daisyd.daemon import db as dbm
 from daisyd.daemon.app import create_app
@@ -167,3 +168,29 @@ def test_a_stop_during_the_updates_ends_the_run_at_once_and_the_resumed_run_find
     again = client.post("/api/runs/stop").json()
     assert again["run_id"] == resumed["run_id"] and again["progress"]["state"] == "stopped"
     assert again["progress"]["samples"] == stopped["progress"]["samples"] and sample_keys(run_dir) == kept
+
+
+def test_a_stop_that_comes_after_the_work_is_done_leaves_the_run_done(tmp_path: Path) -> None:
+    """A run that played all it was asked, stopped in the moment before it is closed: done, not stopped."""
+    from daisyd.daemon.jobs import PlayJob
+
+    gait_library(tmp_path / "library")
+    ended, release = threading.Event(), threading.Event()
+
+    class ClosingLate(PlayJob):
+        def work(self) -> None:
+            super().work()
+            ended.set()
+            release.wait(10.0)  # the moment between the work's end and the run's closing, made long
+
+    with in_process_daemon(tmp_path) as (daemon, client):
+        assert client.post("/api/enable").status_code == 200
+        job = daemon.jobs.start(ClosingLate(daemon.jobs.ctx, {"primitive": "forward", "cycles": 1, "period_s": 0.5}))
+        assert ended.wait(20.0)
+        stopper = threading.Thread(target=daemon.jobs.stop, args=("a stop too late",))
+        stopper.start()
+        wait_for(lambda: job.stop_event.is_set(), timeout=5.0)
+        release.set()
+        stopper.join(10.0)
+        run = client.get(f"/api/runs/{job.run_id}").json()
+        assert run["status"] == dbm.DONE and run["progress"]["cycles"] == 1, run

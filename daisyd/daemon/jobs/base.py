@@ -93,6 +93,9 @@ class Job(ABC):
         self.run_id: int = 0
         self.stop_event = threading.Event()
         self.final_status = dbm.DONE
+        #: Set by :meth:`work` once the run did all it was for (saved what it made, played what it was
+        #: asked): the run is done then, whatever stop arrives before it is closed.
+        self.completed = False
         self.state = "starting"
         self.error: str | None = None
         self.records: queue.SimpleQueue[CycleRecord] = queue.SimpleQueue()
@@ -252,7 +255,12 @@ class JobManager:
         try:
             job.state = "running"
             job.work()
-            status = dbm.STOPPED if job.stop_event.is_set() and job.final_status == dbm.DONE else job.final_status
+            if job.completed:
+                status = dbm.DONE  # a stop that came after the work was all done stops nothing
+            elif job.stop_event.is_set() and job.final_status == dbm.DONE:
+                status = dbm.STOPPED
+            else:
+                status = job.final_status
         except Exception as e:  # noqa: BLE001 - a failed job is recorded, the daemon carries on
             job.error = f"{type(e).__name__}: {e}"
             status = dbm.FAILED

@@ -78,6 +78,7 @@ class FitJob(Job):
                                                                       "cycles": len(self.fitter.records)}}
         self.version = self.ctx.library.save(library)
         self.models = models.to_section()
+        self.completed = True
 
     def progress(self) -> dict[str, Any]:
         p = self.fitter.progress()

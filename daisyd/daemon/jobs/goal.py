@@ -127,6 +127,7 @@ class GoalJob(Job):
         if damage is not None:
             self._report_damage(damage)
         status = dbm.DONE if s.done else self.final_status
+        self.completed = s.done and damage is None
         distance = s.distance_m if math.isfinite(s.distance_m) else None
         self.ctx.db.finish_goal(self.goal_id, status, s.reached if s.done else None, distance, s.cycles,
                                 [list(p) for p in s.path])

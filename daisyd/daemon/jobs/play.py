@@ -48,6 +48,7 @@ class PlayJob(Job):
             append_jsonl(path, [cycle_summary(r) for r in records])
         for r in self.take_records(timeout=0.0):
             append_jsonl(path, [cycle_summary(r)])
+        self.completed = self.cycles_done >= self.cycles
 
     def progress(self) -> dict[str, Any]:
         out: dict[str, Any] = {"state": self.state, "cycles": self.cycles_done, "of": self.cycles,

@@ -88,6 +88,7 @@ class RecoverJob(Job):
             **recovered.provenance.get("recovery", {}), "run_id": self.run_id, "from_version": self.library.version}}
         self.result = result
         self.version = self.ctx.library.save(recovered)
+        self.completed = True
         self.ctx.events.post("library_recovered", f"library version {self.version}: version {self.library.version} "
                              f"recovered for {self.dead.to_text()} in {result.samples} samples (re-trained: "
                              f"{', '.join(result.retrained) or 'none'})", run_id=self.run_id,

@@ -273,6 +273,7 @@ class TrainJob(Job):
         if session.finished:
             command = f"POST /api/train {json.dumps(self.params)} (daemon run {self.run_id})"
             self.version = self.ctx.library.write(lambda d: int(session.export_selected(d, command=command)[0]))
+            self.completed = True
         else:
             self.final_status = dbm.INTERRUPTED if self.final_status == dbm.INTERRUPTED else dbm.STOPPED
 
