@@ -80,6 +80,20 @@ def test_a_second_cycle_is_handed_out_while_one_plays_never_past_a_boundary(tmp_
         loop.abort()
         assert session.overrun() == [spare.tag] and session.forget_unstarted() == 1
         assert not session.busy and session.overrun() == []
+        # A cycle whose end never comes (its record lost): closed on the samples it has, none lost.
+        session.start_episode()
+        lost = session.next_request(ahead=True)
+        assert lost is not None
+        stored = session.samples
+        loop.start(lost)
+        for _ in range(6):
+            loop.tick()
+        loop.tick_listeners.remove(session.on_tick)  # the driver loses the rest of it
+        loop.cycle_listeners.remove(session.on_cycle)
+        loop.abort()
+        taken = session.samples - stored
+        assert taken >= 3 and session.in_flight and session.close_unended() == 1
+        assert not session.busy and session.episode_over and session.samples == stored + taken
     finally:
         session.close()
 

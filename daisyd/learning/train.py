@@ -880,6 +880,21 @@ class TrainingSession:
                 del self._out[t]
             return len(gone)
 
+    def close_unended(self) -> int:
+        """Close the cycles out that started and whose ends never came (a driver that lost them: the
+        loop's record of a cycle cut short did not arrive) on the samples they have, as a restart on the
+        run directory would; the episode is over. Returns how many."""
+        with self._lock:
+            started = [t for t, a in self._out.items() if a.cycle_id is not None]
+            for t in started:
+                active = self._out.pop(t)
+                assert active.cycle_id is not None
+                self.store.close_cycle(active.cycle_id, None, False, self.config.rewards)
+            if started:
+                self._load_new_transitions()
+                self.episode_over = True
+            return len(started)
+
     def holds(self, tag: str) -> bool:
         """``tag`` is a cycle handed out that has not ended (nor been taken back)."""
         return tag in self._out

@@ -478,6 +478,10 @@ class TrainJob(Job):
                 break
         self._take_back_spare(session)
         session.forget_unstarted()
+        if session.close_unended():  # its record never came: closed on the samples it has, none lost
+            self.ctx.events.post("train_cycle_lost_end", f"training run {self.run_id}: a cut cycle's record did "
+                                 "not arrive; it is closed on the samples stored", level="warning",
+                                 run_id=self.run_id)
 
     def _drain(self, session: Any, timeout: float = 0.05) -> None:
         """Store the session's cycles that ended (waits up to ``timeout`` s for one); the turn goes back
