@@ -129,7 +129,8 @@ def test_fitter_plays_balanced_random_rounds_and_makes_up_for_lost_tracking() ->
 def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(seed: int) -> None:
     """The first round lost tracking on both turns, and the fitter is asked ahead (for k+1 while k
     plays, with the record of k-1): the next two cycles are one of each turn, a cycle out counting for
-    its primitive (drawn from the records alone, one turn could be played until the cap)."""
+    its primitive (drawn from the records alone, one turn could be played until the cap). Then, with
+    the last records in, it is done."""
     fitter = CoarseFitter(gait_library(), cycles=4, seed=seed)
     handed = [fitter(None)]
     made: list[Any] = []
@@ -139,7 +140,24 @@ def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(see
         name = handed[i].name  # type: ignore[union-attr]
         made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=not (name.startswith("turn") and i < 4))))
     played = [r.name for r in handed if r is not None]
-    assert sorted(played[4:]) == ["turn_left", "turn_right"] and fitter.done
+    assert sorted(played[4:]) == ["turn_left", "turn_right"] and not fitter.done
+    assert fitter(made[-1]) is None and fitter.done and fitter.outstanding == 0
+
+
+def test_a_fitter_asked_ahead_is_not_done_while_a_cycle_out_may_come_back_untracked() -> None:
+    fitter = CoarseFitter(gait_library(), cycles=4, seed=0)
+    handed = [fitter(None)]
+    made: list[Any] = []
+    while handed[-1] is not None:
+        i = len(handed) - 1
+        handed.append(fitter(made[i - 1] if i >= 1 else None))
+        name = handed[i].name  # type: ignore[union-attr]
+        made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=i != 3)))
+    assert len(handed) == 5 and not fitter.done  # asked while the fourth played: nothing more for now
+    again = fitter(made[-1])  # the fourth came back untracked: its primitive gets another cycle
+    assert again is not None and again.name == handed[3].name and not fitter.done  # type: ignore[union-attr]
+    assert fitter(record(again.name, state(0, 0, 0), state(0.1, 0, 0))) is None and fitter.done
+    assert list(fitter.result().counts) == [1, 1, 1, 1]
 
 
 def test_a_fitter_asked_ahead_plays_what_one_asked_at_each_boundary_plays() -> None:
@@ -159,9 +177,9 @@ def test_a_fitter_asked_ahead_plays_what_one_asked_at_each_boundary_plays() -> N
         handed.append(ahead(made[i - 1] if i >= 1 else None))
         assert ahead.outstanding == sum(r is not None for r in handed) - i
         made.append(record(handed[i].name, state(0, 0, 0), state(0.1, 0, 0)))  # type: ignore[union-attr]
-    assert [r.name for r in handed if r is not None] == played and ahead.done
-    assert ahead.outstanding == 1  # the last record is not in: the driver waits for it
-    assert ahead(made[-1]) is None
+    assert [r.name for r in handed if r is not None] == played
+    assert ahead.outstanding == 1 and not ahead.done  # the last record is not in: it may call for more
+    assert ahead(made[-1]) is None and ahead.done
     assert ahead.outstanding == 0 and list(ahead.result().counts) == list(at_boundary.result().counts)
 
 

@@ -279,8 +279,9 @@ class CoarseFitter:
 
     Its next cycle does not depend on the record of the one playing, so it can be asked ahead
     (:class:`daisyd.control.AheadScheduler`): the cycles handed out whose records are not in yet
-    (:attr:`outstanding`) count as played; once :attr:`done`, :meth:`result` waits for none of them, so
-    a driver asking ahead waits until :attr:`outstanding` is 0 first.
+    (:attr:`outstanding`) count as played, and as tracked for their primitive. It is :attr:`done` only
+    once every record is in (a cycle out may come back untracked and call for another); until then
+    a None means "nothing more for now".
     """
 
     def __init__(self, library: PrimitiveLibrary, cycles: int = 50, period_s: float | None = None,
@@ -341,7 +342,7 @@ class CoarseFitter:
                 return None
             name = self._next_name()
             if name is None:
-                self._done = True
+                self._done = not self._out  # with cycles out, their records may still call for more
                 return None
             self._out.append(name)
             return CycleRequest(name, self.library[name], self.period_s, defaults.SAMPLES_PER_CYCLE, tag=FIT_TAG)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -62,11 +61,8 @@ class FitJob(Job):
 
         path = self.run_dir() / "cycles.jsonl"
         append_jsonl(path, self.previous_rows)
+        # Asked ahead, the fitter is done once the last cycles' records reached it (at the boundaries after them).
         while not self.stop_event.is_set() and not self.fitter.done:
-            append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
-        # Asked ahead: the last cycles' records reach the fitter at the boundaries after them.
-        deadline = time.monotonic() + 2 * self.fitter.period_s + 5.0
-        while not self.stop_event.is_set() and self.fitter.outstanding and time.monotonic() < deadline:
             append_jsonl(path, [cycle_summary(r) for r in self.take_records()])
         append_jsonl(path, [cycle_summary(r) for r in self.take_records(timeout=0.0)])
         if self.stop_event.is_set() and not self.fitter.done:
