@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -125,20 +126,29 @@ def test_fitter_plays_balanced_random_rounds_and_makes_up_for_lost_tracking() ->
     np.testing.assert_allclose(models.delta("forward"), [0.1, 0.0, 0.0])
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(seed: int) -> None:
-    """The first round lost tracking on both turns, and the fitter is asked ahead (for k+1 while k
-    plays, with the record of k-1): the next two cycles are one of each turn, a cycle out counting for
-    its primitive (drawn from the records alone, one turn could be played until the cap). Then, with
-    the last records in, it is done."""
-    fitter = CoarseFitter(gait_library(), cycles=4, seed=seed)
+def ask_ahead(fitter: CoarseFitter, tracked: Callable[[int, str], bool] = lambda i, name: True,
+              ) -> tuple[list[Any], list[Any]]:
+    """Drive ``fitter`` as the control core's client does: cycle k+1 asked for while k plays, with the
+    record of k-1, until it answers None. Returns the requests and the records made (the last not given
+    to it yet); ``tracked(i, name)``: whether cycle i's end is tracked. Checks its count of cycles out."""
     handed = [fitter(None)]
     made: list[Any] = []
     while handed[-1] is not None:
-        i = len(handed) - 1
+        i = len(handed) - 1  # cycle i plays
         handed.append(fitter(made[i - 1] if i >= 1 else None))
-        name = handed[i].name  # type: ignore[union-attr]
-        made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=not (name.startswith("turn") and i < 4))))
+        assert fitter.outstanding == sum(r is not None for r in handed) - i
+        name = handed[i].name
+        made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=tracked(i, name))))
+    return handed, made
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(seed: int) -> None:
+    """The first round lost tracking on both turns, and the fitter is asked ahead: the next two cycles
+    are one of each turn, a cycle out counting for its primitive (drawn from the records alone, one
+    turn could be played until the cap). Then, with the last record in, it is done."""
+    fitter = CoarseFitter(gait_library(), cycles=4, seed=seed)
+    handed, made = ask_ahead(fitter, lambda i, name: not (name.startswith("turn") and i < 4))
     played = [r.name for r in handed if r is not None]
     assert sorted(played[4:]) == ["turn_left", "turn_right"] and not fitter.done
     assert fitter(made[-1]) is None and fitter.done and fitter.outstanding == 0
@@ -146,37 +156,25 @@ def test_primitives_short_of_tracked_cycles_are_each_played_before_any_again(see
 
 def test_a_fitter_asked_ahead_is_not_done_while_a_cycle_out_may_come_back_untracked() -> None:
     fitter = CoarseFitter(gait_library(), cycles=4, seed=0)
-    handed = [fitter(None)]
-    made: list[Any] = []
-    while handed[-1] is not None:
-        i = len(handed) - 1
-        handed.append(fitter(made[i - 1] if i >= 1 else None))
-        name = handed[i].name  # type: ignore[union-attr]
-        made.append(record(name, state(0, 0, 0), state(0.1, 0, 0, valid=i != 3)))
+    handed, made = ask_ahead(fitter, lambda i, name: i != 3)
     assert len(handed) == 5 and not fitter.done  # asked while the fourth played: nothing more for now
     again = fitter(made[-1])  # the fourth came back untracked: its primitive gets another cycle
-    assert again is not None and again.name == handed[3].name and not fitter.done  # type: ignore[union-attr]
+    assert again is not None and again.name == handed[3].name and not fitter.done
     assert fitter(record(again.name, state(0, 0, 0), state(0.1, 0, 0))) is None and fitter.done
     assert list(fitter.result().counts) == [1, 1, 1, 1]
 
 
 def test_a_fitter_asked_ahead_plays_what_one_asked_at_each_boundary_plays() -> None:
-    """Asked for cycle k+1 while k plays, with the record of k-1 (the control core's client): the cycles
-    handed out count as played, so it plays the same rounds and no more; then it waits for none."""
+    """Asked ahead, the cycles handed out count as played, so it plays the same rounds as one asked at
+    each boundary, and no more."""
     at_boundary = CoarseFitter(gait_library(), cycles=8, seed=4)
-    ahead = CoarseFitter(gait_library(), cycles=8, seed=4)
     played: list[str] = []
     request = at_boundary(None)
     while request is not None:
         played.append(request.name)
         request = at_boundary(record(request.name, state(0, 0, 0), state(0.1, 0, 0)))
-    handed = [ahead(None)]
-    made: list[Any] = []  # the records of the cycles played, in order
-    while handed[-1] is not None:
-        i = len(handed) - 1  # cycle i plays: k+1 is asked for with the record of k-1
-        handed.append(ahead(made[i - 1] if i >= 1 else None))
-        assert ahead.outstanding == sum(r is not None for r in handed) - i
-        made.append(record(handed[i].name, state(0, 0, 0), state(0.1, 0, 0)))  # type: ignore[union-attr]
+    ahead = CoarseFitter(gait_library(), cycles=8, seed=4)
+    handed, made = ask_ahead(ahead)
     assert [r.name for r in handed if r is not None] == played
     assert ahead.outstanding == 1 and not ahead.done  # the last record is not in: it may call for more
     assert ahead(made[-1]) is None and ahead.done
