@@ -66,10 +66,9 @@ class SessionHandoff:
         """The session's next cycle: the spare, whoever's turn it is; else, on the loop's turn, one
         the session hands out now (a second while one plays), else None. A session with nothing to hand
         out and nothing out gives the turn to the worker, which sees to what is due."""
-        try:
-            return self._spare.popleft()
-        except IndexError:
-            pass
+        spare = self.take_spare()
+        if spare is not None:
+            return spare
         session = self.session
         if session is None or self._worker.is_set():
             return None
@@ -88,8 +87,7 @@ class SessionHandoff:
         if self._worker.is_set():
             if telemetry.sample is not None and session.holds(telemetry.cycle_tag):
                 self._ticks.put(telemetry)
-            if not self._ticks.empty():
-                session.on_ticks(self._ticks, wait=False)  # now, unless the worker is inside the session
+            self._store_ticks(session, wait=False)  # now, unless the worker is inside the session
             return
         self._store_ticks(session)
         session.on_tick(telemetry)
@@ -132,7 +130,8 @@ class SessionHandoff:
             self._store_ticks(self.session)
 
     def take_spare(self) -> CycleRequest | None:
-        """Take back the spare before the loop's side hands it out (None: there is none, or it is out)."""
+        """The spare, taken (the loop's side: to hand it out; the worker: to take it back before it is
+        handed out). None: there is none, or the other side took it."""
         try:
             return self._spare.popleft()
         except IndexError:
@@ -148,6 +147,6 @@ class SessionHandoff:
             return True
 
     # -- either side, on its turn --------------------------------------------------------------------
-    def _store_ticks(self, session: Any) -> None:
+    def _store_ticks(self, session: Any, wait: bool = True) -> None:
         if not self._ticks.empty():
-            session.on_ticks(self._ticks)
+            session.on_ticks(self._ticks, wait=wait)

@@ -476,8 +476,8 @@ class TrainJob(Job):
             self.turn.store_ticks()  # a cycle that started while the turn was the worker's is in flight
             if not session.in_flight:
                 break
-        self._take_back_spare(session)
-        session.forget_unstarted()
+        self.turn.take_spare()
+        session.forget_unstarted()  # the spare's too
         if session.close_unended():  # its record never came: closed on the samples it has, none lost
             self.ctx.events.post("train_cycle_lost_end", f"training run {self.run_id}: a cut cycle's record did "
                                  "not arrive; it is closed on the samples stored", level="warning",
