@@ -174,6 +174,12 @@ class TrainJob(Job):
             return homing(last)
         if self.stop_event.is_set():
             return None
+        if self.motor_care.too_hot() is not None:
+            # No training cycle handed out past the limit, the spare included: the turn goes to the
+            # worker, which rests the motors first (a cycle queued in the core before the limit was
+            # passed still plays, and the rest follows it).
+            self.turn.claim()
+            return None
         # None: the worker's turn, or the session has none to give (an update is due, an episode is
         # over, the run is finished: the turn goes to the worker, which sees to it).
         return self.turn.next_request()
