@@ -174,11 +174,11 @@ class TrainJob(Job):
             return homing(last)
         if self.stop_event.is_set():
             return None
-        if self.motor_care.too_hot() is not None:
-            # No training cycle handed out past the limit, the spare included: the turn goes to the
-            # worker, which rests the motors first (a cycle queued in the core before the limit was
-            # passed still plays, and the rest follows it).
-            self.turn.claim()
+        if self.turn.workers_turn and self.motor_care.too_hot() is not None:
+            # A motor past the rest limit while the worker sees to a cycle's end: the ready spare is not
+            # handed out, the worker rests the motors first (a cycle queued in the core already still
+            # plays, and the rest follows it; after a rest the worker gives the turn back, and an
+            # operator's continue goes on training however warm the motor still is).
             return None
         # None: the worker's turn, or the session has none to give (an update is due, an episode is
         # over, the run is finished: the turn goes to the worker, which sees to it).
