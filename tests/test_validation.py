@@ -461,6 +461,30 @@ def test_initial_candidates_are_scored_and_learning_starts_from_the_best(tmp_pat
     again.close()
 
 
+def test_a_run_may_learn_from_its_initial_candidates_cycles_and_keeps_them_when_resumed(tmp_path: Path) -> None:
+    """With learn_from_candidates, the initial draws' validation cycles (iteration 0) go into the replay
+    once the start is chosen, and again when the run is resumed; the iterations' validation cycles
+    never do."""
+    config = replace(TINY, iterations=1, init_candidates=3, learn_from_candidates=True)
+    session = TrainingSession(tmp_path / "run", config)
+    run_lockstep(session)
+    candidates = session.store.transitions(purpose="validate", iteration=0)
+    every_validation = session.store.transitions(purpose="validate")
+    trained = session.store.transitions(purpose="train")
+    assert 0 < len(candidates) < len(every_validation)  # the iteration's own validation is there too
+    assert session._candidate_samples == int(np.isfinite(candidates.rewards["forward"]).sum()) > 0
+    assert len(session.buffer) == session._candidate_samples + int(np.isfinite(trained.rewards["forward"]).sum())
+    held = len(session.buffer)
+    session.close()
+    again = TrainingSession(tmp_path / "run")
+    assert again.config.learn_from_candidates and len(again.buffer) == held
+    again.close()
+    plain = TrainingSession(tmp_path / "plain", replace(config, learn_from_candidates=False))
+    run_lockstep(plain)
+    assert len(plain.buffer) == int(np.isfinite(plain.store.transitions(purpose="train").rewards["forward"]).sum())
+    plain.close()
+
+
 def test_the_tilt_multiplier_rises_while_validations_tilt_past_the_target_and_falls_back_to_zero() -> None:
     v = [{"max_tilt_rad": t} for t in (0.20, 0.20, None, 0.05, 0.05, 0.05)]
     v[2] = {"score": None, "note": "tracking lost during validation"}
@@ -469,6 +493,19 @@ def test_the_tilt_multiplier_rises_while_validations_tilt_past_the_target_and_fa
     assert lams[:4] == pytest.approx([0.0, 35.0, 70.0, 70.0])  # a validation without a tilt changes nothing
     assert lams[4] == pytest.approx(30.0) and lams[5] == 0.0 and lams[6] == 0.0  # never below 0
     assert replace(tilt, rate=0.0).multiplier([None, {"max_tilt_rad": 0.3}]) == 0.0
+
+
+def test_a_multiplier_with_a_floor_charges_from_the_first_sample_and_never_falls_under_it() -> None:
+    speed = Constraint("speed", "speed_constraint_ratio", "peak_speed_ratio", 1.7, 10.0, floor=3.0)
+    v = [{"peak_speed_ratio": r} for r in (2.2, 2.2, 1.0, 1.0)]
+    assert [speed.multiplier(v[:i]) for i in range(len(v) + 1)] == pytest.approx([3.0, 8.0, 13.0, 6.0, 3.0])
+    # An option (measured, not adopted): by default the joints' charge starts at 0.
+    assert TrainingConfig(primitive="forward", speed_multiplier_floor=3.0).constraints[-1].multiplier([]) == 3.0
+    assert TrainingConfig(primitive="forward").constraints[-1].multiplier([]) == 0.0
+    stored = {k: v for k, v in TrainingConfig().to_json().items() if k != "speed_multiplier_floor"}
+    assert TrainingConfig.from_json(stored).speed_multiplier_floor == 0.0  # a run stored before it: none
+    with pytest.raises(ValueError, match="floor"):
+        TrainingConfig(speed_multiplier_floor=-1.0)
 
 
 def test_replay_buffer_charges_costs_at_the_weight_of_the_moment() -> None:

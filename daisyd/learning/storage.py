@@ -263,10 +263,12 @@ class SampleStore:
             yield int(cid), blob_to_state(start), None if end is None else blob_to_state(end), float(period)
 
     def transitions(self, after_cycle: int = 0, relabel: RewardConfig | None = None,
-                    purpose: str | None = None, states: bool = False) -> TransitionArrays:
-        """Usable transitions of cycles with id > ``after_cycle`` (of cycles of ``purpose`` only, if
-        given). With ``relabel``, every reward is computed anew from the stored states with those
-        weights (the off-policy relabel). With ``states``, the robot's states around each sample too."""
+                    purpose: str | None = None, states: bool = False,
+                    iteration: int | None = None) -> TransitionArrays:
+        """Usable transitions of cycles with id > ``after_cycle`` (of cycles of ``purpose`` only, and
+        of ``iteration`` only, if given). With ``relabel``, every reward is computed anew from the
+        stored states with those weights (the off-policy relabel). With ``states``, the robot's states
+        around each sample too."""
         q = ("SELECT t.cycle, t.k, s.phase, t.next_phase, s.action, t.done, t.r_forward, t.r_turn_right"
              + (", COALESCE(b.state, c.start), s.state, COALESCE(n.state, c.end_state, s.state) " if states else " ")
              + "FROM transitions t JOIN samples s ON s.cycle = t.cycle AND s.k = t.k JOIN cycles c ON c.id = t.cycle "
@@ -277,6 +279,9 @@ class SampleStore:
         if purpose is not None:
             q += " AND c.purpose = ?"
             args += (purpose,)
+        if iteration is not None:
+            q += " AND c.iteration = ?"
+            args += (iteration,)
         rows = self.db.execute(q + " ORDER BY t.cycle, t.k", args).fetchall()
         n = len(rows)
         action = np.frombuffer(b"".join(r[4] for r in rows), dtype=np.float64).reshape(n, robot.N_JOINTS)

@@ -173,6 +173,15 @@ SPEED_COST_FROM_RATIO = 1.5
 #: at that speed 2.4 after one validation, five times what forward's speed pays it; the turn's
 #: rewards are ~20 times forward's.
 SPEED_MULTIPLIER_RATE = {"forward": 10.0, "turn": 200.0}
+#: The speed multiplier's least value per primitive (:attr:`TrainingConfig.speed_multiplier_floor`).
+#: From 0 the multiplier acts only once a validation struck past the constraint, and a run whose
+#: speed came from such strikes must unlearn them: seed 0 walked 0.49 m/s at 2.5 times the rating,
+#: its speed's and tilt's multipliers rose together (to 35 and 73) and the walk collapsed (kept
+#: 0.153 m/s). From 3 (a sample at twice the rating charged 1.5, about what a 0.3 m/s gait's speed
+#: earns it) forward met its whole target on seeds 0-4 against 2 of 5, but on the fresh seeds 30-34
+#: on 2 of 5 against 3 of 5, and the pipeline every target on 2 of 5 against 3 of 5: not adopted
+#: (benchmarks/learning/README.md).
+SPEED_MULTIPLIER_FLOOR = {"forward": 0.0, "turn": 0.0}
 
 #: Correlation time of the exploration noise (samples, :attr:`TrainingConfig.noise_correlation_samples`)
 #: per (primitive, controller). With white noise a 20 ms perturbation of a joint target barely moves
@@ -330,6 +339,13 @@ class TrainingConfig:
     #: the primitive's own (:data:`FOLLOW_IMAGES`).
     follow_images: bool | None = None
     reflection_margin: float = 0.02
+    #: Learn from the initial candidates' validation cycles too (with ``init_candidates`` > 1): each
+    #: draw's mean is a gait of its own, so their samples hold several actions at every phase where
+    #: the first training cycles hold one gait's and its noise. The iterations' validation cycles
+    #: stay out of the replay either way. Forward met its whole target on seeds 0-4 with it on 4 of 5
+    #: against 2 of 5, on the fresh seeds 30-34 on 3 of 5 as without, and its worst seed stood still
+    #: (seed 3: 0.061 m/s): an option, off (benchmarks/learning/README.md).
+    learn_from_candidates: bool = False
     #: A constraint on the tilt the validation cycles measure (rad, their largest tilt from
     #: vertical; 0: none; ``None`` takes the primitive's own, :data:`TILT_CONSTRAINT_RAD`). With
     #: one, every sample is also charged ``lambda`` per rad that its tilt exceeds
@@ -361,6 +377,10 @@ class TrainingConfig:
     speed_constraint_ratio: float | None = None
     #: ``None`` takes the primitive's own (:data:`SPEED_MULTIPLIER_RATE`).
     speed_multiplier_rate: float | None = None
+    #: The speed multiplier's least value (``nu`` starts there and never goes under it): the charge
+    #: on a fast joint acts from the first sample. ``None`` takes the primitive's own
+    #: (:data:`SPEED_MULTIPLIER_FLOOR`).
+    speed_multiplier_floor: float | None = None
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -398,6 +418,8 @@ class TrainingConfig:
                                SPEED_CONSTRAINT_RATIO[self.primitive] if self.validation_cycles else 0.0)
         if self.speed_multiplier_rate is None:
             object.__setattr__(self, "speed_multiplier_rate", SPEED_MULTIPLIER_RATE[self.primitive])
+        if self.speed_multiplier_floor is None:
+            object.__setattr__(self, "speed_multiplier_floor", SPEED_MULTIPLIER_FLOOR[self.primitive])
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.follow_images is None:
@@ -431,6 +453,8 @@ class TrainingConfig:
                 raise ValueError(f"{constraint.option} must be >= 0, got {constraint.target}")
             if not (math.isfinite(constraint.rate) and constraint.rate >= 0):
                 raise ValueError(f"the {constraint.name} multiplier's rate must be >= 0, got {constraint.rate}")
+            if not (math.isfinite(constraint.floor) and constraint.floor >= 0):
+                raise ValueError(f"the {constraint.name} multiplier's floor must be >= 0, got {constraint.floor}")
             if constraint.target and not self.validation_cycles:
                 raise ValueError(f"{constraint.option} follows the validations: it needs validation cycles")
         if self.displacement_constraint and self.primitive == "forward":
@@ -488,12 +512,13 @@ class TrainingConfig:
         """Every constraint the run has (target not 0), in the order of the replay buffer's cost columns."""
         assert self.tilt_multiplier_rate is not None and self.displacement_multiplier_rate is not None
         assert self.speed_constraint_ratio is not None and self.speed_multiplier_rate is not None
+        assert self.speed_multiplier_floor is not None
         every = (Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", self.tilt_constraint,
                             self.tilt_multiplier_rate),
                  Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
                             self.displacement_constraint, self.displacement_multiplier_rate),
                  Constraint("speed", "speed_constraint_ratio", "peak_speed_ratio", self.speed_constraint_ratio,
-                            self.speed_multiplier_rate))
+                            self.speed_multiplier_rate, self.speed_multiplier_floor))
         return tuple(c for c in every if c.target != 0)
 
     @property
@@ -547,11 +572,13 @@ class TrainingConfig:
         d.setdefault("tilt_multiplier_rate", 500.0)
         d.setdefault("displacement_constraint_m", 0.0)  # stored before it existed: none
         d.setdefault("speed_constraint_ratio", 0.0)  # nor this one
+        d.setdefault("speed_multiplier_floor", 0.0)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
+        d.setdefault("learn_from_candidates", False)
         d.setdefault("replay_capacity", REPLAY_CAPACITY_DEFAULT)  # stored before it was per primitive
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
@@ -657,15 +684,17 @@ class Constraint:
     target: float
     #: How far the multiplier moves per unit of the figure past the target, per validation.
     rate: float
+    #: The multiplier's least value: the charge acts from the first sample at this weight.
+    floor: float = 0.0
 
     def multiplier(self, validations: Sequence[Mapping[str, Any] | None]) -> float:
         """The multiplier after ``validations`` (in order; None or without the figure: skipped):
-        from 0, ``max(0, lambda + rate (figure - target))`` after each."""
-        lam = 0.0
+        from ``floor``, ``max(floor, lambda + rate (figure - target))`` after each."""
+        lam = self.floor
         for v in validations:
             value = None if v is None else v.get(self.figure)
             if value is not None and math.isfinite(float(value)):
-                lam = max(0.0, lam + self.rate * (float(value) - self.target))
+                lam = max(self.floor, lam + self.rate * (float(value) - self.target))
         return lam
 
 
@@ -799,6 +828,9 @@ class TrainingSession:
             finally:
                 other.close()
         self._loaded_upto = 0
+        self._candidate_samples = 0
+        if self.store.get_meta("init") is not None:
+            self._add_candidates()
         self._load_new_transitions()
         self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
         self.episode = self.store.max_episode() + 1
@@ -1182,6 +1214,14 @@ class TrainingSession:
         self._candidate = None
         self._validating = None
         self._candidate_actor(int(chosen), images[image])
+        self._add_candidates()
+
+    def _add_candidates(self) -> None:
+        """With ``learn_from_candidates``: the initial candidates' cycles (validation cycles of
+        iteration 0) into the replay, once."""
+        if self.config.learn_from_candidates and not self._candidate_samples:
+            self._candidate_samples = self._add_to_buffer(self.store.transitions(
+                purpose="validate", iteration=0, states=self._needs_states))
 
     def _rollback_target(self, iteration: int, score: float | None) -> int | None:
         """The iteration to send the policy back to after ``iteration`` scored ``score``, or None."""
