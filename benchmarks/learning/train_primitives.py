@@ -7,7 +7,7 @@ figures). Writes, under ``--out``: ``<primitive>_<controller>.json`` (every iter
 the fewest samples at which the target holds, wall time per 1,000 samples) and a PNG of the curves.
 
 Targets: forward >= 0.3 m/s, lateral drift < 10 %, tilt < 0.15 rad, no falls; turn >= 0.5 rad per
-cycle with < 0.05 m per cycle of body motion, no falls.
+cycle with < 0.05 m per cycle of body motion, no falls; both with every joint under the overspeed trip.
 
     .venv/bin/python benchmarks/learning/train_primitives.py forward --seeds 0 1 2 --iterations 20
     .venv/bin/python benchmarks/learning/train_primitives.py turn --seeds 0 1 2 --iterations 15 \
@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.evaluate import evaluate_primitive
 from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
 from daisyd.learning.train import TrainingConfig, default_sac_config, turn_from_forward
@@ -34,11 +35,14 @@ from daisyd.library import PrimitiveLibrary
 
 
 def meets_target(primitive: str, e: dict[str, Any]) -> bool:
+    """Whether test figures ``e`` meet the primitive's whole target, joint speeds under the hardware's
+    overspeed trip included (figures stored before the peak was measured: not counted)."""
+    joints = not float(e.get("peak_speed_ratio", 0.0)) >= OVERSPEED_FACTOR
     if primitive == "forward":
         return bool(e["speed_m_s"] >= 0.3 and e["lateral_drift_ratio"] < 0.1 and e["max_tilt_rad"] < 0.15
-                    and e["falls"] == 0)
+                    and e["falls"] == 0 and joints)
     return bool(-e["heading_change_rad_per_cycle"] >= 0.5 and e["displacement_m_per_cycle"] < 0.05
-                and e["falls"] == 0)
+                and e["falls"] == 0 and joints)
 
 
 def headline(primitive: str, e: dict[str, Any]) -> float:
