@@ -179,8 +179,8 @@ SPEED_MULTIPLIER_RATE = {"forward": 10.0, "turn": 200.0}
 #: its speed's and tilt's multipliers rose together (to 35 and 73) and the walk collapsed (kept
 #: 0.153 m/s). From 3 (a sample at twice the rating charged 1.5, about what a 0.3 m/s gait's speed
 #: earns it) forward met its whole target on seeds 0-4 against 2 of 5, but on the fresh seeds 30-34
-#: on 2 of 5 against 3 of 5, and the pipeline every target on 2 of 5 against 3 of 5: not adopted
-#: (benchmarks/learning/README.md).
+#: on 2 of 5 against 3 of 5 and on 40-49 on 6 of 10 as the defaults did (13 of 20 against 11 of 20):
+#: not adopted (benchmarks/learning/README.md).
 SPEED_MULTIPLIER_FLOOR = {"forward": 0.0, "turn": 0.0}
 
 #: Correlation time of the exploration noise (samples, :attr:`TrainingConfig.noise_correlation_samples`)
