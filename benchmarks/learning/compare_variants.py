@@ -99,9 +99,8 @@ def main() -> None:
     for s in every:
         cells = []
         for name in names:
-            e = variants[name].get(s)
-            cells.append("" if e is None else f"{headline(args.primitive, e):.3f}" + ("" if meets_target(
-                args.primitive, e) else " (miss)"))
+            e, run = variants[name].get(s), out["variants"][name]["per_seed"].get(s)
+            cells.append("" if e is None else f"{headline(args.primitive, e):.3f}" + ("" if run["met"] else " (miss)"))
         print(f"| {s} | {' | '.join(cells)} |")
     print()
     for name in names:

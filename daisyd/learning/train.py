@@ -173,15 +173,6 @@ SPEED_COST_FROM_RATIO = 1.5
 #: at that speed 2.4 after one validation, five times what forward's speed pays it; the turn's
 #: rewards are ~20 times forward's.
 SPEED_MULTIPLIER_RATE = {"forward": 10.0, "turn": 200.0}
-#: The speed multiplier's least value per primitive (:attr:`TrainingConfig.speed_multiplier_floor`).
-#: From 0 the multiplier acts only once a validation struck past the constraint, and a run whose
-#: speed came from such strikes must unlearn them: seed 0 walked 0.49 m/s at 2.5 times the rating,
-#: its speed's and tilt's multipliers rose together (to 35 and 73) and the walk collapsed (kept
-#: 0.153 m/s). From 3 (a sample at twice the rating charged 1.5, about what a 0.3 m/s gait's speed
-#: earns it) forward met its whole target on seeds 0-4 against 2 of 5, but on the fresh seeds 30-34
-#: on 2 of 5 against 3 of 5 and on 40-49 on 6 of 10 as the defaults did (13 of 20 against 11 of 20):
-#: not adopted (benchmarks/learning/README.md).
-SPEED_MULTIPLIER_FLOOR = {"forward": 0.0, "turn": 0.0}
 
 #: Correlation time of the exploration noise (samples, :attr:`TrainingConfig.noise_correlation_samples`)
 #: per (primitive, controller). With white noise a 20 ms perturbation of a joint target barely moves
@@ -378,9 +369,14 @@ class TrainingConfig:
     #: ``None`` takes the primitive's own (:data:`SPEED_MULTIPLIER_RATE`).
     speed_multiplier_rate: float | None = None
     #: The speed multiplier's least value (``nu`` starts there and never goes under it): the charge
-    #: on a fast joint acts from the first sample. ``None`` takes the primitive's own
-    #: (:data:`SPEED_MULTIPLIER_FLOOR`).
-    speed_multiplier_floor: float | None = None
+    #: on a fast joint acts from the first sample. From 0 it acts only once a validation struck past
+    #: the constraint, and a run whose speed came from such strikes must unlearn them: seed 0 walked
+    #: 0.49 m/s at 2.5 times the rating, its speed's and tilt's multipliers rose together (to 35 and
+    #: 73) and the walk collapsed (kept 0.153 m/s). From 3 (a sample at twice the rating charged 1.5,
+    #: about what a 0.3 m/s gait's speed earns it) forward met its whole target on seeds 0-4 against 2
+    #: of 5, but on the fresh seeds 30-34 on 2 of 5 against 3 of 5 and on 40-49 on 6 of 10 as the
+    #: defaults did (13 of 20 against 11 of 20): an option, 0 by default (benchmarks/learning/README.md).
+    speed_multiplier_floor: float = 0.0
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -418,8 +414,6 @@ class TrainingConfig:
                                SPEED_CONSTRAINT_RATIO[self.primitive] if self.validation_cycles else 0.0)
         if self.speed_multiplier_rate is None:
             object.__setattr__(self, "speed_multiplier_rate", SPEED_MULTIPLIER_RATE[self.primitive])
-        if self.speed_multiplier_floor is None:
-            object.__setattr__(self, "speed_multiplier_floor", SPEED_MULTIPLIER_FLOOR[self.primitive])
         if self.rollback_fraction is not None and not (0 < self.rollback_fraction < 1):
             raise ValueError(f"rollback_fraction must be in (0, 1), got {self.rollback_fraction}")
         if self.follow_images is None:
@@ -512,7 +506,6 @@ class TrainingConfig:
         """Every constraint the run has (target not 0), in the order of the replay buffer's cost columns."""
         assert self.tilt_multiplier_rate is not None and self.displacement_multiplier_rate is not None
         assert self.speed_constraint_ratio is not None and self.speed_multiplier_rate is not None
-        assert self.speed_multiplier_floor is not None
         every = (Constraint("tilt", "tilt_constraint_rad", "max_tilt_rad", self.tilt_constraint,
                             self.tilt_multiplier_rate),
                  Constraint("displacement", "displacement_constraint_m", "displacement_m_per_cycle",
@@ -572,13 +565,11 @@ class TrainingConfig:
         d.setdefault("tilt_multiplier_rate", 500.0)
         d.setdefault("displacement_constraint_m", 0.0)  # stored before it existed: none
         d.setdefault("speed_constraint_ratio", 0.0)  # nor this one
-        d.setdefault("speed_multiplier_floor", 0.0)
         d.setdefault("init_amplitude_rad", 0.1)  # and started from 0.1 rad
         d.setdefault("init_candidates", 1)
         d.setdefault("init_reflections", False)  # stored before they were counted: none
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
-        d.setdefault("learn_from_candidates", False)
         d.setdefault("replay_capacity", REPLAY_CAPACITY_DEFAULT)  # stored before it was per primitive
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
@@ -829,8 +820,7 @@ class TrainingSession:
                 other.close()
         self._loaded_upto = 0
         self._candidate_samples = 0
-        if self.store.get_meta("init") is not None:
-            self._add_candidates()
+        self._add_candidates()  # resumed after the start was chosen
         self._load_new_transitions()
         self.cycles_in_iteration = self.store.count_complete_cycles(self.iteration)
         self.episode = self.store.max_episode() + 1
@@ -1218,8 +1208,9 @@ class TrainingSession:
 
     def _add_candidates(self) -> None:
         """With ``learn_from_candidates``: the initial candidates' cycles (validation cycles of
-        iteration 0) into the replay, once."""
-        if self.config.learn_from_candidates and not self._candidate_samples:
+        iteration 0) into the replay, once the start is chosen, once."""
+        if (self.config.learn_from_candidates and not self._candidate_samples
+                and self.store.get_meta("init") is not None):
             self._candidate_samples = self._add_to_buffer(self.store.transitions(
                 purpose="validate", iteration=0, states=self._needs_states))
 
