@@ -187,11 +187,27 @@ def make_hardware_backend(config: HardwareConfig | str | Path) -> HardwareBacken
 
         owned = (EmulatedDaisy(cfg),)
     try:
-        return HardwareBackend(cfg, owned=owned)
+        backend = HardwareBackend(cfg, owned=owned)
     except BaseException:
         for thing in owned:
             thing.close()  # type: ignore[attr-defined]
         raise
+    if owned:
+        # The emulator is this process's own: its motors answer once its threads run, so the backend is
+        # handed over with every joint's first reading in (a motor not heard from yet reads as 0 rad).
+        _await_first_readings(backend, 2.0, pose=False)
+    return backend
+
+
+def _await_first_readings(backend: HardwareBackend, timeout_s: float, pose: bool) -> None:
+    """Polls ``backend`` until every motor has answered (and, with ``pose``, the tracker has a valid
+    pose), or ``timeout_s`` has passed."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        valid = backend.read().pose_valid
+        if np.isfinite(backend._reading.q).all() and (valid or not pose):
+            return
+        time.sleep(0.01)
 
 
 def emulated_backend(cfg: HardwareConfig, wait_for_pose_s: float = 2.0) -> HardwareBackend:
@@ -204,7 +220,5 @@ def emulated_backend(cfg: HardwareConfig, wait_for_pose_s: float = 2.0) -> Hardw
     tracker = UdpPoseTracker("127.0.0.1", 0, cfg.tracker.stale_s)
     emu = EmulatedDaisy(cfg, tracker_port=tracker.address[1])
     backend = HardwareBackend(cfg, tracker=tracker, owned=(emu,))
-    deadline = time.monotonic() + wait_for_pose_s
-    while not (backend.read().pose_valid and np.isfinite(backend._reading.q).all()) and time.monotonic() < deadline:
-        time.sleep(0.01)
+    _await_first_readings(backend, wait_for_pose_s, pose=True)
     return backend
