@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daisyd import robot
 from daisyd.cli import main
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.validation import validation_score, within_limits
@@ -20,6 +21,7 @@ from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
 from daisyd.planner.coarse import CoarseModels, check_fitted_on
 from daisyd.planner.recovery import (
     SETTLE_TAG,
+    TUCK_OF_KIND,
     RecoveryConfig,
     carries,
     choose_against_start,
@@ -27,8 +29,10 @@ from daisyd.planner.recovery import (
     recover,
     recovery_score,
     start_validation,
+    tucked,
 )
 from daisyd.planner.runner import run_goal_episode
+from daisyd.primitives import SinusoidPrimitive
 from daisyd.sim.damage import DeadJoint
 
 LIMP_SHOULDER = DeadJoint("front_left_shoulder", "limp")
@@ -128,18 +132,25 @@ def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
 
 def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
-    config = RecoveryConfig(max_samples=1500, fit_cycles=1, settle_cycles=1, max_iterations=1,
+    config = RecoveryConfig(max_samples=1700, fit_cycles=1, settle_cycles=1, max_iterations=1, tuck=True,
                             cycles_per_iteration=3, validation_cycles=1, validation_warmup_cycles=1)
     result = recover(library, LIMP_SHOULDER, tmp_path / "lib", tmp_path / "runs", config)
     # The limp front shoulder drops the shipped forward gait well under 60 % of its healthy pace.
     assert result.carried["forward"] is False
     assert "forward" in result.retrained
     assert result.samples_by_step["fit"] == 4 * 2 * 100  # a settling and a fitted cycle of each primitive
+    assert result.samples_by_step["tuck:forward"] == 200  # the tucked start's run: the same two cycles
     training = result.training["forward"]
     assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
     assert [v["iteration"] for v in training["validations"]] == [1]
-    assert training["start_validation"]["cycles"] == 1 and training["start_validation"]["within_limits"] is False
-    assert result.kept["forward"] == ("retrained" if training["selected_iteration"] else "start")
+    tuck = training["tucked"]
+    assert tuck["validation"]["cycles"] == 1 and isinstance(tuck["taken"], bool)
+    start = tuck["validation"] if tuck["taken"] else None
+    assert training["start_validation"]["cycles"] == 1 and (start is None or training["start_validation"] == start)
+    if not training["selected_iteration"]:
+        assert result.kept["forward"] == ("tucked" if tuck["taken"] else "start")
+    else:
+        assert result.kept["forward"] == "retrained"
     # Only a kept re-trained primitive is re-fitted.
     assert result.samples_by_step.get("refit", 0) == (200 if result.kept["forward"] == "retrained" else 0)
     assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
@@ -149,9 +160,38 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     check_fitted_on(saved, models)  # the models are of the primitives the recovered library holds
     assert models.info["dead_joint"] == "front_left_shoulder:limp"
     assert saved.provenance["recovery"]["samples"] == result.samples
-    same = fingerprint(saved["forward"]) == fingerprint(library["forward"])
-    assert same == (result.kept["forward"] == "start")
+    kept = {"start": library["forward"], "tucked": tucked(library["forward"], LIMP_SHOULDER)}.get(result.kept["forward"])
+    assert kept is None or fingerprint(saved["forward"]) == fingerprint(kept)
+    assert fingerprint(saved["forward"]) != fingerprint(library["forward"]) or result.kept["forward"] == "start"
     json.dumps(result.summary())
+
+
+def test_the_tucked_start_holds_the_damaged_leg_still_and_its_foot_up() -> None:
+    gait = PrimitiveLibrary.load(SHIPPED_LIBRARY)["forward"]
+    assert isinstance(gait, SinusoidPrimitive)
+    for dead in (LIMP_SHOULDER, DeadJoint("back_right_elbow", "locked"), DeadJoint("middle_right_base", "limp")):
+        tuck = tucked(gait, dead)
+        leg = [i for i, name in enumerate(robot.JOINT_NAMES) if name.startswith(dead.leg + "_")]
+        others = [i for i in range(robot.N_JOINTS) if i not in leg]
+        assert np.all(tuck.amplitude[leg] == 0.0)
+        assert np.array_equal(tuck.amplitude[others], gait.amplitude[others])
+        assert np.array_equal(tuck.offset[others], gait.offset[others])
+        assert np.array_equal(tuck.phase_offset, gait.phase_offset)
+        held = dict(zip(robot.JOINT_KINDS, tuck.offset[leg], strict=True))
+        for kind in robot.JOINT_KINDS:
+            if kind == dead.kind or kind not in TUCK_OF_KIND[dead.kind]:
+                assert held[kind] == gait.offset[leg][robot.JOINT_KINDS.index(kind)]
+            else:
+                assert held[kind] == robot.JOINT_LIMITS_OF_KIND[kind][1]
+        # Wherever the dead joint is, the foot is held no lower than the gait's stance puts it: with a dead base or
+        # elbow 0.1 m and more above it, with a dead shoulder (the leg hangs from it) folded up to it.
+        q, _ = gait.evaluate(np.linspace(0, 1, 50, endpoint=False), robot.STAND_POSE)
+        stance = min(robot.foot_position_leg_frame(row[leg])[2] for row in q)
+        clearance = 0.0 if dead.kind == "shoulder" else 0.1
+        for angle in np.linspace(*robot.JOINT_LIMITS_OF_KIND[dead.kind], 7):
+            pose = tuck.offset[leg].copy()
+            pose[robot.JOINT_KINDS.index(dead.kind)] = angle
+            assert robot.foot_position_leg_frame(pose)[2] >= stance + clearance
 
 
 def test_goto_dead_joint_detects_recovers_and_walks(tmp_path: Path) -> None:

@@ -94,6 +94,8 @@ def _register_adaptation(inner: argparse._SubParsersAction) -> None:
                    help="sample budget of each recovery from a dead joint (default: the recovery's, 5000)")
     p.add_argument("--recovery-iterations", type=positive_int, default=None,
                    help="most training iterations per re-trained primitive of a recovery (default: the recovery's, 3)")
+    p.add_argument("--tuck", action="store_true",
+                   help="recover with the tucked start too (forward with the damaged leg held up; off by default)")
     p.add_argument("--workers", type=positive_int, default=1, help="local processes (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary and every run (without paths) as JSON")
     p.set_defaults(func=_adaptation)
@@ -105,7 +107,7 @@ def _adaptation(args: argparse.Namespace) -> int:
 
     cfg = AdaptationConfig(seeds=tuple(args.seeds), tasks=args.tasks or tuple(TASKS),
                            scenarios=args.scenarios or tuple(SCENARIOS), tracking_noise_m=args.tracking_noise,
-                           max_cycles=args.max_cycles,
+                           max_cycles=args.max_cycles, recovery_tuck=args.tuck,
                            **({} if args.recovery_samples is None else {"recovery_samples": args.recovery_samples}),
                            **({} if args.recovery_iterations is None else
                               {"recovery_iterations": args.recovery_iterations}))

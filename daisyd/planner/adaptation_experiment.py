@@ -137,6 +137,9 @@ class AdaptationConfig:
     prior_cycles: float = AdaptConfig().prior_cycles
     recovery_samples: int = RecoveryConfig().max_samples
     recovery_iterations: int = RecoveryConfig().max_iterations
+    #: Whether a recovery's re-trained sinusoid forward also has the tucked start
+    #: (:func:`daisyd.planner.recovery.tucked`).
+    recovery_tuck: bool = RecoveryConfig().tuck
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seeds", tuple(self.seeds))
@@ -218,11 +221,12 @@ def _one(library_dir: str, cfg: AdaptationConfig, scenario: str, task: str, seed
                thin_path(result.fine_path))
 
 
-def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, iterations: int) -> dict[str, Any]:
+def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, iterations: int,
+             tuck: bool) -> dict[str, Any]:
     """The library recovered from ``joint`` for ``seed``, under ``OUT/recovered/<joint>_seed<S>``:
-    ``{"joint", "seed", "budget", "iterations", "library_version", "samples", "retrained", "kept",
-    "library"}``, or with ``"error"`` where recovery failed. A record for the same library version, budget
-    and iterations is reused."""
+    ``{"joint", "seed", "budget", "iterations", "tuck", "library_version", "samples", "retrained", "kept",
+    "library"}``, or with ``"error"`` where recovery failed. A record for the same library version, budget,
+    iterations and tuck is reused."""
     import torch
 
     from daisyd.planner.recovery import recover
@@ -231,7 +235,8 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, ite
     library = PrimitiveLibrary.load(library_dir)
     where = Path(out) / "recovered" / f"{joint.replace(':', '_')}_seed{seed}"
     record_path = where / "recovery.json"
-    key = {"joint": joint, "seed": seed, "budget": budget, "iterations": iterations, "library_version": library.version,
+    key = {"joint": joint, "seed": seed, "budget": budget, "iterations": iterations, "tuck": tuck,
+           "library_version": library.version,
            "library_dir": str(Path(library_dir).resolve())}
     if record_path.exists():
         saved = json.loads(record_path.read_text())
@@ -243,7 +248,7 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, ite
     started = time.monotonic()
     try:
         rec = recover(library, parse_dead_joint(joint), where / "library", where / "runs",
-                      RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed))
+                      RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed, tuck=tuck))
         record = {**key, "samples": rec.samples, "samples_by_step": rec.samples_by_step,
                   "retrained": rec.retrained, "kept": rec.kept, "library": str(where / "library")}
     except (ValueError, RuntimeError) as e:
@@ -290,8 +295,8 @@ def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, worke
                 f"recovered in {record['samples']} samples (re-trained: {', '.join(record['retrained']) or 'none'})"))
 
     recoveries = cfg.recoveries()
-    records = _pool_map(_recover, [(str(library_dir), str(out), j, s, cfg.recovery_samples, cfg.recovery_iterations)
-                                   for j, s in recoveries],
+    records = _pool_map(_recover, [(str(library_dir), str(out), j, s, cfg.recovery_samples, cfg.recovery_iterations,
+                                    cfg.recovery_tuck) for j, s in recoveries],
                         workers, recovered_one)
     by_joint = dict(zip(recoveries, records, strict=True))
     jobs = cfg.jobs()
@@ -377,11 +382,12 @@ def markdown(results: dict[str, Any]) -> str:
     if results.get("command"):
         lines += ["```sh", results["command"], "```", ""]
     iterations = cfg.get("recovery_iterations", 3)  # results stored before it could be set: the default then
+    tuck = cfg.get("recovery_tuck", False)  # and before the tucked start existed
     lines += [f"Library {results['library']} (version {results['library_version']}), tracker noise "
               f"{cfg['tracking_noise_m']} m / rad, cap {cfg['max_cycles']} cycles, H = {cfg['horizon']}; adaptation: "
               f"forgetting {cfg['forgetting']}, prior {cfg['prior_cycles']:g} cycles; recovery budget "
               f"{cfg['recovery_samples']} samples, at most {iterations} iterations per re-trained "
-              "primitive. adapt: the models adapting (and, with a dead joint, the library "
+              f"primitive, {'with' if tuck else 'without'} the tucked start. adapt: the models adapting (and, with a dead joint, the library "
               "recovered first); fixed: the healthy models as fitted. Success: true final distance "
               f"<= {cfg['success_m']} m (square: every corner too). Cells: success, final distance (m), cycles, "
               "mean one-cycle prediction error (m), and contacts with the obstacles where there were any.", ""]

@@ -13,7 +13,16 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
 2. *assess*: a primitive still carries the robot when its damaged model keeps ``carry_fraction`` of
    what the healthy one did (forward: the metres forward per cycle, with at most ``max_forward_turn_rad``
    of turn per cycle; turn right: the clockwise turn per cycle). The healthy models are the library's own.
-3. *re-train* each learned primitive that does not carry (forward; turn right, whose mirror turn left
+3. *tuck* (``tuck``, off by default; forward, sinusoid): the leg with the dead joint is a weight that
+   drags or folds under the body. A second start, the library's forward with that leg held still and
+   its healthy joints holding the foot up (:func:`tucked`, :data:`TUCK_OF_KIND`), is played as a re-fit
+   run of its own, validated from it as the start is and ranked against it as the iterations are (step
+   5); training starts from whichever ranks higher, and a tucked start kept is fitted from that run.
+   With a limp front shoulder the shipped forward walked 0.12 m and turned 0.11 rad per cycle; tucked,
+   0.18 m and 0.05 rad (a limp back elbow or middle base: less, 0.18 against 0.24 and 0.28 against 0.29
+   m). Every seed's validation (0-2) took the tucked start, yet the five goals took more cycles with it
+   (median 27 against 24, all reached either way; benchmarks/adaptation/README.md): off.
+4. *re-train* each learned primitive that does not carry (forward; turn right, whose mirror turn left
    follows it; a weak turn left alone re-trains nothing), starting from the library's current one
    (:class:`daisyd.learning.warmstart.WarmStartSession`, the KL-constrained SAC of
    :mod:`daisyd.learning.train` as it is, without a gait symmetry: one dead leg makes the robot
@@ -21,7 +30,7 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    does not give both one iteration, the turn is not re-trained; the planner turns either way with
    the turn it has). The turn's run also learns from the forward run's samples (relabelled), as the
    pipeline's does.
-4. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
+5. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
    (:mod:`daisyd.learning.validation`); the start is validated the same way from its own re-fit run
    (its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles``
    measured). The iterations are ranked within the limits first, then by :func:`recovery_score` (a
@@ -30,12 +39,12 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    start is not, or the same way and scoring higher. So a start that is already outside the tilt
    limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a re-trained gait that
    is less bad, and the result says whether the one kept is within the limits.
-5. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
+6. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
 
 The recovered library (primitives, the damaged robot's coarse models, provenance with the samples)
 is saved as a new version of ``out_dir``. :attr:`RecoveryResult.samples` counts every sample played
-on the damaged robot: the fits with their settling cycles, the training cycles and their validation
-cycles. The plan is checked against ``max_samples`` before anything is played.
+on the damaged robot: the fits with their settling cycles, the tucked start's run, the training cycles
+and their validation cycles. The plan is checked against ``max_samples`` before anything is played.
 
 A caller on another thread (the daemon's recovery job) can ask for a stop (``stop``): it is heard at
 every tick of a fit and after every training cycle or update, and :func:`recover` then raises
@@ -52,7 +61,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from daisyd import defaults
+from daisyd import defaults, robot
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.validation import (
@@ -65,6 +74,7 @@ from daisyd.learning.validation import (
 )
 from daisyd.library import FORWARD, TURN_LEFT, TURN_RIGHT, PrimitiveLibrary, fingerprint
 from daisyd.planner.coarse import FIT_TAG, SECTION, CoarseModels, fit_records, planning_period_of, save_models
+from daisyd.primitives import SinusoidPrimitive
 from daisyd.sim.damage import DeadJoint
 
 if TYPE_CHECKING:
@@ -87,7 +97,8 @@ class RecoveryConfig:
     paper's 10). ``validation_cycles`` / ``validation_warmup_cycles``: each iteration's validation, and
     the start's from its re-fit run (so ``settle_cycles + fit_cycles`` must cover them).
     ``carry_fraction`` and ``max_forward_turn_rad``: the assessment (module docstring). ``seed``:
-    simulator and training seed. ``friction``: the floor's.
+    simulator and training seed. ``friction``: the floor's. ``tuck``: a re-trained sinusoid forward also
+    has the tucked start (step 3 of the module docstring), played as a re-fit run (off: measured slower).
     """
 
     max_samples: int = 5000
@@ -101,6 +112,7 @@ class RecoveryConfig:
     max_forward_turn_rad: float = 0.15
     seed: int = 0
     friction: float = 0.85
+    tuck: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_samples", "fit_cycles", "max_iterations", "cycles_per_iteration"):
@@ -147,7 +159,8 @@ class RecoveryResult:
     train:forward, train:turn, refit). ``carried``: per primitive, whether the damaged robot's first
     fit still carried it; ``healthy`` / ``damaged`` / ``recovered``: mean (dx m, dy m, dyaw rad) per
     cycle of each primitive on the healthy robot, on the damaged one before and after re-training.
-    ``retrained``: the primitives re-trained; ``kept``: per re-trained primitive "retrained" or "start".
+    ``retrained``: the primitives re-trained; ``kept``: per re-trained primitive "retrained", "start"
+    (the library's own) or "tucked" (:func:`tucked`, the start training began from).
     ``training``: per re-trained primitive, the start's validation, every iteration's, which was kept
     and why. ``library`` and ``models``: the recovered library with its coarse models, saved as
     ``version`` of ``out_dir``."""
@@ -185,6 +198,29 @@ def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: Recover
         return bool(np.sign(damaged[2]) == np.sign(healthy[2])
                     and abs(damaged[2]) >= config.carry_fraction * abs(healthy[2]))
     return True
+
+
+#: Where the healthy joints of a leg hold its foot while another joint of it is dead, per kind of the
+#: dead joint (rad): folded at the elbow (its upper limit) when the shoulder cannot lift the leg, raised
+#: at the shoulder when the elbow cannot fold it, both when the base is dead. A kind not named keeps
+#: the gait's own offset.
+TUCK_OF_KIND: dict[str, dict[str, float]] = {
+    "shoulder": {"elbow": robot.JOINT_LIMITS_OF_KIND["elbow"][1]},
+    "elbow": {"shoulder": robot.JOINT_LIMITS_OF_KIND["shoulder"][1]},
+    "base": {"shoulder": robot.JOINT_LIMITS_OF_KIND["shoulder"][1], "elbow": robot.JOINT_LIMITS_OF_KIND["elbow"][1]},
+}
+
+
+def tucked(start: SinusoidPrimitive, dead: DeadJoint) -> SinusoidPrimitive:
+    """``start`` with ``dead``'s leg held still (amplitude 0 on its three joints) and its healthy joints at
+    :data:`TUCK_OF_KIND`; every other leg plays as before."""
+    amplitude, offset = start.amplitude.copy(), start.offset.copy()
+    first = robot.LEGS.index(dead.leg) * len(robot.JOINT_KINDS)
+    for k, kind in enumerate(robot.JOINT_KINDS):
+        amplitude[first + k] = 0.0
+        if kind in TUCK_OF_KIND[dead.kind]:
+            offset[first + k] = TUCK_OF_KIND[dead.kind][kind]
+    return SinusoidPrimitive(amplitude, start.phase_offset.copy(), offset)
 
 
 #: Forward's recovery score: m/s paid per rad per cycle of turn past ``max_forward_turn_rad``.
@@ -386,6 +422,16 @@ class _TrainingListener:
             self.session.stop()
 
 
+def _tucking(retrain: Sequence[str], library: PrimitiveLibrary, config: RecoveryConfig) -> list[str]:
+    """The primitives of ``retrain`` that get a tucked start (step 3 of the module docstring)."""
+    return [n for n in retrain if config.tuck and n == FORWARD and isinstance(library[n], SinusoidPrimitive)]
+
+
+def _above(rank: tuple[bool, float] | None, other: tuple[bool, float] | None) -> bool:
+    """Whether ``rank`` (:func:`_rank`) is above ``other``; one without a rank is below every one with."""
+    return rank is not None and (other is None or rank > other)
+
+
 def _group(name: str, names: Sequence[str]) -> list[str]:
     """The primitives that change with ``name``: turn right and its mirror turn left."""
     return [name, TURN_LEFT] if name == TURN_RIGHT and TURN_LEFT in names else [name]
@@ -431,15 +477,38 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     iterations = 0
     while retrain:
         refit = [m for n in retrain for m in _group(n, names)]
-        left = c.max_samples - spent["fit"] - c.fit_samples(len(refit))
+        left = c.max_samples - spent["fit"] - c.fit_samples(len(refit) + len(_tucking(retrain, library, c)))
         iterations = min(c.max_iterations, left // (c.samples_per_iteration * len(retrain)))
         if iterations >= 1:
             break
         dropped = retrain.pop()  # the last in TRAINABLE's order: forward is the one the goals need most
         say(f"the budget leaves {left} samples: too few for one training iteration of each of "
             f"{', '.join([*retrain, dropped])}; not re-training {dropped}")
-    out = Path(out_dir)
     current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
+    # Each primitive's fitted cycles so far: the first re-fit's, a tucked start's run where that start is taken.
+    fitted = {n: first.runs[n][c.settle_cycles:] for n in names}
+    starts = {n: start_validation(TRAINABLE[n], first.runs[n], c) for n in retrain}
+    tuck_report: dict[str, dict[str, Any]] = {}
+    for name in _tucking(retrain, library, c):
+        primitive, given = TRAINABLE[name], library[name]
+        assert isinstance(given, SinusoidPrimitive)  # as _tucking chose
+        candidate = tucked(given, dead)
+        say(f"playing {name} with the {dead.leg.replace('_', ' ')} leg tucked up, from a stand")
+        trial = PrimitiveLibrary({**library.primitives, name: candidate}, dict(library.sections))
+        run = fit_on_damaged(trial, [name], c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
+        spent[f"tuck:{primitive}"] = run.samples
+        validated = start_validation(primitive, run.runs[name], c)
+        taken = _above(_rank(primitive, validated, c), _rank(primitive, starts[name], c))
+        tuck_report[name] = {"validation": validated, "taken": taken}
+        say(f"{name} tucked: recovery score {validated.get('recovery_score')} against the start's "
+            f"{starts[name].get('recovery_score')}: {'starting from it' if taken else 'starting from the library own'}")
+        if taken:
+            current.primitives[name] = candidate
+            current.provenance[name] = {**dict(library.provenance.get(name, {})),
+                                        "tucked": {"dead_joint": dead.to_text(), "leg": dead.leg}}
+            starts[name] = validated
+            fitted[name] = run.records
+    out = Path(out_dir)
     current.save(out)  # the start, as version 1 (or the next) of the recovered library
     controller = controller_of(library) or "sinusoid"
     runs: list[str] = []
@@ -447,8 +516,8 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     kept: dict[str, str] = {}
     for name in retrain:
         primitive = TRAINABLE[name]
-        start = library[name]
-        before = start_validation(primitive, first.runs[name], c)
+        start = current[name]
+        before = starts[name]
         symmetry = getattr(start, "symmetry", "none") if controller == "nn" else "none"
         tc = TrainingConfig(primitive=primitive, controller=controller, iterations=iterations, seed=c.seed,
                             cycles_per_iteration=c.cycles_per_iteration, symmetry=symmetry, init_candidates=1,
@@ -477,27 +546,31 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
             chosen, why = choose_against_start(primitive, before, rows, c)
             if chosen:
                 session.export_library(out, command=f"recover {dead.to_text()}", iteration=chosen,
-                                       extra_provenance={"selected_iteration": chosen, "selected_by": why})
-            kept[name] = "retrained" if chosen else "start"
+                                       extra_provenance={"selected_iteration": chosen, "selected_by": why,
+                                                         **({"started_from": "tucked"} if name in tuck_report
+                                                            and tuck_report[name]["taken"] else {})})
+            kept[name] = "retrained" if chosen else "tucked" if tuck_report.get(name, {}).get("taken") else "start"
             say(f"{name}: keeping the {why}")
             spent[f"train:{primitive}"] = session.samples
             training[name] = {"iterations": iterations, "selected_iteration": chosen, "selected_by": why,
                               "samples": session.samples, "start_validation": before,
                               "validations": _validations(rows, primitive, c)}
+            if name in tuck_report:
+                training[name]["tucked"] = tuck_report[name]
         finally:
             backend.close()
             session.close()
         runs.append(str(run_dir))
     trained = PrimitiveLibrary.load(out)
     refit_names = [m for n in retrain if kept[n] == "retrained" for m in _group(n, names)]
-    records = [r for r in first.records if r.name not in refit_names]
     if refit_names:
         say(f"re-fitting {', '.join(refit_names)} after re-training ({c.settle_cycles} settling and {c.fit_cycles} "
             "fitted cycles each)")
         second = fit_on_damaged(trained, refit_names, c.fit_cycles, dead, c.seed + 1, c.friction, stop,
                                 c.settle_cycles)
         spent["refit"] = second.samples
-        records += second.records
+        fitted.update({n: run[c.settle_cycles:] for n, run in second.runs.items()})
+    records = [r for n in names for r in fitted[n]]
     samples = sum(spent.values())
     models = _models(trained, records, dead, samples, c.settle_cycles)
     trained.provenance = {**trained.provenance, "recovery": {
