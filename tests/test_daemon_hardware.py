@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import re
 import sqlite3
 import time
@@ -16,6 +17,8 @@ import pytest
 from fastapi.testclient import TestClient
 from test_daemon_support import REPO, Served, free_port, gait_library, wait_for, wait_for_events
 from test_daemon_support import in_process_daemon as support_daemon
+
+from daisyd import robot
 
 EMULATED = REPO / "daisyd" / "drivers" / "configs" / "emulated.toml"
 
@@ -126,23 +129,26 @@ def test_a_hot_motor_rests_the_training_run_until_it_cooled(tmp_path: Path) -> N
                            .startswith("cooling") else None, timeout=60.0)
         assert re.match(r"cooling: motor \w+_shoulder at \d+ deg C", resting["waiting_for"]), resting["waiting_for"]
         samples_at_rest = resting["samples"]
-        # While its motors cool the robot moves onto six feet and stands there: no training cycle plays.
-        seen = set()
+        # While its motors cool the robot lies down on its chassis and stays there: no training cycle plays.
+        seen, lowest = set(), math.inf
         deadline = time.monotonic() + 120.0
         while True:
-            playing = c.get("/api/state").json()["primitive"]
+            state = c.get("/api/state").json()
             p = c.get("/api/train").json()["progress"]
             if not p["waiting_for"].startswith("cooling"):
                 break
             assert time.monotonic() < deadline, f"the rest did not end within 120 s: {p['waiting_for']}"
-            seen.add(playing)
+            seen.add(state["primitive"])
+            lowest = min(lowest, state["pose"]["z"])
             assert p["samples"] == samples_at_rest
             time.sleep(0.05)
         # "idle": no cycle at all for a moment between two of the rest's (seen on a loaded machine, on
         # the code before this test's last change too); never a training cycle.
-        assert seen and seen <= {"rest_stand", "hold", "idle"} and seen & {"rest_stand", "hold"}, seen
+        assert seen and seen <= {"rest_lie_down", "hold", "idle"} and seen & {"rest_lie_down", "hold"}, seen
+        assert lowest < 0.5 * robot.stand_height(), lowest  # down on its chassis (the stand: 0.2 m)
         # It went on by itself: the next training cycle plays. Stopped there, the run keeps what it has.
         wait_for(lambda: c.get("/api/train").json()["progress"]["samples"] > samples_at_rest, timeout=30.0)
+        assert c.get("/api/state").json()["pose"]["z"] > 0.6 * robot.stand_height()  # stood up to train on (lying: 0.05 m)
         assert c.post("/api/train/stop").status_code == 200
         done = c.get(f"/api/runs/{run_id}").json()
         assert done["status"] == "stopped", done

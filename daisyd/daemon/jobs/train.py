@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from daisyd import defaults, robot
 from daisyd.control import CycleRecord, CycleRequest, Telemetry
 from daisyd.daemon import db as dbm
@@ -28,10 +30,16 @@ EPISODE_SETTLE_S = 0.5
 #: Cycles per training iteration on the hardware: the paper's hardware runs collected 500 samples per
 #: iteration (its Fig. 5), half of its simulator's 1,000 (``defaults.CYCLES_PER_ITERATION``).
 HARDWARE_CYCLES_PER_ITERATION = 5
-#: Before the motors rest, the robot moves onto all six feet (the stand pose) over this long (s): a gait's
-#: cycle can end on three of them, whose motors would then carry the robot alone and never cool.
+#: Where the motors rest: the body lying on its chassis, the legs out with the feet off the floor (base 0,
+#: shoulder 0.40, elbow 0.70 rad: each foot 3 cm above the chassis' underside). The motors then carry the
+#: legs' own weight and no more: on the simulated Daisy the shoulders 2.7 N m at most and the elbows 0.4,
+#: where a stand on six feet asks 5 N m of a shoulder, and more of one that a stand left carrying more
+#: than its share (the body is held by six feet, more than it needs: 14 N m was seen, which never cooled).
+REST_POSE = np.array([v for _ in robot.LEGS for v in (0.0, 0.40, 0.70)])
+#: The robot moves into :data:`REST_POSE` over this long (s) before its motors rest, and back into the
+#: stand over as long after (the body lowered onto its chassis and lifted off it with all six feet).
 REST_TRANSITION_S = 2.0
-#: Tag of that transition's cycle (not a training sample: nothing stores it).
+#: Tag of those moves' cycles (not training samples: nothing stores them).
 REST_TAG = "rest"
 
 
@@ -45,8 +53,8 @@ class TrainJob(Job):
     trained primitive as a new library version when the run ends. Which of the two may call into the
     session when is :class:`~.handoff.SessionHandoff`'s (``turn``), so the loop's side never waits on the
     session's lock. The session's cycles reach the worker through it, not through :class:`Job`'s records
-    (``owns`` is False); the move onto six feet before a rest and the reset gait's walk back come before
-    the session's cycles in the scheduler.
+    (``owns`` is False); a rest's moves (down onto the chassis, back up) and the reset gait's walk back come
+    before the session's cycles in the scheduler.
 
     Inside an episode the next cycle is asked for while one plays (``ahead``; the core's client queues it
     in the core, the in-process loop finds it ready in the handoff), so the robot goes from one cycle to
@@ -60,10 +68,10 @@ class TrainJob(Job):
     Motor care: every tick feeds a :class:`daisyd.motorcare.MotorCare` (per-motor temperature, work and
     heating over the run, in its progress as ``motors``). When a motor reports more than
     ``pause_above_c``, the run rests before its next cycle (after the cycle in progress, one queued in the
-    core already included, or the update or the walk back under way): the robot moves onto all six feet
-    and stands there holding its joints, ``waiting_for`` says which motor is how hot, until every motor is
-    below ``resume_below_c``; then it goes on by itself, every sample kept (the next cycle starts from the
-    stand).
+    core already included, or the update or the walk back under way): the robot lowers its body onto its
+    chassis (:data:`REST_POSE`) and lies there holding its joints, ``waiting_for`` says which motor is how
+    hot, until every motor is below ``resume_below_c``; then it stands up and goes on by itself, every
+    sample kept (the next cycle starts from the stand).
     On the hardware an iteration is :data:`HARDWARE_CYCLES_PER_ITERATION` cycles unless asked otherwise,
     and the rewards are the paper's hardware weights (Table I's hw-forward / hw-turn).
     """
@@ -108,7 +116,7 @@ class TrainJob(Job):
             cooling = earlier.get("cooling") or {}
             self.cooling_pauses = int(cooling.get("pauses", 0))
             self.cooling_s = float(cooling.get("seconds", 0.0))
-        #: The move onto all six feet before a rest, until the scheduler hands it out; set when it ended.
+        #: A move of a rest (down onto the chassis, or back up), until the scheduler hands it out; set when it ended.
         self._rest: CycleRequest | None = None
         self._rested = threading.Event()
 
@@ -157,8 +165,8 @@ class TrainJob(Job):
         return self._homing is None
 
     def keeps(self, request: CycleRequest) -> bool:
-        """A cycle dropped unplayed is offered again if the session still holds it, or if it is the move
-        onto six feet of a rest the worker waits for; never a reset cycle (planned from a pose gone by)."""
+        """A cycle dropped unplayed is offered again if the session still holds it, or if it is a move of
+        a rest the worker waits for; never a reset cycle (planned from a pose gone by)."""
         if request.tag == REST_TAG:
             return not self._rested.is_set()
         return self.turn.keeps(request)
@@ -371,16 +379,39 @@ class TrainJob(Job):
             self.cooling_s += time.monotonic() - started
             self.waiting_for = ""
 
+    def _rest_move(self, name: str, target: np.ndarray) -> bool:
+        """Play the rest's move ``name`` into the pose ``target`` (:data:`REST_TRANSITION_S`), then let the
+        body settle and hold where it is. False if the run was stopped meanwhile."""
+        self._rested.clear()
+        self._rest = CycleRequest(name, ToPose(target), REST_TRANSITION_S, defaults.SAMPLES_PER_CYCLE, tag=REST_TAG)
+        deadline = time.monotonic() + REST_TRANSITION_S + 5.0
+        while not self._rested.is_set() and time.monotonic() < deadline:
+            if self.stop_event.wait(0.05):
+                self._rest = None
+                return False
+        self._rest = None
+        if self.stop_event.wait(EPISODE_SETTLE_S):
+            return False
+        self.ctx.runner.control.hold_here()
+        return True
+
     def _rest_motors(self, joint: str, temp: float) -> bool:
-        """``joint`` is at ``temp`` deg C: onto six feet, then stand until every motor is below
-        ``resume_below_c`` (``waiting_for`` says which motor is how hot meanwhile)."""
+        """``joint`` is at ``temp`` deg C: the body down onto its chassis (:data:`REST_POSE`) until every
+        motor is below ``resume_below_c`` (``waiting_for`` says which motor is how hot meanwhile), or until
+        the operator continues where the rest does not cool; then back into the stand."""
+        if not self._rest_lying(joint, temp):
+            return False
+        self.waiting_for = "rest over: standing up"
+        return self._rest_move("rest_stand_up", robot.STAND_POSE)
+
+    def _rest_lying(self, joint: str, temp: float) -> bool:
         care = self.motor_care.settings
         started = time.monotonic()
         self.cooling_pauses += 1
 
         def say(joint: str, temp: float) -> None:
-            self.waiting_for = (f"cooling: motor {joint} at {temp:.0f} deg C; the robot stands until every motor "
-                                f"is below {care.resume_below_c:g} deg C")
+            self.waiting_for = (f"cooling: motor {joint} at {temp:.0f} deg C; the robot lies on its chassis until "
+                                f"every motor is below {care.resume_below_c:g} deg C")
 
         say(joint, temp)
         if self.session is not None:
@@ -394,21 +425,11 @@ class TrainJob(Job):
         # Where a cycle ends is no place to rest. On the emulated Daisy, a tripod gait's cycle ends on three
         # feet, whose elbows then carry 10 N m each (an X8-9's continuous rating is 9); and the hold taken as
         # it ended can be one the joints cannot reach (the body's momentum carried a middle leg's base 0.3
-        # rad past it, foot stuck), its motor pushing at its peak torque for as long as the robot stood. So
-        # the robot moves onto all six feet first, then, settled, holds where it stands: its motors carry
-        # 1-7 N m there (the stand), which cools an X8 motor to 35-45 deg C.
-        self._rested.clear()
-        self._rest = CycleRequest("rest_stand", ToPose(robot.STAND_POSE), REST_TRANSITION_S,
-                                  defaults.SAMPLES_PER_CYCLE, tag=REST_TAG)
-        deadline = time.monotonic() + REST_TRANSITION_S + 5.0
-        while not self._rested.is_set() and time.monotonic() < deadline:
-            if self.stop_event.wait(0.05):
-                self._rest = None
-                return False
-        self._rest = None
-        if self.stop_event.wait(EPISODE_SETTLE_S):
+        # rad past it, foot stuck), its motor pushing at its peak torque for as long as the robot stood. A
+        # stand on six feet is no sure place either: which foot carries how much is left to chance, and a
+        # shoulder that carries twice its share never cools. So the body goes down onto its chassis.
+        if not self._rest_move("rest_lie_down", REST_POSE):
             return False
-        self.ctx.runner.control.hold_here()
         last_progress = time.monotonic()
         watch = CoolingWatch(care.cooling_window_s, care.min_cooling_c)
         while not self.motor_care.cooled():
