@@ -500,8 +500,9 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         validated = start_validation(primitive, run.runs[name], c)
         taken = _above(_rank(primitive, validated, c), _rank(primitive, starts[name], c))
         tuck_report[name] = {"validation": validated, "taken": taken}
+        then = "starting from it" if taken else "starting from the library's own"
         say(f"{name} tucked: recovery score {validated.get('recovery_score')} against the start's "
-            f"{starts[name].get('recovery_score')}: {'starting from it' if taken else 'starting from the library own'}")
+            f"{starts[name].get('recovery_score')}: {then}")
         if taken:
             current.primitives[name] = candidate
             current.provenance[name] = {**dict(library.provenance.get(name, {})),
