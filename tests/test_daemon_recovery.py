@@ -142,6 +142,10 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     mine = [e for e in events if e.get("data", {}).get("run_id") == run_id]
     kinds = {e["kind"] for e in mine}
     assert {"run_started", "recovery_step", "library_recovered", "run_ended"} <= kinds, kinds
+    # Every primitive's joint speeds on the damaged robot; a primitive past the hardware's trip is warned of.
+    assert set(p["joint_speeds"]) == set(saved["primitives"])
+    assert p["past_trip"] == [n for n, v in p["joint_speeds"].items() if v["ratio"] > 2.0]
+    assert ("recovery_overspeed" in kinds) == bool(p["past_trip"])
     run = c.get(f"/api/runs/{run_id}").json()
     assert run["status"] == "done" and run["progress"]["library_version"] == start + 1
     assert daemon.library.current().version == start + 1

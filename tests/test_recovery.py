@@ -26,6 +26,7 @@ from daisyd.planner.recovery import (
     carries,
     choose_against_start,
     fit_on_damaged,
+    joint_speeds,
     recover,
     recovery_score,
     start_validation,
@@ -160,10 +161,26 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     check_fitted_on(saved, models)  # the models are of the primitives the recovered library holds
     assert models.info["dead_joint"] == "front_left_shoulder:limp"
     assert saved.provenance["recovery"]["samples"] == result.samples
+    # Every primitive's joint speeds on the damaged robot, from the cycles its model was fitted on.
+    assert set(result.joint_speeds) == set(saved.names)
+    for name, speeds in result.joint_speeds.items():
+        assert speeds["fastest_healthy"] != LIMP_SHOULDER.name and speeds["ratio"] > 0.0
+        assert speeds["past_trip"] == (speeds["ratio"] > 2.0) and (name in result.past_trip) == speeds["past_trip"]
+    assert result.summary()["past_trip"] == result.past_trip
     kept = {"start": library["forward"], "tucked": tucked(library["forward"], LIMP_SHOULDER)}.get(result.kept["forward"])
     assert kept is None or fingerprint(saved["forward"]) == fingerprint(kept)
     assert fingerprint(saved["forward"]) != fingerprint(library["forward"]) or result.kept["forward"] == "start"
     json.dumps(result.summary())
+
+
+def test_joint_speeds_name_the_fastest_healthy_joint_and_leave_the_dead_one_apart() -> None:
+    peak = np.full(robot.N_JOINTS, 0.5)
+    peak[LIMP_SHOULDER.index] = 3.0  # a limp joint swinging free
+    peak[robot.JOINT_NAMES.index("back_left_shoulder")] = 1.9
+    speeds = joint_speeds(peak, LIMP_SHOULDER)
+    assert speeds == {"fastest_healthy": "back_left_shoulder", "ratio": 1.9, "dead_joint_ratio": 3.0, "past_trip": False}
+    peak[robot.JOINT_NAMES.index("back_left_shoulder")] = 5.2
+    assert joint_speeds(peak, LIMP_SHOULDER)["past_trip"] is True
 
 
 def test_the_tucked_start_holds_the_damaged_leg_still_and_its_foot_up() -> None:

@@ -250,7 +250,8 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, ite
         rec = recover(library, parse_dead_joint(joint), where / "library", where / "runs",
                       RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed, tuck=tuck))
         record = {**key, "samples": rec.samples, "samples_by_step": rec.samples_by_step,
-                  "retrained": rec.retrained, "kept": rec.kept, "library": str(where / "library")}
+                  "retrained": rec.retrained, "kept": rec.kept, "joint_speeds": rec.joint_speeds,
+                  "past_trip": rec.past_trip, "library": str(where / "library")}
     except (ValueError, RuntimeError) as e:
         record = {**key, "error": f"{type(e).__name__}: {e}", "samples": None}
     record["wall_s"] = round(time.monotonic() - started, 1)
@@ -394,13 +395,17 @@ def markdown(results: dict[str, Any]) -> str:
     for name, text in results["scenarios"].items():
         lines.append(f"- **{name}**: {text}")
     if results.get("recoveries"):
-        lines += ["", "| dead joint | seed | recovery samples | re-trained | kept |", "|---|---|---|---|---|"]
+        lines += ["", "| dead joint | seed | recovery samples | re-trained | kept | past the overspeed trip "
+                  "(fastest healthy joint, x rating) |", "|---|---|---|---|---|---|"]
         for r in results["recoveries"]:
             if r.get("error"):
-                lines.append(f"| {r['joint']} | {r['seed']} | failed: {r['error']} | | |")
+                lines.append(f"| {r['joint']} | {r['seed']} | failed: {r['error']} | | | |")
             else:
+                speeds = r.get("joint_speeds")  # recorded before they were measured: n/a
+                tripped = "n/a" if speeds is None else ", ".join(
+                    f"{n} ({speeds[n]['fastest_healthy']}, {speeds[n]['ratio']:.2f})" for n in r["past_trip"]) or "none"
                 lines.append(f"| {r['joint']} | {r['seed']} | {r['samples']} | {', '.join(r['retrained']) or '-'} | "
-                             + (", ".join(f"{k}: {v}" for k, v in r["kept"].items()) or "-") + " |")
+                             + (", ".join(f"{k}: {v}" for k, v in r["kept"].items()) or "-") + f" | {tripped} |")
     lines += ["", "| scenario | task | method | " + " | ".join(f"seed {s}" for s in seeds) + " |",
               "|---|---|---|" + "---|" * len(seeds)]
     by = {(r["scenario"], r["task"], r["method"], r["seed"]): r for r in results["runs"]}

@@ -63,6 +63,7 @@ import numpy as np
 
 from daisyd import defaults, robot
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest
+from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.validation import (
     TILT_COST_PER_RAD,
@@ -163,7 +164,13 @@ class RecoveryResult:
     (the library's own) or "tucked" (:func:`tucked`, the start training began from).
     ``training``: per re-trained primitive, the start's validation, every iteration's, which was kept
     and why. ``library`` and ``models``: the recovered library with its coarse models, saved as
-    ``version`` of ``out_dir``."""
+    ``version`` of ``out_dir``. ``joint_speeds``: per primitive of the recovered library, from the
+    fitted cycles its coarse model came from, its fastest healthy joint (``fastest_healthy``), that
+    joint's largest speed over its rating (``ratio``), the dead joint's own (``dead_joint_ratio``) and
+    ``past_trip``: whether a healthy joint went past the hardware's overspeed trip
+    (:data:`~daisyd.drivers.config.OVERSPEED_FACTOR` times its rating). The simulator stops for nothing;
+    on the robot the safety layer would stop a primitive past it. Recovery reports it and does not act
+    on it (benchmarks/adaptation/README.md)."""
 
     dead_joint: DeadJoint
     library: PrimitiveLibrary
@@ -179,13 +186,28 @@ class RecoveryResult:
     retrained: list[str] = field(default_factory=list)
     kept: dict[str, str] = field(default_factory=dict)
     training: dict[str, dict[str, Any]] = field(default_factory=dict)
+    joint_speeds: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def past_trip(self) -> list[str]:
+        """The recovered library's primitives that drive a healthy joint past the overspeed trip."""
+        return [n for n, v in self.joint_speeds.items() if v["past_trip"]]
 
     def summary(self) -> dict[str, Any]:
         return {"dead_joint": self.dead_joint.to_text(), "samples": self.samples,
                 "samples_by_step": dict(self.samples_by_step), "carried": dict(self.carried),
                 "retrained": list(self.retrained), "kept": dict(self.kept), "healthy": self.healthy,
                 "damaged": self.damaged, "recovered": self.recovered, "training": self.training,
-                "version": self.version}
+                "joint_speeds": self.joint_speeds, "past_trip": self.past_trip, "version": self.version}
+
+
+def joint_speeds(peak: np.ndarray, dead: DeadJoint) -> dict[str, Any]:
+    """:attr:`RecoveryResult.joint_speeds`' entry of one primitive from its joints' ``peak`` speed ratios."""
+    healthy = [i for i in range(robot.N_JOINTS) if i != dead.index]
+    fastest = max(healthy, key=lambda i: float(peak[i]))
+    ratio = float(peak[fastest])
+    return {"fastest_healthy": robot.JOINT_NAMES[fastest], "ratio": round(ratio, 3),
+            "dead_joint_ratio": round(float(peak[dead.index]), 3), "past_trip": ratio > OVERSPEED_FACTOR}
 
 
 def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: RecoveryConfig) -> bool:
@@ -304,10 +326,13 @@ SETTLE_TAG = "coarse-settle"
 @dataclass
 class DamagedFit:
     """What :func:`fit_on_damaged` played: per primitive, its run's cycles in order (the first
-    ``settle_cycles`` tagged :data:`SETTLE_TAG`, the fitted ones :data:`~daisyd.planner.coarse.FIT_TAG`)."""
+    ``settle_cycles`` tagged :data:`SETTLE_TAG`, the fitted ones :data:`~daisyd.planner.coarse.FIT_TAG`),
+    and per primitive each joint's largest speed over its rating at any tick of the fitted cycles
+    (``peaks``, (18,) in :data:`daisyd.robot.JOINT_NAMES` order)."""
 
     runs: dict[str, list[CycleRecord]]
     settle_cycles: int
+    peaks: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def samples(self) -> int:
@@ -333,6 +358,7 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
     period = planning_period_of(library)
     backend = damaged_backend(dead, seed, friction)
     runs: dict[str, list[CycleRecord]] = {}
+    peaks: dict[str, np.ndarray] = {}
     try:
         loop = ControlLoop(backend)
         played: list[CycleRecord] = []
@@ -342,6 +368,7 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
             backend.reset()
             loop.hold_here()
             runs[name] = []
+            peak = peaks[name] = np.zeros(robot.N_JOINTS)
             for k in range(settle_cycles + cycles_each):
                 tag = SETTLE_TAG if k < settle_cycles else FIT_TAG
                 request = CycleRequest(name, library[name], period, defaults.SAMPLES_PER_CYCLE, tag=tag)
@@ -351,10 +378,12 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
                         raise RuntimeError("the simulated robot disabled itself while fitting coarse models")
                     if stop is not None and stop():
                         raise RecoveryStopped("stopped while fitting coarse models on the damaged robot")
-                    loop.tick()
+                    telemetry = loop.tick()
+                    if tag == FIT_TAG:
+                        np.fmax(peak, np.abs(telemetry.state.qd) / robot.MAX_SPEED, out=peak)
                 runs[name].append(played[-1])
         backend.disable()
-        return DamagedFit(runs, settle_cycles)
+        return DamagedFit(runs, settle_cycles, peaks)
     finally:
         backend.close()
 
@@ -487,6 +516,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
     # Each primitive's fitted cycles so far: the first re-fit's, a tucked start's run where that start is taken.
     fitted = {n: first.runs[n][c.settle_cycles:] for n in names}
+    peaks = dict(first.peaks)
     starts = {n: start_validation(TRAINABLE[n], first.runs[n], c) for n in retrain}
     tuck_report: dict[str, dict[str, Any]] = {}
     for name in _tucking(retrain, library, c):
@@ -509,6 +539,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                                         "tucked": {"dead_joint": dead.to_text(), "leg": dead.leg}}
             starts[name] = validated
             fitted[name] = run.records
+            peaks[name] = run.peaks[name]
     out = Path(out_dir)
     current.save(out)  # the start, as version 1 (or the next) of the recovered library
     controller = controller_of(library) or "sinusoid"
@@ -571,6 +602,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                                 c.settle_cycles)
         spent["refit"] = second.samples
         fitted.update({n: run[c.settle_cycles:] for n, run in second.runs.items()})
+        peaks.update(second.peaks)
     records = [r for n in names for r in fitted[n]]
     samples = sum(spent.values())
     models = _models(trained, records, dead, samples, c.settle_cycles)
@@ -578,9 +610,15 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         "dead_joint": dead.to_text(), "samples": samples, "samples_by_step": spent, "kept": kept,
         "from_version": library.version}}
     version = save_models(trained, models, str(out))
+    speeds = {n: joint_speeds(peaks[n], dead) for n in names}
     result = RecoveryResult(dead, PrimitiveLibrary.load(out), models, str(out), version, samples, spent, carried,
                             {n: _row(healthy, n) for n in names}, {n: _row(damaged, n) for n in names},
-                            {n: _row(models, n) for n in names}, retrain, kept, training)
+                            {n: _row(models, n) for n in names}, retrain, kept, training, speeds)
+    if result.past_trip:
+        say("on the damaged robot " + ", ".join(f"{n} drives {speeds[n]['fastest_healthy']} at {speeds[n]['ratio']:.2f}"
+                                                for n in result.past_trip)
+            + f" times its rating, past the hardware's overspeed trip ({OVERSPEED_FACTOR:g}): the simulator walks on, "
+              "the robot's safety layer would stop it")
     say(f"recovered in {samples} samples ({', '.join(f'{k} {v}' for k, v in spent.items())}); library version "
         f"{version} of {out}")
     return result

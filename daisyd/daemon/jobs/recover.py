@@ -93,6 +93,11 @@ class RecoverJob(Job):
                              f"recovered for {self.dead.to_text()} in {result.samples} samples (re-trained: "
                              f"{', '.join(result.retrained) or 'none'})", run_id=self.run_id,
                              library_version=self.version, samples=result.samples, retrained=result.retrained)
+        if result.past_trip:
+            self.ctx.events.post("recovery_overspeed", "on the damaged robot " + ", ".join(
+                f"{n} drives {result.joint_speeds[n]['fastest_healthy']} at {result.joint_speeds[n]['ratio']:.2f} "
+                "times its rating" for n in result.past_trip) + ": past the hardware's overspeed trip, which would "
+                "stop the robot", level="warning", run_id=self.run_id, primitives=result.past_trip)
 
     def progress(self) -> dict[str, Any]:
         with self._lock:
@@ -104,5 +109,6 @@ class RecoverJob(Job):
         if r is not None:
             out |= {"samples": r.samples, "samples_by_step": dict(r.samples_by_step), "carried": dict(r.carried),
                     "retrained": list(r.retrained), "kept": dict(r.kept), "healthy": r.healthy,
-                    "damaged": r.damaged, "recovered": r.recovered, "library_version": self.version}
+                    "damaged": r.damaged, "recovered": r.recovered, "joint_speeds": r.joint_speeds,
+                    "past_trip": r.past_trip, "library_version": self.version}
         return out
