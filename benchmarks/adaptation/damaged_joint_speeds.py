@@ -15,6 +15,7 @@ import argparse
 import json
 
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary
+from daisyd.planner.adaptation_experiment import _recorded_path
 from daisyd.planner.recovery import RecoveryConfig, fit_on_damaged, joint_speeds
 from daisyd.sim.damage import DeadJoint
 
@@ -42,7 +43,7 @@ def main() -> None:
                     print(f"{r['dead_joint']:26s} {name:10s} fastest healthy {r['fastest_healthy']:20s} "
                           f"{r['ratio']:5.2f} x rating; the dead joint {r['dead_joint_ratio']:5.2f}")
     if args.json:
-        print(json.dumps({"library": args.library, "cycles": args.cycles, "rows": rows}, indent=1))
+        print(json.dumps({"library": _recorded_path(args.library), "cycles": args.cycles, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":
