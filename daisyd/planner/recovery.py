@@ -193,6 +193,15 @@ class RecoveryResult:
         """The recovered library's primitives that drive a healthy joint past the overspeed trip."""
         return [n for n, v in self.joint_speeds.items() if v["past_trip"]]
 
+    def overspeed_message(self) -> str:
+        """What :attr:`past_trip` means for the robot, in a sentence ("" when no primitive is past the trip)."""
+        if not self.past_trip:
+            return ""
+        drives = ", ".join(f"{n} drives {self.joint_speeds[n]['fastest_healthy']} at {self.joint_speeds[n]['ratio']:.2f}"
+                           for n in self.past_trip)
+        return (f"on the damaged robot {drives} times its rating, past the hardware's overspeed trip "
+                f"({OVERSPEED_FACTOR:g}): the simulator walks on, the robot's safety layer would stop it")
+
     def summary(self) -> dict[str, Any]:
         return {"dead_joint": self.dead_joint.to_text(), "samples": self.samples,
                 "samples_by_step": dict(self.samples_by_step), "carried": dict(self.carried),
@@ -576,12 +585,12 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                 raise RecoveryStopped(f"stopped while re-training {name}")
             rows = session.store.iterations()
             chosen, why = choose_against_start(primitive, before, rows, c)
+            from_tuck = bool(tuck_report.get(name, {}).get("taken"))
             if chosen:
                 session.export_library(out, command=f"recover {dead.to_text()}", iteration=chosen,
                                        extra_provenance={"selected_iteration": chosen, "selected_by": why,
-                                                         **({"started_from": "tucked"} if name in tuck_report
-                                                            and tuck_report[name]["taken"] else {})})
-            kept[name] = "retrained" if chosen else "tucked" if tuck_report.get(name, {}).get("taken") else "start"
+                                                         **({"started_from": "tucked"} if from_tuck else {})})
+            kept[name] = "retrained" if chosen else "tucked" if from_tuck else "start"
             say(f"{name}: keeping the {why}")
             spent[f"train:{primitive}"] = session.samples
             training[name] = {"iterations": iterations, "selected_iteration": chosen, "selected_by": why,
@@ -615,10 +624,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                             {n: _row(healthy, n) for n in names}, {n: _row(damaged, n) for n in names},
                             {n: _row(models, n) for n in names}, retrain, kept, training, speeds)
     if result.past_trip:
-        say("on the damaged robot " + ", ".join(f"{n} drives {speeds[n]['fastest_healthy']} at {speeds[n]['ratio']:.2f}"
-                                                for n in result.past_trip)
-            + f" times its rating, past the hardware's overspeed trip ({OVERSPEED_FACTOR:g}): the simulator walks on, "
-              "the robot's safety layer would stop it")
+        say(result.overspeed_message())
     say(f"recovered in {samples} samples ({', '.join(f'{k} {v}' for k, v in spent.items())}); library version "
         f"{version} of {out}")
     return result

@@ -94,10 +94,8 @@ class RecoverJob(Job):
                              f"{', '.join(result.retrained) or 'none'})", run_id=self.run_id,
                              library_version=self.version, samples=result.samples, retrained=result.retrained)
         if result.past_trip:
-            self.ctx.events.post("recovery_overspeed", "on the damaged robot " + ", ".join(
-                f"{n} drives {result.joint_speeds[n]['fastest_healthy']} at {result.joint_speeds[n]['ratio']:.2f} "
-                "times its rating" for n in result.past_trip) + ": past the hardware's overspeed trip, which would "
-                "stop the robot", level="warning", run_id=self.run_id, primitives=result.past_trip)
+            self.ctx.events.post("recovery_overspeed", result.overspeed_message(), level="warning", run_id=self.run_id,
+                                 primitives=result.past_trip)
 
     def progress(self) -> dict[str, Any]:
         with self._lock:
