@@ -13,7 +13,10 @@ Every rule sees the same validations, scored with today's :func:`validation_scor
   as many, the ones that met the speed or rate first.
 
 For each rule: the runs whose kept iteration's *test* figures meet the primitive's target, and the
-median kept headline (m/s or clockwise rad per cycle). The test figures are read only to report.
+median kept headline (m/s or clockwise rad per cycle). The test figures are read only to report. Beside
+them, ``at_target_any_iteration``: the runs with at least one iteration whose test meets the target, the
+most that any choice from validations could keep (a judge that saw the test itself); the runs short of
+it are the ones a better judge could have given the target, the rest are the learning's to win.
 
     .venv/bin/python benchmarks/learning/selection_rules.py [FILE.json | RUN_DIR ...] [--json]
 """
@@ -104,7 +107,7 @@ def _run(label: str, primitive: str, controller: Any, seed: Any, rows: list[dict
         kept[rule] = {"iteration": iteration, "headline": round(headline(primitive, e), 4),
                       "at_target": meets_target(primitive, e), "test": e}
     return {"file": label, "primitive": primitive, "controller": controller, "seed": seed, "iterations": len(rows),
-            **kept}
+            **kept, "any_iteration_at_target": any(meets_target(primitive, t) for t in tests if t is not None)}
 
 
 def runs_in(path: Path) -> list[dict[str, Any]]:
@@ -149,6 +152,7 @@ def summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out[primitive] = {
             "runs": len(mine),
             **{f"at_target_{rule}": sum(r[rule]["at_target"] for r in mine) for rule in RULES},
+            "at_target_any_iteration": sum(r["any_iteration_at_target"] for r in mine),
             **{f"median_headline_{rule}": round(float(np.median([r[rule]["headline"] for r in mine])), 4)
                for rule in RULES},
         }
