@@ -76,7 +76,11 @@ class CycleRecord:
     ``peak_speed_ratio``: the largest joint speed over its rating (:func:`daisyd.robot.speed_ratio`)
     that the loop measured at any of the cycle's ticks, where the samples see one tick in two or
     three: a foot striking the ground back-drives a joint past twice its rating for a few ticks, and
-    the hardware's safety layer stops the robot at that.
+    the hardware's safety layer stops the robot at that. ``held_speed_ratio``: the largest a joint held
+    through :data:`daisyd.safety.OVERSPEED_PERSIST_S` of readings (:class:`daisyd.safety.OverspeedWatch`),
+    what the hardware's trip sees: past :data:`daisyd.safety.OVERSPEED_FACTOR` the robot would have been
+    stopped in this cycle. The joints the loop's ``speed_scale`` leaves out (a joint known dead) are not
+    counted in either.
     """
 
     name: str
@@ -87,6 +91,7 @@ class CycleRecord:
     complete: bool = False
     tag: str = ""
     peak_speed_ratio: float = 0.0
+    held_speed_ratio: float = 0.0
 
     @property
     def start_pose(self) -> Pose:
@@ -173,7 +178,9 @@ class ControlLoop:
 
     ``scheduler`` is asked for the next cycle whenever none is active (with the record of the one
     that just ended, or None). Listeners get every tick's :class:`Telemetry` and every finished
-    :class:`CycleRecord`; they run on the loop's thread and must be quick.
+    :class:`CycleRecord`; they run on the loop's thread and must be quick. ``speed_scale``
+    (:func:`daisyd.robot.speed_scale`) is how each cycle's ``peak_speed_ratio`` weighs the joints:
+    all of them, unless a joint known dead is left out.
     """
 
     def __init__(self, backend: Backend, gains: safety.Gains | None = None, scheduler: Scheduler | None = None):
@@ -187,6 +194,9 @@ class ControlLoop:
         self._hold: np.ndarray | None = None
         self._lock = threading.RLock()
         self._last_record: CycleRecord | None = None
+        self.speed_scale = robot.speed_scale()
+        #: What the hardware's overspeed trip would see of the readings so far (every tick's).
+        self.overspeed = safety.OverspeedWatch(backend.rate_hz)
 
     @property
     def playing(self) -> CycleRequest | None:
@@ -244,12 +254,15 @@ class ControlLoop:
             cycle = self._active
             phase = 0.0
             sample: Sample | None = None
+            held = self.overspeed.update(state.qd, self.speed_scale)
             if cycle is not None:
                 i = cycle.tick
                 phase = i / cycle.n_ticks
-                ratio = robot.speed_ratio(state.qd)
+                ratio = robot.speed_ratio(state.qd, self.speed_scale)
                 if ratio > cycle.record.peak_speed_ratio:
                     cycle.record.peak_speed_ratio = ratio
+                if held > cycle.record.held_speed_ratio:
+                    cycle.record.held_speed_ratio = held
                 target = cycle.q_table[i]
                 k = cycle.sample_ticks.get(i)
                 if k is not None:

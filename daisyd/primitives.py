@@ -77,6 +77,14 @@ class SinusoidPrimitive(Primitive):
             raise ValueError(f"sinusoid needs {cls.n_params} parameters, got shape {p.shape}")
         return cls(p[:18], p[18:36], p[36:])
 
+    def reflected(self, symmetry: str) -> SinusoidPrimitive:
+        """The same gait played through one of the body's symmetries (:data:`daisyd.robot.BODY_SYMMETRIES`;
+        "mirror": turn right's sinusoid becomes turn left's): each joint takes the amplitude, phase and
+        offset of the joint it maps from, a sign flip being half a cycle of phase and a negated offset."""
+        perm, sign = robot.BODY_SYMMETRIES[symmetry]
+        return SinusoidPrimitive(self.amplitude[perm], self.phase_offset[perm] + np.pi * (sign < 0),
+                                 self.offset[perm] * sign)
+
     def evaluate(self, phase: np.ndarray | float, q_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         arg = 2.0 * np.pi * _phases(phase)[:, None] + self.phase_offset
         q = self.amplitude * np.sin(arg) + self.offset

@@ -17,6 +17,7 @@ Geometry and actuator figures are HEBI's public Daisy description and X-series d
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,16 +138,26 @@ for _arr in (JOINT_LOWER, JOINT_UPPER, MAX_SPEED, MAX_TORQUE, STAND_POSE, BACKDR
 _INVERSE_MAX_SPEED = 1.0 / MAX_SPEED
 
 
-def speed_ratios(qd: np.ndarray) -> np.ndarray:
+def speed_scale(ignored: Iterable[int] = ()) -> np.ndarray:
+    """What :func:`speed_ratios` multiplies each joint's speed by: one over its rating
+    (:data:`MAX_SPEED`), 0 for the joints ``ignored`` (indices): a joint known dead is swung by the
+    body and nothing commands it, so its speed says nothing of the gait's. (18,), a copy."""
+    scale = _INVERSE_MAX_SPEED.copy()
+    scale[list(ignored)] = 0.0
+    return scale
+
+
+def speed_ratios(qd: np.ndarray, scale: np.ndarray = _INVERSE_MAX_SPEED) -> np.ndarray:
     """Per row of joint speeds ``qd`` (rad/s, (N, 18)), the largest over its joint's rated speed
-    (:data:`MAX_SPEED`; NaN readings skipped; 0 for none), (N,)."""
-    return np.fmax.reduce(np.abs(np.asarray(qd, float)) * _INVERSE_MAX_SPEED, axis=-1, initial=0.0)
+    (:data:`MAX_SPEED`; NaN readings skipped; 0 for none), (N,); ``scale``: :func:`speed_scale`, to
+    leave joints out."""
+    return np.fmax.reduce(np.abs(np.asarray(qd, float)) * scale, axis=-1, initial=0.0)
 
 
-def speed_ratio(qd: np.ndarray) -> float:
+def speed_ratio(qd: np.ndarray, scale: np.ndarray = _INVERSE_MAX_SPEED) -> float:
     """The largest of the joint speeds ``qd`` (rad/s, (18,) or (N, 18)) over its joint's rated speed
-    (:data:`MAX_SPEED`; NaN readings skipped; 0 for none)."""
-    return float(np.fmax.reduce(speed_ratios(np.atleast_2d(qd)), initial=0.0))
+    (:data:`MAX_SPEED`; NaN readings skipped; 0 for none); ``scale`` as :func:`speed_ratios`'."""
+    return float(np.fmax.reduce(speed_ratios(np.atleast_2d(qd), scale), initial=0.0))
 
 
 def joint_index(leg: str, kind: str) -> int:

@@ -11,11 +11,54 @@ backend and the simulator run the same one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from daisyd import robot
+from daisyd.defaults import HARDWARE_RATE_HZ
+
+#: The hardware safety layer's overspeed trip by default (:class:`daisyd.drivers.config.LimitSettings`):
+#: a joint measured faster than ``OVERSPEED_FACTOR`` times its rating for ``PERSIST_TICKS`` readings in a
+#: row stops the robot. One reading is not enough: a foot striking the ground back-drives a joint for a
+#: moment. At the hardware's rate that is ``OVERSPEED_PERSIST_S`` seconds.
+OVERSPEED_FACTOR = 2.0
+PERSIST_TICKS = 3
+OVERSPEED_PERSIST_S = PERSIST_TICKS / HARDWARE_RATE_HZ
+
+
+class OverspeedWatch:
+    """What the hardware's overspeed trip sees of joint speeds read at ``rate_hz``: per joint, the speed
+    over its rating that it held through the last ``persist_s`` seconds of readings (the least of them),
+    ``held`` (18,); a joint whose held ratio passes ``factor`` would have tripped. ``scale``
+    (:func:`daisyd.robot.speed_scale`) leaves joints out (a joint known dead)."""
+
+    def __init__(self, rate_hz: float, persist_s: float = OVERSPEED_PERSIST_S, factor: float = OVERSPEED_FACTOR):
+        if not (math.isfinite(rate_hz) and rate_hz > 0 and math.isfinite(persist_s) and persist_s >= 0):
+            raise ValueError(f"an overspeed watch needs a rate > 0 and a duration >= 0, got {rate_hz}, {persist_s}")
+        #: Readings a held speed spans (at least one).
+        self.readings = max(1, math.ceil(persist_s * rate_hz - 1e-9))
+        self.factor = factor
+        self._window = np.zeros((self.readings, robot.N_JOINTS))
+        self._seen = 0
+        self.held = np.zeros(robot.N_JOINTS)
+
+    def update(self, qd: np.ndarray, scale: np.ndarray) -> float:
+        """Take one reading of joint speeds ``qd`` (rad/s, (18,); NaN: 0); the fastest held ratio now."""
+        ratios = np.nan_to_num(np.abs(np.asarray(qd, float)), nan=0.0) * scale
+        self._window[self._seen % self.readings] = ratios
+        self._seen += 1
+        if self._seen < self.readings:
+            return 0.0
+        np.min(self._window, axis=0, out=self.held)
+        return float(self.held.max())
+
+    def reset(self) -> None:
+        """Forget the readings (after a stop: the next held speed starts from new ones)."""
+        self._window[:] = 0.0
+        self._seen = 0
+        self.held[:] = 0.0
 
 
 @dataclass(frozen=True)

@@ -146,6 +146,8 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     assert set(p["joint_speeds"]) == set(saved["primitives"])
     assert p["past_trip"] == [n for n, v in p["joint_speeds"].items() if v["ratio"] > 2.0]
     assert ("recovery_overspeed" in kinds) == bool(p["past_trip"])
+    # Goals do not plan with what would trip the robot.
+    assert models["left_out"] == p["past_trip"] == saved["provenance"]["recovery"]["past_trip"]
     run = c.get(f"/api/runs/{run_id}").json()
     assert run["status"] == "done" and run["progress"]["library_version"] == start + 1
     assert daemon.library.current().version == start + 1

@@ -334,8 +334,11 @@ def test_goto_prints_only_the_result_json(fitted_library: Path) -> None:
     out = _goto("-1", "1.5", "--library", str(fitted_library), "--tracking-noise", "0.02", "--seed", "1", "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert set(result) == {"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions", "adapted"}
+    assert set(result) == {"reached", "state", "reason", "final_distance_m", "cycles", "path", "collisions", "adapted",
+                           "trip_cycles", "first_trip_cycle"}
     assert result["collisions"] == 0  # no obstacles: nothing to touch
+    # The fitted library's gaits keep every joint under the hardware's overspeed trip on the healthy robot.
+    assert result["trip_cycles"] == 0 and result["first_trip_cycle"] is None
     assert result["reached"] is True and result["state"] == "arrived" and result["reason"] == ""
     assert result["final_distance_m"] < 0.5
     assert len(result["path"]) == result["cycles"] + 1

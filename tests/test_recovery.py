@@ -16,9 +16,10 @@ import pytest
 from daisyd import robot
 from daisyd.cli import main
 from daisyd.learning.evaluate import EvalResult
+from daisyd.learning.storage import read_run
 from daisyd.learning.validation import validation_score, within_limits
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
-from daisyd.planner.coarse import CoarseModels, check_fitted_on
+from daisyd.planner.coarse import CoarseModels, check_fitted_on, unsafe_primitives
 from daisyd.planner.recovery import (
     SETTLE_TAG,
     TUCK_OF_KIND,
@@ -30,10 +31,11 @@ from daisyd.planner.recovery import (
     recover,
     recovery_score,
     start_validation,
+    tuck_candidate,
     tucked,
 )
 from daisyd.planner.runner import run_goal_episode
-from daisyd.primitives import SinusoidPrimitive
+from daisyd.primitives import MirroredPrimitive, SinusoidPrimitive
 from daisyd.sim.damage import DeadJoint
 
 LIMP_SHOULDER = DeadJoint("front_left_shoulder", "limp")
@@ -50,6 +52,11 @@ def test_carries() -> None:
     assert not carries("turn_right", turn, np.array([0.0, 0.0, -0.2]), c)
     assert not carries("turn_right", turn, np.array([0.0, 0.0, 0.6]), c)  # the wrong way round
     assert carries("stand", np.zeros(3), np.array([0.1, 0.1, 0.1]), c)
+    # A gait that moves as it did but drives a healthy joint past the validation's speed limit does not.
+    assert carries("turn_right", turn, np.array([0.0, 0.0, -0.6]), c, speed_ratio=1.79)
+    assert not carries("turn_right", turn, np.array([0.0, 0.0, -0.6]), c, speed_ratio=1.81)
+    assert not carries("forward", healthy, np.array([0.45, 0.02, 0.05]), c, speed_ratio=math.nan)
+    assert carries("stand", np.zeros(3), np.zeros(3), c, speed_ratio=5.0)
 
 
 def test_config_refusals() -> None:
@@ -118,7 +125,7 @@ def test_the_refit_leaves_out_the_transient_after_a_stand() -> None:
     for before, after in itertools.pairwise(run):
         assert after.start_pose == before.end_pose
     # The start's validation is its run's: one warm-up cycle, then the validation's cycles, from the stand.
-    entry = start_validation("forward", run, RecoveryConfig())
+    entry = start_validation("forward", "identity", run, RecoveryConfig())
     healthy = CoarseModels.from_library(library)
     pace = float(healthy.mean[healthy.names.index("forward")][0])
     # The start is already outside the limits: the corner sags, and the gait slows and veers.
@@ -133,14 +140,21 @@ def test_a_budget_under_the_refit_is_refused(tmp_path: Path) -> None:
 
 def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
-    config = RecoveryConfig(max_samples=1700, fit_cycles=1, settle_cycles=1, max_iterations=1, tuck=True,
+    config = RecoveryConfig(max_samples=3000, fit_cycles=1, settle_cycles=1, max_iterations=1, tuck=True,
                             cycles_per_iteration=3, validation_cycles=1, validation_warmup_cycles=1)
     result = recover(library, LIMP_SHOULDER, tmp_path / "lib", tmp_path / "runs", config)
-    # The limp front shoulder drops the shipped forward gait well under 60 % of its healthy pace.
+    # The limp front shoulder drops the shipped forward gait well under 60 % of its healthy pace, and its
+    # turn right, which still turns, drives a healthy shoulder past the speed limit: re-trained first.
     assert result.carried["forward"] is False
-    assert "forward" in result.retrained
+    assert result.carried["turn_right"] is False
+    assert result.retrained == ["turn_right", "forward"]
     assert result.samples_by_step["fit"] == 4 * 2 * 100  # a settling and a fitted cycle of each primitive
     assert result.samples_by_step["tuck:forward"] == 200  # the tucked start's run: the same two cycles
+    assert result.samples_by_step["tuck:turn"] == 200  # and turn right's
+    # Turn left carries in this fit's one cycle (it strikes later): it is neither tucked nor trained.
+    assert result.carried["turn_left"] and "tuck:turn_left" not in result.samples_by_step
+    assert "turn_left" not in result.kept and isinstance(PrimitiveLibrary.load(tmp_path / "lib")["turn_left"],
+                                                         MirroredPrimitive)
     training = result.training["forward"]
     assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
     assert [v["iteration"] for v in training["validations"]] == [1]
@@ -152,8 +166,9 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
         assert result.kept["forward"] == ("tucked" if tuck["taken"] else "start")
     else:
         assert result.kept["forward"] == "retrained"
-    # Only a kept re-trained primitive is re-fitted.
-    assert result.samples_by_step.get("refit", 0) == (200 if result.kept["forward"] == "retrained" else 0)
+    # Only a kept re-trained primitive is re-fitted (turn right with its mirror, turn left).
+    refits = 200 * ((result.kept["forward"] == "retrained") + 2 * (result.kept["turn_right"] == "retrained"))
+    assert result.samples_by_step.get("refit", 0) == refits
     assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
     saved = PrimitiveLibrary.load(tmp_path / "lib")
     assert saved.version == result.version
@@ -161,6 +176,16 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     check_fitted_on(saved, models)  # the models are of the primitives the recovered library holds
     assert models.info["dead_joint"] == "front_left_shoulder:limp"
     assert saved.provenance["recovery"]["samples"] == result.samples
+    # The dead joint's speed is neither charged nor validated in the re-training; the turn's speed charge
+    # acts from its first sample, at what its start's validation put it.
+    config_of_turn, _ = read_run(tmp_path / "runs" / "recover_turn")
+    assert config_of_turn["speed_ignored"] == [LIMP_SHOULDER.name]
+    assert config_of_turn["speed_multiplier_floor"] > 0.0
+    # What still drives a healthy joint past the trip is left out of planning.
+    assert saved.provenance["recovery"]["past_trip"] == result.past_trip
+    assert unsafe_primitives(saved) == tuple(result.past_trip)
+    assert set(models.names) == set(saved.names) - set(result.past_trip)
+    assert CoarseModels.from_library(saved, every=True).names == tuple(saved.names)
     # Every primitive's joint speeds on the damaged robot, from the cycles its model was fitted on.
     assert set(result.joint_speeds) == set(saved.names)
     for name, speeds in result.joint_speeds.items():
@@ -173,12 +198,51 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     json.dumps(result.summary())
 
 
+def test_a_turn_left_past_the_speed_limit_is_played_tucked(tmp_path: Path) -> None:
+    """A limp back left shoulder: the shipped turn left (turn right's mirror) drives a healthy joint past the
+    speed limit in its first cycle. With no budget left to train, it is still played tucked, and kept
+    tucked (a sinusoid of its own) where that ranks above the mirror."""
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    dead = DeadJoint("back_left_shoulder", "limp")
+    config = RecoveryConfig(max_samples=1000, fit_cycles=1, settle_cycles=1, validation_cycles=1,
+                            validation_warmup_cycles=1)
+    result = recover(library, dead, tmp_path / "lib", tmp_path / "runs", config)
+    assert result.carried["turn_left"] is False and result.retrained == []
+    assert result.samples_by_step == {"fit": 800, "tuck:turn_left": 200} and result.samples == 1000
+    report = result.training["turn_left"]
+    assert report["iterations"] == 0 and report["samples"] == 0
+    assert report["start_validation"]["cycles"] == 1 and report["tucked"]["validation"]["cycles"] == 1
+    taken = report["tucked"]["taken"]
+    assert result.kept == {"turn_left": "tucked" if taken else "start"}
+    saved = PrimitiveLibrary.load(tmp_path / "lib")
+    if taken:
+        assert fingerprint(saved["turn_left"]) == fingerprint(tuck_candidate("turn_left", library, dead))
+        assert saved.provenance["turn_left"]["tucked"]["mirror_of"] == "turn_right"
+    else:
+        assert isinstance(saved["turn_left"], MirroredPrimitive)
+    # Judged through the mirror, as the turn right it mirrors: a turn left turns clockwise there.
+    assert report["start_validation"]["heading_change_rad_per_cycle"] < 0
+    check_fitted_on(saved, CoarseModels.from_library(saved, every=True))
+
+
 def test_joint_speeds_name_the_fastest_healthy_joint_and_leave_the_dead_one_apart() -> None:
     peak = np.full(robot.N_JOINTS, 0.5)
     peak[LIMP_SHOULDER.index] = 3.0  # a limp joint swinging free
     peak[robot.JOINT_NAMES.index("back_left_shoulder")] = 1.9
     speeds = joint_speeds(peak, LIMP_SHOULDER)
-    assert speeds == {"fastest_healthy": "back_left_shoulder", "ratio": 1.9, "dead_joint_ratio": 3.0, "past_trip": False}
+    assert speeds == {"fastest_healthy": "back_left_shoulder", "ratio": 1.9, "dead_joint_ratio": 3.0,
+                      "held_joint": "back_left_shoulder", "held_ratio": 1.9, "past_trip": False, "within_limit": False}
+    # What trips is a speed held through the trip's duration, not one tick's: a strike to 2.6 times the
+    # rating held at 1.2 is no trip; held at 2.1 it is.
+    peak[robot.JOINT_NAMES.index("middle_right_elbow")] = 2.6
+    held = np.minimum(peak, 0.4)
+    held[robot.JOINT_NAMES.index("middle_right_elbow")] = 1.2
+    spike = joint_speeds(peak, LIMP_SHOULDER, held)
+    assert spike["fastest_healthy"] == "middle_right_elbow" and spike["ratio"] == 2.6
+    assert spike["held_ratio"] == 1.2 and not spike["past_trip"] and spike["within_limit"]
+    held[robot.JOINT_NAMES.index("middle_right_elbow")] = 2.1
+    assert joint_speeds(peak, LIMP_SHOULDER, held)["past_trip"] is True
+    peak[robot.JOINT_NAMES.index("middle_right_elbow")] = 0.5
     peak[robot.JOINT_NAMES.index("back_left_shoulder")] = 5.2
     assert joint_speeds(peak, LIMP_SHOULDER)["past_trip"] is True
 
@@ -250,3 +314,43 @@ def test_goto_refuses_an_unknown_dead_joint(capsys: pytest.CaptureFixture[str]) 
     except SystemExit as e:  # argparse's own error
         code = int(e.code or 0)
     assert code == 2 and "unknown joint" in capsys.readouterr().err
+
+
+def test_a_sinusoid_reflected_through_the_mirror_plays_the_mirrored_primitive() -> None:
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    right, left = library["turn_right"], library["turn_left"]
+    assert isinstance(right, SinusoidPrimitive) and isinstance(left, MirroredPrimitive)
+    phases = np.linspace(0.0, 1.0, 40, endpoint=False)
+    for got, want in zip(right.reflected("mirror").evaluate(phases, robot.STAND_POSE),
+                         left.evaluate(phases, robot.STAND_POSE), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-12)
+    # Turn left's tucked start holds the dead joint's own leg still, not its mirror image's.
+    tuck = tuck_candidate("turn_left", library, LIMP_SHOULDER)
+    leg = [i for i, name in enumerate(robot.JOINT_NAMES) if name.startswith(LIMP_SHOULDER.leg + "_")]
+    assert np.all(tuck.amplitude[leg] == 0.0) and np.any(tuck.amplitude[robot.MIRROR_PERMUTATION[leg]] != 0.0)
+
+
+def test_a_goal_walk_counts_the_cycles_that_would_trip_the_robot() -> None:
+    """On a limp front left shoulder the shipped turn right drives the back left shoulder past twice its
+    rating: the walk counts those cycles (the limp joint's own swing not among them), and planning with a
+    library that marks the turn unsafe leaves it out."""
+    library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
+    models = CoarseModels.from_library(library)
+    only = [models.index("turn_right")]
+    turning = CoarseModels(("turn_right",), models.mean[only], models.std[only], models.counts[only], models.period_s,
+                           fitted_on={"turn_right": models.fitted_on["turn_right"]} if models.fitted_on else None)
+    r = run_goal_episode(library, turning, [(-1.0, -1.0)], max_cycles=3, dead_joint=LIMP_SHOULDER)
+    assert r.primitives[:2] == ["turn_right", "turn_right"]  # the one primitive it plans with
+    assert r.trip_cycles >= 1 and r.first_trip_cycle is not None and r.first_trip_cycle <= 2
+    healthy = run_goal_episode(library, models, [(1.0, 0.0)], max_cycles=2)
+    assert healthy.trip_cycles == 0 and healthy.first_trip_cycle is None
+    # Forward on the limp shoulder swings the limp joint past twice its rating, its healthy joints stay under.
+    only = [models.index("forward")]
+    ahead = CoarseModels(("forward",), models.mean[only], models.std[only], models.counts[only], models.period_s,
+                         fitted_on={"forward": models.fitted_on["forward"]} if models.fitted_on else None)
+    limping = run_goal_episode(library, ahead, [(3.0, 0.0)], max_cycles=4, dead_joint=LIMP_SHOULDER)
+    assert limping.cycles == 4 and limping.trip_cycles == 0
+    marked = PrimitiveLibrary(dict(library.primitives), dict(library.sections),
+                              {**library.provenance, "recovery": {"past_trip": ["turn_right", "not_a_primitive"]}})
+    assert unsafe_primitives(marked) == ("turn_right",)
+    assert CoarseModels.from_library(marked).names == tuple(n for n in library.names if n != "turn_right")

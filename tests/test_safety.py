@@ -67,3 +67,26 @@ def test_folded_law_equals_the_composition_of_the_clamps(rng):
         raw = g.kp * (safety.clamp_positions(q_des) - q) - g.kd * qd + ff
         expected = safety.stop_at_limits(safety.clamp_velocities(safety.sanitize(raw)), q)
         assert np.allclose(safety.command_law(q_des, q, qd, ff, g), expected)
+
+
+def test_the_overspeed_watch_sees_what_the_hardware_trip_sees():
+    """A speed past twice the rating trips only when held for the trip's readings at the hardware's rate
+    (3 at 200 Hz: 15 ms, 4 readings at the simulator's 240 Hz); a one-tick strike does not."""
+    watch = safety.OverspeedWatch(240.0)
+    assert watch.readings == 4 and safety.OVERSPEED_PERSIST_S == pytest.approx(0.015)
+    scale = robot.speed_scale()
+    fast = np.zeros(robot.N_JOINTS)
+    fast[4] = 2.5 * robot.MAX_SPEED[4]
+    assert watch.update(fast, scale) == 0.0  # fewer readings than the trip needs
+    for _ in range(3):
+        watch.update(np.zeros(robot.N_JOINTS), scale)
+    assert watch.update(fast, scale) == 0.0  # a strike of one tick: held at 0
+    held = [watch.update(fast, scale) for _ in range(3)]
+    assert held[-1] == pytest.approx(2.5) and watch.held[4] == pytest.approx(2.5) and max(held[:-1]) == 0.0
+    # A joint left out (known dead) is never held, NaN readings count as still.
+    watch.reset()
+    nan = np.full(robot.N_JOINTS, np.nan)
+    assert max(watch.update(fast, robot.speed_scale([4])) for _ in range(5)) == 0.0
+    assert max(watch.update(nan, scale) for _ in range(5)) == 0.0
+    with pytest.raises(ValueError):
+        safety.OverspeedWatch(0.0)

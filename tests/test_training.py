@@ -93,6 +93,16 @@ def test_session_protocol_export_and_turn_from_forward_data(tmp_path: Path) -> N
         prov = lib.provenance[name]
         assert prov["command"] == "test" and prov["seed"] == 0 and prov["samples"] > 0 and prov["commit"]
     assert lib.provenance["turn_right"]["prior_samples"] == 80
+    # A turn left of its own (a recovery's, made for a damaged robot) stays when asked, in its place.
+    own = SinusoidPrimitive.from_params(np.full(SinusoidPrimitive.n_params, 0.05))
+    PrimitiveLibrary({**lib.primitives, "turn_left": own}, dict(lib.sections), dict(lib.provenance)).save(lib_dir)
+    turn = TrainingSession(tmp_path / "turn", replace(TINY, primitive="turn", iterations=1,
+                                                      prior_runs=(str(tmp_path / "fwd"),)))
+    turn.export_library(lib_dir, command="test", mirror_turn_left=False)
+    turn.close()
+    kept = PrimitiveLibrary.load(lib_dir)
+    assert kept.names == ["forward", "turn_right", "turn_left", "stand"]
+    assert isinstance(kept["turn_left"], SinusoidPrimitive) and np.allclose(kept["turn_left"].params, own.params)
 
 
 def test_samples_are_committed_as_they_come_on_a_scheduled_loop(tmp_path: Path) -> None:

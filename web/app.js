@@ -302,14 +302,18 @@ async function loadModels() {
     const body = $("models").querySelector("tbody");
     body.innerHTML = "";
     const models = data.models || {};
+    const leftOut = data.left_out || [];
     for (const [name, m] of Object.entries(models)) {
       const tr = document.createElement("tr");
-      tr.innerHTML = `<td>${name}</td><td>${fmt(m.mean[0], 3)}</td><td>${fmt(m.mean[1], 3)}</td>` +
+      if (leftOut.includes(name)) tr.className = "left-out";
+      tr.innerHTML = `<td>${name}${leftOut.includes(name) ? " (not planned)" : ""}</td><td>${fmt(m.mean[0], 3)}</td><td>${fmt(m.mean[1], 3)}</td>` +
         `<td>${fmt(m.mean[2], 3)}</td><td>${m.cycles}</td><td id="drift-${name}">-</td>`;
       body.appendChild(tr);
     }
     if (!data.models) body.innerHTML = "<tr><td colspan=6>no coarse models yet: fit them</td></tr>";
     $("models-stale").textContent = data.stale || "";
+    $("models-left-out").textContent = leftOut.length ? `goals do not plan with ${leftOut.join(", ")}: ` +
+      "on the damaged robot it drives a healthy joint past the overspeed trip" : "";
     const lib = await get("/api/library");
     const cur = lib.versions.find((v) => v.version === lib.current);
     const sel = $("play-primitive");

@@ -4,7 +4,9 @@ hardware's overspeed trip (``limits.overspeed_factor``, 2 times the rating).
 For each dead joint of the adaptation scenarios (limp and locked) and each primitive: recovery's re-fit run
 (:func:`daisyd.planner.recovery.fit_on_damaged`: the robot put down standing, one settling cycle, then ``--cycles``
 fitted ones at the library's planning period), and per fitted tick every joint's speed over its rating. Prints, per
-case, the fastest healthy joint and its ratio, and the dead joint's own (:func:`~daisyd.planner.recovery.joint_speeds`)::
+case, the fastest healthy joint and its ratio at any tick, the dead joint's own, and the healthy joint that held the
+highest ratio through the trip's duration (3 readings at the hardware's 200 Hz: what trips the robot;
+:class:`daisyd.safety.OverspeedWatch`) with that ratio (:func:`~daisyd.planner.recovery.joint_speeds`)::
 
     .venv/bin/python benchmarks/adaptation/damaged_joint_speeds.py [--library DIR] [--cycles 3] [--json]
 """
@@ -37,11 +39,13 @@ def main() -> None:
             dead = DeadJoint(joint, mode)
             fit = fit_on_damaged(library, NAMES, args.cycles, dead, 0, friction, settle_cycles=1)
             for name in NAMES:
-                rows.append({"dead_joint": dead.to_text(), "primitive": name, **joint_speeds(fit.peaks[name], dead)})
+                rows.append({"dead_joint": dead.to_text(), "primitive": name,
+                             **joint_speeds(fit.peaks[name], dead, fit.held[name])})
                 if not args.json:
                     r = rows[-1]
                     print(f"{r['dead_joint']:26s} {name:10s} fastest healthy {r['fastest_healthy']:20s} "
-                          f"{r['ratio']:5.2f} x rating; the dead joint {r['dead_joint_ratio']:5.2f}")
+                          f"{r['ratio']:5.2f} x rating; the dead joint {r['dead_joint_ratio']:5.2f}; held "
+                          f"{r['held_joint']:20s} {r['held_ratio']:5.2f}{'  PAST THE TRIP' if r['past_trip'] else ''}")
     if args.json:
         print(json.dumps({"library": _recorded_path(args.library), "cycles": args.cycles, "rows": rows}, indent=1))
 

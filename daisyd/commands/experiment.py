@@ -96,6 +96,8 @@ def _register_adaptation(inner: argparse._SubParsersAction) -> None:
                    help="most training iterations per re-trained primitive of a recovery (default: the recovery's, 3)")
     p.add_argument("--tuck", action="store_true",
                    help="recover with the tucked start too (forward with the damaged leg held up; off by default)")
+    p.add_argument("--no-tuck-turns", dest="tuck_turns", action="store_false",
+                   help="recover without the turns' tucked start (on by default)")
     p.add_argument("--workers", type=positive_int, default=1, help="local processes (default 1)")
     p.add_argument("--json", action="store_true", help="print the summary and every run (without paths) as JSON")
     p.set_defaults(func=_adaptation)
@@ -107,7 +109,7 @@ def _adaptation(args: argparse.Namespace) -> int:
 
     cfg = AdaptationConfig(seeds=tuple(args.seeds), tasks=args.tasks or tuple(TASKS),
                            scenarios=args.scenarios or tuple(SCENARIOS), tracking_noise_m=args.tracking_noise,
-                           max_cycles=args.max_cycles, recovery_tuck=args.tuck,
+                           max_cycles=args.max_cycles, recovery_tuck=args.tuck, recovery_tuck_turns=args.tuck_turns,
                            **({} if args.recovery_samples is None else {"recovery_samples": args.recovery_samples}),
                            **({} if args.recovery_iterations is None else
                               {"recovery_iterations": args.recovery_iterations}))

@@ -648,6 +648,9 @@ class CoarseModelsOut(BaseModel):
     period_s: float | None = None
     info: dict[str, Any] | None = None
     fitted_on: dict[str, str] | None = Field(None, description="per primitive, the fingerprint fitted on")
+    left_out: list[str] = Field(default_factory=list, description=(
+        "primitives goals do not plan with: a recovery found them driving a healthy joint past the hardware's "
+        "overspeed trip on the damaged robot"))
 
 
 class AdaptedModelsOut(BaseModel):

@@ -36,6 +36,7 @@ import pydantic
 from pydantic import Field, field_validator
 
 from daisyd import robot
+from daisyd import safety as core_safety
 from daisyd.defaults import HARDWARE_RATE_HZ
 from daisyd.drivers.protocol import PROTOCOLS, MotorRanges
 from daisyd.drivers.tracker import Mount, Tracker, make_tracker
@@ -228,9 +229,9 @@ class LimitSettings:
 
     velocity_scale: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
     position_margin_rad: Positive = 0.1
-    overspeed_factor: Positive = 2.0
+    overspeed_factor: Positive = core_safety.OVERSPEED_FACTOR
     overtorque_factor: Positive = 1.2
-    persist_ticks: Annotated[int, Field(ge=1)] = 3
+    persist_ticks: Annotated[int, Field(ge=1)] = core_safety.PERSIST_TICKS
 
 
 #: The measured joint speed, over its rating, past which the hardware's safety layer stops the robot by

@@ -377,6 +377,10 @@ class TrainingConfig:
     #: of 5, but on the fresh seeds 30-34 on 2 of 5 against 3 of 5 and on 40-49 on 6 of 10 as the
     #: defaults did (13 of 20 against 11 of 20): an option, 0 by default (benchmarks/learning/README.md).
     speed_multiplier_floor: float = 0.0
+    #: Joints (names) whose speed is neither charged nor validated: a joint known dead, which the body
+    #: swings and nothing commands (recovery on a damaged robot). The run's loop leaves them out of each
+    #: cycle's peak (:attr:`daisyd.control.ControlLoop.speed_scale`).
+    speed_ignored: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.primitive not in PRIMITIVES:
@@ -434,6 +438,10 @@ class TrainingConfig:
                 raise ValueError("init_gait is a sinusoid's parameters: for the sinusoid controller only")
             if len(self.init_gait) != SinusoidPrimitive.n_params or not all(map(math.isfinite, self.init_gait)):
                 raise ValueError(f"init_gait must be {SinusoidPrimitive.n_params} finite sinusoid parameters")
+        object.__setattr__(self, "speed_ignored", tuple(str(j) for j in self.speed_ignored))
+        unknown = [j for j in self.speed_ignored if j not in robot.JOINT_NAMES]
+        if unknown:
+            raise ValueError(f"speed_ignored names unknown joints {unknown}; the joints are {list(robot.JOINT_NAMES)}")
         if self.area is not None:
             object.__setattr__(self, "area", tuple(float(v) for v in self.area))
             if len(self.area) != 4:
@@ -541,6 +549,11 @@ class TrainingConfig:
         return Area(x0, x1, y0, y1)
 
     @property
+    def speed_scale(self) -> np.ndarray:
+        """How the run weighs each joint's speed (:func:`daisyd.robot.speed_scale`: ``speed_ignored`` left out)."""
+        return robot.speed_scale(robot.JOINT_NAMES.index(j) for j in self.speed_ignored)
+
+    @property
     def library_name(self) -> str:
         return PRIMITIVES[self.primitive]
 
@@ -548,6 +561,7 @@ class TrainingConfig:
         d = asdict(self)
         d["rewards"] = self.rewards.to_json()
         d["prior_runs"] = list(self.prior_runs)
+        d["speed_ignored"] = list(self.speed_ignored)
         return d
 
     @classmethod
@@ -571,6 +585,7 @@ class TrainingConfig:
         d.setdefault("follow_images", False)  # nor followed while learning
         d.setdefault("critic_state", False)
         d.setdefault("replay_capacity", REPLAY_CAPACITY_DEFAULT)  # stored before it was per primitive
+        d["speed_ignored"] = tuple(d.get("speed_ignored", ()))
         if d.get("area") is not None:
             d["area"] = tuple(d["area"])
         return cls(**d)
@@ -789,6 +804,7 @@ class TrainingSession:
                 self.store.set_meta("config", config.to_json())  # more (or fewer) iterations: fine
             config = config or stored
         self.config = config
+        self._speed_scale = config.speed_scale
         self.on_progress = on_progress
         self.evaluator = evaluator
         self._lock = threading.RLock()
@@ -952,6 +968,8 @@ class TrainingSession:
         """Listen to ``loop``'s ticks and cycles (needed for every sample to be stored as it comes)."""
         loop.tick_listeners.append(self.on_tick)
         loop.cycle_listeners.append(self.on_cycle)
+        if self.config.speed_ignored:
+            loop.speed_scale = self.config.speed_scale
 
     def next_request(self, ahead: bool = False) -> CycleRequest | None:
         """The next training cycle, or None (see the module docstring for why). ``ahead``: one may be
@@ -1136,7 +1154,7 @@ class TrainingSession:
         self._validation_records.append(record)
         if not fell and len(self._validation_records) < c.validation_warmup_cycles + c.validation_cycles:
             return None
-        figures = validation_figures(self._validation_records, c.validation_warmup_cycles)
+        figures = validation_figures(self._validation_records, c.validation_warmup_cycles, self._speed_scale)
         if figures is None and not fell:
             entry: dict[str, Any] = {"score": None, "note": "tracking lost during validation"}
         elif figures is None:
@@ -1371,7 +1389,8 @@ class TrainingSession:
         if constraint.name == "displacement":
             return np.nan_to_num(cycle_net_speed(tr), nan=0.0)
         if constraint.name == "speed":
-            return np.maximum(robot.speed_ratios(tr.next_state[:, STATE_QD]) - SPEED_COST_FROM_RATIO, 0.0)
+            return np.maximum(robot.speed_ratios(tr.next_state[:, STATE_QD], self._speed_scale) - SPEED_COST_FROM_RATIO,
+                              0.0)
         raise ValueError(f"unknown constraint {constraint.name!r}")
 
     @property
@@ -1485,10 +1504,12 @@ class TrainingSession:
         return PrimitiveLibrary.from_json({"format": LIBRARY_FORMAT, "primitives": {"p": entry}}).primitives["p"]
 
     def export_library(self, library_dir: str | os.PathLike[str], command: str = "",
-                       extra_provenance: Mapping[str, Any] | None = None, iteration: int | None = None) -> int:
+                       extra_provenance: Mapping[str, Any] | None = None, iteration: int | None = None,
+                       mirror_turn_left: bool = True) -> int:
         """Save the trained primitive (the latest, or that of ``iteration``) into the library at
         ``library_dir`` (a new version; other primitives kept), with turn left as the mirror of turn
-        right and stand as stand-still."""
+        right (unless not ``mirror_turn_left``: the library's own turn left is kept, as a recovery keeps
+        one made for a damaged robot) and stand as stand-still."""
         root = Path(library_dir)
         try:
             lib = PrimitiveLibrary.load(root)
@@ -1509,8 +1530,11 @@ class TrainingSession:
             if name in prims:
                 ordered[name] = prims[name]
         new = PrimitiveLibrary(ordered, dict(lib.sections), dict(lib.provenance))
-        if TURN_RIGHT in ordered:
+        mirrored = TURN_RIGHT in ordered and (mirror_turn_left or TURN_LEFT not in prims)
+        if mirrored:
             new.with_mirror(TURN_LEFT, TURN_RIGHT)
+        elif TURN_LEFT in prims:
+            new.primitives[TURN_LEFT] = prims[TURN_LEFT]
         new.primitives[STAND] = StandStill()
         for name, prim in prims.items():
             if name not in new.primitives:
@@ -1522,7 +1546,7 @@ class TrainingSession:
             "method": "SAC with KL penalty (daisyd.learning)", "run_dir": str(self.run_dir),
             **(dict(extra_provenance) if extra_provenance else {}),
         }
-        if TURN_RIGHT in ordered:
+        if mirrored:
             new.provenance[TURN_LEFT] = {"mirror_of": TURN_RIGHT}
         new.provenance[STAND] = {"kind": "holds the joints it starts from"}
         return new.save(root)

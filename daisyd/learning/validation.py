@@ -100,9 +100,11 @@ def expected_drift_ratio(e: EvalResult, cycles: int = TEST_CYCLES) -> float:
     return abs(y) / abs(x) if abs(x) > 1e-9 else math.inf
 
 
-def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> EvalResult | None:
+def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int,
+                       speed_scale: np.ndarray | None = None) -> EvalResult | None:
     """The :class:`EvalResult` figures of validation cycles from their tracked poses (the joints'
-    speed from every tick, as the loop measured it), the first ``warmup_cycles`` not measured. None
+    speed from every tick, as the loop measured it, and from the samples weighed by ``speed_scale``,
+    :func:`daisyd.robot.speed_scale`, default every joint), the first ``warmup_cycles`` not measured. None
     when the tracker lost the body at a measured sample or
     boundary (the figures would not mean anything), or when no cycle is measured."""
     measured = list(records[warmup_cycles:])
@@ -118,7 +120,8 @@ def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int) -> Ev
     max_tilt = max(s.pose.tilt for s in states)
     return eval_result(forward, lateral, heading, distance, sideways, max_tilt, int(fell), len(measured),
                        measured[0].period_s,
-                       max(robot.speed_ratio(np.stack([s.qd for s in states])),
+                       max(robot.speed_ratio(np.stack([s.qd for s in states]),
+                                             robot.speed_scale() if speed_scale is None else speed_scale),
                            max(r.peak_speed_ratio for r in measured)))
 
 

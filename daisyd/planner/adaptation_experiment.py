@@ -35,7 +35,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -140,6 +140,8 @@ class AdaptationConfig:
     #: Whether a recovery's re-trained sinusoid forward also has the tucked start
     #: (:func:`daisyd.planner.recovery.tucked`).
     recovery_tuck: bool = RecoveryConfig().tuck
+    #: Whether a recovery's turns have the tucked start (``RecoveryConfig.tuck_turns``).
+    recovery_tuck_turns: bool = RecoveryConfig().tuck_turns
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seeds", tuple(self.seeds))
@@ -193,6 +195,9 @@ class Run:
     adapted: dict[str, Any] | None = None
     #: True (x, y) every :data:`PATH_EVERY_S`, for the plot.
     path: list[tuple[float, float]] = field(default_factory=list)
+    #: Cycles with a healthy joint past the hardware's overspeed trip, and the first (``EpisodeResult``'s).
+    trip_cycles: int = 0
+    first_trip_cycle: int | None = None
 
 
 def _one(library_dir: str, cfg: AdaptationConfig, scenario: str, task: str, seed: int, method: str,
@@ -218,15 +223,15 @@ def _one(library_dir: str, cfg: AdaptationConfig, scenario: str, task: str, seed
                result.final_distance_m, result.waypoint_distances_m, result.cycles,
                float(np.mean(errors)) if errors else float("nan"), time.monotonic() - started, result.collisions,
                recovered.get("samples") if recovered is not None else None, result.adapted,
-               thin_path(result.fine_path))
+               thin_path(result.fine_path), result.trip_cycles, result.first_trip_cycle)
 
 
 def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, iterations: int,
-             tuck: bool) -> dict[str, Any]:
+             tuck: bool, tuck_turns: bool) -> dict[str, Any]:
     """The library recovered from ``joint`` for ``seed``, under ``OUT/recovered/<joint>_seed<S>``:
-    ``{"joint", "seed", "budget", "iterations", "tuck", "library_version", "samples", "retrained", "kept",
-    "library"}``, or with ``"error"`` where recovery failed. A record for the same library version, budget,
-    iterations and tuck is reused."""
+    ``{"joint", "seed", "budget", "iterations", "tuck", "tuck_turns", "library_version", "samples",
+    "retrained", "kept", "library"}``, or with ``"error"`` where recovery failed. A record for the same
+    library version, budget, iterations and tucks is reused."""
     import torch
 
     from daisyd.planner.recovery import recover
@@ -236,7 +241,7 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, ite
     where = Path(out) / "recovered" / f"{joint.replace(':', '_')}_seed{seed}"
     record_path = where / "recovery.json"
     key = {"joint": joint, "seed": seed, "budget": budget, "iterations": iterations, "tuck": tuck,
-           "library_version": library.version,
+           "tuck_turns": tuck_turns, "library_version": library.version,
            "library_dir": str(Path(library_dir).resolve())}
     if record_path.exists():
         saved = json.loads(record_path.read_text())
@@ -248,7 +253,8 @@ def _recover(library_dir: str, out: str, joint: str, seed: int, budget: int, ite
     started = time.monotonic()
     try:
         rec = recover(library, parse_dead_joint(joint), where / "library", where / "runs",
-                      RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed, tuck=tuck))
+                      RecoveryConfig(max_samples=budget, max_iterations=iterations, seed=seed, tuck=tuck,
+                                     tuck_turns=tuck_turns))
         record = {**key, "samples": rec.samples, "samples_by_step": rec.samples_by_step,
                   "retrained": rec.retrained, "kept": rec.kept, "joint_speeds": rec.joint_speeds,
                   "past_trip": rec.past_trip, "library": str(where / "library")}
@@ -297,7 +303,7 @@ def run_adaptation(cfg: AdaptationConfig, out: Path, library_dir: Path, *, worke
 
     recoveries = cfg.recoveries()
     records = _pool_map(_recover, [(str(library_dir), str(out), j, s, cfg.recovery_samples, cfg.recovery_iterations,
-                                    cfg.recovery_tuck) for j, s in recoveries],
+                                    cfg.recovery_tuck, cfg.recovery_tuck_turns) for j, s in recoveries],
                         workers, recovered_one)
     by_joint = dict(zip(recoveries, records, strict=True))
     jobs = cfg.jobs()
@@ -330,11 +336,15 @@ def _recorded_path(path: Path) -> str:
 
 
 def _outcomes(runs: Sequence[Run]) -> dict[str, Any]:
-    """What every table says of a group of runs: how many, how many reached, the contacts with
-    obstacles, the worst final distance (m) and the median cycles of those reached."""
+    """What every table says of a group of runs: how many, how many reached, how many drove a healthy
+    joint past the overspeed trip (where the robot's safety layer would have stopped the walk) and how many
+    reached without, the contacts with obstacles, the worst final distance (m) and the median cycles of
+    those reached."""
     won = [r for r in runs if r.success]
     distances = [r.final_distance_m for r in runs if math.isfinite(r.final_distance_m)]
-    return {"runs": len(runs), "successes": len(won), "collisions": sum(r.collisions for r in runs),
+    return {"runs": len(runs), "successes": len(won), "tripped": sum(r.trip_cycles > 0 for r in runs),
+            "successes_without_trip": sum(r.trip_cycles == 0 for r in won),
+            "collisions": sum(r.collisions for r in runs),
             "worst_final_distance_m": round(max(distances), 3) if distances else None,
             "median_cycles_of_successes": float(np.median([r.cycles for r in won])) if won else None}
 
@@ -376,6 +386,13 @@ def _num(v: Any, spec: str) -> str:
     return "n/a" if v is None else format(v, spec)
 
 
+def _trips(row: Mapping[str, Any]) -> str:
+    """The two trip columns of a table row (n/a for results recorded before trips were counted)."""
+    if "tripped" not in row:
+        return "n/a | n/a"
+    return f"{row['tripped']}/{row['runs']} | {row['successes_without_trip']}/{row['runs']}"
+
+
 def markdown(results: dict[str, Any]) -> str:
     cfg = results["config"]
     seeds = cfg["seeds"]
@@ -384,14 +401,18 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["```sh", results["command"], "```", ""]
     iterations = cfg.get("recovery_iterations", 3)  # results stored before it could be set: the default then
     tuck = cfg.get("recovery_tuck", False)  # and before the tucked start existed
+    turns = cfg.get("recovery_tuck_turns", False)  # and before the turns had one
     lines += [f"Library {results['library']} (version {results['library_version']}), tracker noise "
               f"{cfg['tracking_noise_m']} m / rad, cap {cfg['max_cycles']} cycles, H = {cfg['horizon']}; adaptation: "
               f"forgetting {cfg['forgetting']}, prior {cfg['prior_cycles']:g} cycles; recovery budget "
               f"{cfg['recovery_samples']} samples, at most {iterations} iterations per re-trained "
-              f"primitive, {'with' if tuck else 'without'} the tucked start. adapt: the models adapting (and, with a dead joint, the library "
+              f"primitive, {'with' if tuck else 'without'} the tucked start of forward, {'with' if turns else 'without'} "
+              f"the turns'. adapt: the models adapting (and, with a dead joint, the library "
               "recovered first); fixed: the healthy models as fitted. Success: true final distance "
               f"<= {cfg['success_m']} m (square: every corner too). Cells: success, final distance (m), cycles, "
-              "mean one-cycle prediction error (m), and contacts with the obstacles where there were any.", ""]
+              "mean one-cycle prediction error (m), contacts with the obstacles where there were any, and the first "
+              "cycle a healthy joint went past the hardware's overspeed trip where one did (the simulator walks on; "
+              "the robot's safety layer would stop there).", ""]
     for name, text in results["scenarios"].items():
         lines.append(f"- **{name}**: {text}")
     if results.get("recoveries"):
@@ -422,19 +443,23 @@ def markdown(results: dict[str, Any]) -> str:
                         continue
                     verdict = "yes" if r["success"] else f"**no** ({r['state']})"
                     hits = f" / **{r['collisions']} contacts**" if r["collisions"] else ""
+                    if r.get("trip_cycles"):  # recorded before trips were counted: none shown
+                        hits += f" / **trip at cycle {r['first_trip_cycle']}**"
                     cells.append(f"{verdict} {_num(r['final_distance_m'], '.2f')} / {r['cycles']} / "
                                  f"{_num(r['prediction_error_m'], '.3f')}{hits}")
                 lines.append(f"| {scenario} | {task} | {method} | " + " | ".join(cells) + " |")
-    lines += ["", "| scenario | method | reached | contacts | worst final distance (m) | median cycles (reached) | "
-              "recovery samples (most) |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| scenario | method | reached | past the trip | reached without | contacts | worst final distance (m) | "
+              "median cycles (reached) | recovery samples (most) |", "|---|---|---|---|---|---|---|---|---|"]
     for row in results["by_scenario"]:
-        lines.append(f"| {row['scenario']} | {row['method']} | {row['successes']}/{row['runs']} | {row['collisions']} | "
+        lines.append(f"| {row['scenario']} | {row['method']} | {row['successes']}/{row['runs']} | {_trips(row)} | "
+                     f"{row['collisions']} | "
                      f"{_num(row['worst_final_distance_m'], '.3f')} | {_num(row['median_cycles_of_successes'], 'g')} | "
                      f"{_num(row['recovery_samples_max'], 'd')} |")
-    lines += ["", "| method | reached | contacts | worst final distance (m) | median cycles (reached) | mean cycles | "
-              "mean prediction error (m) |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| method | reached | past the trip | reached without | contacts | worst final distance (m) | "
+              "median cycles (reached) | mean cycles | mean prediction error (m) |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for method, s in results["summary"].items():
-        lines.append(f"| {method} | {s['successes']}/{s['runs']} | {s['collisions']} | "
+        lines.append(f"| {method} | {s['successes']}/{s['runs']} | {_trips(s)} | {s['collisions']} | "
                      f"{_num(s['worst_final_distance_m'], '.3f')} | {_num(s['median_cycles_of_successes'], 'g')} | "
                      f"{s['mean_cycles']} | {_num(s['mean_prediction_error_m'], '.3f')} |")
     for method, s in results["summary"].items():

@@ -145,16 +145,32 @@ class CoarseModels:
             raise ValueError(f"malformed coarse-model section: {e!r}") from None
 
     @classmethod
-    def from_library(cls, library: PrimitiveLibrary) -> CoarseModels:
-        """The coarse models saved in ``library``, in the library's primitive order, for planning.
+    def from_library(cls, library: PrimitiveLibrary, every: bool = False) -> CoarseModels:
+        """The coarse models saved in ``library``, in the library's primitive order, for planning: the
+        primitives the library marks unsafe to play (:func:`unsafe_primitives`) left out, unless
+        ``every``.
 
         Raises :class:`StaleModelsError` when they were not fitted on the primitives the library holds
         now (see :func:`check_fitted_on`), ValueError when there are none or they are malformed."""
         if SECTION not in library.sections:
             raise ValueError("the library has no coarse models; run `daisyd fit` first")
-        models = cls.from_section(library.sections[SECTION], order=library.names)
+        unsafe = () if every else unsafe_primitives(library)
+        models = cls.from_section(library.sections[SECTION], order=[n for n in library.names if n not in unsafe])
         check_fitted_on(library, models)
         return models
+
+
+#: The library provenance's entry a recovery writes (:mod:`daisyd.planner.recovery`).
+RECOVERY_PROVENANCE = "recovery"
+
+
+def unsafe_primitives(library: PrimitiveLibrary) -> tuple[str, ...]:
+    """The primitives of ``library`` that are not to be played: those its recovery found driving a healthy
+    joint past the hardware's overspeed trip on the damaged robot (provenance ``recovery.past_trip``;
+    the safety layer would stop the robot in them). Planning leaves them out."""
+    recovery = library.provenance.get(RECOVERY_PROVENANCE)
+    past = recovery.get("past_trip", ()) if isinstance(recovery, dict) else ()
+    return tuple(n for n in library.names if n in past)
 
 
 class StaleModelsError(ValueError):

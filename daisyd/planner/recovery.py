@@ -12,7 +12,15 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    The settling cycles are played and counted like the others.
 2. *assess*: a primitive still carries the robot when its damaged model keeps ``carry_fraction`` of
    what the healthy one did (forward: the metres forward per cycle, with at most ``max_forward_turn_rad``
-   of turn per cycle; turn right: the clockwise turn per cycle). The healthy models are the library's own.
+   of turn per cycle; turn right: the clockwise turn per cycle) and its healthy joints hold at most
+   :data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT` times their rating (the validation's margin
+   under the hardware's overspeed trip) through the trip's duration in its fitted cycles
+   (:class:`daisyd.safety.OverspeedWatch`: what the trip sees; a foot's strike back-drives a joint past
+   the trip's speed for a tick or two without tripping it). The healthy models are the library's own.
+   The dead joint's own speed is left out of every speed figure of recovery (the fits', the
+   validations', the training's charge): the body swings a limp joint, nothing commands it. With a limp
+   front shoulder the shipped turn right held the back left shoulder at 3.2 times its rating (5.2 at
+   one tick): carried by its motion, it would stop the robot in its first turn.
 3. *tuck* (``tuck``, off by default; forward, sinusoid): the leg with the dead joint is a weight that
    drags or folds under the body. A second start, the library's forward with that leg held still and
    its healthy joints holding the foot up (:func:`tucked`, :data:`TUCK_OF_KIND`), is played as a re-fit
@@ -22,14 +30,24 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    0.18 m and 0.05 rad (a limp back elbow or middle base: less, 0.18 against 0.24 and 0.28 against 0.29
    m). Every seed's validation (0-2) took the tucked start, yet the five goals took more cycles with it
    (median 27 against 24, all reached either way; benchmarks/adaptation/README.md): off.
+   The turns get the same (``tuck_turns``, on): a re-trained sinusoid turn right, and a turn left that
+   does not carry while it is turn right's mirror. Turn left's tucked start is turn right's mirror image
+   tucked (:func:`tuck_candidate`), judged through the mirror as a turn right; when it ranks higher it
+   replaces the mirror as a sinusoid of its own, and turn right's re-training no longer moves it.
+   With a limp front shoulder the shipped turns drove a healthy shoulder at 5.2 (right) and 2.4 (left)
+   times its rating; tucked, 1.9 and 1.4, turning 0.68 and 0.86 rad per cycle.
 4. *re-train* each learned primitive that does not carry (forward; turn right, whose mirror turn left
-   follows it; a weak turn left alone re-trains nothing), starting from the library's current one
+   follows it while it is the mirror; a weak turn left alone re-trains nothing), starting from the library's current one
    (:class:`daisyd.learning.warmstart.WarmStartSession`, the KL-constrained SAC of
    :mod:`daisyd.learning.train` as it is, without a gait symmetry: one dead leg makes the robot
-   asymmetric), for as many iterations as the sample budget leaves (forward first: when the budget
-   does not give both one iteration, the turn is not re-trained; the planner turns either way with
-   the turn it has). The turn's run also learns from the forward run's samples (relabelled), as the
-   pipeline's does.
+   asymmetric), for as many iterations as the sample budget leaves. One whose joints went past the
+   speed limit comes first, then forward; each is taken in that order while the budget still gives
+   every one taken an iteration, and one it cannot is not re-trained (the planner turns either way
+   with the turn it has). The run's speed multiplier
+   starts where the start's own validation puts it (:meth:`~daisyd.learning.train.Constraint.multiplier`
+   of that validation, as the run's floor), so the charge on a striking joint acts from the first
+   sample. The turn's run also learns from the forward run's samples (relabelled), as the pipeline's
+   does.
 5. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
    (:mod:`daisyd.learning.validation`); the start is validated the same way from its own re-fit run
    (its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles``
@@ -40,6 +58,11 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a re-trained gait that
    is less bad, and the result says whether the one kept is within the limits.
 6. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
+7. *leave out* of planning every primitive of the recovered library that still drives a healthy joint
+   past the hardware's overspeed trip in its fitted cycles (:attr:`RecoveryResult.past_trip`, saved
+   in the library's provenance; :func:`~daisyd.planner.coarse.unsafe_primitives`): on the robot the
+   safety layer would stop it. The planner plans with the others (a turn one way only turns the other
+   way in three quarters of a circle).
 
 The recovered library (primitives, the damaged robot's coarse models, provenance with the samples)
 is saved as a new version of ``out_dir``. :attr:`RecoveryResult.samples` counts every sample played
@@ -55,7 +78,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -63,9 +86,9 @@ import numpy as np
 
 from daisyd import defaults, robot
 from daisyd.control import ControlLoop, CycleRecord, CycleRequest
-from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.validation import (
+    SPEED_RATIO_LIMIT,
     TILT_COST_PER_RAD,
     TILT_LIMIT_RAD,
     figures_of,
@@ -74,8 +97,18 @@ from daisyd.learning.validation import (
     within_limits,
 )
 from daisyd.library import FORWARD, TURN_LEFT, TURN_RIGHT, PrimitiveLibrary, fingerprint
-from daisyd.planner.coarse import FIT_TAG, SECTION, CoarseModels, fit_records, planning_period_of, save_models
-from daisyd.primitives import SinusoidPrimitive
+from daisyd.planner.coarse import (
+    FIT_TAG,
+    RECOVERY_PROVENANCE,
+    SECTION,
+    CoarseModels,
+    check_fitted_on,
+    fit_records,
+    planning_period_of,
+    save_models,
+)
+from daisyd.primitives import MirroredPrimitive, SinusoidPrimitive
+from daisyd.safety import OVERSPEED_FACTOR, OVERSPEED_PERSIST_S
 from daisyd.sim.damage import DeadJoint
 
 if TYPE_CHECKING:
@@ -100,6 +133,8 @@ class RecoveryConfig:
     ``carry_fraction`` and ``max_forward_turn_rad``: the assessment (module docstring). ``seed``:
     simulator and training seed. ``friction``: the floor's. ``tuck``: a re-trained sinusoid forward also
     has the tucked start (step 3 of the module docstring), played as a re-fit run (off: measured slower).
+    ``tuck_turns``: the same for a re-trained sinusoid turn right, and for a turn left (turn right's
+    mirror) that does not carry.
     """
 
     max_samples: int = 5000
@@ -114,6 +149,7 @@ class RecoveryConfig:
     seed: int = 0
     friction: float = 0.85
     tuck: bool = False
+    tuck_turns: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_samples", "fit_cycles", "max_iterations", "cycles_per_iteration"):
@@ -169,8 +205,9 @@ class RecoveryResult:
     joint's largest speed over its rating (``ratio``), the dead joint's own (``dead_joint_ratio``) and
     ``past_trip``: whether a healthy joint went past the hardware's overspeed trip
     (:data:`~daisyd.drivers.config.OVERSPEED_FACTOR` times its rating). The simulator stops for nothing;
-    on the robot the safety layer would stop a primitive past it. Recovery reports it and does not act
-    on it (benchmarks/adaptation/README.md)."""
+    on the robot the safety layer would stop a primitive past it: such a primitive is re-trained where
+    the budget allows (step 4 of the module docstring), and one still past it is left out of planning
+    (step 7)."""
 
     dead_joint: DeadJoint
     library: PrimitiveLibrary
@@ -197,10 +234,11 @@ class RecoveryResult:
         """What :attr:`past_trip` means for the robot, in a sentence ("" when no primitive is past the trip)."""
         if not self.past_trip:
             return ""
-        drives = ", ".join(f"{n} drives {self.joint_speeds[n]['fastest_healthy']} at {self.joint_speeds[n]['ratio']:.2f}"
+        drives = ", ".join(f"{n} holds {self.joint_speeds[n]['held_joint']} at {self.joint_speeds[n]['held_ratio']:.2f}"
                            for n in self.past_trip)
-        return (f"on the damaged robot {drives} times its rating, past the hardware's overspeed trip "
-                f"({OVERSPEED_FACTOR:g}): the simulator walks on, the robot's safety layer would stop it")
+        return (f"on the damaged robot {drives} times its rating for {OVERSPEED_PERSIST_S * 1000:g} ms, past the "
+                f"hardware's overspeed trip ({OVERSPEED_FACTOR:g}): the robot's safety layer would stop it, and the "
+                f"planner leaves {'it' if len(self.past_trip) == 1 else 'them'} out")
 
     def summary(self) -> dict[str, Any]:
         return {"dead_joint": self.dead_joint.to_text(), "samples": self.samples,
@@ -210,19 +248,32 @@ class RecoveryResult:
                 "joint_speeds": self.joint_speeds, "past_trip": self.past_trip, "version": self.version}
 
 
-def joint_speeds(peak: np.ndarray, dead: DeadJoint) -> dict[str, Any]:
-    """:attr:`RecoveryResult.joint_speeds`' entry of one primitive from its joints' ``peak`` speed ratios."""
+def joint_speeds(peak: np.ndarray, dead: DeadJoint, held: np.ndarray | None = None) -> dict[str, Any]:
+    """:attr:`RecoveryResult.joint_speeds`' entry of one primitive from its joints' ``peak`` speed ratios
+    at any tick and the ratios they ``held`` through the overspeed trip's duration
+    (:class:`daisyd.safety.OverspeedWatch`, what the trip sees; default: ``peak``): the fastest healthy
+    joint at any tick (``fastest_healthy`` at ``ratio``) and the one that held the highest (``held_joint``
+    at ``held_ratio``), ``within_limit`` when that is within the validation's margin under the trip
+    (:data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT`) and ``past_trip`` when it is past the trip."""
     healthy = [i for i in range(robot.N_JOINTS) if i != dead.index]
+    kept = peak if held is None else held
     fastest = max(healthy, key=lambda i: float(peak[i]))
-    ratio = float(peak[fastest])
+    holding = max(healthy, key=lambda i: float(kept[i]))
+    ratio, held_ratio = float(peak[fastest]), float(kept[holding])
     return {"fastest_healthy": robot.JOINT_NAMES[fastest], "ratio": round(ratio, 3),
-            "dead_joint_ratio": round(float(peak[dead.index]), 3), "past_trip": ratio > OVERSPEED_FACTOR}
+            "dead_joint_ratio": round(float(peak[dead.index]), 3), "held_joint": robot.JOINT_NAMES[holding],
+            "held_ratio": round(held_ratio, 3), "past_trip": held_ratio > OVERSPEED_FACTOR,
+            "within_limit": held_ratio <= SPEED_RATIO_LIMIT}
 
 
-def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: RecoveryConfig) -> bool:
-    """Whether primitive ``name``, whose mean cycle was ``healthy`` (3,) and is ``damaged`` (3,) now,
-    still carries the robot (see the module docstring). Primitives other than forward and the turns
-    (stand) always do."""
+def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: RecoveryConfig,
+            speed_ratio: float = 0.0) -> bool:
+    """Whether primitive ``name``, whose mean cycle was ``healthy`` (3,) and is ``damaged`` (3,) now, with
+    its healthy joints holding at most ``speed_ratio`` times their rating through the overspeed trip's
+    duration, still carries the robot (see the module docstring). Primitives other than forward and the
+    turns (stand) always do."""
+    if name in (FORWARD, TURN_RIGHT, TURN_LEFT) and not speed_ratio <= SPEED_RATIO_LIMIT:
+        return False
     if name == FORWARD:
         return bool(damaged[0] >= config.carry_fraction * healthy[0] and abs(damaged[2]) <= config.max_forward_turn_rad)
     if name in (TURN_RIGHT, TURN_LEFT):
@@ -320,6 +371,11 @@ def choose_against_start(primitive: str, start: Mapping[str, Any] | None, rows: 
                f"is iteration {iteration} ({where}, recovery score {score:.4f})")
 
 
+def _speed_scale(dead: DeadJoint | None) -> np.ndarray:
+    """The speed figures' weights with ``dead``'s joint left out (:func:`daisyd.robot.speed_scale`)."""
+    return robot.speed_scale(() if dead is None else (dead.index,))
+
+
 def damaged_backend(dead: DeadJoint, seed: int, friction: float, teleport: bool = True) -> Any:
     """The simulated Daisy with ``dead`` failed from the start, at the training rate."""
     from daisyd.sim.backend import PyBulletBackend
@@ -337,11 +393,13 @@ class DamagedFit:
     """What :func:`fit_on_damaged` played: per primitive, its run's cycles in order (the first
     ``settle_cycles`` tagged :data:`SETTLE_TAG`, the fitted ones :data:`~daisyd.planner.coarse.FIT_TAG`),
     and per primitive each joint's largest speed over its rating at any tick of the fitted cycles
-    (``peaks``, (18,) in :data:`daisyd.robot.JOINT_NAMES` order)."""
+    (``peaks``, (18,) in :data:`daisyd.robot.JOINT_NAMES` order) and the largest it held through the
+    overspeed trip's duration (``held``, :class:`daisyd.safety.OverspeedWatch`)."""
 
     runs: dict[str, list[CycleRecord]]
     settle_cycles: int
     peaks: dict[str, np.ndarray] = field(default_factory=dict)
+    held: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def samples(self) -> int:
@@ -360,7 +418,7 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
     """Play every primitive of ``names`` in a run of its own on the damaged robot, in lockstep: the
     simulator puts the robot back standing at the origin, then the primitive plays ``settle_cycles``
     cycles (not fitted) and ``cycles_each`` fitted ones back to back, at the library's planning
-    period. Raises :class:`RecoveryStopped` at the first tick ``stop()`` is true."""
+    period. Each cycle's speed figures leave the dead joint out; :attr:`DamagedFit.peaks` has every joint. Raises :class:`RecoveryStopped` at the first tick ``stop()`` is true."""
     if cycles_each < 1 or settle_cycles < 0:
         raise ValueError(f"a re-fit run needs cycles_each >= 1 and settle_cycles >= 0, got {cycles_each}, "
                          f"{settle_cycles}")
@@ -368,16 +426,20 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
     backend = damaged_backend(dead, seed, friction)
     runs: dict[str, list[CycleRecord]] = {}
     peaks: dict[str, np.ndarray] = {}
+    held: dict[str, np.ndarray] = {}
     try:
         loop = ControlLoop(backend)
+        loop.speed_scale = _speed_scale(dead)
         played: list[CycleRecord] = []
         loop.cycle_listeners.append(played.append)
         backend.enable()
         for name in names:
             backend.reset()
             loop.hold_here()
+            loop.overspeed.reset()
             runs[name] = []
             peak = peaks[name] = np.zeros(robot.N_JOINTS)
+            kept = held[name] = np.zeros(robot.N_JOINTS)
             for k in range(settle_cycles + cycles_each):
                 tag = SETTLE_TAG if k < settle_cycles else FIT_TAG
                 request = CycleRequest(name, library[name], period, defaults.SAMPLES_PER_CYCLE, tag=tag)
@@ -390,19 +452,25 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
                     telemetry = loop.tick()
                     if tag == FIT_TAG:
                         np.fmax(peak, np.abs(telemetry.state.qd) / robot.MAX_SPEED, out=peak)
+                        np.fmax(kept, loop.overspeed.held, out=kept)
                 runs[name].append(played[-1])
         backend.disable()
-        return DamagedFit(runs, settle_cycles, peaks)
+        return DamagedFit(runs, settle_cycles, peaks, held)
     finally:
         backend.close()
 
 
-def start_validation(primitive: str, run: Sequence[CycleRecord], config: RecoveryConfig) -> dict[str, Any]:
+def start_validation(primitive: str, image: str, run: Sequence[CycleRecord], config: RecoveryConfig,
+                     dead: DeadJoint | None = None) -> dict[str, Any]:
     """The start's validation entry from its re-fit ``run`` (played from a stand, as a validation is):
     its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles`` measured,
-    scored as the training run scores its iterations (``primitive``: "forward" or "turn")."""
+    read through ``image`` (:meth:`~daisyd.learning.evaluate.EvalResult.reflected`; "identity": as
+    played) and scored as the training run scores its iterations (``primitive``: "forward" or "turn");
+    ``dead``'s speed left out."""
     records = list(run)[:config.validation_warmup_cycles + config.validation_cycles]
-    figures = validation_figures(records, config.validation_warmup_cycles)
+    figures = validation_figures(records, config.validation_warmup_cycles, _speed_scale(dead))
+    if figures is not None and image != "identity":
+        figures = figures.reflected(image)
     if figures is None:
         return {"score": None, "note": "tracking lost during the start's re-fit run"}
     score = validation_score(primitive, figures)
@@ -460,9 +528,43 @@ class _TrainingListener:
             self.session.stop()
 
 
-def _tucking(retrain: Sequence[str], library: PrimitiveLibrary, config: RecoveryConfig) -> list[str]:
-    """The primitives of ``retrain`` that get a tucked start (step 3 of the module docstring)."""
-    return [n for n in retrain if config.tuck and n == FORWARD and isinstance(library[n], SinusoidPrimitive)]
+def _tucking(retrain: Sequence[str], library: PrimitiveLibrary, config: RecoveryConfig,
+             carried: Mapping[str, bool]) -> list[str]:
+    """The primitives that get a tucked start (step 3 of the module docstring): of ``retrain``, forward
+    with ``tuck`` and turn right with ``tuck_turns`` (sinusoids); and, with ``tuck_turns``, turn left
+    where it does not carry and is turn right's mirror."""
+    out = [n for n in retrain if isinstance(library[n], SinusoidPrimitive)
+           and (config.tuck if n == FORWARD else config.tuck_turns)]
+    if config.tuck_turns and not carried.get(TURN_LEFT, True) and _mirrors_a_sinusoid(library):
+        out.append(TURN_LEFT)
+    return out
+
+
+def _left_mirrors_right(library: PrimitiveLibrary) -> bool:
+    """Whether the library's turn left is the mirror of its turn right (and so follows it)."""
+    left = library.primitives.get(TURN_LEFT)
+    return isinstance(left, MirroredPrimitive) and left.source_name == TURN_RIGHT
+
+
+def _mirrors_a_sinusoid(library: PrimitiveLibrary) -> bool:
+    """Whether the library's turn left is the mirror of its turn right, a sinusoid."""
+    return _left_mirrors_right(library) and isinstance(library.primitives.get(TURN_RIGHT), SinusoidPrimitive)
+
+
+#: How each primitive's validations are judged: the training's primitive and the image its figures are
+#: read through (turn left, the mirror of a turn right, as the turn right it mirrors).
+JUDGED_AS: dict[str, tuple[str, str]] = {FORWARD: ("forward", "identity"), TURN_RIGHT: ("turn", "identity"),
+                                         TURN_LEFT: ("turn", "mirror")}
+
+
+def tuck_candidate(name: str, library: PrimitiveLibrary, dead: DeadJoint) -> SinusoidPrimitive:
+    """The tucked start of primitive ``name`` (:func:`tucked`): turn left's is turn right's mirror image
+    (:meth:`~daisyd.primitives.SinusoidPrimitive.reflected`) tucked, a sinusoid of its own, since the
+    mirror of a tucked turn right would hold the opposite leg still."""
+    given = library[TURN_RIGHT] if name == TURN_LEFT else library[name]
+    if not isinstance(given, SinusoidPrimitive):
+        raise TypeError(f"only a sinusoid can be tucked, {name} plays a {given.kind}")
+    return tucked(given.reflected("mirror") if name == TURN_LEFT else given, dead)
 
 
 def _above(rank: tuple[bool, float] | None, other: tuple[bool, float] | None) -> bool:
@@ -470,9 +572,10 @@ def _above(rank: tuple[bool, float] | None, other: tuple[bool, float] | None) ->
     return rank is not None and (other is None or rank > other)
 
 
-def _group(name: str, names: Sequence[str]) -> list[str]:
-    """The primitives that change with ``name``: turn right and its mirror turn left."""
-    return [name, TURN_LEFT] if name == TURN_RIGHT and TURN_LEFT in names else [name]
+def _group(name: str, library: PrimitiveLibrary) -> list[str]:
+    """The primitives of ``library`` that change with ``name``: turn right and its mirror turn left (while
+    turn left is the mirror)."""
+    return [name, TURN_LEFT] if name == TURN_RIGHT and _left_mirrors_right(library) else [name]
 
 
 def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, work_dir: str | Path,
@@ -495,8 +598,9 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     if SECTION not in library.sections:
         raise ValueError("the library has no coarse models of the healthy robot to compare the damaged one with: "
                          "run daisyd fit first")
-    healthy = CoarseModels.from_library(library)
     names = library.names
+    healthy = CoarseModels.from_section(library.sections[SECTION], order=names)  # every one, played or not
+    check_fitted_on(library, healthy)
     if c.fit_samples(len(names)) > c.max_samples:
         raise ValueError(f"the re-fit alone takes {c.fit_samples(len(names))} samples, over the budget of "
                          f"{c.max_samples}")
@@ -505,56 +609,79 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
     spent = {"fit": first.samples}
     damaged = _models(library, first.records, dead, spent["fit"], c.settle_cycles)
-    carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c) for n in names}
-    say("carried on five legs: " + ", ".join(f"{n} {'yes' if ok else 'no'} {_row(damaged, n)}"
-                                           for n, ok in carried.items()))
+    fast = {n: joint_speeds(first.peaks[n], dead, first.held[n]) for n in names}
+    carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c, fast[n]["held_ratio"]) for n in names}
+    say("carried on five legs: " + ", ".join(
+        f"{n} {'yes' if ok else 'no'} {_row(damaged, n)}"
+        + ("" if fast[n]["within_limit"] else f" ({fast[n]['held_joint']} held at {fast[n]['held_ratio']:.2f} x its rating)")
+        for n, ok in carried.items()))
     # Turn left is turn right's mirror: re-training turn right for a weak turn left would learn the wrong turn, and
     # the planner turns either way with the turn that is left (a turn of 3/4 of a circle the other way round).
     retrain = [n for n in TRAINABLE if n in library.primitives and library[n].kind in ("sinusoid", "nn")
                and not carried[n]]
-    iterations = 0
-    while retrain:
-        refit = [m for n in retrain for m in _group(n, names)]
-        left = c.max_samples - spent["fit"] - c.fit_samples(len(refit) + len(_tucking(retrain, library, c)))
-        iterations = min(c.max_iterations, left // (c.samples_per_iteration * len(retrain)))
+    retrain.sort(key=lambda n: fast[n]["within_limit"])  # one past the speed limit first, then TRAINABLE's order
+
+    def iterations_for(trained: Sequence[str]) -> tuple[int, int]:
+        """(iterations each of ``trained`` gets, samples left for training) once the first fit, their
+        re-fits and their tucked starts are paid."""
+        refit = [m for n in trained for m in _group(n, library)]
+        left = c.max_samples - spent["fit"] - c.fit_samples(len(refit) + len(_tucking(trained, library, c, carried)))
+        return min(c.max_iterations, left // (c.samples_per_iteration * max(1, len(trained)))), left
+
+    budgeted: list[str] = []
+    for name in retrain:  # in order, each taken while the budget still gives every one taken an iteration
+        iterations, left = iterations_for([*budgeted, name])
         if iterations >= 1:
-            break
-        dropped = retrain.pop()  # the last in TRAINABLE's order: forward is the one the goals need most
-        say(f"the budget leaves {left} samples: too few for one training iteration of each of "
-            f"{', '.join([*retrain, dropped])}; not re-training {dropped}")
+            budgeted.append(name)
+        else:
+            say(f"the budget leaves {left} samples: too few for one training iteration of each of "
+                f"{', '.join([*budgeted, name])}; not re-training {name}")
+    retrain = budgeted
+    iterations = iterations_for(retrain)[0] if retrain else 0
+    tucks = _tucking(retrain, library, c, carried)
+    if not retrain and tucks and spent["fit"] + c.fit_samples(len(tucks)) > c.max_samples:
+        say(f"the budget leaves {c.max_samples - spent['fit']} samples: too few to play {', '.join(tucks)} tucked")
+        tucks = []
     current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
     # Each primitive's fitted cycles so far: the first re-fit's, a tucked start's run where that start is taken.
     fitted = {n: first.runs[n][c.settle_cycles:] for n in names}
-    peaks = dict(first.peaks)
-    starts = {n: start_validation(TRAINABLE[n], first.runs[n], c) for n in retrain}
+    peaks, helds = dict(first.peaks), dict(first.held)
+    starts = {n: start_validation(*JUDGED_AS[n], first.runs[n], c, dead) for n in dict.fromkeys([*retrain, *tucks])}
     tuck_report: dict[str, dict[str, Any]] = {}
-    for name in _tucking(retrain, library, c):
-        primitive, given = TRAINABLE[name], library[name]
-        assert isinstance(given, SinusoidPrimitive)  # as _tucking chose
-        candidate = tucked(given, dead)
+    training: dict[str, dict[str, Any]] = {}
+    kept: dict[str, str] = {}
+    for name in tucks:
+        primitive, image = JUDGED_AS[name]
+        candidate = tuck_candidate(name, library, dead)
         say(f"playing {name} with the {dead.leg.replace('_', ' ')} leg tucked up, from a stand")
         trial = PrimitiveLibrary({**library.primitives, name: candidate}, dict(library.sections))
         run = fit_on_damaged(trial, [name], c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
-        spent[f"tuck:{primitive}"] = run.samples
-        validated = start_validation(primitive, run.runs[name], c)
+        spent[f"tuck:{name if name == TURN_LEFT else primitive}"] = run.samples
+        validated = start_validation(primitive, image, run.runs[name], c, dead)
         taken = _above(_rank(primitive, validated, c), _rank(primitive, starts[name], c))
         tuck_report[name] = {"validation": validated, "taken": taken}
-        then = "starting from it" if taken else "starting from the library's own"
+        then = ("starting from it" if taken else "starting from the library's own") if name in retrain else \
+            ("keeping it" if taken else "keeping the library's own")
         say(f"{name} tucked: recovery score {validated.get('recovery_score')} against the start's "
             f"{starts[name].get('recovery_score')}: {then}")
         if taken:
             current.primitives[name] = candidate
             current.provenance[name] = {**dict(library.provenance.get(name, {})),
-                                        "tucked": {"dead_joint": dead.to_text(), "leg": dead.leg}}
+                                        "tucked": {"dead_joint": dead.to_text(), "leg": dead.leg,
+                                                   **({"mirror_of": TURN_RIGHT} if name == TURN_LEFT else {})}}
             starts[name] = validated
             fitted[name] = run.records
-            peaks[name] = run.peaks[name]
+            peaks[name], helds[name] = run.peaks[name], run.held[name]
+        if name not in retrain:  # played, not trained: what it is kept as
+            kept[name] = "tucked" if taken else "start"
+            training[name] = {"iterations": 0, "selected_iteration": 0, "samples": 0,
+                              "selected_by": f"{'tucked' if taken else 'start'}: the tucked start "
+                                             f"{'ranks' if taken else 'does not rank'} above the library's own",
+                              "start_validation": starts[name], "validations": [], "tucked": tuck_report[name]}
     out = Path(out_dir)
     current.save(out)  # the start, as version 1 (or the next) of the recovered library
     controller = controller_of(library) or "sinusoid"
     runs: list[str] = []
-    training: dict[str, dict[str, Any]] = {}
-    kept: dict[str, str] = {}
     for name in retrain:
         primitive = TRAINABLE[name]
         start = current[name]
@@ -566,7 +693,11 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                             validation_cycles=c.validation_cycles, validation_warmup_cycles=c.validation_warmup_cycles,
                             test_period_s=planning_period_of(library), prior_runs=tuple(runs),
                             # as recovery was measured (benchmarks/adaptation): the drift form, every sample replayed
-                            rewards=RewardConfig(forward_form="drift"), replay_capacity=REPLAY_CAPACITY_DEFAULT)
+                            rewards=RewardConfig(forward_form="drift"), replay_capacity=REPLAY_CAPACITY_DEFAULT,
+                            speed_ignored=(dead.name,))
+        speed = next((k for k in tc.constraints if k.name == "speed"), None)
+        if speed is not None:  # the charge on a striking joint from the first sample, as the start validated
+            tc = replace(tc, speed_multiplier_floor=speed.multiplier([before]))
         run_dir = Path(work_dir) / f"recover_{primitive}"
         say(f"re-training {name} from the library's own on the damaged robot: {iterations} iteration(s), "
             f"{iterations * c.samples_per_iteration} samples; the start validated recovery score "
@@ -588,6 +719,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
             from_tuck = bool(tuck_report.get(name, {}).get("taken"))
             if chosen:
                 session.export_library(out, command=f"recover {dead.to_text()}", iteration=chosen,
+                                       mirror_turn_left=_left_mirrors_right(current),
                                        extra_provenance={"selected_iteration": chosen, "selected_by": why,
                                                          **({"started_from": "tucked"} if from_tuck else {})})
             kept[name] = "retrained" if chosen else "tucked" if from_tuck else "start"
@@ -603,7 +735,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
             session.close()
         runs.append(str(run_dir))
     trained = PrimitiveLibrary.load(out)
-    refit_names = [m for n in retrain if kept[n] == "retrained" for m in _group(n, names)]
+    refit_names = [m for n in retrain if kept[n] == "retrained" for m in _group(n, trained)]
     if refit_names:
         say(f"re-fitting {', '.join(refit_names)} after re-training ({c.settle_cycles} settling and {c.fit_cycles} "
             "fitted cycles each)")
@@ -612,14 +744,15 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         spent["refit"] = second.samples
         fitted.update({n: run[c.settle_cycles:] for n, run in second.runs.items()})
         peaks.update(second.peaks)
+        helds.update(second.held)
     records = [r for n in names for r in fitted[n]]
     samples = sum(spent.values())
     models = _models(trained, records, dead, samples, c.settle_cycles)
-    trained.provenance = {**trained.provenance, "recovery": {
+    speeds = {n: joint_speeds(peaks[n], dead, helds[n]) for n in names}
+    trained.provenance = {**trained.provenance, RECOVERY_PROVENANCE: {
         "dead_joint": dead.to_text(), "samples": samples, "samples_by_step": spent, "kept": kept,
-        "from_version": library.version}}
+        "from_version": library.version, "past_trip": [n for n in names if speeds[n]["past_trip"]]}}
     version = save_models(trained, models, str(out))
-    speeds = {n: joint_speeds(peaks[n], dead) for n in names}
     result = RecoveryResult(dead, PrimitiveLibrary.load(out), models, str(out), version, samples, spent, carried,
                             {n: _row(healthy, n) for n in names}, {n: _row(damaged, n) for n in names},
                             {n: _row(models, n) for n in names}, retrain, kept, training, speeds)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from daisyd import defaults
+from daisyd import defaults, robot
 from daisyd.library import SHIPPED_LIBRARY, SHIPPED_NN_LIBRARY, PrimitiveLibrary
 from daisyd.obstacles import DEFAULT_MARGIN_M, KeepOut, Zone
 from daisyd.planner.adapt import AdaptConfig
@@ -31,6 +31,7 @@ from daisyd.planner.goals import (
     GoalStatus,
 )
 from daisyd.planner.mpc import DEFAULT_PROGRESS_WEIGHT
+from daisyd.safety import OVERSPEED_FACTOR
 from daisyd.sim.damage import DeadJoint
 from daisyd.sim.floor import Floor
 
@@ -122,12 +123,19 @@ class EpisodeResult:
     end_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: Waypoints passed (the index of the one walked to when the episode ended).
     waypoint_index: int = 0
+    #: Cycles in which a joint (the dead joint's own swing left out) held a speed past the hardware's
+    #: overspeed trip (:data:`~daisyd.safety.OVERSPEED_FACTOR` times its rating through
+    #: :data:`~daisyd.safety.OVERSPEED_PERSIST_S`: ``CycleRecord.held_speed_ratio``), and the first of
+    #: them (1-based; None for none): the simulator walks on, the robot's safety layer would have
+    #: stopped it there.
+    trip_cycles: int = 0
+    first_trip_cycle: int | None = None
 
     def summary(self) -> dict[str, Any]:
         return {"reached": self.reached, "state": self.state, "reason": self.reason,
                 "final_distance_m": round(self.final_distance_m, 4), "cycles": self.cycles,
                 "path": [[round(x, 4), round(y, 4)] for x, y in self.path], "collisions": self.collisions,
-                "adapted": self.adapted}
+                "adapted": self.adapted, "trip_cycles": self.trip_cycles, "first_trip_cycle": self.first_trip_cycle}
 
 
 def tracker_config(noise_m: float, dropout: float) -> Any:
@@ -212,16 +220,21 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                 return request
 
         loop = ControlLoop(backend, scheduler=scheduler)
+        if dead_joint is not None:
+            loop.speed_scale = robot.speed_scale([dead_joint.index])
         if recorder is not None:
             recorder.attach(loop)
         start = backend.true_pose()
         path = [(start.x, start.y)]
         names: list[str] = []
+        trips: list[int] = []
 
         def cycle_end(record: Any) -> None:
             pose = backend.true_pose()
             path.append((pose.x, pose.y))
             names.append(record.name)
+            if record.held_speed_ratio > OVERSPEED_FACTOR:
+                trips.append(len(names))
             if on_cycle is not None:
                 on_cycle(runner.status())
 
@@ -275,7 +288,7 @@ def run_goal_episode(library: PrimitiveLibrary, models: CoarseModels, waypoints:
                          prediction_errors_m=list(runner.prediction_errors_m),
                          adapted_models=runner.models if runner.adapter is not None else None,
                          damage=[e.to_json() for e in detector.events], end_pose=(end.x, end.y, end.yaw),
-                         waypoint_index=status.index)
+                         waypoint_index=status.index, trip_cycles=len(trips), first_trip_cycle=trips[0] if trips else None)
 
 
 def log_stderr(message: str) -> None:

@@ -51,9 +51,10 @@ def version(daemon: DaemonDep, version: Id) -> LibraryDocument:
 
 @router.get("/models", dependencies=[ReadDep], responses=AUTH,
             summary="The current library's coarse models: per primitive, the pose change per cycle; "
-                    "``stale``: why goals refuse them (null when they fit the primitives)")
+                    "``stale``: why goals refuse them (null when they fit the primitives); ``left_out``: the "
+                    "primitives goals do not plan with")
 def models(daemon: DaemonDep) -> CoarseModelsOut:
-    from daisyd.planner.coarse import SECTION, CoarseModels, stale_models_problem
+    from daisyd.planner.coarse import SECTION, CoarseModels, stale_models_problem, unsafe_primitives
 
     library = daemon.library.current()
     section = library.sections.get(SECTION)
@@ -63,7 +64,8 @@ def models(daemon: DaemonDep) -> CoarseModelsOut:
         stale = stale_models_problem(library, CoarseModels.from_section(section, order=library.names))
     except ValueError as e:
         stale = str(e)
-    return CoarseModelsOut.model_validate({"library_version": library.version, **section, "stale": stale})
+    return CoarseModelsOut.model_validate({"library_version": library.version, **section, "stale": stale,
+                                           "left_out": list(unsafe_primitives(library))})
 
 
 @router.get("/models/adapted", dependencies=[ReadDep], responses={**AUTH, **NOT_FOUND, **links(200, run="/run_id")},
