@@ -198,7 +198,11 @@ def test_experiment_adaptation_writes_its_table_for_every_seed_and_method(tmp_pa
     assert all((r["adapted"] is None) == (r["method"] == "fixed") for r in runs)
     assert all(r["collisions"] == 0 and r["recovery_samples"] is None for r in runs) and result["recoveries"] == []
     assert result["summary"]["adapt"]["runs"] == 2 and len(result["summary"]["fixed"]["failures"]) == 2
+    # Every walk counts the cycles that would have tripped the robot (none here: a healthy robot's two cycles).
+    assert all(r["trip_cycles"] == 0 and r["first_trip_cycle"] is None for r in runs)
+    assert result["summary"]["adapt"]["tripped"] == 0 and result["summary"]["adapt"]["successes_without_trip"] == 0
     table = (tmp_path / "results.md").read_text()
+    assert "| past the trip | reached without |" in table
     assert "daisyd experiment adaptation --seeds 0 1" in table and table.count("| slippery_beyond_x2 | goal_0_5 |") == 2
     assert (tmp_path / "paths.png").stat().st_size > 0 and json.loads((tmp_path / "results.json").read_text())["runs"]
 

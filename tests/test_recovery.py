@@ -151,10 +151,12 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     assert result.samples_by_step["fit"] == 4 * 2 * 100  # a settling and a fitted cycle of each primitive
     assert result.samples_by_step["tuck:forward"] == 200  # the tucked start's run: the same two cycles
     assert result.samples_by_step["tuck:turn"] == 200  # and turn right's
-    # Turn left carries in this fit's one cycle (it strikes later): it is neither tucked nor trained.
+    # Turn left carries: neither tucked nor trained, it keeps its gait while turn right is re-trained, as
+    # turn right's mirror image as it was, a sinusoid of its own.
     assert result.carried["turn_left"] and "tuck:turn_left" not in result.samples_by_step
-    assert "turn_left" not in result.kept and isinstance(PrimitiveLibrary.load(tmp_path / "lib")["turn_left"],
-                                                         MirroredPrimitive)
+    assert result.kept["turn_left"] == "start" and "turn_left" not in result.retrained
+    left = PrimitiveLibrary.load(tmp_path / "lib")["turn_left"]
+    assert fingerprint(left) == fingerprint(library["turn_right"].reflected("mirror"))
     training = result.training["forward"]
     assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
     assert [v["iteration"] for v in training["validations"]] == [1]
@@ -166,8 +168,8 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
         assert result.kept["forward"] == ("tucked" if tuck["taken"] else "start")
     else:
         assert result.kept["forward"] == "retrained"
-    # Only a kept re-trained primitive is re-fitted (turn right with its mirror, turn left).
-    refits = 200 * ((result.kept["forward"] == "retrained") + 2 * (result.kept["turn_right"] == "retrained"))
+    # Only a kept re-trained primitive is re-fitted (turn right alone: turn left no longer follows it).
+    refits = 200 * ((result.kept["forward"] == "retrained") + (result.kept["turn_right"] == "retrained"))
     assert result.samples_by_step.get("refit", 0) == refits
     assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
     saved = PrimitiveLibrary.load(tmp_path / "lib")
@@ -233,13 +235,14 @@ def test_joint_speeds_name_the_fastest_healthy_joint_and_leave_the_dead_one_apar
     assert speeds == {"fastest_healthy": "back_left_shoulder", "ratio": 1.9, "dead_joint_ratio": 3.0,
                       "held_joint": "back_left_shoulder", "held_ratio": 1.9, "past_trip": False, "within_limit": False}
     # What trips is a speed held through the trip's duration, not one tick's: a strike to 2.6 times the
-    # rating held at 1.2 is no trip; held at 2.1 it is.
+    # rating held at 1.2 is no trip (yet past the validation's margin, which is kept on the tick); held at
+    # 2.1 it is.
     peak[robot.JOINT_NAMES.index("middle_right_elbow")] = 2.6
     held = np.minimum(peak, 0.4)
     held[robot.JOINT_NAMES.index("middle_right_elbow")] = 1.2
     spike = joint_speeds(peak, LIMP_SHOULDER, held)
     assert spike["fastest_healthy"] == "middle_right_elbow" and spike["ratio"] == 2.6
-    assert spike["held_ratio"] == 1.2 and not spike["past_trip"] and spike["within_limit"]
+    assert spike["held_ratio"] == 1.2 and not spike["past_trip"] and not spike["within_limit"]
     held[robot.JOINT_NAMES.index("middle_right_elbow")] = 2.1
     assert joint_speeds(peak, LIMP_SHOULDER, held)["past_trip"] is True
     peak[robot.JOINT_NAMES.index("middle_right_elbow")] = 0.5

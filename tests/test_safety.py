@@ -73,7 +73,7 @@ def test_the_overspeed_watch_sees_what_the_hardware_trip_sees():
     """A speed past twice the rating trips only when held for the trip's readings at the hardware's rate
     (3 at 200 Hz: 15 ms, 4 readings at the simulator's 240 Hz); a one-tick strike does not."""
     watch = safety.OverspeedWatch(240.0)
-    assert watch.readings == 4 and safety.OVERSPEED_PERSIST_S == pytest.approx(0.015)
+    assert watch.readings == 4 and pytest.approx(0.015) == safety.OVERSPEED_PERSIST_S
     scale = robot.speed_scale()
     fast = np.zeros(robot.N_JOINTS)
     fast[4] = 2.5 * robot.MAX_SPEED[4]

@@ -19,6 +19,10 @@ body's heading when measurement starts (after the warm-up cycle), x forward and 
   rating, but a leg the body's weight swings can move faster; the hardware's safety layer stops the
   robot past ``limits.overspeed_factor`` (2) times the rating (NaN in figures stored before it was
   measured).
+* ``held_speed_ratio``: the largest joint speed over its rating that a joint held through the
+  hardware trip's duration (:class:`daisyd.safety.OverspeedWatch`, 3 readings at 200 Hz): what the
+  trip itself sees, where a foot's strike back-drives a joint past it for a tick (NaN in figures
+  stored before it was measured).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ class EvalResult:
     period_s: float
     lateral_m_per_cycle: float = math.nan
     peak_speed_ratio: float = math.nan
+    held_speed_ratio: float = math.nan
 
     def reflected(self, symmetry: str) -> EvalResult:
         """The figures that the same motion played through ``symmetry`` (a name of
@@ -80,7 +85,7 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
     try:
         backend.enable()
         loop = ControlLoop(backend)
-        max_tilt = peak_speed = 0.0
+        max_tilt = peak_speed = held_speed = 0.0
 
         def watch(t: Telemetry) -> None:
             nonlocal max_tilt
@@ -97,7 +102,9 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
             segment: list[Pose] = [origin]
             fell = False
             while done < cycles:
-                peak_speed = max(peak_speed, loop.play(request).peak_speed_ratio)  # the loop's, every tick
+                record = loop.play(request)
+                peak_speed = max(peak_speed, record.peak_speed_ratio)  # the loop's, every tick
+                held_speed = max(held_speed, record.held_speed_ratio)
                 pose = backend.true_pose()
                 if has_fallen(pose):
                     fell = True
@@ -115,7 +122,7 @@ def evaluate_primitive(primitive: Primitive, period_s: float = TEST_PERIOD_S, cy
                 if falls > cycles:
                     break
         return eval_result(forward, lateral, heading, distance, sideways, max_tilt, falls, done, period_s,
-                           peak_speed)
+                           peak_speed, held_speed)
     finally:
         backend.close()
 
@@ -136,13 +143,14 @@ def measure_segment(poses: list[Pose]) -> tuple[float, float, float, float, floa
 
 
 def eval_result(forward: float, lateral: float, heading: float, distance: float, sideways: float, max_tilt: float,
-                falls: int, cycles: int, period_s: float, peak_speed_ratio: float = math.nan) -> EvalResult:
+                falls: int, cycles: int, period_s: float, peak_speed_ratio: float = math.nan,
+                held_speed_ratio: float = math.nan) -> EvalResult:
     """The figures of :class:`EvalResult` from the sums of :func:`measure_segment` over ``cycles``
     cycles (``falls`` of them ended in a fall and are not measured)."""
     measured = max(cycles - falls, 1)
     drift = abs(lateral) / abs(forward) if abs(forward) > 1e-9 else math.inf
     return EvalResult(forward / (measured * period_s), drift, heading / measured, distance / measured,
-                      max_tilt, falls, cycles, period_s, sideways / measured, peak_speed_ratio)
+                      max_tilt, falls, cycles, period_s, sideways / measured, peak_speed_ratio, held_speed_ratio)
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,8 @@ def validation_figures(records: Sequence[CycleRecord], warmup_cycles: int,
                        measured[0].period_s,
                        max(robot.speed_ratio(np.stack([s.qd for s in states]),
                                              robot.speed_scale() if speed_scale is None else speed_scale),
-                           max(r.peak_speed_ratio for r in measured)))
+                           max(r.peak_speed_ratio for r in measured)),
+                       max(r.held_speed_ratio for r in measured))
 
 
 def validation_score(primitive: str, e: EvalResult) -> float:

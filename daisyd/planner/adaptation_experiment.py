@@ -416,15 +416,16 @@ def markdown(results: dict[str, Any]) -> str:
     for name, text in results["scenarios"].items():
         lines.append(f"- **{name}**: {text}")
     if results.get("recoveries"):
-        lines += ["", "| dead joint | seed | recovery samples | re-trained | kept | past the overspeed trip "
-                  "(fastest healthy joint, x rating) |", "|---|---|---|---|---|---|"]
+        lines += ["", "| dead joint | seed | recovery samples | re-trained | kept | past the overspeed trip, left out "
+                  "of planning (healthy joint, x rating held) |", "|---|---|---|---|---|---|"]
         for r in results["recoveries"]:
             if r.get("error"):
                 lines.append(f"| {r['joint']} | {r['seed']} | failed: {r['error']} | | | |")
             else:
                 speeds = r.get("joint_speeds")  # recorded before they were measured: n/a
                 tripped = "n/a" if speeds is None else ", ".join(
-                    f"{n} ({speeds[n]['fastest_healthy']}, {speeds[n]['ratio']:.2f})" for n in r["past_trip"]) or "none"
+                    f"{n} ({speeds[n].get('held_joint', speeds[n]['fastest_healthy'])}, "
+                    f"{speeds[n].get('held_ratio', speeds[n]['ratio']):.2f})" for n in r["past_trip"]) or "none"
                 lines.append(f"| {r['joint']} | {r['seed']} | {r['samples']} | {', '.join(r['retrained']) or '-'} | "
                              + (", ".join(f"{k}: {v}" for k, v in r["kept"].items()) or "-") + f" | {tripped} |")
     lines += ["", "| scenario | task | method | " + " | ".join(f"seed {s}" for s in seeds) + " |",

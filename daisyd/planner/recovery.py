@@ -12,11 +12,14 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    The settling cycles are played and counted like the others.
 2. *assess*: a primitive still carries the robot when its damaged model keeps ``carry_fraction`` of
    what the healthy one did (forward: the metres forward per cycle, with at most ``max_forward_turn_rad``
-   of turn per cycle; turn right: the clockwise turn per cycle) and its healthy joints hold at most
-   :data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT` times their rating (the validation's margin
-   under the hardware's overspeed trip) through the trip's duration in its fitted cycles
-   (:class:`daisyd.safety.OverspeedWatch`: what the trip sees; a foot's strike back-drives a joint past
-   the trip's speed for a tick or two without tripping it). The healthy models are the library's own.
+   of turn per cycle; turn right: the clockwise turn per cycle) and its healthy joints stay within
+   :data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT` times their rating at every tick of its re-fit
+   run (the settling cycle from a stand included): the validation's margin under the hardware's
+   overspeed trip, on one tick's speed. The trip itself needs a speed held for 3 readings at 200 Hz
+   (:class:`daisyd.safety.OverspeedWatch`), and a foot's strike back-drives a joint past its speed for a
+   tick or two without tripping it; but a gait that strikes that hard in its run trips when it follows
+   another primitive in a walk (the limp shoulder's turn left: 2.97 times its rating at one tick, held
+   1.07, tripping in walks right after a turn right), so the margin is kept on the tick. The healthy models are the library's own.
    The dead joint's own speed is left out of every speed figure of recovery (the fits', the
    validations', the training's charge): the body swings a limp joint, nothing commands it. With a limp
    front shoulder the shipped turn right held the back left shoulder at 3.2 times its rating (5.2 at
@@ -35,7 +38,7 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    tucked (:func:`tuck_candidate`), judged through the mirror as a turn right; when it ranks higher it
    replaces the mirror as a sinusoid of its own, and turn right's re-training no longer moves it.
    With a limp front shoulder the shipped turns drove a healthy shoulder at 5.2 (right) and 2.4 (left)
-   times its rating; tucked, 1.9 and 1.4, turning 0.68 and 0.86 rad per cycle.
+   times its rating at one tick; tucked, 1.9 and 1.4, turning 0.68 and 0.86 rad per cycle.
 4. *re-train* each learned primitive that does not carry (forward; turn right, whose mirror turn left
    follows it while it is the mirror; a weak turn left alone re-trains nothing), starting from the library's current one
    (:class:`daisyd.learning.warmstart.WarmStartSession`, the KL-constrained SAC of
@@ -59,7 +62,7 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
    is less bad, and the result says whether the one kept is within the limits.
 6. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
 7. *leave out* of planning every primitive of the recovered library that still drives a healthy joint
-   past the hardware's overspeed trip in its fitted cycles (:attr:`RecoveryResult.past_trip`, saved
+   past the hardware's overspeed trip in its re-fit run (:attr:`RecoveryResult.past_trip`, saved
    in the library's provenance; :func:`~daisyd.planner.coarse.unsafe_primitives`): on the robot the
    safety layer would stop it. The planner plans with the others (a turn one way only turns the other
    way in three quarters of a circle).
@@ -197,17 +200,19 @@ class RecoveryResult:
     fit still carried it; ``healthy`` / ``damaged`` / ``recovered``: mean (dx m, dy m, dyaw rad) per
     cycle of each primitive on the healthy robot, on the damaged one before and after re-training.
     ``retrained``: the primitives re-trained; ``kept``: per re-trained primitive "retrained", "start"
-    (the library's own) or "tucked" (:func:`tucked`, the start training began from).
-    ``training``: per re-trained primitive, the start's validation, every iteration's, which was kept
-    and why. ``library`` and ``models``: the recovered library with its coarse models, saved as
-    ``version`` of ``out_dir``. ``joint_speeds``: per primitive of the recovered library, from the
-    fitted cycles its coarse model came from, its fastest healthy joint (``fastest_healthy``), that
-    joint's largest speed over its rating (``ratio``), the dead joint's own (``dead_joint_ratio``) and
-    ``past_trip``: whether a healthy joint went past the hardware's overspeed trip
-    (:data:`~daisyd.drivers.config.OVERSPEED_FACTOR` times its rating). The simulator stops for nothing;
-    on the robot the safety layer would stop a primitive past it: such a primitive is re-trained where
-    the budget allows (step 4 of the module docstring), and one still past it is left out of planning
-    (step 7)."""
+    (the library's own) or "tucked" (:func:`tucked`, the start training began from), and for a turn left
+    played tucked or kept apart from turn right's re-training, "tucked" or "start".
+    ``training``: per re-trained primitive (and turn left played tucked), the start's validation, every
+    iteration's, which was kept and why. ``library`` and ``models``: the recovered library with its
+    coarse models, saved as ``version`` of ``out_dir``. ``joint_speeds``: per primitive of the recovered
+    library, from the run its coarse model came from (settling cycles included), :func:`joint_speeds`:
+    its fastest healthy joint at any tick (``fastest_healthy``, ``ratio``, ``within_limit``), the dead
+    joint's own (``dead_joint_ratio``), and the healthy joint that held the highest speed through the
+    hardware's overspeed trip's duration (``held_joint``, ``held_ratio``; ``past_trip``: past
+    :data:`~daisyd.safety.OVERSPEED_FACTOR` times its rating). The simulator stops for nothing; on the
+    robot the safety layer would stop a primitive past the trip: one past the margin is re-trained where
+    the budget allows (step 4 of the module docstring), and one still past the trip is left out of
+    planning (step 7)."""
 
     dead_joint: DeadJoint
     library: PrimitiveLibrary
@@ -252,9 +257,9 @@ def joint_speeds(peak: np.ndarray, dead: DeadJoint, held: np.ndarray | None = No
     """:attr:`RecoveryResult.joint_speeds`' entry of one primitive from its joints' ``peak`` speed ratios
     at any tick and the ratios they ``held`` through the overspeed trip's duration
     (:class:`daisyd.safety.OverspeedWatch`, what the trip sees; default: ``peak``): the fastest healthy
-    joint at any tick (``fastest_healthy`` at ``ratio``) and the one that held the highest (``held_joint``
-    at ``held_ratio``), ``within_limit`` when that is within the validation's margin under the trip
-    (:data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT`) and ``past_trip`` when it is past the trip."""
+    joint at any tick (``fastest_healthy`` at ``ratio``, ``within_limit`` when that is within the
+    validation's margin, :data:`~daisyd.learning.validation.SPEED_RATIO_LIMIT`) and the one that held
+    the highest (``held_joint`` at ``held_ratio``, ``past_trip`` when that is past the trip)."""
     healthy = [i for i in range(robot.N_JOINTS) if i != dead.index]
     kept = peak if held is None else held
     fastest = max(healthy, key=lambda i: float(peak[i]))
@@ -263,15 +268,14 @@ def joint_speeds(peak: np.ndarray, dead: DeadJoint, held: np.ndarray | None = No
     return {"fastest_healthy": robot.JOINT_NAMES[fastest], "ratio": round(ratio, 3),
             "dead_joint_ratio": round(float(peak[dead.index]), 3), "held_joint": robot.JOINT_NAMES[holding],
             "held_ratio": round(held_ratio, 3), "past_trip": held_ratio > OVERSPEED_FACTOR,
-            "within_limit": held_ratio <= SPEED_RATIO_LIMIT}
+            "within_limit": ratio <= SPEED_RATIO_LIMIT}
 
 
 def carries(name: str, healthy: np.ndarray, damaged: np.ndarray, config: RecoveryConfig,
             speed_ratio: float = 0.0) -> bool:
     """Whether primitive ``name``, whose mean cycle was ``healthy`` (3,) and is ``damaged`` (3,) now, with
-    its healthy joints holding at most ``speed_ratio`` times their rating through the overspeed trip's
-    duration, still carries the robot (see the module docstring). Primitives other than forward and the
-    turns (stand) always do."""
+    its fastest healthy joint at ``speed_ratio`` times its rating, still carries the robot (see the module
+    docstring). Primitives other than forward and the turns (stand) always do."""
     if name in (FORWARD, TURN_RIGHT, TURN_LEFT) and not speed_ratio <= SPEED_RATIO_LIMIT:
         return False
     if name == FORWARD:
@@ -392,9 +396,12 @@ SETTLE_TAG = "coarse-settle"
 class DamagedFit:
     """What :func:`fit_on_damaged` played: per primitive, its run's cycles in order (the first
     ``settle_cycles`` tagged :data:`SETTLE_TAG`, the fitted ones :data:`~daisyd.planner.coarse.FIT_TAG`),
-    and per primitive each joint's largest speed over its rating at any tick of the fitted cycles
-    (``peaks``, (18,) in :data:`daisyd.robot.JOINT_NAMES` order) and the largest it held through the
-    overspeed trip's duration (``held``, :class:`daisyd.safety.OverspeedWatch`)."""
+    and per primitive each joint's largest speed over its rating at any tick of its run (``peaks``, (18,)
+    in :data:`daisyd.robot.JOINT_NAMES` order) and the largest it held through the overspeed trip's
+    duration (``held``, :class:`daisyd.safety.OverspeedWatch`). The settling cycles count here: a walk
+    starts from a stand as they do. Counted over the fitted cycles alone, a limp front shoulder's
+    re-trained turn right held 1.04 times its rating, and in 6 of 15 walks it then tripped the robot in
+    the walk's first cycle, from the stand, and in no cycle after."""
 
     runs: dict[str, list[CycleRecord]]
     settle_cycles: int
@@ -450,9 +457,8 @@ def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each:
                     if stop is not None and stop():
                         raise RecoveryStopped("stopped while fitting coarse models on the damaged robot")
                     telemetry = loop.tick()
-                    if tag == FIT_TAG:
-                        np.fmax(peak, np.abs(telemetry.state.qd) / robot.MAX_SPEED, out=peak)
-                        np.fmax(kept, loop.overspeed.held, out=kept)
+                    np.fmax(peak, np.abs(telemetry.state.qd) / robot.MAX_SPEED, out=peak)
+                    np.fmax(kept, loop.overspeed.held, out=kept)
                 runs[name].append(played[-1])
         backend.disable()
         return DamagedFit(runs, settle_cycles, peaks, held)
@@ -610,21 +616,24 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     spent = {"fit": first.samples}
     damaged = _models(library, first.records, dead, spent["fit"], c.settle_cycles)
     fast = {n: joint_speeds(first.peaks[n], dead, first.held[n]) for n in names}
-    carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c, fast[n]["held_ratio"]) for n in names}
+    carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c, fast[n]["ratio"]) for n in names}
     say("carried on five legs: " + ", ".join(
         f"{n} {'yes' if ok else 'no'} {_row(damaged, n)}"
-        + ("" if fast[n]["within_limit"] else f" ({fast[n]['held_joint']} held at {fast[n]['held_ratio']:.2f} x its rating)")
+        + ("" if fast[n]["within_limit"] else f" ({fast[n]['fastest_healthy']} at {fast[n]['ratio']:.2f} x its rating)")
         for n, ok in carried.items()))
     # Turn left is turn right's mirror: re-training turn right for a weak turn left would learn the wrong turn, and
     # the planner turns either way with the turn that is left (a turn of 3/4 of a circle the other way round).
     retrain = [n for n in TRAINABLE if n in library.primitives and library[n].kind in ("sinusoid", "nn")
                and not carried[n]]
     retrain.sort(key=lambda n: fast[n]["within_limit"])  # one past the speed limit first, then TRAINABLE's order
+    # A turn left that carries keeps its gait while turn right is re-trained (below): a sinusoid of its own then,
+    # turn right's mirror image as it is now (the same motion), which the re-training does not move.
+    keep_left = bool(carried.get(TURN_LEFT)) and _mirrors_a_sinusoid(library)
 
     def iterations_for(trained: Sequence[str]) -> tuple[int, int]:
         """(iterations each of ``trained`` gets, samples left for training) once the first fit, their
         re-fits and their tucked starts are paid."""
-        refit = [m for n in trained for m in _group(n, library)]
+        refit = [m for n in trained for m in ([n] if n == TURN_RIGHT and keep_left else _group(n, library))]
         left = c.max_samples - spent["fit"] - c.fit_samples(len(refit) + len(_tucking(trained, library, c, carried)))
         return min(c.max_iterations, left // (c.samples_per_iteration * max(1, len(trained)))), left
 
@@ -638,18 +647,26 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                 f"{', '.join([*budgeted, name])}; not re-training {name}")
     retrain = budgeted
     iterations = iterations_for(retrain)[0] if retrain else 0
+    current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
+    if keep_left and TURN_RIGHT in retrain:
+        right = library[TURN_RIGHT]
+        assert isinstance(right, SinusoidPrimitive)  # as _mirrors_a_sinusoid checked
+        current.primitives[TURN_LEFT] = right.reflected("mirror")
+        current.provenance[TURN_LEFT] = {"mirror_image_of": TURN_RIGHT, "kept": "carried on the damaged robot",
+                                         "from_version": library.version}
+        say("turn left carries: kept as it plays (turn right's mirror image, a sinusoid of its own) while turn "
+            "right is re-trained")
     tucks = _tucking(retrain, library, c, carried)
     if not retrain and tucks and spent["fit"] + c.fit_samples(len(tucks)) > c.max_samples:
         say(f"the budget leaves {c.max_samples - spent['fit']} samples: too few to play {', '.join(tucks)} tucked")
         tucks = []
-    current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
     # Each primitive's fitted cycles so far: the first re-fit's, a tucked start's run where that start is taken.
     fitted = {n: first.runs[n][c.settle_cycles:] for n in names}
     peaks, helds = dict(first.peaks), dict(first.held)
     starts = {n: start_validation(*JUDGED_AS[n], first.runs[n], c, dead) for n in dict.fromkeys([*retrain, *tucks])}
     tuck_report: dict[str, dict[str, Any]] = {}
     training: dict[str, dict[str, Any]] = {}
-    kept: dict[str, str] = {}
+    kept: dict[str, str] = {TURN_LEFT: "start"} if keep_left and TURN_RIGHT in retrain else {}
     for name in tucks:
         primitive, image = JUDGED_AS[name]
         candidate = tuck_candidate(name, library, dead)
