@@ -174,8 +174,9 @@ def test_a_silence_of_the_daemon_below_the_timeout_is_reported_without_a_stand(t
     try:
         with client._send_lock:  # nothing (no heartbeat) reaches the core meanwhile
             time.sleep(0.3)
-        late = wait_until(lambda: [d for k, d in events.posted if k == "core_feed_late"])
-        assert late[0]["silent_ms"] > 200.0
+        # The silence held above is reported (a loaded machine may report a shorter one before it).
+        late = wait_until(lambda: [d for k, d in events.posted if k == "core_feed_late" and d["silent_ms"] > 200.0])
+        assert late[0]["silent_ms"] < 5000.0
         assert not client.held_reports and not any(k == "core_held" for k, _ in events.posted)
     finally:
         client.stop()

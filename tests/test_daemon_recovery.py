@@ -17,7 +17,7 @@ from daisyd.daemon.service import Daemon
 #: The smallest recovery that still re-trains: a settling and a fitted cycle of each of the 4 primitives, one
 #: iteration of 3 training cycles and 1 validation cycle, and a settling and a fitted cycle of forward if the
 #: iteration is kept (1,200 or 1,400 samples).
-TINY = {"max_samples": 1400, "fit_cycles": 1, "max_iterations": 1, "cycles_per_iteration": 3,
+TINY = {"max_samples": 1600, "fit_cycles": 1, "max_iterations": 1, "cycles_per_iteration": 3,
         "validation_cycles": 1, "validation_warmup_cycles": 0}
 
 
@@ -118,10 +118,13 @@ def test_recovery_end_to_end(damaged: tuple[Daemon, TestClient]) -> None:
     assert status["error"] is None, status["error"]
     p = status["progress"]
     assert p["state"] == "done"
+    # Turn right strikes past the margin, but the budget gives it no iteration beside its re-fits and tucked
+    # starts; forward gets one. Turn left, past it too, is played tucked.
     assert p["carried"]["forward"] is False and p["retrained"] == ["forward"]
+    assert p["carried"]["turn_right"] is False and p["carried"]["turn_left"] is False
     refit = {"refit": 200} if p["kept"]["forward"] == "retrained" else {}  # only a kept iteration is re-fitted
-    assert p["samples_by_step"] == {"fit": 800, "train:forward": 400, **refit}
-    assert p["samples"] == 1200 + sum(refit.values()) <= TINY["max_samples"]
+    assert p["samples_by_step"] == {"fit": 800, "tuck:turn_left": 200, "train:forward": 400, **refit}
+    assert p["samples"] == 1400 + sum(refit.values()) <= TINY["max_samples"]
     assert p["training"]["primitive"] == "forward" and p["training"]["samples"] == 400
     assert any("re-training forward" in m for m in p["log"])
 

@@ -28,7 +28,7 @@ TINY = ["--forward-iterations", "1", "--turn-iterations", "1", "--cycles-per-ite
         "--coarse-cycles", "4", "--tasks", "goal_5_0,square", "--max-cycles", "3"]
 EVAL_KEYS = {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle", "displacement_m_per_cycle",
              "max_tilt_rad", "falls", "cycles", "period_s", "lateral_m_per_cycle",
-             "peak_speed_ratio"}
+             "peak_speed_ratio", "held_speed_ratio"}
 TARGETS = {"forward_speed", "forward_drift", "forward_tilt", "forward_no_falls", "turn_rate", "turn_on_the_spot",
            "joint_speeds", "goals_all_reached", "all"}
 

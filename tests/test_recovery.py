@@ -151,12 +151,16 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
     assert result.samples_by_step["fit"] == 4 * 2 * 100  # a settling and a fitted cycle of each primitive
     assert result.samples_by_step["tuck:forward"] == 200  # the tucked start's run: the same two cycles
     assert result.samples_by_step["tuck:turn"] == 200  # and turn right's
-    # Turn left carries: neither tucked nor trained, it keeps its gait while turn right is re-trained, as
-    # turn right's mirror image as it was, a sinusoid of its own.
-    assert result.carried["turn_left"] and "tuck:turn_left" not in result.samples_by_step
-    assert result.kept["turn_left"] == "start" and "turn_left" not in result.retrained
+    # Turn left strikes past the margin in its run's settling cycle from the stand: played tucked, not trained.
+    assert result.carried["turn_left"] is False and result.samples_by_step["tuck:turn_left"] == 200
+    assert "turn_left" not in result.retrained and result.training["turn_left"]["iterations"] == 0
+    left_tucked = result.training["turn_left"]["tucked"]["taken"]
+    assert result.kept["turn_left"] == ("tucked" if left_tucked else "start")
     left = PrimitiveLibrary.load(tmp_path / "lib")["turn_left"]
-    assert fingerprint(left) == fingerprint(library["turn_right"].reflected("mirror"))
+    if left_tucked:  # a sinusoid of its own, which turn right's re-training does not move
+        assert fingerprint(left) == fingerprint(tuck_candidate("turn_left", library, LIMP_SHOULDER))
+    else:
+        assert isinstance(left, MirroredPrimitive)
     training = result.training["forward"]
     assert training["samples"] == 500  # 3 training cycles, a warm-up and a validation cycle
     assert [v["iteration"] for v in training["validations"]] == [1]
@@ -168,8 +172,9 @@ def test_recovery_on_a_tiny_budget(tmp_path: Path) -> None:
         assert result.kept["forward"] == ("tucked" if tuck["taken"] else "start")
     else:
         assert result.kept["forward"] == "retrained"
-    # Only a kept re-trained primitive is re-fitted (turn right alone: turn left no longer follows it).
-    refits = 200 * ((result.kept["forward"] == "retrained") + (result.kept["turn_right"] == "retrained"))
+    # Only a kept re-trained primitive is re-fitted (turn right with turn left while it is the mirror).
+    refits = 200 * ((result.kept["forward"] == "retrained")
+                    + (result.kept["turn_right"] == "retrained") * (1 if left_tucked else 2))
     assert result.samples_by_step.get("refit", 0) == refits
     assert result.samples == sum(result.samples_by_step.values()) <= config.max_samples
     saved = PrimitiveLibrary.load(tmp_path / "lib")

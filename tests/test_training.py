@@ -223,8 +223,9 @@ def test_cli_eval_and_bad_input(tmp_path: Path) -> None:
     figures = json.loads(run.stdout)
     assert set(figures) == {"speed_m_s", "lateral_drift_ratio", "heading_change_rad_per_cycle",
                             "displacement_m_per_cycle", "max_tilt_rad", "falls", "lateral_m_per_cycle",
-                            "peak_speed_ratio"}
+                            "peak_speed_ratio", "held_speed_ratio"}
     assert 0 < figures["peak_speed_ratio"] < 2.0  # the shipped gait stays under the hardware's overspeed trip
+    assert 0 < figures["held_speed_ratio"] <= figures["peak_speed_ratio"]  # what the trip sees: a held speed
     missing = subprocess.run([sys.executable, "-m", "daisyd", "eval", "turn", "--library", str(tmp_path / "none")],
                              cwd=REPO, capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "no library" in missing.stderr
