@@ -97,6 +97,26 @@ def test_an_iteration_less_bad_than_a_start_outside_the_limits_is_kept() -> None
     assert choose_against_start("forward", start, _rows(dict(start)), c)[0] == 0
 
 
+def test_a_turn_that_still_turns_ranks_above_one_that_keeps_the_limits_standing_still() -> None:
+    """The limp shoulder's turn right: its tucked start turns 0.68 rad per cycle with a healthy shoulder
+    struck past the speed margin at one tick; the re-trained iteration keeps the margins and turns 0.13.
+    Against the healthy turn (0.75 rad per cycle) only the start does a turn's job, and it is kept."""
+    c = RecoveryConfig()
+
+    def turn(rate: float, peak: float) -> dict[str, object]:
+        e = EvalResult(-0.05, 1.0, -rate, 0.03, 0.1, 0, 2, 1.0, 0.0, peak)
+        return {**e.to_json(), "score": validation_score("turn", e)}
+
+    start, still = turn(0.68, 1.94), turn(0.13, 1.1)
+    healthy = np.array([-0.03, -0.03, -0.75])
+    assert choose_against_start("turn", start, _rows(still), c)[0] == 1  # the limits first, without the healthy turn
+    chosen, why = choose_against_start("turn", start, _rows(still), c, healthy)
+    assert chosen == 0 and "not doing its job" in why
+    # Among those that turn, the limits still come first; one that turns the wrong way does no job.
+    assert choose_against_start("turn", start, _rows(still, turn(0.5, 1.2)), c, healthy)[0] == 2
+    assert choose_against_start("turn", turn(-0.4, 1.0), _rows(still), c, healthy)[0] == 1
+
+
 def test_within_the_limits_ranks_above_any_score_outside_them() -> None:
     c = RecoveryConfig()
     outside, inside = _validation(0.5, 0.2), _validation(0.05, 0.1)

@@ -54,12 +54,14 @@ with that :class:`~daisyd.sim.damage.DeadJoint`), counting every sample the robo
 5. *keep* (:func:`choose_against_start`): every iteration is validated by the run itself
    (:mod:`daisyd.learning.validation`); the start is validated the same way from its own re-fit run
    (its first ``validation_warmup_cycles`` cycles unmeasured, the next ``validation_cycles``
-   measured). The iterations are ranked within the limits first, then by :func:`recovery_score` (a
-   damaged body is not held to the healthy one's speed), and the best one is kept only if it ranks
-   above the start: within the limits where the
-   start is not, or the same way and scoring higher. So a start that is already outside the tilt
-   limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a re-trained gait that
-   is less bad, and the result says whether the one kept is within the limits.
+   measured). The iterations are ranked by whether they still do the primitive's job
+   (:func:`does_its_job`: the assessment's ``carry_fraction`` of the healthy cycle, the same way round),
+   then within the limits, then by :func:`recovery_score` (a damaged body is not held to the healthy
+   one's speed), and the best one is kept only if it ranks above the start. So a start that is already
+   outside the tilt limit (the limp shoulder's forward pitches the body 0.22 rad) is replaced by a
+   re-trained gait that is less bad, a start that turns is not replaced by an iteration that keeps the
+   margins standing nearly still, and the result says whether the one kept is within the limits. The
+   tucked starts are ranked against the library's own the same way.
 6. *re-fit* the primitives whose re-trained iteration was kept, as in step 1.
 7. *leave out* of planning every primitive of the recovered library that still drives a healthy joint
    past the hardware's overspeed trip in its re-fit run (:attr:`RecoveryResult.past_trip`, saved
@@ -335,40 +337,57 @@ def recovery_score(primitive: str, e: EvalResult, config: RecoveryConfig) -> flo
     return validation_score(primitive, e)
 
 
-def _rank(primitive: str, entry: Mapping[str, Any] | None, config: RecoveryConfig) -> tuple[bool, float] | None:
-    """A validation's rank, higher is better: within the limits first, then :func:`recovery_score`;
-    None when it has no figures or no finite score (a fall, tracking lost)."""
+def does_its_job(primitive: str, e: EvalResult, reference: np.ndarray | None, config: RecoveryConfig) -> bool:
+    """Whether validation figures ``e`` still do what the primitive is for, as the assessment asks of a
+    model (:func:`carries`, its motion alone): ``carry_fraction`` of the healthy robot's cycle
+    ``reference`` (dx m, dy m, dyaw rad), forward's distance or the turn's rate the same way round; True
+    without a reference."""
+    if reference is None:
+        return True
+    cycle = np.array([e.speed_m_s * e.period_s, e.lateral_m_per_cycle, e.heading_change_rad_per_cycle])
+    return carries(FORWARD if primitive == "forward" else TURN_RIGHT, reference, np.nan_to_num(cycle), config)
+
+
+def _rank(primitive: str, entry: Mapping[str, Any] | None, config: RecoveryConfig,
+          reference: np.ndarray | None = None) -> tuple[bool, bool, float] | None:
+    """A validation's rank, higher is better: doing the primitive's job (:func:`does_its_job` against the
+    healthy cycle ``reference``) first, then within the limits, then :func:`recovery_score`; None when it
+    has no figures or no finite score (a fall, tracking lost)."""
     e = figures_of(entry) if entry is not None else None
     if e is None:
         return None
     score = recovery_score(primitive, e, config)
     if not math.isfinite(score):
         return None
-    return (within_limits(primitive, e), score)
+    return (does_its_job(primitive, e, reference, config), within_limits(primitive, e), score)
 
 
 def choose_against_start(primitive: str, start: Mapping[str, Any] | None, rows: Sequence[Mapping[str, Any]],
-                         config: RecoveryConfig) -> tuple[int, str]:
+                         config: RecoveryConfig, reference: np.ndarray | None = None) -> tuple[int, str]:
     """Which to keep of a re-training run's iterations and the primitive it started from (step 4 of
     the module docstring): the iteration (1-based), or 0 for the start, and why.
 
     ``primitive``: the training name ("forward" or "turn"). ``start``: the start's validation entry
     (:func:`start_validation`); ``rows``: the run's learning-curve rows (``validation`` entries with
-    the figures). Each is ranked by (within the limits, :func:`recovery_score`); the best iteration is
-    kept when it ranks above the start; ties keep the start (the gait the library had). A start
-    without a score (it fell) ranks below every iteration that has one."""
+    the figures). Each is ranked by (doing the primitive's job against the healthy cycle ``reference``,
+    within the limits, :func:`recovery_score`); the best iteration is kept when it ranks above the
+    start; ties keep the start (the gait the library had). A start without a score (it fell) ranks below
+    every iteration that has one. The job comes first: with a limp front shoulder, one iteration from the
+    tucked turn right (-0.68 rad per cycle, a healthy shoulder struck past the 1.8 margin at one tick)
+    turned -0.13, +0.03 and -0.06 rad per cycle in three seeds within the limits, and ranked by the limits
+    first it was kept."""
     ranked = [(rank, int(r["iteration"])) for r in rows
               if (rank := _rank(primitive, r.get("validation") if isinstance(r.get("validation"), dict) else None,
-                                config)) is not None]
+                                config, reference)) is not None]
     if not ranked:
         return 0, "start: no iteration validated with a score"
-    (inside, score), iteration = max(ranked)  # ties: the later iteration, as the training run chooses
-    where = "within the limits" if inside else "outside the limits"
-    start_rank = _rank(primitive, start, config)
+    (job, inside, score), iteration = max(ranked)  # ties: the later iteration, as the training run chooses
+    where = f"{'' if job else 'not doing its job, '}{'within' if inside else 'outside'} the limits"
+    start_rank = _rank(primitive, start, config, reference)
     if start_rank is None:
         return iteration, f"iteration {iteration} ({where}, recovery score {score:.4f}): the start scored nothing"
-    start_where = "within the limits" if start_rank[0] else "outside the limits"
-    if (inside, score) > start_rank:
+    start_where = f"{'' if start_rank[0] else 'not doing its job, '}{'within' if start_rank[1] else 'outside'} the limits"
+    if (job, inside, score) > start_rank:
         return iteration, (f"iteration {iteration} ({where}, recovery score {score:.4f}) ranks above the start "
                            f"({start_where}, recovery score {start_rank[1]:.4f})")
     return 0, (f"start ({start_where}, recovery score {start_rank[1]:.4f}): no iteration ranks above it, the best "
@@ -573,7 +592,7 @@ def tuck_candidate(name: str, library: PrimitiveLibrary, dead: DeadJoint) -> Sin
     return tucked(given.reflected("mirror") if name == TURN_LEFT else given, dead)
 
 
-def _above(rank: tuple[bool, float] | None, other: tuple[bool, float] | None) -> bool:
+def _above(rank: tuple[bool, bool, float] | None, other: tuple[bool, bool, float] | None) -> bool:
     """Whether ``rank`` (:func:`_rank`) is above ``other``; one without a rank is below every one with."""
     return rank is not None and (other is None or rank > other)
 
@@ -675,7 +694,8 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         run = fit_on_damaged(trial, [name], c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
         spent[f"tuck:{name if name == TURN_LEFT else primitive}"] = run.samples
         validated = start_validation(primitive, image, run.runs[name], c, dead)
-        taken = _above(_rank(primitive, validated, c), _rank(primitive, starts[name], c))
+        reference = healthy.delta(TURN_RIGHT if name == TURN_LEFT else name)  # turn left judged through the mirror
+        taken = _above(_rank(primitive, validated, c, reference), _rank(primitive, starts[name], c, reference))
         tuck_report[name] = {"validation": validated, "taken": taken}
         then = ("starting from it" if taken else "starting from the library's own") if name in retrain else \
             ("keeping it" if taken else "keeping the library's own")
@@ -732,7 +752,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
             if session.stopped:
                 raise RecoveryStopped(f"stopped while re-training {name}")
             rows = session.store.iterations()
-            chosen, why = choose_against_start(primitive, before, rows, c)
+            chosen, why = choose_against_start(primitive, before, rows, c, healthy.delta(name))
             from_tuck = bool(tuck_report.get(name, {}).get("taken"))
             if chosen:
                 session.export_library(out, command=f"recover {dead.to_text()}", iteration=chosen,
