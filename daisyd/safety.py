@@ -31,15 +31,14 @@ OVERSPEED_PERSIST_S = PERSIST_TICKS / HARDWARE_RATE_HZ
 class OverspeedWatch:
     """What the hardware's overspeed trip sees of joint speeds read at ``rate_hz``: per joint, the speed
     over its rating that it held through the last ``persist_s`` seconds of readings (the least of them),
-    ``held`` (18,); a joint whose held ratio passes ``factor`` would have tripped. ``scale``
-    (:func:`daisyd.robot.speed_scale`) leaves joints out (a joint known dead)."""
+    ``held`` (18,); a joint whose held ratio passes :data:`OVERSPEED_FACTOR` would have tripped. The
+    ``scale`` of each reading (:func:`daisyd.robot.speed_scale`) leaves joints out (a joint known dead)."""
 
-    def __init__(self, rate_hz: float, persist_s: float = OVERSPEED_PERSIST_S, factor: float = OVERSPEED_FACTOR):
+    def __init__(self, rate_hz: float, persist_s: float = OVERSPEED_PERSIST_S):
         if not (math.isfinite(rate_hz) and rate_hz > 0 and math.isfinite(persist_s) and persist_s >= 0):
             raise ValueError(f"an overspeed watch needs a rate > 0 and a duration >= 0, got {rate_hz}, {persist_s}")
         #: Readings a held speed spans (at least one).
         self.readings = max(1, math.ceil(persist_s * rate_hz - 1e-9))
-        self.factor = factor
         self._window = np.zeros((self.readings, robot.N_JOINTS))
         self._seen = 0
         self.held = np.zeros(robot.N_JOINTS)
