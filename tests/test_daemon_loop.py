@@ -132,8 +132,8 @@ def test_a_cycle_past_the_overspeed_trip_is_warned_of_once_per_primitive() -> No
 
     from daisyd.control import CycleRecord
     from daisyd.daemon.jobs.base import Job
-    from daisyd.drivers.config import OVERSPEED_FACTOR
     from daisyd.robot import STAND_POSE
+    from daisyd.safety import OVERSPEED_FACTOR
     from daisyd.types import Pose, RobotState
 
     posted: list[tuple[str, str, dict[str, Any]]] = []

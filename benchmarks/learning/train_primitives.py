@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.evaluate import evaluate_primitive
 from daisyd.learning.rewards import FORWARD_FORMS, RewardConfig
 from daisyd.learning.train import TrainingConfig, default_sac_config, turn_from_forward
 from daisyd.learning.trainer import train_primitive
 from daisyd.library import PrimitiveLibrary
+from daisyd.safety import OVERSPEED_FACTOR
 
 
 def meets_target(primitive: str, e: dict[str, Any]) -> bool:

@@ -234,11 +234,6 @@ class LimitSettings:
     persist_ticks: Annotated[int, Field(ge=1)] = core_safety.PERSIST_TICKS
 
 
-#: The measured joint speed, over its rating, past which the hardware's safety layer stops the robot by
-#: default (:attr:`LimitSettings.overspeed_factor`).
-OVERSPEED_FACTOR = LimitSettings().overspeed_factor
-
-
 @pydantic.dataclasses.dataclass(frozen=True, config=STRICT)
 class EmulatedWorld:
     """What both emulators (CAN and HEBI) simulate: physics rate and seed, the tracker stream (Hz) and its

@@ -48,7 +48,6 @@ from typing import Any
 
 import numpy as np
 
-from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.learning.rewards import RewardConfig
 from daisyd.learning.validation import FORWARD_SPEED_TARGET_M_S, TURN_RATE_TARGET_RAD
 from daisyd.library import PrimitiveLibrary, atomic_write_text, list_versions
@@ -57,6 +56,7 @@ from daisyd.planner.coarse import SECTION, CoarseModels, fit_in_sim, save_models
 from daisyd.planner.experiment import TASKS, ExperimentConfig, success_of
 from daisyd.planner.mpc import DEFAULT_SWITCH_COST_M
 from daisyd.planner.runner import CONTROLLERS, run_goal_episode
+from daisyd.safety import OVERSPEED_FACTOR
 
 #: How the goal tasks are planned and scored: as ``daisyd experiment paper`` does by default.
 PAPER = ExperimentConfig()

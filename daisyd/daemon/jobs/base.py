@@ -19,10 +19,10 @@ from typing import Any, ClassVar
 from daisyd.control import AheadScheduler, CycleRecord, CycleRequest, Scheduler
 from daisyd.daemon import db as dbm
 from daisyd.daemon.loop import Conflict, Runner, set_thread_scheduling
-from daisyd.drivers.config import OVERSPEED_FACTOR
 from daisyd.library import PrimitiveLibrary
 from daisyd.motorcare import MotorCareSettings
 from daisyd.recording import RECORDING_NAME
+from daisyd.safety import OVERSPEED_FACTOR
 from daisyd.workspace import Area
 
 #: How often (s) a worker writes its job's progress to the database.
