@@ -258,7 +258,7 @@ class ControlLoop:
             if cycle is not None:
                 i = cycle.tick
                 phase = i / cycle.n_ticks
-                ratio = robot.speed_ratio(state.qd, self.speed_scale)
+                ratio = float(self.overspeed.latest.max())  # robot.speed_ratio of this reading, as weighed
                 if ratio > cycle.record.peak_speed_ratio:
                     cycle.record.peak_speed_ratio = ratio
                 if held > cycle.record.held_speed_ratio:

@@ -32,7 +32,9 @@ class OverspeedWatch:
     """What the hardware's overspeed trip sees of joint speeds read at ``rate_hz``: per joint, the speed
     over its rating that it held through the last ``persist_s`` seconds of readings (the least of them),
     ``held`` (18,); a joint whose held ratio passes :data:`OVERSPEED_FACTOR` would have tripped. The
-    ``scale`` of each reading (:func:`daisyd.robot.speed_scale`) leaves joints out (a joint known dead)."""
+    ``scale`` of each reading (:func:`daisyd.robot.speed_scale`) leaves joints out (a joint known dead).
+    ``latest`` (18,): the last reading's ratios (NaN readings as 0), whose largest is that tick's
+    :func:`daisyd.robot.speed_ratio`."""
 
     def __init__(self, rate_hz: float, persist_s: float = OVERSPEED_PERSIST_S):
         if not (math.isfinite(rate_hz) and rate_hz > 0 and math.isfinite(persist_s) and persist_s >= 0):
@@ -42,10 +44,12 @@ class OverspeedWatch:
         self._window = np.zeros((self.readings, robot.N_JOINTS))
         self._seen = 0
         self.held = np.zeros(robot.N_JOINTS)
+        self.latest = np.zeros(robot.N_JOINTS)
 
     def update(self, qd: np.ndarray, scale: np.ndarray) -> float:
         """Take one reading of joint speeds ``qd`` (rad/s, (18,); NaN: 0); the fastest held ratio now."""
-        ratios = np.nan_to_num(np.abs(np.asarray(qd, float)), nan=0.0) * scale
+        ratios = np.nan_to_num(np.abs(np.asarray(qd, float)) * scale, nan=0.0, posinf=np.inf)
+        self.latest = ratios
         self._window[self._seen % self.readings] = ratios
         self._seen += 1
         if self._seen < self.readings:
@@ -58,6 +62,7 @@ class OverspeedWatch:
         self._window[:] = 0.0
         self._seen = 0
         self.held[:] = 0.0
+        self.latest = np.zeros(robot.N_JOINTS)
 
 
 @dataclass(frozen=True)
