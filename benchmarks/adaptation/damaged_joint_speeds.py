@@ -18,7 +18,7 @@ import json
 
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary
 from daisyd.planner.adaptation_experiment import _recorded_path
-from daisyd.planner.recovery import RecoveryConfig, fit_on_damaged, joint_speeds
+from daisyd.planner.recovery import RecoveryConfig, fit_on_damaged
 from daisyd.sim.damage import DeadJoint
 
 JOINTS = ("middle_right_base", "front_left_shoulder", "back_right_elbow")
@@ -38,9 +38,9 @@ def main() -> None:
         for mode in ("limp", "locked"):
             dead = DeadJoint(joint, mode)
             fit = fit_on_damaged(library, NAMES, args.cycles, dead, 0, friction, settle_cycles=1)
+            speeds = fit.joint_speeds(dead)
             for name in NAMES:
-                rows.append({"dead_joint": dead.to_text(), "primitive": name,
-                             **joint_speeds(fit.peaks[name], dead, fit.held[name])})
+                rows.append({"dead_joint": dead.to_text(), "primitive": name, **speeds[name]})
                 if not args.json:
                     r = rows[-1]
                     print(f"{r['dead_joint']:26s} {name:10s} fastest healthy {r['fastest_healthy']:20s} "

@@ -969,7 +969,7 @@ class TrainingSession:
         loop.tick_listeners.append(self.on_tick)
         loop.cycle_listeners.append(self.on_cycle)
         if self.config.speed_ignored:
-            loop.speed_scale = self.config.speed_scale
+            loop.speed_scale = self._speed_scale
 
     def next_request(self, ahead: bool = False) -> CycleRequest | None:
         """The next training cycle, or None (see the module docstring for why). ``ahead``: one may be

@@ -437,6 +437,10 @@ class DamagedFit:
         """The fitted cycles, run after run (each run's back to back)."""
         return [r for run in self.runs.values() for r in run[self.settle_cycles:]]
 
+    def joint_speeds(self, dead: DeadJoint) -> dict[str, dict[str, Any]]:
+        """Per primitive played, :func:`joint_speeds` of its run."""
+        return {n: joint_speeds(self.peaks[n], dead, self.held[n]) for n in self.runs}
+
 
 def fit_on_damaged(library: PrimitiveLibrary, names: Sequence[str], cycles_each: int, dead: DeadJoint,
                    seed: int, friction: float, stop: Callable[[], bool] | None = None,
@@ -634,7 +638,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     first = fit_on_damaged(library, names, c.fit_cycles, dead, c.seed, c.friction, stop, c.settle_cycles)
     spent = {"fit": first.samples}
     damaged = _models(library, first.records, dead, spent["fit"], c.settle_cycles)
-    fast = {n: joint_speeds(first.peaks[n], dead, first.held[n]) for n in names}
+    fast = first.joint_speeds(dead)
     carried = {n: carries(n, healthy.delta(n), damaged.delta(n), c, fast[n]["ratio"]) for n in names}
     say("carried on five legs: " + ", ".join(
         f"{n} {'yes' if ok else 'no'} {_row(damaged, n)}"
@@ -667,7 +671,8 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
     retrain = budgeted
     iterations = iterations_for(retrain)[0] if retrain else 0
     current = PrimitiveLibrary(dict(library.primitives), dict(library.sections), dict(library.provenance))
-    if keep_left and TURN_RIGHT in retrain:
+    left_kept = keep_left and TURN_RIGHT in retrain
+    if left_kept:
         right = library[TURN_RIGHT]
         assert isinstance(right, SinusoidPrimitive)  # as _mirrors_a_sinusoid checked
         current.primitives[TURN_LEFT] = right.reflected("mirror")
@@ -681,11 +686,11 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
         tucks = []
     # Each primitive's fitted cycles so far: the first re-fit's, a tucked start's run where that start is taken.
     fitted = {n: first.runs[n][c.settle_cycles:] for n in names}
-    peaks, helds = dict(first.peaks), dict(first.held)
+    speeds = dict(fast)  # per primitive, from the run its coarse model comes from
     starts = {n: start_validation(*JUDGED_AS[n], first.runs[n], c, dead) for n in dict.fromkeys([*retrain, *tucks])}
     tuck_report: dict[str, dict[str, Any]] = {}
     training: dict[str, dict[str, Any]] = {}
-    kept: dict[str, str] = {TURN_LEFT: "start"} if keep_left and TURN_RIGHT in retrain else {}
+    kept: dict[str, str] = {TURN_LEFT: "start"} if left_kept else {}
     for name in tucks:
         primitive, image = JUDGED_AS[name]
         candidate = tuck_candidate(name, library, dead)
@@ -708,7 +713,7 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                                                    **({"mirror_of": TURN_RIGHT} if name == TURN_LEFT else {})}}
             starts[name] = validated
             fitted[name] = run.records
-            peaks[name], helds[name] = run.peaks[name], run.held[name]
+            speeds[name] = run.joint_speeds(dead)[name]
         if name not in retrain:  # played, not trained: what it is kept as
             kept[name] = "tucked" if taken else "start"
             training[name] = {"iterations": 0, "selected_iteration": 0, "samples": 0,
@@ -780,12 +785,10 @@ def recover(library: PrimitiveLibrary, dead: DeadJoint, out_dir: str | Path, wor
                                 c.settle_cycles)
         spent["refit"] = second.samples
         fitted.update({n: run[c.settle_cycles:] for n, run in second.runs.items()})
-        peaks.update(second.peaks)
-        helds.update(second.held)
+        speeds.update(second.joint_speeds(dead))
     records = [r for n in names for r in fitted[n]]
     samples = sum(spent.values())
     models = _models(trained, records, dead, samples, c.settle_cycles)
-    speeds = {n: joint_speeds(peaks[n], dead, helds[n]) for n in names}
     trained.provenance = {**trained.provenance, RECOVERY_PROVENANCE: {
         "dead_joint": dead.to_text(), "samples": samples, "samples_by_step": spent, "kept": kept,
         "from_version": library.version, "past_trip": [n for n in names if speeds[n]["past_trip"]]}}
