@@ -19,7 +19,7 @@ from daisyd.learning.evaluate import EvalResult
 from daisyd.learning.storage import read_run
 from daisyd.learning.validation import validation_score, within_limits
 from daisyd.library import SHIPPED_LIBRARY, PrimitiveLibrary, fingerprint
-from daisyd.planner.coarse import CoarseModels, check_fitted_on, unsafe_primitives
+from daisyd.planner.coarse import SECTION, CoarseModels, check_fitted_on, unsafe_primitives
 from daisyd.planner.recovery import (
     SETTLE_TAG,
     TUCK_OF_KIND,
@@ -364,18 +364,14 @@ def test_a_goal_walk_counts_the_cycles_that_would_trip_the_robot() -> None:
     library that marks the turn unsafe leaves it out."""
     library = PrimitiveLibrary.load(SHIPPED_LIBRARY)
     models = CoarseModels.from_library(library)
-    only = [models.index("turn_right")]
-    turning = CoarseModels(("turn_right",), models.mean[only], models.std[only], models.counts[only], models.period_s,
-                           fitted_on={"turn_right": models.fitted_on["turn_right"]} if models.fitted_on else None)
+    turning = CoarseModels.from_section(library.sections[SECTION], order=["turn_right"])
     r = run_goal_episode(library, turning, [(-1.0, -1.0)], max_cycles=3, dead_joint=LIMP_SHOULDER)
     assert r.primitives[:2] == ["turn_right", "turn_right"]  # the one primitive it plans with
     assert r.trip_cycles >= 1 and r.first_trip_cycle is not None and r.first_trip_cycle <= 2
     healthy = run_goal_episode(library, models, [(1.0, 0.0)], max_cycles=2)
     assert healthy.trip_cycles == 0 and healthy.first_trip_cycle is None
     # Forward on the limp shoulder swings the limp joint past twice its rating, its healthy joints stay under.
-    only = [models.index("forward")]
-    ahead = CoarseModels(("forward",), models.mean[only], models.std[only], models.counts[only], models.period_s,
-                         fitted_on={"forward": models.fitted_on["forward"]} if models.fitted_on else None)
+    ahead = CoarseModels.from_section(library.sections[SECTION], order=["forward"])
     limping = run_goal_episode(library, ahead, [(3.0, 0.0)], max_cycles=4, dead_joint=LIMP_SHOULDER)
     assert limping.cycles == 4 and limping.trip_cycles == 0
     marked = PrimitiveLibrary(dict(library.primitives), dict(library.sections),
